@@ -1,0 +1,1 @@
+"""Experiment configs (ml_collections). Run from the repo root with `python -m`."""

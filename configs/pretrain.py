@@ -1,0 +1,128 @@
+r"""Video-GMAE self-supervised pretraining.
+
+Variants (config argument, big_vision style):
+
+  tiny   CPU-sized model on the built-in synthetic dataset (the README demo).
+         python -m vgmae_jax.main --config=configs/pretrain.py:tiny --workdir=/tmp/tiny
+  base   ViT-B/16 encoder, 512x8 decoder, 16 frames at 224x224, 256 Gaussians
+         (paper: 64 V100s, batch 128, 90 epochs).
+         python -m vgmae_jax.main --config=configs/pretrain.py:base,dataset=video_files \
+             --config.data.video_glob='/data/kinetics/train/*.mp4' --workdir=gs://...
+  large  ViT-L/16 encoder, same decoder.
+
+Any field can be overridden: `--config.total_steps=200 --config.model.mask_ratio=0.9`.
+Derived quantities (steps per epoch, mask counts, per-device batch) are computed
+in code, never here.
+"""
+import ml_collections
+
+from configs import common
+
+
+def get_config(arg=None):
+  """Returns the locked pretraining config for `arg` (see module docstring)."""
+  arg = common.parse_arg(arg, variant='tiny', dataset='synthetic',
+                         runlocal=False, model_name='vgmae')
+  config = ml_collections.ConfigDict()
+  config.variant = arg.variant
+  config.seed = 0
+  # 'vgmae' (Gaussian decoder) or 'pixel_mae' (MAE-ST style patch decoder,
+  # the paper's Table 1 baseline, same encoder).
+  config.model_name = arg.model_name
+
+  # ---------------------------------------------------------------- model
+  model = ml_collections.ConfigDict()
+  model.variant = arg.variant          # size table: vgmae_jax.models.vit
+  model.image_size = 224               # square input frames
+  model.patch_size = 16                # frame-level 2-D patches
+  model.num_frames = 16                # k
+  model.num_gaussians = 256            # n (per frame)
+  model.mask_ratio = 0.95              # over all T x L tokens
+  model.time_embedding = 'learnable'   # or 'sincos'
+  model.causal_decoder = False         # authors' code: True
+  model.delta_mean = True              # Table 3 ablation switches
+  model.delta_color = True
+  model.mean_bound = 5.0               # mean = mean_bound * tanh
+  model.delta_mean_bound = 0.5         # delta = delta_mean_bound * tanh
+  model.scale_min = 0.0                # scale = min + (max-min) * sigmoid
+  model.scale_max = 1.0                # world units
+  model.query_init = 'uniform'         # per-query embedding init: 'uniform' [0,1) or 'normal'
+  model.zero_init_delta = False        # zero-init the delta channels of the head
+  model.opacity_bias = 0.0             # initial opacity logit offset
+  model.background = 'white'           # 'white' | 'black'
+  model.camera_fov_deg = 90.0          # horizontal FOV, fx = fy = W / 2 / tan(fov/2)
+  model.camera_tz = 8.0                # world-to-camera translation along z
+  model.render_tile_size = 16          # renderer tiling (performance only)
+  model.dropout = 0.0
+  config.model = model
+
+  # ----------------------------------------------------------------- data
+  data = ml_collections.ConfigDict()
+  data.dataset = arg.dataset           # 'synthetic' | 'video_files' | 'kubric'
+  data.data_dir = ''                   # tfds data_dir ('' = <workdir>/tfds for synthetic)
+  data.video_glob = ''                 # for 'video_files': glob or comma-separated list
+  data.synthetic_resolution = 256      # synthetic videos are generated at this size
+  data.synthetic_num_frames = 24       # frames per synthetic video
+  data.synthetic_num_train = 2000
+  data.synthetic_num_eval = 64
+  data.synthetic_camera_pan = False
+  data.shuffle_buffer = 256
+  data.random_flip = False
+  config.data = data
+
+  # ------------------------------------------------------------ optimiser
+  config.batch_size = 128              # global
+  config.total_steps = 100_000
+  config.warmup_steps = 2000
+  config.lr = 1e-3
+  config.end_lr_ratio = 0.0            # cosine decays to lr * end_lr_ratio
+  config.weight_decay = 5e-2           # not applied to biases and norm scales
+  config.b1 = 0.9
+  config.b2 = 0.95
+  config.grad_clip = 2.0
+
+  # ---------------------------------------------------- logging / ckpts
+  config.log_every = 50
+  config.checkpoint_every = 1000
+  config.keep_checkpoints = 3
+  config.init_from = ''                # checkpoint dir to initialise params from
+  config.eval_every = 0                # 0 = only at the end
+  config.eval_num_clips = 16           # held-out clips for PSNR vs mean-colour floor
+
+  # ------------------------------------------- zero-shot tracking eval
+  track = ml_collections.ConfigDict()
+  track.enabled = True
+  track.num_videos = 8
+  track.query_mode = 'strided'
+  track.top_k = 8
+  track.tau_vis = 0.5
+  track.beta = 0.3
+  config.track_eval = track
+
+  if arg.variant == 'tiny':
+    model.image_size = 64
+    model.patch_size = 8
+    model.num_frames = 8
+    model.num_gaussians = 128
+    model.mask_ratio = 0.75
+    model.zero_init_delta = True
+    data.synthetic_resolution = 64
+    data.synthetic_num_frames = 24
+    data.synthetic_num_train = 256
+    data.synthetic_num_eval = 16
+    config.batch_size = 8
+    config.total_steps = 600
+    config.warmup_steps = 50
+    config.log_every = 25
+    config.checkpoint_every = 200
+    config.eval_num_clips = 16
+    track.num_videos = 8
+  elif arg.variant not in ('base', 'large'):
+    raise ValueError(f'config variant must be tiny|base|large, got {arg.variant!r}')
+
+  if arg.runlocal:
+    config.batch_size = 4
+    config.total_steps = 10
+    config.log_every = 2
+  config.lock()
+  return config

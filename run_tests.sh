@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# README command two: installs into ./.venv if needed, then runs the test suite on CPU.
+# Extra arguments go to pytest, e.g. `bash run_tests.sh -m "not slow"`.
+set -euo pipefail
+cd "$(dirname "$0")"
+source launch/setup_venv.sh train,test
+export TF_CPP_MIN_LOG_LEVEL=3
+python -m pytest -q tests "$@"
