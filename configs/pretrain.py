@@ -54,6 +54,7 @@ def get_config(arg=None):
   model.camera_tz = 8.0                # world-to-camera translation along z
   model.render_tile_size = 16          # renderer tiling (performance only)
   model.dropout = 0.0
+  model.norm_pix_loss = False          # pixel_mae: per-patch normalised targets
   config.model = model
 
   # ----------------------------------------------------------------- data
@@ -68,6 +69,8 @@ def get_config(arg=None):
   data.synthetic_camera_pan = False
   data.shuffle_buffer = 256
   data.random_flip = False
+  data.frame_stride = 1                # clip = every frame_stride-th frame
+  data.eval_video_glob = ''            # 'video_files' held-out clips ('' = video_glob)
   config.data = data
 
   # ------------------------------------------------------------ optimiser

@@ -1,0 +1,105 @@
+"""Checkpoint round trips across device counts, npz export, preemption flag."""
+import os
+import signal
+
+import jax
+import numpy as np
+import pytest
+
+from configs import pretrain
+from vgmae_jax import checkpointing
+from vgmae_jax import sharding
+from vgmae_jax import train
+
+
+def tiny_config(**overrides):
+  """The smallest real model: 16x16, 8-px patches, 2 frames, 8 Gaussians."""
+  config = pretrain.get_config('tiny')
+  with config.unlocked():
+    config.model.image_size = 16
+    config.model.patch_size = 8
+    config.model.num_frames = 2
+    config.model.num_gaussians = 8
+    config.model.render_tile_size = 16
+    config.batch_size = 8
+    config.total_steps = 10
+    config.warmup_steps = 2
+    for key, value in overrides.items():
+      config[key] = value
+  return config
+
+
+def _assert_trees_equal(a, b):
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize('write_devices,read_devices', [(4, 1), (1, 4)])
+def test_restore_on_other_device_count(tmp_path, write_devices, read_devices):
+  config = tiny_config()
+  mesh_w = sharding.make_mesh(jax.devices()[:write_devices])
+  mesh_r = sharding.make_mesh(jax.devices()[:read_devices])
+  state = train.create_train_state(config, jax.random.PRNGKey(3), mesh_w)
+  with checkpointing.Checkpointer(str(tmp_path / 'ckpt'), keep=2) as ckpt:
+    assert ckpt.save(5, state, config=config, data_position=5)
+  with checkpointing.Checkpointer(str(tmp_path / 'ckpt'),
+                                  read_only=True) as ckpt:
+    assert ckpt.latest_step() == 5
+    abstract = train.abstract_train_state(config, mesh_r)
+    restored, meta = ckpt.restore(abstract)
+  assert meta['data']['start_step'] == 5
+  assert meta['config']['model']['num_gaussians'] == 8
+  assert meta['metadata']['num_devices'] == jax.device_count()
+  _assert_trees_equal(state, restored)
+  for leaf in jax.tree.leaves(restored):
+    assert leaf.sharding.mesh.devices.size == read_devices
+    assert leaf.sharding.is_fully_replicated
+
+
+def test_keep_last_n_and_restore_step(tmp_path):
+  config = tiny_config()
+  mesh = sharding.make_mesh(jax.devices()[:1])
+  state = train.create_train_state(config, jax.random.PRNGKey(0), mesh)
+  with checkpointing.Checkpointer(str(tmp_path), keep=2) as ckpt:
+    for step in (1, 2, 3):
+      ckpt.save(step, state.replace(step=state.step + step), config=config)
+    ckpt.wait_until_finished()
+    assert ckpt.all_steps() == [2, 3]
+    assert not ckpt.save(3, state)  # already saved
+    restored, meta = ckpt.restore(train.abstract_train_state(config, mesh), 2)
+  assert int(restored.step) == 2 and meta['step'] == 2
+  # No temporary (non-atomic) leftovers.
+  assert sorted(os.listdir(tmp_path)) == ['2', '3']
+
+
+def test_npz_roundtrip_and_init_from(tmp_path):
+  config = tiny_config()
+  mesh = sharding.make_mesh(jax.devices()[:2])
+  state = train.create_train_state(config, jax.random.PRNGKey(1), mesh)
+  path = str(tmp_path / 'params.npz')
+  checkpointing.export_npz(state.params, path)
+  loaded = checkpointing.load_npz(path)
+  _assert_trees_equal(state.params, loaded)
+  with np.load(path, allow_pickle=False) as data:
+    assert any(k.startswith('encoder/') for k in data.files), data.files
+  from vgmae_jax import trainer_utils  # pylint: disable=g-import-not-at-top
+  abstract = train.abstract_train_state(config, mesh)
+  params = trainer_utils.load_init_params(path, abstract)
+  _assert_trees_equal(state.params, params)
+  other = tiny_config()
+  with other.unlocked():
+    other.model.num_gaussians = 4
+  with pytest.raises(ValueError, match='init_from'):
+    trainer_utils.load_init_params(path, train.abstract_train_state(other,
+                                                                    mesh))
+
+
+def test_preemption_watcher_sigterm():
+  watcher = checkpointing.PreemptionWatcher()
+  try:
+    assert not watcher.should_stop(1)
+    os.kill(os.getpid(), signal.SIGTERM)
+    assert watcher.should_stop(2)
+  finally:
+    watcher.restore_handlers()
+  assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL

@@ -1,0 +1,250 @@
+"""Trainer tests: device-count invariance, resume, NaN stop, SIGTERM, e2e.
+
+Most loop tests use a FakeDataset (deterministic per step index, resumable by
+start_step) patched into `vgmae_jax.data.input_pipeline`, and the real
+Video-GMAE model at its smallest (16x16, 2 frames, 8 Gaussians);
+`test_train_and_evaluate_synthetic` runs the real synthetic pipeline.
+"""
+import functools
+import importlib
+import json
+import os
+import signal
+import sys
+import types
+
+import jax
+import numpy as np
+import pytest
+
+from configs import pretrain
+from vgmae_jax import checkpointing
+from vgmae_jax import losses
+from vgmae_jax import metric_writers
+from vgmae_jax import models
+from vgmae_jax import sharding
+from vgmae_jax import train
+
+
+def tiny_config(**overrides):
+  """The smallest real model: 16x16, 8-px patches, 2 frames, 8 Gaussians."""
+  config = pretrain.get_config('tiny')
+  with config.unlocked():
+    config.model.image_size = 16
+    config.model.patch_size = 8
+    config.model.num_frames = 2
+    config.model.num_gaussians = 8
+    config.model.render_tile_size = 16
+    config.batch_size = 8
+    config.total_steps = 4
+    config.warmup_steps = 2
+    config.log_every = 1
+    config.checkpoint_every = 2
+    config.eval_num_clips = 8
+    config.track_eval.enabled = False
+    for key, value in overrides.items():
+      config[key] = value
+  return config
+
+
+def fake_video(config, index, nan=False):
+  """Deterministic clip batch number `index`: [B, T, H, W, 3] in [0, 1]."""
+  m = config.model
+  rng = np.random.RandomState(1000 + index)
+  colors = rng.rand(config.batch_size, 1, 1, 1, 3)
+  ramp = np.linspace(0, 1, m.image_size)[None, None, None, :, None]
+  video = np.clip(colors * 0.7 + 0.3 * ramp * rng.rand(
+      config.batch_size, m.num_frames, 1, 1, 1), 0, 1)
+  video = np.broadcast_to(video, (config.batch_size, m.num_frames,
+                                  m.image_size, m.image_size, 3))
+  video = video.astype(np.float32)
+  if nan:
+    video = video.copy()
+    video[0, 0, 0, 0, 0] = np.nan
+  return video
+
+
+@pytest.fixture
+def fake_pipeline(monkeypatch):
+  """Patches create_pretrain_iterator/create_eval_clips; returns call log."""
+  calls = {'start_steps': [], 'nan_from': None}
+
+  def create_pretrain_iterator(config, *, split, seed, process_index,
+                               process_count, start_step):
+    del split, seed, process_index
+    calls['start_steps'].append(start_step)
+
+    def gen():
+      step = start_step
+      while True:
+        nan = calls['nan_from'] is not None and step >= calls['nan_from']
+        video = fake_video(config, step, nan)
+        n = config.batch_size // process_count
+        yield {'video': video[:n]}
+        step += 1
+    return gen()
+
+  def create_eval_clips(config, num_clips):
+    return fake_video(config, 10_000)[:num_clips]
+
+  try:
+    module = importlib.import_module('vgmae_jax.data.input_pipeline')
+  except ImportError:
+    module = types.ModuleType('vgmae_jax.data.input_pipeline')
+    monkeypatch.setitem(sys.modules, module.__name__, module)
+    monkeypatch.setattr(importlib.import_module('vgmae_jax.data'),
+                        'input_pipeline', module, raising=False)
+  monkeypatch.setattr(module, 'create_pretrain_iterator',
+                      create_pretrain_iterator, raising=False)
+  monkeypatch.setattr(module, 'create_eval_clips', create_eval_clips,
+                      raising=False)
+  return calls
+
+
+def _train_rows(workdir):
+  rows = metric_writers.read_jsonl(os.path.join(workdir, 'metrics.jsonl'))
+  return [r for r in rows if 'loss' in r]
+
+
+def _opt_counts(state):
+  """All optax step counters in the state (AdamW count, schedule count)."""
+  counts = []
+  for path, leaf in jax.tree_util.tree_leaves_with_path(state.opt_state):
+    if 'count' in jax.tree_util.keystr(path):
+      counts.append(int(leaf))
+  return counts
+
+
+def test_optimizer_schedule_and_decay_mask():
+  config = tiny_config(total_steps=10, warmup_steps=4, lr=1.0,
+                       end_lr_ratio=0.1)
+  lr_fn = train.create_learning_rate_fn(config)
+  lrs = [float(lr_fn(s)) for s in range(11)]
+  np.testing.assert_allclose(lrs[:4], [0.25, 0.5, 0.75, 1.0], rtol=1e-6)
+  assert lrs[4] == pytest.approx(1.0)
+  assert lrs[10] == pytest.approx(0.1)
+  assert all(a >= b for a, b in zip(lrs[4:], lrs[5:]))
+  params = {'dense': {'kernel': np.ones((2, 3)), 'bias': np.ones(3)},
+            'norm': {'scale': np.ones(3)}, 'embed': np.ones((4, 2, 3))}
+  mask = train.weight_decay_mask(params)
+  assert mask == {'dense': {'kernel': True, 'bias': False},
+                  'norm': {'scale': False}, 'embed': True}
+
+
+def test_same_update_on_1_and_4_devices():
+  config = tiny_config()
+  model = models.create_model(config.model_name, config.model)
+  tx, lr_fn = train.create_optimizer(config)
+  batch = {'video': fake_video(config, 0)}
+  results = []
+  for n in (1, 4):
+    mesh = sharding.make_mesh(jax.devices()[:n])
+    state = train.create_train_state(config, jax.random.PRNGKey(0), mesh,
+                                     model=model, tx=tx)
+    step_fn, _ = train.jit_steps(model, losses.LOSSES['vgmae'], lr_fn,
+                                 jax.tree.map(lambda x: x.sharding, state),
+                                 mesh)
+    gbatch = sharding.shard_batch(batch, mesh)
+    assert gbatch['video'].sharding.spec == jax.sharding.PartitionSpec('data')
+    new_state, metrics = step_fn(state, gbatch)
+    results.append((jax.device_get(new_state), jax.device_get(metrics)))
+  (s1, m1), (s4, m4) = results
+  assert set(m1) >= {'loss', 'psnr', 'psnr_floor', 'lr', 'l2_grads',
+                     'l2_params', 'l2_updates'}
+  assert m1['l2_updates'] > 0
+  for k in m1:
+    np.testing.assert_allclose(m1[k], m4[k], rtol=1e-5, atol=1e-7, err_msg=k)
+  for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s4.params)):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+  assert int(s1.step) == 1 and _opt_counts(s1) and set(_opt_counts(s1)) == {1}
+
+
+@pytest.mark.slow
+def test_resume_matches_uninterrupted(tmp_path, fake_pipeline):
+  config = tiny_config(total_steps=4, checkpoint_every=2)
+  full = train.train_and_evaluate(config, str(tmp_path / 'full'))
+  part = str(tmp_path / 'part')
+  stopped = train.train_and_evaluate(config, part, stop_at_step=2)
+  assert int(stopped.step) == 2 and set(_opt_counts(stopped)) == {2}
+  assert not os.path.exists(os.path.join(part, 'final_metrics.json'))
+  resumed = train.train_and_evaluate(config, part)
+  assert fake_pipeline['start_steps'] == [0, 0, 2]
+  full_rows, part_rows = _train_rows(tmp_path / 'full'), _train_rows(part)
+  assert [r['step'] for r in full_rows] == [1, 2, 3, 4]
+  assert [r['step'] for r in part_rows] == [1, 2, 3, 4]
+  for a, b in zip(full_rows, part_rows):
+    for key in ('loss', 'psnr', 'lr', 'l2_grads'):
+      assert a[key] == pytest.approx(b[key], rel=1e-6, abs=1e-8), (a, b)
+  assert int(resumed.step) == int(full.step) == 4
+  assert _opt_counts(resumed) == _opt_counts(full) and set(
+      _opt_counts(full)) == {4}
+  for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6,
+                               atol=1e-7)
+  final = json.load(open(os.path.join(part, 'final_metrics.json')))
+  assert final['step'] == 4 and 'eval/psnr' in final
+
+
+@pytest.mark.slow
+def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, fake_pipeline):
+  fake_pipeline['nan_from'] = 3  # batch index 3 -> the 4th update is NaN
+  config = tiny_config(total_steps=6, checkpoint_every=2, log_every=3)
+  workdir = str(tmp_path)
+  with pytest.raises(FloatingPointError, match=r'Non-finite loss .* step 4.*'
+                     r'last good checkpoint is step 2'):
+    train.train_and_evaluate(config, workdir)
+  with checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
+                                  read_only=True) as ckpt:
+    assert ckpt.all_steps() == [2]
+    mesh = sharding.make_mesh()
+    state, _ = ckpt.restore(train.abstract_train_state(config, mesh))
+  assert int(state.step) == 2
+  assert all(np.isfinite(np.asarray(x)).all()
+             for x in jax.tree.leaves(state.params))
+
+
+@pytest.mark.slow
+def test_sigterm_saves_and_resumes(tmp_path, fake_pipeline):
+  config = tiny_config(total_steps=4, checkpoint_every=100)
+  workdir = str(tmp_path)
+  watcher = checkpointing.PreemptionWatcher()
+  try:
+    os.kill(os.getpid(), signal.SIGTERM)  # handled: sets the flag
+    state = train.train_and_evaluate(config, workdir, preemption=watcher)
+  finally:
+    watcher.restore_handlers()
+  assert int(state.step) == 1
+  with checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
+                                  read_only=True) as ckpt:
+    assert ckpt.all_steps() == [1]
+    assert ckpt.restore_meta()['data']['start_step'] == 1
+  state = train.train_and_evaluate(config, workdir)
+  assert int(state.step) == 4
+  assert fake_pipeline['start_steps'] == [0, 1]
+  assert [r['step'] for r in _train_rows(workdir)] == [1, 2, 3, 4]
+
+
+@pytest.mark.slow
+def test_train_and_evaluate_synthetic(tmp_path):
+  """2 steps end to end on the real tiny synthetic pipeline."""
+  pytest.importorskip('vgmae_jax.data.input_pipeline')
+  config = tiny_config(total_steps=2, log_every=1, checkpoint_every=2)
+  with config.unlocked():
+    config.data.synthetic_resolution = 16
+    config.data.synthetic_num_frames = 4
+    config.data.synthetic_num_train = 8
+    config.data.synthetic_num_eval = 8
+    config.data.data_dir = str(tmp_path / 'tfds')
+    config.track_eval.enabled = True  # skipped cleanly if not available
+  workdir = str(tmp_path / 'run')
+  state = train.train_and_evaluate(config, workdir)
+  assert int(state.step) == 2
+  rows = metric_writers.read_jsonl(os.path.join(workdir, 'metrics.jsonl'))
+  train_rows = [r for r in rows if 'loss' in r]
+  assert [r['step'] for r in train_rows] == [1, 2]
+  for row in train_rows:
+    assert np.isfinite(row['loss']) and {'psnr', 'psnr_floor'} <= set(row)
+  assert any('eval/psnr' in r and 'eval/psnr_floor' in r for r in rows)
+  for name in ('final_metrics.json', 'training_curve.png', 'config.json'):
+    assert os.path.exists(os.path.join(workdir, name)), name
+  assert os.listdir(os.path.join(workdir, 'tensorboard'))

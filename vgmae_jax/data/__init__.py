@@ -1,0 +1,1 @@
+"""Input data: synthetic scenes, video files, Kubric MOVi-E and pipelines."""

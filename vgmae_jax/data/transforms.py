@@ -1,0 +1,269 @@
+"""Explicit video ops for numpy arrays and TensorFlow tensors.
+
+Every op takes a video [T, H, W, C] (uint8 or float) and returns one; numpy
+input gives numpy output, `tf.Tensor` input (eager or inside `tf.data.map`)
+gives a tensor. The deterministic ops agree across the two backends (resize to
+float tolerance); the random ops take an explicit seed (a pair of ints): in TF
+they use stateless random ops, in numpy `np.random.default_rng(seed)`, so each
+backend is deterministic but the two draw different values.
+
+Ops compose explicitly, e.g. (big_vision's decode|crop|flip|value_range,
+without a string language):
+
+  clip = temporal_sample(video, num_frames=16, start=s, stride=2)
+  clip = center_crop(resize_short_side(clip, 224), 224)
+  clip = to_float(random_flip_left_right(clip, seed=(0, step)))
+
+TensorFlow is imported lazily, only when a tensor is passed.
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+Video = Any  # np.ndarray or tf.Tensor [T, H, W, C]
+
+
+def _is_numpy(video: Video) -> bool:
+  return isinstance(video, np.ndarray)
+
+
+def _tf():
+  import tensorflow as tf  # pylint: disable=g-import-not-at-top
+  return tf
+
+
+def _pair(size: int | Sequence[int], name: str = 'size') -> tuple[int, int]:
+  if isinstance(size, (int, np.integer)):
+    size = (int(size), int(size))
+  if len(size) != 2 or min(size) < 1:
+    raise ValueError(f'{name} must be a positive int or (height, width), got '
+                     f'{size!r}')
+  return int(size[0]), int(size[1])
+
+
+def _check_video(video: Video):
+  if len(video.shape) != 4:
+    raise ValueError(f'video must be [T, H, W, C], got shape {video.shape}')
+
+
+# -------------------------------------------------------------- temporal ops
+def temporal_sample(video: Video, num_frames: int, start: Any = 0,
+                    stride: int = 1) -> Video:
+  """Returns frames start, start + stride, ..., [num_frames, H, W, C].
+
+  Args:
+    video: [T, H, W, C].
+    num_frames: k >= 1.
+    start: first frame (int or scalar tensor); start + (k - 1) * stride < T.
+    stride: frame step >= 1.
+
+  Raises:
+    ValueError: (numpy) when the clip does not fit in the video.
+  """
+  _check_video(video)
+  if num_frames < 1 or stride < 1:
+    raise ValueError(f'num_frames and stride must be >= 1, got {num_frames} '
+                     f'and {stride}')
+  span = (num_frames - 1) * stride + 1
+  if _is_numpy(video):
+    start = int(start)
+    if start < 0 or start + span > video.shape[0]:
+      raise ValueError(f'clip of {num_frames} frames with stride {stride} from '
+                       f'start {start} does not fit in {video.shape[0]} frames')
+    return video[start:start + span:stride]
+  tf = _tf()
+  start = tf.cast(start, tf.int32)
+  clip = video[start:start + span:stride]
+  return tf.ensure_shape(clip, [num_frames] + list(video.shape[1:]))
+
+
+def random_temporal_start(num_available: Any, num_frames: int, stride: int,
+                          seed: Sequence[int]) -> Any:
+  """Uniform random start in [0, T - span] (int, or int32 tensor in TF mode).
+
+  TF mode is used when `num_available` or `seed` is a tensor.
+  """
+  span = (num_frames - 1) * stride + 1
+  if isinstance(num_available, (int, np.integer)) and not _is_tensor(seed):
+    if num_available < span:
+      raise ValueError(f'video of {num_available} frames is shorter than the '
+                       f'clip span {span}')
+    return int(np.random.default_rng(list(seed)).integers(
+        num_available - span + 1))
+  tf = _tf()
+  high = tf.cast(num_available, tf.int32) - span + 1
+  return tf.random.stateless_uniform(
+      [], seed=tf.cast(seed, tf.int32), minval=0, maxval=tf.maximum(high, 1),
+      dtype=tf.int32)
+
+
+def random_temporal_sample(video: Video, num_frames: int, stride: int,
+                           seed: Sequence[int]) -> Video:
+  """`temporal_sample` from a uniformly random valid start."""
+  n = video.shape[0] if _is_numpy(video) else _tf().shape(video)[0]
+  if not _is_numpy(video):
+    seed = _tf().convert_to_tensor(seed)
+  start = random_temporal_start(n, num_frames, stride, seed)
+  return temporal_sample(video, num_frames, start, stride)
+
+
+def _is_tensor(x: Any) -> bool:
+  return not isinstance(x, (int, np.integer, list, tuple, np.ndarray))
+
+
+# ---------------------------------------------------------------- resizing
+def _resize_weights(in_size: int, out_size: int) -> np.ndarray:
+  """[out, in] weights of TF's antialiased bilinear (triangle) resize."""
+  inv_scale = in_size / out_size
+  kernel_scale = max(inv_scale, 1.0)  # widen the kernel when downsampling
+  sample = (np.arange(out_size) + 0.5) * inv_scale
+  pos = (np.arange(in_size)[None, :] + 0.5 - sample[:, None]) / kernel_scale
+  weights = np.maximum(0.0, 1.0 - np.abs(pos))
+  return weights / weights.sum(axis=1, keepdims=True)
+
+
+def _restore_dtype(resized: Video, like: Video) -> Video:
+  if _is_numpy(resized):
+    if like.dtype == np.uint8:
+      return np.clip(np.round(resized), 0, 255).astype(np.uint8)
+    return resized.astype(np.float32)
+  tf = _tf()
+  if like.dtype == tf.uint8:
+    return tf.cast(tf.clip_by_value(tf.round(resized), 0, 255), tf.uint8)
+  return resized
+
+
+def resize(video: Video, size: int | Sequence[int]) -> Video:
+  """Antialiased bilinear resize of every frame to `size` = (h, w).
+
+  Matches `tf.image.resize(..., 'bilinear', antialias=True)` (half-pixel
+  centres, triangle kernel widened by the scale when downsampling). uint8 in
+  gives uint8 out (rounded), anything else float32.
+  """
+  _check_video(video)
+  h, w = _pair(size)
+  if _is_numpy(video):
+    if video.shape[1:3] == (h, w):
+      return video
+    x = video.astype(np.float32)
+    wy = _resize_weights(video.shape[1], h).astype(np.float32)
+    wx = _resize_weights(video.shape[2], w).astype(np.float32)
+    t, in_h, in_w, c = x.shape
+    x = np.matmul(wy, x.reshape(t, in_h, in_w * c)).reshape(t, h, in_w, c)
+    x = np.matmul(wx, x)  # [w, W] @ [T, h, W, C] -> [T, h, w, C]
+    return _restore_dtype(x, video)
+  tf = _tf()
+  x = tf.image.resize(tf.cast(video, tf.float32), (h, w), method='bilinear',
+                      antialias=True)
+  return _restore_dtype(x, video)
+
+
+def _short_side_shape(height, width, size: int):
+  """(new_h, new_w) with the short side = size; the long side is rounded."""
+  if isinstance(height, (int, np.integer)):
+    if height <= width:
+      return size, int(np.floor(width * size / height + 0.5))
+    return int(np.floor(height * size / width + 0.5)), size
+  tf = _tf()
+  h, w = tf.cast(height, tf.float64), tf.cast(width, tf.float64)
+  long_h = tf.cast(tf.floor(h * size / w + 0.5), tf.int32)
+  long_w = tf.cast(tf.floor(w * size / h + 0.5), tf.int32)
+  return (tf.where(h <= w, size, long_h), tf.where(h <= w, long_w, size))
+
+
+def resize_short_side(video: Video, size: int) -> Video:
+  """Resizes so that min(H, W) == size, keeping the aspect ratio."""
+  _check_video(video)
+  if size < 1:
+    raise ValueError(f'size must be >= 1, got {size}')
+  if _is_numpy(video):
+    return resize(video, _short_side_shape(video.shape[1], video.shape[2],
+                                           size))
+  tf = _tf()
+  shape = tf.shape(video)
+  new_h, new_w = _short_side_shape(shape[1], shape[2], size)
+  x = tf.image.resize(tf.cast(video, tf.float32), tf.stack([new_h, new_w]),
+                      method='bilinear', antialias=True)
+  return _restore_dtype(x, video)
+
+
+# -------------------------------------------------------------- spatial ops
+def crop(video: Video, top: Any, left: Any, height: int, width: int) -> Video:
+  """Returns video[:, top:top + height, left:left + width]."""
+  _check_video(video)
+  if _is_numpy(video):
+    top, left = int(top), int(left)
+    if (top < 0 or left < 0 or top + height > video.shape[1] or
+        left + width > video.shape[2]):
+      raise ValueError(f'crop {height}x{width} at ({top}, {left}) does not fit'
+                       f' in frames of {video.shape[1]}x{video.shape[2]}')
+    return video[:, top:top + height, left:left + width]
+  tf = _tf()
+  top, left = tf.cast(top, tf.int32), tf.cast(left, tf.int32)
+  out = video[:, top:top + height, left:left + width]
+  return tf.ensure_shape(out, [video.shape[0], height, width, video.shape[3]])
+
+
+def center_crop(video: Video, size: int | Sequence[int]) -> Video:
+  """Central (h, w) crop; offsets are floor((H - h) / 2), floor((W - w) / 2)."""
+  h, w = _pair(size)
+  if _is_numpy(video):
+    return crop(video, (video.shape[1] - h) // 2, (video.shape[2] - w) // 2,
+                h, w)
+  shape = _tf().shape(video)
+  return crop(video, (shape[1] - h) // 2, (shape[2] - w) // 2, h, w)
+
+
+def random_crop(video: Video, size: int | Sequence[int],
+                seed: Sequence[int]) -> Video:
+  """Uniformly random (h, w) crop, the same for all frames."""
+  h, w = _pair(size)
+  if _is_numpy(video):
+    rng = np.random.default_rng(list(seed))
+    if video.shape[1] < h or video.shape[2] < w:
+      raise ValueError(f'random_crop of {h}x{w} does not fit in frames of '
+                       f'{video.shape[1]}x{video.shape[2]}')
+    top = int(rng.integers(video.shape[1] - h + 1))
+    left = int(rng.integers(video.shape[2] - w + 1))
+    return crop(video, top, left, h, w)
+  tf = _tf()
+  shape = tf.shape(video)
+  seeds = tf.random.experimental.stateless_split(tf.cast(seed, tf.int32), 2)
+  top = tf.random.stateless_uniform([], seeds[0], 0, shape[1] - h + 1,
+                                    dtype=tf.int32)
+  left = tf.random.stateless_uniform([], seeds[1], 0, shape[2] - w + 1,
+                                     dtype=tf.int32)
+  return crop(video, top, left, h, w)
+
+
+def flip_left_right(video: Video) -> Video:
+  """Mirrors every frame horizontally."""
+  _check_video(video)
+  if _is_numpy(video):
+    return video[:, :, ::-1]
+  return _tf().reverse(video, axis=[2])
+
+
+def random_flip_left_right(video: Video, seed: Sequence[int]) -> Video:
+  """Mirrors the whole clip with probability 1/2."""
+  if _is_numpy(video):
+    if np.random.default_rng(list(seed)).random() < 0.5:
+      return flip_left_right(video)
+    return video
+  tf = _tf()
+  coin = tf.random.stateless_uniform([], tf.cast(seed, tf.int32)) < 0.5
+  return tf.cond(coin, lambda: flip_left_right(video), lambda: video)
+
+
+def to_float(video: Video) -> Video:
+  """uint8 [0, 255] -> float32 [0, 1]; float input is cast to float32."""
+  if _is_numpy(video):
+    if video.dtype == np.uint8:
+      return video.astype(np.float32) * np.float32(1 / 255)
+    return video.astype(np.float32)
+  tf = _tf()
+  if video.dtype == tf.uint8:
+    return tf.cast(video, tf.float32) * (1 / 255)
+  return tf.cast(video, tf.float32)

@@ -1,0 +1,77 @@
+"""Training losses: `LOSSES[model_name](out, aux, batch) -> (loss, metrics)`.
+
+  * 'vgmae': plain MSE between the render and batch['video'] (both [0, 1]),
+    mean over every pixel, channel, frame and clip (no SSIM / LPIPS).
+    Metrics: 'loss_rgb' (= the loss) and 'psnr', the mean over clips of each
+    clip's PSNR (peak 1, from that clip's MSE over all its frames).
+  * 'pixel_mae': MSE in target space (ImageNet-normalised, optionally
+    per-patch normalised patches), mean over the hidden tokens only.
+    Metrics: 'loss_pix'.
+
+`mean_color_psnr(video)` is the reconstruction floor the trainer logs as
+`psnr_floor`: every clip replaced by its mean colour over all its pixels and
+frames, PSNR averaged over clips the same way as 'psnr'.
+"""
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+Metrics = dict[str, jax.Array]
+
+
+def psnr_per_clip(pred: jax.Array, target: jax.Array) -> jax.Array:
+  """PSNR (dB, peak 1) of each clip, [B], from [B, ...] arrays in [0, 1]."""
+  axes = tuple(range(1, target.ndim))
+  mse = jnp.mean((pred - target)**2, axis=axes)
+  return -10. * jnp.log10(jnp.maximum(mse, 1e-10))
+
+
+def mean_color_psnr(video: jax.Array) -> jax.Array:
+  """Mean PSNR of the per-clip mean-colour image, the reconstruction floor.
+
+  Args:
+    video: float [B, T, H, W, 3] in [0, 1].
+
+  Returns:
+    scalar float32 dB: mean over clips of PSNR(clip, its mean RGB).
+  """
+  video = jnp.asarray(video, jnp.float32)
+  if video.ndim != 5 or video.shape[-1] != 3:
+    raise ValueError(
+        f'video: expected [B, T, H, W, 3] in [0, 1], got {video.shape}')
+  mean = jnp.mean(video, axis=(1, 2, 3), keepdims=True)
+  return jnp.mean(psnr_per_clip(jnp.broadcast_to(mean, video.shape), video))
+
+
+def vgmae_loss(out: dict[str, jax.Array], aux: dict[str, Any],
+               batch: dict[str, Any]) -> tuple[jax.Array, Metrics]:
+  """MSE(render, video) over all pixels and frames; see module docstring."""
+  del aux
+  render = out['render']
+  video = jnp.asarray(batch['video'], render.dtype)
+  if render.shape != video.shape:
+    raise ValueError(
+        f"batch['video']: expected shape {render.shape} (the render), got "
+        f'{video.shape}')
+  loss = jnp.mean((render - video)**2)
+  metrics = {'loss_rgb': loss,
+             'psnr': jnp.mean(psnr_per_clip(render, video))}
+  return loss, metrics
+
+
+def pixel_mae_loss(out: dict[str, jax.Array], aux: dict[str, Any],
+                   batch: dict[str, Any]) -> tuple[jax.Array, Metrics]:
+  """Patch MSE averaged over hidden tokens (aux['mask'] True) only."""
+  del batch
+  pred, target = out['pred'], aux['target']
+  mask = aux['mask'].astype(pred.dtype)                  # [B, T*L]
+  per_token = jnp.mean((pred - target)**2, axis=-1)
+  loss = jnp.sum(per_token * mask) / jnp.maximum(jnp.sum(mask), 1.)
+  return loss, {'loss_pix': loss}
+
+
+LOSSES = {
+    'vgmae': vgmae_loss,
+    'pixel_mae': pixel_mae_loss,
+}

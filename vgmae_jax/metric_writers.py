@@ -1,0 +1,188 @@
+"""Metric writers for the training loop: stdout, TensorBoard, JSONL, PNG curve.
+
+Only process 0 writes (other processes get no-op writers). Files in `workdir`:
+  `metrics.jsonl`: one JSON object per logging step (train rows: `step`,
+    `loss`, `psnr`, `psnr_floor`, `lr`, `l2_grads`, ..., `steps_per_s`;
+    eval rows: `step`, `eval/psnr`, `eval/psnr_floor`, ...);
+  `tensorboard/`: TensorBoard event files (tag `train/<key>` or `eval/<key>`);
+  `training_curve.png`: loss and PSNR (with the mean-colour floor) vs step.
+"""
+import json
+import math
+import os
+from typing import Any, Mapping
+
+from absl import logging
+import numpy as np
+
+
+def _jsonable(value: Any) -> Any:
+  value = np.asarray(value).item() if np.ndim(value) == 0 else value
+  if isinstance(value, float) and not math.isfinite(value):
+    return str(value)  # JSON has no NaN/Inf; keep it readable.
+  if isinstance(value, (np.floating, np.integer)):
+    return value.item()
+  return value
+
+
+def format_duration(seconds: float) -> str:
+  """'1h02m', '3m05s' or '12s'."""
+  if not math.isfinite(seconds) or seconds < 0:
+    return '?'
+  seconds = int(round(seconds))
+  hours, rest = divmod(seconds, 3600)
+  minutes, secs = divmod(rest, 60)
+  if hours:
+    return f'{hours}h{minutes:02d}m'
+  if minutes:
+    return f'{minutes}m{secs:02d}s'
+  return f'{secs}s'
+
+
+def format_train_line(step: int, total_steps: int,
+                      row: Mapping[str, Any]) -> str:
+  """The readable stdout line for one logging step."""
+  def get(key, fmt):
+    return format(row[key], fmt) if key in row else '-'
+  return (f'step {step:>6d}/{total_steps} | loss {get("loss", ".4f")} | '
+          f'psnr {get("psnr", ".2f")} dB (floor {get("psnr_floor", ".2f")}) | '
+          f'lr {get("lr", ".2e")} | grad {get("l2_grads", ".3f")} | '
+          f'{get("steps_per_s", ".2f")} steps/s, '
+          f'{get("examples_per_s", ".1f")} clips/s | '
+          f'ETA {format_duration(row.get("eta_s", float("nan")))}')
+
+
+class MetricWriter:
+  """Writes metric rows to stdout, TensorBoard and `metrics.jsonl`."""
+
+  def __init__(self, workdir: str, *, enabled: bool = True,
+               tensorboard: bool = True):
+    """Creates the writer.
+
+    Args:
+      workdir: the run directory.
+      enabled: False makes every method a no-op (non-zero processes).
+      tensorboard: also write TensorBoard event files (needs tensorflow).
+    """
+    self.enabled = enabled
+    self.workdir = workdir
+    self.jsonl_path = os.path.join(workdir, 'metrics.jsonl')
+    self._tb = None
+    if not enabled:
+      return
+    os.makedirs(workdir, exist_ok=True)
+    if tensorboard:
+      try:
+        import tensorflow as tf  # pylint: disable=g-import-not-at-top
+        tf.config.set_visible_devices([], 'GPU')
+        self._tf = tf
+        self._tb = tf.summary.create_file_writer(
+            os.path.join(workdir, 'tensorboard'))
+      except Exception as e:  # pylint: disable=broad-except
+        logging.warning('TensorBoard writer disabled (%s).', e)
+
+  def truncate_after(self, step: int) -> None:
+    """Drops JSONL rows with `step` > `step` (rows of a run that is resumed).
+
+    After a crash or preemption the previous run may have logged steps past
+    its last checkpoint; the resumed run logs them again.
+    """
+    if not self.enabled or not os.path.exists(self.jsonl_path):
+      return
+    kept = [row for row in read_jsonl(self.jsonl_path)
+            if int(row.get('step', 0)) <= step]
+    tmp = self.jsonl_path + '.tmp'
+    with open(tmp, 'w') as f:
+      for row in kept:
+        f.write(json.dumps(row) + '\n')
+    os.replace(tmp, self.jsonl_path)
+
+  def write(self, step: int, scalars: Mapping[str, Any], *,
+            prefix: str = 'train') -> None:
+    """Appends one JSON row and writes TensorBoard scalars.
+
+    Args:
+      step: the training step (number of completed updates).
+      scalars: flat dict of scalars. Keys already containing '/' (e.g.
+        'eval/psnr') are kept; others get `prefix/` in TensorBoard only.
+      prefix: TensorBoard tag prefix for keys without '/'.
+    """
+    if not self.enabled:
+      return
+    row = {'step': int(step)}
+    row.update({k: _jsonable(v) for k, v in scalars.items()})
+    with open(self.jsonl_path, 'a') as f:
+      f.write(json.dumps(row) + '\n')
+    if self._tb is not None:
+      with self._tb.as_default():
+        for key, value in scalars.items():
+          if np.ndim(value) != 0:
+            continue
+          tag = key if '/' in key else f'{prefix}/{key}'
+          self._tf.summary.scalar(tag, float(value), step=int(step))
+      self._tb.flush()
+
+  def close(self) -> None:
+    if self._tb is not None:
+      self._tb.close()
+      self._tb = None
+
+
+def read_jsonl(path: str) -> list[dict[str, Any]]:
+  """Reads `metrics.jsonl` (skips malformed lines of an interrupted write)."""
+  rows = []
+  if not os.path.exists(path):
+    return rows
+  with open(path) as f:
+    for line in f:
+      line = line.strip()
+      if not line:
+        continue
+      try:
+        rows.append(json.loads(line))
+      except json.JSONDecodeError:
+        logging.warning('Skipping malformed line in %s: %r', path, line[:80])
+  return rows
+
+
+def plot_training_curve(jsonl_path: str, png_path: str) -> bool:
+  """Plots loss and PSNR (train, eval, mean-colour floor) vs step.
+
+  Returns:
+    True if the PNG was written.
+  """
+  rows = read_jsonl(jsonl_path)
+  train = [r for r in rows if isinstance(r.get('loss'), (int, float))]
+  evals = [r for r in rows if 'eval/psnr' in r]
+  if not train and not evals:
+    return False
+  import matplotlib  # pylint: disable=g-import-not-at-top
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
+  fig, (ax_loss, ax_psnr) = plt.subplots(1, 2, figsize=(10, 3.6))
+  steps = [r['step'] for r in train]
+  ax_loss.plot(steps, [r['loss'] for r in train], label='train loss')
+  ax_loss.set_xlabel('step')
+  ax_loss.set_ylabel('loss')
+  ax_loss.set_yscale('log')
+  ax_loss.legend()
+  for key, label, style in (('psnr', 'train PSNR', '-'),
+                            ('psnr_floor', 'train mean-colour floor', ':')):
+    pts = [(r['step'], r[key]) for r in train
+           if isinstance(r.get(key), (int, float))]
+    if pts:
+      ax_psnr.plot(*zip(*pts), style, label=label)
+  for key, label, style in (('eval/psnr', 'eval PSNR', 'o-'),
+                            ('eval/psnr_floor', 'eval mean-colour floor',
+                             's--')):
+    pts = [(r['step'], r[key]) for r in evals
+           if isinstance(r.get(key), (int, float))]
+    if pts:
+      ax_psnr.plot(*zip(*pts), style, label=label)
+  ax_psnr.set_xlabel('step')
+  ax_psnr.set_ylabel('PSNR (dB)')
+  ax_psnr.legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(png_path, dpi=100)
+  plt.close(fig)
+  return True

@@ -1,0 +1,124 @@
+"""Gaussian head activations and the integration of per-frame deltas.
+
+The frame-0 head predicts 14 raw channels per Gaussian (paper section 2.2):
+
+  [0:3]   mean       mean_bound * tanh              world units, (x, y, z)
+  [3:6]   scale      scale_min + (scale_max - scale_min) * sigmoid  world units
+  [6:10]  rotation   normalise(raw + (1, 0, 0, 0))  unit quaternion (w, x, y, z)
+  [10:13] colour     sigmoid                        RGB in [0, 1]
+  [13]    opacity    sigmoid(raw + opacity_bias)    in [0, 1]
+
+The constant 1 added to w makes a zero (or small) raw output the identity
+rotation, keeps the 4-vector away from the origin where normalisation is
+ill-conditioned, and leaves every rotation reachable.
+
+The delta head (frames t >= 1) predicts 6 raw channels:
+
+  [0:3]   delta-mean   delta_mean_bound * tanh, integrated cumulatively:
+                       mean_t = mean_{t-1} + delta_t (mean_t = mean_0 when
+                       delta_mean is off)
+  [3:6]   delta-colour logit offset relative to frame 0 (the authors' code):
+                       colour_t = sigmoid(logit_0 + delta_t) (colour_t =
+                       colour_0 when delta_color is off). The paper writes the
+                       cumulative form; this one cannot drift out of range.
+
+Scale, rotation and opacity keep their frame-0 values in every frame.
+"""
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+NUM_CHANNELS = 14
+NUM_DELTA_CHANNELS = 6
+
+
+def frame0(raw: jax.Array, *, mean_bound: float, scale_min: float,
+           scale_max: float, opacity_bias: float) -> dict[str, jax.Array]:
+  """Activates the frame-0 head output.
+
+  Args:
+    raw: float [..., N, 14] head output.
+    mean_bound, scale_min, scale_max, opacity_bias: see module docstring.
+
+  Returns:
+    dict: 'means' [..., N, 3], 'scales' [..., N, 3], 'quats' [..., N, 4]
+    (unit, w first), 'opacities' [..., N], 'colors' [..., N, 3],
+    'color_logits' [..., N, 3].
+  """
+  if raw.shape[-1] != NUM_CHANNELS:
+    raise ValueError(
+        f'raw: expected {NUM_CHANNELS} channels, got shape {raw.shape}')
+  if not scale_max > scale_min >= 0.:
+    raise ValueError(
+        f'scale_min/scale_max: expected 0 <= min < max, got {scale_min}, '
+        f'{scale_max}')
+  quat = raw[..., 6:10] + jnp.asarray([1., 0., 0., 0.], raw.dtype)
+  quat = quat * jax.lax.rsqrt(jnp.sum(quat**2, -1, keepdims=True) + 1e-12)
+  color_logits = raw[..., 10:13]
+  return {
+      'means': mean_bound * jnp.tanh(raw[..., 0:3]),
+      'scales': scale_min + (scale_max - scale_min) * jax.nn.sigmoid(
+          raw[..., 3:6]),
+      'quats': quat,
+      'opacities': jax.nn.sigmoid(raw[..., 13] + opacity_bias),
+      'colors': jax.nn.sigmoid(color_logits),
+      'color_logits': color_logits,
+  }
+
+
+def integrate(first: dict[str, jax.Array], delta_raw: jax.Array, *,
+              delta_mean_bound: float, delta_mean: bool = True,
+              delta_color: bool = True) -> tuple[dict[str, jax.Array],
+                                                  jax.Array]:
+  """Integrates per-frame deltas into per-frame Gaussians.
+
+  Args:
+    first: output of `frame0`, arrays with leading [B, N].
+    delta_raw: float [B, T-1, N, 6] delta head output for frames 1..T-1.
+    delta_mean_bound: delta-mean = delta_mean_bound * tanh(raw).
+    delta_mean: integrate mean deltas (else means are static).
+    delta_color: apply colour deltas (else colours are static).
+
+  Returns:
+    (G, delta_means): G = {'means' [B,T,N,3], 'scales' [B,N,3],
+    'quats' [B,N,4], 'opacities' [B,N], 'colors' [B,T,N,3]} (the DESIGN.md
+    layout) and delta_means [B, T-1, N, 3], the applied mean deltas
+    (zeros when delta_mean is off), so means[:, t] - means[:, t-1] =
+    delta_means[:, t-1].
+  """
+  if delta_raw.ndim != 4 or delta_raw.shape[-1] != NUM_DELTA_CHANNELS:
+    raise ValueError(
+        f'delta_raw: expected [B, T-1, N, {NUM_DELTA_CHANNELS}], got '
+        f'{delta_raw.shape}')
+  mean0 = first['means'][:, None]                      # [B, 1, N, 3]
+  logit0 = first['color_logits'][:, None]
+  if delta_mean:
+    delta_means = delta_mean_bound * jnp.tanh(delta_raw[..., 0:3])
+  else:
+    delta_means = jnp.zeros_like(delta_raw[..., 0:3])
+  means = jnp.concatenate(
+      [mean0, mean0 + jnp.cumsum(delta_means, axis=1)], 1)
+  if delta_color:
+    logits = jnp.concatenate([logit0, logit0 + delta_raw[..., 3:6]], 1)
+  else:
+    logits = jnp.broadcast_to(
+        logit0, (logit0.shape[0], delta_raw.shape[1] + 1) + logit0.shape[2:])
+  gaussians = {
+      'means': means,
+      'scales': first['scales'],
+      'quats': first['quats'],
+      'opacities': first['opacities'],
+      'colors': jax.nn.sigmoid(logits),
+  }
+  return gaussians, delta_means
+
+
+def check_layout(gaussians: Any, batch: int, frames: int, num: int) -> None:
+  """Raises ValueError if `gaussians` is not the DESIGN.md layout."""
+  expected = {'means': (batch, frames, num, 3), 'scales': (batch, num, 3),
+              'quats': (batch, num, 4), 'opacities': (batch, num),
+              'colors': (batch, frames, num, 3)}
+  got = {k: tuple(v.shape) for k, v in gaussians.items()}
+  if got != expected:
+    raise ValueError(f'gaussians: expected shapes {expected}, got {got}')

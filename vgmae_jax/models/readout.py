@@ -1,0 +1,164 @@
+"""Cross-attention point-tracking readout (paper section 5, REFERENCE "Readout").
+
+Conventions (normalised coordinates, all in [0, 1]):
+  * Queries [B, Q, 3] are (t, y, x) with t_norm = t / (T - 1) (0 when T == 1,
+    so the first frame is 0 and the last is 1) and y_norm = y / H,
+    x_norm = x / W, where (x, y) are raster pixel coordinates (pixel (i, j)
+    has its centre at (j + 0.5, i + 0.5)). `normalize_queries` converts.
+  * Output tracks [B, Q, T, 2] are (x, y) normalised the same way
+    (x_pixels = x_norm * W); `tracks_to_pixels` converts.
+
+Architecture: encoder tokens [B, T, L, D] -> LayerNorm + learnable temporal
+embedding [T, D]; queries -> fixed random Fourier features (64 = 32 sin +
+32 cos of 2 pi q B, B [3, 32] ~ N(0, fourier_scale^2) from a fixed seed) ->
+Dense(D), repeated over the T frames + learnable query temporal embedding,
+LayerNorm; one 16-head cross-attention of the Q * T query tokens on all
+T * L tokens, residual; residual MLP (LayerNorm, 4D, GELU); Dense(3):
+sigmoid of the first two = (x, y), the third is the occlusion logit.
+"""
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vgmae_jax.models import vit
+
+
+def normalize_queries(query_points: jax.Array, num_frames: int, height: int,
+                      width: int) -> jax.Array:
+  """(t, y, x) in frames / raster pixels [..., 3] -> normalised [0, 1]."""
+  t_scale = 1. / max(num_frames - 1, 1)
+  scale = jnp.asarray([t_scale, 1. / height, 1. / width], jnp.float32)
+  return jnp.asarray(query_points, jnp.float32) * scale
+
+
+def tracks_to_pixels(tracks: jax.Array, height: int,
+                     width: int) -> jax.Array:
+  """Normalised (x, y) tracks [..., 2] -> raster pixels."""
+  return tracks * jnp.asarray([width, height], tracks.dtype)
+
+
+def fourier_matrix(fourier_dim: int, scale: float) -> np.ndarray:
+  """Fixed Gaussian projection [3, fourier_dim / 2] (seed 0)."""
+  if fourier_dim % 2:
+    raise ValueError(f'fourier_dim: expected an even number, got {fourier_dim}')
+  rng = np.random.default_rng(0)
+  return (rng.standard_normal((3, fourier_dim // 2)) * scale).astype(
+      np.float32)
+
+
+class Readout(nn.Module):
+  """The tracking readout head.
+
+  Attributes:
+    num_frames: T of the token grid.
+    num_heads: cross-attention heads (16, the paper); D % num_heads == 0.
+    fourier_dim: Fourier feature count (64).
+    fourier_scale: stddev of the Fourier frequencies (cycles per unit).
+    mlp_ratio: MLP hidden = mlp_ratio * D.
+  """
+  num_frames: int
+  num_heads: int = 16
+  fourier_dim: int = 64
+  fourier_scale: float = 10.
+  mlp_ratio: int = 4
+
+  @nn.compact
+  def __call__(self, tokens: jax.Array, queries: jax.Array, *,
+               train: bool = False) -> dict[str, jax.Array]:
+    """Predicts tracks for normalised queries.
+
+    Args:
+      tokens: float [B, T, L, D] encoder tokens.
+      queries: float [B, Q, 3] (t, y, x) normalised to [0, 1] (module doc).
+      train: unused (no dropout); kept for a uniform signature.
+
+    Returns:
+      {'tracks': [B, Q, T, 2] (x, y) normalised, 'occlusion_logit':
+       [B, Q, T], 'occlusion': [B, Q, T] probability (1 = occluded)}.
+    """
+    del train
+    if tokens.ndim != 4 or tokens.shape[1] != self.num_frames:
+      raise ValueError(
+          f'tokens: expected [B, {self.num_frames}, L, D], got {tokens.shape}')
+    b, t, l, d = tokens.shape
+    if queries.ndim != 3 or queries.shape[0] != b or queries.shape[2] != 3:
+      raise ValueError(
+          f'queries: expected [{b}, Q, 3] (t, y, x) in [0, 1], got '
+          f'{queries.shape}')
+    if d % self.num_heads:
+      raise ValueError(
+          f'tokens: width {d} must be divisible by num_heads {self.num_heads}')
+    init = nn.initializers.normal(0.02)
+    kv = nn.LayerNorm(epsilon=vit.LN_EPS, name='token_norm')(tokens)
+    kv = kv + self.param('token_time_embed', init, (t, d))[None, :, None]
+    kv = kv.reshape(b, t * l, d)
+
+    proj = jnp.asarray(fourier_matrix(self.fourier_dim, self.fourier_scale))
+    angles = 2 * jnp.pi * queries.astype(jnp.float32) @ proj  # [B, Q, F/2]
+    feats = jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], -1)
+    q = nn.Dense(d, name='query_proj')(feats)               # [B, Q, D]
+    q = q[:, :, None] + self.param('query_time_embed', init, (t, d))
+    q = nn.LayerNorm(epsilon=vit.LN_EPS, name='query_norm')(q)
+    num_q = q.shape[1]
+    q = q.reshape(b, num_q * t, d)
+
+    x = q + nn.MultiHeadDotProductAttention(
+        num_heads=self.num_heads, kernel_init=nn.initializers.xavier_uniform(),
+        name='cross_attention')(q, kv)
+    x = x + vit.MlpBlock(self.mlp_ratio * d, name='mlp')(
+        nn.LayerNorm(epsilon=vit.LN_EPS, name='mlp_norm')(x), train=False)
+    logits = nn.Dense(3, name='head')(x).reshape(b, num_q, t, 3)
+    return {
+        'tracks': jax.nn.sigmoid(logits[..., :2]),
+        'occlusion_logit': logits[..., 2],
+        'occlusion': jax.nn.sigmoid(logits[..., 2]),
+    }
+
+
+class TrackingModel(nn.Module):
+  """Encoder (no masking) + Readout, for frozen or finetuned tracking.
+
+  The encoder's parameters live under 'encoder', the same subtree as in
+  vgmae.Model and pixel_mae.Model, so a pretraining checkpoint's
+  params['encoder'] can be copied in directly.
+
+  Attributes:
+    config: `config.model` of the pretrained model (variant, image_size,
+      patch_size, num_frames, time_embedding, dropout).
+    frozen: stop gradients at the encoder tokens (`jax.lax.stop_gradient`;
+      the trainer should also mask the optimiser so weight decay does not
+      move the encoder).
+    num_heads, fourier_dim, fourier_scale: Readout settings.
+  """
+  config: Any
+  frozen: bool = True
+  num_heads: int = 16
+  fourier_dim: int = 64
+  fourier_scale: float = 10.
+
+  def setup(self):
+    self.encoder = vit.make_encoder(self.config)
+    self.readout = Readout(self.config.num_frames, self.num_heads,
+                           self.fourier_dim, self.fourier_scale)
+
+  def encode(self, video: jax.Array, *, train: bool = False) -> jax.Array:
+    """Encoder tokens [B, T, L, D] for video [B, T, S, S, 3] in [0, 1]."""
+    tokens = self.encoder(video, train=train)
+    grid = self.config.image_size // self.config.patch_size
+    return tokens.reshape(tokens.shape[0], self.config.num_frames,
+                          grid * grid, -1)
+
+  def __call__(self, video: jax.Array, queries: jax.Array, *,
+               train: bool = False) -> dict[str, jax.Array]:
+    """Tracks for video [B,T,S,S,3] in [0,1], queries [B,Q,3] normalised.
+
+    Returns the Readout dict ('tracks' [B,Q,T,2] normalised (x, y),
+    'occlusion_logit' and 'occlusion' [B,Q,T]).
+    """
+    tokens = self.encode(video, train=train and not self.frozen)
+    if self.frozen:
+      tokens = jax.lax.stop_gradient(tokens)
+    return self.readout(tokens, queries, train=train)

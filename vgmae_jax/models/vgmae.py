@@ -1,0 +1,232 @@
+"""Video-GMAE: a masked video autoencoder whose decoder predicts moving Gaussians.
+
+Pipeline (paper section 3, REFERENCE.md "Model"):
+  1. ImageNet-normalise the [0, 1] video, embed frame-level p x p patches,
+     add the 2-D sin-cos spatial and the time embedding (frame 0: zero).
+  2. MAE shuffle, uniform over all T x L tokens; the encoder sees only the
+     K = round(T * L * (1 - mask_ratio)) visible tokens (rng stream 'masking').
+  3. Decoder input = Dense(enc -> dec)(visible tokens) ++ T x n query tokens
+     (frame-major: query t * n + i is Gaussian i of frame t); a query token is
+     the shared mask token + a learnable per-query embedding [T * n, dec]
+     (init uniform [0, 1) or normal(0.02), `query_init`). Masked patch tokens
+     are not re-inserted.
+  4. With `causal_decoder`, attention is block-causal in time: a visible
+     token attends to visible tokens only; a query token of frame t attends to
+     all visible tokens and to the query tokens of frames <= t. So frame t's
+     Gaussians never depend on the query tokens of later frames.
+     Otherwise attention is full (bidirectional, the paper's text).
+  5. Heads on the decoder's query outputs (after its final LayerNorm):
+     frame 0 -> Dense(dec -> 14, no bias) -> `gaussians.frame0`;
+     frames >= 1 -> a separate Dense(dec -> 6, no bias) delta head (mean,
+     colour), zero-initialised with `zero_init_delta` so Gaussians start
+     static. (The authors apply one shared 14-channel linear to all query
+     tokens and ignore the unused channels for t >= 1; the separate head is
+     what makes the zero init possible without also zeroing frame 0.)
+  6. `gaussians.integrate`, then render every frame with `render.render`
+     (camera `make_camera`, background white or black).
+"""
+from typing import Any, Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vgmae_jax import render
+from vgmae_jax.models import gaussians as gaussians_lib
+from vgmae_jax.models import vit
+
+
+def make_camera(model_config: Any) -> 'render.Camera':
+  """The render/tracking camera: 90-degree-FOV pinhole at t = (0, 0, tz).
+
+  fx = fy = S / 2 / tan(fov / 2), cx = cy = S / 2, R = I,
+  t = (0, 0, camera_tz), S = model_config.image_size.
+  """
+  size = model_config.image_size
+  return render.default_camera(
+      height=size, width=size, fov_deg=model_config.camera_fov_deg,
+      tz=model_config.camera_tz)
+
+
+def background_color(name: str) -> jax.Array:
+  """[3] RGB background for 'white' | 'black'."""
+  colors = {'white': (1., 1., 1.), 'black': (0., 0., 0.)}
+  if name not in colors:
+    raise ValueError(f"background: expected 'white' or 'black', got {name!r}")
+  return jnp.asarray(colors[name], jnp.float32)
+
+
+def render_video(gaussians: dict[str, jax.Array], camera: 'render.Camera',
+                 background: jax.Array, **perf_opts) -> dict[str, jax.Array]:
+  """Renders DESIGN.md-layout Gaussians for every clip and frame.
+
+  Args:
+    gaussians: {'means' [B,T,N,3], 'scales' [B,N,3], 'quats' [B,N,4],
+      'opacities' [B,N], 'colors' [B,T,N,3]} in world space.
+    camera: render.Camera shared by all clips and frames.
+    background: [3] colour behind the Gaussians.
+    **perf_opts: passed to render.render (e.g. tile size).
+
+  Returns:
+    {'image': [B,T,H,W,3], 'alpha': [B,T,H,W]}.
+  """
+  def one_frame(means, colors, scales, quats, opacities):
+    out = render.render(means, scales, quats, opacities, colors, camera,
+                        background, **perf_opts)
+    return {'image': out['image'], 'alpha': out['alpha']}
+
+  per_frame = jax.vmap(one_frame, in_axes=(0, 0, None, None, None))
+  per_clip = jax.vmap(per_frame)
+  return per_clip(gaussians['means'], gaussians['colors'],
+                  gaussians['scales'], gaussians['quats'],
+                  gaussians['opacities'])
+
+
+def causal_mask(num_visible: int, num_frames: int,
+                num_gaussians: int) -> np.ndarray:
+  """Block-causal attention mask bool [1, 1, S, S], S = K + T * n.
+
+  True = may attend. Visible tokens attend to visible tokens; the query
+  tokens of frame t attend to all visible tokens and the queries of frames
+  <= t.
+  """
+  group = np.concatenate([
+      np.full(num_visible, -1),
+      np.repeat(np.arange(num_frames), num_gaussians)])
+  allowed = (group[None, :] == -1) | (
+      (group[:, None] >= 0) & (group[None, :] <= group[:, None]))
+  return allowed[None, None]
+
+
+class Model(nn.Module):
+  """Video-GMAE. `config` is the `config.model` ConfigDict (configs/pretrain.py).
+
+  Config fields used: variant, image_size, patch_size, num_frames,
+  num_gaussians, mask_ratio, time_embedding, causal_decoder, delta_mean,
+  delta_color, mean_bound, delta_mean_bound, scale_min, scale_max,
+  query_init, zero_init_delta, opacity_bias, background, camera_fov_deg,
+  camera_tz, render_tile_size, dropout.
+  """
+  config: Any
+
+  def setup(self):
+    cfg = self.config
+    sizes = vit.decode_variant(cfg.variant)
+    dec = sizes['decoder_width']
+    self.encoder = vit.make_encoder(cfg)
+    self.decoder_embed = nn.Dense(
+        dec, kernel_init=nn.initializers.xavier_uniform())
+    self.mask_token = self.param(
+        'mask_token', nn.initializers.normal(0.02), (dec,))
+    if cfg.query_init == 'uniform':
+      query_init = nn.initializers.uniform(1.0)     # U[0, 1)
+    elif cfg.query_init == 'normal':
+      query_init = nn.initializers.normal(0.02)
+    else:
+      raise ValueError(
+          f"query_init: expected 'uniform' or 'normal', got {cfg.query_init!r}")
+    self.query_embed = self.param(
+        'query_embed', query_init, (cfg.num_frames * cfg.num_gaussians, dec))
+    self.decoder = vit.Transformer(
+        sizes['decoder_depth'], sizes['decoder_num_heads'],
+        sizes['decoder_mlp_dim'], cfg.get('dropout', 0.))
+    self.gaussian_head = nn.Dense(gaussians_lib.NUM_CHANNELS, use_bias=False)
+    self.delta_head = nn.Dense(
+        gaussians_lib.NUM_DELTA_CHANNELS, use_bias=False,
+        kernel_init=(nn.initializers.zeros if cfg.zero_init_delta
+                     else nn.initializers.lecun_normal()))
+
+  @property
+  def tokens_per_frame(self) -> int:
+    return (self.config.image_size // self.config.patch_size)**2
+
+  def encode(self, video: jax.Array, *, train: bool = False) -> jax.Array:
+    """Unmasked encoder tokens [B, T, L, D] (after the final LayerNorm).
+
+    Args:
+      video: float32 [B, T, S, S, 3] in [0, 1].
+      train: enables dropout.
+    """
+    tokens = self.encoder(video, train=train)
+    b = tokens.shape[0]
+    return tokens.reshape(b, self.config.num_frames, self.tokens_per_frame, -1)
+
+  def decode(self, visible: jax.Array, *, train: bool = False) -> tuple[
+      dict[str, jax.Array], jax.Array]:
+    """Encoder tokens [B, K, D] -> (gaussians G, delta_means [B,T-1,N,3])."""
+    cfg = self.config
+    t, n = cfg.num_frames, cfg.num_gaussians
+    b, k = visible.shape[:2]
+    queries = self.mask_token + self.query_embed          # [T*n, dec]
+    x = jnp.concatenate([
+        self.decoder_embed(visible),
+        jnp.broadcast_to(queries[None], (b,) + queries.shape)], 1)
+    mask = (jnp.asarray(causal_mask(k, t, n)) if cfg.causal_decoder
+            else None)
+    x = self.decoder(x, mask, train=train)[:, k:].reshape(b, t, n, -1)
+    first = gaussians_lib.frame0(
+        self.gaussian_head(x[:, 0]), mean_bound=cfg.mean_bound,
+        scale_min=cfg.scale_min, scale_max=cfg.scale_max,
+        opacity_bias=cfg.opacity_bias)
+    return gaussians_lib.integrate(
+        first, self.delta_head(x[:, 1:]),
+        delta_mean_bound=cfg.delta_mean_bound, delta_mean=cfg.delta_mean,
+        delta_color=cfg.delta_color)
+
+  def __call__(self, video: jax.Array, *, train: bool,
+               mask_ratio: Optional[float] = None,
+               mask: Optional[Any] = None) -> tuple[dict[str, jax.Array],
+                                                    dict[str, jax.Array]]:
+    """Masked encode, decode to Gaussians, render.
+
+    Args:
+      video: float32 [B, T, S, S, 3] in [0, 1], T = num_frames,
+        S = image_size.
+      train: enables dropout (masking applies either way).
+      mask_ratio: overrides config.mask_ratio (e.g. 0. = see everything).
+      mask: optional concrete bool [B, T*L] (True = hidden, same count per
+        row) used instead of random masking.
+
+    Returns:
+      (out, aux): out = {'render': [B,T,S,S,3], 'alpha': [B,T,S,S]};
+      aux = {'gaussians': G (DESIGN.md layout), 'mask': bool [B, T*L],
+      'delta_means': [B, T-1, N, 3]}.
+    """
+    cfg = self.config
+    vit.check_video(video, cfg.num_frames, cfg.image_size)
+    b = video.shape[0]
+    num_tokens = cfg.num_frames * self.tokens_per_frame
+    if mask is not None:
+      mask = np.asarray(mask)
+      if mask.shape != (b, num_tokens):
+        raise ValueError(
+            f'mask: expected bool [{b}, {num_tokens}], got {mask.shape}')
+      keep_idx, mask, _ = vit.masking_from_mask(mask)
+    else:
+      ratio = cfg.mask_ratio if mask_ratio is None else mask_ratio
+      rng = (self.make_rng('masking')
+             if vit.num_visible(num_tokens, ratio) < num_tokens else None)
+      keep_idx, mask, _ = vit.random_masking(rng, b, num_tokens, ratio)
+    visible = self.encoder(video, keep_idx, train=train)
+    gaussians, delta_means = self.decode(visible, train=train)
+    rendered = render_video(
+        gaussians, make_camera(cfg), background_color(cfg.background),
+        **render_options(cfg))
+    out = {'render': rendered['image'], 'alpha': rendered['alpha']}
+    aux = {'gaussians': gaussians, 'mask': mask, 'delta_means': delta_means}
+    return out, aux
+
+  def reconstruct(self, video: jax.Array, mask_ratio: float = 0.,
+                  mask: Optional[Any] = None):
+    """`__call__` with train=False and a given ratio or mask (visualisation).
+
+    Use as `model.apply(params, video, method=model.reconstruct,
+    rngs={'masking': key})` (rng unneeded for mask_ratio=0 or a given mask).
+    """
+    return self(video, train=False, mask_ratio=mask_ratio, mask=mask)
+
+
+def render_options(model_config: Any) -> dict[str, Any]:
+  """Performance options for render.render from the model config."""
+  return {'tile_size': int(model_config.render_tile_size)}

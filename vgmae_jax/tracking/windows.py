@@ -1,0 +1,247 @@
+"""Zero-shot tracking through videos longer than the model's window.
+
+The model predicts Gaussians for a window of k frames at its input resolution
+S_h x S_w. A video of T frames at H x W is covered by overlapping windows
+(`window_starts`): stride k - 1, so consecutive windows share one frame, and
+the last window is shifted to end at frame T - 1 (it may then share more than
+one frame with its predecessor). A video shorter than k frames is one window
+padded by repeating its last frame; the padded frames are dropped.
+
+Chaining (every query is tracked over the whole video, forwards and
+backwards from its query frame):
+* A query's home window is the last window that starts at or before its
+  query frame; there it is tracked in both directions (`track_zero_shot`).
+* Forwards: the track's position at the LAST frame of window w - 1 becomes the
+  query of window w (at that frame, which window w also contains). Window w
+  supplies the frames after it.
+* Backwards: the position at the FIRST frame of window w + 1 becomes the query
+  of window w, which supplies the frames before it.
+* Occlusion state: the hand-over frame keeps the position and occlusion flag
+  of the earlier window in the chain (the window that reached it). Gaussians
+  of different windows are separate predictions with no shared identities,
+  so the next window re-selects its anchors at the handed-over position and
+  its own mass test decides visibility from there on. A point that is
+  occluded at a hand-over frame is therefore re-anchored on whatever surface
+  is visible at its estimated position (a known limitation).
+* The forward pass visits windows in order, the backward pass in reverse; a
+  window whose queries all need the backward pass is predicted only then.
+  Gaussians (small: [k, N, 3] means) are cached between the passes only for
+  windows before the latest home window, so a video whose queries are all on
+  frame 0 streams through with bounded memory.
+
+Resolution: each window is resized to the camera's size (bilinear,
+antialiased); query (x, y) are scaled by (S_w / W, S_h / H) and tracks are
+mapped back exactly by (W / S_w, H / S_h). Raster coordinates scale without
+half-pixel shifts because (0, 0) is the image corner (DESIGN.md), e.g.
+x_256 = x_model * 256 / image_size.
+
+Query counts are padded to fixed buckets (powers of two, `bucket_size`), so
+a new number of points does not recompile the tracker.
+"""
+import functools
+from typing import Any, Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vgmae_jax import render
+from vgmae_jax.tracking import zero_shot
+
+Array = Any
+PredictFn = Callable[[np.ndarray], Mapping[str, Array]]
+
+
+def window_starts(num_frames: int, window: int) -> list[int]:
+  """First frames of the overlapping windows covering `num_frames` frames.
+
+  Args:
+    num_frames: T >= 1.
+    window: k >= 2 frames per window.
+
+  Returns:
+    Increasing starts; window w covers [s_w, min(s_w + k, T) - 1]. Stride is
+    k - 1; the last window ends at T - 1.
+  """
+  if int(window) < 2:
+    raise ValueError(f'window must be >= 2 frames, got {window}')
+  if int(num_frames) < 1:
+    raise ValueError(f'num_frames must be >= 1, got {num_frames}')
+  starts = []
+  start = 0
+  while start + window < num_frames:
+    starts.append(start)
+    start += window - 1
+  last = max(num_frames - window, 0)
+  if not starts or starts[-1] != last:
+    starts.append(last)
+  return starts
+
+
+def bucket_size(num_queries: int, min_size: int = 16) -> int:
+  """The smallest power of two >= max(num_queries, min_size)."""
+  n = max(int(num_queries), int(min_size), 1)
+  return 1 << (n - 1).bit_length()
+
+
+def pad_queries(query_points: np.ndarray, size: int,
+                fill: tuple[float, float, float]) -> np.ndarray:
+  """Pads [Q, 3] queries to [size, 3] with copies of `fill` (t, y, x)."""
+  pad = np.tile(np.asarray(fill, np.float32)[None], (size - len(query_points),
+                                                     1))
+  return np.concatenate([np.asarray(query_points, np.float32), pad], axis=0)
+
+
+@functools.partial(jax.jit, static_argnames=('height', 'width'))
+def resize_video(video: Array, *, height: int, width: int) -> Array:
+  """Bilinear, antialiased resize of [k, H, W, 3] float to [k, h, w, 3]."""
+  out_shape = (video.shape[0], height, width, video.shape[-1])
+  return jax.image.resize(video, out_shape, 'linear', antialias=True)
+
+
+def _as_float_window(frames: np.ndarray) -> np.ndarray:
+  """uint8 [0, 255] or float [0, 1] frames -> float32 [0, 1]."""
+  frames = np.asarray(frames)
+  if frames.dtype == np.uint8:
+    return frames.astype(np.float32) / 255.0
+  return frames.astype(np.float32)
+
+
+def _squeeze_gaussians(gaussians: Mapping[str, Array],
+                       window: int) -> dict[str, jax.Array]:
+  """Drops a leading batch axis of 1 and checks the window length."""
+  out = {}
+  for key, rank in (('means', 3), ('scales', 2), ('quats', 2),
+                    ('opacities', 1)):
+    if key not in gaussians:
+      raise ValueError(f'predict_gaussians must return a dict with key '
+                       f'{key!r}, got keys {sorted(gaussians)}')
+    value = jnp.asarray(gaussians[key])
+    if value.ndim == rank + 1 and value.shape[0] == 1:
+      value = value[0]
+    out[key] = value
+  if out['means'].ndim != 3 or out['means'].shape[0] != window:
+    raise ValueError(f"predict_gaussians()['means'] must have shape "
+                     f"[k={window}, N, 3] (or [1, k, N, 3]), got "
+                     f"{tuple(jnp.shape(gaussians['means']))}")
+  return out
+
+
+def track_long_video(frames: Any,
+                     query_points: Array,
+                     predict_gaussians: PredictFn,
+                     camera: render.Camera,
+                     *,
+                     window: int,
+                     top_k: int = 8,
+                     tau_vis: float = 0.5,
+                     beta: float = 0.3,
+                     flow_source: str = 'render',
+                     min_bucket: int = 16) -> tuple[np.ndarray, np.ndarray]:
+  """Tracks queries through a whole video by chaining model windows.
+
+  Args:
+    frames: [T, H, W, 3] uint8 or float in [0, 1]: a numpy array or any
+      object with `.shape` and slicing `frames[a:b]` (e.g. a lazy reader;
+      only one window of frames is read at a time).
+    query_points: [Q, 3] (t, y, x), t a frame index in [0, T), (x, y) raster
+      pixels of the H x W frames.
+    predict_gaussians: maps a window float32 [k, S_h, S_w, 3] in [0, 1] to
+      {'means': [k, N, 3], 'scales': [N, 3], 'quats': [N, 4],
+      'opacities': [N]} (a leading batch axis of 1 is accepted).
+    camera: the model's camera; its size is (S_h, S_w).
+    window: k, the model's number of frames (>= 2).
+    top_k, tau_vis, beta, flow_source: see `zero_shot.track_zero_shot`.
+    min_bucket: smallest padded query count.
+
+  Returns:
+    tracks: [Q, T, 2] float32 (x, y) in raster pixels of the H x W frames.
+    occluded: [Q, T] bool.
+
+  Raises:
+    ValueError: on malformed inputs.
+  """
+  shape = tuple(frames.shape)
+  if len(shape) != 4 or shape[-1] != 3:
+    raise ValueError(f'frames must have shape [T, H, W, 3], got {shape}')
+  num_frames, height, width = shape[:3]
+  query_points = np.asarray(query_points, np.float32)
+  if query_points.ndim != 2 or query_points.shape[1] != 3:
+    raise ValueError(f'query_points must have shape [Q, 3] (t, y, x), got '
+                     f'{query_points.shape}')
+  num_queries = len(query_points)
+  query_t = np.round(query_points[:, 0]).astype(np.int64)
+  if num_queries and (query_t.min() < 0 or query_t.max() >= num_frames):
+    raise ValueError(f'query_points[:, 0] must round into [0, '
+                     f'{num_frames - 1}], got [{query_t.min()}, '
+                     f'{query_t.max()}]')
+  tracks = np.zeros((num_queries, num_frames, 2), np.float32)
+  occluded = np.ones((num_queries, num_frames), bool)
+  if num_queries == 0:
+    return tracks, occluded
+
+  model_h, model_w = camera.height, camera.width
+  to_model = np.asarray([model_w / width, model_h / height], np.float32)
+  starts = window_starts(num_frames, window)
+  ends = [min(s + window, num_frames) - 1 for s in starts]
+  home = np.searchsorted(np.asarray(starts), query_t, side='right') - 1
+  query_xy = query_points[:, [2, 1]] * to_model  # model pixels
+  bucket = bucket_size(num_queries, min_bucket)
+  fill = (0.0, model_h / 2.0, model_w / 2.0)
+  cache = {}
+  last_home = int(home.max())
+  rows = np.arange(num_queries)
+
+  def gaussians_of(w):
+    if w in cache:
+      return cache[w]
+    clip = _as_float_window(frames[starts[w]:ends[w] + 1])
+    if len(clip) < window:  # short video: repeat the last frame
+      clip = np.concatenate(
+          [clip, np.repeat(clip[-1:], window - len(clip), axis=0)], axis=0)
+    clip = resize_video(jnp.asarray(clip), height=model_h, width=model_w)
+    g = _squeeze_gaussians(predict_gaussians(clip), window)
+    if w < last_home:
+      cache[w] = g
+    return g
+
+  def run(w, local_t, xy):
+    g = gaussians_of(w)
+    queries = np.stack([local_t.astype(np.float32), xy[:, 1], xy[:, 0]], -1)
+    queries = pad_queries(queries, bucket, fill)
+    tr, oc = zero_shot.track_zero_shot(
+        g['means'], g['scales'], g['quats'], g['opacities'], camera,
+        queries, top_k=top_k, tau_vis=tau_vis, beta=beta,
+        flow_source=flow_source)
+    return np.asarray(tr)[:num_queries], np.asarray(oc)[:num_queries]
+
+  def assign(w, mask, first, last, tr, oc):
+    # Global frames [first, last] of the queries in `mask` from window w.
+    if last < first or not mask.any():
+      return
+    frame_ids = np.arange(first, last + 1)
+    local = frame_ids - starts[w]
+    sel = rows[mask]
+    tracks[np.ix_(sel, frame_ids)] = tr[np.ix_(sel, local)]
+    occluded[np.ix_(sel, frame_ids)] = oc[np.ix_(sel, local)]
+
+  for w in range(len(starts)):  # Home windows and forward chains.
+    is_home, is_next = home == w, home < w
+    if not (is_home | is_next).any():
+      continue
+    handover = ends[w - 1] if w > 0 else 0
+    local_t = np.where(is_home, query_t - starts[w], handover - starts[w])
+    xy = np.where(is_home[:, None], query_xy, tracks[:, handover])
+    tr, oc = run(w, local_t, xy)
+    assign(w, is_home, starts[w], ends[w], tr, oc)
+    assign(w, is_next, handover + 1, ends[w], tr, oc)
+  for w in range(len(starts) - 2, -1, -1):  # Backward chains.
+    is_prev = home > w
+    if not is_prev.any():
+      continue
+    handover = starts[w + 1]
+    local_t = np.full(num_queries, handover - starts[w])
+    tr, oc = run(w, local_t, tracks[:, handover])
+    assign(w, is_prev, starts[w], handover - 1, tr, oc)
+  tracks = tracks / to_model
+  return tracks.astype(np.float32), occluded

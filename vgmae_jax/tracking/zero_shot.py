@@ -1,0 +1,325 @@
+"""Zero-shot point tracking from predicted 3-D Gaussian trajectories.
+
+Implements section 4 of the paper ("Zero-shot Point Tracking"). Given the
+integrated per-frame means of one window of Gaussians, and the camera the
+model renders with:
+
+1. Project the means: x_i^t = Pi(K [R|t], mu_i^t), pixels.
+2. Per-Gaussian one-step displacement d_i^t = x_i^{t+1} - x_i^t.
+3. Render d^t as a 2-channel colour with frame t's Gaussians over a BLACK
+   background: F^t(u) = sum_i w_i^t(u) d_i^t, where w_i = alpha_i T_i are the
+   compositing weights. The render is used as is (the authors' code multiplies
+   it by alpha once more; the paper does not, and we follow the paper).
+   F^t(p) at a sub-pixel point p is bilinear in the four nearest pixel centres.
+4. Anchors: the top-k Gaussians by compositing weight w_i(p) at the query
+   point in the query frame, chosen once per query. Gaussians with zero
+   weight there are never anchors (where fewer than k Gaussians contribute,
+   the set is smaller), so a sparse scene cannot pick arbitrary far-away
+   Gaussians that later lend the point their mass.
+5. Per frame t, at the current position p^t:
+     omega^t = sum_{i in S} w_i^t(p^t)             (anchor mass)
+     visible^t = omega^t >= tau_vis and p^t inside the image
+     pi_i = w_i^t(p^t) / (omega^t + eps)           (i in S)
+     a^t = p^t + F^t(p^t)                          (flow advection)
+     s^{t+1} = sum_{i in S} pi_i (x_i^t + d_i^t)   (anchor proposal)
+     p^{t+1} = (1 - beta) a^t + beta s^{t+1}   if omega^t >= tau_vis
+             = s^{t+1}                         otherwise.
+   Edge case: when omega^t < MIN_ANCHOR_MASS the proposal is undefined (its
+   normalised weights are 0 / 0; a literal implementation jumps to the image
+   origin). Then a visible point (possible only for tau_vis ~ 0) moves to the
+   advected position a^t, and an occluded one keeps its last position p^t:
+   its anchors are hidden completely (e.g. behind an opaque occluder, where
+   the renderer's transmittance stop zeroes their weights), so the flow at
+   p^t is the occluder's motion, not the point's.
+
+Coordinates follow `docs/DESIGN.md`: query points are (t, y, x) with (x, y) in
+raster pixels (pixel (row i, col j) has its centre at (j + 0.5, i + 0.5));
+tracks are (x, y) in the same pixels; the image spans [0, W] x [0, H].
+
+Queries may lie on any frame. Each query is tracked forwards from its query
+frame to T - 1 with the displacements x^{t+1} - x^t, and backwards to frame 0
+on the reversed sequence, i.e. with displacements x^{t-1} - x^t and frame t's
+weights. The anchors are the same set in both directions. At the query frame
+the track is the query point itself, and its visibility is the same mass test
+(omega >= tau_vis at the query point, inside the image).
+
+Implementation notes (see `docs/tracking.md`): the flow fields of both
+directions are one 4-channel render per frame ([T, H, W, 4] in total); the
+compositing weights are evaluated only at the Q current track positions via
+`render.contribution_weights` ([Q, N] per frame, never [H, W, N]); frames are
+a `lax.scan`, queries are vectorised.
+"""
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vgmae_jax import render
+
+Array = Any
+
+# Guards the paper's division pi = w / (omega + eps). The zero-mass case is
+# handled explicitly (see MIN_ANCHOR_MASS), so eps only has to avoid 0 / 0; a
+# tiny value keeps the normalised weights summing to 1 (a larger eps would
+# pull every proposal towards the image origin by eps / omega).
+EPS = 1e-12
+# Below this anchor mass the anchor proposal is treated as undefined and the
+# advected position is used instead (the renderer skips alphas < 1/255, so a
+# real contribution is at least ~4e-7 times a bilinear factor).
+MIN_ANCHOR_MASS = 1e-6
+FLOW_SOURCES = ('render', 'weights')
+
+
+def bilinear_sample(image: Array, points: Array) -> Array:
+  """Samples an image bilinearly at sub-pixel raster points.
+
+  Args:
+    image: [H, W, C] float.
+    points: [P, 2] (x, y) raster pixels; pixel (i, j) has its centre at
+      (j + 0.5, i + 0.5). Points outside are clamped to the border pixels.
+
+  Returns:
+    [P, C] interpolated values.
+  """
+  height, width = image.shape[:2]
+  u = jnp.clip(points[:, 0] - 0.5, 0.0, width - 1.0)
+  v = jnp.clip(points[:, 1] - 0.5, 0.0, height - 1.0)
+  j0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, max(width - 2, 0))
+  i0 = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, max(height - 2, 0))
+  j1 = jnp.minimum(j0 + 1, width - 1)
+  i1 = jnp.minimum(i0 + 1, height - 1)
+  fu = (u - j0)[:, None]
+  fv = (v - i0)[:, None]
+  top = image[i0, j0] * (1 - fu) + image[i0, j1] * fu
+  bottom = image[i1, j0] * (1 - fu) + image[i1, j1] * fu
+  return top * (1 - fv) + bottom * fv
+
+
+def inside_image(points: Array, height: int, width: int) -> Array:
+  """True where (x, y) points [..., 2] lie in [0, W] x [0, H] (bool [...])."""
+  x, y = points[..., 0], points[..., 1]
+  return (x >= 0) & (x <= width) & (y >= 0) & (y <= height)
+
+
+def flow_fields(means: Array, scales: Array, quats: Array, opacities: Array,
+                camera: render.Camera) -> Array:
+  """Renders forward and backward one-step flow for every frame.
+
+  Args:
+    means: [T, N, 3] integrated world-space means.
+    scales: [N, 3]; quats: [N, 4] (w, x, y, z); opacities: [N] in [0, 1].
+    camera: the model's render camera.
+
+  Returns:
+    [T, H, W, 4] float32: channels 0-1 are F_fwd^t (displacement to frame
+    t + 1, zero at t = T - 1), channels 2-3 are F_bwd^t (to frame t - 1, zero
+    at t = 0), each rendered with frame t's Gaussians over black, in pixels.
+  """
+  uv, _ = render.project_points(means, camera)
+  d_fwd, d_bwd = _displacements(uv)
+  features = jnp.concatenate([d_fwd, d_bwd], axis=-1)  # [T, N, 4]
+  background = jnp.zeros((4,), means.dtype)
+
+  def render_frame(args):
+    means_t, features_t = args
+    out = render.render(means_t, scales, quats, opacities, features_t, camera,
+                        background)
+    return out['image']
+
+  return jax.lax.map(render_frame, (means, features))
+
+
+def _displacements(uv):
+  """[T, N, 2] projected means -> (x^{t+1} - x^t, x^{t-1} - x^t), zero-padded."""
+  zero = jnp.zeros_like(uv[:1])
+  d_fwd = jnp.concatenate([uv[1:] - uv[:-1], zero], axis=0)
+  d_bwd = jnp.concatenate([zero, uv[:-1] - uv[1:]], axis=0)
+  return d_fwd, d_bwd
+
+
+def _track_one_direction(weights_fn, flow_fn, next_uv, next_valid, query_t,
+                         query_xy, tau_vis, beta, *, top_k, num_frames,
+                         height, width, forward):
+  """Runs the update rule over all frames in one direction.
+
+  Frames before the query frame (in the direction of travel) leave the state
+  untouched, so one fixed-length scan serves queries on any frame.
+
+  Returns:
+    tracks [Q, T, 2], visible [Q, T] (valid only on the travelled side,
+    including the query frame).
+  """
+  num_queries = query_xy.shape[0]
+  frames = jnp.arange(num_frames)
+  if not forward:
+    frames = frames[::-1]
+
+  def step(carry, t):
+    pos, anchors, anchor_ok = carry
+    active = (t >= query_t) if forward else (t <= query_t)
+    weights = weights_fn(t, pos)  # [Q, N]
+    at_query = t == query_t
+    top_w, new_anchors = jax.lax.top_k(weights, top_k)
+    anchors = jnp.where(at_query[:, None], new_anchors, anchors)
+    # Only Gaussians that contribute at the query point are anchors.
+    anchor_ok = jnp.where(at_query[:, None], top_w > 0, anchor_ok)
+    anchor_w = jnp.where(
+        anchor_ok, jnp.take_along_axis(weights, anchors, axis=1), 0.0)
+    mass = jnp.sum(anchor_w, axis=1)
+    visible_mass = mass >= tau_vis
+    advected = pos + flow_fn(t, pos, weights)
+    # Anchors whose mean is behind the camera next frame have no position.
+    anchor_next = next_uv[t][anchors]  # [Q, k, 2]
+    anchor_w_ok = jnp.where(next_valid[t][anchors], anchor_w, 0.0)
+    mass_ok = jnp.sum(anchor_w_ok, axis=1)
+    pi = anchor_w_ok / (mass_ok + EPS)[:, None]
+    proposal = jnp.sum(pi[..., None] * anchor_next, axis=1)
+    defined = (mass_ok >= MIN_ANCHOR_MASS)[:, None]
+    blended = (1.0 - beta) * advected + beta * jnp.where(defined, proposal,
+                                                         advected)
+    hidden = jnp.where(defined, proposal, pos)
+    new_pos = jnp.where(visible_mass[:, None], blended, hidden)
+    new_pos = jnp.where(active[:, None], new_pos, pos)
+    visible = visible_mass & inside_image(pos, height, width)
+    return (new_pos, anchors, anchor_ok), (pos, visible)
+
+  init = (query_xy, jnp.zeros((num_queries, top_k), jnp.int32),
+          jnp.zeros((num_queries, top_k), bool))
+  _, (tracks, visible) = jax.lax.scan(step, init, frames)
+  if not forward:
+    tracks, visible = tracks[::-1], visible[::-1]
+  return jnp.swapaxes(tracks, 0, 1), jnp.swapaxes(visible, 0, 1)
+
+
+@functools.partial(jax.jit, static_argnames=('top_k', 'flow_source'))
+def _track_zero_shot(means, scales, quats, opacities, camera, query_points,
+                     tau_vis, beta, *, top_k, flow_source):
+  """Jitted core of `track_zero_shot` (inputs already validated)."""
+  num_frames = means.shape[0]
+  height, width = camera.height, camera.width
+  uv, depth = render.project_points(means, camera)  # [T, N, 2], [T, N]
+  d_fwd, d_bwd = _displacements(uv)
+  valid = depth >= render.camera.NEAR_PLANE
+  next_valid_fwd = jnp.concatenate([valid[1:], valid[-1:]], axis=0)
+  next_valid_bwd = jnp.concatenate([valid[:1], valid[:-1]], axis=0)
+  query_t = jnp.round(query_points[:, 0]).astype(jnp.int32)
+  query_xy = query_points[:, ::-1][:, :2]  # (t, y, x) -> (x, y)
+
+  def weights_fn(t, pos):
+    return render.contribution_weights(means[t], scales, quats, opacities,
+                                       camera, pos)
+
+  if flow_source == 'render':
+    flows = flow_fields(means, scales, quats, opacities, camera)
+    flow_fwd = lambda t, pos, w: bilinear_sample(flows[t, ..., :2], pos)
+    flow_bwd = lambda t, pos, w: bilinear_sample(flows[t, ..., 2:], pos)
+  else:  # 'weights': F^t(p) = sum_i w_i^t(p) d_i^t, no dense render.
+    flow_fwd = lambda t, pos, w: w @ d_fwd[t]
+    flow_bwd = lambda t, pos, w: w @ d_bwd[t]
+
+  common = dict(top_k=top_k, num_frames=num_frames, height=height,
+                width=width)
+  tracks_f, vis_f = _track_one_direction(
+      weights_fn, flow_fwd, uv + d_fwd, next_valid_fwd, query_t, query_xy,
+      tau_vis, beta, forward=True, **common)
+  tracks_b, vis_b = _track_one_direction(
+      weights_fn, flow_bwd, uv + d_bwd, next_valid_bwd, query_t, query_xy,
+      tau_vis, beta, forward=False, **common)
+  after = (jnp.arange(num_frames)[None, :] >= query_t[:, None])
+  tracks = jnp.where(after[..., None], tracks_f, tracks_b)
+  visible = jnp.where(after, vis_f, vis_b)
+  return tracks, ~visible
+
+
+def _check_shape(name, array, expected, what):
+  """Raises ValueError unless `array.shape` matches `expected` (None = any)."""
+  shape = tuple(np.shape(array))
+  ok = len(shape) == len(expected) and all(
+      e is None or e == s for e, s in zip(expected, shape))
+  if not ok:
+    raise ValueError(f'{name} must have shape {what}, got {shape}')
+
+
+def track_zero_shot(means: Array,
+                    scales: Array,
+                    quats: Array,
+                    opacities: Array,
+                    camera: render.Camera,
+                    query_points: Array,
+                    *,
+                    top_k: int = 8,
+                    tau_vis: float = 0.5,
+                    beta: float = 0.3,
+                    flow_source: str = 'render') -> tuple[Array, Array]:
+  """Tracks query points through one window of predicted Gaussians.
+
+  Args:
+    means: [T, N, 3] float, integrated world-space means of every frame.
+    scales: [N, 3] float, frame-0 scales (world units; they stay fixed).
+    quats: [N, 4] float, frame-0 rotations (w, x, y, z).
+    opacities: [N] float in [0, 1].
+    camera: the camera the model renders with (`models.vgmae.make_camera`);
+      its height and width define the image the tracks live in.
+    query_points: [Q, 3] float (t, y, x); t is a frame index in [0, T)
+      (rounded half to even, as TAP-Vid does), (x, y) raster pixels of the
+      camera image.
+    top_k: number of anchor Gaussians per query, 1 <= top_k <= N.
+    tau_vis: anchor-mass threshold for visibility (>= 0).
+    beta: blend of the anchor proposal into flow advection, in [0, 1].
+    flow_source: 'render' (the paper: bilinear sample of the rendered flow
+      field) or 'weights' (F(p) = sum_i w_i(p) d_i from the compositing
+      weights at p: the same quantity without the dense render, see
+      `docs/tracking.md`).
+
+  Returns:
+    tracks: [Q, T, 2] float32 (x, y) raster pixels; at the query frame the
+      query point itself.
+    occluded: [Q, T] bool, True where the anchor mass is below tau_vis or the
+      track lies outside the image.
+
+  Raises:
+    ValueError: on malformed shapes or out-of-range arguments.
+  """
+  _check_shape('means', means, (None, None, 3), '[T, N, 3]')
+  num_frames, num_gaussians = np.shape(means)[:2]
+  if num_frames < 1 or num_gaussians < 1:
+    raise ValueError(f'means must have T >= 1 frames and N >= 1 Gaussians, '
+                     f'got shape {np.shape(means)}')
+  _check_shape('scales', scales, (num_gaussians, 3), f'[N, 3] = '
+               f'[{num_gaussians}, 3]')
+  _check_shape('quats', quats, (num_gaussians, 4), f'[N, 4] = '
+               f'[{num_gaussians}, 4]')
+  _check_shape('opacities', opacities, (num_gaussians,), f'[N] = '
+               f'[{num_gaussians}]')
+  _check_shape('query_points', query_points, (None, 3), '[Q, 3] (t, y, x)')
+  if not isinstance(camera, render.Camera):
+    raise ValueError(f'camera must be a render.Camera, got {type(camera)}')
+  if not 1 <= int(top_k) <= num_gaussians:
+    raise ValueError(f'top_k must be in [1, N] = [1, {num_gaussians}], got '
+                     f'{top_k}')
+  if flow_source not in FLOW_SOURCES:
+    raise ValueError(f'flow_source must be one of {FLOW_SOURCES}, got '
+                     f'{flow_source!r}')
+  if not isinstance(tau_vis, jax.core.Tracer) and not float(tau_vis) >= 0:
+    raise ValueError(f'tau_vis must be >= 0, got {tau_vis}')
+  if not isinstance(beta, jax.core.Tracer) and not 0 <= float(beta) <= 1:
+    raise ValueError(f'beta must be in [0, 1], got {beta}')
+  if not isinstance(query_points, jax.core.Tracer):
+    frames = np.round(np.asarray(query_points, np.float64)[:, 0])
+    if frames.size and (frames.min() < 0 or frames.max() > num_frames - 1):
+      raise ValueError(f'query_points[:, 0] (frame index t) must round into '
+                       f'[0, {num_frames - 1}], got range '
+                       f'[{frames.min()}, {frames.max()}]')
+  num_queries = np.shape(query_points)[0]
+  if num_queries == 0:
+    return (jnp.zeros((0, num_frames, 2), jnp.float32),
+            jnp.zeros((0, num_frames), bool))
+  return _track_zero_shot(
+      jnp.asarray(means, jnp.float32), jnp.asarray(scales, jnp.float32),
+      jnp.asarray(quats, jnp.float32), jnp.asarray(opacities, jnp.float32),
+      camera, jnp.asarray(query_points, jnp.float32),
+      jnp.asarray(tau_vis, jnp.float32), jnp.asarray(beta, jnp.float32),
+      top_k=int(top_k), flow_source=flow_source)

@@ -1,0 +1,517 @@
+"""Video-GMAE pretraining: train state, pure train/eval steps and the loop.
+
+Data parallelism is `jax.jit` + `NamedSharding` over a 1-D `'data'` mesh
+(`vgmae_jax.sharding`): the batch is split over devices along axis 0, the
+train state is replicated, XLA inserts the gradient all-reduce. The same code
+runs on 1 CPU, on N forced CPU devices and on many hosts after
+`jax.distributed.initialize()` (see `vgmae_jax.main`, docs/training.md).
+
+Resume order in `train_and_evaluate`: the newest checkpoint in
+`<workdir>/checkpoints`, else `config.init_from` (params only, from a
+checkpoint directory or an `.npz` of `checkpointing.export_npz`), else
+scratch. Step convention: `state.step` = number of completed updates; the
+checkpoint at step s holds the state after s updates and the data iterator
+restarts at batch index s.
+"""
+import functools
+import os
+from typing import Any, Callable, Mapping
+
+from absl import logging
+import flax
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+from vgmae_jax import checkpointing
+from vgmae_jax import losses
+from vgmae_jax import metric_writers
+from vgmae_jax import models
+from vgmae_jax import sharding
+from vgmae_jax import trainer_utils
+
+RNG_STREAMS = ('masking', 'dropout')
+
+
+@flax.struct.dataclass
+class TrainState:
+  """Everything that changes during training (one pytree; `tx` is static).
+
+  Attributes:
+    step: int32 scalar, number of completed optimiser updates.
+    params: the model's 'params' collection.
+    opt_state: the optax state of `tx`.
+    rng: uint32 [2] root key of the training randomness (per-step keys are
+      `fold_in(rng, step)`), constant over training.
+    tx: the optax transformation (not a pytree node, not checkpointed).
+  """
+  step: jax.Array
+  params: Any
+  opt_state: Any
+  rng: jax.Array
+  tx: optax.GradientTransformation = flax.struct.field(pytree_node=False)
+
+
+def create_learning_rate_fn(config: ml_collections.ConfigDict
+                            ) -> Callable[[jax.Array], jax.Array]:
+  """Linear warm-up to `config.lr`, then cosine decay to lr * end_lr_ratio.
+
+  lr(s) = lr * (s + 1) / warmup_steps for s < warmup_steps (the first update
+  is not wasted with lr 0), then
+  lr(s) = end + (lr - end) * (1 + cos(pi * p)) / 2, p = (s - warmup) /
+  (total_steps - warmup) clipped to [0, 1], end = lr * end_lr_ratio.
+  `s` is the index of the update (0-based).
+  """
+  base, warmup = float(config.lr), int(config.warmup_steps)
+  total, end = int(config.total_steps), float(config.lr * config.end_lr_ratio)
+
+  def lr_fn(step):
+    step = jnp.asarray(step, jnp.float32)
+    warm = base * jnp.minimum(1.0, (step + 1.0) / max(1, warmup))
+    progress = jnp.clip((step - warmup) / max(1, total - warmup), 0.0, 1.0)
+    cosine = end + (base - end) * 0.5 * (1.0 + jnp.cos(jnp.pi * progress))
+    return jnp.where(step < warmup, warm, cosine)
+
+  return lr_fn
+
+
+def weight_decay_mask(params: Any) -> Any:
+  """True for params that get weight decay: kernels/embeddings (ndim > 1).
+
+  Biases, LayerNorm scales and other 1-D (or scalar) params are excluded.
+  """
+  return jax.tree.map(lambda p: jnp.ndim(p) > 1, params)
+
+
+def create_optimizer(config: ml_collections.ConfigDict
+                     ) -> tuple[optax.GradientTransformation, Callable]:
+  """AdamW + global-norm clipping with the warm-up/cosine schedule.
+
+  Returns:
+    (tx, lr_fn): `tx` = clip_by_global_norm(grad_clip) (skipped if <= 0) then
+    AdamW(lr_fn, b1, b2, weight_decay, mask=weight_decay_mask).
+  """
+  lr_fn = create_learning_rate_fn(config)
+  parts = []
+  if config.grad_clip > 0:
+    parts.append(optax.clip_by_global_norm(config.grad_clip))
+  parts.append(optax.adamw(lr_fn, b1=config.b1, b2=config.b2,
+                           weight_decay=config.weight_decay,
+                           mask=weight_decay_mask))
+  return optax.chain(*parts), lr_fn
+
+
+def _init_fn(rng: jax.Array, *, model: Any, tx: Any,
+             video_shape: tuple[int, ...]) -> TrainState:
+  init_rng, state_rng = jax.random.split(rng)
+  keys = jax.random.split(init_rng, 1 + len(RNG_STREAMS))
+  rngs = {'params': keys[0], **dict(zip(RNG_STREAMS, keys[1:]))}
+  variables = model.init(rngs, jnp.zeros(video_shape, jnp.float32),
+                         train=False)
+  extra = set(variables) - {'params'}
+  if extra:
+    raise ValueError(f'model has non-param collections {sorted(extra)}; the '
+                     'trainer only handles params')
+  params = variables['params']
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                    opt_state=tx.init(params), rng=state_rng, tx=tx)
+
+
+def _video_shape(config) -> tuple[int, ...]:
+  m = config.model
+  return (1, m.num_frames, m.image_size, m.image_size, 3)
+
+
+def abstract_train_state(config: ml_collections.ConfigDict,
+                         mesh: jax.sharding.Mesh, *, model: Any = None,
+                         tx: Any = None) -> TrainState:
+  """The train state as `jax.ShapeDtypeStruct`s with the mesh's shardings.
+
+  Nothing is allocated (`jax.eval_shape`); used as the restore target and
+  for compiled cost analysis.
+  """
+  model = model or models.create_model(config.model_name, config.model)
+  tx = tx or create_optimizer(config)[0]
+  init = functools.partial(_init_fn, model=model, tx=tx,
+                           video_shape=_video_shape(config))
+  abstract = jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
+  return checkpointing.abstract_with_shardings(
+      abstract, sharding.state_shardings(abstract, mesh))
+
+
+def create_train_state(config: ml_collections.ConfigDict, rng: jax.Array,
+                       mesh: jax.sharding.Mesh, *, model: Any = None,
+                       tx: Any = None) -> TrainState:
+  """Initialises the train state directly in its (replicated) sharding.
+
+  `jax.eval_shape` gives the structure, `jax.jit(init, out_shardings=...)`
+  materialises it on every device of `mesh` at once, so parameters never sit
+  on one device first.
+
+  Args:
+    config: the pretraining config (uses model_name, model, optimiser fields).
+    rng: uint32 [2] key (`jax.random.PRNGKey(seed)`); split into the init key
+      and the state's training key.
+    mesh: the device mesh.
+    model: optional prebuilt module (default: `models.create_model`).
+    tx: optional optax transformation (default: `create_optimizer`).
+
+  Returns:
+    TrainState with step 0.
+  """
+  model = model or models.create_model(config.model_name, config.model)
+  tx = tx or create_optimizer(config)[0]
+  init = functools.partial(_init_fn, model=model, tx=tx,
+                           video_shape=_video_shape(config))
+  abstract = jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
+  shardings = sharding.state_shardings(abstract, mesh)
+  return jax.jit(init, in_shardings=sharding.replicated_sharding(mesh),
+                 out_shardings=shardings)(np.asarray(rng, np.uint32))
+
+
+def step_rngs(rng: jax.Array, step: jax.Array) -> dict[str, jax.Array]:
+  """Named per-step keys: split(fold_in(rng, step)) into RNG_STREAMS."""
+  keys = jax.random.split(jax.random.fold_in(rng, step), len(RNG_STREAMS))
+  return dict(zip(RNG_STREAMS, keys))
+
+
+def train_step(state: TrainState, batch: Mapping[str, jax.Array], *,
+               model: Any, loss_fn: Callable, lr_fn: Callable
+               ) -> tuple[TrainState, dict[str, jax.Array]]:
+  """One optimiser update (pure; bind keywords with functools.partial).
+
+  Args:
+    state: the train state (replicated).
+    batch: {'video': float32 [B, T, H, W, 3] in [0, 1]}, sharded over 'data'.
+    model: the linen module; called as `apply(..., video, train=True)`.
+    loss_fn: `losses.LOSSES[name]`, (out, aux, batch) -> (loss, metrics).
+    lr_fn: the schedule (for logging the lr of this update).
+
+  Returns:
+    (new_state, metrics): metrics are float32 scalars: 'loss', the loss
+    function's metrics (e.g. 'psnr'), 'psnr_floor' (mean-colour PSNR of the
+    batch), 'lr', 'l2_grads', 'l2_params' (after the update), 'l2_updates'.
+  """
+  rngs = step_rngs(state.rng, state.step)
+
+  def compute_loss(params):
+    out, aux = model.apply({'params': params}, batch['video'], train=True,
+                           rngs=rngs)
+    loss, metrics = loss_fn(out, aux, batch)
+    return loss, metrics
+
+  (loss, metrics), grads = jax.value_and_grad(compute_loss, has_aux=True)(
+      state.params)
+  updates, opt_state = state.tx.update(grads, state.opt_state, state.params)
+  params = optax.apply_updates(state.params, updates)
+  metrics = {
+      'loss': loss,
+      **metrics,
+      'psnr_floor': losses.mean_color_psnr(batch['video']),
+      'lr': lr_fn(state.step),
+      'l2_grads': optax.global_norm(grads),
+      'l2_params': optax.global_norm(params),
+      'l2_updates': optax.global_norm(updates),
+  }
+  new_state = state.replace(step=state.step + 1, params=params,
+                            opt_state=opt_state)
+  return new_state, jax.tree.map(lambda x: jnp.asarray(x, jnp.float32),
+                                 metrics)
+
+
+def eval_step(params: Any, batch: Mapping[str, jax.Array], rng: jax.Array, *,
+              model: Any, loss_fn: Callable) -> dict[str, jax.Array]:
+  """Held-out reconstruction with the training mask ratio, per clip.
+
+  Args:
+    params: model params.
+    batch: {'video': float32 [B, T, H, W, 3] in [0, 1]}.
+    rng: key for the 'masking' stream (fixed across evals => same masks).
+    model, loss_fn: as in `train_step`.
+
+  Returns:
+    dict of float32 [B]: 'loss' (the batch loss, broadcast), 'psnr' (each
+    clip's PSNR of the clipped render, dB; only for models with a render)
+    and 'psnr_floor' (each clip's mean-colour PSNR).
+  """
+  video = batch['video']
+  out, aux = model.apply({'params': params}, video, train=False,
+                         rngs={'masking': rng})
+  loss, _ = loss_fn(out, aux, batch)
+  b = video.shape[0]
+  result = {
+      'loss': jnp.full((b,), loss, jnp.float32),
+      'psnr_floor': jax.vmap(lambda v: losses.mean_color_psnr(v[None]))(video),
+  }
+  if 'render' in out:
+    result['psnr'] = losses.psnr_per_clip(
+        jnp.clip(out['render'], 0.0, 1.0), video)
+  return result
+
+
+def jit_steps(model: Any, loss_fn: Callable, lr_fn: Callable,
+              state_shardings: Any, mesh: jax.sharding.Mesh
+              ) -> tuple[Callable, Callable]:
+  """Jits `train_step` and `eval_step` with explicit shardings.
+
+  Args:
+    model, loss_fn, lr_fn: bound into the steps with functools.partial.
+    state_shardings: TrainState of NamedShardings (e.g. replicated).
+    mesh: the mesh; batches are sharded over 'data'.
+
+  Returns:
+    (train_fn, eval_fn): `train_fn(state, batch) -> (state, metrics)` donates
+    `state`; `eval_fn(params, batch, rng) -> per-clip metrics` (replicated).
+  """
+  data_sh = sharding.data_sharding(mesh)
+  rep = sharding.replicated_sharding(mesh)
+  train_fn = jax.jit(
+      functools.partial(train_step, model=model, loss_fn=loss_fn, lr_fn=lr_fn),
+      in_shardings=(state_shardings, data_sh),
+      out_shardings=(state_shardings, rep), donate_argnums=0)
+  eval_fn = jax.jit(
+      functools.partial(eval_step, model=model, loss_fn=loss_fn),
+      in_shardings=(state_shardings.params, data_sh, rep), out_shardings=rep)
+  return train_fn, eval_fn
+
+
+def evaluate_clips(eval_fn: Callable, params: Any, clips: np.ndarray,
+                   mesh: jax.sharding.Mesh, rng: jax.Array,
+                   batch_size: int) -> dict[str, float]:
+  """Means of `eval_fn` per-clip metrics over `clips` [n, T, H, W, 3].
+
+  Every process holds all clips (deterministic); chunks are padded to a
+  multiple of the device count and the padding is dropped.
+  """
+  ndev = mesh.devices.size
+  chunk = max(ndev, -(-min(batch_size, len(clips)) // ndev) * ndev)
+  data_sharding = sharding.data_sharding(mesh)
+  sums, count = {}, 0
+  for i, start in enumerate(range(0, len(clips), chunk)):
+    part = np.asarray(clips[start:start + chunk], np.float32)
+    valid = len(part)
+    if valid < chunk:
+      part = np.concatenate([part, np.repeat(part[:1], chunk - valid, 0)])
+    video = jax.make_array_from_callback(part.shape, data_sharding,
+                                         lambda idx, p=part: p[idx])
+    out = jax.device_get(eval_fn(params, {'video': video},
+                                 jax.random.fold_in(rng, i)))
+    for k, v in out.items():
+      sums[k] = sums.get(k, 0.0) + float(np.sum(v[:valid]))
+    count += valid
+  return {f'eval/{k}': v / max(count, 1) for k, v in sums.items()}
+
+
+def run_post_training_eval(config: ml_collections.ConfigDict, workdir: str,
+                           state: TrainState) -> dict[str, Any] | None:
+  """Optional zero-shot tracking eval after pretraining.
+
+  Calls `vgmae_jax.evaluate.evaluate_after_training(config, workdir,
+  params)` if `config.track_eval.enabled`; skips with a log line when the
+  module or function is not available.
+
+  Returns:
+    The dict it returns (merged into final_metrics.json), or None.
+  """
+  if not config.track_eval.enabled:
+    logging.info('Zero-shot tracking eval disabled (track_eval.enabled).')
+    return None
+  try:
+    from vgmae_jax import evaluate  # pylint: disable=g-import-not-at-top
+  except ImportError as e:
+    logging.info('Skipping zero-shot tracking eval: vgmae_jax.evaluate is '
+                 'not available (%s).', e)
+    return None
+  fn = getattr(evaluate, 'evaluate_after_training', None)
+  if fn is None:
+    logging.info('Skipping zero-shot tracking eval: vgmae_jax.evaluate has '
+                 'no evaluate_after_training(config, workdir, params).')
+    return None
+  return fn(config, workdir, state.params)
+
+
+def _restore_or_initialize(config, mesh, model, tx, ckpt):
+  """Resume order: workdir checkpoint, then config.init_from, then scratch.
+
+  Returns:
+    (state, start_step, description).
+  """
+  abstract = abstract_train_state(config, mesh, model=model, tx=tx)
+  latest = ckpt.latest_step()
+  if latest is not None:
+    state, meta = ckpt.restore(abstract, latest)
+    start = int(meta['data']['start_step'])
+    if int(jax.device_get(state.step)) != latest:
+      raise ValueError(f'checkpoint {latest} in {ckpt.directory} holds state '
+                       f'step {int(state.step)}')
+    return state, start, f'resumed from {ckpt.directory} at step {latest}'
+  state = create_train_state(config, jax.random.PRNGKey(config.seed), mesh,
+                             model=model, tx=tx)
+  if config.init_from:
+    params = trainer_utils.load_init_params(config.init_from, abstract)
+    return (state.replace(params=params), 0,
+            f'params initialised from {config.init_from}')
+  return state, 0, 'initialised from scratch'
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
+                       stop_at_step: int | None = None,
+                       preemption: Any = None) -> TrainState:
+  """Trains (resuming if possible), evaluates and writes the run's files.
+
+  Args:
+    config: the pretraining config (configs/pretrain.py).
+    workdir: run directory: checkpoints/, metrics.jsonl, tensorboard/,
+      final_metrics.json, training_curve.png.
+    stop_at_step: if set, save and return once `state.step` reaches it (as
+      on preemption; a later call resumes). For time-limited jobs and tests.
+    preemption: a `checkpointing.PreemptionWatcher` (default: a new one
+      handling SIGTERM).
+
+  Returns:
+    The final (or last saved) TrainState.
+
+  Raises:
+    FloatingPointError: a non-finite loss; the newest checkpoint is the
+      last finite one (a non-finite state is never saved).
+  """
+  watcher = preemption or checkpointing.PreemptionWatcher()
+  try:
+    return _train_and_evaluate(config, workdir, stop_at_step, watcher)
+  finally:
+    if preemption is None:
+      watcher.restore_handlers()
+
+
+def _train_and_evaluate(config, workdir, stop_at_step, watcher):
+  """The body of `train_and_evaluate`."""
+  from vgmae_jax.data import input_pipeline  # pylint: disable=g-import-not-at-top
+  mesh = sharding.make_mesh()
+  logging.info('Devices: %s', sharding.describe(mesh))
+  is_main = jax.process_index() == 0
+  local_batch = sharding.local_batch_size(config.batch_size, mesh)
+  model = models.create_model(config.model_name, config.model)
+  loss_fn = losses.LOSSES[config.model_name]
+  tx, lr_fn = create_optimizer(config)
+  ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
+                                    keep=config.keep_checkpoints)
+  state, start, how = _restore_or_initialize(config, mesh, model, tx, ckpt)
+  logging.info('Train state %s (%d params).', how, sum(
+      x.size for x in jax.tree.leaves(state.params)))
+  writer = metric_writers.MetricWriter(workdir, enabled=is_main)
+  writer.truncate_after(start)
+  if is_main:
+    with open(os.path.join(workdir, 'config.json'), 'w') as f:
+      f.write(config.to_json_best_effort(indent=2))
+
+  p_train_step, p_eval_step = jit_steps(
+      model, loss_fn, lr_fn, jax.tree.map(lambda x: x.sharding, state), mesh)
+  eval_rng = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
+  eval_clips = None
+
+  def run_eval(step):
+    nonlocal eval_clips
+    if eval_clips is None:
+      eval_clips = input_pipeline.create_eval_clips(config,
+                                                    config.eval_num_clips)
+    metrics = evaluate_clips(p_eval_step, state.params, eval_clips, mesh,
+                             eval_rng, config.batch_size)
+    writer.write(step, metrics, prefix='eval')
+    trainer_utils.log_eval_side_by_side(step, metrics)
+    return metrics
+
+  timer = trainer_utils.StepTimer(config.total_steps)
+  total = int(config.total_steps)
+  last_saved = ckpt.latest_step()
+  last_row, window, window_start = {}, [], start + 1
+  stopped_early = False
+
+  def save(step):
+    nonlocal last_saved
+    if last_saved != step:
+      ckpt.save(step, state, config=config, data_position=step)
+      last_saved = step
+
+  def check_window():
+    bad = trainer_utils.first_non_finite(jax.device_get(window), window_start)
+    if bad is not None:
+      ckpt.wait_until_finished()
+      writer.close()
+      raise FloatingPointError(
+          f'Non-finite {bad[1]} = {bad[2]} at step {bad[0]}: stopping. The '
+          f'state was not saved; the last good checkpoint is step '
+          f'{ckpt.latest_step()} in {ckpt.directory} (rerunning resumes from '
+          f'it; lower config.lr or raise config.warmup_steps).')
+
+  iterator = None
+  if start < total:
+    iterator = input_pipeline.create_pretrain_iterator(
+        config, split='train', seed=config.seed,
+        process_index=jax.process_index(),
+        process_count=jax.process_count(), start_step=start)
+    logging.info('Training steps %d..%d, global batch %d (%d per process).',
+                 start + 1, total, config.batch_size, local_batch)
+  for step in range(start + 1, total + 1):  # step = updates done after it
+    batch = next(iterator)
+    if batch['video'].shape[0] != local_batch:
+      raise ValueError(f"batch['video']: expected {local_batch} clips per "
+                       f"process, got {batch['video'].shape}")
+    state, metrics = p_train_step(state, sharding.shard_batch(batch, mesh))
+    window.append(metrics)
+    if step == start + 1:
+      jax.block_until_ready(metrics)
+      timer.mark_start(step)
+    is_log = step % config.log_every == 0 or step == total
+    is_ckpt = step % config.checkpoint_every == 0 or step == total
+    stop = step < total and (watcher.should_stop(step)
+                             or step == stop_at_step)
+    if is_log or is_ckpt or stop:
+      check_window()
+    if is_log:
+      last_row = trainer_utils.average_rows(jax.device_get(window))
+      last_row.update(timer.rates(step, config.batch_size))
+      writer.write(step, last_row)
+      if is_main:
+        print(metric_writers.format_train_line(step, total, last_row),
+              flush=True)
+      window, window_start = [], step + 1
+    if is_ckpt or stop:
+      save(step)
+    if stop:
+      ckpt.wait_until_finished()
+      logging.info('Stopped at step %d (preemption/stop request); checkpoint '
+                   'saved in %s. Rerun the same command to resume.', step,
+                   ckpt.directory)
+      stopped_early = True
+      break
+    if config.eval_every and step % config.eval_every == 0 and step != total:
+      run_eval(step)
+  if hasattr(iterator, 'close'):
+    iterator.close()
+  ckpt.wait_until_finished()
+  if stopped_early:
+    ckpt.close()
+    writer.close()
+    return state
+
+  final_step = int(jax.device_get(state.step))
+  final = {'step': final_step, 'wall_time_s': timer.elapsed(),
+           **{f'train/{k}': v for k, v in last_row.items()}}
+  final.update(run_eval(final_step))
+  ckpt.close()
+  if is_main:
+    trainer_utils.write_json(os.path.join(workdir, 'final_metrics.json'),
+                             final)
+  tracking = run_post_training_eval(config, workdir, state)
+  if is_main:
+    if tracking:
+      final.update({k if '/' in k else f'track/{k}': v
+                    for k, v in dict(tracking).items()})
+      trainer_utils.write_json(os.path.join(workdir, 'final_metrics.json'),
+                               final)
+    metric_writers.plot_training_curve(
+        writer.jsonl_path, os.path.join(workdir, 'training_curve.png'))
+  writer.close()
+  return state
