@@ -133,6 +133,7 @@ def write_fake_movi_e(data_dir):
   class MoviE(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     VERSION = tfds.core.Version('1.0.0')
     BUILDER_CONFIGS = [tfds.core.BuilderConfig(name='256x256')]
+    code_path = None  # no checksums file next to a test module
 
     def _info(self):
       return tfds.core.DatasetInfo(
@@ -204,22 +205,23 @@ def test_allocate_tracks_equal_shares_from_smallest():
 
 
 def test_moving_box_tracks(movi_dir):
-  (ex,) = _tracks(movi_dir, 'validation', num_tracks=96, seed=3,
+  (ex,) = _tracks(movi_dir, 'validation', num_tracks=256, seed=3,
                   sampling_stride=1, max_sampled_frac=1.0)
   assert ex['video_name'] == 'moving_box'
   assert ex['video'].shape == (T, H, W, 3) and ex['video'].dtype == np.uint8
-  assert ex['points'].shape == (96, T, 2) and ex['points'].dtype == np.float32
-  assert ex['occluded'].shape == (96, T) and ex['occluded'].dtype == bool
+  assert ex['points'].shape == (256, T, 2) and ex['points'].dtype == np.float32
+  assert ex['occluded'].shape == (256, T) and ex['occluded'].dtype == bool
+  assert ex['query_reprojection_error'].max() < 1e-2
   seg = ex['segment_ids']
   # Equal shares per segment: the box (~15% of the pixels) gets about half.
-  assert 30 < np.sum(seg == 1) < 66
+  assert 80 < np.sum(seg == 1) < 176
   tracks = ex['points'] * [W, H]
   occ = ex['occluded']
   cam = camera_position(MOVING_BOX, 0)
   centres = np.stack([box_centre(MOVING_BOX, s) for s in range(T)])
   counts = {'front': 0, 'back': 0, 'back_occluded': 0, 'out': 0,
             'hidden': 0, 'visible': 0}
-  for n in range(96):
+  for n in range(256):
     t, y, x = ex['query_points'][n]
     t = int(t)
     assert not occ[n, t]

@@ -55,7 +55,7 @@ def decode(model, params, visible):
 
 
 @pytest.fixture(scope='module')
-def full_model():
+def full_model():  # ~10-20 s on 2 busy cores (compiles the renderer)
   """Initialised full vgmae model and one forward pass."""
   model = models.create_model('vgmae', tiny_config())
   video = random_video()
@@ -263,6 +263,7 @@ def test_sincos_encoder_has_no_time_params():
   assert 'time_embed' not in shapes['params']
 
 
+@pytest.mark.slow
 def test_pixel_mae_shapes_and_masked_loss():
   model = models.create_model('pixel_mae', tiny_config())
   video = random_video(1)
@@ -356,10 +357,19 @@ def test_make_camera():
 
 @pytest.mark.parametrize('shape', [
     (B, T + 1, S, S, 3), (B, T, S, S + 8, 3), (B, T, S, S), (T, S, S, 3)])
-def test_bad_video_raises(full_model, shape):
-  model, params, _, _, _ = full_model
-  with pytest.raises(ValueError, match='video'):
-    model.apply(params, jnp.zeros(shape), method=model.encode)
+def test_bad_video_raises(shape):
+  good = jnp.zeros((1, T, S, S, 3))
+  for name in ('vgmae', 'pixel_mae'):
+    model = models.create_model(name, tiny_config())
+    params = jax.eval_shape(functools.partial(model.init, method=model.encode),
+                            jax.random.key(0), good)
+    with pytest.raises(ValueError, match='video'):
+      model.apply(params, jnp.zeros(shape), method=model.encode)
+    with pytest.raises(ValueError, match=r'video: expected shape \[B, 4, 32'):
+      model.apply(params, jnp.zeros(shape), train=False)
+  with pytest.raises(ValueError, match='video.*float'):
+    model.apply(params, jnp.zeros((B, T, S, S, 3), jnp.uint8),
+                method=model.encode)
 
 
 def test_bad_names_raise():

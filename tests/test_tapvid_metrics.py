@@ -296,5 +296,48 @@ def test_format_metrics():
       title='davis strided 256x256')
   lines = text.splitlines()
   assert lines[0] == 'davis strided 256x256'
-  assert lines[1].startswith('occlusion_accuracy') and lines[1].endswith('25.00')
+  assert lines[1].startswith('occlusion_accuracy')
+  assert lines[1].endswith('25.00')
   assert lines[2].startswith('average_jaccard') and lines[2].endswith('75.00')
+
+
+def _loop_metrics(query, gt_occ, gt, pred_occ, pred, mode):
+  """Plain-Python restatement of TAPVID_SPEC.md for one video [n, T]."""
+  num_frames = gt_occ.shape[1]
+  out = {}
+  pairs = []
+  for n in range(gt_occ.shape[0]):
+    q = int(np.round(query[n, 0])) % num_frames
+    for t in range(num_frames):
+      if (mode == 'strided' and t != q) or (mode == 'first' and t > q):
+        pairs.append((n, t))
+  agree = sum(gt_occ[n, t] == pred_occ[n, t] for n, t in pairs)
+  out['occlusion_accuracy'] = agree / len(pairs)
+  vis = [(n, t) for n, t in pairs if not gt_occ[n, t]]
+  for d in (1, 2, 4, 8, 16):
+    def close(n, t, d=d):
+      return float(np.sum((pred[n, t] - gt[n, t]) ** 2)) < d * d
+    tp = sum(close(n, t) and not pred_occ[n, t] for n, t in vis)
+    fp = sum((gt_occ[n, t] or not close(n, t)) and not pred_occ[n, t]
+             for n, t in pairs)
+    out[f'pts_within_{d}'] = sum(close(n, t) for n, t in vis) / len(vis)
+    out[f'jaccard_{d}'] = tp / (len(vis) + fp)
+  return out
+
+
+@pytest.mark.parametrize('mode', ['first', 'strided'])
+def test_random_cases_match_a_plain_loop(mode):
+  rng = np.random.default_rng(7)
+  b, n, t = 3, 5, 9
+  gt = rng.uniform(0, 256, (b, n, t, 2))
+  pred = gt + rng.normal(0, 6, gt.shape) * (rng.uniform(size=gt.shape) < 0.8)
+  gt_occ = rng.uniform(size=(b, n, t)) < 0.3
+  pred_occ = rng.uniform(size=(b, n, t)) < 0.3
+  query = np.zeros((b, n, 3))
+  query[..., 0] = rng.integers(0, t - 2, (b, n))
+  m = evals.compute_tapvid_metrics(query, gt_occ, gt, pred_occ, pred, mode)
+  for i in range(b):
+    expected = _loop_metrics(query[i], gt_occ[i], gt[i], pred_occ[i],
+                             pred[i], mode)
+    for name, value in expected.items():
+      np.testing.assert_allclose(m[name][i], value, rtol=1e-12, err_msg=name)

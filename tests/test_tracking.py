@@ -73,10 +73,12 @@ def stacked(centres, depth, sigma):
 
 
 def track(g, queries, **kw):
+  """Runs the tracker with queries padded to 4 (fewer compilations)."""
+  queries = np.asarray(queries, np.float32).reshape(-1, 3)
+  padded = windows.pad_queries(queries, max(4, len(queries)), (0, 16, 16))
   tr, oc = tracking.track_zero_shot(g['means'], g['scales'], g['quats'],
-                                    g['opacities'], CAMERA,
-                                    np.asarray(queries, np.float32), **kw)
-  return np.asarray(tr), np.asarray(oc)
+                                    g['opacities'], CAMERA, padded, **kw)
+  return np.asarray(tr)[:len(queries)], np.asarray(oc)[:len(queries)]
 
 
 NUM_FRAMES = 7
@@ -136,7 +138,7 @@ def test_occluder_passes_in_front():
 
 
 def test_motion_out_of_the_image_is_occluded():
-  num_frames = 6
+  num_frames = 7
   traj = np.stack([20.5 + 6 * np.arange(num_frames),
                    np.full(num_frames, 16.5)], -1)  # x: 20.5 ... 50.5
   tracks, depths, sigmas = stacked(traj[None], 8.0, 2.0)
@@ -164,7 +166,7 @@ def test_zero_anchor_weight_keeps_position(tau_vis):
   assert occluded.all() == (tau_vis > 0)
 
 
-def random_scene(seed, n=12, num_frames=5):
+def random_scene(seed, n=8, num_frames=NUM_FRAMES):
   rng = np.random.default_rng(seed)
   start = rng.uniform(4, 28, (n, 1, 2))
   vel = rng.normal(0, 1.5, (n, 1, 2))
@@ -195,7 +197,7 @@ def test_all_anchors_and_zero_threshold_is_pure_flow_advection():
       flows.append(np.asarray(render.render(
           g['means'][t], g['scales'], g['quats'], g['opacities'],
           disp.astype(np.float32), CAMERA, np.zeros(2, np.float32))['image']))
-  queries = np.array([[0, 10.2, 12.7], [2, 20.0, 15.0], [4, 8.0, 25.0]])
+  queries = np.array([[0, 10.2, 12.7], [2, 20.0, 15.0], [6, 8.0, 25.0]])
   expected = np.zeros((len(queries), num_frames, 2))
   for q, (t0, y, x) in enumerate(queries):
     t0 = int(t0)
@@ -296,7 +298,9 @@ def test_bad_inputs(kwargs, match):
 
 def test_no_queries():
   _, g = translating_scene()
-  tracks, occluded = track(g, np.zeros((0, 3)))
+  tracks, occluded = tracking.track_zero_shot(
+      g['means'], g['scales'], g['quats'], g['opacities'], CAMERA,
+      np.zeros((0, 3)))
   assert tracks.shape == (0, NUM_FRAMES, 2) and occluded.shape == (0,
                                                                    NUM_FRAMES)
 
@@ -374,7 +378,8 @@ def test_long_video_short_clip_and_bad_inputs():
     return scene(*stacked(np.full((1, 6, 2), 16.5), 8.0, 2.0))
 
   tracks, occluded = windows.track_long_video(
-      video, [[1, 16.5, 16.5]], predict_gaussians, CAMERA, window=6)
+      video, [[1, 16.5, 16.5]], predict_gaussians, CAMERA, window=6,
+      flow_source='weights')
   assert tracks.shape == (1, 3, 2) and occluded.shape == (1, 3)
   np.testing.assert_allclose(tracks[0], np.full((3, 2), 16.5), atol=1e-3)
   with pytest.raises(ValueError, match='frames must have shape'):

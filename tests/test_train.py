@@ -154,8 +154,12 @@ def test_same_update_on_1_and_4_devices():
   assert m1['l2_updates'] > 0
   for k in m1:
     np.testing.assert_allclose(m1[k], m4[k], rtol=1e-5, atol=1e-7, err_msg=k)
-  for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s4.params)):
-    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+  # Adam divides by sqrt(v): params whose gradient is ~0 move by float noise
+  # of order lr * 1e-3, so compare at a tolerance well below lr (5e-4 here).
+  for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(s1.params),
+                          jax.tree.leaves(s4.params)):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5,
+                               err_msg=jax.tree_util.keystr(path))
   assert int(s1.step) == 1 and _opt_counts(s1) and set(_opt_counts(s1)) == {1}
 
 
@@ -187,8 +191,10 @@ def test_resume_matches_uninterrupted(tmp_path, fake_pipeline):
 
 @pytest.mark.slow
 def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, fake_pipeline):
-  fake_pipeline['nan_from'] = 3  # batch index 3 -> the 4th update is NaN
-  config = tiny_config(total_steps=6, checkpoint_every=2, log_every=3)
+  # Batch index 3 -> the 4th update is NaN; step 4 is a checkpoint step
+  # (the last), which must not be saved.
+  fake_pipeline['nan_from'] = 3
+  config = tiny_config(total_steps=4, checkpoint_every=2, log_every=3)
   workdir = str(tmp_path)
   with pytest.raises(FloatingPointError, match=r'Non-finite loss .* step 4.*'
                      r'last good checkpoint is step 2'):

@@ -4,7 +4,8 @@ Only process 0 writes (other processes get no-op writers). Files in `workdir`:
   `metrics.jsonl`: one JSON object per logging step (train rows: `step`,
     `loss`, `psnr`, `psnr_floor`, `lr`, `l2_grads`, ..., `steps_per_s`;
     eval rows: `step`, `eval/psnr`, `eval/psnr_floor`, ...);
-  `tensorboard/`: TensorBoard event files (tag `train/<key>` or `eval/<key>`);
+  `tensorboard/`: TensorBoard event files (tag `train/<key>` or `eval/<key>`;
+    written with core TensorFlow, the `tensorboard` package is not needed);
   `training_curve.png`: loss and PSNR (with the mean-colour floor) vs step.
 """
 import json
@@ -75,7 +76,14 @@ class MetricWriter:
       try:
         import tensorflow as tf  # pylint: disable=g-import-not-at-top
         tf.config.set_visible_devices([], 'GPU')
+        from tensorflow.core.framework import summary_pb2  # pylint: disable=g-import-not-at-top
         self._tf = tf
+        # tf.summary.scalar needs the `tensorboard` package; this is the same
+        # event-file record (a float32 scalar tagged for the 'scalars' plugin)
+        # written with core TF only.
+        self._scalar_metadata = summary_pb2.SummaryMetadata(
+            plugin_data=summary_pb2.SummaryMetadata.PluginData(
+                plugin_name='scalars'))
         self._tb = tf.summary.create_file_writer(
             os.path.join(workdir, 'tensorboard'))
       except Exception as e:  # pylint: disable=broad-except
@@ -119,7 +127,9 @@ class MetricWriter:
           if np.ndim(value) != 0:
             continue
           tag = key if '/' in key else f'{prefix}/{key}'
-          self._tf.summary.scalar(tag, float(value), step=int(step))
+          self._tf.summary.write(
+              tag, self._tf.constant(float(value), self._tf.float32),
+              step=int(step), metadata=self._scalar_metadata)
       self._tb.flush()
 
   def close(self) -> None:

@@ -277,6 +277,29 @@ def jit_steps(model: Any, loss_fn: Callable, lr_fn: Callable,
   return train_fn, eval_fn
 
 
+_OPTIMIZER_FIELDS = ('lr', 'warmup_steps', 'total_steps', 'end_lr_ratio',
+                     'weight_decay', 'b1', 'b2', 'grad_clip')
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_components(model_name, model_config, optimizer_items, mesh):
+  """(model, tx, lr_fn, train_fn, eval_fn), reused across calls in a process.
+
+  Repeated `train_and_evaluate` calls with the same model, optimiser and mesh
+  (notebooks, resume tests) then reuse the compiled steps.
+  """
+  config = ml_collections.ConfigDict(
+      {'model_name': model_name, 'model': model_config.as_configdict(),
+       **dict(optimizer_items)})
+  model = models.create_model(model_name, model_config)
+  tx, lr_fn = create_optimizer(config)
+  abstract = abstract_train_state(config, mesh, model=model, tx=tx)
+  train_fn, eval_fn = jit_steps(model, losses.LOSSES[model_name], lr_fn,
+                                jax.tree.map(lambda x: x.sharding, abstract),
+                                mesh)
+  return model, tx, lr_fn, train_fn, eval_fn
+
+
 def evaluate_clips(eval_fn: Callable, params: Any, clips: np.ndarray,
                    mesh: jax.sharding.Mesh, rng: jax.Array,
                    batch_size: int) -> dict[str, float]:
@@ -392,9 +415,9 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher):
   logging.info('Devices: %s', sharding.describe(mesh))
   is_main = jax.process_index() == 0
   local_batch = sharding.local_batch_size(config.batch_size, mesh)
-  model = models.create_model(config.model_name, config.model)
-  loss_fn = losses.LOSSES[config.model_name]
-  tx, lr_fn = create_optimizer(config)
+  model, tx, _, p_train_step, p_eval_step = _cached_components(
+      config.model_name, ml_collections.FrozenConfigDict(config.model),
+      tuple((k, config[k]) for k in _OPTIMIZER_FIELDS), mesh)
   ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
                                     keep=config.keep_checkpoints)
   state, start, how = _restore_or_initialize(config, mesh, model, tx, ckpt)
@@ -406,8 +429,6 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher):
     with open(os.path.join(workdir, 'config.json'), 'w') as f:
       f.write(config.to_json_best_effort(indent=2))
 
-  p_train_step, p_eval_step = jit_steps(
-      model, loss_fn, lr_fn, jax.tree.map(lambda x: x.sharding, state), mesh)
   eval_rng = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
   eval_clips = None
 

@@ -1,1 +1,14 @@
-"""Input data: synthetic scenes, video files, Kubric MOVi-E and pipelines."""
+"""Input data: synthetic scenes, video files, Kubric MOVi-E and pipelines.
+
+Modules (imported explicitly; importing this package imports nothing heavy):
+  synthetic          procedural videos with ground-truth tracks (numpy only):
+                     generate_video, split_seed
+  synthetic_builder  tfds builder SyntheticVideos, load_synthetic,
+                     load_synthetic_arrays, synthetic_tracks_iterator
+  video_files        mp4/... readers: list_video_files, load_clip,
+                     video_clip_generator, create_video_files_dataset
+  kubric             MOVi-E pretraining clips and point tracks (tfds)
+  transforms         numpy / tf video ops (temporal sample, resize, crops, ...)
+  input_pipeline     create_pretrain_iterator, create_eval_clips,
+                     create_eval_tracks (numpy batches out)
+"""

@@ -32,8 +32,9 @@ own numpy code; the reference's random crop is not applied here):
    segments from the smallest, capped at `max_sampled_frac` of its grid
    points; points are drawn uniformly with replacement within a segment.
    Small objects are thus sampled far more densely than the background.
-   (Simplification: if the caps leave fewer than `num_tracks`, the rest is
-   drawn uniformly from all grid points; the reference would fail there.)
+   (Addition: if the caps leave fewer than `num_tracks`, the rest is drawn
+   uniformly from all grid points, so N is always `num_tracks`; the reference
+   assumes this never happens, which holds for full-size MOVi-E videos.)
    A query is the pixel centre (t, i + 0.5, j + 0.5).
 2. 3-D point: on an object, the pixel's `object_coordinates` (uint16 / 65535
    - 0.5, coordinates in the object's unit box) are mapped to world space on
@@ -45,8 +46,9 @@ own numpy code; the reference's random crop is not applied here):
 3. Projection: Blender camera (looks along its local -z, y up) with
    camera-to-world rotation from `camera/quaternions` (w, x, y, z) and
    position `camera/positions`; normalised focal fx = focal_length /
-   sensor_width (horizontal sensor fit), fy = fx * W / H, principal point at
-   the centre; raster pixels x = u * W, y = v * H.
+   sensor_width (horizontal sensor fit), fy = fx * W / H (the reference writes
+   fx * H / W; the same for MOVi's square frames), principal point at the
+   centre; raster pixels x = u * W, y = v * H.
 4. Occlusion (True = occluded) if behind the camera, outside [0, W] x [0, H],
    if the largest depth of the 2x2 pixels around the point is below 0.99 x the
    point's distance to the camera, or if none of those 4 pixels has the
@@ -63,7 +65,11 @@ own numpy code; the reference's random crop is not applied here):
 Output of `compute_tracks`: {'video': uint8 [T, H, W, 3], 'points': float32
 [N, T, 2] (x, y) / (W, H) (in [0, 1] inside the frame, outside it when the
 point leaves the frame), 'occluded': bool [N, T], 'query_points': float32
-[N, 3] (t, y, x) raster pixels, 'segment_ids': int32 [N], 'video_name': str}.
+[N, 3] (t, y, x) raster pixels, 'segment_ids': int32 [N], 'video_name': str,
+'query_reprojection_error': float32 [N], the pixel distance between each track
+at its query frame and the query pixel centre}. That error is a check of the
+conventions above on real data: it stays well below 1 px (object coordinate
+and depth quantisation) when they are right, and is large when they are not.
 """
 
 import itertools
@@ -282,13 +288,18 @@ def _neighbours(xy, height, width):
 
 
 def _normal_trusted(normals, t, i, j):
-  """True where at most 2 of the 4 diagonal neighbours' normals differ."""
-  padded = np.pad(normals, ((0, 0), (1, 1), (1, 1), (0, 0)), mode='edge')
+  """True where at most 2 of the 4 diagonal neighbours' normals differ.
+
+  `normals` is the raw uint16 [T, H, W, 3] map; borders repeat edge pixels.
+  """
+  _, height, width, _ = normals.shape
+  centre = normals[t, i, j] / _UINT16_MAX * 2.0
   rough = np.zeros(t.shape, np.int64)
   for di in (-1, 1):
     for dj in (-1, 1):
-      diff = padded[t, i + 1 + di, j + 1 + dj] - normals[t, i, j]
-      rough += np.sum(diff * diff, axis=-1) > 0.05 * 0.05
+      other = normals[t, np.clip(i + di, 0, height - 1),
+                      np.clip(j + dj, 0, width - 1)] / _UINT16_MAX * 2.0
+      rough += np.sum((other - centre) ** 2, axis=-1) > 0.05 * 0.05
   return rough <= 2
 
 
@@ -335,9 +346,9 @@ def compute_tracks(example: Mapping[str, Any], num_tracks: int,
   video = np.asarray(example['video'])[:nf]
   seg = np.asarray(example['segmentations'])[:nf, ..., 0].astype(np.int64)
   lo, hi = np.asarray(example['metadata']['depth_range'], np.float64)
-  depth = lo + np.asarray(example['depth'])[:nf, ..., 0] / _UINT16_MAX * (hi - lo)
-  obj_coords = (np.asarray(example['object_coordinates'])[:nf] / _UINT16_MAX
-                - 0.5)
+  depth = np.asarray(example['depth'])[:nf, ..., 0]
+  depth = lo + depth / _UINT16_MAX * (hi - lo)  # metric distance to camera
+  obj_coords = np.asarray(example['object_coordinates'])[:nf]  # uint16
   camera = {k: np.asarray(v)[:nf] if np.ndim(v) else v
             for k, v in example['camera'].items()}
   bboxes = np.asarray(example['instances']['bboxes_3d'])[:, :nf]
@@ -367,6 +378,7 @@ def compute_tracks(example: Mapping[str, Any], num_tracks: int,
   if np.any(on_obj):
     affine = _unit_box_to_world(bboxes)[seg_id[on_obj] - 1]  # [n, T, 4, 3]
     local = obj_coords[qt[on_obj], qi[on_obj], qj[on_obj]]
+    local = local / _UINT16_MAX - 0.5  # unit-box coordinates
     local_h = np.concatenate([local, np.ones_like(local[:, :1])], -1)
     world[on_obj] = np.einsum('na,ntad->ntd', local_h, affine)
   bg = ~on_obj
@@ -390,10 +402,11 @@ def compute_tracks(example: Mapping[str, Any], num_tracks: int,
   occluded = (~in_front | ~inside | (surface < 0.99 * dist) | ~same_seg)
 
   if use_normals and np.any(on_obj):
-    normals = np.asarray(example['normal'])[:nf] / _UINT16_MAX * 2.0 - 1.0
+    normals = np.asarray(example['normal'])[:nf]  # uint16
     idx = np.nonzero(on_obj)[0]
     obj_rot = quaternion_to_matrix(obj_quats)[seg_id[idx] - 1]  # [n,T,3,3]
-    n_query = normals[qt[idx], qi[idx], qj[idx]]  # world, at query frame
+    # World normal at the query pixel and frame.
+    n_query = normals[qt[idx], qi[idx], qj[idx]] / _UINT16_MAX * 2.0 - 1.0
     r_query = obj_rot[np.arange(idx.size), qt[idx]]
     n_local = np.einsum('nji,nj->ni', r_query, n_query)  # R_q^T n
     n_world = np.einsum('ntij,nj->nti', obj_rot, n_local)
@@ -403,6 +416,8 @@ def compute_tracks(example: Mapping[str, Any], num_tracks: int,
     occluded[idx] |= away
 
   occluded[np.arange(query.shape[0]), qt] = False
+  at_query = tracks[np.arange(query.shape[0]), qt]
+  reproj_err = np.linalg.norm(at_query - np.stack([qj, qi], -1) - 0.5, axis=-1)
   scale = np.array([width, height], np.float64)
   return {
       'video': video,
@@ -410,6 +425,7 @@ def compute_tracks(example: Mapping[str, Any], num_tracks: int,
       'occluded': occluded,
       'query_points': np.stack([qt, qi + 0.5, qj + 0.5], -1).astype(np.float32),
       'segment_ids': seg_id.astype(np.int32),
+      'query_reprojection_error': reproj_err.astype(np.float32),
       'video_name': _as_str(example['metadata'].get('video_name', '')),
   }
 
@@ -481,7 +497,7 @@ def create_kubric_pretrain_dataset(
 
   Args:
     data_dir: local tfds data_dir holding `builder_name`.
-    split: tfds split, or a per-host split string (`tfds.split_for_jax_process`).
+    split: tfds split, or a per-host split (`tfds.split_for_jax_process`).
     num_frames: clip length T (at most the 24 frames of a video).
     image_size: output side S; frames are area-resized when S != 256.
     random_start: random clip start (seeded); else the first `num_frames`.

@@ -425,7 +425,7 @@ def generate_video(seed: int, *, num_frames: int = 24,
      int8 [T, H, W] visible object (-1 background), 'owner': int [N],
      'local': float [N, 2] material coords, 'query_frame': int [N],
      'colour': float32 [N, 3] texture colour of each track, 'texture': list
-     of the texture kind per track}.
+     of the texture kind per track, 'scene': the sampled scene parameters}.
 
   Raises:
     ValueError: on out-of-range arguments.
@@ -479,8 +479,9 @@ def generate_video(seed: int, *, num_frames: int = 24,
 
 def __getattr__(name: str):
   # Lazy re-exports (PEP 562): the tfds builder pulls in TensorFlow.
-  if name in ('SyntheticVideos', 'SyntheticVideosConfig', 'load_synthetic',
-              'synthetic_tracks_iterator', 'load_synthetic_arrays'):
-    from vgmae_jax.data import synthetic_builder  # pylint: disable=g-import-not-at-top
+  if name in ('SyntheticVideos', 'SyntheticVideosConfig', 'make_config',
+              'prepare_synthetic', 'load_synthetic', 'load_synthetic_arrays',
+              'synthetic_tracks_iterator'):
+    from vgmae_jax.data import synthetic_builder
     return getattr(synthetic_builder, name)
   raise AttributeError(f'module {__name__!r} has no attribute {name!r}')

@@ -185,7 +185,8 @@ def load_synthetic(data_dir: str, split: str = 'train', *,
                    resolution: int = 64, num_frames: int = 24,
                    num_train: int = 256, num_eval: int = 16,
                    camera_pan: bool = False, num_points: int = 256,
-                   process_index: int | None = None, shuffle_files: bool = False,
+                   process_index: int | None = None,
+                   shuffle_files: bool = False,
                    as_numpy: bool = False):
   """Builds the dataset if needed and returns split `split`.
 

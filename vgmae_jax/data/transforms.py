@@ -124,6 +124,25 @@ def _resize_weights(in_size: int, out_size: int) -> np.ndarray:
   return weights / weights.sum(axis=1, keepdims=True)
 
 
+def _resize_axis(x: np.ndarray, axis: int, out_size: int) -> np.ndarray:
+  """Resizes float32 `x` along `axis` with the sparse form of the weights."""
+  if x.shape[axis] == out_size:
+    return x
+  weights = _resize_weights(x.shape[axis], out_size)  # [out, in], banded
+  taps = int((weights > 0).sum(axis=1).max())
+  first = np.argmax(weights > 0, axis=1)  # first nonzero input per output
+  out = None
+  for k in range(taps):
+    index = np.minimum(first + k, x.shape[axis] - 1)
+    w = np.where(first + k < x.shape[axis],
+                 weights[np.arange(out_size), index], 0.0).astype(np.float32)
+    shape = [1] * x.ndim
+    shape[axis] = out_size
+    term = np.take(x, index, axis=axis) * w.reshape(shape)
+    out = term if out is None else out + term
+  return out
+
+
 def _restore_dtype(resized: Video, like: Video) -> Video:
   if _is_numpy(resized):
     if like.dtype == np.uint8:
@@ -147,12 +166,8 @@ def resize(video: Video, size: int | Sequence[int]) -> Video:
   if _is_numpy(video):
     if video.shape[1:3] == (h, w):
       return video
-    x = video.astype(np.float32)
-    wy = _resize_weights(video.shape[1], h).astype(np.float32)
-    wx = _resize_weights(video.shape[2], w).astype(np.float32)
-    t, in_h, in_w, c = x.shape
-    x = np.matmul(wy, x.reshape(t, in_h, in_w * c)).reshape(t, h, in_w, c)
-    x = np.matmul(wx, x)  # [w, W] @ [T, h, W, C] -> [T, h, w, C]
+    x = _resize_axis(video.astype(np.float32), 1, h)
+    x = _resize_axis(x, 2, w)
     return _restore_dtype(x, video)
   tf = _tf()
   x = tf.image.resize(tf.cast(video, tf.float32), (h, w), method='bilinear',

@@ -164,7 +164,7 @@ def video_clip_generator(files: str | Sequence[str], *, num_frames: int,
                          repeat: bool = False, seed: int = 0,
                          process_index: int = 0, process_count: int = 1
                          ) -> Iterator[dict[str, np.ndarray]]:
-  """Yields {'video': uint8 [k, S, S, 3], 'path': str} clips, skipping bad files.
+  """Yields {'video': uint8 [k, S, S, 3], 'path': str}; skips bad files.
 
   Args:
     files: file list or spec (see `list_video_files`).

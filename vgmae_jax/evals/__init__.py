@@ -1,4 +1,4 @@
-"""TAP-Vid evaluation: metrics (`tapvid_metrics`) and readers (`tapvid_datasets`).
+"""TAP-Vid evaluation: metrics (`tapvid_metrics`), readers (`tapvid_datasets`).
 
 `compute_tapvid_metrics` is re-exported here; the readers live in
 `vgmae_jax.evals.tapvid_datasets` (numpy-only unless the Kubric reader is used).
@@ -8,3 +8,4 @@ from vgmae_jax.evals.tapvid_metrics import average_over_videos
 from vgmae_jax.evals.tapvid_metrics import compute_tapvid_metrics
 from vgmae_jax.evals.tapvid_metrics import format_metrics
 from vgmae_jax.evals.tapvid_metrics import print_metrics
+from vgmae_jax.evals import tapvid_datasets

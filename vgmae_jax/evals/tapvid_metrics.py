@@ -47,7 +47,7 @@ METRIC_NAMES = (
 
 
 class QueryFrameError(IndexError, ValueError):
-  """A rounded query frame is outside [-T, T) (IndexError as in the reference)."""
+  """A rounded query frame is outside [-T, T) (an IndexError, as in tapnet)."""
 
 
 def _as_bool(name: str, x: np.ndarray) -> np.ndarray:
@@ -66,7 +66,8 @@ def _check_shapes(query_points, gt_occluded, gt_tracks, pred_occluded,
   """Raises ValueError naming the argument whose shape is inconsistent."""
   if gt_occluded.ndim != 3:
     raise ValueError(
-        f'gt_occluded must have shape [b, n, t], got shape {gt_occluded.shape}.')
+        f'gt_occluded must have shape [b, n, t], got shape '
+        f'{gt_occluded.shape}.')
   b, n, t = gt_occluded.shape
   expected = {
       'query_points': (query_points, (b, n, 3), '[b, n, 3] as (t, y, x)'),
@@ -180,7 +181,8 @@ def compute_tapvid_metrics(
           np.sum(correct & evaluated, axis=axes) / num_visible)
       true_pos = np.sum(correct & pred_visible & evaluated, axis=axes)
       # A visible prediction is a false positive if the gt is occluded or the
-      # point is too far; a far visible point is thus also a miss in num_visible.
+      # point is too far; a far visible point is thus also a miss (it is in
+      # num_visible but not in true_pos).
       false_pos = np.sum(((~visible) | (~close)) & pred_visible & evaluated,
                          axis=axes)
       metrics[f'jaccard_{d}'] = true_pos / (num_visible + false_pos)
@@ -217,7 +219,8 @@ def average_over_videos(
   for i, metrics in enumerate(per_video):
     if set(metrics.keys()) != set(keys):
       raise ValueError(
-          f'per_video[{i}] has keys {sorted(metrics)}, expected {sorted(keys)}.')
+          f'per_video[{i}] has keys {sorted(metrics)}, expected '
+          f'{sorted(keys)}.')
     n = None
     for k in keys:
       v = np.asarray(metrics[k], dtype=np.float64)

@@ -1,4 +1,4 @@
-"""Cross-attention point-tracking readout (paper section 5, REFERENCE "Readout").
+"""Cross-attention point-tracking readout (paper section 5).
 
 Conventions (normalised coordinates, all in [0, 1]):
   * Queries [B, Q, 3] are (t, y, x) with t_norm = t / (T - 1) (0 when T == 1,

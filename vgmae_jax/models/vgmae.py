@@ -1,4 +1,4 @@
-"""Video-GMAE: a masked video autoencoder whose decoder predicts moving Gaussians.
+"""Video-GMAE: a masked video autoencoder predicting moving 3-D Gaussians.
 
 Pipeline (paper section 3, REFERENCE.md "Model"):
   1. ImageNet-normalise the [0, 1] video, embed frame-level p x p patches,
@@ -100,13 +100,19 @@ def causal_mask(num_visible: int, num_frames: int,
 
 
 class Model(nn.Module):
-  """Video-GMAE. `config` is the `config.model` ConfigDict (configs/pretrain.py).
+  """Video-GMAE; `config` is `config.model` (configs/pretrain.py).
 
   Config fields used: variant, image_size, patch_size, num_frames,
   num_gaussians, mask_ratio, time_embedding, causal_decoder, delta_mean,
   delta_color, mean_bound, delta_mean_bound, scale_min, scale_max,
   query_init, zero_init_delta, opacity_bias, background, camera_fov_deg,
   camera_tz, render_tile_size, dropout.
+
+  RNG streams: 'masking' (random masking; not needed for mask_ratio=0 or a
+  given mask) and 'dropout' (only when train=True and dropout > 0).
+  Parameters: 'encoder' (vit.VideoEncoder), 'decoder_embed', 'mask_token'
+  [dec], 'query_embed' [T*n, dec], 'decoder', 'gaussian_head' [dec, 14],
+  'delta_head' [dec, 6].
   """
   config: Any
 

@@ -1,4 +1,4 @@
-"""ViT building blocks shared by Video-GMAE, the pixel-MAE baseline and the readout.
+"""ViT blocks shared by Video-GMAE, the pixel-MAE baseline and the readout.
 
 Contents:
   * `decode_variant(name)`: the one size table (tiny / base / large).
@@ -133,7 +133,8 @@ class TimeEmbedding(nn.Module):
 def num_visible(num_tokens: int, mask_ratio: float) -> int:
   """Visible token count: round(N * (1 - mask_ratio)), at least 1."""
   if not 0. <= mask_ratio < 1.:
-    raise ValueError(f'mask_ratio: expected a value in [0, 1), got {mask_ratio}')
+    raise ValueError(
+        f'mask_ratio: expected a value in [0, 1), got {mask_ratio}')
   return max(1, min(num_tokens, int(round(num_tokens * (1. - mask_ratio)))))
 
 

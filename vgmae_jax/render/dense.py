@@ -68,7 +68,9 @@ def composite(alpha: Array) -> tuple[Array, Array]:
   # T is non-increasing, so `active` is a prefix: the stop is final.
   active = t_after >= T_MIN
   weights = jnp.where(active, alpha * t_before, 0.0)
-  t_final = jnp.prod(jnp.where(active, one_minus, 1.0), axis=-1)
+  # T_after is non-increasing, so the last active value is the minimum (a
+  # cheap gradient, unlike a product reduction).
+  t_final = jnp.min(jnp.where(active, t_after, 1.0), axis=-1)
   return weights, t_final
 
 

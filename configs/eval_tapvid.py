@@ -1,0 +1,86 @@
+r"""Zero-shot tracking evaluation on TAP-Vid (and the synthetic dataset).
+
+Config argument (big_vision style, all optional):
+  dataset     synthetic | davis | kinetics | kubric          (synthetic)
+  protocol    tapvid | paper                                 (tapvid)
+  query_mode  strided | first (kubric also: random)          (strided)
+  tracker     comma list of zero_shot, zero_motion           (both)
+  runlocal    2 videos, for smoke tests
+
+Examples:
+  # Standard TAP-Vid protocol on held-out synthetic videos:
+  python -m vgmae_jax.evaluate \
+      --config=configs/eval_tapvid.py:dataset=synthetic,protocol=tapvid,query_mode=strided \
+      --config.checkpoint=/tmp/tiny --workdir=/tmp/tiny_eval
+  # TAP-Vid-DAVIS, the authors' windowed protocol (compare with the paper):
+  python -m vgmae_jax.evaluate --config=configs/eval_tapvid.py:dataset=davis,protocol=paper \
+      --config.checkpoint=/ckpt/base --config.davis_path=/data/tapvid_davis.pkl \
+      --workdir=/tmp/davis_paper
+
+Protocols (docs/tracking.md):
+  tapvid  full videos scored at `resolution` x `resolution` (256, the benchmark),
+          queries per `query_mode`, overlapping model windows chained so each
+          query is tracked through the whole video forwards and backwards.
+  paper   the authors' protocol: non-overlapping k-frame windows (k = the
+          model's num_frames), re-queried from ground truth at each window's
+          first frame (points visible there), only the first 5 frames of each
+          window scored. `query_mode` does not apply (outputs say
+          'window_first').
+
+Reference numbers (REFERENCE.md): the paper reports zero-shot AJ 41.3 on
+DAVIS and 60.1 on Kinetics under its own protocol ('paper'); the 'tapvid'
+protocol is what other trackers report. Runtime on a 2-core CPU: tiny
+model, 8 synthetic 24-frame videos, a few minutes (docs/tracking.md).
+"""
+import ml_collections
+
+from configs import common
+
+
+def get_config(arg=None):
+  """Returns the locked evaluation config for `arg` (see module docstring)."""
+  arg = common.parse_arg(arg, dataset='synthetic', protocol='tapvid',
+                         query_mode='strided', tracker='zero_shot,zero_motion',
+                         runlocal=False)
+  config = ml_collections.ConfigDict()
+  # Checkpoint: a checkpoint directory, a training workdir (with
+  # checkpoints/), or a flat .npz of params (checkpointing.export_npz).
+  config.checkpoint = ''
+  config.checkpoint_step = -1          # -1 = newest (checkpoint dirs only)
+  # Pretraining config ('configs/pretrain.py:tiny') that builds the model
+  # when the checkpoint carries none (.npz), or to override the stored one.
+  config.pretrain_config = ''
+
+  config.dataset = arg.dataset
+  config.davis_path = ''               # tapvid_davis.pkl
+  config.kinetics_path = ''            # dir of *_of_*.pkl shards or a glob
+  config.kubric_data_dir = ''          # tfds data_dir with movi_e/256x256
+  config.kubric_split = 'validation'
+  config.synthetic_num_frames = 24     # held-out synthetic videos
+  config.synthetic_num_points = 256
+  config.synthetic_camera_pan = False
+  config.num_videos = -1               # -1 = all (synthetic: 8)
+
+  config.protocol = arg.protocol
+  config.query_mode = arg.query_mode
+  config.resolution = 256              # scoring resolution (TAP-Vid: 256)
+  config.paper_score_frames = 5        # 'paper': frames scored per window
+
+  config.trackers = arg.tracker        # comma-separated
+  config.top_k = 8
+  config.tau_vis = 0.5
+  config.beta = 0.3
+  config.flow_source = 'render'        # 'render' (paper) | 'weights'
+  config.mask_ratio = 0.0              # the model sees every token
+  config.seed = 0                      # masking rng when mask_ratio > 0
+
+  config.num_overlays = 3              # videos with overlay strip + mp4
+  config.overlay_max_points = 32
+
+  if arg.runlocal:
+    config.num_videos = 2
+    config.synthetic_num_frames = 12
+    config.synthetic_num_points = 32
+    config.num_overlays = 1
+  config.lock()
+  return config

@@ -1,0 +1,126 @@
+"""Video-file readers and the 'video_files' pretraining pipeline.
+
+The test videos are tiny H.264 mp4s written here; frame t of video k is a flat
+grey of level 10 * t + 3 * k, so the decoded levels reveal which frames a clip
+holds. One file is corrupt, one too short.
+"""
+import logging
+import os
+
+import imageio
+import numpy as np
+import pytest
+
+from configs import pretrain
+from vgmae_jax.data import input_pipeline
+from vgmae_jax.data import video_files
+
+LENGTHS = {'a.mp4': 12, 'b.mp4': 16, 'sub/c.mp4': 20}
+
+
+def _level(clip):
+  return clip.reshape(clip.shape[0], -1).mean(axis=1)
+
+
+@pytest.fixture(scope='module')
+def video_dir(tmp_path_factory):
+  root = tmp_path_factory.mktemp('videos')
+  os.makedirs(root / 'sub')
+  for k, (name, n) in enumerate(sorted(LENGTHS.items())):
+    frames = np.zeros((n, 24, 40, 3), np.uint8)
+    frames[:] = (10 * np.arange(n) + 3 * k)[:, None, None, None]
+    imageio.mimwrite(root / name, frames, fps=10, codec='libx264',
+                     macro_block_size=1, quality=9)
+  imageio.mimwrite(root / 'short.mp4', np.zeros((2, 24, 40, 3), np.uint8),
+                   fps=10, codec='libx264', macro_block_size=1)
+  (root / 'corrupt.mp4').write_bytes(os.urandom(700))
+  (root / 'notes.txt').write_text('not a video')
+  return root
+
+
+def test_list_video_files(video_dir):
+  all_files = video_files.list_video_files(str(video_dir))
+  assert [os.path.relpath(f, video_dir) for f in all_files] == [
+      'a.mp4', 'b.mp4', 'corrupt.mp4', 'short.mp4', 'sub/c.mp4']
+  spec = f'{video_dir}/a.mp4, {video_dir}/**/c.mp4'
+  assert len(video_files.list_video_files(spec)) == 2
+  with pytest.raises(ValueError, match='matches no video'):
+    video_files.list_video_files(str(video_dir / 'nothing*.mp4'))
+
+
+def test_read_frames_takes_consecutive_strided_frames(video_dir):
+  path = str(video_dir / 'b.mp4')  # 16 frames, levels 10 t + 3
+  assert video_files.count_frames(path) == 16
+  clip = video_files.read_frames(path, 4, stride=3, start_fraction=0.5)
+  # span 10, start = floor(0.5 * 7) = 3 -> frames 3, 6, 9, 12
+  np.testing.assert_allclose(_level(clip), [33, 63, 93, 123], atol=2.5)
+  central = video_files.read_frames(path, 2, stride=1)  # start (16 - 2) // 2
+  np.testing.assert_allclose(_level(central), [73, 83], atol=2.5)
+  last = video_files.read_frames(path, 4, stride=5, start_fraction=0.99)
+  np.testing.assert_allclose(_level(last), [3, 53, 103, 153], atol=2.5)
+
+
+def test_load_clip_resizes_crops_and_skips_bad_files(video_dir, caplog):
+  clip = video_files.load_clip(str(video_dir / 'a.mp4'), num_frames=3,
+                               image_size=16)
+  assert clip.shape == (3, 16, 16, 3) and clip.dtype == np.uint8
+  with caplog.at_level(logging.WARNING):
+    for name in ('corrupt.mp4', 'short.mp4', 'missing.mp4'):
+      assert video_files.load_clip(str(video_dir / name), num_frames=3,
+                                   image_size=16) is None
+  assert caplog.text.count('Skipping video') == 3
+  assert 'fewer than the clip span' in caplog.text
+
+
+def test_generator_and_tf_dataset(video_dir):
+  kwargs = dict(num_frames=4, image_size=8, frame_stride=2, seed=1)
+  clips = list(video_files.video_clip_generator(str(video_dir), **kwargs))
+  assert len(clips) == 3  # corrupt.mp4 and short.mp4 are skipped
+  again = list(video_files.video_clip_generator(str(video_dir), **kwargs))
+  for x, y in zip(clips, again):
+    np.testing.assert_array_equal(x['video'], y['video'])
+  shards = [[c['path'] for c in video_files.video_clip_generator(
+      str(video_dir), process_index=p, process_count=2, **kwargs)]
+            for p in (0, 1)]
+  assert not set(shards[0]) & set(shards[1])
+  assert sorted(shards[0] + shards[1]) == sorted(c['path'] for c in clips)
+  ds = video_files.create_video_files_dataset(
+      str(video_dir), process_index=0, process_count=1, **kwargs)
+  from_tf = [ex['video'] for ex in ds.as_numpy_iterator()]
+  assert len(from_tf) == 3 and from_tf[0].shape == (4, 8, 8, 3)
+  for x, y in zip(clips, from_tf):
+    np.testing.assert_array_equal(x['video'], y)
+
+
+def _config(video_dir):
+  config = pretrain.get_config('tiny,dataset=video_files')
+  config.data.video_glob = str(video_dir)
+  config.data.eval_video_glob = f'{video_dir}/a.mp4,{video_dir}/short.mp4'
+  config.model.num_frames = 3
+  config.model.image_size = 8
+  config.batch_size = 4
+  config.data.frame_stride = 2
+  config.data.random_flip = True
+  return config
+
+
+def test_video_files_pipeline_full_batches_and_exact_resume(video_dir):
+  config = _config(video_dir)
+  stream = input_pipeline.create_pretrain_iterator(
+      config, seed=0, process_index=0, process_count=1)
+  full = [next(stream)['video'] for _ in range(3)]
+  for b in full:
+    assert b.shape == (4, 3, 8, 8, 3) and b.dtype == np.float32
+    assert 0 <= b.min() and b.max() <= 1
+  resumed = input_pipeline.create_pretrain_iterator(
+      config, seed=0, process_index=0, process_count=1, start_step=2)
+  np.testing.assert_array_equal(next(resumed)['video'], full[2])
+  host1 = input_pipeline.create_pretrain_iterator(
+      config, seed=0, process_index=1, process_count=2)
+  np.testing.assert_array_equal(next(host1)['video'], full[0][2:])
+  clips = input_pipeline.create_eval_clips(config, 2)
+  assert clips.shape == (2, 3, 8, 8, 3)
+  # Only a.mp4 is readable in the eval list: the second clip is another
+  # start in it (levels 10 t, every second frame).
+  levels = np.diff(_level(clips[0] * 255))
+  np.testing.assert_allclose(levels, 20, atol=3)

@@ -1,0 +1,125 @@
+"""The notebooks: stored without outputs, Colab-ready, and run top to bottom.
+
+Execution uses nbclient with the `python3` kernel of the interpreter running
+pytest (jupyter_client starts `sys.executable -m ipykernel_launcher`), the
+repository root as working directory and on PYTHONPATH, one CPU device (as in
+Colab) and `VGMAE_NOTEBOOK_FAST=1` (tiny settings read by each notebook's
+settings cell). zero_shot_tracking loads an `.npz` written here (the
+checkpoint path), tapvid_eval starts from untrained weights, reconstruction
+trains two steps through `train.train_and_evaluate`.
+"""
+import os
+import pathlib
+import re
+
+import nbformat
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+NOTEBOOK_DIR = ROOT / 'notebooks'
+NOTEBOOKS = sorted(p.stem for p in NOTEBOOK_DIR.glob('*.ipynb'))
+EXPECTED = ('reconstruction', 'tapvid_eval', 'zero_shot_tracking')
+COLAB = ('https://colab.research.google.com/github/vgmae-jax/vgmae_jax/blob/'
+         'main/notebooks/{}.ipynb')
+INSTALL = 'vgmae_jax[colab,train] @ git+https://github.com/vgmae-jax/vgmae_jax'
+
+
+def _read(name):
+  return nbformat.read(NOTEBOOK_DIR / f'{name}.ipynb', as_version=4)
+
+
+def test_expected_notebooks_exist():
+  assert set(EXPECTED) <= set(NOTEBOOKS), NOTEBOOKS
+
+
+@pytest.mark.parametrize('name', NOTEBOOKS)
+def test_no_stored_outputs(name):
+  nb = _read(name)
+  nbformat.validate(nb)
+  for i, cell in enumerate(nb.cells):
+    if cell.cell_type == 'code':
+      assert cell.outputs == [], f'{name} cell {i} has stored outputs'
+      assert cell.execution_count is None, f'{name} cell {i} execution_count'
+
+
+@pytest.mark.parametrize('name', NOTEBOOKS)
+def test_colab_ready(name):
+  nb = _read(name)
+  first = nb.cells[0]
+  assert first.cell_type == 'markdown'
+  assert COLAB.format(name) in first.source, 'Open-in-Colab badge'
+  code = [c for c in nb.cells if c.cell_type == 'code']
+  installs = [c for c in code if 'pip' in c.source]
+  assert len(installs) == 1 and INSTALL in installs[0].source
+  assert 'import vgmae_jax' in installs[0].source  # Skipped when installed.
+  for cell in code:
+    assert cell.source.lstrip().startswith('# @title'), cell.source[:60]
+    # Library imports only: no model code in notebooks.
+    assert not re.search(r'^\s*class\s', cell.source, re.M), cell.source[:60]
+    assert 'nn.Module' not in cell.source and 'flax.linen' not in cell.source
+
+
+@pytest.fixture(scope='module')
+def npz_checkpoint(tmp_path_factory):
+  """Untrained tiny-model params as `.npz` (checkpointing.export_npz)."""
+  import jax  # pylint: disable=g-import-not-at-top
+  from configs import pretrain  # pylint: disable=g-import-not-at-top
+  from vgmae_jax import checkpointing  # pylint: disable=g-import-not-at-top
+  from vgmae_jax import sharding  # pylint: disable=g-import-not-at-top
+  from vgmae_jax import train  # pylint: disable=g-import-not-at-top
+  config = pretrain.get_config('tiny')
+  state = train.create_train_state(config, jax.random.PRNGKey(0),
+                                   sharding.make_mesh())
+  path = str(tmp_path_factory.mktemp('ckpt') / 'tiny_init.npz')
+  checkpointing.export_npz(state.params, path)
+  return path
+
+
+def _execute(name, monkeypatch, env):
+  from nbclient import NotebookClient  # pylint: disable=g-import-not-at-top
+  monkeypatch.delenv('XLA_FLAGS', raising=False)  # One device, as in Colab.
+  monkeypatch.setenv('JAX_PLATFORMS', 'cpu')
+  monkeypatch.setenv('VGMAE_NOTEBOOK_FAST', '1')
+  monkeypatch.setenv('TF_CPP_MIN_LOG_LEVEL', '3')
+  monkeypatch.setenv('PYTHONPATH', os.pathsep.join(
+      [str(ROOT)] + [p for p in [os.environ.get('PYTHONPATH')] if p]))
+  for key, value in env.items():
+    monkeypatch.setenv(key, value)
+  nb = _read(name)
+  client = NotebookClient(nb, kernel_name='python3', timeout=600,
+                          resources={'metadata': {'path': str(ROOT)}})
+  client.execute()
+  return nb
+
+
+def _outputs(nb, output_type):
+  return [o for c in nb.cells if c.cell_type == 'code' for o in c.outputs
+          if o.output_type == output_type]
+
+
+@pytest.mark.slow
+def test_zero_shot_tracking_runs(monkeypatch, npz_checkpoint, tmp_path):
+  nb = _execute('zero_shot_tracking', monkeypatch, {
+      'VGMAE_NOTEBOOK_CHECKPOINT': npz_checkpoint,
+      'VGMAE_NOTEBOOK_OUTPUT_DIR': str(tmp_path)})
+  text = ''.join(o.get('text', '') for o in _outputs(nb, 'stream'))
+  assert f'Loaded params from {npz_checkpoint}' in text
+  assert sorted(os.listdir(tmp_path)) == ['tracks.gif', 'tracks.mp4',
+                                          'tracks_strip.png']
+  assert len(_outputs(nb, 'display_data')) >= 4  # Videos and images.
+
+
+@pytest.mark.slow
+def test_tapvid_eval_runs(monkeypatch):
+  nb = _execute('tapvid_eval', monkeypatch, {})
+  text = ''.join(o.get('text', '') for o in _outputs(nb, 'stream'))
+  assert 'average_jaccard' in text and 'zero_motion' in text
+  assert len(_outputs(nb, 'display_data')) >= 2  # Best and worst videos.
+
+
+@pytest.mark.slow
+def test_reconstruction_runs(monkeypatch):
+  nb = _execute('reconstruction', monkeypatch, {})
+  text = ''.join(o.get('text', '') for o in _outputs(nb, 'stream'))
+  assert 'PSNR' in text
+  assert len(_outputs(nb, 'display_data')) >= 4

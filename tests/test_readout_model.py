@@ -1,0 +1,103 @@
+"""Tests for vgmae_jax.models.readout (tracking readout + TrackingModel).
+
+Tiny shapes: 32x32 frames, 8x8 patches, 4 frames, 'tiny' encoder (D = 128).
+"""
+import functools
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+
+from configs import pretrain
+from vgmae_jax import models
+from vgmae_jax.models import readout
+
+B, T, S, P, Q = 2, 4, 32, 8, 5
+L = (S // P)**2
+D = 128
+
+
+def tiny_config():
+  cfg = ml_collections.ConfigDict(pretrain.get_config('tiny').model.to_dict())
+  cfg.update(image_size=S, patch_size=P, num_frames=T)
+  return ml_collections.FrozenConfigDict(cfg)
+
+
+def test_readout_shapes_and_ranges():
+  head = readout.Readout(num_frames=T)
+  tokens = jax.random.normal(jax.random.key(0), (B, T, L, D))
+  queries = jax.random.uniform(jax.random.key(1), (B, Q, 3))
+  params = jax.jit(head.init)(jax.random.key(2), tokens, queries)
+  out = jax.jit(head.apply)(params, tokens, queries)
+  assert out['tracks'].shape == (B, Q, T, 2)
+  assert out['occlusion_logit'].shape == (B, Q, T)
+  assert out['occlusion'].shape == (B, Q, T)
+  assert 0. <= float(out['tracks'].min()) and float(out['tracks'].max()) <= 1.
+  np.testing.assert_allclose(out['occlusion'],
+                             jax.nn.sigmoid(out['occlusion_logit']), rtol=1e-6)
+  p = params['params']
+  assert p['token_time_embed'].shape == (T, D)
+  assert p['query_time_embed'].shape == (T, D)
+  assert p['query_proj']['kernel'].shape == (64, D)
+  assert p['cross_attention']['query']['kernel'].shape == (D, 16, D // 16)
+  assert p['mlp']['fc1']['kernel'].shape == (D, 4 * D)
+  assert p['head']['kernel'].shape == (D, 3)
+  # Different queries give different predictions.
+  assert float(jnp.abs(out['tracks'][:, 0] - out['tracks'][:, 1]).max()) > 0
+
+
+def test_query_normalisation():
+  q = readout.normalize_queries(jnp.asarray([[3., 16., 8.]]), T, S, S)
+  np.testing.assert_allclose(q, [[1., 0.5, 0.25]])
+  px = readout.tracks_to_pixels(jnp.asarray([[0.25, 0.5]]), S, 2 * S)
+  np.testing.assert_allclose(px, [[16., 16.]])
+
+
+def test_readout_bad_inputs():
+  head = readout.Readout(num_frames=T)
+  tokens = jnp.zeros((B, T, L, D))
+  with pytest.raises(ValueError, match='queries'):
+    head.init(jax.random.key(0), tokens, jnp.zeros((B, Q, 2)))
+  with pytest.raises(ValueError, match='tokens'):
+    head.init(jax.random.key(0), tokens[:, :2], jnp.zeros((B, Q, 3)))
+  with pytest.raises(ValueError, match='num_heads'):
+    head.init(jax.random.key(0), jnp.zeros((B, T, L, 40)),
+              jnp.zeros((B, Q, 3)))
+
+
+@pytest.mark.slow
+def test_tracking_model_frozen_gradients():
+  cfg = tiny_config()
+  video = jnp.asarray(np.random.default_rng(0).random((B, T, S, S, 3)),
+                      jnp.float32)
+  queries = jax.random.uniform(jax.random.key(1), (B, Q, 3))
+  target = jax.random.uniform(jax.random.key(2), (B, Q, T, 2))
+  frozen = readout.TrackingModel(cfg, frozen=True)
+  params = jax.jit(frozen.init)(jax.random.key(0), video, queries)
+  # The encoder subtree matches the pretraining model's.
+  pre = models.create_model('vgmae', cfg)
+  pre_enc = jax.eval_shape(
+      functools.partial(pre.init, method=pre.encode), jax.random.key(0),
+      video)['params']['encoder']
+  assert (jax.tree.map(lambda x: x.shape, pre_enc)
+          == jax.tree.map(lambda x: x.shape, params['params']['encoder']))
+  tokens = frozen.apply(params, video, method=frozen.encode)
+  assert tokens.shape == (B, T, L, D)
+
+  def grads(model):
+    def loss(p):
+      out = model.apply(p, video, queries)
+      return jnp.mean((out['tracks'] - target)**2) + jnp.mean(
+          out['occlusion'])
+    return jax.jit(jax.grad(loss))(params)['params']
+
+  def norm(tree):
+    return sum(float(jnp.abs(x).sum()) for x in jax.tree.leaves(tree))
+
+  g_frozen = grads(frozen)
+  assert norm(g_frozen['encoder']) == 0.
+  assert norm(g_frozen['readout']) > 0.
+  g_finetune = grads(readout.TrackingModel(cfg, frozen=False))
+  assert norm(g_finetune['encoder']) > 0.

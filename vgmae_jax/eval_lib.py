@@ -1,0 +1,525 @@
+"""Tracking evaluation library: trackers, protocols, scoring, outputs.
+
+A tracker is a callable `track_fn(video, query_points) -> (tracks, occluded)`
+with video float32 [T, H, W, 3] in [0, 1] at the scoring resolution,
+query_points [Q, 3] (t, y, x) and outputs [Q, T, 2] (x, y) / [Q, T] bool in
+the same raster pixels. `make_trackers` builds 'zero_shot' (model windows
+chained by `tracking.windows`) and 'zero_motion' (`tracking.baselines`); a
+readout tracker plugs in the same way.
+
+Protocols (docs/tracking.md):
+  'tapvid': each example is tracked whole and scored with
+    `compute_tapvid_metrics` in its query mode ('random' Kubric queries are
+    scored 'strided', as the reference does).
+  'paper': the authors' protocol: the video is cut into non-overlapping
+    k-frame windows (only complete ones; a video shorter than k is one
+    window), each window is re-queried from ground truth at its first frame
+    (every track visible there), tracked, and its first `score_frames`
+    frames are scored. All windows of a video are pooled into one metric
+    row (their queries stacked, T = score_frames, query mode 'first').
+Scores are at the example's resolution (256 x 256 for TAP-Vid readers).
+
+Model loading (`load_model`) and the Gaussian predictor import no
+TensorFlow, so `track_video` can use them.
+"""
+import csv
+import json
+import os
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+from absl import logging
+import flax
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from vgmae_jax import evals
+from vgmae_jax import models
+from vgmae_jax.models import vgmae
+from vgmae_jax.tracking import baselines
+from vgmae_jax.tracking import windows
+
+TrackFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+PROTOCOLS = ('tapvid', 'paper')
+TRACKERS = ('zero_shot', 'zero_motion')
+QUERY_MODES = ('first', 'strided', 'random')
+
+
+# ------------------------------------------------------------- model loading
+def load_pretrain_config(spec: str) -> ml_collections.ConfigDict:
+  """'configs/pretrain.py:tiny' -> that file's get_config('tiny')."""
+  import importlib.util  # pylint: disable=g-import-not-at-top
+  path, _, arg = spec.partition(':')
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f'pretrain_config file not found: {path!r}')
+  module_spec = importlib.util.spec_from_file_location('_pretrain_cfg', path)
+  module = importlib.util.module_from_spec(module_spec)
+  module_spec.loader.exec_module(module)
+  return module.get_config(arg or None)
+
+
+def load_model(checkpoint: str, *, step: int = -1,
+               pretrain_config: str = '') -> tuple[Any, Any, Any]:
+  """Restores (pretrain config, model, params) from a checkpoint.
+
+  Args:
+    checkpoint: a checkpoint directory (`checkpointing.Checkpointer`), a
+      training workdir holding `checkpoints/`, or a flat `.npz` of params
+      (`checkpointing.export_npz`).
+    step: checkpoint step, -1 = newest (directories only).
+    pretrain_config: 'path.py[:arg]' building the pretraining config; needed
+      for `.npz` files (unless `<file>.json` holds the config), otherwise it
+      overrides the config stored in the checkpoint.
+
+  Returns:
+    (config, model, params): the pretraining ConfigDict, the flax module and
+    its 'params' collection (host-placed jax arrays).
+
+  Raises:
+    FileNotFoundError / ValueError: missing checkpoint or config.
+  """
+  from vgmae_jax import checkpointing  # pylint: disable=g-import-not-at-top
+  config = load_pretrain_config(pretrain_config) if pretrain_config else None
+  if checkpoint.endswith('.npz'):
+    if not os.path.isfile(checkpoint):
+      raise FileNotFoundError(f'checkpoint .npz not found: {checkpoint!r}')
+    sidecar = checkpoint[:-4] + '.json'
+    if config is None and os.path.isfile(sidecar):
+      with open(sidecar) as f:
+        config = ml_collections.ConfigDict(json.load(f))
+    if config is None:
+      raise ValueError(f'checkpoint {checkpoint!r} is an .npz without a '
+                       f'config: pass pretrain_config (e.g. '
+                       f"'configs/pretrain.py:tiny') or write {sidecar!r}")
+    params = jax.tree.map(jnp.asarray, checkpointing.load_npz(checkpoint))
+  else:
+    from vgmae_jax import sharding  # pylint: disable=g-import-not-at-top
+    from vgmae_jax import train  # pylint: disable=g-import-not-at-top
+    directory = checkpoint
+    if os.path.isdir(os.path.join(checkpoint, 'checkpoints')):
+      directory = os.path.join(checkpoint, 'checkpoints')
+    with checkpointing.Checkpointer(directory, read_only=True) as ckpt:
+      wanted = None if step < 0 else step
+      if config is None:
+        config = ml_collections.ConfigDict(ckpt.restore_meta(wanted)['config'])
+      mesh = sharding.make_mesh(jax.devices()[:1])
+      abstract = train.abstract_train_state(config, mesh)
+      state, _ = ckpt.restore(abstract, wanted)
+    params = state.params
+  model = models.create_model(config.model_name, config.model)
+  return config, model, params
+
+
+def make_gaussian_predictor(model: Any, params: Any, *,
+                            mask_ratio: float = 0.0,
+                            seed: int = 0) -> windows.PredictFn:
+  """Wraps a Video-GMAE model as `predict_gaussians(clip) -> gaussians`.
+
+  Args:
+    model: a `models.vgmae.Model`.
+    params: its 'params' collection.
+    mask_ratio: token mask ratio at inference (0 = the encoder sees every
+      token; the paper does not say what it used).
+    seed: masking rng seed (used only when mask_ratio > 0).
+
+  Returns:
+    Callable float32 [k, S, S, 3] in [0, 1] -> {'means' [k, N, 3], 'scales'
+    [N, 3], 'quats' [N, 4], 'opacities' [N]} (jitted; render is dropped).
+  """
+  key = jax.random.PRNGKey(seed)
+
+  @jax.jit
+  def predict(params, clip):
+    _, aux = model.apply({'params': params}, clip[None], train=False,
+                         mask_ratio=mask_ratio, rngs={'masking': key})
+    g = aux['gaussians']
+    return {'means': g['means'][0], 'scales': g['scales'][0],
+            'quats': g['quats'][0], 'opacities': g['opacities'][0]}
+
+  return lambda clip: predict(params, jnp.asarray(clip, jnp.float32))
+
+
+def make_trackers(names: Sequence[str], *, predictor: Any = None,
+                  model_config: Any = None, top_k: int = 8,
+                  tau_vis: float = 0.5, beta: float = 0.3,
+                  flow_source: str = 'render') -> dict[str, TrackFn]:
+  """Builds the named trackers (see module docstring for the interface)."""
+  trackers = {}
+  for name in names:
+    if name == 'zero_motion':
+      trackers[name] = lambda video, q: baselines.track_zero_motion(
+          q, video.shape[0])
+    elif name == 'zero_shot':
+      if predictor is None or model_config is None:
+        raise ValueError("tracker 'zero_shot' needs a model: pass predictor "
+                         'and model_config (a checkpoint)')
+      camera = vgmae.make_camera(model_config)
+      window = int(model_config.num_frames)
+
+      def zero_shot(video, q, camera=camera, window=window):
+        return windows.track_long_video(
+            video, q, predictor, camera, window=window, top_k=top_k,
+            tau_vis=tau_vis, beta=beta, flow_source=flow_source)
+
+      trackers[name] = zero_shot
+    else:
+      raise ValueError(f'tracker must be one of {TRACKERS}, got {name!r}')
+  return trackers
+
+
+# --------------------------------------------------------------- protocols
+def as_eval_example(example: Mapping[str, Any], query_mode: str,
+                    resolution: int, index: int = 0) -> dict[str, Any]:
+  """Accepts tapnet-layout examples or TAP-Vid pickle-layout videos."""
+  if 'query_points' in example:
+    return dict(example)
+  mode = 'strided' if query_mode == 'random' else query_mode
+  name = str(example.get('video_name', f'video/{index}'))
+  from vgmae_jax.evals import tapvid_datasets  # pylint: disable=g-import-not-at-top
+  return tapvid_datasets.convert_example(example, name, mode,
+                                         (resolution, resolution))
+
+
+def _unbatch(example):
+  video = (np.asarray(example['video'][0], np.float32) + 1.0) / 2.0
+  return (np.clip(video, 0.0, 1.0), np.asarray(example['query_points'][0]),
+          np.asarray(example['target_points'][0]),
+          np.asarray(example['occluded'][0], bool))
+
+
+def run_tapvid_protocol(example, track_fn, query_mode):
+  """Whole-video tracking; returns the arrays to score (no batch axis)."""
+  video, queries, gt_tracks, gt_occ = _unbatch(example)
+  tracks, occluded = track_fn(video, queries)
+  return {'query_points': queries, 'target_points': gt_tracks,
+          'gt_occluded': gt_occ, 'pred_tracks': np.asarray(tracks, np.float32),
+          'pred_occluded': np.asarray(occluded, bool),
+          'metric_mode': 'strided' if query_mode == 'random' else query_mode}
+
+
+def run_paper_protocol(example, track_fn, window, score_frames):
+  """The authors' windowed protocol (module docstring)."""
+  video, _, gt_tracks, gt_occ = _unbatch(example)
+  num_frames = video.shape[0]
+  starts = list(range(0, max(num_frames - window, 0) + 1, window))
+  out = {k: [] for k in ('query_points', 'target_points', 'gt_occluded',
+                         'pred_tracks', 'pred_occluded', 'window_start')}
+  for start in starts:
+    stop = min(start + window, num_frames)
+    keep = ~gt_occ[:, start]
+    if not keep.any():
+      continue
+    xy = gt_tracks[keep, start]
+    queries = np.stack([np.zeros(len(xy)), xy[:, 1], xy[:, 0]], -1)
+    tracks, occluded = track_fn(video[start:stop], queries.astype(np.float32))
+    n = min(score_frames, stop - start)
+    out['query_points'].append(queries)
+    out['target_points'].append(gt_tracks[keep, start:start + n])
+    out['gt_occluded'].append(gt_occ[keep, start:start + n])
+    out['pred_tracks'].append(np.asarray(tracks)[:, :n])
+    out['pred_occluded'].append(np.asarray(occluded, bool)[:, :n])
+    out['window_start'].append(np.full(len(xy), start))
+  if not out['query_points']:
+    n = min(score_frames, num_frames)
+    return {'query_points': np.zeros((0, 3), np.float32),
+            'target_points': np.zeros((0, n, 2), np.float32),
+            'gt_occluded': np.zeros((0, n), bool),
+            'pred_tracks': np.zeros((0, n, 2), np.float32),
+            'pred_occluded': np.zeros((0, n), bool),
+            'window_start': np.zeros((0,), np.int64), 'metric_mode': 'first'}
+  result = {k: np.concatenate(v, axis=0) for k, v in out.items()}
+  result['metric_mode'] = 'first'
+  return result
+
+
+def score(result: Mapping[str, Any]) -> dict[str, float]:
+  """Per-video TAP-Vid metrics (fractions) of one protocol result."""
+  metrics = evals.compute_tapvid_metrics(
+      result['query_points'][None], result['gt_occluded'][None],
+      result['target_points'][None], result['pred_occluded'][None],
+      result['pred_tracks'][None], result['metric_mode'])
+  return {k: float(v[0]) for k, v in metrics.items()}
+
+
+def evaluate_examples(examples: Iterable[Mapping[str, Any]],
+                      trackers: Mapping[str, TrackFn], *,
+                      protocol: str = 'tapvid', query_mode: str = 'strided',
+                      resolution: int = 256, window: int = 16,
+                      score_frames: int = 5, max_videos: int = -1,
+                      on_video: Callable[..., None] | None = None
+                      ) -> dict[str, Any]:
+  """Runs every tracker on every example under one protocol.
+
+  Args:
+    examples: tapnet-layout eval examples (or TAP-Vid pickle-layout videos,
+      converted with `query_mode` at `resolution`).
+    trackers: name -> TrackFn.
+    protocol: 'tapvid' or 'paper'.
+    query_mode: 'first', 'strided' or 'random' (Kubric).
+    resolution: scoring resolution for pickle-layout inputs.
+    window: model window k ('paper' protocol).
+    score_frames: frames scored per window ('paper').
+    max_videos: stop after this many (-1 = all).
+    on_video: optional callback(index, example, {tracker: result}).
+
+  Returns:
+    {'header': {...protocol, query_mode, resolution...}, 'rows': {tracker:
+    [per-video metric dicts with 'video_name', 'num_queries']}, 'means':
+    {tracker: dataset means}}.
+  """
+  if protocol not in PROTOCOLS:
+    raise ValueError(f'protocol must be one of {PROTOCOLS}, got {protocol!r}')
+  if query_mode not in QUERY_MODES:
+    raise ValueError(f'query_mode must be one of {QUERY_MODES}, got '
+                     f'{query_mode!r}')
+  rows = {name: [] for name in trackers}
+  height = None
+  for index, example in enumerate(examples):
+    if 0 <= max_videos <= index:
+      break
+    example = as_eval_example(example, query_mode, resolution, index)
+    height = example['video'].shape[2:4]
+    results = {}
+    for name, track_fn in trackers.items():
+      if protocol == 'tapvid':
+        result = run_tapvid_protocol(example, track_fn, query_mode)
+      else:
+        result = run_paper_protocol(example, track_fn, window, score_frames)
+      row = {'video_name': str(example.get('video_name', index)),
+             'num_queries': int(len(result['query_points'])),
+             'num_frames': int(example['video'].shape[1]), **score(result)}
+      rows[name].append(row)
+      results[name] = result
+      logging.info('%s %s AJ %.3f', row['video_name'], name,
+                   row['average_jaccard'])
+    if on_video is not None:
+      on_video(index, example, results)
+  means = {}
+  for name, name_rows in rows.items():
+    if name_rows:
+      means[name] = evals.average_over_videos(
+          [{k: v for k, v in r.items() if k in evals.tapvid_metrics.METRIC_NAMES}
+           for r in name_rows])
+  size = 'x'.join(str(int(s)) for s in height) if height is not None else (
+      f'{resolution}x{resolution}')
+  header = {'protocol': protocol,
+            'query_mode': 'window_first' if protocol == 'paper' else
+                          query_mode,
+            'resolution': size, 'num_videos': len(next(iter(rows.values()),
+                                                       [])),
+            'window': window if protocol == 'paper' else None,
+            'score_frames': score_frames if protocol == 'paper' else None}
+  return {'header': header, 'rows': rows, 'means': means}
+
+
+def run_zero_shot_eval(model: Any, params: Any, model_config: Any,
+                       examples: Iterable[Mapping[str, Any]], *,
+                       protocol: str = 'tapvid', query_mode: str = 'strided',
+                       resolution: int = 256, top_k: int = 8,
+                       tau_vis: float = 0.5, beta: float = 0.3,
+                       flow_source: str = 'render', mask_ratio: float = 0.0,
+                       trackers: Sequence[str] = TRACKERS,
+                       max_videos: int = -1,
+                       on_video: Callable[..., None] | None = None
+                       ) -> dict[str, Any]:
+  """Zero-shot tracker and zero-motion baseline side by side.
+
+  Args:
+    model, params, model_config: a Video-GMAE module, its params and its
+      `config.model`.
+    examples: eval examples (see `evaluate_examples`).
+    protocol, query_mode, resolution, max_videos, on_video: see
+      `evaluate_examples`.
+    top_k, tau_vis, beta, flow_source: tracker settings.
+    mask_ratio: inference mask ratio (0 = full video).
+    trackers: which trackers to run.
+
+  Returns:
+    `evaluate_examples` output; `means['zero_shot']` and
+    `means['zero_motion']` hold the dataset-mean metrics (fractions).
+  """
+  predictor = None
+  if 'zero_shot' in trackers:
+    predictor = make_gaussian_predictor(model, params, mask_ratio=mask_ratio)
+  fns = make_trackers(trackers, predictor=predictor, model_config=model_config,
+                      top_k=top_k, tau_vis=tau_vis, beta=beta,
+                      flow_source=flow_source)
+  return evaluate_examples(
+      examples, fns, protocol=protocol, query_mode=query_mode,
+      resolution=resolution, window=int(model_config.num_frames),
+      max_videos=max_videos, on_video=on_video)
+
+
+# ------------------------------------------------------------------ outputs
+def output_tag(dataset: str, header: Mapping[str, Any]) -> str:
+  """E.g. 'synthetic_tapvid_strided_256x256'."""
+  return (f"{dataset}_{header['protocol']}_{header['query_mode']}_"
+          f"{header['resolution']}")
+
+
+def _clean(value):
+  if isinstance(value, dict):
+    return {k: _clean(v) for k, v in value.items()}
+  if isinstance(value, (list, tuple)):
+    return [_clean(v) for v in value]
+  if isinstance(value, (float, np.floating)) and not np.isfinite(value):
+    return str(float(value))
+  if isinstance(value, np.generic):
+    return value.item()
+  return value
+
+
+def write_metrics(outdir: str, evaluation: Mapping[str, Any],
+                  extra_header: Mapping[str, Any] | None = None) -> None:
+  """Writes metrics_<tracker>.csv, metrics.json and summary.txt."""
+  os.makedirs(outdir, exist_ok=True)
+  header = {**evaluation['header'], **dict(extra_header or {})}
+  for name, rows in evaluation['rows'].items():
+    with open(os.path.join(outdir, f'metrics_{name}.csv'), 'w',
+              newline='') as f:
+      keys = ['protocol', 'query_mode', 'resolution', 'tracker']
+      fields = keys + list(rows[0]) if rows else keys
+      writer = csv.DictWriter(f, fieldnames=fields)
+      writer.writeheader()
+      for row in rows:
+        writer.writerow({'protocol': header['protocol'],
+                         'query_mode': header['query_mode'],
+                         'resolution': header['resolution'], 'tracker': name,
+                         **row})
+  with open(os.path.join(outdir, 'metrics.json'), 'w') as f:
+    json.dump(_clean({'header': header, 'means': evaluation['means'],
+                      'per_video': evaluation['rows']}), f, indent=1)
+  title = ' '.join(f'{k}={v}' for k, v in header.items() if v is not None)
+  lines = [title, format_side_by_side(evaluation['means'])]
+  with open(os.path.join(outdir, 'summary.txt'), 'w') as f:
+    f.write('\n'.join(lines) + '\n')
+
+
+def format_side_by_side(means: Mapping[str, Mapping[str, float]]) -> str:
+  """Table of dataset means (percent), one column per tracker."""
+  names = list(means)
+  metric_names = list(evals.tapvid_metrics.METRIC_NAMES)
+  width = max(len(m) for m in metric_names)
+  lines = [' ' * width + ''.join(f'  {n:>12}' for n in names)]
+  for metric in metric_names:
+    lines.append(f'{metric:<{width}}' + ''.join(
+        f'  {100 * means[n][metric]:12.2f}' for n in names))
+  return '\n'.join(lines)
+
+
+def save_predictions(path: str, result: Mapping[str, Any],
+                     header: Mapping[str, Any], video_name: str) -> None:
+  """One video's predictions + ground truth as .npz (re-scorable)."""
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  arrays = {k: np.asarray(v) for k, v in result.items()
+            if k != 'metric_mode'}
+  np.savez_compressed(
+      path, **arrays, metric_mode=np.asarray(result['metric_mode']),
+      video_name=np.asarray(video_name),
+      protocol=np.asarray(header['protocol']),
+      query_mode=np.asarray(header['query_mode']),
+      resolution=np.asarray(header['resolution']))
+
+
+def draw_overlay(video: np.ndarray, result: Mapping[str, Any],
+                 max_points: int = 32) -> tuple[np.ndarray, np.ndarray]:
+  """Ground truth (top) vs prediction (bottom) strip, and prediction video.
+
+  The one place that draws; swap in other `viz` calls here.
+
+  Args:
+    video: float [T, H, W, 3] in [0, 1] (for 'paper' results, the frames the
+      first window's scored tracks cover).
+    result: a protocol result (tracks [Q, T', 2] with T' = len(video)).
+    max_points: tracks drawn (evenly subsampled).
+
+  Returns:
+    (strip uint8 [2H + gap, W', 3], frames uint8 [T, H, W, 3]).
+  """
+  from vgmae_jax import viz  # pylint: disable=g-import-not-at-top
+  num = len(result['query_points'])
+  pick = np.unique(np.linspace(0, max(num - 1, 0), min(num, max_points))
+                   .astype(int)) if num else np.zeros((0,), int)
+  colors = viz.track_colors(len(pick))
+  gt = viz.draw_tracks(video, result['target_points'][pick],
+                       result['gt_occluded'][pick], colors=colors)
+  pred = viz.draw_tracks(video, result['pred_tracks'][pick],
+                         result['pred_occluded'][pick], colors=colors)
+  frames = viz.frame_indices(len(video), 6)
+  strip = viz.image_grid([list(gt[frames]), list(pred[frames])])
+  return strip, pred
+
+
+def save_overlay(outdir: str, stem: str, example: Mapping[str, Any],
+                 result: Mapping[str, Any], max_points: int = 32,
+                 video_file: bool = True) -> None:
+  """Writes <stem>.png (GT vs prediction strip) and <stem>.mp4."""
+  from vgmae_jax import viz  # pylint: disable=g-import-not-at-top
+  video = _unbatch(example)[0]
+  if 'window_start' in result:  # 'paper': the first window's scored frames
+    if not len(result['window_start']):
+      return
+    first = result['window_start'] == result['window_start'][0]
+    n = result['pred_tracks'].shape[1]
+    start = int(result['window_start'][0])
+    video = video[start:start + n]
+    result = {k: (v[first] if isinstance(v, np.ndarray) else v)
+              for k, v in result.items()}
+  strip, frames = draw_overlay(video, result, max_points)
+  os.makedirs(outdir, exist_ok=True)
+  viz.save_png(strip, os.path.join(outdir, stem + '.png'))
+  if video_file:
+    viz.save_video(frames, os.path.join(outdir, stem + '.mp4'), fps=8)
+
+
+# ------------------------------------------------- after-pretraining hook
+def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
+                            params: Any) -> dict[str, float] | None:
+  """The trainer's post-pretraining zero-shot eval on held-out synthetic data.
+
+  Uses `config.track_eval` (num_videos, query_mode, top_k, tau_vis, beta)
+  and the eval split of the synthetic generator, scored under the 'tapvid'
+  protocol at 256 x 256. Writes `<workdir>/track_eval/<tag>/`.
+
+  Returns:
+    {'track_eval/<tracker>/<metric>': value} (fractions), or None for
+    models without Gaussians.
+  """
+  if config.model_name != 'vgmae':
+    logging.info('Zero-shot tracking needs Gaussians; skipped for %s.',
+                 config.model_name)
+    return None
+  from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+  track = config.track_eval
+  resolution = 256
+  examples = (dict(synthetic.generate_video(
+      synthetic.split_seed('eval', i),
+      num_frames=config.data.synthetic_num_frames, resolution=resolution,
+      camera_pan=config.data.synthetic_camera_pan),
+                   video_name=f'synthetic_eval/{i}')
+              for i in range(track.num_videos))
+  model = models.create_model(config.model_name, config.model)
+  first_video = []
+
+  def on_video(index, example, results):
+    if not first_video:  # keep one video for the overlay
+      first_video.append((index, example, results))
+
+  evaluation = run_zero_shot_eval(
+      model, flax.core.unfreeze(params), config.model, examples,
+      protocol='tapvid', query_mode=track.query_mode, resolution=resolution,
+      top_k=track.top_k, tau_vis=track.tau_vis, beta=track.beta,
+      on_video=on_video)
+  outdir = os.path.join(workdir, 'track_eval',
+                        output_tag('synthetic', evaluation['header']))
+  write_metrics(outdir, evaluation, {'dataset': 'synthetic_eval'})
+  for index, example, results in first_video:
+    save_overlay(os.path.join(outdir, 'overlays'), f'{index:03d}_zero_shot',
+                 example, results['zero_shot'], video_file=False)
+  logging.info('Zero-shot tracking (synthetic eval, %s):\n%s',
+               output_tag('synthetic', evaluation['header']),
+               format_side_by_side(evaluation['means']))
+  return {f'track_eval/{name}/{metric}': value
+          for name, means in evaluation['means'].items()
+          for metric, value in means.items()}
