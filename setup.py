@@ -16,6 +16,7 @@ INSTALL_REQUIRES = [
     'imageio>=2.34,<3',
     'imageio-ffmpeg>=0.5,<0.9',
     'matplotlib>=3.8,<4',
+    'importlib_resources>=6,<8',  # needed by tfds to build local datasets
 ]
 EXTRAS = {
     'train': [

@@ -97,6 +97,8 @@ def main():
   parser.add_argument('--tile-size', type=int, default=16)
   parser.add_argument('--chunk-size', type=int, default=8)
   parser.add_argument('--seed', type=int, default=0)
+  parser.add_argument('--no-vmap', action='store_true',
+                      help='skip timing the tiled renderer vmapped over the clip')
   parser.add_argument('--rss', action='store_true',
                       help='also measure max RSS per method in subprocesses')
   parser.add_argument('--only', choices=['tiled', 'dense'], default=None,
@@ -160,6 +162,18 @@ def main():
   mem_pct = 100 * results['tiled']['fwd_bwd_temp_mib'] / results['dense'][
       'fwd_bwd_temp_mib']
   print(f'fwd+bwd temp memory: tiled = {mem_pct:.2f}% of dense')
+  if not args.no_vmap:
+    stacked = [jnp.stack(x) for x in zip(*clip)]
+    fwd, fwd_bwd = make_fns('tiled', camera, opts['tiled'])
+    line = []
+    for name, fn in (('fwd', fwd), ('fwd+bwd', fwd_bwd)):
+      exe, seconds, temp = compile_fn(jax.jit(jax.vmap(fn)), stacked)
+      jax.block_until_ready(exe(*stacked))
+      best = min(time_clip(exe, [stacked]) for _ in range(args.repeats))
+      line.append(f'{name} {1e3 * best / args.frames:.2f} ms/frame, '
+                  f'{temp / 2**20:.1f} MiB temp, compile {seconds:.1f} s')
+    print(f'tiled, jax.vmap over the {args.frames}-frame clip: ' +
+          '; '.join(line))
   if args.rss:
     argv = [f'--frames={args.frames}', f'--size={args.size}',
             f'--num-gaussians={args.num_gaussians}',

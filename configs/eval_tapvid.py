@@ -9,16 +9,17 @@ Config argument (big_vision style, all optional):
 
 Examples:
   # Standard TAP-Vid protocol on held-out synthetic videos:
-  python -m vgmae_jax.evaluate \
-      --config=configs/eval_tapvid.py:dataset=synthetic,protocol=tapvid,query_mode=strided \
+  python -m vgmae_jax.evaluate --config=configs/eval_tapvid.py:\
+dataset=synthetic,protocol=tapvid,query_mode=strided \
       --config.checkpoint=/tmp/tiny --workdir=/tmp/tiny_eval
   # TAP-Vid-DAVIS, the authors' windowed protocol (compare with the paper):
-  python -m vgmae_jax.evaluate --config=configs/eval_tapvid.py:dataset=davis,protocol=paper \
-      --config.checkpoint=/ckpt/base --config.davis_path=/data/tapvid_davis.pkl \
-      --workdir=/tmp/davis_paper
+  python -m vgmae_jax.evaluate \
+      --config=configs/eval_tapvid.py:dataset=davis,protocol=paper \
+      --config.checkpoint=/ckpt/base \
+      --config.davis_path=/data/tapvid_davis.pkl --workdir=/tmp/davis_paper
 
 Protocols (docs/tracking.md):
-  tapvid  full videos scored at `resolution` x `resolution` (256, the benchmark),
+  tapvid  full videos scored at `resolution`^2 (256 x 256, the benchmark),
           queries per `query_mode`, overlapping model windows chained so each
           query is tracked through the whole video forwards and backwards.
   paper   the authors' protocol: non-overlapping k-frame windows (k = the

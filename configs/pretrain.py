@@ -42,7 +42,11 @@ def get_config(arg=None):
   model.causal_decoder = False         # authors' code: True
   model.delta_mean = True              # Table 3 ablation switches
   model.delta_color = True
-  model.mean_bound = 5.0               # mean = mean_bound * tanh
+  model.mean_bound = 5.0               # mean = mean_bound * tanh (x, y)
+  model.mean_bound_z = 5.0             # same for z (depth = camera_tz + z)
+  model.mean_init = 'none'             # 'none' | 'grid' (start tiling the view)
+  model.mean_init_extent = 1.0         # grid half-extent / view half-width
+  model.head_init_scale = 1.0          # variance scale of the frame-0 head init
   model.delta_mean_bound = 0.5         # delta = delta_mean_bound * tanh
   model.scale_min = 0.0                # scale = min + (max-min) * sigmoid
   model.scale_max = 1.0                # world units

@@ -5,8 +5,8 @@ pytest (jupyter_client starts `sys.executable -m ipykernel_launcher`), the
 repository root as working directory and on PYTHONPATH, one CPU device (as in
 Colab) and `VGMAE_NOTEBOOK_FAST=1` (tiny settings read by each notebook's
 settings cell). zero_shot_tracking loads an `.npz` written here (the
-checkpoint path), tapvid_eval starts from untrained weights, reconstruction
-trains two steps through `train.train_and_evaluate`.
+checkpoint path, `eval_lib.load_model`), tapvid_eval starts from untrained
+weights, reconstruction trains two steps through `train.train_and_evaluate`.
 """
 import os
 import pathlib
@@ -61,7 +61,7 @@ def test_colab_ready(name):
 
 @pytest.fixture(scope='module')
 def npz_checkpoint(tmp_path_factory):
-  """Untrained tiny-model params as `.npz` (checkpointing.export_npz)."""
+  """Untrained tiny-model params as `.npz` plus its `.json` config sidecar."""
   import jax  # pylint: disable=g-import-not-at-top
   from configs import pretrain  # pylint: disable=g-import-not-at-top
   from vgmae_jax import checkpointing  # pylint: disable=g-import-not-at-top
@@ -72,6 +72,8 @@ def npz_checkpoint(tmp_path_factory):
                                    sharding.make_mesh())
   path = str(tmp_path_factory.mktemp('ckpt') / 'tiny_init.npz')
   checkpointing.export_npz(state.params, path)
+  with open(path[:-len('.npz')] + '.json', 'w') as f:
+    f.write(config.to_json())
   return path
 
 

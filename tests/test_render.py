@@ -14,8 +14,8 @@ import render_reference
 HEIGHT, WIDTH = 16, 24
 # Small tiles and chunks so that 16x24 images exercise several tiles,
 # padding, several chunks and (with capacity) several passes.
-TILED = dict(tile_size=8, chunk_size=4)
-OVERFLOW = dict(tile_size=8, chunk_size=2, capacity=2)
+TILED = dict(tile_size=8, chunk_size=4, group_size=4)
+OVERFLOW = dict(tile_size=8, chunk_size=2, capacity=2, group_size=2)
 
 
 def _camera(height=HEIGHT, width=WIDTH):
@@ -127,13 +127,12 @@ def test_culling_is_conservative():
   proj = render.project_gaussians(*(jnp.asarray(x) for x in (
       means, scales, quats, opacities)), cam)
   cfg = tiles.make_config(HEIGHT, WIDTH, 30, tile_size=5)
-  overlap = np.asarray(tiles.tile_overlap(proj['mean2d'], proj['conic'],
-                                          proj['opacity'], cfg))
-  pixels = tiles._tile_pixels(cfg, jnp.float32)  # pylint: disable=protected-access
-  alpha = np.asarray(dense.gaussian_alpha(
+  overlap = np.asarray(jax.jit(tiles.tile_overlap, static_argnums=3)(
+      proj['mean2d'], proj['conic'], proj['opacity'], cfg))
+  pixels, inside = tiles.tile_pixels(cfg, jnp.float32)
+  alpha = np.asarray(jax.jit(dense.gaussian_alpha)(
       pixels, proj['mean2d'][None], proj['conic'][None],
       proj['opacity'][None]))  # [T, P, N].
-  inside = (pixels[..., 0] < WIDTH) & (pixels[..., 1] < HEIGHT)
   reaches = (alpha * np.asarray(inside)[..., None]).max(axis=1) > 0
   assert np.all(overlap | ~reaches)
   assert overlap.mean() < 0.9  # And it does cull.
@@ -306,3 +305,14 @@ def test_bad_input_weights_and_camera():
     render.default_camera(0, 10)
   with pytest.raises(ValueError, match='points'):
     render.project_points(np.zeros((4, 2)), _camera())
+
+
+@pytest.mark.parametrize('method', ['tiled', 'dense'])
+def test_empty_scene_is_background(method):
+  zeros = lambda *shape: np.zeros(shape, np.float32)
+  out = render.render(zeros(0, 3), zeros(0, 3), zeros(0, 4), zeros(0),
+                      zeros(0, 2), _camera(), np.array([0.25, 0.5]),
+                      method=method)
+  np.testing.assert_allclose(out['image'], np.broadcast_to(
+      [0.25, 0.5], (HEIGHT, WIDTH, 2)))
+  np.testing.assert_allclose(out['alpha'], 0.0)

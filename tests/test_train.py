@@ -5,7 +5,6 @@ start_step) patched into `vgmae_jax.data.input_pipeline`, and the real
 Video-GMAE model at its smallest (16x16, 2 frames, 8 Gaussians);
 `test_train_and_evaluate_synthetic` runs the real synthetic pipeline.
 """
-import functools
 import importlib
 import json
 import os
@@ -182,7 +181,8 @@ def test_resume_matches_uninterrupted(tmp_path, fake_pipeline):
   assert int(resumed.step) == int(full.step) == 4
   assert _opt_counts(resumed) == _opt_counts(full) and set(
       _opt_counts(full)) == {4}
-  for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params)):
+  for a, b in zip(jax.tree.leaves(full.params),
+                  jax.tree.leaves(resumed.params)):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6,
                                atol=1e-7)
   final = json.load(open(os.path.join(part, 'final_metrics.json')))
@@ -234,7 +234,8 @@ def test_sigterm_saves_and_resumes(tmp_path, fake_pipeline):
 def test_train_and_evaluate_synthetic(tmp_path):
   """2 steps end to end on the real tiny synthetic pipeline."""
   pytest.importorskip('vgmae_jax.data.input_pipeline')
-  config = tiny_config(total_steps=2, log_every=1, checkpoint_every=2)
+  config = tiny_config(total_steps=2, log_every=1, checkpoint_every=2,
+                       eval_every=1)
   with config.unlocked():
     config.data.synthetic_resolution = 16
     config.data.synthetic_num_frames = 4
@@ -250,7 +251,9 @@ def test_train_and_evaluate_synthetic(tmp_path):
   assert [r['step'] for r in train_rows] == [1, 2]
   for row in train_rows:
     assert np.isfinite(row['loss']) and {'psnr', 'psnr_floor'} <= set(row)
-  assert any('eval/psnr' in r and 'eval/psnr_floor' in r for r in rows)
+  eval_rows = [r for r in rows if 'eval/psnr' in r]
+  assert [r['step'] for r in eval_rows] == [1, 2]  # eval_every=1 + final
+  assert all(np.isfinite(r['eval/psnr_floor']) for r in eval_rows)
   for name in ('final_metrics.json', 'training_curve.png', 'config.json'):
     assert os.path.exists(os.path.join(workdir, name)), name
   assert os.listdir(os.path.join(workdir, 'tensorboard'))

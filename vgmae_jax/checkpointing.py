@@ -24,6 +24,7 @@ Weights for notebooks: `export_npz` / `load_npz` (flat '/'-joined keys, no
 pickle).
 """
 import json
+import logging as std_logging
 import os
 import signal
 import threading
@@ -39,6 +40,17 @@ import orbax.checkpoint as ocp
 
 _STATE = 'state'
 _META = 'meta'
+
+
+class _QuietOrbax:
+  """absl-logging filter: drops orbax's INFO chatter (keeps warnings)."""
+
+  def filter(self, record) -> bool:
+    return record.levelno >= std_logging.WARNING or (
+        f'{os.sep}orbax{os.sep}' not in (record.pathname or ''))
+
+
+logging.get_absl_logger().addFilter(_QuietOrbax())
 
 
 class Checkpointer:

@@ -1,4 +1,4 @@
-"""Tracking evaluation library: trackers, protocols, scoring, outputs.
+"""Tracking evaluation library: model loading, trackers, protocols, scoring.
 
 A tracker is a callable `track_fn(video, query_points) -> (tracks, occluded)`
 with video float32 [T, H, W, 3] in [0, 1] at the scoring resolution,
@@ -22,13 +22,11 @@ Scores are at the example's resolution (256 x 256 for TAP-Vid readers).
 Model loading (`load_model`) and the Gaussian predictor import no
 TensorFlow, so `track_video` can use them.
 """
-import csv
 import json
 import os
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from absl import logging
-import flax
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -181,7 +179,8 @@ def as_eval_example(example: Mapping[str, Any], query_mode: str,
                                          (resolution, resolution))
 
 
-def _unbatch(example):
+def unbatch(example):
+  """tapnet example -> (video [T,H,W,3] in [0,1], queries, gt tracks, gt occ)."""
   video = (np.asarray(example['video'][0], np.float32) + 1.0) / 2.0
   return (np.clip(video, 0.0, 1.0), np.asarray(example['query_points'][0]),
           np.asarray(example['target_points'][0]),
@@ -190,7 +189,7 @@ def _unbatch(example):
 
 def run_tapvid_protocol(example, track_fn, query_mode):
   """Whole-video tracking; returns the arrays to score (no batch axis)."""
-  video, queries, gt_tracks, gt_occ = _unbatch(example)
+  video, queries, gt_tracks, gt_occ = unbatch(example)
   tracks, occluded = track_fn(video, queries)
   return {'query_points': queries, 'target_points': gt_tracks,
           'gt_occluded': gt_occ, 'pred_tracks': np.asarray(tracks, np.float32),
@@ -200,7 +199,7 @@ def run_tapvid_protocol(example, track_fn, query_mode):
 
 def run_paper_protocol(example, track_fn, window, score_frames):
   """The authors' windowed protocol (module docstring)."""
-  video, _, gt_tracks, gt_occ = _unbatch(example)
+  video, _, gt_tracks, gt_occ = unbatch(example)
   num_frames = video.shape[0]
   starts = list(range(0, max(num_frames - window, 0) + 1, window))
   out = {k: [] for k in ('query_points', 'target_points', 'gt_occluded',
@@ -238,7 +237,7 @@ def score(result: Mapping[str, Any]) -> dict[str, float]:
   metrics = evals.compute_tapvid_metrics(
       result['query_points'][None], result['gt_occluded'][None],
       result['target_points'][None], result['pred_occluded'][None],
-      result['pred_tracks'][None], result['metric_mode'])
+      result['pred_tracks'][None], str(result['metric_mode']))
   return {k: float(v[0]) for k, v in metrics.items()}
 
 
@@ -298,9 +297,9 @@ def evaluate_examples(examples: Iterable[Mapping[str, Any]],
   means = {}
   for name, name_rows in rows.items():
     if name_rows:
+      names = evals.tapvid_metrics.METRIC_NAMES
       means[name] = evals.average_over_videos(
-          [{k: v for k, v in r.items() if k in evals.tapvid_metrics.METRIC_NAMES}
-           for r in name_rows])
+          [{k: v for k, v in r.items() if k in names} for r in name_rows])
   size = 'x'.join(str(int(s)) for s in height) if height is not None else (
       f'{resolution}x{resolution}')
   header = {'protocol': protocol,
@@ -349,177 +348,3 @@ def run_zero_shot_eval(model: Any, params: Any, model_config: Any,
       examples, fns, protocol=protocol, query_mode=query_mode,
       resolution=resolution, window=int(model_config.num_frames),
       max_videos=max_videos, on_video=on_video)
-
-
-# ------------------------------------------------------------------ outputs
-def output_tag(dataset: str, header: Mapping[str, Any]) -> str:
-  """E.g. 'synthetic_tapvid_strided_256x256'."""
-  return (f"{dataset}_{header['protocol']}_{header['query_mode']}_"
-          f"{header['resolution']}")
-
-
-def _clean(value):
-  if isinstance(value, dict):
-    return {k: _clean(v) for k, v in value.items()}
-  if isinstance(value, (list, tuple)):
-    return [_clean(v) for v in value]
-  if isinstance(value, (float, np.floating)) and not np.isfinite(value):
-    return str(float(value))
-  if isinstance(value, np.generic):
-    return value.item()
-  return value
-
-
-def write_metrics(outdir: str, evaluation: Mapping[str, Any],
-                  extra_header: Mapping[str, Any] | None = None) -> None:
-  """Writes metrics_<tracker>.csv, metrics.json and summary.txt."""
-  os.makedirs(outdir, exist_ok=True)
-  header = {**evaluation['header'], **dict(extra_header or {})}
-  for name, rows in evaluation['rows'].items():
-    with open(os.path.join(outdir, f'metrics_{name}.csv'), 'w',
-              newline='') as f:
-      keys = ['protocol', 'query_mode', 'resolution', 'tracker']
-      fields = keys + list(rows[0]) if rows else keys
-      writer = csv.DictWriter(f, fieldnames=fields)
-      writer.writeheader()
-      for row in rows:
-        writer.writerow({'protocol': header['protocol'],
-                         'query_mode': header['query_mode'],
-                         'resolution': header['resolution'], 'tracker': name,
-                         **row})
-  with open(os.path.join(outdir, 'metrics.json'), 'w') as f:
-    json.dump(_clean({'header': header, 'means': evaluation['means'],
-                      'per_video': evaluation['rows']}), f, indent=1)
-  title = ' '.join(f'{k}={v}' for k, v in header.items() if v is not None)
-  lines = [title, format_side_by_side(evaluation['means'])]
-  with open(os.path.join(outdir, 'summary.txt'), 'w') as f:
-    f.write('\n'.join(lines) + '\n')
-
-
-def format_side_by_side(means: Mapping[str, Mapping[str, float]]) -> str:
-  """Table of dataset means (percent), one column per tracker."""
-  names = list(means)
-  metric_names = list(evals.tapvid_metrics.METRIC_NAMES)
-  width = max(len(m) for m in metric_names)
-  lines = [' ' * width + ''.join(f'  {n:>12}' for n in names)]
-  for metric in metric_names:
-    lines.append(f'{metric:<{width}}' + ''.join(
-        f'  {100 * means[n][metric]:12.2f}' for n in names))
-  return '\n'.join(lines)
-
-
-def save_predictions(path: str, result: Mapping[str, Any],
-                     header: Mapping[str, Any], video_name: str) -> None:
-  """One video's predictions + ground truth as .npz (re-scorable)."""
-  os.makedirs(os.path.dirname(path), exist_ok=True)
-  arrays = {k: np.asarray(v) for k, v in result.items()
-            if k != 'metric_mode'}
-  np.savez_compressed(
-      path, **arrays, metric_mode=np.asarray(result['metric_mode']),
-      video_name=np.asarray(video_name),
-      protocol=np.asarray(header['protocol']),
-      query_mode=np.asarray(header['query_mode']),
-      resolution=np.asarray(header['resolution']))
-
-
-def draw_overlay(video: np.ndarray, result: Mapping[str, Any],
-                 max_points: int = 32) -> tuple[np.ndarray, np.ndarray]:
-  """Ground truth (top) vs prediction (bottom) strip, and prediction video.
-
-  The one place that draws; swap in other `viz` calls here.
-
-  Args:
-    video: float [T, H, W, 3] in [0, 1] (for 'paper' results, the frames the
-      first window's scored tracks cover).
-    result: a protocol result (tracks [Q, T', 2] with T' = len(video)).
-    max_points: tracks drawn (evenly subsampled).
-
-  Returns:
-    (strip uint8 [2H + gap, W', 3], frames uint8 [T, H, W, 3]).
-  """
-  from vgmae_jax import viz  # pylint: disable=g-import-not-at-top
-  num = len(result['query_points'])
-  pick = np.unique(np.linspace(0, max(num - 1, 0), min(num, max_points))
-                   .astype(int)) if num else np.zeros((0,), int)
-  colors = viz.track_colors(len(pick))
-  gt = viz.draw_tracks(video, result['target_points'][pick],
-                       result['gt_occluded'][pick], colors=colors)
-  pred = viz.draw_tracks(video, result['pred_tracks'][pick],
-                         result['pred_occluded'][pick], colors=colors)
-  frames = viz.frame_indices(len(video), 6)
-  strip = viz.image_grid([list(gt[frames]), list(pred[frames])])
-  return strip, pred
-
-
-def save_overlay(outdir: str, stem: str, example: Mapping[str, Any],
-                 result: Mapping[str, Any], max_points: int = 32,
-                 video_file: bool = True) -> None:
-  """Writes <stem>.png (GT vs prediction strip) and <stem>.mp4."""
-  from vgmae_jax import viz  # pylint: disable=g-import-not-at-top
-  video = _unbatch(example)[0]
-  if 'window_start' in result:  # 'paper': the first window's scored frames
-    if not len(result['window_start']):
-      return
-    first = result['window_start'] == result['window_start'][0]
-    n = result['pred_tracks'].shape[1]
-    start = int(result['window_start'][0])
-    video = video[start:start + n]
-    result = {k: (v[first] if isinstance(v, np.ndarray) else v)
-              for k, v in result.items()}
-  strip, frames = draw_overlay(video, result, max_points)
-  os.makedirs(outdir, exist_ok=True)
-  viz.save_png(strip, os.path.join(outdir, stem + '.png'))
-  if video_file:
-    viz.save_video(frames, os.path.join(outdir, stem + '.mp4'), fps=8)
-
-
-# ------------------------------------------------- after-pretraining hook
-def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
-                            params: Any) -> dict[str, float] | None:
-  """The trainer's post-pretraining zero-shot eval on held-out synthetic data.
-
-  Uses `config.track_eval` (num_videos, query_mode, top_k, tau_vis, beta)
-  and the eval split of the synthetic generator, scored under the 'tapvid'
-  protocol at 256 x 256. Writes `<workdir>/track_eval/<tag>/`.
-
-  Returns:
-    {'track_eval/<tracker>/<metric>': value} (fractions), or None for
-    models without Gaussians.
-  """
-  if config.model_name != 'vgmae':
-    logging.info('Zero-shot tracking needs Gaussians; skipped for %s.',
-                 config.model_name)
-    return None
-  from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
-  track = config.track_eval
-  resolution = 256
-  examples = (dict(synthetic.generate_video(
-      synthetic.split_seed('eval', i),
-      num_frames=config.data.synthetic_num_frames, resolution=resolution,
-      camera_pan=config.data.synthetic_camera_pan),
-                   video_name=f'synthetic_eval/{i}')
-              for i in range(track.num_videos))
-  model = models.create_model(config.model_name, config.model)
-  first_video = []
-
-  def on_video(index, example, results):
-    if not first_video:  # keep one video for the overlay
-      first_video.append((index, example, results))
-
-  evaluation = run_zero_shot_eval(
-      model, flax.core.unfreeze(params), config.model, examples,
-      protocol='tapvid', query_mode=track.query_mode, resolution=resolution,
-      top_k=track.top_k, tau_vis=track.tau_vis, beta=track.beta,
-      on_video=on_video)
-  outdir = os.path.join(workdir, 'track_eval',
-                        output_tag('synthetic', evaluation['header']))
-  write_metrics(outdir, evaluation, {'dataset': 'synthetic_eval'})
-  for index, example, results in first_video:
-    save_overlay(os.path.join(outdir, 'overlays'), f'{index:03d}_zero_shot',
-                 example, results['zero_shot'], video_file=False)
-  logging.info('Zero-shot tracking (synthetic eval, %s):\n%s',
-               output_tag('synthetic', evaluation['header']),
-               format_side_by_side(evaluation['means']))
-  return {f'track_eval/{name}/{metric}': value
-          for name, means in evaluation['means'].items()
-          for metric, value in means.items()}

@@ -76,7 +76,8 @@ class MetricWriter:
       try:
         import tensorflow as tf  # pylint: disable=g-import-not-at-top
         tf.config.set_visible_devices([], 'GPU')
-        from tensorflow.core.framework import summary_pb2  # pylint: disable=g-import-not-at-top
+        # pylint: disable-next=g-import-not-at-top
+        from tensorflow.core.framework import summary_pb2
         self._tf = tf
         # tf.summary.scalar needs the `tensorboard` package; this is the same
         # event-file record (a float32 scalar tagged for the 'scalars' plugin)

@@ -64,6 +64,16 @@ def state_shardings(abstract_state: Any, mesh: jax.sharding.Mesh) -> Any:
   return jax.tree.map(lambda _: rep, abstract_state)
 
 
+def replicate(value: Any, mesh: jax.sharding.Mesh) -> jax.Array:
+  """A host value (same on every process) as a replicated global jax.Array.
+
+  Works on multi-host meshes too (each process fills its own devices).
+  """
+  value = np.asarray(value)
+  return jax.make_array_from_callback(value.shape, replicated_sharding(mesh),
+                                      lambda index: value[index])
+
+
 def local_batch_size(global_batch_size: int, mesh: jax.sharding.Mesh) -> int:
   """Per-process batch size for a global batch; checks divisibility.
 

@@ -167,8 +167,9 @@ def create_train_state(config: ml_collections.ConfigDict, rng: jax.Array,
                            video_shape=_video_shape(config))
   abstract = jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
   shardings = sharding.state_shardings(abstract, mesh)
+  rng = sharding.replicate(np.asarray(jax.device_get(rng), np.uint32), mesh)
   return jax.jit(init, in_shardings=sharding.replicated_sharding(mesh),
-                 out_shardings=shardings)(np.asarray(rng, np.uint32))
+                 out_shardings=shardings)(rng)
 
 
 def step_rngs(rng: jax.Array, step: jax.Array) -> dict[str, jax.Array]:
@@ -300,40 +301,17 @@ def _cached_components(model_name, model_config, optimizer_items, mesh):
   return model, tx, lr_fn, train_fn, eval_fn
 
 
-def evaluate_clips(eval_fn: Callable, params: Any, clips: np.ndarray,
-                   mesh: jax.sharding.Mesh, rng: jax.Array,
-                   batch_size: int) -> dict[str, float]:
-  """Means of `eval_fn` per-clip metrics over `clips` [n, T, H, W, 3].
-
-  Every process holds all clips (deterministic); chunks are padded to a
-  multiple of the device count and the padding is dropped.
-  """
-  ndev = mesh.devices.size
-  chunk = max(ndev, -(-min(batch_size, len(clips)) // ndev) * ndev)
-  data_sharding = sharding.data_sharding(mesh)
-  sums, count = {}, 0
-  for i, start in enumerate(range(0, len(clips), chunk)):
-    part = np.asarray(clips[start:start + chunk], np.float32)
-    valid = len(part)
-    if valid < chunk:
-      part = np.concatenate([part, np.repeat(part[:1], chunk - valid, 0)])
-    video = jax.make_array_from_callback(part.shape, data_sharding,
-                                         lambda idx, p=part: p[idx])
-    out = jax.device_get(eval_fn(params, {'video': video},
-                                 jax.random.fold_in(rng, i)))
-    for k, v in out.items():
-      sums[k] = sums.get(k, 0.0) + float(np.sum(v[:valid]))
-    count += valid
-  return {f'eval/{k}': v / max(count, 1) for k, v in sums.items()}
-
-
 def run_post_training_eval(config: ml_collections.ConfigDict, workdir: str,
                            state: TrainState) -> dict[str, Any] | None:
-  """Optional zero-shot tracking eval after pretraining.
+  """Optional zero-shot tracking eval after pretraining (the hook).
 
-  Calls `vgmae_jax.evaluate.evaluate_after_training(config, workdir,
-  params)` if `config.track_eval.enabled`; skips with a log line when the
-  module or function is not available.
+  If `config.track_eval.enabled`, calls `evaluate_after_training(config,
+  workdir, params)` from `vgmae_jax.eval_lib` (the library behind
+  `python -m vgmae_jax.evaluate`; imported lazily, and not the CLI module,
+  whose absl flags would clash with main's). Skips with a log line when the
+  module or function is not there. An exception inside the eval is logged
+  and reported as {'track_eval/error': message}: the pretraining results
+  are already on disk and must not be lost to it.
 
   Returns:
     The dict it returns (merged into final_metrics.json), or None.
@@ -342,17 +320,21 @@ def run_post_training_eval(config: ml_collections.ConfigDict, workdir: str,
     logging.info('Zero-shot tracking eval disabled (track_eval.enabled).')
     return None
   try:
-    from vgmae_jax import evaluate  # pylint: disable=g-import-not-at-top
+    from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
   except ImportError as e:
-    logging.info('Skipping zero-shot tracking eval: vgmae_jax.evaluate is '
+    logging.info('Skipping zero-shot tracking eval: vgmae_jax.eval_lib is '
                  'not available (%s).', e)
     return None
-  fn = getattr(evaluate, 'evaluate_after_training', None)
+  fn = getattr(eval_lib, 'evaluate_after_training', None)
   if fn is None:
-    logging.info('Skipping zero-shot tracking eval: vgmae_jax.evaluate has '
+    logging.info('Skipping zero-shot tracking eval: vgmae_jax.eval_lib has '
                  'no evaluate_after_training(config, workdir, params).')
     return None
-  return fn(config, workdir, state.params)
+  try:
+    return fn(config, workdir, state.params)
+  except Exception as e:  # pylint: disable=broad-except
+    logging.exception('Zero-shot tracking eval failed.')
+    return {'track_eval/error': f'{type(e).__name__}: {e}'}
 
 
 def _restore_or_initialize(config, mesh, model, tx, ckpt):
@@ -410,7 +392,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
 
 def _train_and_evaluate(config, workdir, stop_at_step, watcher):
   """The body of `train_and_evaluate`."""
-  from vgmae_jax.data import input_pipeline  # pylint: disable=g-import-not-at-top
+  # Imported here: it pulls in TensorFlow, which `train` itself never needs.
+  # pylint: disable-next=g-import-not-at-top
+  from vgmae_jax.data import input_pipeline
   mesh = sharding.make_mesh()
   logging.info('Devices: %s', sharding.describe(mesh))
   is_main = jax.process_index() == 0
@@ -432,87 +416,36 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher):
   eval_rng = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
   eval_clips = None
 
-  def run_eval(step):
+  def run_eval(step, params):
     nonlocal eval_clips
     if eval_clips is None:
       eval_clips = input_pipeline.create_eval_clips(config,
                                                     config.eval_num_clips)
-    metrics = evaluate_clips(p_eval_step, state.params, eval_clips, mesh,
-                             eval_rng, config.batch_size)
+    metrics = trainer_utils.evaluate_clips(p_eval_step, params, eval_clips,
+                                           mesh, eval_rng, config.batch_size)
     writer.write(step, metrics, prefix='eval')
     trainer_utils.log_eval_side_by_side(step, metrics)
     return metrics
 
   timer = trainer_utils.StepTimer(config.total_steps)
-  total = int(config.total_steps)
-  last_saved = ckpt.latest_step()
-  last_row, window, window_start = {}, [], start + 1
-  stopped_early = False
-
-  def save(step):
-    nonlocal last_saved
-    if last_saved != step:
-      ckpt.save(step, state, config=config, data_position=step)
-      last_saved = step
-
-  def check_window():
-    bad = trainer_utils.first_non_finite(jax.device_get(window), window_start)
-    if bad is not None:
-      ckpt.wait_until_finished()
-      writer.close()
-      raise FloatingPointError(
-          f'Non-finite {bad[1]} = {bad[2]} at step {bad[0]}: stopping. The '
-          f'state was not saved; the last good checkpoint is step '
-          f'{ckpt.latest_step()} in {ckpt.directory} (rerunning resumes from '
-          f'it; lower config.lr or raise config.warmup_steps).')
-
   iterator = None
-  if start < total:
+  if start < config.total_steps:
     iterator = input_pipeline.create_pretrain_iterator(
         config, split='train', seed=config.seed,
         process_index=jax.process_index(),
         process_count=jax.process_count(), start_step=start)
     logging.info('Training steps %d..%d, global batch %d (%d per process).',
-                 start + 1, total, config.batch_size, local_batch)
-  for step in range(start + 1, total + 1):  # step = updates done after it
-    batch = next(iterator)
-    if batch['video'].shape[0] != local_batch:
-      raise ValueError(f"batch['video']: expected {local_batch} clips per "
-                       f"process, got {batch['video'].shape}")
-    state, metrics = p_train_step(state, sharding.shard_batch(batch, mesh))
-    window.append(metrics)
-    if step == start + 1:
-      jax.block_until_ready(metrics)
-      timer.mark_start(step)
-    is_log = step % config.log_every == 0 or step == total
-    is_ckpt = step % config.checkpoint_every == 0 or step == total
-    stop = step < total and (watcher.should_stop(step)
-                             or step == stop_at_step)
-    if is_log or is_ckpt or stop:
-      check_window()
-    if is_log:
-      last_row = trainer_utils.average_rows(jax.device_get(window))
-      last_row.update(timer.rates(step, config.batch_size))
-      writer.write(step, last_row)
-      if is_main:
-        print(metric_writers.format_train_line(step, total, last_row),
-              flush=True)
-      window, window_start = [], step + 1
-    if is_ckpt or stop:
-      save(step)
-    if stop:
-      ckpt.wait_until_finished()
-      logging.info('Stopped at step %d (preemption/stop request); checkpoint '
-                   'saved in %s. Rerun the same command to resume.', step,
-                   ckpt.directory)
-      stopped_early = True
-      break
-    if config.eval_every and step % config.eval_every == 0 and step != total:
-      run_eval(step)
-  if hasattr(iterator, 'close'):
-    iterator.close()
-  ckpt.wait_until_finished()
-  if stopped_early:
+                 start + 1, config.total_steps, config.batch_size, local_batch)
+  try:
+    state, last_row, stopped = trainer_utils.run_steps(
+        config, state, p_train_step, iterator, start=start, mesh=mesh,
+        ckpt=ckpt, writer=writer, watcher=watcher, timer=timer,
+        stop_at_step=stop_at_step, run_eval=run_eval)
+  finally:
+    if hasattr(iterator, 'close'):
+      iterator.close()
+    ckpt.wait_until_finished()
+  if stopped:
     ckpt.close()
     writer.close()
     return state
@@ -520,7 +453,7 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher):
   final_step = int(jax.device_get(state.step))
   final = {'step': final_step, 'wall_time_s': timer.elapsed(),
            **{f'train/{k}': v for k, v in last_row.items()}}
-  final.update(run_eval(final_step))
+  final.update(run_eval(final_step, state.params))
   ckpt.close()
   if is_main:
     trainer_utils.write_json(os.path.join(workdir, 'final_metrics.json'),

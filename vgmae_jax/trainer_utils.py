@@ -1,13 +1,14 @@
-"""Helpers for the training loop in `vgmae_jax.train` (no model code here).
+"""Helpers for `vgmae_jax.train` (no model code here).
 
-Finite checks, step timing / ETA, metric averaging, `config.init_from`
-loading and the final-metrics file.
+The step loop (`run_steps`), held-out evaluation over clips
+(`evaluate_clips`), finite checks, step timing / ETA, metric averaging,
+`config.init_from` loading and JSON output.
 """
 import json
 import math
 import os
 import time
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from absl import logging
 import flax
@@ -15,6 +16,8 @@ import jax
 import numpy as np
 
 from vgmae_jax import checkpointing
+from vgmae_jax import metric_writers
+from vgmae_jax import sharding
 
 
 def average_rows(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
@@ -82,10 +85,11 @@ def _check_same_structure(loaded: Any, abstract: Any, source: str) -> None:
                  if tuple(np.shape(flat_loaded[k]))
                  != tuple(flat_abstract[k].shape))
   if missing or unexpected or wrong:
+    shapes = [(k, np.shape(flat_loaded[k]), flat_abstract[k].shape)
+              for k in wrong[:5]]
     raise ValueError(
         f'config.init_from={source!r} does not match the model: missing '
-        f'{missing[:5]}, unexpected {unexpected[:5]}, wrong shapes '
-        f'{[(k, np.shape(flat_loaded[k]), flat_abstract[k].shape) for k in wrong[:5]]}')
+        f'{missing[:5]}, unexpected {unexpected[:5]}, wrong shapes {shapes}')
 
 
 def load_init_params(path: str, abstract_state: Any) -> Any:
@@ -108,8 +112,11 @@ def load_init_params(path: str, abstract_state: Any) -> Any:
                                            sep='/')
     flat_target = flax.traverse_util.flatten_dict(
         flax.core.unfreeze(target), sep='/')
-    arrays = [jax.device_put(np.asarray(flat[k], flat_target[k].dtype),
-                             flat_target[k].sharding) for k in flat_target]
+    def place(value, target):  # every process has the whole file
+      value = np.asarray(value, target.dtype)
+      return jax.make_array_from_callback(value.shape, target.sharding,
+                                          lambda index: value[index])
+    arrays = [place(flat[k], flat_target[k]) for k in flat_target]
     return flax.traverse_util.unflatten_dict(dict(zip(flat_target, arrays)),
                                              sep='/')
   ckpt_dir = path
@@ -139,9 +146,13 @@ def write_json(path: str, obj: Mapping[str, Any]) -> None:
 
 
 def log_eval_side_by_side(step: int, metrics: Mapping[str, float]) -> str:
-  """Prints (process 0) and returns 'eval PSNR x dB vs mean-colour floor y dB (+z dB)'."""
+  """Prints (process 0) and returns the eval line: PSNR next to the floor.
+
+  'eval @ step s: reconstruction PSNR x dB vs mean-colour floor y dB (+z dB)'
+  """
   if 'eval/psnr' not in metrics:
-    line = f'eval @ step {step}: loss {metrics.get("eval/loss", float("nan")):.4f}'
+    loss = metrics.get('eval/loss', float('nan'))
+    line = f'eval @ step {step}: loss {loss:.4f}'
   else:
     psnr, floor = metrics['eval/psnr'], metrics['eval/psnr_floor']
     line = (f'eval @ step {step}: reconstruction PSNR {psnr:.2f} dB vs '
@@ -149,3 +160,116 @@ def log_eval_side_by_side(step: int, metrics: Mapping[str, float]) -> str:
   if jax.process_index() == 0:
     print(line, flush=True)
   return line
+
+
+def evaluate_clips(eval_fn: Callable, params: Any, clips: np.ndarray,
+                   mesh: jax.sharding.Mesh, rng: jax.Array,
+                   batch_size: int) -> dict[str, float]:
+  """Means of `eval_fn` per-clip metrics over `clips` [n, T, H, W, 3].
+
+  Every process holds all clips (deterministic); chunks are padded to a
+  multiple of the device count and the padding is dropped.
+  """
+  ndev = mesh.devices.size
+  chunk = max(ndev, -(-min(batch_size, len(clips)) // ndev) * ndev)
+  data_sharding = sharding.data_sharding(mesh)
+  sums, count = {}, 0
+  for i, start in enumerate(range(0, len(clips), chunk)):
+    part = np.asarray(clips[start:start + chunk], np.float32)
+    valid = len(part)
+    if valid < chunk:
+      part = np.concatenate([part, np.repeat(part[:1], chunk - valid, 0)])
+    video = jax.make_array_from_callback(part.shape, data_sharding,
+                                         lambda idx, p=part: p[idx])
+    key = sharding.replicate(jax.device_get(jax.random.fold_in(rng, i)), mesh)
+    out = jax.device_get(eval_fn(params, {'video': video}, key))
+    for k, v in out.items():
+      sums[k] = sums.get(k, 0.0) + float(np.sum(v[:valid]))
+    count += valid
+  return {f'eval/{k}': v / max(count, 1) for k, v in sums.items()}
+
+
+def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
+              start: int, mesh: jax.sharding.Mesh, ckpt: Any, writer: Any,
+              watcher: Any, timer: StepTimer, stop_at_step: int | None,
+              run_eval: Callable[[int, Any], Any]
+              ) -> tuple[Any, dict, bool]:
+  """The training loop from update `start + 1` to `config.total_steps`.
+
+  Per step: next batch -> `shard_batch` -> `train_fn`; metrics stay on device
+  until a logging/checkpoint/stop step, where every step's loss since the
+  last check is tested for NaN/Inf (before anything is saved), a row is
+  written (`writer`), and/or the state is saved (`ckpt`).
+
+  Args:
+    config: the pretraining config (total_steps, log_every, checkpoint_every,
+      eval_every, batch_size).
+    state: the (restored or fresh) TrainState at step `start`.
+    train_fn: the jitted `train.train_step` (donates `state`).
+    iterator: yields this process's batches from step `start` on (None if
+      start >= total_steps).
+    start: the number of updates already done.
+    mesh, ckpt, writer, watcher, timer: the loop's services.
+    stop_at_step: save and stop at this step (or None).
+    run_eval: `run_eval(step, params)` runs the held-out eval (every
+      config.eval_every steps).
+
+  Returns:
+    (state, last_row, stopped): the newest state, the last logged row and
+    whether the loop stopped early (preemption/stop_at_step; saved).
+
+  Raises:
+    FloatingPointError: a non-finite loss (never saved).
+  """
+  total = int(config.total_steps)
+  local_batch = sharding.local_batch_size(config.batch_size, mesh)
+  last_saved = ckpt.latest_step()
+  last_row, window, window_start = {}, [], start + 1
+  is_main = jax.process_index() == 0
+
+  def check_window():
+    bad = first_non_finite(jax.device_get(window), window_start)
+    if bad is not None:
+      ckpt.wait_until_finished()
+      raise FloatingPointError(
+          f'Non-finite {bad[1]} = {bad[2]} at step {bad[0]}: stopping. The '
+          f'state was not saved; the last good checkpoint is step '
+          f'{ckpt.latest_step()} in {ckpt.directory} (rerunning resumes from '
+          f'it; lower config.lr or raise config.warmup_steps).')
+
+  for step in range(start + 1, total + 1):  # step = updates done after it
+    batch = next(iterator)
+    if batch['video'].shape[0] != local_batch:
+      raise ValueError(f"batch['video']: expected {local_batch} clips per "
+                       f"process, got {batch['video'].shape}")
+    state, metrics = train_fn(state, sharding.shard_batch(batch, mesh))
+    window.append(metrics)
+    if step == start + 1:
+      jax.block_until_ready(metrics)
+      timer.mark_start(step)
+    is_log = step % config.log_every == 0 or step == total
+    is_ckpt = step % config.checkpoint_every == 0 or step == total
+    stop = step < total and (watcher.should_stop(step)
+                             or step == stop_at_step)
+    if is_log or is_ckpt or stop:
+      check_window()
+    if is_log:
+      last_row = average_rows(jax.device_get(window))
+      last_row.update(timer.rates(step, config.batch_size))
+      writer.write(step, last_row)
+      if is_main:
+        print(metric_writers.format_train_line(step, total, last_row),
+              flush=True)
+      window, window_start = [], step + 1
+    if (is_ckpt or stop) and last_saved != step:
+      ckpt.save(step, state, config=config, data_position=step)
+      last_saved = step
+    if stop:
+      ckpt.wait_until_finished()
+      logging.info('Stopped at step %d (preemption/stop request); checkpoint '
+                   'saved in %s. Rerun the same command to resume.', step,
+                   ckpt.directory)
+      return state, last_row, True
+    if config.eval_every and step % config.eval_every == 0 and step != total:
+      run_eval(step, state.params)
+  return state, last_row, False

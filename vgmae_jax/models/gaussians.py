@@ -28,18 +28,24 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 NUM_CHANNELS = 14
 NUM_DELTA_CHANNELS = 6
 
 
-def frame0(raw: jax.Array, *, mean_bound: float, scale_min: float,
-           scale_max: float, opacity_bias: float) -> dict[str, jax.Array]:
+def frame0(raw: jax.Array, *, mean_bound: Any, scale_min: float,
+           scale_max: float, opacity_bias: float,
+           mean_offset: Any = None) -> dict[str, jax.Array]:
   """Activates the frame-0 head output.
 
   Args:
     raw: float [..., N, 14] head output.
-    mean_bound, scale_min, scale_max, opacity_bias: see module docstring.
+    mean_bound: scalar or per-axis (x, y, z) bound of mean = bound * tanh.
+    scale_min, scale_max, opacity_bias: see module docstring.
+    mean_offset: optional [N, 3] pre-activation offset added to the mean
+      channels (e.g. `grid_mean_offset`, which starts the Gaussians on a grid
+      covering the image); None = no offset (the paper).
 
   Returns:
     dict: 'means' [..., N, 3], 'scales' [..., N, 3], 'quats' [..., N, 4]
@@ -56,8 +62,11 @@ def frame0(raw: jax.Array, *, mean_bound: float, scale_min: float,
   quat = raw[..., 6:10] + jnp.asarray([1., 0., 0., 0.], raw.dtype)
   quat = quat * jax.lax.rsqrt(jnp.sum(quat**2, -1, keepdims=True) + 1e-12)
   color_logits = raw[..., 10:13]
+  mean_raw = raw[..., 0:3]
+  if mean_offset is not None:
+    mean_raw = mean_raw + jnp.asarray(mean_offset, raw.dtype)
   return {
-      'means': mean_bound * jnp.tanh(raw[..., 0:3]),
+      'means': jnp.asarray(mean_bound, raw.dtype) * jnp.tanh(mean_raw),
       'scales': scale_min + (scale_max - scale_min) * jax.nn.sigmoid(
           raw[..., 3:6]),
       'quats': quat,
@@ -65,6 +74,40 @@ def frame0(raw: jax.Array, *, mean_bound: float, scale_min: float,
       'colors': jax.nn.sigmoid(color_logits),
       'color_logits': color_logits,
   }
+
+
+def grid_mean_offset(num_gaussians: int, *, mean_bound: Any,
+                     half_extent: float) -> np.ndarray:
+  """Pre-tanh offsets [N, 3] that place N Gaussians on a square grid.
+
+  The grid has ceil(sqrt(N)) columns and covers [-half_extent, half_extent]^2
+  in world x and y (cell centres) at world z = 0; with the default camera
+  (R = I, t_z = camera_tz) half_extent = camera_tz * tan(fov / 2) is the edge
+  of the view at that depth, so the Gaussians start tiling the whole frame.
+  Rows fill from the top; a partial last row is centred.
+
+  Args:
+    num_gaussians: N.
+    mean_bound: scalar or (x, y, z) bound of mean = bound * tanh.
+    half_extent: world half-width covered by the grid.
+
+  Returns:
+    float32 [N, 3] with atanh(grid / bound) in x, y and 0 in z.
+  """
+  bound = np.broadcast_to(np.asarray(mean_bound, np.float64), (3,))
+  cols = int(np.ceil(np.sqrt(num_gaussians)))
+  rows = int(np.ceil(num_gaussians / cols))
+  cell = 2.0 * half_extent / cols
+  xy = []
+  for r in range(rows):
+    count = min(cols, num_gaussians - r * cols)
+    x0 = -half_extent + 0.5 * cell + 0.5 * (cols - count) * cell
+    y = -half_extent + (r + 0.5) * (2.0 * half_extent / rows)
+    xy += [(x0 + c * cell, y) for c in range(count)]
+  xy = np.asarray(xy, np.float64)
+  offset = np.zeros((num_gaussians, 3), np.float64)
+  offset[:, :2] = np.arctanh(np.clip(xy / bound[:2], -0.95, 0.95))
+  return offset.astype(np.float32)
 
 
 def integrate(first: dict[str, jax.Array], delta_raw: jax.Array, *,

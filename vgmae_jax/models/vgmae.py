@@ -137,7 +137,10 @@ class Model(nn.Module):
     self.decoder = vit.Transformer(
         sizes['decoder_depth'], sizes['decoder_num_heads'],
         sizes['decoder_mlp_dim'], cfg.get('dropout', 0.))
-    self.gaussian_head = nn.Dense(gaussians_lib.NUM_CHANNELS, use_bias=False)
+    self.gaussian_head = nn.Dense(
+        gaussians_lib.NUM_CHANNELS, use_bias=False,
+        kernel_init=nn.initializers.variance_scaling(
+            cfg.head_init_scale, 'fan_in', 'truncated_normal'))
     self.delta_head = nn.Dense(
         gaussians_lib.NUM_DELTA_CHANNELS, use_bias=False,
         kernel_init=(nn.initializers.zeros if cfg.zero_init_delta
@@ -172,9 +175,9 @@ class Model(nn.Module):
             else None)
     x = self.decoder(x, mask, train=train)[:, k:].reshape(b, t, n, -1)
     first = gaussians_lib.frame0(
-        self.gaussian_head(x[:, 0]), mean_bound=cfg.mean_bound,
+        self.gaussian_head(x[:, 0]), mean_bound=mean_bounds(cfg),
         scale_min=cfg.scale_min, scale_max=cfg.scale_max,
-        opacity_bias=cfg.opacity_bias)
+        opacity_bias=cfg.opacity_bias, mean_offset=initial_mean_offset(cfg))
     return gaussians_lib.integrate(
         first, self.delta_head(x[:, 1:]),
         delta_mean_bound=cfg.delta_mean_bound, delta_mean=cfg.delta_mean,
@@ -231,6 +234,26 @@ class Model(nn.Module):
     rngs={'masking': key})` (rng unneeded for mask_ratio=0 or a given mask).
     """
     return self(video, train=False, mask_ratio=mask_ratio, mask=mask)
+
+
+def mean_bounds(model_config: Any) -> tuple[float, float, float]:
+  """Per-axis bounds (x, y, z) of mean = bound * tanh."""
+  b = float(model_config.mean_bound)
+  return (b, b, float(model_config.mean_bound_z))
+
+
+def initial_mean_offset(model_config: Any) -> Optional[np.ndarray]:
+  """[N, 3] pre-tanh mean offsets for `mean_init` ('none' | 'grid')."""
+  if model_config.mean_init == 'none':
+    return None
+  if model_config.mean_init != 'grid':
+    raise ValueError(f"mean_init: expected 'none' or 'grid', got "
+                     f'{model_config.mean_init!r}')
+  half = model_config.camera_tz * np.tan(
+      np.deg2rad(model_config.camera_fov_deg) / 2)
+  return gaussians_lib.grid_mean_offset(
+      model_config.num_gaussians, mean_bound=mean_bounds(model_config),
+      half_extent=float(half) * model_config.mean_init_extent)
 
 
 def render_options(model_config: Any) -> dict[str, Any]:

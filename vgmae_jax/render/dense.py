@@ -70,7 +70,7 @@ def composite(alpha: Array) -> tuple[Array, Array]:
   weights = jnp.where(active, alpha * t_before, 0.0)
   # T_after is non-increasing, so the last active value is the minimum (a
   # cheap gradient, unlike a product reduction).
-  t_final = jnp.min(jnp.where(active, t_after, 1.0), axis=-1)
+  t_final = jnp.min(jnp.where(active, t_after, 1.0), axis=-1, initial=1.0)
   return weights, t_final
 
 

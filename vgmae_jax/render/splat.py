@@ -16,9 +16,9 @@ Conventions (also in `docs/renderer.md`; projection details in `camera.py`):
 * The 0.99 / 1/255 clamps, the Jacobian clamp and the T stop are
   discontinuities; gradients are those of the piecewise function.
 
-`render` runs the tiled custom-VJP renderer (`tiles.py`) by default and the
-dense plain-autodiff one (`dense.py`) with `method='dense'`. Both are
-jit-compilable (image size static through the camera) and vmap over leading
+`render` runs the tiled custom-VJP renderer (`raster.py`, `tiles.py`) by
+default and the dense plain-autodiff one (`dense.py`) with `method='dense'`.
+Both are jit-compilable (image size static through the camera) and vmap over leading
 axes of the Gaussian arrays (shared or batched camera).
 """
 
@@ -31,6 +31,7 @@ import numpy as np
 
 from vgmae_jax.render import camera as camera_lib
 from vgmae_jax.render import dense
+from vgmae_jax.render import raster
 
 Array = Any
 Camera = camera_lib.Camera
@@ -124,16 +125,18 @@ def _prepare(means, scales, quats, opacities, camera, features=None,
 
 @functools.partial(
     jax.jit,
-    static_argnames=('method', 'tile_size', 'chunk_size', 'capacity'))
+    static_argnames=('method', 'tile_size', 'chunk_size', 'capacity',
+                     'group_size', 'sequential_batch'))
 def _render_jit(means, scales, quats, opacities, features, camera, background,
-                method, tile_size, chunk_size, capacity):
+                method, tile_size, chunk_size, capacity, group_size,
+                sequential_batch):
   if method == 'dense':
     return dense.render_dense(means, scales, quats, opacities, features,
                               camera, background)
-  from vgmae_jax.render import tiles  # pylint: disable=g-import-not-at-top
-  return tiles.render_tiled(
+  return raster.render_tiled(
       means, scales, quats, opacities, features, camera, background,
-      tile_size=tile_size, chunk_size=chunk_size, capacity=capacity)
+      tile_size=tile_size, chunk_size=chunk_size, capacity=capacity,
+      group_size=group_size, sequential_batch=sequential_batch)
 
 
 def render(means: Array,
@@ -147,7 +150,9 @@ def render(means: Array,
            method: str = 'tiled',
            tile_size: int = 16,
            chunk_size: int = 8,
-           capacity: Optional[int] = None) -> dict[str, Array]:
+           capacity: Optional[int] = None,
+           group_size: int = 32,
+           sequential_batch: bool = True) -> dict[str, Array]:
   """Renders 3-D Gaussians with front-to-back alpha compositing.
 
   Args:
@@ -164,6 +169,10 @@ def render(means: Array,
     chunk_size: Gaussians composited per loop step ('tiled' only).
     capacity: per-tile list capacity ('tiled'; None = N). Tiles with more
       Gaussians are finished in extra passes, so results stay exact.
+    group_size: tiles per load-balancing group ('tiled' only).
+    sequential_batch: under `jax.vmap`, rasterise the frames one after the
+      other with `lax.map` (default; per-frame loop lengths and memory,
+      faster on CPU) instead of batching the loops ('tiled' only).
 
   Returns:
     dict with 'image' [H, W, C], 'alpha' [H, W] (= 1 - T_final) and 'depth'
@@ -178,7 +187,8 @@ def render(means: Array,
       means, scales, quats, opacities, camera, features, background)
   if method not in ('tiled', 'dense'):
     raise ValueError(f"method must be 'tiled' or 'dense', got {method!r}")
-  for name, value in (('tile_size', tile_size), ('chunk_size', chunk_size)):
+  for name, value in (('tile_size', tile_size), ('chunk_size', chunk_size),
+                      ('group_size', group_size)):
     if int(value) <= 0:
       raise ValueError(f'{name} must be a positive int, got {value}')
   if capacity is not None and int(capacity) <= 0:
@@ -186,7 +196,8 @@ def render(means: Array,
                      f'{capacity}')
   return _render_jit(means, scales, quats, opacities, features, camera,
                      background, method, int(tile_size), int(chunk_size),
-                     None if capacity is None else int(capacity))
+                     None if capacity is None else int(capacity),
+                     int(group_size), bool(sequential_batch))
 
 
 def _parse_weights_args(args, kwargs):

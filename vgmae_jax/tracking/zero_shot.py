@@ -133,7 +133,7 @@ def flow_fields(means: Array, scales: Array, quats: Array, opacities: Array,
 
 
 def _displacements(uv):
-  """[T, N, 2] projected means -> (x^{t+1} - x^t, x^{t-1} - x^t), zero-padded."""
+  """[T, N, 2] means -> (x^{t+1} - x^t, x^{t-1} - x^t), zero-padded."""
   zero = jnp.zeros_like(uv[:1])
   d_fwd = jnp.concatenate([uv[1:] - uv[:-1], zero], axis=0)
   d_bwd = jnp.concatenate([zero, uv[:-1] - uv[1:]], axis=0)
@@ -153,6 +153,7 @@ def _track_one_direction(weights_fn, flow_fn, next_uv, next_valid, query_t,
     including the query frame).
   """
   num_queries = query_xy.shape[0]
+  num_gaussians = next_uv.shape[1]
   frames = jnp.arange(num_frames)
   if not forward:
     frames = frames[::-1]
@@ -160,7 +161,11 @@ def _track_one_direction(weights_fn, flow_fn, next_uv, next_valid, query_t,
   def step(carry, t):
     pos, anchors, anchor_ok = carry
     active = (t >= query_t) if forward else (t <= query_t)
-    weights = weights_fn(t, pos)  # [Q, N]
+    # Frames no query has reached yet cost nothing (e.g. the whole backward
+    # scan when every query is on frame 0).
+    weights = jax.lax.cond(
+        jnp.any(active), lambda: weights_fn(t, pos),
+        lambda: jnp.zeros((num_queries, num_gaussians), pos.dtype))  # [Q, N]
     at_query = t == query_t
     top_w, new_anchors = jax.lax.top_k(weights, top_k)
     anchors = jnp.where(at_query[:, None], new_anchors, anchors)

@@ -1,0 +1,214 @@
+r"""Training-step benchmark: tiny speed on this machine, base/large sizing.
+
+  .venv/bin/python -m benchmarks.bench_train                  # all parts
+  .venv/bin/python -m benchmarks.bench_train --parts=tiny --steps=10
+  .venv/bin/python -m benchmarks.bench_train --parts=base,large --json=out.json
+
+Parts:
+  tiny         steps/s and clips/s of the jitted train step (configs/pretrain.py
+               :tiny, its global batch on every local device), after compiling;
+               the renderer's share of the step measured two ways: (a) the same
+               step with `render_video` replaced by a trivial stand-in
+               (share = 1 - t_stub / t_full), (b) the renderer alone, forward +
+               backward on the model's own initial Gaussians for one batch.
+  base, large  per clip (global batch 1 on one device, params never
+               allocated: eval_shape + lower with ShapeDtypeStructs) the
+               compiled train-step FLOPs from XLA's cost analysis, with and
+               without the renderer, and the memory the compiled step needs on
+               the device (memory_analysis: arguments + outputs + temporaries,
+               minus donated aliases).
+Caveat: XLA's cost analysis counts the body of a while loop once, so the
+tiled renderer's FLOPs are a lower bound; the network FLOPs (renderer
+stubbed) are exact. Memory figures come from the backend that compiles (CPU
+here); a GPU compile of the same program gives similar, not equal, numbers.
+"""
+import argparse
+import contextlib
+import functools
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from configs import pretrain
+from vgmae_jax import losses
+from vgmae_jax import models
+from vgmae_jax import sharding
+from vgmae_jax import train
+from vgmae_jax.models import vgmae
+
+
+def _stub_render_video(gaussians, camera, background, **unused):
+  """Trivial stand-in: each frame = opacity-weighted mean colour, flat."""
+  del unused
+  b, t = gaussians['colors'].shape[:2]
+  w = gaussians['opacities'][:, None, :, None]                   # [B,1,N,1]
+  a = jnp.mean(gaussians['opacities'], -1)[:, None, None]        # [B,1,1]
+  color = jnp.sum(w * gaussians['colors'], 2) / jnp.maximum(
+      jnp.sum(w, 2), 1e-6)                                        # [B,T,3]
+  color = a * color + (1 - a) * background
+  h, wd = camera.height, camera.width
+  image = jnp.broadcast_to(color[:, :, None, None, :], (b, t, h, wd, 3))
+  alpha = jnp.broadcast_to(a[..., 0][..., None, None], (b, t, h, wd))
+  return {'image': image, 'alpha': alpha}
+
+
+@contextlib.contextmanager
+def stub_renderer():
+  real = vgmae.render_video
+  vgmae.render_video = _stub_render_video
+  try:
+    yield
+  finally:
+    vgmae.render_video = real
+
+
+def _step_fn(config, mesh, state_shardings=None):
+  model = models.create_model(config.model_name, config.model)
+  tx, lr_fn = train.create_optimizer(config)
+  abstract = train.abstract_train_state(config, mesh, model=model, tx=tx)
+  shardings = state_shardings or jax.tree.map(lambda x: x.sharding, abstract)
+  step_fn, _ = train.jit_steps(model, losses.LOSSES[config.model_name],
+                               lr_fn, shardings, mesh)
+  return model, tx, abstract, step_fn
+
+
+def _time_steps(config, mesh, batch, steps):
+  model, tx, _, step_fn = _step_fn(config, mesh)
+  state = train.create_train_state(config, jax.random.PRNGKey(0), mesh,
+                                   model=model, tx=tx)
+  gbatch = sharding.shard_batch(batch, mesh)
+  t0 = time.perf_counter()
+  state, metrics = step_fn(state, gbatch)
+  jax.block_until_ready(metrics)
+  compile_s = time.perf_counter() - t0
+  times = []
+  for _ in range(steps):
+    t0 = time.perf_counter()
+    state, metrics = step_fn(state, gbatch)
+    jax.block_until_ready(metrics)
+    times.append(time.perf_counter() - t0)
+  return compile_s, float(np.median(times)), state, model
+
+
+def bench_tiny(steps: int) -> dict:
+  config = pretrain.get_config('tiny')
+  mesh = sharding.make_mesh(jax.local_devices())
+  m = config.model
+  rng = np.random.default_rng(0)
+  # Smooth random clips (the speed does not depend on the content much; the
+  # renderer's does through tile occupancy, which comes from the model).
+  batch = {'video': rng.random((config.batch_size, m.num_frames, m.image_size,
+                                m.image_size, 3), dtype=np.float32)}
+  compile_s, t_full, state, model = _time_steps(config, mesh, batch, steps)
+  with stub_renderer():
+    _, t_stub, _, _ = _time_steps(config, mesh, batch, steps)
+
+  # Renderer alone (fwd + bwd) on the model's own Gaussians for this batch.
+  _, aux = jax.jit(functools.partial(model.apply, train=False))(
+      {'params': state.params}, batch['video'],
+      rngs={'masking': jax.random.PRNGKey(1)})
+  gaussians = jax.device_get(aux['gaussians'])
+  camera = vgmae.make_camera(m)
+  background = vgmae.background_color(m.background)
+  opts = vgmae.render_options(m)
+
+  @jax.jit
+  def render_fwd_bwd(g):
+    def f(g):
+      return jnp.sum(vgmae.render_video(g, camera, background, **opts)['image'])
+    return jax.value_and_grad(f)(g)
+  jax.block_until_ready(render_fwd_bwd(gaussians))
+  times = []
+  for _ in range(steps):
+    t0 = time.perf_counter()
+    jax.block_until_ready(render_fwd_bwd(gaussians))
+    times.append(time.perf_counter() - t0)
+  t_render = float(np.median(times))
+  return {
+      'config': 'tiny', 'devices': f'{mesh.devices.size} x '
+                                   f'{jax.devices()[0].device_kind}',
+      'batch_size': config.batch_size,
+      'video': [m.num_frames, m.image_size, m.image_size],
+      'num_gaussians': m.num_gaussians, 'compile_s': compile_s,
+      'step_s': t_full, 'steps_per_s': 1 / t_full,
+      'clips_per_s': config.batch_size / t_full,
+      'step_s_renderer_stubbed': t_stub,
+      'renderer_share_by_stub': 1 - t_stub / t_full,
+      'renderer_fwd_bwd_s': t_render,
+      'renderer_share_direct': t_render / t_full,
+  }
+
+
+def _memory(compiled) -> dict:
+  mem = compiled.memory_analysis()
+  if mem is None:
+    return {}
+  out = {k: int(getattr(mem, k)) for k in (
+      'argument_size_in_bytes', 'output_size_in_bytes',
+      'temp_size_in_bytes', 'alias_size_in_bytes',
+      'generated_code_size_in_bytes') if hasattr(mem, k)}
+  out['peak_estimate_bytes'] = (
+      out.get('argument_size_in_bytes', 0) + out.get('output_size_in_bytes', 0)
+      + out.get('temp_size_in_bytes', 0) - out.get('alias_size_in_bytes', 0))
+  return out
+
+
+def _flops(compiled) -> float:
+  cost = compiled.cost_analysis()
+  if isinstance(cost, (list, tuple)):
+    cost = cost[0]
+  return float(cost.get('flops', float('nan')))
+
+
+def bench_size(variant: str) -> dict:
+  """Compiled FLOPs and memory for one clip of `variant` (no allocation)."""
+  config = pretrain.get_config(variant)
+  with config.unlocked():
+    config.batch_size = 1
+  mesh = sharding.make_mesh(jax.local_devices()[:1])
+  m = config.model
+  batch = {'video': jax.ShapeDtypeStruct(
+      (1, m.num_frames, m.image_size, m.image_size, 3), jnp.float32,
+      sharding=sharding.data_sharding(mesh))}
+  result = {'config': variant, 'video': [m.num_frames, m.image_size,
+                                         m.image_size],
+            'num_gaussians': m.num_gaussians}
+  for label, ctx in (('', contextlib.nullcontext()),
+                     ('_renderer_stubbed', stub_renderer())):
+    with ctx:
+      _, _, abstract, step_fn = _step_fn(config, mesh)
+      t0 = time.perf_counter()
+      compiled = step_fn.lower(abstract, batch).compile()
+      result[f'compile_s{label}'] = time.perf_counter() - t0
+      result[f'train_flops_per_clip{label}'] = _flops(compiled)
+      result[f'memory{label}'] = _memory(compiled)
+  result['num_params'] = int(sum(
+      np.prod(x.shape) for x in jax.tree.leaves(abstract.params)))
+  result['state_bytes'] = int(sum(
+      np.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(abstract)))
+  return result
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+  parser.add_argument('--parts', default='tiny,base,large')
+  parser.add_argument('--steps', type=int, default=5)
+  parser.add_argument('--json', default='')
+  args = parser.parse_args()
+  results = []
+  for part in args.parts.split(','):
+    t0 = time.perf_counter()
+    res = bench_tiny(args.steps) if part == 'tiny' else bench_size(part)
+    res['bench_wall_s'] = time.perf_counter() - t0
+    print(json.dumps(res, indent=1), flush=True)
+    results.append(res)
+  if args.json:
+    with open(args.json, 'w') as f:
+      json.dump(results, f, indent=1)
+
+
+if __name__ == '__main__':
+  main()

@@ -1,0 +1,89 @@
+r"""The paper's Tables 1-3 at a scale a 2-core CPU can run (vgmae_jax.comparisons).
+
+  python -m vgmae_jax.comparisons --workdir=/tmp/comparisons        # ~15-25 min
+  python -m vgmae_jax.comparisons --workdir=/tmp/cmp_quick --quick  # smoke test
+  python -m vgmae_jax.comparisons --config=configs/comparisons.py \
+      --config.pretrain.total_steps=400 --workdir=/tmp/cmp_long     # longer
+
+Every row uses the same code paths as a full-scale run: pretraining through
+`train.train_and_evaluate` (configs/pretrain.py:tiny + `pretrain` overrides,
+the same budget for every encoder), readouts through
+`readout_train.train_and_evaluate` (configs/readout.py:tiny + `readout`
+overrides), zero-shot tracking and scoring through `eval_lib`. Held-out data:
+eval-split synthetic videos (seeds disjoint from training), TAP-Vid metrics at
+256x256. Runs resume from `<workdir>/pretrain/*` and `<workdir>/readout/*`,
+so a rerun only re-evaluates. Full-scale settings for every row: docs/readout.md.
+"""
+import ml_collections
+
+from configs import common
+
+
+def get_config(arg=None):
+  """Returns the locked comparisons config (`quick` for tests)."""
+  arg = common.parse_arg(arg, quick=False)
+  config = ml_collections.ConfigDict()
+  config.seed = 0
+
+  pre = ml_collections.ConfigDict()    # overrides of configs/pretrain.py:tiny
+  pre.image_size = 32
+  pre.patch_size = 8
+  pre.num_gaussians = 32
+  pre.mask_ratio = 0.75
+  pre.batch_size = 8
+  pre.total_steps = 40
+  pre.warmup_steps = 5
+  pre.lr = 1e-3
+  pre.synthetic_resolution = 64
+  pre.synthetic_num_train = 64
+  pre.eval_num_clips = 8
+  config.pretrain = pre
+
+  ro = ml_collections.ConfigDict()     # overrides of configs/readout.py:tiny
+  ro.batch_size = 8
+  ro.num_tracks = 16
+  ro.total_steps = 80
+  ro.warmup_steps = 10
+  ro.lr = 1e-3
+  ro.log_every = 20
+  config.readout = ro
+
+  ev = ml_collections.ConfigDict()     # held-out synthetic evaluation
+  ev.num_videos = 4
+  ev.synthetic_num_frames = 24
+  ev.synthetic_resolution = 64
+  ev.synthetic_num_points = 64
+  ev.resolution = 256
+  ev.query_mode = 'strided'
+  config.eval = ev
+
+  config.base_frames = 8               # frames of the Table 1/2 encoders
+  config.frames = (2, 4, 8, 16)        # Table 3 right
+  # Table 3 left: which deltas are integrated ('mean', 'color', both, none).
+  config.delta_variants = ('mean+color', 'mean', 'color', 'none')
+  config.table3_mode = 'finetune'      # the paper's Table 3 is finetuned
+  config.short_stride = 2              # Table 3 right: 'Stride = 2' column
+  config.random_encoder_row = True     # Table 1 control: no pretraining
+  config.tables = '1,2,3'
+
+  if arg.quick:
+    pre.image_size = 16
+    pre.num_gaussians = 8
+    pre.total_steps = 2
+    pre.warmup_steps = 1
+    pre.synthetic_resolution = 32
+    pre.synthetic_num_train = 8
+    pre.eval_num_clips = 8
+    ro.total_steps = 2
+    ro.warmup_steps = 1
+    ro.num_tracks = 4
+    ro.log_every = 1
+    ev.num_videos = 1
+    ev.synthetic_num_frames = 6
+    ev.synthetic_resolution = 32
+    ev.synthetic_num_points = 8
+    config.base_frames = 2
+    config.frames = (2, 4)
+    config.delta_variants = ('mean+color', 'none')
+  config.lock()
+  return config

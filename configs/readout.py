@@ -1,0 +1,137 @@
+r"""Supervised tracking readout on a pretrained encoder (paper section 5).
+
+Config argument (big_vision style, all optional):
+  variant   tiny | base | large                         (tiny)
+  mode      frozen | finetune                           (frozen)
+  dataset   synthetic | kubric                          (synthetic)
+  runlocal  a few steps, for smoke tests
+
+Examples:
+  # CPU: frozen readout on a tiny pretraining run (synthetic tracks):
+  python -m vgmae_jax.readout_train --config=configs/readout.py:tiny \
+      --config.init_from=/tmp/tiny --workdir=/tmp/tiny_readout
+  # GPU: the paper's finetune setting on Kubric MOVi-E (one A100, 50k steps):
+  python -m vgmae_jax.readout_train \
+      --config=configs/readout.py:base,mode=finetune,dataset=kubric \
+      --config.init_from=/ckpt/vgmae_base --config.data.kubric_data_dir=/data/tfds \
+      --config.lr=1e-4 --workdir=/runs/base_finetune
+  # The paper's learning-rate sweep {5e-5, 1e-4, 3e-4}, best by held-out AJ:
+  python -m vgmae_jax.readout_train --config=configs/readout.py:base --sweep \
+      --config.init_from=/ckpt/vgmae_base --workdir=/runs/base_frozen_sweep
+
+`model` is a copy of the pretraining config's `model` of the same variant
+(configs/pretrain.py); when `init_from` is a checkpoint carrying its config,
+the encoder fields (variant, image_size, patch_size, num_frames,
+time_embedding) must agree with it (a ValueError names the ones that do
+not). Expected at tiny scale (2 CPU cores): ~2 steps/s; see docs/readout.md.
+"""
+import ml_collections
+
+from configs import common
+from configs import pretrain
+
+
+def get_config(arg=None):
+  """Returns the locked readout config for `arg` (see module docstring)."""
+  arg = common.parse_arg(arg, variant='tiny', mode='frozen',
+                         dataset='synthetic', runlocal=False)
+  if arg.mode not in ('frozen', 'finetune'):
+    raise ValueError(f"config mode must be frozen|finetune, got {arg.mode!r}")
+  if arg.dataset not in ('synthetic', 'kubric'):
+    raise ValueError(
+        f'config dataset must be synthetic|kubric, got {arg.dataset!r}')
+  pre = pretrain.get_config(arg.variant)
+  config = ml_collections.ConfigDict()
+  config.variant = arg.variant
+  config.mode = arg.mode               # 'frozen' | 'finetune'
+  config.seed = 0
+  # Pretraining checkpoint: a checkpoint dir, a pretraining workdir (with
+  # checkpoints/) or an .npz of params; '' = random encoder (a baseline).
+  config.init_from = ''
+  # Builds the pretraining config for an .npz without a .json sidecar.
+  config.pretrain_config = f'configs/pretrain.py:{arg.variant}'
+  config.model = ml_collections.ConfigDict(pre.model.to_dict())
+
+  readout = ml_collections.ConfigDict()
+  readout.num_heads = 16               # paper
+  readout.fourier_dim = 64             # paper
+  readout.fourier_scale = 10.0
+  config.readout = readout
+
+  loss = ml_collections.ConfigDict()   # REFERENCE.md (authors' code)
+  loss.huber_weight = 100.0            # Huber on normalised (x, y)
+  loss.huber_delta = 1.0
+  loss.occlusion_weight = 0.1          # BCE on the occlusion logit
+  config.loss = loss
+
+  data = ml_collections.ConfigDict()
+  data.dataset = arg.dataset           # 'synthetic' | 'kubric'
+  data.num_tracks = 16                 # per video (paper)
+  data.query_frame = 'first'           # 'first' (frame 0, paper) | 'random'
+  data.synthetic_resolution = 256      # source videos (cropped, resized)
+  data.synthetic_num_frames = 24
+  data.synthetic_num_train = 2000
+  data.synthetic_num_points = 256
+  data.synthetic_camera_pan = False
+  data.kubric_data_dir = ''            # tfds data_dir with movi_e/256x256
+  data.kubric_split = 'train'
+  data.kubric_candidate_tracks = 64    # computed per video, then sampled
+  # Distorted-box crop: area fraction and aspect ratio (w / h) ranges.
+  data.crop = True
+  data.crop_area_min = 0.3
+  data.crop_area_max = 1.0
+  data.crop_aspect_min = 0.5
+  data.crop_aspect_max = 2.0
+  data.prefetch = 2
+  config.data = data
+
+  # AdamW (paper: wd 5e-2, batch 8, 16 tracks, 50k steps, lr in the sweep).
+  config.batch_size = 8
+  config.total_steps = 50_000
+  config.lr = 1e-4
+  config.warmup_steps = 1000
+  config.end_lr_ratio = 0.0
+  config.weight_decay = 5e-2
+  config.b1 = 0.9
+  config.b2 = 0.999
+  config.grad_clip = 1.0
+  config.sweep_lrs = (5e-5, 1e-4, 3e-4)
+
+  config.log_every = 100
+  config.checkpoint_every = 5000
+  config.keep_checkpoints = 2
+
+  evaluation = ml_collections.ConfigDict()   # held-out AJ (also the sweep)
+  evaluation.dataset = 'synthetic'     # 'synthetic' | 'davis' | 'kubric'
+  evaluation.num_videos = 16
+  evaluation.protocol = 'tapvid'       # 'tapvid' | 'paper'
+  evaluation.query_mode = 'strided'
+  evaluation.resolution = 256          # scoring resolution
+  evaluation.synthetic_resolution = 256
+  evaluation.synthetic_num_frames = 24
+  evaluation.synthetic_num_points = 256
+  evaluation.davis_path = ''
+  evaluation.kubric_split = 'validation'
+  evaluation.paper_score_frames = 5
+  evaluation.eval_every = 0            # 0 = only at the end
+  config.eval = evaluation
+
+  if arg.variant == 'tiny':
+    data.synthetic_resolution = 64
+    data.synthetic_num_train = 256
+    config.total_steps = 400
+    config.warmup_steps = 20
+    config.lr = 1e-3
+    config.sweep_lrs = (3e-4, 1e-3, 3e-3)
+    config.log_every = 20
+    config.checkpoint_every = 200
+    evaluation.num_videos = 8
+    evaluation.synthetic_resolution = 64
+  if arg.runlocal:
+    config.total_steps = 4
+    config.log_every = 2
+    evaluation.num_videos = 1
+    evaluation.synthetic_num_frames = 12
+    evaluation.synthetic_num_points = 32
+  config.lock()
+  return config

@@ -1,0 +1,121 @@
+"""Every configs/*.py builds and locks for each variant; overrides are checked.
+
+Config files are discovered dynamically. The config-argument keys and their
+defaults are recorded by wrapping `configs.common.parse_arg`; every boolean
+key (e.g. `runlocal`) is also built switched on, and the string values listed
+in KNOWN_VALUES are built for the files that have those keys.
+"""
+import glob
+import importlib
+import os
+
+from absl import flags
+import ml_collections
+from ml_collections import config_flags
+import pytest
+
+from configs import common
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CONFIG_FILES = sorted(
+    p for p in glob.glob(os.path.join(ROOT, 'configs', '*.py'))
+    if os.path.basename(p) not in ('__init__.py', 'common.py'))
+# Values of config-argument keys, tried where a file declares the key.
+KNOWN_VALUES = {
+    'variant': ('tiny', 'base', 'large'),
+    'model_name': ('vgmae', 'pixel_mae'),
+}
+
+
+def _module(path):
+  return importlib.import_module(
+      'configs.' + os.path.splitext(os.path.basename(path))[0])
+
+
+def _arg_spec(module, monkeypatch):
+  """The parse_arg spec (key -> default) that `module.get_config` uses."""
+  seen = {}
+  real = common.parse_arg
+
+  def recording(arg, lazy=False, **spec):
+    seen.update(spec)
+    return real(arg, lazy=lazy, **spec)
+
+  monkeypatch.setattr(common, 'parse_arg', recording)
+  module.get_config()
+  monkeypatch.setattr(common, 'parse_arg', real)
+  return seen
+
+
+def _args_to_try(spec):
+  args = [None]
+  for key, default in spec.items():
+    if isinstance(default, bool):
+      args.append(f'{key}={not default}')
+    for value in KNOWN_VALUES.get(key, ()):
+      args.append(f'{key}={value}')
+  return args
+
+
+def test_config_files_found():
+  names = [os.path.basename(p) for p in CONFIG_FILES]
+  assert 'pretrain.py' in names, names
+
+
+@pytest.mark.parametrize('path', CONFIG_FILES, ids=os.path.basename)
+def test_config_builds_and_locks(path, monkeypatch):
+  module = _module(path)
+  assert module.__doc__, f'{path}: needs a module docstring with the command'
+  spec = _arg_spec(module, monkeypatch)
+  for arg in _args_to_try(spec):
+    config = module.get_config(arg)
+    assert isinstance(config, ml_collections.ConfigDict), arg
+    assert config.is_locked, f'{path}:{arg} must end with config.lock()'
+    with pytest.raises(AttributeError):
+      config.surely_not_a_field = 1
+    config.to_json_best_effort()  # stored in checkpoints as JSON
+  with pytest.raises(ValueError):
+    module.get_config('surely_not_a_key=1')
+
+
+def test_pretrain_variants_differ_and_bad_variant_fails():
+  from configs import pretrain  # pylint: disable=g-import-not-at-top
+  tiny, base = pretrain.get_config('tiny'), pretrain.get_config('base')
+  large = pretrain.get_config('variant=large,runlocal')
+  assert tiny.model.variant == 'tiny' and base.model.variant == 'base'
+  assert large.model.variant == 'large' and large.total_steps == 10
+  assert base.lr == 1e-3 and base.weight_decay == 5e-2 and base.grad_clip == 2.0
+  assert base.warmup_steps == 2000 and base.batch_size == 128
+  with pytest.raises(ValueError, match='variant'):
+    pretrain.get_config('huge')
+
+
+def _parse(argv):
+  flag_values = flags.FlagValues()
+  config_flags.DEFINE_config_file('config', None, 'config file',
+                                  flag_values=flag_values, lock_config=True,
+                                  sys_argv=['prog'] + argv)
+  flag_values(['prog'] + argv)
+  return flag_values.config
+
+
+def test_config_flag_overrides(monkeypatch):
+  monkeypatch.chdir(ROOT)
+  config = _parse(['--config=configs/pretrain.py:tiny',
+                   '--config.total_steps=200', '--config.model.mask_ratio=0.9'])
+  assert config.total_steps == 200 and config.model.mask_ratio == 0.9
+  assert config.is_locked
+  with pytest.raises(Exception, match='surely_not_a_field'):
+    _parse(['--config=configs/pretrain.py:tiny',
+            '--config.surely_not_a_field=1'])
+
+
+def test_multihost_detection():
+  from vgmae_jax import main  # pylint: disable=g-import-not-at-top
+  assert not main.multihost_from_env({})
+  assert not main.multihost_from_env({'SLURM_NTASKS': '1',
+                                      'SLURM_JOB_ID': '7'})
+  assert main.multihost_from_env({'SLURM_NTASKS': '4'})
+  assert main.multihost_from_env({'TPU_WORKER_HOSTNAMES': 'a,b,c,d'})
+  assert not main.multihost_from_env({'TPU_WORKER_HOSTNAMES': 'localhost'})
+  assert main.multihost_from_env({'JAX_COORDINATOR_ADDRESS': '10.0.0.1:1234'})

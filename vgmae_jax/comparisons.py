@@ -1,0 +1,332 @@
+r"""The paper's Tables 1-3 at small scale: pretrain, read out, score, tabulate.
+
+  python -m vgmae_jax.comparisons --workdir=DIR [--quick] \
+      [--config=configs/comparisons.py --config.pretrain.total_steps=400]
+
+Tables (held-out synthetic videos, TAP-Vid metrics at 256x256, percent):
+  1  frozen readout on Video-GMAE vs the pixel-MAE baseline encoder (same
+     encoder, same pretraining budget), plus a no-pretraining control.
+  2  our rows: zero-shot (the Gaussian tracker), frozen and finetuned
+     readouts, and the zero-motion floor.
+  3  left: delta ablations (mean / colour deltas integrated or not), AJ of
+     the readout in `table3_mode` (the paper: finetuned); right: number of
+     frames F, scored with the authors' windowed protocol (`eval_lib`
+     'paper': non-overlapping F-frame windows re-queried at their first
+     frame) on the first F frames ('Stride = F') and the first
+     `short_stride` frames ('Stride = 2') of each window.
+Writes DIR/tables.md (with the command, the scale and the wall times),
+DIR/tables.json, and keeps every run in DIR/pretrain/<name> and
+DIR/readout/<name> (resumable: a rerun re-evaluates only).
+"""
+import json
+import os
+import sys
+import time
+from typing import Any, Mapping, Sequence
+
+from absl import app
+from absl import flags
+from absl import logging
+import jax
+import ml_collections
+
+from vgmae_jax import eval_lib
+from vgmae_jax import readout_predict
+from vgmae_jax import readout_train
+from vgmae_jax import train
+from vgmae_jax import trainer_utils
+
+DELTAS = {'mean+color': (True, True), 'mean': (True, False),
+          'color': (False, True), 'none': (False, False)}
+METRICS = (('AJ', 'average_jaccard'), ('<d_avg>', 'average_pts_within_thresh'),
+           ('OA', 'occlusion_accuracy'))
+
+
+def pretrain_config(config: ml_collections.ConfigDict, *,
+                    model_name: str = 'vgmae', frames: int | None = None,
+                    deltas: str = 'mean+color') -> ml_collections.ConfigDict:
+  """configs/pretrain.py:tiny with `config.pretrain` and the row's switches."""
+  from configs import pretrain  # pylint: disable=g-import-not-at-top
+  p = config.pretrain
+  c = pretrain.get_config(f'tiny,model_name={model_name}')
+  with c.unlocked():
+    c.seed = config.seed
+    for key in ('image_size', 'patch_size', 'num_gaussians', 'mask_ratio'):
+      c.model[key] = p[key]
+    c.model.num_frames = int(frames or config.base_frames)
+    c.model.delta_mean, c.model.delta_color = DELTAS[deltas]
+    for key in ('batch_size', 'total_steps', 'warmup_steps', 'lr',
+                'eval_num_clips'):
+      c[key] = p[key]
+    c.data.synthetic_resolution = p.synthetic_resolution
+    c.data.synthetic_num_train = p.synthetic_num_train
+    c.data.synthetic_num_eval = max(4, c.eval_num_clips)
+    c.log_every = max(1, min(c.log_every, p.total_steps // 4))
+    c.checkpoint_every = p.total_steps
+    c.track_eval.enabled = False     # scored here, on the shared examples
+  return c
+
+
+def readout_config(config: ml_collections.ConfigDict,
+                   pre: ml_collections.ConfigDict, *, mode: str,
+                   init_from: str) -> ml_collections.ConfigDict:
+  """configs/readout.py:tiny on `pre`'s encoder with `config.readout`."""
+  from configs import readout  # pylint: disable=g-import-not-at-top
+  r, e = config.readout, config.eval
+  c = readout.get_config(f'tiny,mode={mode}')
+  with c.unlocked():
+    c.seed = config.seed
+    c.model = ml_collections.ConfigDict(pre.model.to_dict())
+    c.init_from = init_from
+    for key in ('batch_size', 'total_steps', 'warmup_steps', 'lr',
+                'log_every'):
+      c[key] = r[key]
+    c.checkpoint_every = r.total_steps
+    c.data.num_tracks = r.num_tracks
+    c.data.synthetic_resolution = pre.data.synthetic_resolution
+    c.data.synthetic_num_train = pre.data.synthetic_num_train
+    for key in ('num_videos', 'synthetic_num_frames', 'synthetic_resolution',
+                'synthetic_num_points', 'resolution', 'query_mode'):
+      c.eval[key] = e[key]
+  return c
+
+
+class Runner:
+  """Runs (or resumes) pretraining and readout runs under one workdir."""
+
+  def __init__(self, config: ml_collections.ConfigDict, workdir: str):
+    self.config = config
+    self.workdir = workdir
+    self.wall = {}
+    self._pre = {}
+    self._readouts = {}
+    e = ml_collections.ConfigDict(dict(
+        dataset='synthetic', protocol='tapvid', paper_score_frames=5,
+        **config.eval.to_dict()))
+    self.examples = readout_predict.create_eval_examples(e)
+
+  def pretrain(self, name: str, pre: ml_collections.ConfigDict
+               ) -> dict[str, Any]:
+    """Pretrains (or resumes) run `name`; returns its final metrics."""
+    if name not in self._pre:
+      workdir = os.path.join(self.workdir, 'pretrain', name)
+      start = time.time()
+      print(f'== pretraining {name} ({pre.model_name}, '
+            f'{pre.model.num_frames} frames, deltas mean={pre.model.delta_mean}'
+            f' colour={pre.model.delta_color})', flush=True)
+      train.train_and_evaluate(pre, workdir)
+      self.wall[f'pretrain/{name}'] = time.time() - start
+      with open(os.path.join(workdir, 'final_metrics.json')) as f:
+        final = json.load(f)
+      self._pre[name] = {'workdir': workdir, 'config': pre, 'final': final}
+    return self._pre[name]
+
+  def readout(self, name: str, pre_name: str | None,
+              pre: ml_collections.ConfigDict, mode: str) -> dict[str, Any]:
+    """Trains the `mode` readout on `pre_name`'s encoder (None = random)."""
+    key = f'{pre_name or "random"}_{mode}'
+    if key not in self._readouts:
+      init = self.pretrain(pre_name, pre)['workdir'] if pre_name else ''
+      config = readout_config(self.config, pre, mode=mode, init_from=init)
+      start = time.time()
+      print(f'== readout {key} ({name})', flush=True)
+      state, final = readout_train.train_and_evaluate(
+          config, os.path.join(self.workdir, 'readout', key),
+          examples=self.examples)
+      self.wall[f'readout/{key}'] = time.time() - start
+      self._readouts[key] = {'config': config, 'final': final,
+                             'model': readout_train.create_model(config),
+                             'params': state.params}
+    return self._readouts[key]
+
+  def zero_shot(self, pre_name: str, pre: ml_collections.ConfigDict
+                ) -> dict[str, Any]:
+    """Zero-shot tracker + zero-motion means (tapvid protocol)."""
+    run = self.pretrain(pre_name, pre)
+    start = time.time()
+    cfg, model, params = eval_lib.load_model(run['workdir'])
+    evaluation = eval_lib.run_zero_shot_eval(
+        model, params, cfg.model, self.examples, protocol='tapvid',
+        query_mode=self.config.eval.query_mode,
+        resolution=self.config.eval.resolution)
+    self.wall[f'zero_shot/{pre_name}'] = time.time() - start
+    return evaluation['means']
+
+  def paper_protocol(self, readout_run: Mapping[str, Any], window: int,
+                     score_frames: int) -> dict[str, float]:
+    """The readout's means under the authors' windowed protocol."""
+    tracker = readout_predict.make_readout_tracker(readout_run['model'],
+                                                   readout_run['params'])
+    evaluation = eval_lib.evaluate_examples(
+        self.examples, {'readout': tracker}, protocol='paper',
+        resolution=self.config.eval.resolution, window=window,
+        score_frames=score_frames)
+    return evaluation['means']['readout']
+
+
+def _metrics(final: Mapping[str, Any], tracker: str) -> list[float]:
+  return [100 * float(final[f'eval/{tracker}/{key}']) for _, key in METRICS]
+
+
+def _means(means: Mapping[str, float]) -> list[float]:
+  return [100 * float(means[key]) for _, key in METRICS]
+
+
+def _psnr(final: Mapping[str, Any]) -> str:
+  if 'eval/psnr' not in final:
+    return f'loss {float(final.get("eval/loss", float("nan"))):.4f}'
+  return (f'{float(final["eval/psnr"]):.2f} dB (floor '
+          f'{float(final["eval/psnr_floor"]):.2f})')
+
+
+def _pre_name(model_name, frames, deltas):
+  name = f'{model_name}_f{frames}'
+  return name if deltas == 'mean+color' else f'{name}_{deltas}'
+
+
+def run_comparisons(config: ml_collections.ConfigDict, workdir: str
+                    ) -> dict[str, Any]:
+  """Runs the configured tables; returns {'tables': [...], 'wall': {...}}."""
+  runner = Runner(config, workdir)
+  tables = [t.strip() for t in str(config.tables).split(',') if t.strip()]
+  f0 = int(config.base_frames)
+  base = pretrain_config(config, frames=f0)
+  base_name = _pre_name('vgmae', f0, 'mean+color')
+  out = []
+  cols = [m for m, _ in METRICS]
+  if '1' in tables:
+    pix = pretrain_config(config, model_name='pixel_mae', frames=f0)
+    rows = []
+    for label, name, pre in (
+        ('pixel-MAE (MAE-ST style)', _pre_name('pixel_mae', f0, 'mean+color'),
+         pix), ('Video-GMAE', base_name, base)):
+      run = runner.readout(label, name, pre, 'frozen')
+      rows.append([label, *_metrics(run['final'], 'readout'),
+                   _psnr(runner.pretrain(name, pre)['final'])])
+    if config.random_encoder_row:
+      run = runner.readout('no pretraining', None, base, 'frozen')
+      rows.append(['random encoder (control)',
+                   *_metrics(run['final'], 'readout'), '-'])
+    out.append({'name': 'table1', 'title': 'Table 1: frozen readout, '
+                'Video-GMAE vs pixel-MAE encoder (same pretraining budget)',
+                'columns': ['encoder', *cols, 'pretrain eval'],
+                'rows': rows})
+  if '2' in tables:
+    means = runner.zero_shot(base_name, base)
+    frozen = runner.readout('frozen', base_name, base, 'frozen')['final']
+    tuned = runner.readout('finetune', base_name, base, 'finetune')['final']
+    out.append({'name': 'table2', 'title': 'Table 2: our rows on held-out '
+                'synthetic videos (TAP-Vid strided, 256x256)',
+                'columns': ['method', *cols],
+                'rows': [['Video-GMAE zero-shot', *_means(means['zero_shot'])],
+                         ['Video-GMAE frozen', *_metrics(frozen, 'readout')],
+                         ['Video-GMAE finetune', *_metrics(tuned, 'readout')],
+                         ['zero-motion floor',
+                          *_means(means['zero_motion'])]]})
+  if '3' in tables:
+    mode = config.table3_mode
+    rows = []
+    for deltas in config.delta_variants:
+      name = _pre_name('vgmae', f0, deltas)
+      pre = pretrain_config(config, frames=f0, deltas=deltas)
+      final = runner.readout(deltas, name, pre, mode)['final']
+      mean_on, color_on = DELTAS[deltas]
+      rows.append(['yes' if mean_on else '-', 'yes' if color_on else '-',
+                   _metrics(final, 'readout')[0]])
+    out.append({'name': 'table3_deltas', 'title': f'Table 3 (left): delta '
+                f'ablations, {mode} readout AJ', 'columns': [
+                    'delta mean', 'delta colour', 'AJ'], 'rows': rows})
+    rows = []
+    short = int(config.short_stride)
+    for frames in config.frames:
+      name = _pre_name('vgmae', frames, 'mean+color')
+      pre = pretrain_config(config, frames=frames)
+      run = runner.readout(f'F={frames}', name, pre, mode)
+      at_f = runner.paper_protocol(run, frames, frames)['average_jaccard']
+      at_2 = runner.paper_protocol(run, frames, short)['average_jaccard']
+      rows.append([frames, 100 * at_f, 100 * at_2])
+    out.append({'name': 'table3_frames', 'title': f'Table 3 (right): frames '
+                f'F, {mode} readout AJ, windowed protocol',
+                'columns': ['frames F', 'Stride = F', f'Stride = {short}'],
+                'rows': rows})
+  return {'tables': out, 'wall': runner.wall}
+
+
+def format_table(table: Mapping[str, Any]) -> str:
+  """One table as markdown (numbers with 1 decimal)."""
+  def cell(v):
+    return f'{v:.1f}' if isinstance(v, float) else str(v)
+  lines = [f'**{table["title"]}**', '',
+           '| ' + ' | '.join(table['columns']) + ' |',
+           '|' + '---|' * len(table['columns'])]
+  lines += ['| ' + ' | '.join(cell(v) for v in row) + ' |'
+            for row in table['rows']]
+  return '\n'.join(lines)
+
+
+def describe_scale(config: ml_collections.ConfigDict) -> str:
+  p, r, e = config.pretrain, config.readout, config.eval
+  return (f'Scale: tiny encoder (ViT 128-d, 4 blocks), {p.image_size}x'
+          f'{p.image_size} frames, {p.patch_size}-px patches, '
+          f'{p.num_gaussians} Gaussians, mask ratio {p.mask_ratio}; '
+          f'pretraining {p.total_steps} steps x batch {p.batch_size} on '
+          f'{p.synthetic_num_train} synthetic videos; readouts '
+          f'{r.total_steps} steps x batch {r.batch_size} x {r.num_tracks} '
+          f'tracks (lr {r.lr:g}); evaluation on {e.num_videos} held-out '
+          f'{e.synthetic_num_frames}-frame synthetic videos, '
+          f'{e.synthetic_num_points} tracks each, {e.query_mode} queries, '
+          f'scored at {e.resolution}x{e.resolution}.')
+
+
+def write_tables(workdir: str, config: ml_collections.ConfigDict,
+                 results: Mapping[str, Any], command: str,
+                 wall_time_s: float) -> str:
+  """Writes tables.md / tables.json; returns the markdown."""
+  parts = [f'# Video-GMAE comparisons (small scale)', '',
+           f'Command: `{command}`', '',
+           f'Wall time: {wall_time_s / 60:.1f} min on '
+           f'{jax.devices()[0].device_kind} ({os.cpu_count()} cores).', '',
+           describe_scale(config), '',
+           *[format_table(t) + '\n' for t in results['tables']],
+           'Runs (wall s): ' + ', '.join(
+               f'{k} {v:.0f}' for k, v in results['wall'].items())]
+  text = '\n'.join(parts) + '\n'
+  if jax.process_index() == 0:
+    os.makedirs(workdir, exist_ok=True)
+    with open(os.path.join(workdir, 'tables.md'), 'w') as f:
+      f.write(text)
+    trainer_utils.write_json(os.path.join(workdir, 'tables.json'), {
+        'command': command, 'wall_time_s': wall_time_s,
+        'config': json.loads(config.to_json_best_effort()), **results})
+  return text
+
+
+def main(argv: Sequence[str]) -> None:
+  if len(argv) > 1:
+    raise app.UsageError(f'Unexpected arguments: {argv[1:]}')
+  from configs import comparisons  # pylint: disable=g-import-not-at-top
+  config = flags.FLAGS.config
+  if config is None:
+    config = comparisons.get_config('quick' if flags.FLAGS.quick else None)
+  start = time.time()
+  results = run_comparisons(config, flags.FLAGS.workdir)
+  command = 'python -m vgmae_jax.comparisons ' + ' '.join(sys.argv[1:])
+  text = write_tables(flags.FLAGS.workdir, config, results, command,
+                      time.time() - start)
+  logging.info('Wrote %s', os.path.join(flags.FLAGS.workdir, 'tables.md'))
+  print(text, flush=True)
+
+
+def _define_flags():
+  from ml_collections import config_flags  # pylint: disable=g-import-not-at-top
+  config_flags.DEFINE_config_file(
+      'config', None, 'configs/comparisons.py[:quick] (default: built in).',
+      lock_config=True)
+  flags.DEFINE_string('workdir', None, 'Output directory.')
+  flags.DEFINE_bool('quick', False, 'Tiny smoke-test scale (tests).')
+  flags.mark_flags_as_required(['workdir'])
+
+
+if __name__ == '__main__':
+  _define_flags()
+  app.run(main)

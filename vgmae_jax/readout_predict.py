@@ -1,0 +1,234 @@
+"""Readout inference: tracks for whole videos, and held-out TAP-Vid scoring.
+
+`predict_readout(model, params, video, query_points)` is the tracker the
+evaluator calls (`eval_lib` TrackFn interface: video [T, H, W, 3] at the
+scoring resolution, queries (t, y, x) raster pixels of it, tracks (x, y)
+pixels and occlusion flags back). `make_readout_tracker(model, params)` binds
+it.
+
+Long videos are chained over overlapping model windows exactly as the
+zero-shot tracker does (`vgmae_jax.tracking.windows`: the same
+`window_starts`, stride k - 1, last window shifted to end at T - 1, the same
+home-window / forward / backward hand-over rules and the same query-count
+buckets): a query is tracked in its home window (queries may sit on any frame
+of a window), its position on the last (first) frame of a window becomes the
+query of the next (previous) window, and the hand-over frame keeps the value
+of the window that reached it. Each window is resized to the model's S x S
+(bilinear, antialiased); (x, y) scale by S / W, S / H and back exactly.
+Occluded = occlusion probability > 0.5.
+"""
+import functools
+from typing import Any, Callable, Iterable, Mapping
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from vgmae_jax import eval_lib
+from vgmae_jax.models import readout
+from vgmae_jax.tracking import windows
+
+TrackFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def _readout_only(module, tokens, queries):
+  return module.readout(tokens, queries)
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted(model: readout.TrackingModel):
+  """(encode(params, clip [1,k,S,S,3]), decode(params, tokens, q [1,Q,3]))."""
+  encode = jax.jit(lambda p, clip: model.apply({'params': p}, clip,
+                                               method='encode'))
+  decode = jax.jit(lambda p, tok, q: model.apply({'params': p}, tok, q,
+                                                 method=_readout_only))
+  return encode, decode
+
+
+def chain_windows(num_frames: int, window: int, query_t: np.ndarray,
+                  query_xy: np.ndarray,
+                  run: Callable[[int, np.ndarray, np.ndarray],
+                                tuple[np.ndarray, np.ndarray]]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+  """Chains per-window tracking over a whole video (module docstring).
+
+  Args:
+    num_frames: T.
+    window: k >= 2.
+    query_t: int [Q] query frames in [0, T).
+    query_xy: float [Q, 2] (x, y) query positions (any pixel units).
+    run: run(w, local_t [Q], xy [Q, 2]) -> (tracks [Q, k, 2], occluded
+      [Q, k]) for window index w (frames starts[w] .. starts[w] + k - 1).
+
+  Returns:
+    (tracks [Q, T, 2] in the units of query_xy, occluded bool [Q, T]).
+  """
+  starts = windows.window_starts(num_frames, window)
+  ends = [min(s + window, num_frames) - 1 for s in starts]
+  num_q = len(query_t)
+  tracks = np.zeros((num_q, num_frames, 2), np.float32)
+  occluded = np.ones((num_q, num_frames), bool)
+  if not num_q:
+    return tracks, occluded
+  home = np.searchsorted(np.asarray(starts), query_t, side='right') - 1
+  rows = np.arange(num_q)
+
+  def assign(w, mask, first, last, tr, oc):
+    if last < first or not mask.any():
+      return
+    frame_ids = np.arange(first, last + 1)
+    sel = rows[mask]
+    tracks[np.ix_(sel, frame_ids)] = tr[np.ix_(sel, frame_ids - starts[w])]
+    occluded[np.ix_(sel, frame_ids)] = oc[np.ix_(sel, frame_ids - starts[w])]
+
+  for w in range(len(starts)):  # home windows and forward chains
+    is_home, is_next = home == w, home < w
+    if not (is_home | is_next).any():
+      continue
+    handover = ends[w - 1] if w > 0 else 0
+    local_t = np.where(is_home, query_t - starts[w], handover - starts[w])
+    xy = np.where(is_home[:, None], query_xy, tracks[:, handover])
+    tr, oc = run(w, local_t, xy)
+    assign(w, is_home, starts[w], ends[w], tr, oc)
+    assign(w, is_next, handover + 1, ends[w], tr, oc)
+  for w in range(len(starts) - 2, -1, -1):  # backward chains
+    is_prev = home > w
+    if not is_prev.any():
+      continue
+    handover = starts[w + 1]
+    tr, oc = run(w, np.full(num_q, handover - starts[w]), tracks[:, handover])
+    assign(w, is_prev, starts[w], handover - 1, tr, oc)
+  return tracks, occluded
+
+
+def predict_readout(model: readout.TrackingModel, params: Any, video: Any,
+                    query_points: Any, *, min_bucket: int = 16
+                    ) -> tuple[np.ndarray, np.ndarray]:
+  """Readout tracks for a whole video (chained windows, module docstring).
+
+  Args:
+    model: a `readout.TrackingModel` (its config gives k and S).
+    params: its 'params' collection.
+    video: [T, H, W, 3] uint8 or float in [0, 1] (numpy or jax), any size.
+    query_points: [Q, 3] (t, y, x): t a frame index, (x, y) raster pixels of
+      the H x W frames.
+    min_bucket: smallest padded query count (query counts are padded to
+      powers of two so a new Q does not recompile).
+
+  Returns:
+    tracks: float32 [Q, T, 2] (x, y) raster pixels of the H x W frames.
+    occluded: bool [Q, T].
+
+  Raises:
+    ValueError: malformed video or queries.
+  """
+  shape = tuple(np.shape(video))
+  if len(shape) != 4 or shape[-1] != 3:
+    raise ValueError(f'video: expected [T, H, W, 3], got {shape}')
+  num_frames, height, width = shape[:3]
+  query_points = np.asarray(query_points, np.float32)
+  if query_points.ndim != 2 or query_points.shape[1] != 3:
+    raise ValueError(f'query_points: expected [Q, 3] (t, y, x), got '
+                     f'{query_points.shape}')
+  query_t = np.round(query_points[:, 0]).astype(np.int64)
+  if len(query_t) and (query_t.min() < 0 or query_t.max() >= num_frames):
+    raise ValueError(f'query_points[:, 0]: frames must be in [0, '
+                     f'{num_frames - 1}], got [{query_t.min()}, '
+                     f'{query_t.max()}]')
+  k, size = int(model.config.num_frames), int(model.config.image_size)
+  to_model = np.asarray([size / width, size / height], np.float32)
+  encode, decode = _jitted(model)
+  bucket = windows.bucket_size(len(query_points), min_bucket)
+  starts = windows.window_starts(num_frames, k)
+  cache = {}
+
+  def tokens_of(w):
+    if w not in cache:
+      clip = np.asarray(video[starts[w]:starts[w] + k])
+      clip = (clip.astype(np.float32) / 255.0 if clip.dtype == np.uint8
+              else clip.astype(np.float32))
+      if len(clip) < k:  # short video: repeat the last frame
+        clip = np.concatenate([clip, np.repeat(clip[-1:], k - len(clip), 0)])
+      clip = windows.resize_video(jnp.asarray(clip), height=size, width=size)
+      cache[w] = encode(params, clip[None])
+    return cache[w]
+
+  def run(w, local_t, xy):
+    q = np.stack([local_t.astype(np.float32), xy[:, 1], xy[:, 0]], -1)
+    q = windows.pad_queries(q, bucket, (0.0, size / 2.0, size / 2.0))
+    q = readout.normalize_queries(q, k, size, size)
+    out = jax.device_get(decode(params, tokens_of(w), q[None]))
+    n = len(local_t)
+    return (np.asarray(out['tracks'][0, :n]) * size,
+            np.asarray(out['occlusion_logit'][0, :n]) > 0.0)
+
+  tracks, occluded = chain_windows(num_frames, k, query_t,
+                                   query_points[:, [2, 1]] * to_model, run)
+  return (tracks / to_model).astype(np.float32), occluded
+
+
+def make_readout_tracker(model: readout.TrackingModel,
+                         params: Any) -> TrackFn:
+  """`predict_readout` bound to a model: track_fn(video, query_points)."""
+  return functools.partial(predict_readout, model, params)
+
+
+def create_eval_examples(eval_config: ml_collections.ConfigDict
+                         ) -> list[dict[str, Any]]:
+  """Held-out evaluation examples (tapnet layout) for `config.eval`.
+
+  'synthetic': eval-split videos 0..num_videos-1 generated at
+  eval.synthetic_resolution and resized to eval.resolution for scoring
+  (disjoint seeds from training); 'davis': the TAP-Vid-DAVIS pickle;
+  'kubric': tfds MOVi-E (needs eval.kubric_data_dir via config.data). The
+  list is materialised so several trackers and models see the same examples.
+  """
+  from vgmae_jax.evals import tapvid_datasets  # pylint: disable=g-import-not-at-top
+  e = eval_config
+  res = (e.resolution, e.resolution)
+  mode = 'strided' if e.protocol == 'paper' else e.query_mode
+  num = None if e.num_videos < 0 else e.num_videos
+  if e.dataset == 'synthetic':
+    from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+    videos = (dict(synthetic.generate_video(
+        synthetic.split_seed('eval', i), num_frames=e.synthetic_num_frames,
+        resolution=e.synthetic_resolution, num_points=e.synthetic_num_points),
+                   video_name=f'synthetic_eval/{i}')
+              for i in range(8 if num is None else num))
+    return list(tapvid_datasets.create_synthetic_dataset(videos, mode, res))
+  if e.dataset == 'davis':
+    examples = tapvid_datasets.create_davis_dataset(e.davis_path, mode, res)
+    return [ex for i, ex in zip(range(num or 10**9), examples)]
+  raise ValueError(f"config.eval.dataset must be 'synthetic' or 'davis' "
+                   f'here, got {e.dataset!r}')
+
+
+def evaluate_trackers(eval_config: ml_collections.ConfigDict,
+                      trackers: Mapping[str, TrackFn],
+                      examples: Iterable[Mapping[str, Any]], *,
+                      window: int) -> dict[str, Any]:
+  """`eval_lib.evaluate_examples` under `config.eval`'s protocol."""
+  e = eval_config
+  return eval_lib.evaluate_examples(
+      examples, trackers, protocol=e.protocol, query_mode=e.query_mode,
+      resolution=e.resolution, window=window,
+      score_frames=e.paper_score_frames)
+
+
+def evaluate_readout(config: ml_collections.ConfigDict, model: Any,
+                     params: Any, *, examples: Any = None,
+                     with_baseline: bool = True) -> dict[str, Any]:
+  """Readout (and zero-motion) metrics on the held-out examples.
+
+  Returns:
+    The `eval_lib.evaluate_examples` dict: 'header', 'rows', 'means'
+    ({'readout': {...}, 'zero_motion': {...}}, fractions).
+  """
+  if examples is None:
+    examples = create_eval_examples(config.eval)
+  trackers = {'readout': make_readout_tracker(model, params)}
+  if with_baseline:
+    trackers.update(eval_lib.make_trackers(['zero_motion']))
+  return evaluate_trackers(config.eval, trackers, examples,
+                           window=int(config.model.num_frames))

@@ -1,0 +1,277 @@
+r"""Zero-shot tracking of points in a user's video file.
+
+  python -m vgmae_jax.track_video --checkpoint=/tmp/tiny --video=in.mp4 \
+      --grid=10 --out=/tmp/tracks
+  python -m vgmae_jax.track_video --checkpoint=weights.npz \
+      --pretrain_config=configs/pretrain.py:tiny --video=in.mp4 \
+      --points=points.csv --out=/tmp/tracks
+
+Queries: `--grid=N` puts N x N points on cell centres of frame `--grid_frame`;
+`--points=file.csv` has a header naming the columns `t,x,y` (any order;
+t a frame index, x, y raster pixels of the input video, pixel centres at
++0.5).
+
+Writes to `--out`:
+  tracks.npz   TAP-Vid layout: 'query_points' [Q, 3] (t, y, x) pixels,
+               'tracks' [Q, T, 2] (x, y) pixels, 'occluded' [Q, T] bool,
+               'points' [Q, T, 2] = tracks / (W, H) in [0, 1] (the TAP-Vid
+               pickle layout), 'video_size' (H, W), 'fps'.
+  tracks.csv   query, frame, x, y, occluded (one row per query and frame).
+  overlay.mp4 (or .gif)  tracks drawn on the input frames.
+
+Streaming: frames are decoded lazily by ffmpeg (imageio-ffmpeg), resized to
+the model's input size as they are read, and only one window of frames is
+held (plus the Gaussians of earlier windows when some query lies on a later
+frame, see `tracking.windows`); the overlay pass decodes the video again and
+encodes it chunk by chunk. Query counts are padded to powers of two, so a
+new number of points does not recompile. Non-square videos are squeezed to
+the model's square input; tracks are mapped back exactly by (W / S, H / S).
+This path imports no TensorFlow.
+"""
+import collections
+import csv
+import os
+from typing import Any
+
+from absl import app
+from absl import flags
+from absl import logging
+import numpy as np
+
+from vgmae_jax import eval_lib
+from vgmae_jax.models import vgmae
+from vgmae_jax.tracking import windows
+
+_CHECKPOINT = flags.DEFINE_string('checkpoint', None, 'Checkpoint dir, '
+                                  'workdir or params .npz.')
+_PRETRAIN_CONFIG = flags.DEFINE_string(
+    'pretrain_config', '', "Model config for .npz, e.g. "
+    "'configs/pretrain.py:tiny'.")
+_VIDEO = flags.DEFINE_string('video', None, 'Input video file (mp4, ...).')
+_GRID = flags.DEFINE_integer('grid', 10, 'N x N query grid (if no --points).')
+_GRID_FRAME = flags.DEFINE_integer('grid_frame', 0, 'Frame of the grid.')
+_POINTS = flags.DEFINE_string('points', '', 'CSV of queries with columns '
+                              't,x,y (pixels).')
+_OUT = flags.DEFINE_string('out', None, 'Output directory.')
+_MAX_FRAMES = flags.DEFINE_integer('max_frames', -1, 'Track only the first '
+                                   'frames (-1 = all).')
+_OVERLAY = flags.DEFINE_enum('overlay', 'mp4', ['mp4', 'gif', 'none'],
+                             'Overlay video format.')
+_TOP_K = flags.DEFINE_integer('top_k', 8, 'Anchors per query.')
+_TAU_VIS = flags.DEFINE_float('tau_vis', 0.5, 'Visibility threshold.')
+_BETA = flags.DEFINE_float('beta', 0.3, 'Anchor blend.')
+_FLOW_SOURCE = flags.DEFINE_enum('flow_source', 'render',
+                                 ['render', 'weights'], 'Flow evaluation.')
+
+
+class VideoFrames:
+  """Lazily decoded frames of a video file, resized by ffmpeg.
+
+  Behaves like a read-only uint8 array [T, height, width, 3] for `.shape`
+  and contiguous slices `frames[a:b]`. Frames are decoded sequentially; a
+  slice starting before the decoder position restarts the decoder (the
+  last `keep` frames are buffered, so overlapping windows do not).
+  """
+
+  def __init__(self, path: str, height: int | None = None,
+               width: int | None = None, max_frames: int = -1,
+               keep: int = 32):
+    import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
+    if not os.path.isfile(path):
+      raise FileNotFoundError(f'video file not found: {path!r}')
+    self._ffmpeg = imageio_ffmpeg
+    self.path = path
+    reader = imageio_ffmpeg.read_frames(path)
+    meta = next(reader)
+    reader.close()
+    self.source_width, self.source_height = meta['source_size']
+    self.fps = float(meta.get('fps') or 25.0)
+    count, _ = imageio_ffmpeg.count_frames_and_secs(path)
+    if max_frames >= 0:
+      count = min(count, max_frames)
+    if count < 1:
+      raise ValueError(f'video {path!r} has no frames')
+    self.height = int(height or self.source_height)
+    self.width = int(width or self.source_width)
+    self.shape = (int(count), self.height, self.width, 3)
+    self._keep = keep
+    self._buffer = collections.OrderedDict()
+    self._reader = None
+    self._position = 0
+
+  def __len__(self) -> int:
+    return self.shape[0]
+
+  def _restart(self):
+    if self._reader is not None:
+      self._reader.close()
+    params = None
+    if (self.height, self.width) != (self.source_height, self.source_width):
+      params = ['-vf', f'scale={self.width}:{self.height}:flags=area']
+    self._reader = self._ffmpeg.read_frames(self.path, output_params=params)
+    next(self._reader)  # meta
+    self._position = 0
+
+  def _frame(self, index: int) -> np.ndarray:
+    if index in self._buffer:
+      return self._buffer[index]
+    if self._reader is None or index < self._position:
+      self._restart()
+    while True:
+      raw = next(self._reader)
+      frame = np.frombuffer(raw, np.uint8).reshape(self.height, self.width, 3)
+      self._buffer[self._position] = frame
+      while len(self._buffer) > self._keep:
+        self._buffer.popitem(last=False)
+      self._position += 1
+      if self._position - 1 == index:
+        return frame
+
+  def __getitem__(self, item) -> np.ndarray:
+    if not isinstance(item, slice) or item.step not in (None, 1):
+      raise ValueError('VideoFrames supports contiguous slices only')
+    start, stop, _ = item.indices(len(self))
+    return np.stack([self._frame(i) for i in range(start, stop)], axis=0)
+
+  def close(self):
+    if self._reader is not None:
+      self._reader.close()
+      self._reader = None
+
+
+def grid_queries(num: int, height: int, width: int,
+                 frame: int = 0) -> np.ndarray:
+  """num x num queries (t, y, x) on cell centres of an H x W frame."""
+  if num < 1:
+    raise ValueError(f'grid must be >= 1, got {num}')
+  xs = (np.arange(num) + 0.5) * width / num
+  ys = (np.arange(num) + 0.5) * height / num
+  yy, xx = np.meshgrid(ys, xs, indexing='ij')
+  return np.stack([np.full(xx.size, frame), yy.ravel(), xx.ravel()],
+                  -1).astype(np.float32)
+
+
+def read_points_csv(path: str) -> np.ndarray:
+  """Queries [Q, 3] (t, y, x) from a CSV with a 't,x,y' header."""
+  with open(path, newline='') as f:
+    reader = csv.DictReader(f)
+    fields = [c.strip().lower() for c in reader.fieldnames or []]
+    if not {'t', 'x', 'y'} <= set(fields):
+      raise ValueError(f'points CSV {path!r} needs a header with columns '
+                       f't, x, y; got {reader.fieldnames}')
+    rows = [{k.strip().lower(): v for k, v in row.items()} for row in reader]
+  return np.asarray([[float(r['t']), float(r['y']), float(r['x'])]
+                     for r in rows], np.float32).reshape(-1, 3)
+
+
+def write_tracks(out: str, query_points: np.ndarray, tracks: np.ndarray,
+                 occluded: np.ndarray, height: int, width: int,
+                 fps: float) -> None:
+  """Writes tracks.npz (TAP-Vid layout) and tracks.csv."""
+  os.makedirs(out, exist_ok=True)
+  scale = np.asarray([width, height], np.float32)
+  np.savez(os.path.join(out, 'tracks.npz'), query_points=query_points,
+           tracks=tracks, occluded=occluded, points=tracks / scale,
+           video_size=np.asarray([height, width]), fps=np.asarray(fps))
+  with open(os.path.join(out, 'tracks.csv'), 'w', newline='') as f:
+    writer = csv.writer(f)
+    writer.writerow(['query', 'frame', 'x', 'y', 'occluded'])
+    for q in range(tracks.shape[0]):
+      for t in range(tracks.shape[1]):
+        writer.writerow([q, t, f'{tracks[q, t, 0]:.3f}',
+                         f'{tracks[q, t, 1]:.3f}', int(occluded[q, t])])
+
+
+def write_overlay(path: str, frames: VideoFrames, tracks: np.ndarray,
+                  occluded: np.ndarray, *, chunk: int = 32,
+                  trail: int = 8) -> None:
+  """Streams the overlay: decode, draw, encode `chunk` frames at a time."""
+  from vgmae_jax import viz  # pylint: disable=g-import-not-at-top
+  height, width = frames.shape[1:3]
+  pad_h, pad_w = height + height % 2, width + width % 2
+  writer = frames._ffmpeg.write_frames(  # pylint: disable=protected-access
+      path, (pad_w, pad_h), fps=frames.fps, macro_block_size=1,
+      codec='gif' if path.endswith('.gif') else None,
+      pix_fmt_out='rgb8' if path.endswith('.gif') else 'yuv420p')
+  writer.send(None)
+  colors = viz.track_colors(tracks.shape[0])
+  num_frames = frames.shape[0]
+  for start in range(0, num_frames, chunk):
+    stop = min(start + chunk, num_frames)
+    context = max(0, start - trail)
+    drawn = viz.draw_tracks(frames[context:stop], tracks[:, context:stop],
+                            occluded[:, context:stop], trail=trail,
+                            colors=colors)[start - context:]
+    if (pad_h, pad_w) != (height, width):
+      drawn = np.pad(drawn, ((0, 0), (0, pad_h - height),
+                             (0, pad_w - width), (0, 0)), mode='edge')
+    for frame in drawn:
+      writer.send(np.ascontiguousarray(frame))
+  writer.close()
+
+
+def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
+               model_config: Any, out: str, *, grid: int = 10,
+               grid_frame: int = 0, max_frames: int = -1,
+               overlay: str = 'mp4', **tracker_kwargs) -> dict[str, Any]:
+  """Tracks queries (or a grid) through a video file and writes the outputs.
+
+  Args:
+    video: path of the input video.
+    query_points: [Q, 3] (t, y, x) pixels of the input video, or None for a
+      `grid` x `grid` grid on frame `grid_frame`.
+    predictor: `eval_lib.make_gaussian_predictor(...)` output.
+    model_config: the model's `config.model`.
+    out: output directory.
+    grid, grid_frame: grid queries when `query_points` is None.
+    max_frames: track only the first frames (-1 = all).
+    overlay: 'mp4', 'gif' or 'none'.
+    **tracker_kwargs: top_k, tau_vis, beta, flow_source.
+
+  Returns:
+    {'tracks': [Q, T, 2], 'occluded': [Q, T], 'query_points': [Q, 3]}.
+  """
+  camera = vgmae.make_camera(model_config)
+  frames = VideoFrames(video, camera.height, camera.width, max_frames)
+  height, width = frames.source_height, frames.source_width
+  if query_points is None:
+    query_points = grid_queries(grid, height, width, grid_frame)
+  query_points = np.asarray(query_points, np.float32).reshape(-1, 3)
+  to_model = np.asarray([1.0, camera.height / height, camera.width / width],
+                        np.float32)
+  tracks, occluded = windows.track_long_video(
+      frames, query_points * to_model, predictor, camera,
+      window=int(model_config.num_frames), **tracker_kwargs)
+  tracks = tracks * np.asarray([width / camera.width,
+                                height / camera.height], np.float32)
+  write_tracks(out, query_points, tracks, occluded, height, width, frames.fps)
+  frames.close()
+  if overlay != 'none':
+    full = VideoFrames(video, max_frames=max_frames)
+    write_overlay(os.path.join(out, f'overlay.{overlay}'), full, tracks,
+                  occluded)
+    full.close()
+  return {'tracks': tracks, 'occluded': occluded,
+          'query_points': query_points}
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError('Too many command-line arguments.')
+  pretrain, model, params = eval_lib.load_model(
+      _CHECKPOINT.value, pretrain_config=_PRETRAIN_CONFIG.value)
+  predictor = eval_lib.make_gaussian_predictor(model, params)
+  queries = read_points_csv(_POINTS.value) if _POINTS.value else None
+  result = track_file(
+      _VIDEO.value, queries, predictor, pretrain.model, _OUT.value,
+      grid=_GRID.value, grid_frame=_GRID_FRAME.value,
+      max_frames=_MAX_FRAMES.value, overlay=_OVERLAY.value,
+      top_k=_TOP_K.value, tau_vis=_TAU_VIS.value, beta=_BETA.value,
+      flow_source=_FLOW_SOURCE.value)
+  logging.info('Tracked %d points over %d frames -> %s',
+               *result['tracks'].shape[:2], _OUT.value)
+
+
+if __name__ == '__main__':
+  flags.mark_flags_as_required(['checkpoint', 'video', 'out'])
+  app.run(main)
