@@ -1,3 +1,17 @@
+# Copyright 2026 The vgmae_jax Authors.
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
 r"""Benchmark: tiled custom-VJP renderer vs dense plain autodiff.
 
 One clip of `--frames` frames (default 16) with N Gaussians at SxS, C = 3,
@@ -26,13 +40,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from vgmae_jax import render  # pylint: disable=g-import-not-at-top,wrong-import-position
-from vgmae_jax.render import tiles  # pylint: disable=g-import-not-at-top,wrong-import-position
+sys.path.insert(0, os.path.dirname(os.path.dirname(
+    os.path.abspath(__file__))))
+# pylint: disable=g-import-not-at-top,wrong-import-position
+from vgmae_jax import render
+from vgmae_jax.render import tiles
+# pylint: enable=g-import-not-at-top,wrong-import-position
 
 
 def make_clip(frames, n, channels, seed):
-  """Returns per-frame tuples (means, scales, quats, opacities, features, bg)."""
+  """Per-frame tuples (means, scales, quats, opacities, features, bg)."""
   rng = np.random.default_rng(seed)
   clip = []
   for _ in range(frames):
@@ -98,7 +115,7 @@ def main():
   parser.add_argument('--chunk-size', type=int, default=8)
   parser.add_argument('--seed', type=int, default=0)
   parser.add_argument('--no-vmap', action='store_true',
-                      help='skip timing the tiled renderer vmapped over the clip')
+                      help='skip the tiled renderer vmapped over the clip')
   parser.add_argument('--rss', action='store_true',
                       help='also measure max RSS per method in subprocesses')
   parser.add_argument('--only', choices=['tiled', 'dense'], default=None,

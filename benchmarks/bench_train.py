@@ -26,6 +26,7 @@ import argparse
 import contextlib
 import functools
 import json
+import os
 import time
 
 import jax
@@ -84,13 +85,14 @@ def _time_steps(config, mesh, batch, steps):
   state, metrics = step_fn(state, gbatch)
   jax.block_until_ready(metrics)
   compile_s = time.perf_counter() - t0
-  times = []
+  times, cpu = [], []
   for _ in range(steps):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     state, metrics = step_fn(state, gbatch)
     jax.block_until_ready(metrics)
     times.append(time.perf_counter() - t0)
-  return compile_s, float(np.median(times)), state, model
+    cpu.append(time.process_time() - c0)
+  return compile_s, float(np.median(times)), float(np.median(cpu)), state, model
 
 
 def bench_tiny(steps: int) -> dict:
@@ -102,9 +104,10 @@ def bench_tiny(steps: int) -> dict:
   # renderer's does through tile occupancy, which comes from the model).
   batch = {'video': rng.random((config.batch_size, m.num_frames, m.image_size,
                                 m.image_size, 3), dtype=np.float32)}
-  compile_s, t_full, state, model = _time_steps(config, mesh, batch, steps)
+  compile_s, t_full, cpu_full, state, model = _time_steps(config, mesh, batch,
+                                                         steps)
   with stub_renderer():
-    _, t_stub, _, _ = _time_steps(config, mesh, batch, steps)
+    _, t_stub, cpu_stub, _, _ = _time_steps(config, mesh, batch, steps)
 
   # Renderer alone (fwd + bwd) on the model's own Gaussians for this batch.
   _, aux = jax.jit(functools.partial(model.apply, train=False))(
@@ -121,12 +124,13 @@ def bench_tiny(steps: int) -> dict:
       return jnp.sum(vgmae.render_video(g, camera, background, **opts)['image'])
     return jax.value_and_grad(f)(g)
   jax.block_until_ready(render_fwd_bwd(gaussians))
-  times = []
+  times, cpu = [], []
   for _ in range(steps):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     jax.block_until_ready(render_fwd_bwd(gaussians))
     times.append(time.perf_counter() - t0)
-  t_render = float(np.median(times))
+    cpu.append(time.process_time() - c0)
+  t_render, cpu_render = float(np.median(times)), float(np.median(cpu))
   return {
       'config': 'tiny', 'devices': f'{mesh.devices.size} x '
                                    f'{jax.devices()[0].device_kind}',
@@ -139,6 +143,13 @@ def bench_tiny(steps: int) -> dict:
       'renderer_share_by_stub': 1 - t_stub / t_full,
       'renderer_fwd_bwd_s': t_render,
       'renderer_share_direct': t_render / t_full,
+      # CPU seconds used by this process (all threads): steadier than wall
+      # time when other jobs share the cores.
+      'step_cpu_s': cpu_full, 'step_cpu_s_renderer_stubbed': cpu_stub,
+      'renderer_fwd_bwd_cpu_s': cpu_render,
+      'renderer_share_by_stub_cpu': 1 - cpu_stub / cpu_full,
+      'renderer_share_direct_cpu': cpu_render / cpu_full,
+      'load_average_1min': os.getloadavg()[0], 'cpu_count': os.cpu_count(),
   }
 
 

@@ -1,4 +1,4 @@
-r"""The paper's Tables 1-3 at a scale a 2-core CPU can run (vgmae_jax.comparisons).
+r"""The paper's Tables 1-3 at a 2-core-CPU scale (vgmae_jax.comparisons).
 
   python -m vgmae_jax.comparisons --workdir=/tmp/comparisons        # ~15-25 min
   python -m vgmae_jax.comparisons --workdir=/tmp/cmp_quick --quick  # smoke test
@@ -12,7 +12,8 @@ the same budget for every encoder), readouts through
 overrides), zero-shot tracking and scoring through `eval_lib`. Held-out data:
 eval-split synthetic videos (seeds disjoint from training), TAP-Vid metrics at
 256x256. Runs resume from `<workdir>/pretrain/*` and `<workdir>/readout/*`,
-so a rerun only re-evaluates. Full-scale settings for every row: docs/readout.md.
+so a rerun only re-evaluates. Full-scale settings for every row:
+docs/readout.md.
 """
 import ml_collections
 
@@ -42,10 +43,10 @@ def get_config(arg=None):
   ro = ml_collections.ConfigDict()     # overrides of configs/readout.py:tiny
   ro.batch_size = 8
   ro.num_tracks = 16
-  ro.total_steps = 80
-  ro.warmup_steps = 10
+  ro.total_steps = 150
+  ro.warmup_steps = 15
   ro.lr = 1e-3
-  ro.log_every = 20
+  ro.log_every = 50
   config.readout = ro
 
   ev = ml_collections.ConfigDict()     # held-out synthetic evaluation

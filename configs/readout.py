@@ -13,7 +13,8 @@ Examples:
   # GPU: the paper's finetune setting on Kubric MOVi-E (one A100, 50k steps):
   python -m vgmae_jax.readout_train \
       --config=configs/readout.py:base,mode=finetune,dataset=kubric \
-      --config.init_from=/ckpt/vgmae_base --config.data.kubric_data_dir=/data/tfds \
+      --config.init_from=/ckpt/vgmae_base \
+      --config.data.kubric_data_dir=/data/tfds \
       --config.lr=1e-4 --workdir=/runs/base_finetune
   # The paper's learning-rate sweep {5e-5, 1e-4, 3e-4}, best by held-out AJ:
   python -m vgmae_jax.readout_train --config=configs/readout.py:base --sweep \
@@ -55,7 +56,7 @@ def get_config(arg=None):
   readout = ml_collections.ConfigDict()
   readout.num_heads = 16               # paper
   readout.fourier_dim = 64             # paper
-  readout.fourier_scale = 10.0
+  readout.fourier_scale = 1.0          # measured (docs/readout.md); module: 10
   config.readout = readout
 
   loss = ml_collections.ConfigDict()   # REFERENCE.md (authors' code)
@@ -67,7 +68,10 @@ def get_config(arg=None):
   data = ml_collections.ConfigDict()
   data.dataset = arg.dataset           # 'synthetic' | 'kubric'
   data.num_tracks = 16                 # per video (paper)
-  data.query_frame = 'first'           # 'first' (frame 0, paper) | 'random'
+  # 'random': each query on a random visible frame (what the TAP-Vid
+  # protocol's strided queries and chained windows need); 'first': frame 0,
+  # the paper's setting, consistent with eval.protocol='paper'.
+  data.query_frame = 'random'
   data.synthetic_resolution = 256      # source videos (cropped, resized)
   data.synthetic_num_frames = 24
   data.synthetic_num_train = 2000
@@ -102,7 +106,7 @@ def get_config(arg=None):
   config.keep_checkpoints = 2
 
   evaluation = ml_collections.ConfigDict()   # held-out AJ (also the sweep)
-  evaluation.dataset = 'synthetic'     # 'synthetic' | 'davis' | 'kubric'
+  evaluation.dataset = 'synthetic'     # synthetic | davis | kinetics | kubric
   evaluation.num_videos = 16
   evaluation.protocol = 'tapvid'       # 'tapvid' | 'paper'
   evaluation.query_mode = 'strided'
@@ -110,7 +114,9 @@ def get_config(arg=None):
   evaluation.synthetic_resolution = 256
   evaluation.synthetic_num_frames = 24
   evaluation.synthetic_num_points = 256
-  evaluation.davis_path = ''
+  evaluation.davis_path = ''           # tapvid_davis.pkl
+  evaluation.kinetics_path = ''        # dir of TAP-Vid-Kinetics *_of_*.pkl
+  evaluation.kubric_data_dir = ''      # tfds data_dir with movi_e/256x256
   evaluation.kubric_split = 'validation'
   evaluation.paper_score_frames = 5
   evaluation.eval_every = 0            # 0 = only at the end

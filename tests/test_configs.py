@@ -38,7 +38,8 @@ def _arg_spec(module, monkeypatch):
   real = common.parse_arg
 
   def recording(arg, lazy=False, **spec):
-    seen.update(spec)
+    if not seen:  # the file's own call (it may build other configs inside)
+      seen.update(spec)
     return real(arg, lazy=lazy, **spec)
 
   monkeypatch.setattr(common, 'parse_arg', recording)
@@ -111,11 +112,15 @@ def test_config_flag_overrides(monkeypatch):
 
 
 def test_multihost_detection():
-  from vgmae_jax import main  # pylint: disable=g-import-not-at-top
-  assert not main.multihost_from_env({})
-  assert not main.multihost_from_env({'SLURM_NTASKS': '1',
-                                      'SLURM_JOB_ID': '7'})
-  assert main.multihost_from_env({'SLURM_NTASKS': '4'})
-  assert main.multihost_from_env({'TPU_WORKER_HOSTNAMES': 'a,b,c,d'})
-  assert not main.multihost_from_env({'TPU_WORKER_HOSTNAMES': 'localhost'})
-  assert main.multihost_from_env({'JAX_COORDINATOR_ADDRESS': '10.0.0.1:1234'})
+  # (vgmae_jax.main itself is not imported: its absl flags would clash with
+  # other entry points imported by other tests in the same process.)
+  from vgmae_jax import sharding  # pylint: disable=g-import-not-at-top
+  detect = sharding.multihost_from_env
+  assert not detect({})
+  assert not detect({'SLURM_NTASKS': '1', 'SLURM_JOB_ID': '7'})
+  assert detect({'SLURM_NTASKS': '4'})
+  assert detect({'SLURM_NTASKS': '2(x2)'})
+  assert detect({'OMPI_COMM_WORLD_SIZE': '16'})
+  assert detect({'TPU_WORKER_HOSTNAMES': 'a,b,c,d'})
+  assert not detect({'TPU_WORKER_HOSTNAMES': 'localhost'})
+  assert detect({'JAX_COORDINATOR_ADDRESS': '10.0.0.1:1234'})

@@ -159,6 +159,8 @@ def test_crop_box_ranges():
 
 def test_batches_are_deterministic_and_well_formed():
   config = tiny_config()
+  with config.unlocked():
+    config.data.query_frame = 'first'
   a = track_pipeline.batch_at(config, 3)
   b = track_pipeline.batch_at(config, 3)
   c = track_pipeline.batch_at(config, 4)
@@ -166,7 +168,8 @@ def test_batches_are_deterministic_and_well_formed():
   for key in a:
     np.testing.assert_array_equal(a[key], b[key])
   assert not np.array_equal(a['video'], c['video'])
-  assert a['video'].shape == (8, 2, 16, 16, 3) and a['video'].dtype == np.float32
+  assert a['video'].shape == (8, 2, 16, 16, 3)
+  assert a['video'].dtype == np.float32
   assert a['queries'].shape == (8, 4, 3)
   assert a['target_tracks'].shape == (8, 4, 2, 2)
   assert a['target_occluded'].dtype == np.bool_
@@ -187,6 +190,27 @@ def test_batches_are_deterministic_and_well_formed():
   t = np.round(r['queries'][..., 0]).astype(int)    # T = 2: t_norm in {0, 1}
   occ_at_query = np.take_along_axis(r['target_occluded'], t[..., None], -1)
   assert not occ_at_query.any()
+
+
+@pytest.mark.slow
+def test_kubric_track_batches_and_resume(tmp_path):
+  from tests import test_kubric  # pylint: disable=g-import-not-at-top
+  data_dir = test_kubric.write_fake_movi_e(tmp_path / 'tfds')
+  config = tiny_config()
+  with config.unlocked():
+    config.data.dataset = 'kubric'
+    config.data.kubric_data_dir = data_dir
+    config.data.kubric_candidate_tracks = 16
+    config.batch_size = 2
+  it = track_pipeline.create_track_iterator(config, seed=0, start_step=0,
+                                            process_index=0, process_count=1)
+  first, second = next(it), next(it)
+  assert first['video'].shape == (2, 2, 16, 16, 3)
+  assert first['target_tracks'].shape == (2, 4, 2, 2)
+  assert first['queries'].min() >= 0 and first['queries'].max() <= 1
+  resumed = track_pipeline.create_track_iterator(
+      config, seed=0, start_step=1, process_index=0, process_count=1)
+  np.testing.assert_array_equal(next(resumed)['video'], second['video'])
 
 
 # --------------------------------------------------------------- training
@@ -268,6 +292,16 @@ def test_train_and_evaluate_from_npz_and_resume(tmp_path):
   np.testing.assert_array_equal(
       np.asarray(state.params['encoder']['patch_embed']['kernel']),
       np.asarray(pre_params['encoder']['patch_embed']['kernel']))
+  # The evaluator's loader restores the trained readout.
+  loaded_config, model, params = readout_train.load_readout(workdir)
+  assert loaded_config.mode == 'frozen'
+  np.testing.assert_array_equal(
+      np.asarray(params['readout']['head']['kernel']),
+      np.asarray(state.params['readout']['head']['kernel']))
+  tracks, _ = readout_train.predict_readout(
+      model, params, np.zeros((3, 16, 16, 3), np.uint8),
+      np.asarray([[0, 8.0, 8.0]]))
+  assert tracks.shape == (1, 3, 2)
   # A mismatching model config is a clear error.
   bad = tiny_config('frozen', init_from=npz)
   with bad.unlocked():
@@ -314,3 +348,23 @@ def test_predict_readout_shapes_and_scaling():
   tracker = readout_predict.make_readout_tracker(model, state.params)
   t2, _ = tracker(video.astype(np.float32) / 255.0, queries)
   np.testing.assert_allclose(t2, tracks, atol=1e-4)
+
+
+def test_sweep_picks_the_best_lr(tmp_path, monkeypatch):
+  seen = []
+
+  def fake_train(config, workdir, *, examples=None):
+    seen.append((config.lr, os.path.basename(workdir), examples))
+    aj = {5e-5: 0.2, 1e-4: 0.5, 3e-4: 0.4}[config.lr]
+    return None, {'eval/readout/average_jaccard': aj, 'lr': config.lr}
+
+  monkeypatch.setattr(readout_train, 'train_and_evaluate', fake_train)
+  summary = readout_train.sweep_lrs(tiny_config(), str(tmp_path),
+                                    examples=['ex'])
+  assert [s[:2] for s in seen] == [(5e-5, 'lr_5e-05'), (1e-4, 'lr_0.0001'),
+                                   (3e-4, 'lr_0.0003')]
+  assert all(s[2] == ['ex'] for s in seen)
+  assert summary['best_lr'] == 1e-4
+  assert summary['best_average_jaccard'] == 0.5
+  with open(tmp_path / 'sweep.json') as f:
+    assert json.load(f)['best_lr'] == 1e-4

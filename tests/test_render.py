@@ -1,3 +1,17 @@
+# Copyright 2026 The vgmae_jax Authors.
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
 """Tests for vgmae_jax.render against the numpy loop reference."""
 
 import jax
@@ -197,8 +211,10 @@ def test_gradients_match_dense_autodiff(kind, channels, opts):
   args = [jnp.asarray(a) for a in _scene(kind, channels=channels)]
   cam = _camera()
   argnums = tuple(range(6))
-  grads = jax.grad(_loss_fn('tiled', cam, channels, opts), argnums)(*args)
-  expected = jax.grad(_loss_fn('dense', cam, channels, {}), argnums)(*args)
+  grads = jax.jit(jax.grad(_loss_fn('tiled', cam, channels, opts),
+                           argnums))(*args)
+  expected = jax.jit(jax.grad(_loss_fn('dense', cam, channels, {}),
+                              argnums))(*args)
   for name, g, e in zip(['means', 'scales', 'quats', 'opacities', 'features',
                          'background'], grads, expected):
     scale = float(jnp.max(jnp.abs(e))) + 1e-6
@@ -211,7 +227,7 @@ def test_gradients_finite_differences_float64(kind):
   with jax.enable_x64(True):
     args = [jnp.asarray(a, jnp.float64) for a in _scene(kind, n=5,
                                                         dtype=np.float64)]
-    loss = _loss_fn('tiled', _camera(), 3, TILED)
+    loss = jax.jit(_loss_fn('tiled', _camera(), 3, TILED))
     jax.test_util.check_grads(loss, args, order=1, modes=('rev',), eps=1e-6,
                               atol=1e-5, rtol=1e-5)
     out = render.render(*args[:5], _camera(), args[5], **TILED)
@@ -238,9 +254,30 @@ def test_vmap_over_frames_and_cameras():
   for t, frame in enumerate(frames):
     single = render.render(*frame[:5], cams[t], frame[5], **TILED)['image']
     np.testing.assert_allclose(batched[t], single, atol=1e-6)
+  loop_batched = jax.vmap(lambda m, s, q, o, f, b: render.render(
+      m, s, q, o, f, cam, b, **TILED, sequential_batch=False)['image'])
+  np.testing.assert_allclose(loop_batched(*stacked)[1], render.render(
+      *frames[1][:5], cam, frames[1][5], **TILED)['image'], atol=1e-6)
   weights = jax.vmap(lambda m: render.contribution_weights(
       m, *frames[0][1:4], cam, jnp.array([[4.0, 5.0]])))(stacked[0])
   assert weights.shape == (3, 1, 10)
+
+
+def test_nested_vmap_gradients_over_clips_and_frames():
+  frames = [_scene('random', seed=s, n=6) for s in range(4)]
+  clips = [np.stack(x).reshape((2, 2) + x[0].shape) for x in zip(*frames)]
+  cam = _camera()
+
+  def loss(*args):
+    return jnp.sum(render.render(*args[:5], cam, args[5],
+                                 **TILED)['image'] ** 2)
+
+  grads = jax.jit(jax.vmap(jax.vmap(jax.grad(loss, argnums=(0, 4)))))(*clips)
+  expected = jax.jit(jax.grad(loss, argnums=(0, 4)))(*frames[3])
+  np.testing.assert_allclose(grads[0][1, 1], expected[0], rtol=1e-5,
+                             atol=1e-5)
+  np.testing.assert_allclose(grads[1][1, 1], expected[1], rtol=1e-5,
+                             atol=1e-5)
 
 
 def test_camera_and_projection():

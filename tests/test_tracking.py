@@ -208,8 +208,9 @@ def test_all_anchors_and_zero_threshold_is_pure_flow_advection():
     for t in range(t0, 0, -1):
       expected[q, t - 1] = expected[q, t] + np_bilinear(flows_bwd[t],
                                                         *expected[q, t])
-  for source in ('render', 'weights'):
-    out, occluded = track(g, queries, top_k=n, tau_vis=0.0, beta=0.0,
+  # The paper's reduction holds for any beta (the default included).
+  for source, beta in (('render', 0.0), ('weights', 0.0), ('render', 0.3)):
+    out, occluded = track(g, queries, top_k=n, tau_vis=0.0, beta=beta,
                           flow_source=source)
     np.testing.assert_allclose(out, expected, atol=1e-3)
     inside = ((expected >= 0) & (expected <= SIZE)).all(-1)

@@ -130,6 +130,7 @@ def test_optimizer_schedule_and_decay_mask():
                   'norm': {'scale': False}, 'embed': True}
 
 
+@pytest.mark.slow
 def test_same_update_on_1_and_4_devices():
   config = tiny_config()
   model = models.create_model(config.model_name, config.model)

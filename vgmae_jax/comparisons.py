@@ -318,11 +318,14 @@ def main(argv: Sequence[str]) -> None:
 
 
 def _define_flags():
+  """CLI flags (only when run as a script; shared names are reused)."""
   from ml_collections import config_flags  # pylint: disable=g-import-not-at-top
-  config_flags.DEFINE_config_file(
-      'config', None, 'configs/comparisons.py[:quick] (default: built in).',
-      lock_config=True)
-  flags.DEFINE_string('workdir', None, 'Output directory.')
+  if 'config' not in flags.FLAGS:
+    config_flags.DEFINE_config_file(
+        'config', None, 'configs/comparisons.py[:quick] (default: built in).',
+        lock_config=True)
+  if 'workdir' not in flags.FLAGS:
+    flags.DEFINE_string('workdir', None, 'Output directory.')
   flags.DEFINE_bool('quick', False, 'Tiny smoke-test scale (tests).')
   flags.mark_flags_as_required(['workdir'])
 

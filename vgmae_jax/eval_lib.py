@@ -348,3 +348,17 @@ def run_zero_shot_eval(model: Any, params: Any, model_config: Any,
       examples, fns, protocol=protocol, query_mode=query_mode,
       resolution=resolution, window=int(model_config.num_frames),
       max_videos=max_videos, on_video=on_video)
+
+
+_MOVED_TO_EVALUATE = ('output_tag', 'write_metrics', 'format_side_by_side',
+                      'save_predictions', 'draw_overlay', 'save_overlay',
+                      'evaluate_after_training')
+
+
+def __getattr__(name: str):
+  # Output writers live in `vgmae_jax.evaluate`; lazy aliases (PEP 562) keep
+  # `eval_lib.<name>` working for notebooks written against either module.
+  if name in _MOVED_TO_EVALUATE:
+    from vgmae_jax import evaluate  # pylint: disable=g-import-not-at-top
+    return getattr(evaluate, name)
+  raise AttributeError(f'module {__name__!r} has no attribute {name!r}')

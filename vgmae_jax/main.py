@@ -8,14 +8,13 @@ calls `jax.distributed.initialize()` (which reads SLURM, Open MPI, TPU-VM and
 JAX_COORDINATOR_ADDRESS settings itself) when one of those environments says
 there is more than one process; `--multihost=true|false` forces it.
 """
-import os
-
 from absl import app
 from absl import flags
 from absl import logging
 import jax
 from ml_collections import config_flags
 
+from vgmae_jax import sharding
 from vgmae_jax import train
 
 FLAGS = flags.FLAGS
@@ -29,24 +28,11 @@ config_flags.DEFINE_config_file(
 flags.mark_flags_as_required(['config', 'workdir'])
 
 
-def multihost_from_env(env=os.environ) -> bool:
-  """True when the environment describes a job with more than one process."""
-  def count(name):
-    try:
-      return int(env.get(name, '1').split('(')[0])
-    except ValueError:
-      return 1
-  tpu_hosts = env.get('TPU_WORKER_HOSTNAMES', '')
-  return (bool(env.get('JAX_COORDINATOR_ADDRESS'))
-          or count('SLURM_NTASKS') > 1 or count('OMPI_COMM_WORLD_SIZE') > 1
-          or len([h for h in tpu_hosts.split(',') if h]) > 1)
-
-
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f'Unexpected arguments: {argv[1:]}')
   if FLAGS.multihost == 'true' or (FLAGS.multihost == 'auto'
-                                   and multihost_from_env()):
+                                   and sharding.multihost_from_env()):
     jax.distributed.initialize()
   try:  # Keep TensorFlow (data pipeline, summaries) off the accelerators.
     import tensorflow as tf  # pylint: disable=g-import-not-at-top

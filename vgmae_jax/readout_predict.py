@@ -180,9 +180,11 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
 
   'synthetic': eval-split videos 0..num_videos-1 generated at
   eval.synthetic_resolution and resized to eval.resolution for scoring
-  (disjoint seeds from training); 'davis': the TAP-Vid-DAVIS pickle;
-  'kubric': tfds MOVi-E (needs eval.kubric_data_dir via config.data). The
-  list is materialised so several trackers and models see the same examples.
+  (disjoint seeds from training); 'davis' / 'kinetics': the TAP-Vid pickles
+  (eval.davis_path / eval.kinetics_path); 'kubric': tfds MOVi-E from
+  eval.kubric_data_dir, split eval.kubric_split (query_mode 'random' is the
+  reference Kubric protocol). The list is materialised so several trackers
+  and models see the same examples (keep num_videos small for big sets).
   """
   from vgmae_jax.evals import tapvid_datasets  # pylint: disable=g-import-not-at-top
   e = eval_config
@@ -199,9 +201,16 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
     return list(tapvid_datasets.create_synthetic_dataset(videos, mode, res))
   if e.dataset == 'davis':
     examples = tapvid_datasets.create_davis_dataset(e.davis_path, mode, res)
-    return [ex for i, ex in zip(range(num or 10**9), examples)]
-  raise ValueError(f"config.eval.dataset must be 'synthetic' or 'davis' "
-                   f'here, got {e.dataset!r}')
+  elif e.dataset == 'kinetics':
+    examples = tapvid_datasets.create_kinetics_dataset(e.kinetics_path, mode,
+                                                       res)
+  elif e.dataset == 'kubric':
+    examples = tapvid_datasets.create_kubric_dataset(
+        e.kubric_data_dir, e.kubric_split, mode, res, max_videos=num)
+  else:
+    raise ValueError(f'config.eval.dataset: expected synthetic|davis|'
+                     f'kinetics|kubric, got {e.dataset!r}')
+  return [ex for _, ex in zip(range(num or 10**9), examples)]
 
 
 def evaluate_trackers(eval_config: ml_collections.ConfigDict,

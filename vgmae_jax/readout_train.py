@@ -127,7 +127,7 @@ def param_labels(params: Any, mode: str) -> Any:
 
 def create_optimizer(config: ml_collections.ConfigDict
                      ) -> tuple[optax.GradientTransformation, Callable]:
-  """`train.create_optimizer`, with the encoder sent to set_to_zero if frozen."""
+  """`train.create_optimizer`; frozen: the encoder goes to set_to_zero."""
   tx, lr_fn = train.create_optimizer(config)
   if config.mode == 'frozen':
     tx = optax.multi_transform(
@@ -252,6 +252,31 @@ def load_encoder_params(config: ml_collections.ConfigDict) -> Any:
   return jax.device_get(flax.core.unfreeze(params)['encoder'])
 
 
+def load_readout(checkpoint: str, *, step: int = -1
+                 ) -> tuple[ml_collections.ConfigDict, readout.TrackingModel,
+                            Any]:
+  """Restores a trained readout for inference (the evaluator's loader).
+
+  Args:
+    checkpoint: a readout workdir (with checkpoints/) or its checkpoint dir.
+    step: checkpoint step, -1 = newest.
+
+  Returns:
+    (readout config, TrackingModel, params) on one device; use with
+    `predict_readout(model, params, video, query_points)`.
+  """
+  directory = checkpoint
+  if os.path.isdir(os.path.join(checkpoint, 'checkpoints')):
+    directory = os.path.join(checkpoint, 'checkpoints')
+  wanted = None if step < 0 else step
+  with checkpointing.Checkpointer(directory, read_only=True) as ckpt:
+    config = ml_collections.ConfigDict(ckpt.restore_meta(wanted)['config'])
+    mesh = sharding.make_mesh(jax.devices()[:1])
+    model, abstract, _, _ = components(config, mesh)
+    state, _ = ckpt.restore(abstract, wanted)
+  return config, model, state.params
+
+
 def _with_encoder(state, encoder, abstract):
   target = abstract.params['encoder']
   got = jax.tree.map(np.shape, encoder)
@@ -288,7 +313,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   Args:
     config: the readout config (configs/readout.py).
     workdir: checkpoints/, metrics.jsonl, tensorboard/, config.json,
-      final_metrics.json, eval/ (per-video metrics).
+      final_metrics.json, eval_metrics.json (header, means, per video).
     examples: held-out eval examples (default `create_eval_examples`).
     stop_at_step: save and return once this step is reached.
 
@@ -384,10 +409,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   if examples:
     evaluation, row = run_eval(final['step'])
     final.update(row)
-    if is_main:
-      outdir = os.path.join(workdir, 'eval', eval_lib.output_tag(
-          config.eval.dataset, evaluation['header']))
-      eval_lib.write_metrics(outdir, evaluation, {'mode': config.mode})
+    if is_main:  # per-video rows, re-scorable with the header's protocol
+      trainer_utils.write_json(os.path.join(workdir, 'eval_metrics.json'), {
+          'header': {**evaluation['header'], 'dataset': config.eval.dataset,
+                     'mode': config.mode, 'step': final['step']},
+          'means': evaluation['means'], 'per_video': evaluation['rows']})
   if is_main:
     trainer_utils.write_json(os.path.join(workdir, 'final_metrics.json'),
                              final)
@@ -428,12 +454,14 @@ def sweep_lrs(config: ml_collections.ConfigDict, workdir: str,
 
 
 def _define_flags():
-  """CLI flags (defined only when run as a script, so importing this module
-  next to another entry point never clashes on --config)."""
-  config_flags.DEFINE_config_file(
-      'config', None, 'Readout config (configs/readout.py).',
-      lock_config=True)
-  flags.DEFINE_string('workdir', None, 'Run directory.')
+  """CLI flags, defined only when run as a script (importing this module
+  next to another entry point never clashes; shared names are reused)."""
+  if 'config' not in flags.FLAGS:
+    config_flags.DEFINE_config_file(
+        'config', None, 'Readout config (configs/readout.py).',
+        lock_config=True)
+  if 'workdir' not in flags.FLAGS:
+    flags.DEFINE_string('workdir', None, 'Run directory.')
   flags.DEFINE_bool('sweep', False,
                     'Run config.sweep_lrs and report the best.')
   flags.mark_flags_as_required(['config', 'workdir'])

@@ -7,6 +7,7 @@ replicated. The same code runs on 1 CPU, on N forced CPU devices
 (`XLA_FLAGS=--xla_force_host_platform_device_count=N`) and on multi-host
 GPU/TPU. FSDP can be added later by changing only `state_shardings`.
 """
+import os
 from typing import Any, Mapping, Sequence
 
 import jax
@@ -107,6 +108,27 @@ def shard_batch(local_batch: Mapping[str, Any],
   sharding = data_sharding(mesh)
   return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v))
           for k, v in local_batch.items()}
+
+
+def multihost_from_env(env: Mapping[str, str] | None = None) -> bool:
+  """True when the environment describes a job with more than one process.
+
+  Looks at `JAX_COORDINATOR_ADDRESS`, `SLURM_NTASKS` (e.g. '8' or '2(x4)'),
+  `OMPI_COMM_WORLD_SIZE` and `TPU_WORKER_HOSTNAMES` (comma list). Used by
+  `vgmae_jax.main --multihost=auto` to decide on
+  `jax.distributed.initialize()`.
+  """
+  env = os.environ if env is None else env
+
+  def count(name):
+    try:
+      return int(env.get(name, '1').split('(')[0])
+    except ValueError:
+      return 1
+  tpu_hosts = [h for h in env.get('TPU_WORKER_HOSTNAMES', '').split(',') if h]
+  return (bool(env.get('JAX_COORDINATOR_ADDRESS'))
+          or count('SLURM_NTASKS') > 1 or count('OMPI_COMM_WORLD_SIZE') > 1
+          or len(tpu_hosts) > 1)
 
 
 def describe(mesh: jax.sharding.Mesh) -> str:

@@ -132,8 +132,10 @@ def abstract_train_state(config: ml_collections.ConfigDict,
   Nothing is allocated (`jax.eval_shape`); used as the restore target and
   for compiled cost analysis.
   """
-  model = model or models.create_model(config.model_name, config.model)
-  tx = tx or create_optimizer(config)[0]
+  if model is None:
+    model = models.create_model(config.model_name, config.model)
+  if tx is None:
+    tx = create_optimizer(config)[0]
   init = functools.partial(_init_fn, model=model, tx=tx,
                            video_shape=_video_shape(config))
   abstract = jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
@@ -161,8 +163,10 @@ def create_train_state(config: ml_collections.ConfigDict, rng: jax.Array,
   Returns:
     TrainState with step 0.
   """
-  model = model or models.create_model(config.model_name, config.model)
-  tx = tx or create_optimizer(config)[0]
+  if model is None:
+    model = models.create_model(config.model_name, config.model)
+  if tx is None:
+    tx = create_optimizer(config)[0]
   init = functools.partial(_init_fn, model=model, tx=tx,
                            video_shape=_video_shape(config))
   abstract = jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))

@@ -265,7 +265,9 @@ class _KubricIterator:
         split=split, shuffle_files=True,
         read_config=tfds.ReadConfig(shuffle_seed=self._seed),
         decoders=tfds.decode.PartialDecoding(dict(kubric.TRACK_FEATURES)))
-    ds = ds.shuffle(64, seed=self._seed).repeat().skip(skip)
+    # Decoded MOVi-E examples are ~30 MB each: a small buffer on top of the
+    # seeded file shuffle.
+    ds = ds.shuffle(16, seed=self._seed).repeat().skip(skip)
     for index, ex in enumerate(tfds.as_numpy(ds), start=skip):
       tracks = kubric.compute_tracks(
           ex, d.kubric_candidate_tracks,

@@ -1,3 +1,17 @@
+# Copyright 2026 The vgmae_jax Authors.
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
 """Tiled rasteriser with a recomputing `jax.custom_vjp`.
 
 Same math as `dense.py` (conventions in `splat.py` / `docs/renderer.md`);
@@ -13,7 +27,8 @@ tiles, culling and lists are in `tiles.py`.
   saved for the backward pass.
 * Backward: walks the same lists front to back again, recomputing alpha, T
   and the stop chunk by chunk (bit-identical to the forward), with
-    dL/dalpha_i = T_i g.c_i - (g.(acc - prefix_i) + g_T T_final) / (1 - alpha_i),
+    dL/dalpha_i = T_i g.c_i
+                  - (g.(acc - prefix_i) + g_T T_final) / (1 - alpha_i),
   prefix_i = sum_{j <= i} w_j c_j, g = dL/dacc, g_T = dL/dT_final, so it
   needs no per-pair storage: memory does not scale with Gaussians x pixels.
   Per-pair gradients are reduced over the tile's pixels and scatter-added

@@ -1,3 +1,17 @@
+# Copyright 2026 The vgmae_jax Authors.
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
 """Public entry points: `render` and `contribution_weights`.
 
 Conventions (also in `docs/renderer.md`; projection details in `camera.py`):
@@ -18,8 +32,8 @@ Conventions (also in `docs/renderer.md`; projection details in `camera.py`):
 
 `render` runs the tiled custom-VJP renderer (`raster.py`, `tiles.py`) by
 default and the dense plain-autodiff one (`dense.py`) with `method='dense'`.
-Both are jit-compilable (image size static through the camera) and vmap over leading
-axes of the Gaussian arrays (shared or batched camera).
+Both are jit-compilable (image size static through the camera) and vmap over
+leading axes of the Gaussian arrays (shared or batched camera).
 """
 
 import functools

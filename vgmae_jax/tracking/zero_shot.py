@@ -274,6 +274,8 @@ def track_zero_shot(means: Array,
     top_k: number of anchor Gaussians per query, 1 <= top_k <= N.
     tau_vis: anchor-mass threshold for visibility (>= 0).
     beta: blend of the anchor proposal into flow advection, in [0, 1].
+      With top_k = N and tau_vis = 0 the update is pure flow advection
+      (beta is ignored), as the paper states.
     flow_source: 'render' (the paper: bilinear sample of the rendered flow
       field) or 'weights' (F(p) = sum_i w_i(p) d_i from the compositing
       weights at p: the same quantity without the dense render, see
@@ -312,6 +314,13 @@ def track_zero_shot(means: Array,
     raise ValueError(f'tau_vis must be >= 0, got {tau_vis}')
   if not isinstance(beta, jax.core.Tracer) and not 0 <= float(beta) <= 1:
     raise ValueError(f'beta must be in [0, 1], got {beta}')
+  if (int(top_k) >= num_gaussians and not isinstance(tau_vis, jax.core.Tracer)
+      and float(tau_vis) == 0.0):
+    # The paper: "setting k = n and tau_vis = 0 recovers a pure flow-based
+    # update that ignores occlusions". Its update rule keeps the anchor term
+    # for beta > 0, so the stated reduction is implemented explicitly: with
+    # every Gaussian an anchor and no visibility threshold, p <- p + F(p).
+    beta = 0.0
   if not isinstance(query_points, jax.core.Tracer):
     frames = np.round(np.asarray(query_points, np.float64)[:, 0])
     if frames.size and (frames.min() < 0 or frames.max() > num_frames - 1):
