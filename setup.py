@@ -37,7 +37,7 @@ setuptools.setup(
     name='vgmae_jax',
     version='0.1.0',
     description='Video-GMAE in JAX: masked video autoencoding with moving 3-D Gaussians.',
-    packages=setuptools.find_packages(include=['vgmae_jax', 'vgmae_jax.*']),
+    packages=setuptools.find_packages(include=['vgmae_jax', 'vgmae_jax.*', 'configs']),
     python_requires='>=3.11',
     install_requires=INSTALL_REQUIRES,
     extras_require=EXTRAS,

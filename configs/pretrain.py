@@ -107,19 +107,35 @@ def get_config(arg=None):
   config.track_eval = track
 
   if arg.variant == 'tiny':
+    # CPU-sized choices, each measured (README "What the demo shows"):
+    # 64 Gaussians on a grid (full coverage at step 0, so the tracker starts at
+    # the zero-motion floor), opaque (sigmoid(2) = 0.88), depth kept near 8
+    # (mean_bound_z = 1) so projected motion cannot blow up, x/y bound 10 so
+    # the image border is reachable, static Gaussians at init
+    # (zero_init_delta), no colour deltas (motion must explain change), and a
+    # camera pan in the data so the zero-motion baseline is not trivially
+    # perfect on the static background.
     model.image_size = 64
     model.patch_size = 8
     model.num_frames = 8
-    model.num_gaussians = 128
+    model.num_gaussians = 64
     model.mask_ratio = 0.75
     model.zero_init_delta = True
+    model.mean_init = 'grid'
+    model.mean_bound = 10.0
+    model.mean_bound_z = 1.0
+    model.scale_max = 2.5
+    model.opacity_bias = 2.0
+    model.head_init_scale = 0.05
+    model.delta_color = False
     data.synthetic_resolution = 64
     data.synthetic_num_frames = 24
     data.synthetic_num_train = 256
     data.synthetic_num_eval = 16
+    data.synthetic_camera_pan = True
     config.batch_size = 8
-    config.total_steps = 600
-    config.warmup_steps = 50
+    config.total_steps = 300
+    config.warmup_steps = 30
     config.log_every = 25
     config.checkpoint_every = 200
     config.eval_num_clips = 16

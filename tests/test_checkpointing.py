@@ -29,17 +29,28 @@ def tiny_config(**overrides):
   return config
 
 
+@pytest.fixture(scope='module')
+def states():
+  """{num_devices: (config, mesh, state)} for 1- and 4-device meshes."""
+  config = tiny_config()
+  out = {}
+  for n in (1, 4):
+    mesh = sharding.make_mesh(jax.devices()[:n])
+    out[n] = (config, mesh, train.create_train_state(
+        config, jax.random.PRNGKey(3), mesh))
+  return out
+
+
 def _assert_trees_equal(a, b):
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 @pytest.mark.parametrize('write_devices,read_devices', [(4, 1), (1, 4)])
-def test_restore_on_other_device_count(tmp_path, write_devices, read_devices):
-  config = tiny_config()
-  mesh_w = sharding.make_mesh(jax.devices()[:write_devices])
-  mesh_r = sharding.make_mesh(jax.devices()[:read_devices])
-  state = train.create_train_state(config, jax.random.PRNGKey(3), mesh_w)
+def test_restore_on_other_device_count(tmp_path, states, write_devices,
+                                      read_devices):
+  config, _, state = states[write_devices]
+  mesh_r = states[read_devices][1]
   with checkpointing.Checkpointer(str(tmp_path / 'ckpt'), keep=2) as ckpt:
     assert ckpt.save(5, state, config=config, data_position=5)
   with checkpointing.Checkpointer(str(tmp_path / 'ckpt'),
@@ -49,6 +60,7 @@ def test_restore_on_other_device_count(tmp_path, write_devices, read_devices):
     restored, meta = ckpt.restore(abstract)
   assert meta['data']['start_step'] == 5
   assert meta['config']['model']['num_gaussians'] == 8
+  assert meta['config']['total_steps'] == config.total_steps
   assert meta['metadata']['num_devices'] == jax.device_count()
   _assert_trees_equal(state, restored)
   for leaf in jax.tree.leaves(restored):
@@ -56,10 +68,8 @@ def test_restore_on_other_device_count(tmp_path, write_devices, read_devices):
     assert leaf.sharding.is_fully_replicated
 
 
-def test_keep_last_n_and_restore_step(tmp_path):
-  config = tiny_config()
-  mesh = sharding.make_mesh(jax.devices()[:1])
-  state = train.create_train_state(config, jax.random.PRNGKey(0), mesh)
+def test_keep_last_n_and_restore_step(tmp_path, states):
+  config, mesh, state = states[1]
   with checkpointing.Checkpointer(str(tmp_path), keep=2) as ckpt:
     for step in (1, 2, 3):
       ckpt.save(step, state.replace(step=state.step + step), config=config)
@@ -72,10 +82,8 @@ def test_keep_last_n_and_restore_step(tmp_path):
   assert sorted(os.listdir(tmp_path)) == ['2', '3']
 
 
-def test_npz_roundtrip_and_init_from(tmp_path):
-  config = tiny_config()
-  mesh = sharding.make_mesh(jax.devices()[:2])
-  state = train.create_train_state(config, jax.random.PRNGKey(1), mesh)
+def test_npz_roundtrip_and_init_from(tmp_path, states):
+  config, mesh, state = states[4]
   path = str(tmp_path / 'params.npz')
   checkpointing.export_npz(state.params, path)
   loaded = checkpointing.load_npz(path)

@@ -144,6 +144,7 @@ class Runner:
     """Zero-shot tracker + zero-motion means (tapvid protocol)."""
     run = self.pretrain(pre_name, pre)
     start = time.time()
+    print(f'== zero-shot tracking with {pre_name}', flush=True)
     cfg, model, params = eval_lib.load_model(run['workdir'])
     evaluation = eval_lib.run_zero_shot_eval(
         model, params, cfg.model, self.examples, protocol='tapvid',

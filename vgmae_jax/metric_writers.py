@@ -44,7 +44,10 @@ def format_train_line(step: int, total_steps: int,
                       row: Mapping[str, Any]) -> str:
   """The readable stdout line for one logging step."""
   def get(key, fmt):
-    return format(row[key], fmt) if key in row else '-'
+    value = row.get(key)
+    if value is None or not math.isfinite(float(value)):
+      return '-'
+    return format(value, fmt)
   return (f'step {step:>6d}/{total_steps} | loss {get("loss", ".4f")} | '
           f'psnr {get("psnr", ".2f")} dB (floor {get("psnr_floor", ".2f")}) | '
           f'lr {get("lr", ".2e")} | grad {get("l2_grads", ".3f")} | '

@@ -57,6 +57,8 @@ class StepTimer:
   def mark_start(self, step: int) -> None:
     """Call once the first step (compilation) of this run has finished."""
     self._t, self._step = time.time(), step
+    logging.info('First step of this run (compile + run) took %.1f s.',
+                 self._t - self._start_time)
 
   def rates(self, step: int, batch_size: int) -> dict[str, float]:
     """{'steps_per_s', 'examples_per_s', 'eta_s'} since the last call."""

@@ -19,9 +19,6 @@ Files:
     sizes, so odd heights/widths are padded by one replicated edge pixel.
   * `.gif`: same ffmpeg, one palette per clip, looping forever.
   * `.png`: Pillow.
-
-`show_video` wraps `mediapy.show_video` (scrubbable player in notebooks) and
-points mediapy at the bundled ffmpeg when none is on `PATH`.
 """
 import os
 import pathlib
