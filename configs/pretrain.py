@@ -47,6 +47,7 @@ def get_config(arg=None):
   model.mean_init = 'none'             # 'none' | 'grid' (start tiling the view)
   model.mean_init_extent = 1.0         # grid half-extent / view half-width
   model.head_init_scale = 1.0          # variance scale of the frame-0 head init
+  model.decoder_pos_embed = False      # fixed sin-cos (x, y, t) on decoder tokens
   model.delta_mean_bound = 0.5         # delta = delta_mean_bound * tanh
   model.scale_min = 0.0                # scale = min + (max-min) * sigmoid
   model.scale_max = 1.0                # world units
@@ -128,6 +129,7 @@ def get_config(arg=None):
     model.opacity_bias = 2.0
     model.head_init_scale = 0.05
     model.delta_color = False
+    model.decoder_pos_embed = True
     data.synthetic_resolution = 64
     data.synthetic_num_frames = 24
     data.synthetic_num_train = 256

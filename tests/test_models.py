@@ -16,6 +16,7 @@ import pytest
 from configs import pretrain
 from vgmae_jax import losses
 from vgmae_jax import models
+from vgmae_jax import render
 from vgmae_jax.models import gaussians as gaussians_lib
 from vgmae_jax.models import pixel_mae
 from vgmae_jax.models import vgmae
@@ -29,6 +30,10 @@ def tiny_config(**overrides) -> ml_collections.ConfigDict:
   cfg = ml_collections.ConfigDict(pretrain.get_config('tiny').model.to_dict())
   cfg.update(image_size=S, patch_size=P, num_frames=T, num_gaussians=N,
              mask_ratio=0.75, zero_init_delta=False)
+  # The paper's decoder (the tiny demo's CPU choices are tested separately).
+  cfg.update(mean_init='none', delta_color=True, decoder_pos_embed=False,
+             mean_bound=5.0, mean_bound_z=5.0, head_init_scale=1.0,
+             opacity_bias=0.0, scale_max=1.0)
   cfg.update(overrides)
   return cfg
 
@@ -384,3 +389,32 @@ def test_bad_names_raise():
     model.init(jax.random.key(0), jnp.zeros((1, 4, 128)), method=model.decode)
   with pytest.raises(ValueError, match='mask'):
     vit.masking_from_mask(np.array([[True, False], [True, True]]))
+
+
+def test_grid_init_tiles_the_view_and_pos_embed_matches_patches():
+  """mean_init='grid' starts Gaussians on a grid over the whole image, and
+  decoder_pos_embed gives each query the embedding of the patch it starts on."""
+  cfg = tiny_config(mean_init='grid', mean_bound=10.0, mean_bound_z=1.0,
+                    head_init_scale=1e-4, decoder_pos_embed=True,
+                    num_gaussians=L)
+  model = models.create_model('vgmae', cfg)
+  video = random_video()
+  params = model.init({'params': jax.random.key(0),
+                       'masking': jax.random.key(1)}, video, train=False)
+  _, aux = model.apply(params, video, train=False,
+                       rngs={'masking': jax.random.key(2)})
+  cam = vgmae.make_camera(cfg)
+  uv, depth = render.project_points(aux['gaussians']['means'][0, 0], cam)
+  uv = np.asarray(uv)
+  side = S // P
+  expected = (np.stack(np.meshgrid(np.arange(side), np.arange(side),
+                                   indexing='xy'), -1).reshape(-1, 2)
+              + 0.5) * P                      # patch centres (x, y)
+  np.testing.assert_allclose(uv, expected, atol=0.05 * P)
+  np.testing.assert_allclose(np.asarray(depth), cfg.camera_tz, atol=0.05)
+  token_pos, query_pos = vgmae.decoder_position_embeddings(cfg, 128)
+  sim = query_pos[:L] @ token_pos[:L].T
+  np.testing.assert_array_equal(np.argmax(sim, 1), np.arange(L))
+  # Frame t's queries match frame t's patches best.
+  sim_t = query_pos[L:2 * L] @ token_pos.T
+  assert np.all(np.argmax(sim_t, 1) // L == 1)

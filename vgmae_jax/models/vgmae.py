@@ -161,16 +161,35 @@ class Model(nn.Module):
     b = tokens.shape[0]
     return tokens.reshape(b, self.config.num_frames, self.tokens_per_frame, -1)
 
-  def decode(self, visible: jax.Array, *, train: bool = False) -> tuple[
-      dict[str, jax.Array], jax.Array]:
-    """Encoder tokens [B, K, D] -> (gaussians G, delta_means [B,T-1,N,3])."""
+  def decode(self, visible: jax.Array, *, train: bool = False,
+             keep_idx: Optional[jax.Array] = None) -> tuple[
+                 dict[str, jax.Array], jax.Array]:
+    """Encoder tokens [B, K, D] -> (gaussians G, delta_means [B,T-1,N,3]).
+
+    Args:
+      visible: float [B, K, D] encoder outputs of the visible tokens.
+      train: enables dropout.
+      keep_idx: int [B, K] indices of those tokens among the T*L tokens; only
+        used with `decoder_pos_embed` (None = all T*L tokens in order).
+    """
     cfg = self.config
     t, n = cfg.num_frames, cfg.num_gaussians
     b, k = visible.shape[:2]
     queries = self.mask_token + self.query_embed          # [T*n, dec]
+    tokens = self.decoder_embed(visible)
+    if cfg.decoder_pos_embed:
+      token_pos, query_pos = decoder_position_embeddings(
+          cfg, tokens.shape[-1])
+      if keep_idx is None:
+        if k != token_pos.shape[0]:
+          raise ValueError(f'keep_idx: needed for {k} of '
+                           f'{token_pos.shape[0]} tokens')
+        tokens = tokens + token_pos[None]
+      else:
+        tokens = tokens + jnp.asarray(token_pos)[keep_idx]
+      queries = queries + query_pos
     x = jnp.concatenate([
-        self.decoder_embed(visible),
-        jnp.broadcast_to(queries[None], (b,) + queries.shape)], 1)
+        tokens, jnp.broadcast_to(queries[None], (b,) + queries.shape)], 1)
     mask = (jnp.asarray(causal_mask(k, t, n)) if cfg.causal_decoder
             else None)
     x = self.decoder(x, mask, train=train)[:, k:].reshape(b, t, n, -1)
@@ -218,7 +237,8 @@ class Model(nn.Module):
              if vit.num_visible(num_tokens, ratio) < num_tokens else None)
       keep_idx, mask, _ = vit.random_masking(rng, b, num_tokens, ratio)
     visible = self.encoder(video, keep_idx, train=train)
-    gaussians, delta_means = self.decode(visible, train=train)
+    gaussians, delta_means = self.decode(visible, train=train,
+                                         keep_idx=keep_idx)
     rendered = render_video(
         gaussians, make_camera(cfg), background_color(cfg.background),
         **render_options(cfg))
@@ -254,6 +274,54 @@ def initial_mean_offset(model_config: Any) -> Optional[np.ndarray]:
   return gaussians_lib.grid_mean_offset(
       model_config.num_gaussians, mean_bound=mean_bounds(model_config),
       half_extent=float(half) * model_config.mean_init_extent)
+
+
+def decoder_position_embeddings(model_config: Any, dim: int) -> tuple[
+    np.ndarray, np.ndarray]:
+  """Fixed decoder position embeddings for `decoder_pos_embed`.
+
+  The first 3/4 of the channels encode the image position in patch units
+  (half rows, half columns, sin-cos), the last 1/4 the frame index. Patch
+  tokens use their patch centre; query tokens use the image position of their
+  Gaussian's initial grid cell (`mean_init='grid'`; without a grid only the
+  frame part is set). Queries and the patches they start on thus share an
+  embedding, which lets the decoder's attention find a Gaussian's patch.
+
+  Returns:
+    (tokens float32 [T*L, dim], queries float32 [T*n, dim]).
+  """
+  t, n = model_config.num_frames, model_config.num_gaussians
+  p, s = model_config.patch_size, model_config.image_size
+  side = s // p
+  d_time = (dim // 4) // 2 * 2
+  d_axis = ((dim - d_time) // 2) // 2 * 2
+  d_time = dim - 2 * d_axis
+
+  def embed(rows, cols, frames):
+    return np.concatenate([vit.sincos_at(rows, d_axis),
+                           vit.sincos_at(cols, d_axis),
+                           vit.sincos_at(frames, d_time)], 1)
+
+  rows, cols = np.meshgrid(np.arange(side) + 0.5, np.arange(side) + 0.5,
+                           indexing='ij')
+  frames = np.repeat(np.arange(t), side * side)
+  token_pos = embed(np.tile(rows.reshape(-1), t), np.tile(cols.reshape(-1), t),
+                    frames)
+  offset = initial_mean_offset(model_config)
+  if offset is None:
+    q_rows = q_cols = np.zeros(t * n)
+    query_pos = embed(q_rows, q_cols, np.repeat(np.arange(t), n))
+    query_pos[:, :2 * d_axis] = 0.
+  else:
+    cam = make_camera(model_config)
+    bounds = np.asarray(mean_bounds(model_config))
+    xyz = bounds * np.tanh(offset)                         # [n, 3] at init
+    z = xyz[:, 2] + float(cam.translation[2])
+    u = float(cam.fx) * xyz[:, 0] / z + float(cam.cx)
+    v = float(cam.fy) * xyz[:, 1] / z + float(cam.cy)
+    query_pos = embed(np.tile(v / p, t), np.tile(u / p, t),
+                      np.repeat(np.arange(t), n))
+  return token_pos.astype(np.float32), query_pos.astype(np.float32)
 
 
 def render_options(model_config: Any) -> dict[str, Any]:

@@ -88,6 +88,16 @@ def sincos_1d(length: int, dim: int,
   return np.concatenate([np.sin(angles), np.cos(angles)], 1).astype(np.float32)
 
 
+def sincos_at(positions: Any, dim: int,
+              temperature: float = 10_000.) -> np.ndarray:
+  """`sincos_1d` at real-valued positions: float32 [M, dim] (dim even)."""
+  if dim % 2:
+    raise ValueError(f'dim: expected an even width, got {dim}')
+  omega = 1. / temperature**(np.arange(dim // 2, dtype=np.float64) / (dim // 2))
+  angles = np.asarray(positions, np.float64).reshape(-1)[:, None] * omega[None]
+  return np.concatenate([np.sin(angles), np.cos(angles)], 1).astype(np.float32)
+
+
 def sincos_2d(height: int, width: int, dim: int,
               temperature: float = 10_000.) -> np.ndarray:
   """Fixed 2-D sin-cos embedding (MAE), float32 [height * width, dim].
