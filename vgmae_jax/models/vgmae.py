@@ -313,12 +313,14 @@ def decoder_position_embeddings(model_config: Any, dim: int) -> tuple[
     query_pos = embed(q_rows, q_cols, np.repeat(np.arange(t), n))
     query_pos[:, :2 * d_axis] = 0.
   else:
-    cam = make_camera(model_config)
+    # The default camera in numpy (this runs at trace time): fx = fy =
+    # S / (2 tan(fov / 2)), principal point S / 2, R = I, t = (0, 0, t_z).
+    focal = s / (2 * np.tan(np.deg2rad(model_config.camera_fov_deg) / 2))
     bounds = np.asarray(mean_bounds(model_config))
     xyz = bounds * np.tanh(offset)                         # [n, 3] at init
-    z = xyz[:, 2] + float(cam.translation[2])
-    u = float(cam.fx) * xyz[:, 0] / z + float(cam.cx)
-    v = float(cam.fy) * xyz[:, 1] / z + float(cam.cy)
+    z = xyz[:, 2] + model_config.camera_tz
+    u = focal * xyz[:, 0] / z + s / 2
+    v = focal * xyz[:, 1] / z + s / 2
     query_pos = embed(np.tile(v / p, t), np.tile(u / p, t),
                       np.repeat(np.arange(t), n))
   return token_pos.astype(np.float32), query_pos.astype(np.float32)
