@@ -4,7 +4,7 @@ Config argument (big_vision style, all optional):
   dataset     synthetic | davis | kinetics | kubric          (synthetic)
   protocol    tapvid | paper                                 (tapvid)
   query_mode  strided | first (kubric also: random)          (strided)
-  tracker     comma list of zero_shot, zero_motion           (both)
+  tracker     comma list of zero_shot, zero_motion, readout  (zero_shot,zero_motion)
   runlocal    2 videos, for smoke tests
 
 Examples:
@@ -48,6 +48,7 @@ def get_config(arg=None):
   # checkpoints/), or a flat .npz of params (checkpointing.export_npz).
   config.checkpoint = ''
   config.checkpoint_step = -1          # -1 = newest (checkpoint dirs only)
+  config.readout_checkpoint = ''       # readout_train workdir (tracker 'readout')
   # Pretraining config ('configs/pretrain.py:tiny') that builds the model
   # when the checkpoint carries none (.npz), or to override the stored one.
   config.pretrain_config = ''

@@ -294,3 +294,21 @@ def test_evaluate_after_training_hook(tmp_path):
                       'track_eval/zero_motion/average_jaccard'}
   assert (tmp_path / 'track_eval' / 'synthetic_tapvid_strided_256x256' /
           'metrics.json').is_file()
+
+
+def test_importing_evaluate_next_to_main_defines_no_clashing_flags():
+  """The trainer's post-training hook imports vgmae_jax.evaluate inside
+  vgmae_jax.main's absl program; both must not define --config/--workdir."""
+  import subprocess  # pylint: disable=g-import-not-at-top
+  import sys  # pylint: disable=g-import-not-at-top
+  code = ('import vgmae_jax.main, vgmae_jax.evaluate, vgmae_jax.eval_lib as e;'
+          'assert callable(e.evaluate_after_training)')
+  subprocess.run([sys.executable, '-c', code], check=True,
+                 cwd=str(__import__('pathlib').Path(__file__).parents[1]))
+
+
+def test_readout_tracker_needs_its_checkpoint(tmp_path):
+  config = eval_tapvid.get_config('dataset=synthetic')
+  config.trackers = 'zero_motion,readout'
+  with pytest.raises(ValueError, match='readout_checkpoint'):
+    evaluate.evaluate(config, str(tmp_path))

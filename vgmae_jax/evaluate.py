@@ -40,10 +40,18 @@ from vgmae_jax import models
 # Re-exported for the trainer and notebooks.
 run_zero_shot_eval = eval_lib.run_zero_shot_eval
 
-_CONFIG = config_flags.DEFINE_config_file(
-    'config', None, 'Evaluation config (configs/eval_tapvid.py).',
-    lock_config=True)
-_WORKDIR = flags.DEFINE_string('workdir', None, 'Output directory.')
+_FLAGS = {}
+
+
+def define_flags() -> None:
+  """Defines --config and --workdir (only when run as the CLI, so importing
+  this module next to another absl program, e.g. vgmae_jax.main, is safe)."""
+  if not _FLAGS:
+    _FLAGS['config'] = config_flags.DEFINE_config_file(
+        'config', None, 'Evaluation config (configs/eval_tapvid.py).',
+        lock_config=True)
+    _FLAGS['workdir'] = flags.DEFINE_string('workdir', None,
+                                            'Output directory.')
 
 
 # ------------------------------------------------------------------ outputs
@@ -275,9 +283,22 @@ def evaluate(config, workdir: str) -> dict:
                  model_resolution=int(model_config.image_size),
                  model_window=window)
   trackers = eval_lib.make_trackers(
-      names, predictor=predictor, model_config=model_config,
-      top_k=config.top_k, tau_vis=config.tau_vis, beta=config.beta,
-      flow_source=config.flow_source)
+      [n for n in names if n != 'readout'], predictor=predictor,
+      model_config=model_config, top_k=config.top_k, tau_vis=config.tau_vis,
+      beta=config.beta, flow_source=config.flow_source)
+  if 'readout' in names:
+    # The frozen / finetuned cross-attention readout (issue 5), chained over
+    # windows exactly like the zero-shot tracker.
+    from vgmae_jax import readout_predict  # pylint: disable=g-import-not-at-top
+    if not config.readout_checkpoint:
+      raise ValueError("tracker 'readout' needs --config.readout_checkpoint "
+                       '(a readout_train workdir or checkpoint dir)')
+    _, ro_model, ro_params = readout_predict.load_readout(
+        config.readout_checkpoint)
+    trackers['readout'] = readout_predict.make_readout_tracker(
+        ro_model, ro_params)
+    extra['readout_checkpoint'] = config.readout_checkpoint
+    trackers = {n: trackers[n] for n in names}
   tag_holder = {}
 
   def on_video(index, example, results):
@@ -315,9 +336,10 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError('Too many command-line arguments.')
   logging.info('JAX devices: %s', jax.devices())
-  evaluate(_CONFIG.value, _WORKDIR.value)
+  evaluate(_FLAGS['config'].value, _FLAGS['workdir'].value)
 
 
 if __name__ == '__main__':
+  define_flags()
   flags.mark_flags_as_required(['config', 'workdir'])
   app.run(main)
