@@ -255,6 +255,7 @@ def test_train_and_evaluate_synthetic(tmp_path):
   eval_rows = [r for r in rows if 'eval/psnr' in r]
   assert [r['step'] for r in eval_rows] == [1, 2]  # eval_every=1 + final
   assert all(np.isfinite(r['eval/psnr_floor']) for r in eval_rows)
-  for name in ('final_metrics.json', 'training_curve.png', 'config.json'):
+  for name in ('final_metrics.json', 'training_curve.png', 'reconstruction.png',
+               'config.json'):
     assert os.path.exists(os.path.join(workdir, name)), name
   assert os.listdir(os.path.join(workdir, 'tensorboard'))

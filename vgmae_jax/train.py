@@ -373,7 +373,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   Args:
     config: the pretraining config (configs/pretrain.py).
     workdir: run directory: checkpoints/, metrics.jsonl, tensorboard/,
-      final_metrics.json, training_curve.png.
+      final_metrics.json, training_curve.png, reconstruction.png
+      (held-out inputs, masked inputs, renders, errors).
     stop_at_step: if set, save and return once `state.step` reaches it (as
       on preemption; a later call resumes). For time-limited jobs and tests.
     preemption: a `checkpointing.PreemptionWatcher` (default: a new one
@@ -471,5 +472,11 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher):
                                final)
     metric_writers.plot_training_curve(
         writer.jsonl_path, os.path.join(workdir, 'training_curve.png'))
+    try:
+      trainer_utils.save_reconstruction_png(
+          model, jax.device_get(state.params), eval_clips,
+          os.path.join(workdir, 'reconstruction.png'), rng=eval_rng)
+    except Exception:  # pylint: disable=broad-except
+      logging.exception('Could not draw reconstruction.png.')
   writer.close()
   return state

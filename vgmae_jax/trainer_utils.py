@@ -13,6 +13,7 @@ from typing import Any, Callable, Mapping, Sequence
 from absl import logging
 import flax
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from vgmae_jax import checkpointing
@@ -275,3 +276,36 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
     if config.eval_every and step % config.eval_every == 0 and step != total:
       run_eval(step, state.params)
   return state, last_row, False
+
+
+def save_reconstruction_png(model: Any, params: Any, clips: np.ndarray,
+                            path: str, *, rng: jax.Array,
+                            num_clips: int = 2) -> None:
+  """Writes held-out input frames next to their masked input and renders.
+
+  Args:
+    model: the pretraining model (vgmae: `out['render']`; other models are
+      skipped).
+    params: its params (replicated or host-local).
+    clips: float32 [n, T, S, S, 3] in [0, 1] held-out clips.
+    path: output PNG.
+    rng: masking key (the training mask ratio is used, as in eval).
+    num_clips: how many clips (rows of panels) to draw.
+  """
+  # pylint: disable-next=g-import-not-at-top
+  from vgmae_jax import viz
+  video = jnp.asarray(clips[:num_clips])
+  out, aux = jax.jit(lambda p, v: model.apply(
+      {'params': p}, v, train=False, rngs={'masking': rng}))(params, video)
+  if 'render' not in out:
+    logging.info('No render to draw for this model; skipping %s.', path)
+    return
+  renders = np.clip(np.asarray(jax.device_get(out['render'])), 0., 1.)
+  mask = np.asarray(jax.device_get(aux['mask']))
+  side = clips.shape[2] // model.config.patch_size
+  panels = []
+  for i in range(renders.shape[0]):
+    masked = viz.mask_video(clips[i], mask[i], grid=(clips.shape[1], side,
+                                                     side))
+    panels.append(viz.renders_vs_inputs(clips[i], renders[i], masked=masked))
+  viz.save_png(viz.upscale(viz.image_grid([[p] for p in panels]), 3), path)
