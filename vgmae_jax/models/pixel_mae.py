@@ -15,7 +15,6 @@ from typing import Any, Optional
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from vgmae_jax.models import vit
 
@@ -103,18 +102,9 @@ class Model(nn.Module):
     vit.check_video(video, cfg.num_frames, cfg.image_size)
     b = video.shape[0]
     num_tokens = cfg.num_frames * self.tokens_per_frame
-    if mask is not None:
-      mask = np.asarray(mask)
-      if mask.shape != (b, num_tokens):
-        raise ValueError(
-            f'mask: expected bool [{b}, {num_tokens}], got {mask.shape}')
-      keep_idx, mask, ids_restore = vit.masking_from_mask(mask)
-    else:
-      ratio = cfg.mask_ratio if mask_ratio is None else mask_ratio
-      rng = (self.make_rng('masking')
-             if vit.num_visible(num_tokens, ratio) < num_tokens else None)
-      keep_idx, mask, ids_restore = vit.random_masking(
-          rng, b, num_tokens, ratio)
+    keep_idx, mask, ids_restore = vit.select_tokens(
+        self, b, num_tokens, mask=mask,
+        mask_ratio=cfg.mask_ratio if mask_ratio is None else mask_ratio)
     visible = self.encoder(video, keep_idx, train=train)
     x = self.decoder_embed(visible)                        # [B, K, dec]
     k, dec = x.shape[1:]

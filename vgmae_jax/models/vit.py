@@ -183,6 +183,35 @@ def masking_from_shuffle(ids_shuffle: jax.Array, keep: int):
   return ids_shuffle[:, :keep], mask, ids_restore
 
 
+def select_tokens(module: nn.Module, batch_size: int, num_tokens: int, *,
+                  mask_ratio: float, mask: Optional[Any] = None):
+  """The visible-token selection shared by the pretraining models.
+
+  Args:
+    module: the calling flax module (its 'masking' rng stream is used for
+      random masking when some tokens are hidden).
+    batch_size: B.
+    num_tokens: N = T * L.
+    mask_ratio: fraction hidden when `mask` is None.
+    mask: optional concrete bool [B, N] (True = hidden, same count per row).
+
+  Returns:
+    (keep_idx int32 [B, K], mask bool [B, N], ids_restore int32 [B, N]).
+
+  Raises:
+    ValueError: if `mask` is not [B, N].
+  """
+  if mask is not None:
+    mask = np.asarray(mask)
+    if mask.shape != (batch_size, num_tokens):
+      raise ValueError(
+          f'mask: expected bool [{batch_size}, {num_tokens}], got {mask.shape}')
+    return masking_from_mask(mask)
+  rng = (module.make_rng('masking')
+         if num_visible(num_tokens, mask_ratio) < num_tokens else None)
+  return random_masking(rng, batch_size, num_tokens, mask_ratio)
+
+
 def masking_from_mask(mask: Any):
   """Masking tuple from a given bool mask [B, N] (True = hidden).
 
