@@ -46,60 +46,8 @@ def _jitted(model: readout.TrackingModel):
   return encode, decode
 
 
-def chain_windows(num_frames: int, window: int, query_t: np.ndarray,
-                  query_xy: np.ndarray,
-                  run: Callable[[int, np.ndarray, np.ndarray],
-                                tuple[np.ndarray, np.ndarray]]
-                  ) -> tuple[np.ndarray, np.ndarray]:
-  """Chains per-window tracking over a whole video (module docstring).
-
-  Args:
-    num_frames: T.
-    window: k >= 2.
-    query_t: int [Q] query frames in [0, T).
-    query_xy: float [Q, 2] (x, y) query positions (any pixel units).
-    run: run(w, local_t [Q], xy [Q, 2]) -> (tracks [Q, k, 2], occluded
-      [Q, k]) for window index w (frames starts[w] .. starts[w] + k - 1).
-
-  Returns:
-    (tracks [Q, T, 2] in the units of query_xy, occluded bool [Q, T]).
-  """
-  starts = windows.window_starts(num_frames, window)
-  ends = [min(s + window, num_frames) - 1 for s in starts]
-  num_q = len(query_t)
-  tracks = np.zeros((num_q, num_frames, 2), np.float32)
-  occluded = np.ones((num_q, num_frames), bool)
-  if not num_q:
-    return tracks, occluded
-  home = np.searchsorted(np.asarray(starts), query_t, side='right') - 1
-  rows = np.arange(num_q)
-
-  def assign(w, mask, first, last, tr, oc):
-    if last < first or not mask.any():
-      return
-    frame_ids = np.arange(first, last + 1)
-    sel = rows[mask]
-    tracks[np.ix_(sel, frame_ids)] = tr[np.ix_(sel, frame_ids - starts[w])]
-    occluded[np.ix_(sel, frame_ids)] = oc[np.ix_(sel, frame_ids - starts[w])]
-
-  for w in range(len(starts)):  # home windows and forward chains
-    is_home, is_next = home == w, home < w
-    if not (is_home | is_next).any():
-      continue
-    handover = ends[w - 1] if w > 0 else 0
-    local_t = np.where(is_home, query_t - starts[w], handover - starts[w])
-    xy = np.where(is_home[:, None], query_xy, tracks[:, handover])
-    tr, oc = run(w, local_t, xy)
-    assign(w, is_home, starts[w], ends[w], tr, oc)
-    assign(w, is_next, handover + 1, ends[w], tr, oc)
-  for w in range(len(starts) - 2, -1, -1):  # backward chains
-    is_prev = home > w
-    if not is_prev.any():
-      continue
-    handover = starts[w + 1]
-    tr, oc = run(w, np.full(num_q, handover - starts[w]), tracks[:, handover])
-    assign(w, is_prev, starts[w], handover - 1, tr, oc)
-  return tracks, occluded
+# The generic chaining lives with the zero-shot tracker's windows.
+chain_windows = windows.chain_windows
 
 
 def predict_readout(model: readout.TrackingModel, params: Any, video: Any,

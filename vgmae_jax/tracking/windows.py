@@ -127,6 +127,65 @@ def _squeeze_gaussians(gaussians: Mapping[str, Array],
   return out
 
 
+def chain_windows(num_frames: int, window: int, query_t: np.ndarray,
+                  query_xy: np.ndarray,
+                  run: Callable[[int, np.ndarray, np.ndarray],
+                                tuple[np.ndarray, np.ndarray]]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+  """Chains per-window tracking over a whole video (module docstring).
+
+  Shared by the zero-shot tracker (`track_long_video`) and the readout
+  (`readout_predict.predict_readout`).
+
+  Args:
+    num_frames: T.
+    window: k >= 2.
+    query_t: int [Q] query frames in [0, T).
+    query_xy: float [Q, 2] (x, y) query positions (any pixel units).
+    run: run(w, local_t [Q], xy [Q, 2]) -> (tracks [Q, k, 2], occluded
+      [Q, k]) for window index w (frames starts[w] .. starts[w] + k - 1).
+
+  Returns:
+    (tracks [Q, T, 2] in the units of query_xy, occluded bool [Q, T]).
+  """
+  starts = window_starts(num_frames, window)
+  ends = [min(s + window, num_frames) - 1 for s in starts]
+  num_q = len(query_t)
+  tracks = np.zeros((num_q, num_frames, 2), np.float32)
+  occluded = np.ones((num_q, num_frames), bool)
+  if not num_q:
+    return tracks, occluded
+  home = np.searchsorted(np.asarray(starts), query_t, side='right') - 1
+  rows = np.arange(num_q)
+
+  def assign(w, mask, first, last, tr, oc):
+    if last < first or not mask.any():
+      return
+    frame_ids = np.arange(first, last + 1)
+    sel = rows[mask]
+    tracks[np.ix_(sel, frame_ids)] = tr[np.ix_(sel, frame_ids - starts[w])]
+    occluded[np.ix_(sel, frame_ids)] = oc[np.ix_(sel, frame_ids - starts[w])]
+
+  for w in range(len(starts)):  # home windows and forward chains
+    is_home, is_next = home == w, home < w
+    if not (is_home | is_next).any():
+      continue
+    handover = ends[w - 1] if w > 0 else 0
+    local_t = np.where(is_home, query_t - starts[w], handover - starts[w])
+    xy = np.where(is_home[:, None], query_xy, tracks[:, handover])
+    tr, oc = run(w, local_t, xy)
+    assign(w, is_home, starts[w], ends[w], tr, oc)
+    assign(w, is_next, handover + 1, ends[w], tr, oc)
+  for w in range(len(starts) - 2, -1, -1):  # backward chains
+    is_prev = home > w
+    if not is_prev.any():
+      continue
+    handover = starts[w + 1]
+    tr, oc = run(w, np.full(num_q, handover - starts[w]), tracks[:, handover])
+    assign(w, is_prev, starts[w], handover - 1, tr, oc)
+  return tracks, occluded
+
+
 def track_long_video(frames: Any,
                      query_points: Array,
                      predict_gaussians: PredictFn,
@@ -175,10 +234,9 @@ def track_long_video(frames: Any,
     raise ValueError(f'query_points[:, 0] must round into [0, '
                      f'{num_frames - 1}], got [{query_t.min()}, '
                      f'{query_t.max()}]')
-  tracks = np.zeros((num_queries, num_frames, 2), np.float32)
-  occluded = np.ones((num_queries, num_frames), bool)
   if num_queries == 0:
-    return tracks, occluded
+    return (np.zeros((0, num_frames, 2), np.float32),
+            np.ones((0, num_frames), bool))
 
   model_h, model_w = camera.height, camera.width
   to_model = np.asarray([model_w / width, model_h / height], np.float32)
@@ -190,7 +248,6 @@ def track_long_video(frames: Any,
   fill = (0.0, model_h / 2.0, model_w / 2.0)
   cache = {}
   last_home = int(home.max())
-  rows = np.arange(num_queries)
 
   def gaussians_of(w):
     if w in cache:
@@ -215,33 +272,7 @@ def track_long_video(frames: Any,
         flow_source=flow_source)
     return np.asarray(tr)[:num_queries], np.asarray(oc)[:num_queries]
 
-  def assign(w, mask, first, last, tr, oc):
-    # Global frames [first, last] of the queries in `mask` from window w.
-    if last < first or not mask.any():
-      return
-    frame_ids = np.arange(first, last + 1)
-    local = frame_ids - starts[w]
-    sel = rows[mask]
-    tracks[np.ix_(sel, frame_ids)] = tr[np.ix_(sel, local)]
-    occluded[np.ix_(sel, frame_ids)] = oc[np.ix_(sel, local)]
-
-  for w in range(len(starts)):  # Home windows and forward chains.
-    is_home, is_next = home == w, home < w
-    if not (is_home | is_next).any():
-      continue
-    handover = ends[w - 1] if w > 0 else 0
-    local_t = np.where(is_home, query_t - starts[w], handover - starts[w])
-    xy = np.where(is_home[:, None], query_xy, tracks[:, handover])
-    tr, oc = run(w, local_t, xy)
-    assign(w, is_home, starts[w], ends[w], tr, oc)
-    assign(w, is_next, handover + 1, ends[w], tr, oc)
-  for w in range(len(starts) - 2, -1, -1):  # Backward chains.
-    is_prev = home > w
-    if not is_prev.any():
-      continue
-    handover = starts[w + 1]
-    local_t = np.full(num_queries, handover - starts[w])
-    tr, oc = run(w, local_t, tracks[:, handover])
-    assign(w, is_prev, starts[w], handover - 1, tr, oc)
+  tracks, occluded = chain_windows(num_frames, window, query_t, query_xy,
+                                   run)
   tracks = tracks / to_model
   return tracks.astype(np.float32), occluded
