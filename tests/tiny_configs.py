@@ -1,0 +1,24 @@
+"""The smallest real pretraining config, shared by the trainer tests."""
+
+from configs import pretrain
+
+
+def tiny_config(**overrides):
+  """The smallest real model: 16x16, 8-px patches, 2 frames, 8 Gaussians."""
+  config = pretrain.get_config('tiny')
+  with config.unlocked():
+    config.model.image_size = 16
+    config.model.patch_size = 8
+    config.model.num_frames = 2
+    config.model.num_gaussians = 8
+    config.model.render_tile_size = 16
+    config.batch_size = 8
+    config.total_steps = 4
+    config.warmup_steps = 2
+    config.log_every = 1
+    config.checkpoint_every = 2
+    config.eval_num_clips = 8
+    config.track_eval.enabled = False
+    for key, value in overrides.items():
+      config[key] = value
+  return config
