@@ -61,6 +61,7 @@ def get_config(arg=None):
   config.synthetic_num_frames = 24     # held-out synthetic videos
   config.synthetic_num_points = 256
   config.synthetic_camera_pan = False
+  config.synthetic_texture_scale = 1.0  # texture frequency multiplier
   config.num_videos = -1               # -1 = all (synthetic: 8)
 
   config.protocol = arg.protocol

@@ -48,6 +48,11 @@ def get_config(arg=None):
   model.mean_init_extent = 1.0         # grid half-extent / view half-width
   model.head_init_scale = 1.0          # variance scale of the frame-0 head init
   model.decoder_pos_embed = False      # fixed sin-cos (x, y, t) on decoder tokens
+  model.decoder_locality = 0.0         # >0: local query->patch attention bias (patches)
+  model.query_from_patches = False     # add the visible patch token under each query
+  model.head_centering = False         # heads on (query - mean over queries) + on the mean
+  model.color_init = 'none'            # 'visible': start colours at nearby visible pixels
+  model.color_init_sigma = 1.0         # its kernel width (patches, frames)
   model.delta_mean_bound = 0.5         # delta = delta_mean_bound * tanh
   model.scale_min = 0.0                # scale = min + (max-min) * sigmoid
   model.scale_max = 1.0                # world units
@@ -72,6 +77,7 @@ def get_config(arg=None):
   data.synthetic_num_train = 2000
   data.synthetic_num_eval = 64
   data.synthetic_camera_pan = False
+  data.synthetic_texture_scale = 1.0   # texture frequency multiplier (synthetic.generate_video)
   data.shuffle_buffer = 256
   data.random_flip = False
   data.frame_stride = 1                # clip = every frame_stride-th frame
@@ -115,7 +121,13 @@ def get_config(arg=None):
     # the image border is reachable, static Gaussians at init
     # (zero_init_delta), no colour deltas (motion must explain change), and a
     # camera pan in the data so the zero-motion baseline is not trivially
-    # perfect on the static background.
+    # perfect on the static background. Textures 0.35x as fine as the default
+    # scenes (at 64x64 the default textures are mostly detail finer than the
+    # 8-px Gaussian spacing: even the exact 8x8-block mean image is only
+    # +1.4 dB over the mean-colour floor; at 0.35x it is +3.7 dB). Decoder
+    # priors that make every query read its own grid cell: local attention
+    # bias (sigma 1 patch), the visible patch token added to its query, and
+    # colours starting at the nearby visible pixels (sigma 0.5 patch).
     model.image_size = 64
     model.patch_size = 8
     model.num_frames = 8
@@ -130,11 +142,16 @@ def get_config(arg=None):
     model.head_init_scale = 0.05
     model.delta_color = False
     model.decoder_pos_embed = True
+    model.decoder_locality = 1.0
+    model.query_from_patches = True
+    model.color_init = 'visible'
+    model.color_init_sigma = 0.5
     data.synthetic_resolution = 64
     data.synthetic_num_frames = 24
     data.synthetic_num_train = 256
     data.synthetic_num_eval = 16
     data.synthetic_camera_pan = True
+    data.synthetic_texture_scale = 0.35
     config.batch_size = 8
     config.total_steps = 300
     config.warmup_steps = 30

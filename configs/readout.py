@@ -78,6 +78,7 @@ def get_config(arg=None):
   data.synthetic_num_train = 2000
   data.synthetic_num_points = 256
   data.synthetic_camera_pan = False
+  data.synthetic_texture_scale = 1.0  # texture frequency multiplier
   data.kubric_data_dir = ''            # tfds data_dir with movi_e/256x256
   data.kubric_split = 'train'
   data.kubric_candidate_tracks = 64    # computed per video, then sampled

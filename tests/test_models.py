@@ -33,7 +33,8 @@ def tiny_config(**overrides) -> ml_collections.ConfigDict:
   # The paper's decoder (the tiny demo's CPU choices are tested separately).
   cfg.update(mean_init='none', delta_color=True, decoder_pos_embed=False,
              mean_bound=5.0, mean_bound_z=5.0, head_init_scale=1.0,
-             opacity_bias=0.0, scale_max=1.0)
+             opacity_bias=0.0, scale_max=1.0, decoder_locality=0.0,
+             query_from_patches=False, color_init='none')
   cfg.update(overrides)
   return cfg
 

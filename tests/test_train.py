@@ -139,10 +139,18 @@ def test_same_update_on_1_and_4_devices():
     np.testing.assert_allclose(m1[k], m4[k], rtol=1e-5, atol=1e-7, err_msg=k)
   # Adam divides by sqrt(v): params whose gradient is ~0 move by float noise
   # of order lr * 1e-3, so compare at a tolerance well below lr (5e-4 here).
+  # Attention key biases are skipped: softmax is invariant to them, so their
+  # exact gradient is 0 and Adam turns the rounding noise into updates of
+  # order lr * 1e-2 that differ between any two reduction orders.
+  compared = 0
   for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(s1.params),
                           jax.tree.leaves(s4.params)):
-    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5,
-                               err_msg=jax.tree_util.keystr(path))
+    name = jax.tree_util.keystr(path)
+    if "['key']['bias']" in name:
+      continue
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5, err_msg=name)
+    compared += 1
+  assert compared > 20
   assert int(s1.step) == 1 and _opt_counts(s1) and set(_opt_counts(s1)) == {1}
 
 

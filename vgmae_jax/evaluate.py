@@ -199,7 +199,8 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
   examples = (dict(synthetic.generate_video(
       synthetic.split_seed('eval', i),
       num_frames=config.data.synthetic_num_frames, resolution=resolution,
-      camera_pan=config.data.synthetic_camera_pan),
+      camera_pan=config.data.synthetic_camera_pan,
+      texture_scale=config.data.get('synthetic_texture_scale', 1.0)),
                    video_name=f'synthetic_eval/{i}')
               for i in range(track.num_videos))
   model = models.create_model(config.model_name, config.model)
@@ -243,7 +244,8 @@ def create_examples(config):
         synthetic.split_seed('eval', i),
         num_frames=config.synthetic_num_frames, resolution=config.resolution,
         num_points=config.synthetic_num_points,
-        camera_pan=config.synthetic_camera_pan),
+        camera_pan=config.synthetic_camera_pan,
+        texture_scale=config.get('synthetic_texture_scale', 1.0)),
                    video_name=f'synthetic_eval/{i}') for i in range(num))
     return tapvid_datasets.create_synthetic_dataset(videos, mode, res)
   if config.dataset == 'davis':

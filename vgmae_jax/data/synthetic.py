@@ -185,7 +185,8 @@ def _sample_scene(rng: np.random.Generator, num_frames: int, aspect: float, *,
                   camera_pan: bool, num_objects: Sequence[int],
                   max_speed: float, max_rotation: float, pan_speed: float,
                   shapes: Sequence[str], textures: Sequence[str],
-                  backgrounds: Sequence[str]) -> dict[str, Any]:
+                  backgrounds: Sequence[str],
+                  texture_scale: float = 1.0) -> dict[str, Any]:
   """Samples all scene parameters; motions are tabulated per frame.
 
   Object centres are stored in image coordinates (camera pan already
@@ -204,7 +205,8 @@ def _sample_scene(rng: np.random.Generator, num_frames: int, aspect: float, *,
   bg_kind = backgrounds[rng.integers(len(backgrounds))]
   bg_scale = {'noise': 2.0, 'checkers': 3.0, 'stripes': 4.0,
               'gradient': 1.0}[bg_kind]
-  background = _sample_texture(rng, bg_kind, bg_scale, muted=True)
+  background = _sample_texture(rng, bg_kind, bg_scale * texture_scale,
+                               muted=True)
   if bg_kind == 'gradient':  # gradient over the whole frame
     background['colours'] = rng.uniform(0.15, 0.85, size=(2, 3)).astype(
         np.float32)
@@ -222,8 +224,8 @@ def _sample_scene(rng: np.random.Generator, num_frames: int, aspect: float, *,
       obj['vertices'] = np.stack([np.cos(ang), np.sin(ang)], axis=1)
     kind = textures[rng.integers(len(textures))]
     obj['texture'] = _sample_texture(
-        rng, kind, {'noise': 1.5, 'gradient': 1.0, 'stripes': 2.5,
-                    'checkers': 2.0}[kind])
+        rng, kind, texture_scale * {'noise': 1.5, 'gradient': 1.0,
+                                    'stripes': 2.5, 'checkers': 2.0}[kind])
     # Motion, parametrised around the middle frame.
     centre_mid = np.array([rng.uniform(0.12, 0.88),
                            rng.uniform(0.12, 0.88) * aspect])
@@ -395,6 +397,7 @@ def generate_video(seed: int, *, num_frames: int = 24,
                    shapes: Sequence[str] = SHAPES,
                    textures: Sequence[str] = TEXTURES,
                    backgrounds: Sequence[str] = BACKGROUNDS,
+                   texture_scale: float = 1.0,
                    return_aux: bool = False) -> dict[str, np.ndarray]:
   """Generates one synthetic video with ground-truth tracks (TAP-Vid layout).
 
@@ -416,6 +419,9 @@ def generate_video(seed: int, *, num_frames: int = 24,
     pan_speed: maximum camera pan speed, width units per frame.
     foreground_fraction: target fraction of tracks on shapes.
     shapes, textures, backgrounds: subsets of SHAPES, TEXTURES, BACKGROUNDS.
+    texture_scale: > 0, multiplies every texture's spatial frequency (0.35
+      gives ~3x coarser stripes, checkers and noise; 1 = the default scenes).
+      The scene's random draws do not depend on it.
     return_aux: also return 'aux' (layer map and per-track data, for tests).
 
   Returns:
@@ -449,12 +455,14 @@ def generate_video(seed: int, *, num_frames: int = 24,
                        f'{chosen!r}')
   if int(seed) < 0:
     raise ValueError(f'seed must be non-negative, got {seed}')
+  if not texture_scale > 0:
+    raise ValueError(f'texture_scale must be > 0, got {texture_scale!r}')
   rng = np.random.default_rng(int(seed))
   scene = _sample_scene(
       rng, num_frames, height / width, camera_pan=camera_pan,
       num_objects=num_objects, max_speed=max_speed, max_rotation=max_rotation,
       pan_speed=pan_speed, shapes=tuple(shapes), textures=tuple(textures),
-      backgrounds=tuple(backgrounds))
+      backgrounds=tuple(backgrounds), texture_scale=float(texture_scale))
   rgb, layer = _render(scene, height, width)
   video = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
   # The point sampler has its own stream so that num_points never changes the

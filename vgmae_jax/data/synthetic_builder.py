@@ -50,12 +50,13 @@ class SyntheticVideosConfig(tfds.core.BuilderConfig):
   num_eval: int = 16
   num_points: int = 256
   camera_pan: bool = False
+  texture_scale: float = 1.0
 
 
 def make_config(*, resolution: int = 64, num_frames: int = 24,
                 num_train: int = 256, num_eval: int = 16,
-                num_points: int = 256,
-                camera_pan: bool = False) -> SyntheticVideosConfig:
+                num_points: int = 256, camera_pan: bool = False,
+                texture_scale: float = 1.0) -> SyntheticVideosConfig:
   """Returns the BuilderConfig for these sizes (the name encodes them)."""
   for name, value in (('resolution', resolution), ('num_frames', num_frames),
                       ('num_train', num_train), ('num_points', num_points)):
@@ -63,12 +64,17 @@ def make_config(*, resolution: int = 64, num_frames: int = 24,
       raise ValueError(f'{name} must be >= 1, got {value}')
   if int(num_eval) < 0:
     raise ValueError(f'num_eval must be >= 0, got {num_eval}')
+  if not float(texture_scale) > 0:
+    raise ValueError(f'texture_scale must be > 0, got {texture_scale}')
   name = (f'r{resolution}_f{num_frames}_n{num_train}_e{num_eval}'
-          f'_p{num_points}' + ('_pan' if camera_pan else ''))
+          f'_p{num_points}' + ('_pan' if camera_pan else '')
+          + (f'_ts{float(texture_scale):g}'.replace('.', 'p')
+             if float(texture_scale) != 1.0 else ''))
   return SyntheticVideosConfig(
       name=name, resolution=int(resolution), num_frames=int(num_frames),
       num_train=int(num_train), num_eval=int(num_eval),
       num_points=int(num_points), camera_pan=bool(camera_pan),
+      texture_scale=float(texture_scale),
       description='Procedural textured shapes with ground-truth tracks.')
 
 
@@ -117,7 +123,8 @@ class SyntheticVideos(tfds.core.GeneratorBasedBuilder,
       seed = synthetic.split_seed(split, i)
       ex = synthetic.generate_video(
           seed, num_frames=c.num_frames, resolution=c.resolution,
-          num_points=c.num_points, camera_pan=c.camera_pan)
+          num_points=c.num_points, camera_pan=c.camera_pan,
+          texture_scale=c.texture_scale)
       ex['seed'] = seed
       yield i, ex
 
@@ -185,6 +192,7 @@ def load_synthetic(data_dir: str, split: str = 'train', *,
                    resolution: int = 64, num_frames: int = 24,
                    num_train: int = 256, num_eval: int = 16,
                    camera_pan: bool = False, num_points: int = 256,
+                   texture_scale: float = 1.0,
                    process_index: int | None = None,
                    shuffle_files: bool = False,
                    as_numpy: bool = False):
@@ -193,7 +201,8 @@ def load_synthetic(data_dir: str, split: str = 'train', *,
   Args:
     data_dir: tfds data directory.
     split: 'train' or 'eval' (any tfds split expression, e.g. 'train[:10]').
-    resolution, num_frames, num_train, num_eval, camera_pan, num_points: the
+    resolution, num_frames, num_train, num_eval, camera_pan, num_points,
+      texture_scale: the
       dataset variant (see `make_config`).
     process_index: see `prepare_synthetic`.
     shuffle_files: passed to `as_dataset`.
@@ -206,7 +215,8 @@ def load_synthetic(data_dir: str, split: str = 'train', *,
   builder = prepare_synthetic(
       data_dir, process_index=process_index, resolution=resolution,
       num_frames=num_frames, num_train=num_train, num_eval=num_eval,
-      num_points=num_points, camera_pan=camera_pan)
+      num_points=num_points, camera_pan=camera_pan,
+      texture_scale=texture_scale)
   ds = builder.as_dataset(split=split, shuffle_files=shuffle_files)
   return tfds.as_numpy(ds) if as_numpy else ds
 
@@ -214,7 +224,7 @@ def load_synthetic(data_dir: str, split: str = 'train', *,
 @functools.lru_cache(maxsize=4)
 def _cached_arrays(data_dir, split, num_videos, resolution, num_frames,
                    num_train, num_eval, camera_pan, num_points, with_tracks,
-                   process_index):
+                   process_index, texture_scale=1.0):
   """Whole split as numpy arrays; see `load_synthetic_arrays`."""
   keys = ('video', 'points', 'occluded') if with_tracks else ('video',)
   examples = []
@@ -222,7 +232,8 @@ def _cached_arrays(data_dir, split, num_videos, resolution, num_frames,
     ds = load_synthetic(
         data_dir, split, resolution=resolution, num_frames=num_frames,
         num_train=num_train, num_eval=num_eval, camera_pan=camera_pan,
-        num_points=num_points, process_index=process_index)
+        num_points=num_points, process_index=process_index,
+        texture_scale=texture_scale)
     if not with_tracks:
       ds = ds.map(lambda ex: {'video': ex['video']})
     examples = list(tfds.as_numpy(ds.take(num_videos)))
@@ -230,7 +241,8 @@ def _cached_arrays(data_dir, split, num_videos, resolution, num_frames,
     for i in range(num_videos):
       ex = synthetic.generate_video(
           synthetic.split_seed(split, i), num_frames=num_frames,
-          resolution=resolution, num_points=num_points, camera_pan=camera_pan)
+          resolution=resolution, num_points=num_points, camera_pan=camera_pan,
+          texture_scale=texture_scale)
       examples.append(ex)
   out = {k: np.stack([ex[k] for ex in examples]) for k in keys}
   for v in out.values():
@@ -243,7 +255,8 @@ def load_synthetic_arrays(split: str = 'train', *, data_dir: str | None = None,
                           num_train: int = 256, num_eval: int = 16,
                           camera_pan: bool = False, num_points: int = 256,
                           with_tracks: bool = False,
-                          process_index: int | None = None
+                          process_index: int | None = None,
+                          texture_scale: float = 1.0
                           ) -> dict[str, np.ndarray]:
   """Returns a whole split in memory, read from tfds or generated directly.
 
@@ -253,7 +266,8 @@ def load_synthetic_arrays(split: str = 'train', *, data_dir: str | None = None,
     split: 'train' (num_train videos) or 'eval' (num_eval videos).
     data_dir: tfds data directory; None or '' generates in memory instead
       (identical arrays, nothing written to disk).
-    resolution, num_frames, num_train, num_eval, camera_pan, num_points: the
+    resolution, num_frames, num_train, num_eval, camera_pan, num_points,
+      texture_scale: the
       dataset variant.
     with_tracks: also return 'points' and 'occluded'.
     process_index: see `prepare_synthetic`.
@@ -270,7 +284,7 @@ def load_synthetic_arrays(split: str = 'train', *, data_dir: str | None = None,
   return _cached_arrays(
       data_dir or '', split, int(num_videos), int(resolution), int(num_frames),
       int(num_train), int(num_eval), bool(camera_pan), int(num_points),
-      bool(with_tracks), process_index)
+      bool(with_tracks), process_index, float(texture_scale))
 
 
 def synthetic_tracks_iterator(*, split: str = 'eval',
@@ -279,14 +293,16 @@ def synthetic_tracks_iterator(*, split: str = 'eval',
                               num_points: int = 256, camera_pan: bool = False,
                               data_dir: str | None = None,
                               num_train: int = 256, num_eval: int = 16,
-                              start: int = 0) -> Iterator[dict[str, Any]]:
+                              start: int = 0, texture_scale: float = 1.0
+                              ) -> Iterator[dict[str, Any]]:
   """Yields synthetic videos in the TAP-Vid pickle layout, for evaluation.
 
   Args:
     split: 'eval' (held-out seeds, default) or 'train'.
     num_videos: how many (default: num_eval / num_train of the split when
       reading from data_dir, else num_eval).
-    resolution, num_frames, num_points, camera_pan: generation parameters.
+    resolution, num_frames, num_points, camera_pan, texture_scale: generation
+      parameters.
     data_dir: read from this tfds data_dir (building it if needed); None
       generates on the fly (identical videos).
     num_train, num_eval: dataset variant, only used with data_dir.
@@ -302,14 +318,16 @@ def synthetic_tracks_iterator(*, split: str = 'eval',
     ds = load_synthetic(
         data_dir, f'{split}[{start}:{start + num_videos}]',
         resolution=resolution, num_frames=num_frames, num_train=num_train,
-        num_eval=num_eval, camera_pan=camera_pan, num_points=num_points)
+        num_eval=num_eval, camera_pan=camera_pan, num_points=num_points,
+        texture_scale=texture_scale)
     for ex in tfds.as_numpy(ds):
       yield {k: ex[k] for k in ('video', 'points', 'occluded')}
     return
   for i in range(start, start + num_videos):
     yield synthetic.generate_video(
         synthetic.split_seed(split, i), num_frames=num_frames,
-        resolution=resolution, num_points=num_points, camera_pan=camera_pan)
+        resolution=resolution, num_points=num_points, camera_pan=camera_pan,
+        texture_scale=texture_scale)
 
 
 __all__ = ['SyntheticVideos', 'SyntheticVideosConfig', 'make_config',

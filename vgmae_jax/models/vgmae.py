@@ -35,6 +35,11 @@ import numpy as np
 from vgmae_jax import render
 from vgmae_jax.models import gaussians as gaussians_lib
 from vgmae_jax.models import vit
+# Re-exported: these were defined here first and are used as vgmae.<name>.
+from vgmae_jax.models.decoder_priors import (  # pylint: disable=unused-import
+    _all_if_none, decoder_position_embeddings, initial_mean_offset,
+    locality_bias, mean_bounds, patch_mean_colors, query_patch_cells,
+    query_patch_positions, query_patch_sq_dist, visible_color_prior)
 
 
 def make_camera(model_config: Any) -> 'render.Camera':
@@ -104,6 +109,8 @@ class Model(nn.Module):
 
   Config fields used: variant, image_size, patch_size, num_frames,
   num_gaussians, mask_ratio, time_embedding, causal_decoder, delta_mean,
+  decoder_pos_embed, decoder_locality (optional, 0 = off),
+  query_from_patches (optional, False = off),
   delta_color, mean_bound, delta_mean_bound, scale_min, scale_max,
   query_init, zero_init_delta, opacity_bias, background, camera_fov_deg,
   camera_tz, render_tile_size, dropout.
@@ -141,10 +148,45 @@ class Model(nn.Module):
         gaussians_lib.NUM_CHANNELS, use_bias=False,
         kernel_init=nn.initializers.variance_scaling(
             cfg.head_init_scale, 'fan_in', 'truncated_normal'))
+    delta_init = (nn.initializers.zeros if cfg.zero_init_delta
+                  else nn.initializers.lecun_normal())
     self.delta_head = nn.Dense(
         gaussians_lib.NUM_DELTA_CHANNELS, use_bias=False,
-        kernel_init=(nn.initializers.zeros if cfg.zero_init_delta
-                     else nn.initializers.lecun_normal()))
+        kernel_init=delta_init)
+    if cfg.get('head_centering', False):
+      self.gaussian_mean_head = nn.Dense(
+          gaussians_lib.NUM_CHANNELS, use_bias=False,
+          kernel_init=nn.initializers.variance_scaling(
+              cfg.head_init_scale, 'fan_in', 'truncated_normal'))
+      self.delta_mean_head = nn.Dense(
+          gaussians_lib.NUM_DELTA_CHANNELS, use_bias=False,
+          kernel_init=delta_init)
+
+  def _patch_tokens_at_queries(self, tokens: jax.Array,
+                               keep_idx: Optional[jax.Array]) -> jax.Array:
+    """[B, T*n, dec]: for query (t, i) the embedded token of the patch under
+    Gaussian i's initial grid cell in frame t if that patch is visible, else 0
+    (`query_from_patches`, see `query_patch_cells`)."""
+    cfg = self.config
+    b, k, dim = tokens.shape
+    num_tokens = cfg.num_frames * self.tokens_per_frame
+    keep_idx = _all_if_none(keep_idx, b, k, num_tokens)
+    full = jnp.zeros((b, num_tokens, dim), tokens.dtype)
+    full = full.at[jnp.arange(b)[:, None], keep_idx].set(tokens)
+    return full[:, query_patch_cells(cfg)]
+
+  def _locality_bias(self, b: int, k: int,
+                     keep_idx: Optional[jax.Array]) -> jax.Array:
+    """[B, heads, K + T*n, K + T*n] logit bias (see `locality_bias`)."""
+    heads = vit.decode_variant(self.config.variant)['decoder_num_heads']
+    table = jnp.asarray(locality_bias(self.config, heads))  # [H, T*n, T*L]
+    keep_idx = _all_if_none(keep_idx, b, k, table.shape[-1])
+    q_on_tokens = jnp.moveaxis(table[:, :, keep_idx], 2, 0)   # [B,H,T*n,K]
+    tq = table.shape[1]
+    rows_tokens = jnp.zeros((b, heads, k, k + tq), table.dtype)
+    rows_queries = jnp.concatenate(
+        [q_on_tokens, jnp.zeros((b, heads, tq, tq), table.dtype)], -1)
+    return jnp.concatenate([rows_tokens, rows_queries], 2)
 
   @property
   def tokens_per_frame(self) -> int:
@@ -162,15 +204,19 @@ class Model(nn.Module):
     return tokens.reshape(b, self.config.num_frames, self.tokens_per_frame, -1)
 
   def decode(self, visible: jax.Array, *, train: bool = False,
-             keep_idx: Optional[jax.Array] = None) -> tuple[
+             keep_idx: Optional[jax.Array] = None,
+             patch_colors: Optional[jax.Array] = None) -> tuple[
                  dict[str, jax.Array], jax.Array]:
     """Encoder tokens [B, K, D] -> (gaussians G, delta_means [B,T-1,N,3]).
 
     Args:
       visible: float [B, K, D] encoder outputs of the visible tokens.
       train: enables dropout.
-      keep_idx: int [B, K] indices of those tokens among the T*L tokens; only
-        used with `decoder_pos_embed` (None = all T*L tokens in order).
+      keep_idx: int [B, K] indices of those tokens among the T*L tokens; used
+        by `decoder_pos_embed`, `decoder_locality`, `query_from_patches` and
+        `color_init` (None = all T*L tokens in order).
+      patch_colors: float [B, K, 3] mean RGB of those tokens' patches; needed
+        for `color_init='visible'`.
     """
     cfg = self.config
     t, n = cfg.num_frames, cfg.num_gaussians
@@ -188,17 +234,42 @@ class Model(nn.Module):
       else:
         tokens = tokens + jnp.asarray(token_pos)[keep_idx]
       queries = queries + query_pos
-    x = jnp.concatenate([
-        tokens, jnp.broadcast_to(queries[None], (b,) + queries.shape)], 1)
+    queries = jnp.broadcast_to(queries[None], (b,) + queries.shape)
+    if cfg.get('query_from_patches', False):
+      queries = queries + self._patch_tokens_at_queries(tokens, keep_idx)
+    x = jnp.concatenate([tokens, queries], 1)
     mask = (jnp.asarray(causal_mask(k, t, n)) if cfg.causal_decoder
             else None)
-    x = self.decoder(x, mask, train=train)[:, k:].reshape(b, t, n, -1)
+    bias = None
+    if cfg.get('decoder_locality', 0.):
+      bias = self._locality_bias(b, k, keep_idx)
+    x = self.decoder(x, mask, train=train, bias=bias)[:, k:].reshape(
+        b, t, n, -1)
+    if cfg.get('head_centering', False):
+      # Per clip and frame: heads on the deviation from the mean over the n
+      # query outputs, plus heads on that mean (same function class, but the
+      # per-Gaussian head no longer sees the dominant shared component).
+      x_mean = jnp.mean(x, axis=2, keepdims=True)
+      x = x - x_mean
+      raw0 = self.gaussian_head(x[:, 0]) + self.gaussian_mean_head(
+          x_mean[:, 0])
+      raw_delta = self.delta_head(x[:, 1:]) + self.delta_mean_head(
+          x_mean[:, 1:])
+    else:
+      raw0 = self.gaussian_head(x[:, 0])
+      raw_delta = self.delta_head(x[:, 1:])
+    if cfg.get('color_init', 'none') != 'none':
+      if patch_colors is None:
+        raise ValueError("patch_colors: needed for color_init="
+                         f"{cfg.color_init!r}")
+      raw0 = raw0.at[..., 10:13].add(visible_color_prior(
+          cfg, patch_colors, _all_if_none(keep_idx, b, k)))
     first = gaussians_lib.frame0(
-        self.gaussian_head(x[:, 0]), mean_bound=mean_bounds(cfg),
+        raw0, mean_bound=mean_bounds(cfg),
         scale_min=cfg.scale_min, scale_max=cfg.scale_max,
         opacity_bias=cfg.opacity_bias, mean_offset=initial_mean_offset(cfg))
     return gaussians_lib.integrate(
-        first, self.delta_head(x[:, 1:]),
+        first, raw_delta,
         delta_mean_bound=cfg.delta_mean_bound, delta_mean=cfg.delta_mean,
         delta_color=cfg.delta_color)
 
@@ -229,8 +300,13 @@ class Model(nn.Module):
         self, b, num_tokens, mask=mask,
         mask_ratio=cfg.mask_ratio if mask_ratio is None else mask_ratio)
     visible = self.encoder(video, keep_idx, train=train)
+    patch_colors = None
+    if cfg.get('color_init', 'none') != 'none':
+      patch_colors = jnp.take_along_axis(
+          patch_mean_colors(video, cfg.patch_size), keep_idx[..., None], 1)
     gaussians, delta_means = self.decode(visible, train=train,
-                                         keep_idx=keep_idx)
+                                         keep_idx=keep_idx,
+                                         patch_colors=patch_colors)
     rendered = render_video(
         gaussians, make_camera(cfg), background_color(cfg.background),
         **render_options(cfg))
@@ -246,76 +322,6 @@ class Model(nn.Module):
     rngs={'masking': key})` (rng unneeded for mask_ratio=0 or a given mask).
     """
     return self(video, train=False, mask_ratio=mask_ratio, mask=mask)
-
-
-def mean_bounds(model_config: Any) -> tuple[float, float, float]:
-  """Per-axis bounds (x, y, z) of mean = bound * tanh."""
-  b = float(model_config.mean_bound)
-  return (b, b, float(model_config.mean_bound_z))
-
-
-def initial_mean_offset(model_config: Any) -> Optional[np.ndarray]:
-  """[N, 3] pre-tanh mean offsets for `mean_init` ('none' | 'grid')."""
-  if model_config.mean_init == 'none':
-    return None
-  if model_config.mean_init != 'grid':
-    raise ValueError(f"mean_init: expected 'none' or 'grid', got "
-                     f'{model_config.mean_init!r}')
-  half = model_config.camera_tz * np.tan(
-      np.deg2rad(model_config.camera_fov_deg) / 2)
-  return gaussians_lib.grid_mean_offset(
-      model_config.num_gaussians, mean_bound=mean_bounds(model_config),
-      half_extent=float(half) * model_config.mean_init_extent)
-
-
-def decoder_position_embeddings(model_config: Any, dim: int) -> tuple[
-    np.ndarray, np.ndarray]:
-  """Fixed decoder position embeddings for `decoder_pos_embed`.
-
-  The first 3/4 of the channels encode the image position in patch units
-  (half rows, half columns, sin-cos), the last 1/4 the frame index. Patch
-  tokens use their patch centre; query tokens use the image position of their
-  Gaussian's initial grid cell (`mean_init='grid'`; without a grid only the
-  frame part is set). Queries and the patches they start on thus share an
-  embedding, which lets the decoder's attention find a Gaussian's patch.
-
-  Returns:
-    (tokens float32 [T*L, dim], queries float32 [T*n, dim]).
-  """
-  t, n = model_config.num_frames, model_config.num_gaussians
-  p, s = model_config.patch_size, model_config.image_size
-  side = s // p
-  d_time = (dim // 4) // 2 * 2
-  d_axis = ((dim - d_time) // 2) // 2 * 2
-  d_time = dim - 2 * d_axis
-
-  def embed(rows, cols, frames):
-    return np.concatenate([vit.sincos_at(rows, d_axis),
-                           vit.sincos_at(cols, d_axis),
-                           vit.sincos_at(frames, d_time)], 1)
-
-  rows, cols = np.meshgrid(np.arange(side) + 0.5, np.arange(side) + 0.5,
-                           indexing='ij')
-  frames = np.repeat(np.arange(t), side * side)
-  token_pos = embed(np.tile(rows.reshape(-1), t), np.tile(cols.reshape(-1), t),
-                    frames)
-  offset = initial_mean_offset(model_config)
-  if offset is None:
-    q_rows = q_cols = np.zeros(t * n)
-    query_pos = embed(q_rows, q_cols, np.repeat(np.arange(t), n))
-    query_pos[:, :2 * d_axis] = 0.
-  else:
-    # The default camera in numpy (this runs at trace time): fx = fy =
-    # S / (2 tan(fov / 2)), principal point S / 2, R = I, t = (0, 0, t_z).
-    focal = s / (2 * np.tan(np.deg2rad(model_config.camera_fov_deg) / 2))
-    bounds = np.asarray(mean_bounds(model_config))
-    xyz = bounds * np.tanh(offset)                         # [n, 3] at init
-    z = xyz[:, 2] + model_config.camera_tz
-    u = focal * xyz[:, 0] / z + s / 2
-    v = focal * xyz[:, 1] / z + s / 2
-    query_pos = embed(np.tile(v / p, t), np.tile(u / p, t),
-                      np.repeat(np.arange(t), n))
-  return token_pos.astype(np.float32), query_pos.astype(np.float32)
 
 
 def render_options(model_config: Any) -> dict[str, Any]:

@@ -14,6 +14,7 @@ Contents:
 Token layout everywhere: frame-major, token index = t * L + l with
 l = row * (W / p) + col the raster index of the patch in frame t.
 """
+import functools
 from typing import Any, Optional
 
 import flax.linen as nn
@@ -253,11 +254,18 @@ class Encoder1DBlock(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array, mask: Optional[jax.Array] = None, *,
-               train: bool) -> jax.Array:
+               train: bool, bias: Optional[jax.Array] = None) -> jax.Array:
+    """x [B, S, D]; mask bool broadcastable to [B, heads, S, S] (True =
+    attend); bias float broadcastable to [B, heads, S, S], added to the
+    attention logits."""
     y = nn.LayerNorm(epsilon=LN_EPS, name='norm1')(x)
+    attention_fn = nn.dot_product_attention
+    if bias is not None:
+      attention_fn = functools.partial(nn.dot_product_attention, bias=bias)
     y = nn.MultiHeadDotProductAttention(
         num_heads=self.num_heads, use_bias=True,
         kernel_init=nn.initializers.xavier_uniform(),
+        attention_fn=attention_fn,
         dropout_rate=0., deterministic=True, name='attn')(y, y, mask=mask)
     x = x + nn.Dropout(self.dropout)(y, deterministic=not train)
     y = nn.LayerNorm(epsilon=LN_EPS, name='norm2')(x)
@@ -274,10 +282,11 @@ class Transformer(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array, mask: Optional[jax.Array] = None, *,
-               train: bool) -> jax.Array:
+               train: bool, bias: Optional[jax.Array] = None) -> jax.Array:
     for i in range(self.depth):
       x = Encoder1DBlock(self.num_heads, self.mlp_dim, self.dropout,
-                         name=f'block{i:02d}')(x, mask, train=train)
+                         name=f'block{i:02d}')(x, mask, train=train,
+                                               bias=bias)
     return nn.LayerNorm(epsilon=LN_EPS, name='norm')(x)
 
 

@@ -1,0 +1,203 @@
+"""Grid-cell geometry and the decoder priors of `vgmae_jax.models.vgmae`.
+
+Everything here is a function of the model config (`config.model`) and, for
+the colour prior, of the visible patches: per-axis mean bounds and the grid
+initialisation of the Gaussian means, the image position of each Gaussian's
+initial grid cell, and the three small-budget priors built on it
+(docs/training.md, "Decoder priors"): `locality_bias` (`decoder_locality`),
+`query_patch_cells` (`query_from_patches`) and `visible_color_prior`
+(`color_init='visible'`). Token order everywhere: frame-major, then
+row-major patches; query order: frame-major, then Gaussian index.
+"""
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vgmae_jax.models import gaussians as gaussians_lib
+from vgmae_jax.models import vit
+
+
+def mean_bounds(model_config: Any) -> tuple[float, float, float]:
+  """Per-axis bounds (x, y, z) of mean = bound * tanh."""
+  b = float(model_config.mean_bound)
+  return (b, b, float(model_config.mean_bound_z))
+
+
+def initial_mean_offset(model_config: Any) -> Optional[np.ndarray]:
+  """[N, 3] pre-tanh mean offsets for `mean_init` ('none' | 'grid')."""
+  if model_config.mean_init == 'none':
+    return None
+  if model_config.mean_init != 'grid':
+    raise ValueError(f"mean_init: expected 'none' or 'grid', got "
+                     f'{model_config.mean_init!r}')
+  half = model_config.camera_tz * np.tan(
+      np.deg2rad(model_config.camera_fov_deg) / 2)
+  return gaussians_lib.grid_mean_offset(
+      model_config.num_gaussians, mean_bound=mean_bounds(model_config),
+      half_extent=float(half) * model_config.mean_init_extent)
+
+
+def decoder_position_embeddings(model_config: Any, dim: int) -> tuple[
+    np.ndarray, np.ndarray]:
+  """Fixed decoder position embeddings for `decoder_pos_embed`.
+
+  The first 3/4 of the channels encode the image position in patch units
+  (half rows, half columns, sin-cos), the last 1/4 the frame index. Patch
+  tokens use their patch centre; query tokens use the image position of their
+  Gaussian's initial grid cell (`mean_init='grid'`; without a grid only the
+  frame part is set). Queries and the patches they start on thus share an
+  embedding, which lets the decoder's attention find a Gaussian's patch.
+
+  Returns:
+    (tokens float32 [T*L, dim], queries float32 [T*n, dim]).
+  """
+  t, n = model_config.num_frames, model_config.num_gaussians
+  p, s = model_config.patch_size, model_config.image_size
+  side = s // p
+  d_time = (dim // 4) // 2 * 2
+  d_axis = ((dim - d_time) // 2) // 2 * 2
+  d_time = dim - 2 * d_axis
+
+  def embed(rows, cols, frames):
+    return np.concatenate([vit.sincos_at(rows, d_axis),
+                           vit.sincos_at(cols, d_axis),
+                           vit.sincos_at(frames, d_time)], 1)
+
+  rows, cols = np.meshgrid(np.arange(side) + 0.5, np.arange(side) + 0.5,
+                           indexing='ij')
+  frames = np.repeat(np.arange(t), side * side)
+  token_pos = embed(np.tile(rows.reshape(-1), t), np.tile(cols.reshape(-1), t),
+                    frames)
+  if model_config.mean_init == 'none':
+    q_rows = q_cols = np.zeros(t * n)
+    query_pos = embed(q_rows, q_cols, np.repeat(np.arange(t), n))
+    query_pos[:, :2 * d_axis] = 0.
+  else:
+    q_rows, q_cols = query_patch_positions(model_config)
+    query_pos = embed(np.tile(q_rows, t), np.tile(q_cols, t),
+                      np.repeat(np.arange(t), n))
+  return token_pos.astype(np.float32), query_pos.astype(np.float32)
+
+
+def query_patch_positions(model_config: Any) -> tuple[np.ndarray, np.ndarray]:
+  """Image position (rows, cols) [n] of each Gaussian's initial grid cell.
+
+  In patch units (pixel / patch_size, pixel centres at +0.5 like the patch
+  centres of `decoder_position_embeddings`), from the default camera in numpy
+  (this runs at trace time): fx = fy = S / (2 tan(fov / 2)), principal point
+  S / 2, R = I, t = (0, 0, t_z). Needs `mean_init='grid'`.
+  """
+  offset = initial_mean_offset(model_config)
+  if offset is None:
+    raise ValueError("query positions need model.mean_init='grid', got "
+                     f'{model_config.mean_init!r}')
+  s, p = model_config.image_size, model_config.patch_size
+  focal = s / (2 * np.tan(np.deg2rad(model_config.camera_fov_deg) / 2))
+  xyz = np.asarray(mean_bounds(model_config)) * np.tanh(offset)   # [n, 3]
+  z = xyz[:, 2] + model_config.camera_tz
+  u = focal * xyz[:, 0] / z + s / 2
+  v = focal * xyz[:, 1] / z + s / 2
+  return v / p, u / p
+
+
+def _all_if_none(keep_idx: Optional[jax.Array], b: int, k: int,
+                 num_tokens: Optional[int] = None) -> jax.Array:
+  """keep_idx, or all tokens in order [B, K] when None (K must be T*L)."""
+  if keep_idx is not None:
+    return keep_idx
+  if num_tokens is not None and k != num_tokens:
+    raise ValueError(f'keep_idx: needed for {k} of {num_tokens} tokens')
+  return jnp.broadcast_to(jnp.arange(k), (b, k))
+
+
+def patch_mean_colors(video: jax.Array, patch_size: int) -> jax.Array:
+  """[B, T, S, S, 3] -> mean RGB of each p x p patch [B, T*L, 3] (token
+  order: frame-major, then row-major patches)."""
+  b, t, s = video.shape[:3]
+  side = s // patch_size
+  x = video.reshape(b, t, side, patch_size, side, patch_size, 3)
+  return jnp.mean(x, axis=(3, 5)).reshape(b, t * side * side, 3)
+
+
+def visible_color_prior(model_config: Any, patch_colors: jax.Array,
+                        keep_idx: jax.Array) -> jax.Array:
+  """Colour-logit offsets [B, n, 3] for `color_init='visible'`.
+
+  Gaussian i starts at the colour of the visible patches around its initial
+  grid cell (weights exp(-d^2 / (2 sigma^2)) over (row, col, frame) distance
+  to frame 0, in patch units, sigma = `color_init_sigma`), the way 3-D
+  Gaussian splatting starts its Gaussians at the colours of the points they
+  come from; the head predicts the correction. Only visible pixels are used.
+
+  Args:
+    model_config: the model config.
+    patch_colors: float [B, K, 3] mean RGB of the visible patches.
+    keep_idx: int [B, K] their indices among the T*L patch tokens.
+  """
+  if model_config.color_init != 'visible':
+    raise ValueError("color_init: expected 'none' or 'visible', got "
+                     f'{model_config.color_init!r}')
+  n = model_config.num_gaussians
+  d2 = query_patch_sq_dist(model_config)[:n]                 # frame-0 [n, T*L]
+  sigma = float(model_config.color_init_sigma)
+  # Subtract the row minimum so a far cell cannot underflow to all zeros.
+  logw = -(d2 - d2.min(1, keepdims=True)) / (2. * sigma**2)
+  weights = jnp.exp(jnp.asarray(logw, jnp.float32))[:, keep_idx]  # [n,B,K]
+  weights = jnp.moveaxis(weights, 1, 0)                           # [B,n,K]
+  colors = jnp.einsum('bnk,bkc->bnc', weights, patch_colors) / jnp.maximum(
+      jnp.sum(weights, -1, keepdims=True), 1e-30)
+  colors = jnp.clip(colors, 0.02, 0.98)
+  return jnp.log(colors) - jnp.log1p(-colors)
+
+
+def query_patch_cells(model_config: Any) -> np.ndarray:
+  """int [T*n]: index among the T*L patch tokens of the patch under each
+  query's initial grid cell, in the query's frame (frame-major like both)."""
+  side = model_config.image_size // model_config.patch_size
+  rows, cols = query_patch_positions(model_config)
+  cell = (np.clip(np.floor(rows), 0, side - 1) * side
+          + np.clip(np.floor(cols), 0, side - 1)).astype(np.int64)
+  frames = np.arange(model_config.num_frames)
+  return (frames[:, None] * side * side + cell[None]).reshape(-1)
+
+
+def query_patch_sq_dist(model_config: Any) -> np.ndarray:
+  """float64 [T*n, T*L]: squared (row, col, frame) distance from each
+  query's initial grid cell and frame to each patch centre and frame (patch
+  units; one frame counts as one patch)."""
+  t, n = model_config.num_frames, model_config.num_gaussians
+  side = model_config.image_size // model_config.patch_size
+  q_rows, q_cols = query_patch_positions(model_config)
+  q = np.stack([np.tile(q_rows, t), np.tile(q_cols, t),
+                np.repeat(np.arange(t), n)], 1)               # [T*n, 3]
+  rows, cols = np.meshgrid(np.arange(side) + 0.5, np.arange(side) + 0.5,
+                           indexing='ij')
+  k = np.stack([np.tile(rows.reshape(-1), t), np.tile(cols.reshape(-1), t),
+                np.repeat(np.arange(t), side * side)], 1)     # [T*L, 3]
+  return np.sum((q[:, None] - k[None])**2, -1)
+
+
+def locality_bias(model_config: Any, num_heads: int) -> np.ndarray:
+  """Decoder attention-logit bias of query tokens on patch tokens.
+
+  `decoder_locality` = sigma > 0 (patch units) gives head h < heads - 1 the
+  bias -d^2 / (2 (sigma 2^h)^2), where d^2 is the squared distance in
+  (row, col, frame) between a query's initial grid cell and frame and a patch
+  centre and frame (one frame counts as one patch); the last head stays
+  global (bias 0). A Gaussian's query thus reads the patches around it from
+  the first step, instead of the uniform average that random attention
+  weights give (which makes every query output the clip's mean colour).
+
+  Returns:
+    float32 [heads, T * n, T * L] (rows frame-major like the queries,
+    columns like the patch tokens).
+  """
+  sigma = float(model_config.decoder_locality)
+  if sigma <= 0:
+    raise ValueError(f'decoder_locality: expected > 0, got {sigma}')
+  d2 = query_patch_sq_dist(model_config)
+  widths = sigma * 2.0**np.arange(num_heads - 1)
+  bias = [-d2 / (2 * w**2) for w in widths] + [np.zeros_like(d2)]
+  return np.stack(bias).astype(np.float32)
