@@ -109,8 +109,10 @@ class Model(nn.Module):
 
   Config fields used: variant, image_size, patch_size, num_frames,
   num_gaussians, mask_ratio, time_embedding, causal_decoder, delta_mean,
-  decoder_pos_embed, decoder_locality (optional, 0 = off),
-  query_from_patches (optional, False = off),
+  decoder_pos_embed and the optional small-budget priors (models/
+  decoder_priors.py, all off when absent): decoder_locality (0 = off),
+  query_from_patches, color_init ('none' | 'visible'), color_init_sigma,
+  head_centering,
   delta_color, mean_bound, delta_mean_bound, scale_min, scale_max,
   query_init, zero_init_delta, opacity_bias, background, camera_fov_deg,
   camera_tz, render_tile_size, dropout.
