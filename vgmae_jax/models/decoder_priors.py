@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vgmae_jax.models import gaussians as gaussians_lib
+from vgmae_jax.models import pixel_mae
 from vgmae_jax.models import vit
 
 
@@ -54,8 +55,6 @@ def decoder_position_embeddings(model_config: Any, dim: int) -> tuple[
     (tokens float32 [T*L, dim], queries float32 [T*n, dim]).
   """
   t, n = model_config.num_frames, model_config.num_gaussians
-  p, s = model_config.patch_size, model_config.image_size
-  side = s // p
   d_time = (dim // 4) // 2 * 2
   d_axis = ((dim - d_time) // 2) // 2 * 2
   d_time = dim - 2 * d_axis
@@ -65,20 +64,34 @@ def decoder_position_embeddings(model_config: Any, dim: int) -> tuple[
                            vit.sincos_at(cols, d_axis),
                            vit.sincos_at(frames, d_time)], 1)
 
-  rows, cols = np.meshgrid(np.arange(side) + 0.5, np.arange(side) + 0.5,
-                           indexing='ij')
-  frames = np.repeat(np.arange(t), side * side)
-  token_pos = embed(np.tile(rows.reshape(-1), t), np.tile(cols.reshape(-1), t),
-                    frames)
+  token_pos = embed(*_patch_centres(model_config).T)
   if model_config.mean_init == 'none':
     q_rows = q_cols = np.zeros(t * n)
     query_pos = embed(q_rows, q_cols, np.repeat(np.arange(t), n))
     query_pos[:, :2 * d_axis] = 0.
   else:
-    q_rows, q_cols = query_patch_positions(model_config)
-    query_pos = embed(np.tile(q_rows, t), np.tile(q_cols, t),
-                      np.repeat(np.arange(t), n))
+    query_pos = embed(*_query_centres(model_config).T)
   return token_pos.astype(np.float32), query_pos.astype(np.float32)
+
+
+def _patch_centres(model_config: Any) -> np.ndarray:
+  """float64 [T*L, 3]: (row, col, frame) of every patch token (patch units,
+  centres at +0.5; token order)."""
+  t = model_config.num_frames
+  side = model_config.image_size // model_config.patch_size
+  rows, cols = np.meshgrid(np.arange(side) + 0.5, np.arange(side) + 0.5,
+                           indexing='ij')
+  return np.stack([np.tile(rows.reshape(-1), t), np.tile(cols.reshape(-1), t),
+                   np.repeat(np.arange(t), side * side)], 1).astype(np.float64)
+
+
+def _query_centres(model_config: Any) -> np.ndarray:
+  """float64 [T*n, 3]: (row, col, frame) of every query's initial grid cell
+  (query order; see `query_patch_positions`)."""
+  t, n = model_config.num_frames, model_config.num_gaussians
+  rows, cols = query_patch_positions(model_config)
+  return np.stack([np.tile(rows, t), np.tile(cols, t),
+                   np.repeat(np.arange(t), n)], 1).astype(np.float64)
 
 
 def query_patch_positions(model_config: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -115,10 +128,8 @@ def _all_if_none(keep_idx: Optional[jax.Array], b: int, k: int,
 def patch_mean_colors(video: jax.Array, patch_size: int) -> jax.Array:
   """[B, T, S, S, 3] -> mean RGB of each p x p patch [B, T*L, 3] (token
   order: frame-major, then row-major patches)."""
-  b, t, s = video.shape[:3]
-  side = s // patch_size
-  x = video.reshape(b, t, side, patch_size, side, patch_size, 3)
-  return jnp.mean(x, axis=(3, 5)).reshape(b, t * side * side, 3)
+  patches = pixel_mae.patchify(video, patch_size)          # [B, T*L, p*p*3]
+  return jnp.mean(patches.reshape(patches.shape[:2] + (-1, 3)), axis=2)
 
 
 def visible_color_prior(model_config: Any, patch_colors: jax.Array,
@@ -167,15 +178,7 @@ def query_patch_sq_dist(model_config: Any) -> np.ndarray:
   """float64 [T*n, T*L]: squared (row, col, frame) distance from each
   query's initial grid cell and frame to each patch centre and frame (patch
   units; one frame counts as one patch)."""
-  t, n = model_config.num_frames, model_config.num_gaussians
-  side = model_config.image_size // model_config.patch_size
-  q_rows, q_cols = query_patch_positions(model_config)
-  q = np.stack([np.tile(q_rows, t), np.tile(q_cols, t),
-                np.repeat(np.arange(t), n)], 1)               # [T*n, 3]
-  rows, cols = np.meshgrid(np.arange(side) + 0.5, np.arange(side) + 0.5,
-                           indexing='ij')
-  k = np.stack([np.tile(rows.reshape(-1), t), np.tile(cols.reshape(-1), t),
-                np.repeat(np.arange(t), side * side)], 1)     # [T*L, 3]
+  q, k = _query_centres(model_config), _patch_centres(model_config)
   return np.sum((q[:, None] - k[None])**2, -1)
 
 
