@@ -14,6 +14,7 @@ import types
 
 import jax
 import numpy as np
+import optax
 import pytest
 
 from vgmae_jax import checkpointing
@@ -115,43 +116,55 @@ def test_optimizer_schedule_and_decay_mask():
 
 @pytest.mark.slow
 def test_same_update_on_1_and_4_devices():
+  """One global batch on 1 and on 4 devices: same loss, gradient and update.
+
+  The update is compared under clip + SGD, whose update is linear in the
+  all-reduced gradient. (Under Adam an element whose gradient is ~0 moves by
+  about lr * g / |g|, i.e. float noise of the cross-device reduction is blown up
+  to lr-sized steps whose sign depends on the reduction order; that is Adam's
+  arithmetic, not data parallelism, and it made this test machine-dependent.)
+  """
   config = tiny_config()
   model = models.create_model(config.model_name, config.model)
-  tx, lr_fn = train.create_optimizer(config)
+  lr_fn = train.create_learning_rate_fn(config)
+  # Learning rate 1 so that the update (= -clipped gradient) is far above the
+  # float32 spacing of the parameters it is added to.
+  tx = optax.chain(optax.clip_by_global_norm(config.grad_clip),
+                   optax.sgd(1.0))
   batch = {'video': fake_video(config, 0)}
   results = []
   for n in (1, 4):
     mesh = sharding.make_mesh(jax.devices()[:n])
     state = train.create_train_state(config, jax.random.PRNGKey(0), mesh,
                                      model=model, tx=tx)
+    params0 = jax.device_get(state.params)
     step_fn, _ = train.jit_steps(model, losses.LOSSES['vgmae'], lr_fn,
                                  jax.tree.map(lambda x: x.sharding, state),
                                  mesh)
     gbatch = sharding.shard_batch(batch, mesh)
     assert gbatch['video'].sharding.spec == jax.sharding.PartitionSpec('data')
     new_state, metrics = step_fn(state, gbatch)
-    results.append((jax.device_get(new_state), jax.device_get(metrics)))
-  (s1, m1), (s4, m4) = results
+    new_state = jax.device_get(new_state)
+    updates = jax.tree.map(lambda a, b: a - b, new_state.params, params0)
+    results.append((new_state, updates, jax.device_get(metrics)))
+  (s1, u1, m1), (s4, u4, m4) = results
   assert set(m1) >= {'loss', 'psnr', 'psnr_floor', 'lr', 'l2_grads',
                      'l2_params', 'l2_updates'}
   assert m1['l2_updates'] > 0
   for k in m1:
     np.testing.assert_allclose(m1[k], m4[k], rtol=1e-5, atol=1e-7, err_msg=k)
-  # Adam divides by sqrt(v): params whose gradient is ~0 move by float noise
-  # of order lr * 1e-3, so compare at a tolerance well below lr (5e-4 here).
-  # Attention key biases are skipped: softmax is invariant to them, so their
-  # exact gradient is 0 and Adam turns the rounding noise into updates of
-  # order lr * 1e-2 that differ between any two reduction orders.
+  # Tolerance relative to the largest update anywhere (attention key biases
+  # have an exact gradient of 0 and updates of float noise, ~1e-14).
+  scale = max(float(np.max(np.abs(a))) for a in jax.tree.leaves(u1))
+  assert scale > 0
   compared = 0
-  for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(s1.params),
-                          jax.tree.leaves(s4.params)):
-    name = jax.tree_util.keystr(path)
-    if "['key']['bias']" in name:
-      continue
-    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5, err_msg=name)
+  for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(u1),
+                          jax.tree.leaves(u4)):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * scale,
+                               err_msg=jax.tree_util.keystr(path))
     compared += 1
   assert compared > 20
-  assert int(s1.step) == 1 and _opt_counts(s1) and set(_opt_counts(s1)) == {1}
+  assert int(s1.step) == 1 and int(s4.step) == 1
 
 
 @pytest.mark.slow
