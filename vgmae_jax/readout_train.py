@@ -323,7 +323,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   from vgmae_jax.data import track_pipeline  # pylint: disable=g-import-not-at-top
   mesh = sharding.make_mesh()
   is_main = jax.process_index() == 0
-  local_batch = sharding.local_batch_size(config.batch_size, mesh)
   model, abstract, init_fn, train_fn = components(config, mesh)
   ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
                                     keep=config.keep_checkpoints)
@@ -346,9 +345,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   if examples is None and config.eval.num_videos != 0:
     examples = readout_predict.create_eval_examples(config.eval)
 
-  def run_eval(step):
+  def run_eval(step, params):
     evaluation = readout_predict.evaluate_readout(
-        config, model, state.params, examples=examples)
+        config, model, params, examples=examples)
     row = _eval_row(evaluation)
     writer.write(step, row, prefix='eval')
     if is_main:
@@ -358,56 +357,29 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
             flush=True)
     return evaluation, row
 
-  total = int(config.total_steps)
-  timer = trainer_utils.StepTimer(total)
+  timer = trainer_utils.StepTimer(int(config.total_steps))
   iterator = track_pipeline.create_track_iterator(config, seed=config.seed,
                                                   start_step=start)
-  window, window_start = [], start + 1
   watcher = checkpointing.PreemptionWatcher()
   try:
-    for step in range(start + 1, total + 1):
-      batch = next(iterator)
-      if batch['video'].shape[0] != local_batch:
-        raise ValueError(f"batch['video']: expected {local_batch} clips, got "
-                         f"{batch['video'].shape}")
-      state, metrics = train_fn(state, sharding.shard_batch(batch, mesh))
-      window.append(metrics)
-      if step == start + 1:
-        jax.block_until_ready(metrics)
-        timer.mark_start(step)
-      is_log = step % config.log_every == 0 or step == total
-      stop = step < total and (watcher.should_stop(step)
-                               or step == stop_at_step)
-      if is_log or stop or step % config.checkpoint_every == 0:
-        rows = jax.device_get(window)
-        bad = trainer_utils.first_non_finite(rows, window_start)
-        if bad is not None:
-          raise FloatingPointError(
-              f'Non-finite {bad[1]} = {bad[2]} at step {bad[0]}; the last '
-              f'good checkpoint is step {ckpt.latest_step()} (lower '
-              'config.lr).')
-        row = trainer_utils.average_rows(rows)
-        row.update(timer.rates(step, config.batch_size))
-        writer.write(step, row)
-        if is_main and is_log:
-          print(_format_line(step, total, row), flush=True)
-        window, window_start = [], step + 1
-      if step % config.checkpoint_every == 0 or step == total or stop:
-        ckpt.save(step, state, config=config, data_position=step)
-      if stop:
-        return state, {'step': step, 'stopped': True}
-      if (config.eval.eval_every and step % config.eval.eval_every == 0
-          and step != total and examples):
-        run_eval(step)
+    state, _, stopped = trainer_utils.run_steps(
+        config, state, train_fn, iterator, start=start, mesh=mesh, ckpt=ckpt,
+        writer=writer, watcher=watcher, timer=timer, stop_at_step=stop_at_step,
+        run_eval=run_eval,
+        eval_every=config.eval.eval_every if examples else 0,
+        format_line=_format_line)
   finally:
     iterator.close()
     watcher.restore_handlers()
+    ckpt.wait_until_finished()
     ckpt.close()
+  if stopped:
+    return state, {'step': int(jax.device_get(state.step)), 'stopped': True}
   final = {'step': int(jax.device_get(state.step)), 'mode': config.mode,
            'lr': config.lr, 'init_from': config.init_from,
            'wall_time_s': timer.elapsed()}
   if examples:
-    evaluation, row = run_eval(final['step'])
+    evaluation, row = run_eval(final['step'], state.params)
     final.update(row)
     if is_main:  # per-video rows, re-scorable with the header's protocol
       trainer_utils.write_json(os.path.join(workdir, 'eval_metrics.json'), {

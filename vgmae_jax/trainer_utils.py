@@ -195,7 +195,10 @@ def evaluate_clips(eval_fn: Callable, params: Any, clips: np.ndarray,
 def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
               start: int, mesh: jax.sharding.Mesh, ckpt: Any, writer: Any,
               watcher: Any, timer: StepTimer, stop_at_step: int | None,
-              run_eval: Callable[[int, Any], Any]
+              run_eval: Callable[[int, Any], Any],
+              eval_every: int | None = None,
+              format_line: Callable[[int, int, Mapping[str, Any]], str] = (
+                  metric_writers.format_train_line)
               ) -> tuple[Any, dict, bool]:
   """The training loop from update `start + 1` to `config.total_steps`.
 
@@ -205,8 +208,9 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
   written (`writer`), and/or the state is saved (`ckpt`).
 
   Args:
-    config: the pretraining config (total_steps, log_every, checkpoint_every,
-      eval_every, batch_size).
+    config: the run's config (total_steps, log_every, checkpoint_every,
+      batch_size and, unless `eval_every` is given, eval_every); pretraining
+      and the readout share this loop.
     state: the (restored or fresh) TrainState at step `start`.
     train_fn: the jitted `train.train_step` (donates `state`).
     iterator: yields this process's batches from step `start` on (None if
@@ -215,7 +219,9 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
     mesh, ckpt, writer, watcher, timer: the loop's services.
     stop_at_step: save and stop at this step (or None).
     run_eval: `run_eval(step, params)` runs the held-out eval (every
-      config.eval_every steps).
+      `eval_every` steps, 0 = never inside the loop).
+    eval_every: overrides config.eval_every.
+    format_line: `format_line(step, total, row)` -> the stdout line.
 
   Returns:
     (state, last_row, stopped): the newest state, the last logged row and
@@ -225,6 +231,8 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
     FloatingPointError: a non-finite loss (never saved).
   """
   total = int(config.total_steps)
+  if eval_every is None:
+    eval_every = config.eval_every
   local_batch = sharding.local_batch_size(config.batch_size, mesh)
   last_saved = ckpt.latest_step()
   last_row, window, window_start = {}, [], start + 1
@@ -261,8 +269,7 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
       last_row.update(timer.rates(step, config.batch_size))
       writer.write(step, last_row)
       if is_main:
-        print(metric_writers.format_train_line(step, total, last_row),
-              flush=True)
+        print(format_line(step, total, last_row), flush=True)
       window, window_start = [], step + 1
     if (is_ckpt or stop) and last_saved != step:
       ckpt.save(step, state, config=config, data_position=step)
@@ -273,7 +280,7 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
                    'saved in %s. Rerun the same command to resume.', step,
                    ckpt.directory)
       return state, last_row, True
-    if config.eval_every and step % config.eval_every == 0 and step != total:
+    if eval_every and step % eval_every == 0 and step != total:
       run_eval(step, state.params)
   return state, last_row, False
 
