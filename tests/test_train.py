@@ -114,6 +114,29 @@ def test_optimizer_schedule_and_decay_mask():
                   'norm': {'scale': False}, 'embed': True}
 
 
+def test_eval_step_masked_and_unmasked_psnr():
+  config = tiny_config()
+  model = models.create_model(config.model_name, config.model)
+  video = fake_video(config, 3)
+  params = model.init({'params': jax.random.PRNGKey(0),
+                       'masking': jax.random.PRNGKey(1)}, video,
+                      train=False)['params']
+  rng = jax.random.PRNGKey(5)
+  got = train.eval_step(params, {'video': video}, rng, model=model,
+                        loss_fn=losses.LOSSES['vgmae'])
+  masked, _ = model.apply({'params': params}, video, train=False,
+                          rngs={'masking': rng})
+  full, _ = model.apply({'params': params}, video, train=False,
+                        mask_ratio=0.0)
+  for key, out in (('psnr', masked), ('psnr_full', full)):
+    np.testing.assert_allclose(
+        got[key], losses.psnr_per_clip(np.clip(out['render'], 0, 1), video),
+        rtol=1e-5, err_msg=key)
+  assert not np.allclose(got['psnr'], got['psnr_full'])
+  np.testing.assert_allclose(got['psnr_floor'], [
+      losses.mean_color_psnr(v[None]) for v in video], rtol=1e-6)
+
+
 @pytest.mark.slow
 def test_same_update_on_1_and_4_devices():
   """One global batch on 1 and on 4 devices: same loss, gradient and update.
@@ -258,7 +281,8 @@ def test_train_and_evaluate_synthetic(tmp_path):
     assert np.isfinite(row['loss']) and {'psnr', 'psnr_floor'} <= set(row)
   eval_rows = [r for r in rows if 'eval/psnr' in r]
   assert [r['step'] for r in eval_rows] == [1, 2]  # eval_every=1 + final
-  assert all(np.isfinite(r['eval/psnr_floor']) for r in eval_rows)
+  assert all(np.isfinite(r['eval/psnr_floor']) and np.isfinite(
+      r['eval/psnr_full']) for r in eval_rows)
   for name in ('final_metrics.json', 'training_curve.png', 'reconstruction.png',
                'config.json'):
     assert os.path.exists(os.path.join(workdir, name)), name

@@ -238,8 +238,10 @@ def eval_step(params: Any, batch: Mapping[str, jax.Array], rng: jax.Array, *,
 
   Returns:
     dict of float32 [B]: 'loss' (the batch loss, broadcast), 'psnr' (each
-    clip's PSNR of the clipped render, dB; only for models with a render)
-    and 'psnr_floor' (each clip's mean-colour PSNR).
+    clip's PSNR of the clipped render, dB; only for models with a render),
+    'psnr_full' (the same with mask ratio 0, i.e. the encoder sees every
+    token, as the zero-shot tracker runs it; models with a render) and
+    'psnr_floor' (each clip's mean-colour PSNR).
   """
   video = batch['video']
   out, aux = model.apply({'params': params}, video, train=False,
@@ -253,6 +255,10 @@ def eval_step(params: Any, batch: Mapping[str, jax.Array], rng: jax.Array, *,
   if 'render' in out:
     result['psnr'] = losses.psnr_per_clip(
         jnp.clip(out['render'], 0.0, 1.0), video)
+    full, _ = model.apply({'params': params}, video, train=False,
+                          mask_ratio=0.0)
+    result['psnr_full'] = losses.psnr_per_clip(
+        jnp.clip(full['render'], 0.0, 1.0), video)
   return result
 
 

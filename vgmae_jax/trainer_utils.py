@@ -152,6 +152,7 @@ def log_eval_side_by_side(step: int, metrics: Mapping[str, float]) -> str:
   """Prints (process 0) and returns the eval line: PSNR next to the floor.
 
   'eval @ step s: reconstruction PSNR x dB vs mean-colour floor y dB (+z dB)'
+  and, where present, '; unmasked x' dB (+z' dB)' (`eval/psnr_full`).
   """
   if 'eval/psnr' not in metrics:
     loss = metrics.get('eval/loss', float('nan'))
@@ -160,6 +161,9 @@ def log_eval_side_by_side(step: int, metrics: Mapping[str, float]) -> str:
     psnr, floor = metrics['eval/psnr'], metrics['eval/psnr_floor']
     line = (f'eval @ step {step}: reconstruction PSNR {psnr:.2f} dB vs '
             f'mean-colour floor {floor:.2f} dB ({psnr - floor:+.2f} dB)')
+    if 'eval/psnr_full' in metrics:
+      full = metrics['eval/psnr_full']
+      line += f'; unmasked {full:.2f} dB ({full - floor:+.2f} dB)'
   if jax.process_index() == 0:
     print(line, flush=True)
   return line
