@@ -1,7 +1,7 @@
 """Tests for the decoder's locality options and the synthetic texture scale.
 
 `decoder_locality` (query -> patch attention bias), `query_from_patches`,
-`color_init='visible'`, `head_centering` (vgmae_jax.models.vgmae) and
+`color_init='visible'` / `'visible_all'`, `head_centering` (vgmae_jax.models.vgmae) and
 `texture_scale` (vgmae_jax.data.synthetic). 32x32 frames, 8x8 patches
 (L = 16), 4 frames, 16 Gaussians on the 4 x 4 grid, so Gaussian i starts on
 patch i.
@@ -121,6 +121,30 @@ def test_color_init_starts_at_the_visible_colours():
   _, (_, aux) = apply_model(cfg, flat, mask_ratio=0.75)
   np.testing.assert_allclose(np.asarray(aux['gaussians']['colors']), 0.3,
                              atol=1e-3)
+
+
+def test_color_init_visible_all_follows_each_frame():
+  """Frame t is uniformly colour c_t: 'visible_all' starts frame t's
+  Gaussians at c_t (through the colour deltas); 'visible' keeps c_0."""
+  frame_colors = np.array([[0.9, 0.1, 0.1], [0.1, 0.8, 0.1], [0.1, 0.1, 0.7],
+                           [0.5, 0.5, 0.2]], np.float32)
+  video = jnp.asarray(np.broadcast_to(frame_colors[None, :, None, None],
+                                      (B, T, S, S, 3)))
+  cfg = grid_config(color_init='visible_all', color_init_sigma=0.2,
+                    delta_color=True, zero_init_delta=True)
+  _, (_, aux) = apply_model(cfg, video)
+  colors = np.asarray(aux['gaussians']['colors'])            # [B, T, N, 3]
+  np.testing.assert_allclose(colors, np.broadcast_to(
+      frame_colors[None, :, None], colors.shape), atol=2e-3)
+  cfg = grid_config(color_init='visible', color_init_sigma=0.2,
+                    delta_color=True, zero_init_delta=True)
+  _, (_, aux) = apply_model(cfg, video)
+  np.testing.assert_allclose(np.asarray(aux['gaussians']['colors']),
+                             np.broadcast_to(frame_colors[0], colors.shape),
+                             atol=2e-3)
+  with pytest.raises(ValueError, match='delta_color'):
+    apply_model(grid_config(color_init='visible_all', delta_color=False),
+                video)
 
 
 def test_color_init_needs_patch_colors_and_a_known_name():

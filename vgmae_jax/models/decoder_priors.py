@@ -6,7 +6,7 @@ initialisation of the Gaussian means, the image position of each Gaussian's
 initial grid cell, and the three small-budget priors built on it
 (docs/training.md, "Decoder priors"): `locality_bias` (`decoder_locality`),
 `query_patch_cells` (`query_from_patches`) and `visible_color_prior`
-(`color_init='visible'`). Token order everywhere: frame-major, then
+(`color_init='visible'` / `'visible_all'`). Token order everywhere: frame-major, then
 row-major patches; query order: frame-major, then Gaussian index.
 """
 from typing import Any, Optional
@@ -19,6 +19,10 @@ from vgmae_jax.models import gaussians as gaussians_lib
 from vgmae_jax.models import pixel_mae
 from vgmae_jax.models import vit
 
+# 'visible': frame-0 colours start at the nearby visible patch colours;
+# 'visible_all': every frame's colour does (frame t's prior minus frame 0's
+# is added to its colour-delta logits; needs delta_color).
+COLOR_INITS = ('none', 'visible', 'visible_all')
 
 def mean_bounds(model_config: Any) -> tuple[float, float, float]:
   """Per-axis bounds (x, y, z) of mean = bound * tanh."""
@@ -133,25 +137,32 @@ def patch_mean_colors(video: jax.Array, patch_size: int) -> jax.Array:
 
 
 def visible_color_prior(model_config: Any, patch_colors: jax.Array,
-                        keep_idx: jax.Array) -> jax.Array:
-  """Colour-logit offsets [B, n, 3] for `color_init='visible'`.
+                        keep_idx: jax.Array, *,
+                        all_frames: bool = False) -> jax.Array:
+  """Colour-logit offsets [B, n, 3] (or [B, T, n, 3]) for `color_init`.
 
   Gaussian i starts at the colour of the visible patches around its initial
   grid cell (weights exp(-d^2 / (2 sigma^2)) over (row, col, frame) distance
   to frame 0, in patch units, sigma = `color_init_sigma`), the way 3-D
   Gaussian splatting starts its Gaussians at the colours of the points they
   come from; the head predicts the correction. Only visible pixels are used.
+  With `all_frames` the same is done around each frame t (distance to frame
+  t), giving every frame's colour its own data-initialised starting point
+  (`color_init='visible_all'`, used with colour deltas).
 
   Args:
     model_config: the model config.
     patch_colors: float [B, K, 3] mean RGB of the visible patches.
     keep_idx: int [B, K] their indices among the T*L patch tokens.
+    all_frames: return [B, T, n, 3], one prior per frame.
   """
-  if model_config.color_init != 'visible':
-    raise ValueError("color_init: expected 'none' or 'visible', got "
+  if model_config.color_init not in COLOR_INITS[1:]:
+    raise ValueError(f'color_init: expected one of {COLOR_INITS}, got '
                      f'{model_config.color_init!r}')
   n = model_config.num_gaussians
-  d2 = query_patch_sq_dist(model_config)[:n]                 # frame-0 [n, T*L]
+  d2 = query_patch_sq_dist(model_config)                    # [T*n, T*L]
+  if not all_frames:
+    d2 = d2[:n]                                             # frame 0
   sigma = float(model_config.color_init_sigma)
   # Subtract the row minimum so a far cell cannot underflow to all zeros.
   logw = -(d2 - d2.min(1, keepdims=True)) / (2. * sigma**2)
@@ -160,7 +171,10 @@ def visible_color_prior(model_config: Any, patch_colors: jax.Array,
   colors = jnp.einsum('bnk,bkc->bnc', weights, patch_colors) / jnp.maximum(
       jnp.sum(weights, -1, keepdims=True), 1e-30)
   colors = jnp.clip(colors, 0.02, 0.98)
-  return jnp.log(colors) - jnp.log1p(-colors)
+  logits = jnp.log(colors) - jnp.log1p(-colors)
+  if all_frames:
+    logits = logits.reshape(logits.shape[0], model_config.num_frames, n, 3)
+  return logits
 
 
 def query_patch_cells(model_config: Any) -> np.ndarray:

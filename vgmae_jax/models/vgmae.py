@@ -111,7 +111,8 @@ class Model(nn.Module):
   num_gaussians, mask_ratio, time_embedding, causal_decoder, delta_mean,
   decoder_pos_embed and the optional small-budget priors (models/
   decoder_priors.py, all off when absent): decoder_locality (0 = off),
-  query_from_patches, color_init ('none' | 'visible'), color_init_sigma,
+  query_from_patches, color_init ('none' | 'visible' | 'visible_all'),
+  color_init_sigma,
   head_centering,
   delta_color, mean_bound, delta_mean_bound, scale_min, scale_max,
   query_init, zero_init_delta, opacity_bias, background, camera_fov_deg,
@@ -218,7 +219,7 @@ class Model(nn.Module):
         by `decoder_pos_embed`, `decoder_locality`, `query_from_patches` and
         `color_init` (None = all T*L tokens in order).
       patch_colors: float [B, K, 3] mean RGB of those tokens' patches; needed
-        for `color_init='visible'`.
+        for `color_init` 'visible' / 'visible_all'.
     """
     cfg = self.config
     t, n = cfg.num_frames, cfg.num_gaussians
@@ -260,12 +261,23 @@ class Model(nn.Module):
     else:
       raw0 = self.gaussian_head(x[:, 0])
       raw_delta = self.delta_head(x[:, 1:])
-    if cfg.get('color_init', 'none') != 'none':
+    color_init = cfg.get('color_init', 'none')
+    if color_init != 'none':
       if patch_colors is None:
         raise ValueError("patch_colors: needed for color_init="
                          f"{cfg.color_init!r}")
-      raw0 = raw0.at[..., 10:13].add(visible_color_prior(
-          cfg, patch_colors, _all_if_none(keep_idx, b, k)))
+      all_frames = color_init == 'visible_all'
+      if all_frames and not cfg.delta_color:
+        raise ValueError("color_init='visible_all' sets every frame's colour "
+                         'and needs delta_color=True (got False); use '
+                         "'visible' for frame 0 only")
+      prior = visible_color_prior(cfg, patch_colors,
+                                  _all_if_none(keep_idx, b, k),
+                                  all_frames=all_frames)
+      if all_frames:  # [B, T, n, 3]; deltas are relative to frame 0
+        raw_delta = raw_delta.at[..., 3:6].add(prior[:, 1:] - prior[:, :1])
+        prior = prior[:, 0]
+      raw0 = raw0.at[..., 10:13].add(prior)
     first = gaussians_lib.frame0(
         raw0, mean_bound=mean_bounds(cfg),
         scale_min=cfg.scale_min, scale_max=cfg.scale_max,
