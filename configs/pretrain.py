@@ -51,7 +51,7 @@ def get_config(arg=None):
   model.decoder_locality = 0.0         # >0: local query->patch attention bias (patches)
   model.query_from_patches = False     # add the visible patch token under each query
   model.head_centering = False         # heads on (query - mean over queries) + on the mean
-  model.color_init = 'none'            # 'visible': start colours at nearby visible pixels
+  model.color_init = 'none'            # 'visible'/'visible_all': colours start at nearby visible pixels
   model.color_init_sigma = 1.0         # its kernel width (patches, frames)
   model.delta_mean_bound = 0.5         # delta = delta_mean_bound * tanh
   model.scale_min = 0.0                # scale = min + (max-min) * sigmoid
@@ -119,15 +119,20 @@ def get_config(arg=None):
     # the zero-motion floor), opaque (sigmoid(2) = 0.88), depth kept near 8
     # (mean_bound_z = 1) so projected motion cannot blow up, x/y bound 10 so
     # the image border is reachable, static Gaussians at init
-    # (zero_init_delta), no colour deltas (motion must explain change), and a
-    # camera pan in the data so the zero-motion baseline is not trivially
-    # perfect on the static background. Textures 0.35x as fine as the default
+    # (zero_init_delta), and a camera pan in the data so the zero-motion
+    # baseline is not trivially perfect on the static background. Colour
+    # deltas on (as the paper): without them later frames fall behind frame 0
+    # (the decoder does not learn the motion at this budget; README).
+    # Textures 0.35x as fine as the default
     # scenes (at 64x64 the default textures are mostly detail finer than the
     # 8-px Gaussian spacing: even the exact 8x8-block mean image is only
     # +1.4 dB over the mean-colour floor; at 0.35x it is +3.7 dB). Decoder
     # priors that make every query read its own grid cell: local attention
     # bias (sigma 1 patch), the visible patch token added to its query, and
-    # colours starting at the nearby visible pixels (sigma 0.5 patch).
+    # every frame's colours starting at the nearby visible pixels (sigma 0.5
+    # patch), with a head that starts at ~0 (head_init_scale 1e-6) so the
+    # step-0 render is that data-initialised one (+1.9 dB unmasked) instead
+    # of a perturbed one (-3.4 dB at 0.05).
     model.image_size = 64
     model.patch_size = 8
     model.num_frames = 8
@@ -139,12 +144,12 @@ def get_config(arg=None):
     model.mean_bound_z = 1.0
     model.scale_max = 2.5
     model.opacity_bias = 2.0
-    model.head_init_scale = 0.05
-    model.delta_color = False
+    model.head_init_scale = 1e-6
+    model.delta_color = True
     model.decoder_pos_embed = True
     model.decoder_locality = 1.0
     model.query_from_patches = True
-    model.color_init = 'visible'
+    model.color_init = 'visible_all'
     model.color_init_sigma = 0.5
     data.synthetic_resolution = 64
     data.synthetic_num_frames = 24

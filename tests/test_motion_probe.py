@@ -1,0 +1,81 @@
+"""Tests for vgmae_jax.motion_probe (Gaussian motion vs ground-truth tracks)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vgmae_jax import models
+from vgmae_jax import motion_probe
+from vgmae_jax.models import vgmae
+
+import tiny_configs
+
+
+def test_clip_motion_is_the_median_over_tracks_visible_at_both_ends():
+  t = np.arange(5, dtype=np.float32)
+  points = np.zeros((4, 5, 2), np.float32)
+  points[:3] = np.stack([3. * t, -2. * t], -1) / 4 + 10.   # moves (3, -2)
+  points[3] = np.stack([50. * t, 0. * t], -1)               # an outlier
+  occluded = np.zeros((4, 5), bool)
+  np.testing.assert_allclose(motion_probe.clip_motion(points[:3], occluded[:3]),
+                             [3., -2.], atol=1e-6)
+  occluded[3, -1] = True  # the outlier is dropped: hidden at the end
+  np.testing.assert_allclose(motion_probe.clip_motion(points, occluded),
+                             [3., -2.], atol=1e-6)
+  assert np.all(np.isnan(motion_probe.clip_motion(points, np.ones((4, 5),
+                                                                  bool))))
+  with pytest.raises(ValueError, match='occluded'):
+    motion_probe.clip_motion(points, occluded[:, :2])
+  with pytest.raises(ValueError, match='points'):
+    motion_probe.clip_motion(points[..., :1], occluded)
+
+
+def test_gaussian_motion_projects_world_shifts_to_pixels():
+  cfg = tiny_configs.tiny_config().model      # 16x16, fov 90: fx = 8
+  camera = vgmae.make_camera(cfg)
+  rng = np.random.default_rng(0)
+  means0 = np.concatenate([rng.uniform(-1, 1, (6, 2)), np.zeros((6, 1))], -1)
+  shift = np.array([1.0, -0.5, 0.0])                        # world units
+  means = jnp.asarray(np.stack([means0, means0 + shift]), jnp.float32)
+  opacities = jnp.asarray(rng.uniform(0.2, 1, 6), jnp.float32)
+  # Depth camera_tz = 8: one world unit is fx / 8 = 1 px.
+  np.testing.assert_allclose(
+      motion_probe.gaussian_motion(means, opacities, camera),
+      shift[:2] * camera.fx / cfg.camera_tz, rtol=1e-5)
+  static = jnp.asarray(np.stack([means0, means0]), jnp.float32)
+  np.testing.assert_allclose(
+      motion_probe.gaussian_motion(static, opacities, camera), 0., atol=1e-6)
+  with pytest.raises(ValueError, match='means'):
+    motion_probe.gaussian_motion(means[0], opacities, camera)
+
+
+def test_motion_fit_slope_and_error():
+  target = np.array([[4., 1.], [-3., 2.], [np.nan, np.nan], [0., -5.]])
+  fit = motion_probe.motion_fit(0.5 * target, target)
+  assert fit['slope'] == pytest.approx(0.5)
+  norms = np.linalg.norm(target[[0, 1, 3]], axis=-1)
+  assert fit['rms_error_px'] == pytest.approx(
+      np.sqrt(np.mean((0.5 * norms)**2)))
+  assert fit['mean_gt_motion_px'] == pytest.approx(norms.mean())
+  assert motion_probe.motion_fit(np.zeros((3, 2)), target[[0, 1, 3]])[
+      'slope'] == 0.
+
+
+def test_probe_runs_on_a_model():
+  config = tiny_configs.tiny_config()
+  with config.unlocked():
+    config.model.num_frames = 4
+  model = models.create_model(config.model_name, config.model)
+  video = jnp.zeros((1, 4, 16, 16, 3))
+  params = model.init({'params': jax.random.PRNGKey(0),
+                       'masking': jax.random.PRNGKey(1)}, video,
+                      train=False)['params']
+  result = motion_probe.probe(model, params, config, num_clips=2,
+                              mask_ratios=(0.0, 0.5))
+  assert set(result) == {0.0, 0.5}
+  for r in result.values():
+    assert r['psnr_minus_floor_per_frame'].shape == (4,)
+    assert np.all(np.isfinite(r['psnr_minus_floor_per_frame']))
+    # zero-initialised delta head: the Gaussians start static.
+    assert r['slope'] == pytest.approx(0., abs=1e-6)
+    assert r['mean_gt_motion_px'] > 0

@@ -1,0 +1,150 @@
+r"""Does a pretrained Video-GMAE move its Gaussians with the content?
+
+The diagnostic behind README "What the demo shows": on held-out synthetic
+clips (which carry ground-truth tracks) it compares the frame-0 -> frame-(k-1)
+displacement of the projected Gaussian means with the tracks' displacement,
+and reports the per-frame reconstruction PSNR above the mean-colour floor. A
+model whose Gaussians follow the camera pan has slope ~1; static Gaussians
+have slope 0 (and then the zero-shot tracker cannot beat zero motion).
+
+  python -m vgmae_jax.motion_probe --checkpoint=/tmp/tiny [--num_clips=8]
+
+Conventions: pixels of the model's input resolution, (x, y) raster
+coordinates (docs/DESIGN.md).
+"""
+from typing import Any, Mapping
+
+from absl import app
+from absl import flags
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vgmae_jax import losses
+from vgmae_jax import render
+
+
+def clip_motion(points: np.ndarray, occluded: np.ndarray) -> np.ndarray:
+  """Median ground-truth displacement [2] (x, y) from the first to the last
+  frame over the tracks visible in both.
+
+  Args:
+    points: float [N, T, 2] track positions (pixels).
+    occluded: bool [N, T].
+  """
+  points, occluded = np.asarray(points), np.asarray(occluded, bool)
+  if points.ndim != 3 or points.shape[-1] != 2:
+    raise ValueError(f'points: expected [N, T, 2], got {points.shape}')
+  if occluded.shape != points.shape[:2]:
+    raise ValueError(f'occluded: expected {points.shape[:2]}, got '
+                     f'{occluded.shape}')
+  ok = ~occluded[:, 0] & ~occluded[:, -1]
+  if not np.any(ok):
+    return np.full((2,), np.nan)
+  return np.median(points[ok, -1] - points[ok, 0], axis=0)
+
+
+def gaussian_motion(means: jax.Array, opacities: jax.Array,
+                    camera: Any) -> np.ndarray:
+  """Opacity-weighted mean displacement [2] of the projected means from the
+  first to the last frame.
+
+  Args:
+    means: float [T, N, 3] world-space means per frame.
+    opacities: float [N].
+    camera: the model's `render.Camera`.
+  """
+  if means.ndim != 3 or means.shape[-1] != 3:
+    raise ValueError(f'means: expected [T, N, 3], got {means.shape}')
+  uv, _ = render.project_points(means, camera)
+  w = opacities / jnp.sum(opacities)
+  return np.asarray(jnp.sum(w[:, None] * (uv[-1] - uv[0]), 0))
+
+
+def motion_fit(predicted: np.ndarray, target: np.ndarray) -> dict[str, float]:
+  """Least-squares slope of predicted on target displacements (through 0)
+  and the RMS error, over clips: [C, 2] each; clips with NaN are dropped."""
+  predicted, target = np.asarray(predicted), np.asarray(target)
+  keep = np.all(np.isfinite(target), -1) & np.all(np.isfinite(predicted), -1)
+  predicted, target = predicted[keep], target[keep]
+  denom = float(np.sum(target**2))
+  return {
+      'slope': float(np.sum(predicted * target) / denom) if denom else np.nan,
+      'rms_error_px': float(np.sqrt(np.mean(np.sum(
+          (predicted - target)**2, -1)))) if len(target) else np.nan,
+      'mean_gt_motion_px': float(np.mean(np.linalg.norm(target, axis=-1)))
+                           if len(target) else np.nan,
+  }
+
+
+def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
+          mask_ratios: tuple[float, ...] = (0.0, 0.75),
+          seed: int = 0) -> dict[str, Any]:
+  """Motion fit and per-frame PSNR minus floor on held-out synthetic clips.
+
+  Args:
+    model, params, config: from `eval_lib.load_model` (config = pretraining
+      config; its `data.synthetic_*` fields define the clips).
+    num_clips: eval-split videos as the dataset makes them (their first
+      `num_frames` frames).
+    mask_ratios: inference mask ratios to probe.
+    seed: masking rng.
+
+  Returns:
+    {mask_ratio: {'slope', 'rms_error_px', 'mean_gt_motion_px',
+    'psnr_minus_floor_per_frame' [T]}}.
+  """
+  from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.models import vgmae  # pylint: disable=g-import-not-at-top
+  m, d = config.model, config.data
+  t, s = int(m.num_frames), int(m.image_size)
+  clips, targets = [], []
+  for i in range(num_clips):
+    ex = synthetic.generate_video(
+        synthetic.split_seed('eval', i),
+        num_frames=max(t, int(d.synthetic_num_frames)),
+        resolution=s, camera_pan=d.synthetic_camera_pan,
+        texture_scale=d.get('synthetic_texture_scale', 1.0))
+    clips.append(np.asarray(ex['video'][:t], np.float32) / 255.)
+    targets.append(clip_motion(ex['points'][:, :t] * s,
+                               ex['occluded'][:, :t]))
+  clips = jnp.asarray(np.stack(clips))
+  floor = np.array([float(losses.mean_color_psnr(c[None])) for c in clips])
+  camera = vgmae.make_camera(m)
+  result = {}
+  for ratio in mask_ratios:
+    out, aux = jax.jit(lambda p, v, r=ratio: model.apply(
+        {'params': p}, v, train=False, mask_ratio=r,
+        rngs={'masking': jax.random.PRNGKey(seed)}))(params, clips)
+    g = aux['gaussians']
+    predicted = np.stack([gaussian_motion(g['means'][c], g['opacities'][c],
+                                          camera) for c in range(num_clips)])
+    err = jnp.mean((jnp.clip(out['render'], 0, 1) - clips)**2, axis=(2, 3, 4))
+    per_frame = np.asarray(-10 * jnp.log10(err)) - floor[:, None]
+    result[ratio] = {**motion_fit(predicted, np.stack(targets)),
+                     'psnr_minus_floor_per_frame': per_frame.mean(0)}
+  return result
+
+
+FLAGS = flags.FLAGS
+
+
+def main(argv):
+  del argv
+  from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
+  config, model, params = eval_lib.load_model(FLAGS.checkpoint)
+  for ratio, r in probe(model, params, config,
+                        num_clips=FLAGS.num_clips).items():
+    frames = ' '.join(f'{v:+.2f}' for v in r['psnr_minus_floor_per_frame'])
+    print(f'mask {ratio}: motion slope {r["slope"]:.2f} (1 = follows the '
+          f'content, 0 = static), rms error {r["rms_error_px"]:.2f} px of '
+          f'{r["mean_gt_motion_px"]:.2f} px; PSNR - floor per frame '
+          f'[{frames}] dB')
+
+
+if __name__ == '__main__':
+  flags.DEFINE_string('checkpoint', None, 'training workdir, checkpoint '
+                      'directory or .npz (see eval_lib.load_model)')
+  flags.DEFINE_integer('num_clips', 8, 'held-out synthetic clips')
+  flags.mark_flag_as_required('checkpoint')
+  app.run(main)
