@@ -2,10 +2,13 @@
 import json
 import os
 
+import jax
+import jax.numpy as jnp
 import pytest
 
 from configs import comparisons as comparisons_config
 from vgmae_jax import comparisons
+from vgmae_jax import models
 
 
 def test_configs_build_and_lock():
@@ -31,6 +34,17 @@ def test_row_configs_apply_the_switches():
   base = comparisons.pretrain_config(config)
   assert base.model.num_frames == config.base_frames
   assert base.model.delta_mean and base.model.delta_color
+  assert base.model.color_init == 'visible_all'
+  # Without colour deltas only frame 0's colour prior applies (the per-frame
+  # one raises), and the model builds.
+  mean_only = comparisons.pretrain_config(config, deltas='mean')
+  assert not mean_only.model.delta_color
+  assert mean_only.model.color_init == 'visible'
+  model = models.create_model(mean_only.model_name, mean_only.model)
+  m = mean_only.model
+  model.init({'params': jax.random.PRNGKey(0), 'masking': jax.random.PRNGKey(1)},
+             jnp.zeros((1, m.num_frames, m.image_size, m.image_size, 3)),
+             train=False)
   ro = comparisons.readout_config(config, pre, mode='finetune',
                                   init_from='/x')
   assert ro.mode == 'finetune' and ro.init_from == '/x'

@@ -55,6 +55,10 @@ def pretrain_config(config: ml_collections.ConfigDict, *,
       c.model[key] = p[key]
     c.model.num_frames = int(frames or config.base_frames)
     c.model.delta_mean, c.model.delta_color = DELTAS[deltas]
+    if not c.model.delta_color and c.model.color_init == 'visible_all':
+      # No colour deltas: every frame shows frame 0's colours, so only
+      # frame 0's colour prior applies.
+      c.model.color_init = 'visible'
     for key in ('batch_size', 'total_steps', 'warmup_steps', 'lr',
                 'eval_num_clips'):
       c[key] = p[key]
