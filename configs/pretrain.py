@@ -115,6 +115,7 @@ def get_config(arg=None):
 
   if arg.variant == 'tiny':
     # CPU-sized choices, each measured (README "What the demo shows"):
+    # Mask ratio 0.5: +3.3 dB at 300 steps where 0.75 gives +2.5 dB (README).
     # 64 Gaussians on a grid (full coverage at step 0, so the tracker starts at
     # the zero-motion floor), opaque (sigmoid(2) = 0.88), depth kept near 8
     # (mean_bound_z = 1) so projected motion cannot blow up, x/y bound 10 so
@@ -137,7 +138,7 @@ def get_config(arg=None):
     model.patch_size = 8
     model.num_frames = 8
     model.num_gaussians = 64
-    model.mask_ratio = 0.75
+    model.mask_ratio = 0.5
     model.zero_init_delta = True
     model.mean_init = 'grid'
     model.mean_bound = 10.0

@@ -78,7 +78,7 @@ def motion_fit(predicted: np.ndarray, target: np.ndarray) -> dict[str, float]:
 
 
 def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
-          mask_ratios: tuple[float, ...] = (0.0, 0.75),
+          mask_ratios: tuple[float, ...] | None = None,
           seed: int = 0) -> dict[str, Any]:
   """Motion fit and per-frame PSNR minus floor on held-out synthetic clips.
 
@@ -87,7 +87,8 @@ def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
       config; its `data.synthetic_*` fields define the clips).
     num_clips: eval-split videos as the dataset makes them (their first
       `num_frames` frames).
-    mask_ratios: inference mask ratios to probe.
+    mask_ratios: inference mask ratios to probe (default: 0 and the
+      training ratio).
     seed: masking rng.
 
   Returns:
@@ -111,6 +112,8 @@ def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
   clips = jnp.asarray(np.stack(clips))
   floor = np.array([float(losses.mean_color_psnr(c[None])) for c in clips])
   camera = vgmae.make_camera(m)
+  if mask_ratios is None:
+    mask_ratios = tuple(sorted({0.0, float(m.mask_ratio)}))
   result = {}
   for ratio in mask_ratios:
     out, aux = jax.jit(lambda p, v, r=ratio: model.apply(
