@@ -12,7 +12,7 @@ have slope 0 (and then the zero-shot tracker cannot beat zero motion).
 Conventions: pixels of the model's input resolution, (x, y) raster
 coordinates (docs/DESIGN.md).
 """
-from typing import Any, Mapping
+from typing import Any
 
 from absl import app
 from absl import flags

@@ -6,8 +6,9 @@ initialisation of the Gaussian means, the image position of each Gaussian's
 initial grid cell, and the three small-budget priors built on it
 (docs/training.md, "Decoder priors"): `locality_bias` (`decoder_locality`),
 `query_patch_cells` (`query_from_patches`) and `visible_color_prior`
-(`color_init='visible'` / `'visible_all'`). Token order everywhere: frame-major, then
-row-major patches; query order: frame-major, then Gaussian index.
+(`color_init='visible'` / `'visible_all'`). Token order everywhere:
+frame-major, then row-major patches; query order: frame-major, then Gaussian
+index.
 """
 from typing import Any, Optional
 
@@ -23,6 +24,7 @@ from vgmae_jax.models import vit
 # 'visible_all': every frame's colour does (frame t's prior minus frame 0's
 # is added to its colour-delta logits; needs delta_color).
 COLOR_INITS = ('none', 'visible', 'visible_all')
+
 
 def mean_bounds(model_config: Any) -> tuple[float, float, float]:
   """Per-axis bounds (x, y, z) of mean = bound * tanh."""
