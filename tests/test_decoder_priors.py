@@ -159,6 +159,16 @@ def test_color_init_needs_patch_colors_and_a_known_name():
                               jnp.zeros((B, 4), jnp.int32))
 
 
+@pytest.mark.parametrize('option', [
+    {'decoder_pos_embed': True}, {'decoder_locality': 1.0},
+    {'query_from_patches': True}])
+def test_decode_needs_keep_idx_for_a_subset_of_tokens(option):
+  cfg = grid_config(**option)
+  model = models.create_model('vgmae', cfg)
+  with pytest.raises(ValueError, match='keep_idx: needed for 5 of 64'):
+    model.init(jax.random.key(0), jnp.zeros((B, 5, 128)), method=model.decode)
+
+
 def test_head_centering_params_and_shapes():
   cfg = grid_config(head_centering=True, head_init_scale=1.0)
   params, (out, aux) = apply_model(cfg, test_models.random_video())

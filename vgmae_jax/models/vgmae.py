@@ -166,24 +166,23 @@ class Model(nn.Module):
           kernel_init=delta_init)
 
   def _patch_tokens_at_queries(self, tokens: jax.Array,
-                               keep_idx: Optional[jax.Array]) -> jax.Array:
+                               keep_idx: jax.Array) -> jax.Array:
     """[B, T*n, dec]: for query (t, i) the embedded token of the patch under
     Gaussian i's initial grid cell in frame t if that patch is visible, else 0
-    (`query_from_patches`, see `query_patch_cells`)."""
+    (`query_from_patches`, see `query_patch_cells`). keep_idx: int [B, K]."""
     cfg = self.config
-    b, k, dim = tokens.shape
+    b, _, dim = tokens.shape
     num_tokens = cfg.num_frames * self.tokens_per_frame
-    keep_idx = _all_if_none(keep_idx, b, k, num_tokens)
     full = jnp.zeros((b, num_tokens, dim), tokens.dtype)
     full = full.at[jnp.arange(b)[:, None], keep_idx].set(tokens)
     return full[:, query_patch_cells(cfg)]
 
-  def _locality_bias(self, b: int, k: int,
-                     keep_idx: Optional[jax.Array]) -> jax.Array:
-    """[B, heads, K + T*n, K + T*n] logit bias (see `locality_bias`)."""
+  def _locality_bias(self, keep_idx: jax.Array) -> jax.Array:
+    """[B, heads, K + T*n, K + T*n] logit bias (see `locality_bias`) for
+    the visible tokens keep_idx int [B, K]."""
+    b, k = keep_idx.shape
     heads = vit.decode_variant(self.config.variant)['decoder_num_heads']
     table = jnp.asarray(locality_bias(self.config, heads))  # [H, T*n, T*L]
-    keep_idx = _all_if_none(keep_idx, b, k, table.shape[-1])
     q_on_tokens = jnp.moveaxis(table[:, :, keep_idx], 2, 0)   # [B,H,T*n,K]
     tq = table.shape[1]
     rows_tokens = jnp.zeros((b, heads, k, k + tq), table.dtype)
@@ -224,18 +223,17 @@ class Model(nn.Module):
     cfg = self.config
     t, n = cfg.num_frames, cfg.num_gaussians
     b, k = visible.shape[:2]
+    color_init = cfg.get('color_init', 'none')
+    if keep_idx is None and (
+        cfg.decoder_pos_embed or cfg.get('decoder_locality', 0.)
+        or cfg.get('query_from_patches', False) or color_init != 'none'):
+      keep_idx = _all_if_none(None, b, k, t * self.tokens_per_frame)
     queries = self.mask_token + self.query_embed          # [T*n, dec]
     tokens = self.decoder_embed(visible)
     if cfg.decoder_pos_embed:
       token_pos, query_pos = decoder_position_embeddings(
           cfg, tokens.shape[-1])
-      if keep_idx is None:
-        if k != token_pos.shape[0]:
-          raise ValueError(f'keep_idx: needed for {k} of '
-                           f'{token_pos.shape[0]} tokens')
-        tokens = tokens + token_pos[None]
-      else:
-        tokens = tokens + jnp.asarray(token_pos)[keep_idx]
+      tokens = tokens + jnp.asarray(token_pos)[keep_idx]
       queries = queries + query_pos
     queries = jnp.broadcast_to(queries[None], (b,) + queries.shape)
     if cfg.get('query_from_patches', False):
@@ -245,7 +243,7 @@ class Model(nn.Module):
             else None)
     bias = None
     if cfg.get('decoder_locality', 0.):
-      bias = self._locality_bias(b, k, keep_idx)
+      bias = self._locality_bias(keep_idx)
     x = self.decoder(x, mask, train=train, bias=bias)[:, k:].reshape(
         b, t, n, -1)
     if cfg.get('head_centering', False):
@@ -261,7 +259,6 @@ class Model(nn.Module):
     else:
       raw0 = self.gaussian_head(x[:, 0])
       raw_delta = self.delta_head(x[:, 1:])
-    color_init = cfg.get('color_init', 'none')
     if color_init != 'none':
       if patch_colors is None:
         raise ValueError("patch_colors: needed for color_init="
@@ -271,8 +268,7 @@ class Model(nn.Module):
         raise ValueError("color_init='visible_all' sets every frame's colour "
                          'and needs delta_color=True (got False); use '
                          "'visible' for frame 0 only")
-      prior = visible_color_prior(cfg, patch_colors,
-                                  _all_if_none(keep_idx, b, k),
+      prior = visible_color_prior(cfg, patch_colors, keep_idx,
                                   all_frames=all_frames)
       if all_frames:  # [B, T, n, 3]; deltas are relative to frame 0
         raw_delta = raw_delta.at[..., 3:6].add(prior[:, 1:] - prior[:, :1])
