@@ -79,3 +79,7 @@ def test_probe_runs_on_a_model():
     # zero-initialised delta head: the Gaussians start static.
     assert r['slope'] == pytest.approx(0., abs=1e-6)
     assert r['mean_gt_motion_px'] > 0
+  with config.unlocked():
+    config.data.synthetic_num_frames = 3
+  with pytest.raises(ValueError, match='synthetic_num_frames'):
+    motion_probe.probe(model, params, config, num_clips=1)

@@ -85,8 +85,8 @@ def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
   Args:
     model, params, config: from `eval_lib.load_model` (config = pretraining
       config; its `data.synthetic_*` fields define the clips).
-    num_clips: eval-split videos as the dataset makes them (their first
-      `num_frames` frames).
+    num_clips: eval-split videos (`input_pipeline.create_eval_tracks`,
+      generated in memory; their first `num_frames` frames).
     mask_ratios: inference mask ratios to probe (default: 0 and the
       training ratio).
     seed: masking rng.
@@ -95,18 +95,20 @@ def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
     {mask_ratio: {'slope', 'rms_error_px', 'mean_gt_motion_px',
     'psnr_minus_floor_per_frame' [T]}}.
   """
-  from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.data import input_pipeline  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.data import transforms  # pylint: disable=g-import-not-at-top
   from vgmae_jax.models import vgmae  # pylint: disable=g-import-not-at-top
-  m, d = config.model, config.data
+  m = config.model
   t, s = int(m.num_frames), int(m.image_size)
+  if int(config.data.synthetic_num_frames) < t:
+    raise ValueError(
+        f'config.data.synthetic_num_frames: expected >= model.num_frames = '
+        f'{t}, got {config.data.synthetic_num_frames}')
   clips, targets = [], []
-  for i in range(num_clips):
-    ex = synthetic.generate_video(
-        synthetic.split_seed('eval', i),
-        num_frames=max(t, int(d.synthetic_num_frames)),
-        resolution=s, camera_pan=d.synthetic_camera_pan,
-        texture_scale=d.get('synthetic_texture_scale', 1.0))
-    clips.append(np.asarray(ex['video'][:t], np.float32) / 255.)
+  for ex in input_pipeline.create_eval_tracks(config, num_clips, data_dir=''):
+    # Resized to the model size as the training pipeline does; the tracks
+    # are in [0, 1] units, so they only need scaling.
+    clips.append(transforms.to_float(transforms.resize(ex['video'][:t], s)))
     targets.append(clip_motion(ex['points'][:, :t] * s,
                                ex['occluded'][:, :t]))
   clips = jnp.asarray(np.stack(clips))
