@@ -27,30 +27,32 @@ def get_config(arg=None):
   config.seed = 0
 
   pre = ml_collections.ConfigDict()    # overrides of configs/pretrain.py:tiny
-  pre.image_size = 32
+  # The README demo's model and data (configs/pretrain.py:tiny), half its
+  # pretraining budget per encoder.
+  pre.image_size = 64
   pre.patch_size = 8
-  pre.num_gaussians = 32
-  pre.mask_ratio = 0.75
+  pre.num_gaussians = 64
+  pre.mask_ratio = 0.5
   pre.batch_size = 8
-  pre.total_steps = 30
-  pre.warmup_steps = 5
+  pre.total_steps = 150
+  pre.warmup_steps = 15
   pre.lr = 1e-3
   pre.synthetic_resolution = 64
-  pre.synthetic_num_train = 64
+  pre.synthetic_num_train = 256
   pre.eval_num_clips = 8
   config.pretrain = pre
 
   ro = ml_collections.ConfigDict()     # overrides of configs/readout.py:tiny
   ro.batch_size = 8
   ro.num_tracks = 16
-  ro.total_steps = 120
-  ro.warmup_steps = 15
+  ro.total_steps = 300
+  ro.warmup_steps = 30
   ro.lr = 1e-3
   ro.log_every = 50
   config.readout = ro
 
   ev = ml_collections.ConfigDict()     # held-out synthetic evaluation
-  ev.num_videos = 4
+  ev.num_videos = 8
   ev.synthetic_num_frames = 24
   ev.synthetic_resolution = 64
   ev.synthetic_num_points = 64

@@ -116,6 +116,8 @@ def get_config(arg=None):
   evaluation.synthetic_resolution = 256
   evaluation.synthetic_num_frames = 24
   evaluation.synthetic_num_points = 256
+  evaluation.synthetic_camera_pan = False
+  evaluation.synthetic_texture_scale = 1.0
   evaluation.davis_path = ''           # tapvid_davis.pkl
   evaluation.kinetics_path = ''        # dir of TAP-Vid-Kinetics *_of_*.pkl
   evaluation.kubric_data_dir = ''      # tfds data_dir with movi_e/256x256
@@ -127,6 +129,9 @@ def get_config(arg=None):
   if arg.variant == 'tiny':
     data.synthetic_resolution = 64
     data.synthetic_num_train = 256
+    # The scenes of configs/pretrain.py:tiny (its encoder is read out here).
+    data.synthetic_camera_pan = evaluation.synthetic_camera_pan = True
+    data.synthetic_texture_scale = evaluation.synthetic_texture_scale = 0.35
     config.total_steps = 400
     config.warmup_steps = 20
     config.lr = 1e-3

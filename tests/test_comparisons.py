@@ -51,6 +51,11 @@ def test_row_configs_apply_the_switches():
   assert ro.model.to_dict() == pre.model.to_dict()
   assert ro.total_steps == config.readout.total_steps
   assert ro.eval.num_videos == config.eval.num_videos
+  # Readout training data and held-out videos show the pretraining's scenes.
+  for key in ('synthetic_camera_pan', 'synthetic_texture_scale'):
+    assert ro.data[key] == pre.data[key] == ro.eval[key], key
+  assert (pre.data.synthetic_camera_pan, pre.data.synthetic_texture_scale) \
+      == (True, 0.35)
 
 
 def test_format_table():

@@ -95,6 +95,27 @@ def test_config_builds_and_locks():
   assert base.model.to_dict() == pretrain.get_config('base').model.to_dict()
   with pytest.raises(ValueError, match='mode'):
     readout_config.get_config('tiny,mode=partial')
+  # tiny reads out a configs/pretrain.py:tiny encoder: same scenes, for
+  # training and for the held-out videos.
+  tiny, pre = readout_config.get_config('tiny'), pretrain.get_config('tiny')
+  for key in ('synthetic_camera_pan', 'synthetic_texture_scale'):
+    assert tiny.data[key] == tiny.eval[key] == pre.data[key], key
+
+
+def test_synthetic_eval_examples_use_the_eval_scene_options():
+  from vgmae_jax.evals import tapvid_datasets  # pylint: disable=g-import-not-at-top
+  e = readout_config.get_config('tiny').eval
+  with e.unlocked():
+    e.num_videos, e.synthetic_num_frames, e.synthetic_num_points = 1, 4, 6
+    e.synthetic_resolution, e.resolution = 16, 32
+  got = readout_predict.create_eval_examples(e)
+  want = list(tapvid_datasets.create_synthetic_dataset(
+      tapvid_datasets.synthetic_eval_videos(
+          1, num_frames=4, resolution=16, num_points=6, camera_pan=True,
+          texture_scale=0.35), e.query_mode, (32, 32)))
+  assert len(got) == 1 and got[0]['video_name'] == 'synthetic_eval/0'
+  for key in ('video', 'query_points', 'target_points', 'occluded'):
+    np.testing.assert_array_equal(got[0][key], want[0][key])
 
 
 # ------------------------------------------------------------------ data

@@ -156,6 +156,25 @@ def test_synthetic_iterable():
   np.testing.assert_array_equal(out[1]['trackgroup'], [[0, 0, 1]])
 
 
+def test_synthetic_eval_videos_are_the_eval_split_with_its_scene_options():
+  from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+  kwargs = dict(num_frames=3, resolution=16, num_points=5)
+  panned = list(tapvid_datasets.synthetic_eval_videos(
+      2, camera_pan=True, texture_scale=0.35, **kwargs))
+  assert [v['video_name'] for v in panned] == ['synthetic_eval/0',
+                                               'synthetic_eval/1']
+  want = synthetic.generate_video(synthetic.split_seed('eval', 1),
+                                  camera_pan=True, texture_scale=0.35,
+                                  **kwargs)
+  for key in ('video', 'points', 'occluded'):
+    np.testing.assert_array_equal(panned[1][key], want[key])
+  # The scene options reach the generator (a default scene differs).
+  plain = next(tapvid_datasets.synthetic_eval_videos(1, **kwargs))
+  assert not np.array_equal(plain['video'], panned[0]['video'])
+  with pytest.raises(ValueError, match='num_videos: expected >= 0, got -1'):
+    list(tapvid_datasets.synthetic_eval_videos(-1))
+
+
 def test_kubric_random_queries_are_scaled(monkeypatch):
   from vgmae_jax.data import kubric  # pylint: disable=g-import-not-at-top
   points, occ = _tracks()

@@ -38,6 +38,9 @@ from vgmae_jax import trainer_utils
 
 DELTAS = {'mean+color': (True, True), 'mean': (True, False),
           'color': (False, True), 'none': (False, False)}
+# Scene parameters of the synthetic data, shared by pretraining, readout
+# training and the held-out videos.
+_SCENE_KEYS = ('synthetic_camera_pan', 'synthetic_texture_scale')
 METRICS = (('AJ', 'average_jaccard'), ('<d_avg>', 'average_pts_within_thresh'),
            ('OA', 'occlusion_accuracy'))
 
@@ -87,11 +90,13 @@ def readout_config(config: ml_collections.ConfigDict,
       c[key] = r[key]
     c.checkpoint_every = r.total_steps
     c.data.num_tracks = r.num_tracks
-    c.data.synthetic_resolution = pre.data.synthetic_resolution
-    c.data.synthetic_num_train = pre.data.synthetic_num_train
+    for key in _SCENE_KEYS + ('synthetic_resolution', 'synthetic_num_train'):
+      c.data[key] = pre.data[key]
     for key in ('num_videos', 'synthetic_num_frames', 'synthetic_resolution',
                 'synthetic_num_points', 'resolution', 'query_mode'):
       c.eval[key] = e[key]
+    for key in _SCENE_KEYS:   # held-out scenes like the training ones
+      c.eval[key] = pre.data[key]
   return c
 
 
@@ -104,9 +109,10 @@ class Runner:
     self.wall = {}
     self._pre = {}
     self._readouts = {}
+    scene = pretrain_config(config).data
     e = ml_collections.ConfigDict(dict(
         dataset='synthetic', protocol='tapvid', paper_score_frames=5,
-        **config.eval.to_dict()))
+        **{key: scene[key] for key in _SCENE_KEYS}, **config.eval.to_dict()))
     self.examples = readout_predict.create_eval_examples(e)
 
   def pretrain(self, name: str, pre: ml_collections.ConfigDict

@@ -193,16 +193,13 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
     logging.info('Zero-shot tracking needs Gaussians; skipped for %s.',
                  config.model_name)
     return None
-  from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.evals import tapvid_datasets  # pylint: disable=g-import-not-at-top
   track = config.track_eval
   resolution = 256
-  examples = (dict(synthetic.generate_video(
-      synthetic.split_seed('eval', i),
-      num_frames=config.data.synthetic_num_frames, resolution=resolution,
-      camera_pan=config.data.synthetic_camera_pan,
-      texture_scale=config.data.get('synthetic_texture_scale', 1.0)),
-                   video_name=f'synthetic_eval/{i}')
-              for i in range(track.num_videos))
+  examples = tapvid_datasets.synthetic_eval_videos(
+      track.num_videos, num_frames=config.data.synthetic_num_frames,
+      resolution=resolution, camera_pan=config.data.synthetic_camera_pan,
+      texture_scale=config.data.get('synthetic_texture_scale', 1.0))
   model = models.create_model(config.model_name, config.model)
   first_video = []
 
@@ -238,15 +235,12 @@ def create_examples(config):
   if config.protocol == 'paper':
     mode = 'strided'  # queries are re-sampled from the ground truth
   if config.dataset == 'synthetic':
-    from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
-    num = 8 if config.num_videos < 0 else config.num_videos
-    videos = (dict(synthetic.generate_video(
-        synthetic.split_seed('eval', i),
+    videos = tapvid_datasets.synthetic_eval_videos(
+        8 if config.num_videos < 0 else config.num_videos,
         num_frames=config.synthetic_num_frames, resolution=config.resolution,
         num_points=config.synthetic_num_points,
         camera_pan=config.synthetic_camera_pan,
-        texture_scale=config.get('synthetic_texture_scale', 1.0)),
-                   video_name=f'synthetic_eval/{i}') for i in range(num))
+        texture_scale=config.get('synthetic_texture_scale', 1.0))
     return tapvid_datasets.create_synthetic_dataset(videos, mode, res)
   if config.dataset == 'davis':
     return tapvid_datasets.create_davis_dataset(config.davis_path, mode, res)

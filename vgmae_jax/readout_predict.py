@@ -127,8 +127,9 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
   """Held-out evaluation examples (tapnet layout) for `config.eval`.
 
   'synthetic': eval-split videos 0..num_videos-1 generated at
-  eval.synthetic_resolution and resized to eval.resolution for scoring
-  (disjoint seeds from training); 'davis' / 'kinetics': the TAP-Vid pickles
+  eval.synthetic_resolution (camera pan and texture scale from
+  eval.synthetic_camera_pan / synthetic_texture_scale, as the training data)
+  and resized to eval.resolution for scoring (disjoint seeds from training); 'davis' / 'kinetics': the TAP-Vid pickles
   (eval.davis_path / eval.kinetics_path); 'kubric': tfds MOVi-E from
   eval.kubric_data_dir, split eval.kubric_split (query_mode 'random' is the
   reference Kubric protocol). The list is materialised so several trackers
@@ -140,12 +141,11 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
   mode = 'strided' if e.protocol == 'paper' else e.query_mode
   num = None if e.num_videos < 0 else e.num_videos
   if e.dataset == 'synthetic':
-    from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
-    videos = (dict(synthetic.generate_video(
-        synthetic.split_seed('eval', i), num_frames=e.synthetic_num_frames,
-        resolution=e.synthetic_resolution, num_points=e.synthetic_num_points),
-                   video_name=f'synthetic_eval/{i}')
-              for i in range(8 if num is None else num))
+    videos = tapvid_datasets.synthetic_eval_videos(
+        8 if num is None else num, num_frames=e.synthetic_num_frames,
+        resolution=e.synthetic_resolution, num_points=e.synthetic_num_points,
+        camera_pan=e.get('synthetic_camera_pan', False),
+        texture_scale=e.get('synthetic_texture_scale', 1.0))
     return list(tapvid_datasets.create_synthetic_dataset(videos, mode, res))
   if e.dataset == 'davis':
     examples = tapvid_datasets.create_davis_dataset(e.davis_path, mode, res)

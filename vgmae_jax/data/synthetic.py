@@ -27,7 +27,7 @@ here lazily (importing this module does not import TensorFlow).
 """
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 
@@ -52,6 +52,15 @@ def split_seed(split: str, index: int) -> int:
   if split in ('eval', 'validation', 'test'):
     return EVAL_SEED_OFFSET + int(index)
   raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
+
+
+def generate_split(split: str, num_videos: int, *, start: int = 0,
+                   **generate_kwargs) -> Iterator[dict[str, np.ndarray]]:
+  """Yields `generate_video(split_seed(split, i), **generate_kwargs)` for
+  i = start .. start + num_videos - 1 (videos of the 'train' / 'eval' split,
+  generated on the fly; the tfds builder stores the same videos)."""
+  for i in range(start, start + num_videos):
+    yield generate_video(split_seed(split, i), **generate_kwargs)
 
 
 # ------------------------------------------------------------------ textures

@@ -323,11 +323,10 @@ def synthetic_tracks_iterator(*, split: str = 'eval',
     for ex in tfds.as_numpy(ds):
       yield {k: ex[k] for k in ('video', 'points', 'occluded')}
     return
-  for i in range(start, start + num_videos):
-    yield synthetic.generate_video(
-        synthetic.split_seed(split, i), num_frames=num_frames,
-        resolution=resolution, num_points=num_points, camera_pan=camera_pan,
-        texture_scale=texture_scale)
+  yield from synthetic.generate_split(
+      split, num_videos, start=start, num_frames=num_frames,
+      resolution=resolution, num_points=num_points, camera_pan=camera_pan,
+      texture_scale=texture_scale)
 
 
 __all__ = ['SyntheticVideos', 'SyntheticVideosConfig', 'make_config',

@@ -337,6 +337,36 @@ def create_synthetic_dataset(
     yield convert_example(example, name, query_mode, resolution)
 
 
+def synthetic_eval_videos(num_videos: int, *, num_frames: int = 24,
+                          resolution: int = 256, num_points: int = 256,
+                          camera_pan: bool = False,
+                          texture_scale: float = 1.0
+                          ) -> Iterator[Dict[str, Any]]:
+  """The held-out synthetic videos 0..num_videos-1, named for the evaluator.
+
+  One definition of "the synthetic eval set" for every evaluation path (the
+  trainer's zero-shot hook, `vgmae_jax.evaluate`, the readout scoring):
+  `synthetic.generate_split('eval', ...)` (the videos the tfds builder stores
+  as its eval split) with these parameters; pass the training data's
+  camera_pan and texture_scale so the held-out clips match it. Imports no
+  TensorFlow.
+
+  Yields:
+    {'video': uint8 [T, R, R, 3], 'points': float32 [N, T, 2] in [0, 1],
+     'occluded': bool [N, T], 'video_name': 'synthetic_eval/<i>'}; feed them
+    to `create_synthetic_dataset`.
+  """
+  from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+  if num_videos < 0:
+    raise ValueError(f'num_videos: expected >= 0, got {num_videos}')
+  videos = synthetic.generate_split(
+      'eval', num_videos, resolution=resolution, num_frames=num_frames,
+      num_points=num_points, camera_pan=camera_pan,
+      texture_scale=texture_scale)
+  for i, video in enumerate(videos):
+    yield dict(video, video_name=f'synthetic_eval/{i}')
+
+
 def create_kubric_dataset(
     data_dir: str,
     split: str = 'validation',
