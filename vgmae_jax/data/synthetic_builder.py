@@ -119,13 +119,12 @@ class SyntheticVideos(tfds.core.GeneratorBasedBuilder,
 
   def _generate_examples(self, split: str, num_videos: int):
     c = self.builder_config
-    for i in range(num_videos):
-      seed = synthetic.split_seed(split, i)
-      ex = synthetic.generate_video(
-          seed, num_frames=c.num_frames, resolution=c.resolution,
-          num_points=c.num_points, camera_pan=c.camera_pan,
-          texture_scale=c.texture_scale)
-      ex['seed'] = seed
+    videos = synthetic.generate_split(
+        split, num_videos, num_frames=c.num_frames, resolution=c.resolution,
+        num_points=c.num_points, camera_pan=c.camera_pan,
+        texture_scale=c.texture_scale)
+    for i, ex in enumerate(videos):
+      ex['seed'] = synthetic.split_seed(split, i)
       yield i, ex
 
 
@@ -227,7 +226,6 @@ def _cached_arrays(data_dir, split, num_videos, resolution, num_frames,
                    process_index, texture_scale=1.0):
   """Whole split as numpy arrays; see `load_synthetic_arrays`."""
   keys = ('video', 'points', 'occluded') if with_tracks else ('video',)
-  examples = []
   if data_dir:
     ds = load_synthetic(
         data_dir, split, resolution=resolution, num_frames=num_frames,
@@ -238,12 +236,10 @@ def _cached_arrays(data_dir, split, num_videos, resolution, num_frames,
       ds = ds.map(lambda ex: {'video': ex['video']})
     examples = list(tfds.as_numpy(ds.take(num_videos)))
   else:
-    for i in range(num_videos):
-      ex = synthetic.generate_video(
-          synthetic.split_seed(split, i), num_frames=num_frames,
-          resolution=resolution, num_points=num_points, camera_pan=camera_pan,
-          texture_scale=texture_scale)
-      examples.append(ex)
+    examples = list(synthetic.generate_split(
+        split, num_videos, num_frames=num_frames, resolution=resolution,
+        num_points=num_points, camera_pan=camera_pan,
+        texture_scale=texture_scale))
   out = {k: np.stack([ex[k] for ex in examples]) for k in keys}
   for v in out.values():
     v.setflags(write=False)  # shared through the cache
