@@ -277,11 +277,14 @@ def format_table(table: Mapping[str, Any]) -> str:
 
 def describe_scale(config: ml_collections.ConfigDict) -> str:
   p, r, e = config.pretrain, config.readout, config.eval
+  scene = pretrain_config(config).data
   return (f'Scale: tiny encoder (ViT 128-d, 4 blocks), {p.image_size}x'
           f'{p.image_size} frames, {p.patch_size}-px patches, '
           f'{p.num_gaussians} Gaussians, mask ratio {p.mask_ratio}; '
           f'pretraining {p.total_steps} steps x batch {p.batch_size} on '
-          f'{p.synthetic_num_train} synthetic videos; readouts '
+          f'{p.synthetic_num_train} synthetic videos (camera pan '
+          f'{"on" if scene.synthetic_camera_pan else "off"}, texture scale '
+          f'{scene.synthetic_texture_scale:g}, for every run); readouts '
           f'{r.total_steps} steps x batch {r.batch_size} x {r.num_tracks} '
           f'tracks (lr {r.lr:g}); evaluation on {e.num_videos} held-out '
           f'{e.synthetic_num_frames}-frame synthetic videos, '
