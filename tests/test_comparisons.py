@@ -87,6 +87,12 @@ def test_quick_run_writes_all_tables(tmp_path):
       'zero-motion floor']
   for row in tables['table2']['rows']:
     assert all(0.0 <= v <= 100.0 for v in row[1:])
+  assert tables['table3_frames']['columns'] == [
+      'frames F', 'Stride = F', 'zero motion', 'Stride = 2', 'zero motion']
+  (row,) = tables['table3_frames']['rows']
+  assert row[0] == 2 and all(0.0 <= v <= 100.0 for v in row[1:])
+  # F = 2 with 'Stride = 2' scores the same frames as 'Stride = F'.
+  assert row[1:3] == row[3:5]
   assert os.path.exists(os.path.join(workdir, 'tables.md'))
   with open(os.path.join(workdir, 'tables.json')) as f:
     saved = json.load(f)

@@ -164,15 +164,18 @@ class Runner:
     return evaluation['means']
 
   def paper_protocol(self, readout_run: Mapping[str, Any], window: int,
-                     score_frames: int) -> dict[str, float]:
-    """The readout's means under the authors' windowed protocol."""
-    tracker = readout_predict.make_readout_tracker(readout_run['model'],
-                                                   readout_run['params'])
+                     score_frames: int) -> dict[str, dict[str, float]]:
+    """Means of the readout and of zero motion (same windows, same scored
+    frames) under the authors' windowed protocol: {'readout': ...,
+    'zero_motion': ...}."""
+    trackers = eval_lib.make_trackers(['zero_motion'])
+    trackers['readout'] = readout_predict.make_readout_tracker(
+        readout_run['model'], readout_run['params'])
     evaluation = eval_lib.evaluate_examples(
-        self.examples, {'readout': tracker}, protocol='paper',
+        self.examples, trackers, protocol='paper',
         resolution=self.config.eval.resolution, window=window,
         score_frames=score_frames)
-    return evaluation['means']['readout']
+    return evaluation['means']
 
 
 def _metrics(final: Mapping[str, Any], tracker: str) -> list[float]:
@@ -253,12 +256,17 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
       name = _pre_name('vgmae', frames, 'mean+color')
       pre = pretrain_config(config, frames=frames)
       run = runner.readout(f'F={frames}', name, pre, mode)
-      at_f = runner.paper_protocol(run, frames, frames)['average_jaccard']
-      at_2 = runner.paper_protocol(run, frames, short)['average_jaccard']
-      rows.append([frames, 100 * at_f, 100 * at_2])
+      row = [frames]
+      for score_frames in (frames, short):
+        means = runner.paper_protocol(run, frames, score_frames)
+        row += [100 * means[k]['average_jaccard']
+                for k in ('readout', 'zero_motion')]
+      rows.append(row)
     out.append({'name': 'table3_frames', 'title': f'Table 3 (right): frames '
-                f'F, {mode} readout AJ, windowed protocol',
-                'columns': ['frames F', 'Stride = F', f'Stride = {short}'],
+                f'F, {mode} readout AJ, windowed protocol (zero motion on '
+                'the same windows and scored frames beside it)',
+                'columns': ['frames F', 'Stride = F', 'zero motion',
+                            f'Stride = {short}', 'zero motion'],
                 'rows': rows})
   return {'tables': out, 'wall': runner.wall}
 
