@@ -129,8 +129,9 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
   'synthetic': eval-split videos 0..num_videos-1 generated at
   eval.synthetic_resolution (camera pan and texture scale from
   eval.synthetic_camera_pan / synthetic_texture_scale, as the training data)
-  and resized to eval.resolution for scoring (disjoint seeds from training); 'davis' / 'kinetics': the TAP-Vid pickles
-  (eval.davis_path / eval.kinetics_path); 'kubric': tfds MOVi-E from
+  and resized to eval.resolution for scoring (disjoint seeds from training);
+  'davis' / 'kinetics': the TAP-Vid pickles (eval.davis_path /
+  eval.kinetics_path); 'kubric': tfds MOVi-E from
   eval.kubric_data_dir, split eval.kubric_split (query_mode 'random' is the
   reference Kubric protocol). The list is materialised so several trackers
   and models see the same examples (keep num_videos small for big sets).
