@@ -2,7 +2,8 @@
 
 Modules (imported explicitly; importing this package imports nothing heavy):
   synthetic          procedural videos with ground-truth tracks (numpy only):
-                     generate_video, split_seed
+                     generate_video, generate_split, split_seed
+  synthetic_textures the scenes' textures (sample_texture, texture_colour)
   synthetic_builder  tfds builder SyntheticVideos, load_synthetic,
                      load_synthetic_arrays, synthetic_tracks_iterator
   video_files        mp4/... readers: list_video_files, load_clip,

@@ -8,11 +8,12 @@ to front (painter's order), so nearer shapes occlude farther ones. With
 `camera_pan=True` the whole scene (background and shapes) shifts by a smooth
 camera translation on top of the shapes' own motion.
 
-Textures ('stripes', 'checkers', 'noise', 'gradient') are functions of
-object-local coordinates only, so a material point keeps its colour in every
-frame. Ground-truth tracks are obtained by moving sampled material points with
-the same rigid-plus-scale transforms the renderer inverts, and are occluded when
-a nearer shape covers them or they leave the frame.
+Textures ('stripes', 'checkers', 'noise', 'gradient', in
+`synthetic_textures`) are functions of object-local coordinates only, so a
+material point keeps its colour in every frame. Ground-truth tracks are
+obtained by moving sampled material points with the same rigid-plus-scale
+transforms the renderer inverts, and are occluded when a nearer shape covers
+them or they leave the frame.
 
 Coordinates: scene geometry lives in "width units": X = u / W, Y = v / W where
 (u, v) are raster coordinates (pixel (i, j) has its centre at
@@ -31,8 +32,10 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from vgmae_jax.data import synthetic_textures as tex_lib
+
 SHAPES = ('disc', 'ellipse', 'rectangle', 'polygon')
-TEXTURES = ('stripes', 'checkers', 'noise', 'gradient')
+TEXTURES = tex_lib.TEXTURES
 BACKGROUNDS = ('noise', 'gradient', 'checkers', 'stripes')
 # Textures whose colour varies smoothly with position (used by tests that
 # compare colours at sub-pixel track positions with a tolerance).
@@ -42,7 +45,6 @@ SMOOTH_TEXTURES = ('noise', 'gradient')
 # TRAIN_SEED_OFFSET + i, eval video i has seed EVAL_SEED_OFFSET + i.
 TRAIN_SEED_OFFSET = 0
 EVAL_SEED_OFFSET = 1_000_000_000
-_NOISE_LATTICE = 8  # value-noise lattice period (cells)
 
 
 def split_seed(split: str, index: int) -> int:
@@ -61,90 +63,6 @@ def generate_split(split: str, num_videos: int, *, start: int = 0,
   generated on the fly; the tfds builder stores the same videos)."""
   for i in range(start, start + num_videos):
     yield generate_video(split_seed(split, i), **generate_kwargs)
-
-
-# ------------------------------------------------------------------ textures
-def _sample_texture(rng: np.random.Generator, kind: str, scale: float,
-                    muted: bool = False) -> dict[str, Any]:
-  """Samples texture parameters; `scale` = texture cells per local unit.
-
-  `muted` (backgrounds) gives lower-contrast colours around a random base.
-  """
-  lattice_shape = (2, _NOISE_LATTICE, _NOISE_LATTICE, 3)
-  if muted:
-    base = rng.uniform(0.2, 0.8, size=3)
-    colours = np.clip(base + rng.uniform(-0.3, 0.3, size=(2, 3)), 0, 1)
-    lattice = np.clip(base + rng.uniform(-0.3, 0.3, size=lattice_shape), 0, 1)
-  else:
-    colours = rng.uniform(0.0, 1.0, size=(2, 3))
-    lattice = rng.uniform(0.0, 1.0, size=lattice_shape)
-  # Keep the two colours apart so that the pattern is visible.
-  if np.abs(colours[0] - colours[1]).max() < 0.25:
-    colours[1] = np.where(colours[0] > 0.5, colours[0] - 0.3, colours[0] + 0.3)
-  angle = rng.uniform(0, np.pi)
-  return {
-      'kind': kind,
-      'colours': colours.astype(np.float32),
-      'direction': np.array([np.cos(angle), np.sin(angle)]),
-      'freq': scale * rng.uniform(0.7, 1.4),
-      'offset': rng.uniform(0, _NOISE_LATTICE, size=2),
-      'lattice': lattice[0].astype(np.float32),
-      'lattice2': lattice[1].astype(np.float32),
-      'octaves': 2 if muted else 1,
-  }
-
-
-def _value_noise(lattice: np.ndarray, qx: np.ndarray, qy: np.ndarray):
-  """Periodic smooth (smoothstep-bilinear) value noise; returns [..., 3].
-
-  Args:
-    lattice: float32 [G, G, 3] values at the integer lattice points (periodic).
-    qx, qy: broadcastable coordinates in lattice cells. The common case of an
-      axis-aligned grid (qx [1, W], qy [H, 1]) takes a separable fast path.
-  """
-  g = lattice.shape[0]
-  fx, fy = np.floor(qx), np.floor(qy)
-  tx, ty = qx - fx, qy - fy
-  tx = (tx * tx * (3 - 2 * tx))[..., None].astype(np.float32)
-  ty = (ty * ty * (3 - 2 * ty))[..., None].astype(np.float32)
-  ix, iy = fx.astype(np.int64) % g, fy.astype(np.int64) % g
-  jx, jy = (ix + 1) % g, (iy + 1) % g
-  if qx.ndim == 2 and qy.ndim == 2 and qx.shape[0] == 1 and qy.shape[1] == 1:
-    # Interpolate along x for every lattice row, then gather rows.
-    rows = lattice[:, ix[0]] * (1 - tx) + lattice[:, jx[0]] * tx  # [G, W, 3]
-    return rows[iy[:, 0]] * (1 - ty) + rows[jy[:, 0]] * ty
-  top = lattice[iy, ix] * (1 - tx) + lattice[iy, jx] * tx
-  bottom = lattice[jy, ix] * (1 - tx) + lattice[jy, jx] * tx
-  return top * (1 - ty) + bottom * ty
-
-
-def _texture_colour(tex: dict[str, Any], lx: np.ndarray,
-                    ly: np.ndarray) -> np.ndarray:
-  """Colour [..., 3] float32 in [0, 1] of texture `tex` at local (lx, ly)."""
-  kind, c = tex['kind'], tex['colours']
-  if kind == 'noise':
-    qx = lx * tex['freq'] + tex['offset'][0]
-    qy = ly * tex['freq'] + tex['offset'][1]
-    out = _value_noise(tex['lattice'], qx, qy)
-    if tex['octaves'] > 1:
-      out = (2 * out + _value_noise(tex['lattice2'], 2.3 * qx, 2.3 * qy)) / 3
-    return out
-  if kind == 'gradient':
-    d = tex['direction']
-    s = np.clip((lx * d[0] + ly * d[1]) * 0.5 + 0.5, 0.0, 1.0)
-    s = s[..., None].astype(np.float32)
-    return c[0] * (1 - s) + c[1] * s
-  if kind == 'stripes':
-    d = tex['direction']
-    band = np.floor((lx * d[0] + ly * d[1]) * tex['freq'] + tex['offset'][0])
-    sel = (band.astype(np.int64) % 2).astype(bool)
-  elif kind == 'checkers':
-    cells = (np.floor(lx * tex['freq'] + tex['offset'][0]) +
-             np.floor(ly * tex['freq'] + tex['offset'][1]))
-    sel = (cells.astype(np.int64) % 2).astype(bool)
-  else:
-    raise ValueError(f'texture kind must be one of {TEXTURES}, got {kind!r}')
-  return np.where(sel[..., None], c[1], c[0])
 
 
 # -------------------------------------------------------------------- shapes
@@ -214,8 +132,8 @@ def _sample_scene(rng: np.random.Generator, num_frames: int, aspect: float, *,
   bg_kind = backgrounds[rng.integers(len(backgrounds))]
   bg_scale = {'noise': 2.0, 'checkers': 3.0, 'stripes': 4.0,
               'gradient': 1.0}[bg_kind]
-  background = _sample_texture(rng, bg_kind, bg_scale * texture_scale,
-                               muted=True)
+  background = tex_lib.sample_texture(rng, bg_kind, bg_scale * texture_scale,
+                                      muted=True)
   if bg_kind == 'gradient':  # gradient over the whole frame
     background['colours'] = rng.uniform(0.15, 0.85, size=(2, 3)).astype(
         np.float32)
@@ -232,7 +150,7 @@ def _sample_scene(rng: np.random.Generator, num_frames: int, aspect: float, *,
       ang = np.sort(ang)
       obj['vertices'] = np.stack([np.cos(ang), np.sin(ang)], axis=1)
     kind = textures[rng.integers(len(textures))]
-    obj['texture'] = _sample_texture(
+    obj['texture'] = tex_lib.sample_texture(
         rng, kind, texture_scale * {'noise': 1.5, 'gradient': 1.0,
                                     'stripes': 2.5, 'checkers': 2.0}[kind])
     # Motion, parametrised around the middle frame.
@@ -265,8 +183,8 @@ def _background_colour(scene, t, x, y):
 def _scene_background_colour(scene, sx, sy):
   """Background colour at scene coords (sx, sy) (width units): [..., 3]."""
   # Texture coordinates: 2 units per frame width, 0 at the frame centre.
-  return _texture_colour(scene['background'], 2 * sx - 1,
-                         2 * sy - scene['aspect'])
+  return tex_lib.texture_colour(scene['background'], 2 * sx - 1,
+                                2 * sy - scene['aspect'])
 
 
 def _render(scene: dict[str, Any], height: int,
@@ -301,7 +219,7 @@ def _render(scene: dict[str, Any], height: int,
       mask = _inside(obj, lx, ly)
       if not mask.any():
         continue
-      colour = _texture_colour(obj['texture'], lx, ly)
+      colour = tex_lib.texture_colour(obj['texture'], lx, ly)
       view = rgb[t, i0:i1, j0:j1]
       view[mask] = colour[mask]
       layer[t, i0:i1, j0:j1][mask] = k
@@ -324,7 +242,7 @@ def _render_at(scene: dict[str, Any], t: np.ndarray, x: np.ndarray,
     lx, ly = _to_local(obj, t, x, y)
     mask = _inside(obj, lx, ly)
     if mask.any():
-      colour[mask] = _texture_colour(obj['texture'], lx[mask], ly[mask])
+      colour[mask] = tex_lib.texture_colour(obj['texture'], lx[mask], ly[mask])
       layer[mask] = k
   return colour, layer
 
@@ -338,7 +256,7 @@ def _colour_at(scene, owner, lx, ly):
   for k, obj in enumerate(scene['objects']):
     sel = owner == k
     if sel.any():
-      out[sel] = _texture_colour(obj['texture'], lx[sel], ly[sel])
+      out[sel] = tex_lib.texture_colour(obj['texture'], lx[sel], ly[sel])
   return out
 
 
