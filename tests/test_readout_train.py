@@ -389,3 +389,24 @@ def test_sweep_picks_the_best_lr(tmp_path, monkeypatch):
   assert summary['best_average_jaccard'] == 0.5
   with open(tmp_path / 'sweep.json') as f:
     assert json.load(f)['best_lr'] == 1e-4
+
+
+def test_all_synthetic_eval_videos_is_one_fixed_set_for_both_evaluators():
+  # num_videos = -1 ("all") means tapvid_datasets.SYNTHETIC_EVAL_ALL videos in
+  # the readout scoring and in `python -m vgmae_jax.evaluate`.
+  from configs import eval_tapvid  # pylint: disable=g-import-not-at-top
+  from vgmae_jax import evaluate  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.evals import tapvid_datasets  # pylint: disable=g-import-not-at-top
+  e = readout_config.get_config('tiny').eval
+  with e.unlocked():
+    e.num_videos, e.synthetic_num_frames, e.synthetic_num_points = -1, 2, 3
+    e.synthetic_resolution, e.resolution = 8, 8
+  c = eval_tapvid.get_config()
+  with c.unlocked():
+    c.dataset, c.num_videos, c.resolution = 'synthetic', -1, 8
+    c.synthetic_num_frames, c.synthetic_num_points = 2, 3
+  names = [ex['video_name'] for ex in readout_predict.create_eval_examples(e)]
+  want = [f'synthetic_eval/{i}'
+          for i in range(tapvid_datasets.SYNTHETIC_EVAL_ALL)]
+  assert names == want
+  assert [ex['video_name'] for ex in evaluate.create_examples(c)] == want

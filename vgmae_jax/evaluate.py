@@ -236,7 +236,8 @@ def create_examples(config):
     mode = 'strided'  # queries are re-sampled from the ground truth
   if config.dataset == 'synthetic':
     videos = tapvid_datasets.synthetic_eval_videos(
-        8 if config.num_videos < 0 else config.num_videos,
+        (tapvid_datasets.SYNTHETIC_EVAL_ALL if config.num_videos < 0
+         else config.num_videos),
         num_frames=config.synthetic_num_frames, resolution=config.resolution,
         num_points=config.synthetic_num_points,
         camera_pan=config.synthetic_camera_pan,

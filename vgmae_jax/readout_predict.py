@@ -143,7 +143,8 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
   num = None if e.num_videos < 0 else e.num_videos
   if e.dataset == 'synthetic':
     videos = tapvid_datasets.synthetic_eval_videos(
-        8 if num is None else num, num_frames=e.synthetic_num_frames,
+        tapvid_datasets.SYNTHETIC_EVAL_ALL if num is None else num,
+        num_frames=e.synthetic_num_frames,
         resolution=e.synthetic_resolution, num_points=e.synthetic_num_points,
         camera_pan=e.get('synthetic_camera_pan', False),
         texture_scale=e.get('synthetic_texture_scale', 1.0))

@@ -337,6 +337,11 @@ def create_synthetic_dataset(
     yield convert_example(example, name, query_mode, resolution)
 
 
+# How many synthetic eval videos a config's `num_videos = -1` ("all") means:
+# the generator has no natural end, so "all" is this fixed, small set.
+SYNTHETIC_EVAL_ALL = 8
+
+
 def synthetic_eval_videos(num_videos: int, *, num_frames: int = 24,
                           resolution: int = 256, num_points: int = 256,
                           camera_pan: bool = False,
