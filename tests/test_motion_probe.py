@@ -83,3 +83,29 @@ def test_probe_runs_on_a_model():
     config.data.synthetic_num_frames = 3
   with pytest.raises(ValueError, match='synthetic_num_frames'):
     motion_probe.probe(model, params, config, num_clips=1)
+  with pytest.raises(ValueError, match='frame_stride: expected >= 1, got 0'):
+    motion_probe.probe(model, params, config, num_clips=1, frame_stride=0)
+
+
+def test_probe_uses_the_training_clips_frame_stride(monkeypatch):
+  from vgmae_jax.data import input_pipeline  # pylint: disable=g-import-not-at-top
+  config = tiny_configs.tiny_config()
+  with config.unlocked():
+    config.model.num_frames = 2
+    config.data.frame_stride = 3
+  model = models.create_model(config.model_name, config.model)
+  params = model.init({'params': jax.random.PRNGKey(0),
+                       'masking': jax.random.PRNGKey(1)},
+                      jnp.zeros((1, 2, 16, 16, 3)), train=False)['params']
+  seen = []
+  real = motion_probe.clip_motion
+  monkeypatch.setattr(motion_probe, 'clip_motion',
+                      lambda p, o: seen.append(p) or real(p, o))
+  want = next(iter(input_pipeline.create_eval_tracks(config, 1, data_dir='')))
+  size = config.model.image_size
+  for stride in (None, 1):
+    seen.clear()
+    motion_probe.probe(model, params, config, num_clips=1, mask_ratios=(0.,),
+                       frame_stride=stride)
+    frames = [0, 3] if stride is None else [0, 1]
+    np.testing.assert_allclose(seen[0], want['points'][:, frames] * size)

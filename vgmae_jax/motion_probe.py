@@ -8,6 +8,7 @@ model whose Gaussians follow the camera pan has slope ~1; static Gaussians
 have slope 0 (and then the zero-shot tracker cannot beat zero motion).
 
   python -m vgmae_jax.motion_probe --checkpoint=/tmp/tiny [--num_clips=8]
+      [--frame_stride=N]   (default: the training clips' stride)
 
 Conventions: pixels of the model's input resolution, (x, y) raster
 coordinates (docs/DESIGN.md).
@@ -79,6 +80,7 @@ def motion_fit(predicted: np.ndarray, target: np.ndarray) -> dict[str, float]:
 
 def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
           mask_ratios: tuple[float, ...] | None = None,
+          frame_stride: int | None = None,
           seed: int = 0) -> dict[str, Any]:
   """Motion fit and per-frame PSNR minus floor on held-out synthetic clips.
 
@@ -86,9 +88,11 @@ def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
     model, params, config: from `eval_lib.load_model` (config = pretraining
       config; its `data.synthetic_*` fields define the clips).
     num_clips: eval-split videos (`input_pipeline.create_eval_tracks`,
-      generated in memory; their first `num_frames` frames).
+      generated in memory; frames 0, stride, ..., (num_frames-1) * stride).
     mask_ratios: inference mask ratios to probe (default: 0 and the
       training ratio).
+    frame_stride: clip frame stride (default: the training clips',
+      `config.data.frame_stride`), so the probed motion is the trained one.
     seed: masking rng.
 
   Returns:
@@ -100,17 +104,25 @@ def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
   from vgmae_jax.models import vgmae  # pylint: disable=g-import-not-at-top
   m = config.model
   t, s = int(m.num_frames), int(m.image_size)
-  if int(config.data.synthetic_num_frames) < t:
+  stride = int(config.data.get('frame_stride', 1) if frame_stride is None
+               else frame_stride)
+  if stride < 1:
+    raise ValueError(f'frame_stride: expected >= 1, got {stride}')
+  span = (t - 1) * stride + 1
+  if int(config.data.synthetic_num_frames) < span:
     raise ValueError(
-        f'config.data.synthetic_num_frames: expected >= model.num_frames = '
-        f'{t}, got {config.data.synthetic_num_frames}')
+        f'config.data.synthetic_num_frames: expected >= (model.num_frames - '
+        f'1) * frame_stride + 1 = {span}, got '
+        f'{config.data.synthetic_num_frames}')
   clips, targets = [], []
   for ex in input_pipeline.create_eval_tracks(config, num_clips, data_dir=''):
     # Resized to the model size as the training pipeline does; the tracks
     # are in [0, 1] units, so they only need scaling.
-    clips.append(transforms.to_float(transforms.resize(ex['video'][:t], s)))
-    targets.append(clip_motion(ex['points'][:, :t] * s,
-                               ex['occluded'][:, :t]))
+    frames = slice(0, span, stride)
+    clips.append(transforms.to_float(transforms.resize(ex['video'][frames],
+                                                       s)))
+    targets.append(clip_motion(ex['points'][:, frames] * s,
+                               ex['occluded'][:, frames]))
   clips = jnp.asarray(np.stack(clips))
   floor = np.array([float(losses.mean_color_psnr(c[None])) for c in clips])
   camera = vgmae.make_camera(m)
@@ -138,8 +150,8 @@ def main(argv):
   del argv
   from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
   config, model, params = eval_lib.load_model(FLAGS.checkpoint)
-  for ratio, r in probe(model, params, config,
-                        num_clips=FLAGS.num_clips).items():
+  for ratio, r in probe(model, params, config, num_clips=FLAGS.num_clips,
+                        frame_stride=FLAGS.frame_stride).items():
     frames = ' '.join(f'{v:+.2f}' for v in r['psnr_minus_floor_per_frame'])
     print(f'mask {ratio}: motion slope {r["slope"]:.2f} (1 = follows the '
           f'content, 0 = static), rms error {r["rms_error_px"]:.2f} px of '
@@ -151,5 +163,7 @@ if __name__ == '__main__':
   flags.DEFINE_string('checkpoint', None, 'training workdir, checkpoint '
                       'directory or .npz (see eval_lib.load_model)')
   flags.DEFINE_integer('num_clips', 8, 'held-out synthetic clips')
+  flags.DEFINE_integer('frame_stride', None, 'clip frame stride (default: '
+                       "the checkpoint's data.frame_stride)")
   flags.mark_flag_as_required('checkpoint')
   app.run(main)
