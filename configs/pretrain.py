@@ -111,6 +111,10 @@ def get_config(arg=None):
   track.top_k = 8
   track.tau_vis = 0.5
   track.beta = 0.3
+  # A checkpoint (workdir, checkpoint dir or .npz + .json) scored beside the
+  # model just trained, as the column 'zero_shot_pretrained'; relative paths
+  # also resolve from the repository root ('' = none).
+  track.pretrained_checkpoint = ''
   config.track_eval = track
 
   if arg.variant == 'tiny':
@@ -165,6 +169,9 @@ def get_config(arg=None):
     config.checkpoint_every = 200
     config.eval_num_clips = 16
     track.num_videos = 8
+    # The shipped longer run (README "Shipped checkpoint"): 2-frame windows,
+    # 25k steps; its zero-shot column sits beside this run's.
+    track.pretrained_checkpoint = 'pretrained/tiny_2frame.npz'
   elif arg.variant not in ('base', 'large'):
     raise ValueError(f'config variant must be tiny|base|large, got {arg.variant!r}')
 

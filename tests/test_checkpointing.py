@@ -99,3 +99,21 @@ def test_preemption_watcher_sigterm():
   finally:
     watcher.restore_handlers()
   assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+
+
+def test_export_writes_a_release_pair_that_loads_alone(tmp_path, states):
+  from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
+  from vgmae_jax import export  # pylint: disable=g-import-not-at-top
+  config, _, state = states[4]
+  with checkpointing.Checkpointer(str(tmp_path / 'run' / 'checkpoints'),
+                                  keep=2) as ckpt:
+    for step in (3, 7):
+      ckpt.save(step, state.replace(params=jax.tree.map(
+          lambda x, s=step: x + s, state.params)), config=config)
+  out = export.export_checkpoint(str(tmp_path / 'run'),
+                                 str(tmp_path / 'rel' / 'model'), step=3)
+  assert out == str(tmp_path / 'rel' / 'model.npz')
+  assert sorted(os.listdir(tmp_path / 'rel')) == ['model.json', 'model.npz']
+  loaded_config, _, params = eval_lib.load_model(out)  # no other argument
+  assert loaded_config.to_dict() == config.to_dict()
+  _assert_trees_equal(jax.tree.map(lambda x: x + 3, state.params), params)

@@ -289,11 +289,57 @@ def test_evaluate_after_training_hook(tmp_path):
   with config.unlocked():
     config.data.synthetic_num_frames = 5
     config.track_eval.num_videos = 1
+    config.track_eval.pretrained_checkpoint = ''
   out = evaluate.evaluate_after_training(config, str(tmp_path), params)
-  assert set(out) >= {'track_eval/zero_shot/average_jaccard',
-                      'track_eval/zero_motion/average_jaccard'}
+  assert {k.split('/')[1] for k in out} == {'zero_shot', 'zero_motion'}
   assert (tmp_path / 'track_eval' / 'synthetic_tapvid_strided_256x256' /
           'metrics.json').is_file()
+
+
+@pytest.mark.slow
+def test_evaluate_after_training_scores_a_pretrained_checkpoint_beside(
+    tmp_path, monkeypatch):
+  config, _, params = tiny_model()
+  config = config.copy_and_resolve_references()
+  # The "pretrained" model: another window (2 frames) and other weights.
+  other = config.copy_and_resolve_references()
+  with other.unlocked():
+    other.model.num_frames = 2
+  other_model = models.create_model(other.model_name, other.model)
+  other_params = other_model.init(
+      {'params': jax.random.PRNGKey(5), 'masking': jax.random.PRNGKey(5)},
+      np.zeros((1, 2, 32, 32, 3), np.float32), train=False)['params']
+  npz = str(tmp_path / 'rel' / 'other.npz')
+  checkpointing.export_npz(other_params, npz)
+  with open(npz[:-4] + '.json', 'w') as f:
+    json.dump(other.to_dict(), f)
+  with config.unlocked():
+    config.data.synthetic_num_frames = 5
+    config.track_eval.num_videos = 1
+    config.track_eval.pretrained_checkpoint = npz
+  out = evaluate.evaluate_after_training(config, str(tmp_path / 'w'), params)
+  assert {k.split('/')[1] for k in out} == {'zero_shot', 'zero_motion',
+                                            'zero_shot_pretrained'}
+  outdir = tmp_path / 'w' / 'track_eval' / 'synthetic_tapvid_strided_256x256'
+  with open(outdir / 'metrics.json') as f:
+    header = json.load(f)['header']
+  assert header['pretrained_checkpoint'] == npz
+  assert header['pretrained_window'] == 2 and header['model_window'] == 4
+  assert (outdir / 'metrics_zero_shot_pretrained.csv').is_file()
+  assert (outdir / 'overlays' / '000_zero_shot_pretrained.png').is_file()
+  assert 'zero_shot_pretrained' in (outdir / 'summary.txt').read_text()
+  # Its predictions differ from the run's own model (another model ran).
+  assert (out['track_eval/zero_shot_pretrained/average_pts_within_thresh'] !=
+          out['track_eval/zero_shot/average_pts_within_thresh'])
+  # A missing file is skipped with a warning, not an error.
+  with config.unlocked():
+    config.track_eval.pretrained_checkpoint = 'pretrained/does_not_exist.npz'
+  assert evaluate.resolve_pretrained(
+      config.track_eval.pretrained_checkpoint) is None
+  # Relative paths resolve from the repository root, from any directory.
+  monkeypatch.chdir(tmp_path)
+  assert evaluate.resolve_pretrained('setup.py') == os.path.join(REPO,
+                                                                 'setup.py')
 
 
 def test_importing_evaluate_next_to_main_defines_no_clashing_flags():

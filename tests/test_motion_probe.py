@@ -1,4 +1,6 @@
 """Tests for vgmae_jax.motion_probe (Gaussian motion vs ground-truth tracks)."""
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -109,3 +111,24 @@ def test_probe_uses_the_training_clips_frame_stride(monkeypatch):
                        frame_stride=stride)
     frames = [0, 3] if stride is None else [0, 1]
     np.testing.assert_allclose(seen[0], want['points'][:, frames] * size)
+
+
+@pytest.mark.slow
+def test_the_shipped_checkpoint_moves_its_gaussians_with_the_content():
+  # The file configs/pretrain.py:tiny scores beside every demo run
+  # (README "Shipped checkpoint"): it must load alone, be a model of the demo's
+  # scenes, and its Gaussians must follow the held-out clips' motion.
+  from configs import pretrain  # pylint: disable=g-import-not-at-top
+  from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
+  from vgmae_jax import evaluate  # pylint: disable=g-import-not-at-top
+  demo = pretrain.get_config('tiny')
+  path = evaluate.resolve_pretrained(demo.track_eval.pretrained_checkpoint)
+  assert path is not None and os.path.getsize(path) < 10 * 2**20
+  config, model, params = eval_lib.load_model(path)
+  assert config.model.num_frames == 2 and config.data.frame_stride == 3
+  for key in ('synthetic_resolution', 'synthetic_camera_pan',
+              'synthetic_texture_scale'):
+    assert config.data[key] == demo.data[key], key
+  fit = motion_probe.probe(model, params, config, num_clips=16,
+                           mask_ratios=(0.0,))[0.0]
+  assert fit['slope'] > 0.1, fit  # an untrained model gives 0 (test above)

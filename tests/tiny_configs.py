@@ -19,6 +19,7 @@ def tiny_config(**overrides):
     config.checkpoint_every = 2
     config.eval_num_clips = 8
     config.track_eval.enabled = False
+    config.track_eval.pretrained_checkpoint = ''
     for key, value in overrides.items():
       config[key] = value
   return config

@@ -177,13 +177,39 @@ def save_overlay(outdir: str, stem: str, example: Mapping[str, Any],
 
 
 # ------------------------------------------------- after-pretraining hook
+def resolve_pretrained(path: str) -> str | None:
+  """A `track_eval.pretrained_checkpoint` path, or None if there is none.
+
+  Relative paths are tried from the working directory, then from the
+  repository root (where the shipped `pretrained/` files live), so the demo
+  finds its checkpoint from any directory.
+  """
+  if not path:
+    return None
+  candidates = [path]
+  if not os.path.isabs(path):
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    candidates.append(os.path.join(root, path))
+  for candidate in candidates:
+    if os.path.exists(candidate):
+      return candidate
+  logging.warning('track_eval.pretrained_checkpoint %r not found (tried %s); '
+                  'its zero-shot column is skipped.', path, candidates)
+  return None
+
+
 def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
                             params: Any) -> dict[str, float] | None:
   """The trainer's post-pretraining zero-shot eval on held-out synthetic data.
 
   Uses `config.track_eval` (num_videos, query_mode, top_k, tau_vis, beta)
   and the eval split of the synthetic generator, scored under the 'tapvid'
-  protocol at 256 x 256. Writes `<workdir>/track_eval/<tag>/`.
+  protocol at 256 x 256. Trackers, side by side on the same videos:
+  'zero_shot' (the model just trained), 'zero_motion' and, when
+  `track_eval.pretrained_checkpoint` names a checkpoint (`eval_lib.load_model`:
+  workdir, checkpoint dir or .npz with its .json config),
+  'zero_shot_pretrained' (that model, with its own window). Writes
+  `<workdir>/track_eval/<tag>/`.
 
   Returns:
     {'track_eval/<tracker>/<metric>': value} (fractions), or None for
@@ -200,24 +226,42 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
       track.num_videos, num_frames=config.data.synthetic_num_frames,
       resolution=resolution, camera_pan=config.data.synthetic_camera_pan,
       texture_scale=config.data.get('synthetic_texture_scale', 1.0))
+  settings = dict(top_k=track.top_k, tau_vis=track.tau_vis, beta=track.beta)
   model = models.create_model(config.model_name, config.model)
+  trackers = eval_lib.make_trackers(
+      ('zero_shot', 'zero_motion'),
+      predictor=eval_lib.make_gaussian_predictor(
+          model, flax.core.unfreeze(params)),
+      model_config=config.model, **settings)
+  header = {'dataset': 'synthetic_eval', 'model_window':
+            int(config.model.num_frames), **settings}
+  pretrained = resolve_pretrained(track.get('pretrained_checkpoint', ''))
+  if pretrained:
+    p_config, p_model, p_params = eval_lib.load_model(pretrained)
+    trackers['zero_shot_pretrained'] = eval_lib.make_trackers(
+        ('zero_shot',), predictor=eval_lib.make_gaussian_predictor(
+            p_model, p_params), model_config=p_config.model,
+        **settings)['zero_shot']
+    header.update(pretrained_checkpoint=pretrained,
+                  pretrained_window=int(p_config.model.num_frames))
   first_video = []
 
   def on_video(index, example, results):
     if not first_video:  # keep one video for the overlay
       first_video.append((index, example, results))
 
-  evaluation = eval_lib.run_zero_shot_eval(
-      model, flax.core.unfreeze(params), config.model, examples,
-      protocol='tapvid', query_mode=track.query_mode, resolution=resolution,
-      top_k=track.top_k, tau_vis=track.tau_vis, beta=track.beta,
+  evaluation = eval_lib.evaluate_examples(
+      examples, trackers, protocol='tapvid', query_mode=track.query_mode,
+      resolution=resolution, window=int(config.model.num_frames),
       on_video=on_video)
   outdir = os.path.join(workdir, 'track_eval',
                         output_tag('synthetic', evaluation['header']))
-  write_metrics(outdir, evaluation, {'dataset': 'synthetic_eval'})
+  write_metrics(outdir, evaluation, header)
   for index, example, results in first_video:
-    save_overlay(os.path.join(outdir, 'overlays'), f'{index:03d}_zero_shot',
-                 example, results['zero_shot'], video_file=False)
+    for name in trackers:
+      if name != 'zero_motion':
+        save_overlay(os.path.join(outdir, 'overlays'), f'{index:03d}_{name}',
+                     example, results[name], video_file=False)
   logging.info('Zero-shot tracking (synthetic eval, %s):\n%s',
                output_tag('synthetic', evaluation['header']),
                format_side_by_side(evaluation['means']))

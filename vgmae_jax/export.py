@@ -1,0 +1,58 @@
+r"""Exports a training checkpoint as a release file: `.npz` params + `.json` config.
+
+  python -m vgmae_jax.export --checkpoint=/tmp/tiny_run \
+      --out=pretrained/tiny_2frame.npz [--step=-1]
+
+Writes `<out>.npz` (flat '/'-joined keys, no pickle; `checkpointing.export_npz`)
+and `<out>.json` (the pretraining config), the pair `eval_lib.load_model`
+reads without any other argument, e.g. `--config.checkpoint=<out>.npz` for
+`python -m vgmae_jax.evaluate` or `track_eval.pretrained_checkpoint` for the
+trainer. Only the model parameters are kept (no optimiser state), so the files
+are small and load on any device count.
+"""
+import json
+import os
+
+from absl import app
+from absl import flags
+
+
+def export_checkpoint(checkpoint: str, out: str, *, step: int = -1) -> str:
+  """Writes `out` (.npz) and its `.json` config; returns the .npz path.
+
+  Args:
+    checkpoint: a training workdir, checkpoint directory or .npz
+      (`eval_lib.load_model`).
+    out: output path; '.npz' is appended if missing.
+    step: checkpoint step, -1 = newest.
+  """
+  from vgmae_jax import checkpointing  # pylint: disable=g-import-not-at-top
+  from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
+  if not out.endswith('.npz'):
+    out += '.npz'
+  config, _, params = eval_lib.load_model(checkpoint, step=step)
+  checkpointing.export_npz(params, out)
+  sidecar = out[:-4] + '.json'
+  tmp = sidecar + '.tmp'
+  with open(tmp, 'w') as f:
+    json.dump(config.to_dict(), f, indent=1, sort_keys=True)
+  os.replace(tmp, sidecar)
+  return out
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f'Unexpected arguments: {argv[1:]}')
+  path = export_checkpoint(flags.FLAGS.checkpoint, flags.FLAGS.out,
+                           step=flags.FLAGS.step)
+  print(f'wrote {path} ({os.path.getsize(path) / 2**20:.1f} MiB) and '
+        f'{path[:-4]}.json')
+
+
+if __name__ == '__main__':
+  flags.DEFINE_string('checkpoint', None, 'training workdir, checkpoint '
+                      'directory or .npz')
+  flags.DEFINE_string('out', None, 'output .npz path')
+  flags.DEFINE_integer('step', -1, 'checkpoint step (-1 = newest)')
+  flags.mark_flags_as_required(['checkpoint', 'out'])
+  app.run(main)
