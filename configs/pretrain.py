@@ -168,7 +168,7 @@ def get_config(arg=None):
     config.log_every = 25
     config.checkpoint_every = 200
     config.eval_num_clips = 16
-    track.num_videos = 8
+    track.num_videos = 16
     # The shipped longer run (README "Shipped checkpoint"): 2-frame windows,
     # 25k steps; its zero-shot column sits beside this run's.
     track.pretrained_checkpoint = 'pretrained/tiny_2frame.npz'
