@@ -319,6 +319,7 @@ def run_zero_shot_eval(model: Any, params: Any, model_config: Any,
                        tau_vis: float = 0.5, beta: float = 0.3,
                        flow_source: str = 'render', mask_ratio: float = 0.0,
                        trackers: Sequence[str] = TRACKERS,
+                       extra_trackers: Mapping[str, TrackFn] | None = None,
                        max_videos: int = -1,
                        on_video: Callable[..., None] | None = None
                        ) -> dict[str, Any]:
@@ -333,6 +334,8 @@ def run_zero_shot_eval(model: Any, params: Any, model_config: Any,
     top_k, tau_vis, beta, flow_source: tracker settings.
     mask_ratio: inference mask ratio (0 = full video).
     trackers: which trackers to run.
+    extra_trackers: more name -> TrackFn scored on the same videos (e.g.
+      another model's zero-shot tracker).
 
   Returns:
     `evaluate_examples` output; `means['zero_shot']` and
@@ -344,6 +347,7 @@ def run_zero_shot_eval(model: Any, params: Any, model_config: Any,
   fns = make_trackers(trackers, predictor=predictor, model_config=model_config,
                       top_k=top_k, tau_vis=tau_vis, beta=beta,
                       flow_source=flow_source)
+  fns.update(extra_trackers or {})
   return evaluate_examples(
       examples, fns, protocol=protocol, query_mode=query_mode,
       resolution=resolution, window=int(model_config.num_frames),

@@ -228,17 +228,13 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
       texture_scale=config.data.get('synthetic_texture_scale', 1.0))
   settings = dict(top_k=track.top_k, tau_vis=track.tau_vis, beta=track.beta)
   model = models.create_model(config.model_name, config.model)
-  trackers = eval_lib.make_trackers(
-      ('zero_shot', 'zero_motion'),
-      predictor=eval_lib.make_gaussian_predictor(
-          model, flax.core.unfreeze(params)),
-      model_config=config.model, **settings)
   header = {'dataset': 'synthetic_eval', 'model_window':
             int(config.model.num_frames), **settings}
+  extra = {}
   pretrained = resolve_pretrained(track.get('pretrained_checkpoint', ''))
   if pretrained:
     p_config, p_model, p_params = eval_lib.load_model(pretrained)
-    trackers['zero_shot_pretrained'] = eval_lib.make_trackers(
+    extra['zero_shot_pretrained'] = eval_lib.make_trackers(
         ('zero_shot',), predictor=eval_lib.make_gaussian_predictor(
             p_model, p_params), model_config=p_config.model,
         **settings)['zero_shot']
@@ -250,15 +246,15 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
     if not first_video:  # keep one video for the overlay
       first_video.append((index, example, results))
 
-  evaluation = eval_lib.evaluate_examples(
-      examples, trackers, protocol='tapvid', query_mode=track.query_mode,
-      resolution=resolution, window=int(config.model.num_frames),
-      on_video=on_video)
+  evaluation = eval_lib.run_zero_shot_eval(
+      model, flax.core.unfreeze(params), config.model, examples,
+      protocol='tapvid', query_mode=track.query_mode, resolution=resolution,
+      extra_trackers=extra, on_video=on_video, **settings)
   outdir = os.path.join(workdir, 'track_eval',
                         output_tag('synthetic', evaluation['header']))
   write_metrics(outdir, evaluation, header)
   for index, example, results in first_video:
-    for name in trackers:
+    for name in results:
       if name != 'zero_motion':
         save_overlay(os.path.join(outdir, 'overlays'), f'{index:03d}_{name}',
                      example, results[name], video_file=False)
