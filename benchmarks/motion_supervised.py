@@ -45,6 +45,7 @@ import optax
 from configs import pretrain
 from vgmae_jax import motion_probe
 from vgmae_jax.data import synthetic
+from vgmae_jax.models import pixel_mae
 from vgmae_jax.models import vgmae
 
 
@@ -58,10 +59,10 @@ class Regressor(nn.Module):
     if self.use_encoder:
       tokens = vgmae.Model(self.model_config, name='model').encode(video)
     else:  # raw patches [B, T, L, p*p*3]
-      b, t, s, _, c = video.shape
-      p = self.model_config.patch_size
-      tokens = video.reshape(b, t, s // p, p, s // p, p, c).transpose(
-          0, 1, 2, 4, 3, 5, 6).reshape(b, t, (s // p)**2, p * p * c)
+      b, t = video.shape[:2]
+      tokens = pixel_mae.patchify(video, self.model_config.patch_size
+                                  ).reshape(b, t, -1, video.shape[-1] *
+                                            self.model_config.patch_size**2)
     x = jnp.concatenate([tokens[:, 0], tokens[:, -1]], -1)
     x = nn.gelu(nn.Dense(256)(x)).mean(1)
     return nn.Dense(2)(nn.gelu(nn.Dense(256)(x)))
