@@ -2,6 +2,8 @@ r"""The paper's Tables 1-3 at a 2-core-CPU scale (vgmae_jax.comparisons).
 
   python -m vgmae_jax.comparisons --workdir=/tmp/comparisons        # ~65 min on 2 CPU cores
   python -m vgmae_jax.comparisons --workdir=/tmp/cmp_quick --quick  # smoke test
+  python -m vgmae_jax.comparisons --workdir=/tmp/cmp_shipped \
+      --config=configs/comparisons.py:shipped     # Tables 1-2 on the shipped encoder
   python -m vgmae_jax.comparisons --config=configs/comparisons.py \
       --config.pretrain.total_steps=400 --workdir=/tmp/cmp_long     # longer
 
@@ -22,7 +24,7 @@ from configs import common
 
 def get_config(arg=None):
   """Returns the locked comparisons config (`quick` for tests)."""
-  arg = common.parse_arg(arg, quick=False)
+  arg = common.parse_arg(arg, quick=False, shipped=False)
   config = ml_collections.ConfigDict()
   config.seed = 0
 
@@ -68,6 +70,25 @@ def get_config(arg=None):
   config.short_stride = 2              # Table 3 right: 'Stride = 2' column
   config.random_encoder_row = True     # Table 1 control: no pretraining
   config.tables = '1,2,3'
+  # A pretrained Video-GMAE checkpoint (.npz + .json, workdir or checkpoint
+  # dir; relative paths also resolve from the repository root) used as the
+  # Tables 1-2 encoder instead of pretraining one with `pretrain`. Table 1's
+  # pixel-MAE is then pretrained with the checkpoint's own recorded config
+  # (its data, batch and steps: the same budget), and the checkpoint's
+  # held-out PSNR comes from an evaluation-only (0-step) run. '' = none.
+  config.base_checkpoint = ''
+
+  if arg.shipped:
+    # Tables 1-2 on pretrained/tiny_2frame.npz (README "Shipped checkpoint":
+    # 2-frame windows, 25k steps, motion emerged). The pixel-MAE baseline
+    # gets the same 25k steps on the same 1024 videos; readouts train 5000
+    # steps (frozen: 8.1 AJ on these videos where 400 steps give 6.9).
+    config.base_checkpoint = 'pretrained/tiny_2frame.npz'
+    ro.total_steps = 5000
+    ro.warmup_steps = 100
+    ro.log_every = 500
+    ev.num_videos = 16
+    config.tables = '1,2'
 
   if arg.quick:
     pre.image_size = 16

@@ -73,6 +73,10 @@ def get_config(arg=None):
   # protocol's strided queries and chained windows need); 'first': frame 0,
   # the paper's setting, consistent with eval.protocol='paper'.
   data.query_frame = 'random'
+  # Which T frames of a source video: 'first' (frames 0..T-1, the paper's
+  # Kubric setting) or 'random' (a random T-frame window; Kubric tracks are
+  # computed on the first T frames, so there it is 'first' either way).
+  data.window_start = 'first'
   data.synthetic_resolution = 256      # source videos (cropped, resized)
   data.synthetic_num_frames = 24
   data.synthetic_num_train = 2000

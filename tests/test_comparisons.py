@@ -100,3 +100,84 @@ def test_quick_run_writes_all_tables(tmp_path):
   assert os.path.isdir(os.path.join(workdir, 'pretrain', 'vgmae_f2'))
   assert os.path.exists(os.path.join(workdir, 'readout', 'vgmae_f2_finetune',
                                      'final_metrics.json'))
+
+
+def test_checkpoint_configs_use_the_recorded_budget():
+  config = comparisons_config.get_config('shipped')
+  assert config.base_checkpoint == 'pretrained/tiny_2frame.npz'
+  assert config.tables == '1,2' and config.readout.total_steps == 5000
+  gmae = comparisons.checkpoint_pretrain_config(config)
+  pix = comparisons.checkpoint_pretrain_config(config, model_name='pixel_mae')
+  # The shipped run's recorded config (pretrained/tiny_2frame.json).
+  with open(os.path.join(os.path.dirname(__file__), '..', 'pretrained',
+                         'tiny_2frame.json')) as f:
+    recorded = json.load(f)
+  assert gmae.model_name == 'vgmae' and gmae.total_steps == 0
+  assert gmae.init_from.endswith('tiny_2frame.npz')
+  assert os.path.isfile(gmae.init_from)
+  assert pix.model_name == 'pixel_mae' and pix.init_from == ''
+  for key in ('total_steps', 'batch_size', 'lr', 'warmup_steps'):
+    assert pix[key] == recorded[key], key
+  assert pix.model.to_dict() == gmae.model.to_dict() == recorded['model']
+  assert pix.data.frame_stride == 3 and pix.data.synthetic_num_train == 1024
+  assert not pix.track_eval.enabled and not gmae.track_eval.enabled
+  text = comparisons.describe_scale(config, pix)
+  assert 'pretrained/tiny_2frame.npz' in text and '25000 steps' in text
+  assert '2-frame windows at frame stride 3' in text
+  # The readouts see the checkpoint's scenes and its encoder config.
+  ro = comparisons.readout_config(config, gmae, mode='frozen',
+                                  init_from=gmae.init_from)
+  assert ro.model.num_frames == 2 and not ro.model.delta_color
+  assert ro.data.synthetic_num_train == 1024
+  with config.unlocked():
+    config.base_checkpoint = 'no/such/file.npz'
+  with pytest.raises(FileNotFoundError,
+                     match="config.base_checkpoint: no checkpoint at "
+                           "'no/such/file.npz'"):
+    comparisons.checkpoint_pretrain_config(config)
+
+
+def _write_checkpoint(tmp_path, config):
+  """A quick-scale Video-GMAE .npz + .json (random params, 2 frames)."""
+  from vgmae_jax import checkpointing  # pylint: disable=g-import-not-at-top
+  pre = comparisons.pretrain_config(config, frames=2)
+  m = pre.model
+  model = models.create_model('vgmae', m)
+  params = model.init(
+      {'params': jax.random.PRNGKey(3), 'masking': jax.random.PRNGKey(4)},
+      jnp.zeros((1, 2, m.image_size, m.image_size, 3)), train=False)['params']
+  path = str(tmp_path / 'ckpt.npz')
+  checkpointing.export_npz(params, path)
+  with open(path[:-4] + '.json', 'w') as f:
+    json.dump(pre.to_dict(), f)
+  return path, params
+
+
+@pytest.mark.slow
+def test_quick_run_on_a_checkpoint(tmp_path):
+  config = comparisons_config.get_config('quick')
+  path, params = _write_checkpoint(tmp_path, config)
+  with config.unlocked():
+    config.base_checkpoint = path
+    config.base_frames = 4        # ignored: the checkpoint's window counts
+    config.tables = '1,2'
+    config.random_encoder_row = False
+  workdir = str(tmp_path / 'cmp')
+  results = comparisons.run_comparisons(config, workdir)
+  tables = {t['name']: t for t in results['tables']}
+  assert [r[0] for r in tables['table1']['rows']] == [
+      'pixel-MAE (MAE-ST style)', 'Video-GMAE (ckpt.npz)']
+  # The checkpoint is read out as it is (an evaluation-only run scores its
+  # PSNR); the pixel-MAE baseline is pretrained with the recorded steps.
+  assert 'dB (floor' in tables['table1']['rows'][1][-1]
+  with open(os.path.join(workdir, 'pretrain', 'vgmae_checkpoint',
+                         'final_metrics.json')) as f:
+    assert json.load(f)['step'] == 0
+  with open(os.path.join(workdir, 'pretrain', 'pixel_mae_f2_ckpt_budget',
+                         'final_metrics.json')) as f:
+    assert json.load(f)['step'] == config.pretrain.total_steps
+  with open(os.path.join(workdir, 'readout', 'vgmae_checkpoint_frozen',
+                         'final_metrics.json')) as f:
+    assert json.load(f)['init_from'] == path
+  assert [r[0] for r in tables['table2']['rows']][0] == 'Video-GMAE zero-shot'
+  assert 'the checkpoint ' + path in results['scale']

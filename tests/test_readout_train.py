@@ -168,6 +168,41 @@ def test_crop_example_targets_follow_the_pixels():
     assert abs(j + 0.5 - x) <= 1.0 and abs(i + 0.5 - y) <= 1.0
 
 
+def test_window_start_random_takes_an_aligned_random_window():
+  """Frame k of the source is filled with value 10 k and its track sits at
+  x = k: the window taken is visible in both the frames and the targets."""
+  src_t, size = 12, 16
+  video = (np.arange(src_t, dtype=np.uint8)[:, None, None, None] * 10
+           * np.ones((1, size, size, 3), np.uint8))
+  points = np.stack([(np.arange(src_t, dtype=np.float32) + 0.5) / size,
+                     np.full(src_t, 0.5, np.float32)], -1)[None]
+  occluded = np.zeros((1, src_t), bool)
+  kwargs = dict(num_frames=3, image_size=size, num_tracks=1, crop=False)
+  first = track_pipeline.make_track_example(
+      video, points, occluded, np.random.default_rng(0), **kwargs)
+  np.testing.assert_allclose(first['video'][:, 0, 0, 0] * 255, [0, 10, 20],
+                             atol=1e-3)
+  starts = set()
+  for seed in range(40):
+    ex = track_pipeline.make_track_example(
+        video, points, occluded, np.random.default_rng(seed),
+        window_start='random', **kwargs)
+    s = int(round(ex['video'][0, 0, 0, 0] * 25.5))
+    np.testing.assert_allclose(ex['video'][:, 0, 0, 0] * 25.5,
+                               [s, s + 1, s + 2], atol=1e-3)
+    # Targets come from the same frames as the pixels.
+    np.testing.assert_allclose(ex['target_tracks'][0, :, 0] * size - 0.5,
+                               [s, s + 1, s + 2], atol=1e-4)
+    starts.add(s)
+  assert starts <= set(range(src_t - 3 + 1)) and len(starts) >= 6
+  assert {0, src_t - 3} <= starts
+  with pytest.raises(ValueError, match="window_start: expected 'first' or "
+                     "'random', got 'last'"):
+    track_pipeline.make_track_example(
+        video, points, occluded, np.random.default_rng(0),
+        window_start='last', **kwargs)
+
+
 def test_crop_box_ranges():
   rng = np.random.default_rng(1)
   for _ in range(50):

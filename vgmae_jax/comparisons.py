@@ -2,6 +2,8 @@ r"""The paper's Tables 1-3 at small scale: pretrain, read out, score, tabulate.
 
   python -m vgmae_jax.comparisons --workdir=DIR [--quick] \
       [--config=configs/comparisons.py --config.pretrain.total_steps=400]
+  python -m vgmae_jax.comparisons --workdir=DIR \
+      --config=configs/comparisons.py:shipped   # on pretrained/tiny_2frame.npz
 
 Tables (held-out synthetic videos, TAP-Vid metrics at 256x256, percent):
   1  frozen readout on Video-GMAE vs the pixel-MAE baseline encoder (same
@@ -14,6 +16,9 @@ Tables (held-out synthetic videos, TAP-Vid metrics at 256x256, percent):
      'paper': non-overlapping F-frame windows re-queried at their first
      frame) on the first F frames ('Stride = F') and the first
      `short_stride` frames ('Stride = 2') of each window.
+With `config.base_checkpoint` the Tables 1-2 Video-GMAE encoder is that
+checkpoint (not pretrained here) and Table 1's pixel-MAE is pretrained with
+the checkpoint's recorded config (`checkpoint_pretrain_config`).
 Writes DIR/tables.md (with the command, the scale and the wall times),
 DIR/tables.json, and keeps every run in DIR/pretrain/<name> and
 DIR/readout/<name> (resumable: a rerun re-evaluates only).
@@ -31,6 +36,7 @@ import jax
 import ml_collections
 
 from vgmae_jax import eval_lib
+from vgmae_jax import evaluate
 from vgmae_jax import readout_predict
 from vgmae_jax import readout_train
 from vgmae_jax import train
@@ -74,6 +80,42 @@ def pretrain_config(config: ml_collections.ConfigDict, *,
   return c
 
 
+def checkpoint_pretrain_config(config: ml_collections.ConfigDict, *,
+                               model_name: str = 'vgmae'
+                               ) -> ml_collections.ConfigDict:
+  """The pretraining config recorded with `config.base_checkpoint`.
+
+  model_name 'vgmae': an evaluation-only run of the checkpoint itself
+  (total_steps 0, init_from the checkpoint: its held-out PSNR on this
+  config's clips; `Runner` then reads out the checkpoint). Any other
+  model_name: a run of that model with the checkpoint's data, batch, steps
+  and schedule (Table 1's same-budget baseline).
+
+  Raises:
+    FileNotFoundError: no checkpoint at `config.base_checkpoint`.
+  """
+  path = evaluate.resolve_pretrained(config.base_checkpoint)
+  if not path:
+    raise FileNotFoundError(
+        f'config.base_checkpoint: no checkpoint at '
+        f'{config.base_checkpoint!r} (from the working directory or the '
+        'repository root)')
+  recorded, _, _ = eval_lib.load_model(path)
+  c = ml_collections.ConfigDict(recorded.to_dict())
+  with c.unlocked():
+    c.model_name = model_name
+    c.seed = config.seed
+    c.init_from = path if model_name == 'vgmae' else ''
+    if model_name == 'vgmae':
+      c.total_steps = 0
+    c.eval_every = 0
+    c.eval_num_clips = config.pretrain.eval_num_clips
+    c.data.synthetic_num_eval = max(c.data.synthetic_num_eval,
+                                    c.eval_num_clips)
+    c.track_eval.enabled = False     # scored here, on the shared examples
+  return c
+
+
 def readout_config(config: ml_collections.ConfigDict,
                    pre: ml_collections.ConfigDict, *, mode: str,
                    init_from: str) -> ml_collections.ConfigDict:
@@ -103,13 +145,16 @@ def readout_config(config: ml_collections.ConfigDict,
 class Runner:
   """Runs (or resumes) pretraining and readout runs under one workdir."""
 
-  def __init__(self, config: ml_collections.ConfigDict, workdir: str):
+  def __init__(self, config: ml_collections.ConfigDict, workdir: str,
+               scene: ml_collections.ConfigDict | None = None):
+    """`scene`: the pretraining `data` config whose scenes (camera pan,
+    texture scale) the held-out videos show (default: `pretrain_config`)."""
     self.config = config
     self.workdir = workdir
     self.wall = {}
     self._pre = {}
     self._readouts = {}
-    scene = pretrain_config(config).data
+    scene = scene if scene is not None else pretrain_config(config).data
     e = ml_collections.ConfigDict(dict(
         dataset='synthetic', protocol='tapvid', paper_score_frames=5,
         **{key: scene[key] for key in _SCENE_KEYS}, **config.eval.to_dict()))
@@ -117,7 +162,9 @@ class Runner:
 
   def pretrain(self, name: str, pre: ml_collections.ConfigDict
                ) -> dict[str, Any]:
-    """Pretrains (or resumes) run `name`; returns its final metrics."""
+    """Pretrains (or resumes) run `name`: {'workdir', 'init' (what readouts
+    and the zero-shot tracker load: the workdir, or for a 0-step run from
+    `init_from` that checkpoint), 'config', 'final' (its final metrics)}."""
     if name not in self._pre:
       workdir = os.path.join(self.workdir, 'pretrain', name)
       start = time.time()
@@ -128,7 +175,11 @@ class Runner:
       self.wall[f'pretrain/{name}'] = time.time() - start
       with open(os.path.join(workdir, 'final_metrics.json')) as f:
         final = json.load(f)
-      self._pre[name] = {'workdir': workdir, 'config': pre, 'final': final}
+      init = workdir
+      if pre.total_steps == 0 and pre.init_from:
+        init = pre.init_from
+      self._pre[name] = {'workdir': workdir, 'init': init, 'config': pre,
+                         'final': final}
     return self._pre[name]
 
   def readout(self, name: str, pre_name: str | None,
@@ -136,7 +187,7 @@ class Runner:
     """Trains the `mode` readout on `pre_name`'s encoder (None = random)."""
     key = f'{pre_name or "random"}_{mode}'
     if key not in self._readouts:
-      init = self.pretrain(pre_name, pre)['workdir'] if pre_name else ''
+      init = self.pretrain(pre_name, pre)['init'] if pre_name else ''
       config = readout_config(self.config, pre, mode=mode, init_from=init)
       start = time.time()
       print(f'== readout {key} ({name})', flush=True)
@@ -155,7 +206,7 @@ class Runner:
     run = self.pretrain(pre_name, pre)
     start = time.time()
     print(f'== zero-shot tracking with {pre_name}', flush=True)
-    cfg, model, params = eval_lib.load_model(run['workdir'])
+    cfg, model, params = eval_lib.load_model(run['init'])
     evaluation = eval_lib.run_zero_shot_eval(
         model, params, cfg.model, self.examples, protocol='tapvid',
         query_mode=self.config.eval.query_mode,
@@ -201,19 +252,28 @@ def _pre_name(model_name, frames, deltas):
 def run_comparisons(config: ml_collections.ConfigDict, workdir: str
                     ) -> dict[str, Any]:
   """Runs the configured tables; returns {'tables': [...], 'wall': {...}}."""
-  runner = Runner(config, workdir)
   tables = [t.strip() for t in str(config.tables).split(',') if t.strip()]
   f0 = int(config.base_frames)
   base = pretrain_config(config, frames=f0)
   base_name = _pre_name('vgmae', f0, 'mean+color')
+  pix_name = _pre_name('pixel_mae', f0, 'mean+color')
+  gmae_label = 'Video-GMAE'
+  if config.get('base_checkpoint', ''):
+    base = checkpoint_pretrain_config(config)
+    pix = checkpoint_pretrain_config(config, model_name='pixel_mae')
+    f0 = int(base.model.num_frames)
+    base_name, pix_name = 'vgmae_checkpoint', f'pixel_mae_f{f0}_ckpt_budget'
+    gmae_label = f'Video-GMAE ({os.path.basename(base.init_from)})'
+  runner = Runner(config, workdir, scene=base.data)
   out = []
   cols = [m for m, _ in METRICS]
   if '1' in tables:
-    pix = pretrain_config(config, model_name='pixel_mae', frames=f0)
+    if not config.get('base_checkpoint', ''):
+      pix = pretrain_config(config, model_name='pixel_mae', frames=f0)
     rows = []
     for label, name, pre in (
-        ('pixel-MAE (MAE-ST style)', _pre_name('pixel_mae', f0, 'mean+color'),
-         pix), ('Video-GMAE', base_name, base)):
+        ('pixel-MAE (MAE-ST style)', pix_name, pix),
+        (gmae_label, base_name, base)):
       run = runner.readout(label, name, pre, 'frozen')
       rows.append([label, *_metrics(run['final'], 'readout'),
                    _psnr(runner.pretrain(name, pre)['final'])])
@@ -268,7 +328,9 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
                 'columns': ['frames F', 'Stride = F', 'zero motion',
                             f'Stride = {short}', 'zero motion'],
                 'rows': rows})
-  return {'tables': out, 'wall': runner.wall}
+  recorded = pix if config.get('base_checkpoint', '') else None
+  return {'tables': out, 'wall': runner.wall,
+          'scale': describe_scale(config, recorded)}
 
 
 def format_table(table: Mapping[str, Any]) -> str:
@@ -283,14 +345,33 @@ def format_table(table: Mapping[str, Any]) -> str:
   return '\n'.join(lines)
 
 
-def describe_scale(config: ml_collections.ConfigDict) -> str:
-  p, r, e = config.pretrain, config.readout, config.eval
-  scene = pretrain_config(config).data
-  return (f'Scale: tiny encoder (ViT 128-d, 4 blocks), {p.image_size}x'
-          f'{p.image_size} frames, {p.patch_size}-px patches, '
-          f'{p.num_gaussians} Gaussians, mask ratio {p.mask_ratio}; '
-          f'pretraining {p.total_steps} steps x batch {p.batch_size} on '
-          f'{p.synthetic_num_train} synthetic videos (camera pan '
+def describe_scale(config: ml_collections.ConfigDict,
+                   recorded: ml_collections.ConfigDict | None = None) -> str:
+  """The scale line of tables.md; `recorded`: the base checkpoint's
+  pretraining config (with its steps), when `config.base_checkpoint` is set."""
+  r, e = config.readout, config.eval
+  if recorded is None:
+    p = config.pretrain
+    scene = pretrain_config(config).data
+    encoders = (
+        f'tiny encoder (ViT 128-d, 4 blocks), {p.image_size}x{p.image_size} '
+        f'frames, {p.patch_size}-px patches, {p.num_gaussians} Gaussians, '
+        f'mask ratio {p.mask_ratio}; pretraining {p.total_steps} steps x batch '
+        f'{p.batch_size} on {p.synthetic_num_train} synthetic videos')
+  else:
+    m, scene = recorded.model, recorded.data
+    encoders = (
+        f'Tables 1-2 encoder: the checkpoint {config.base_checkpoint} '
+        f'({recorded.variant} ViT, {m.image_size}x{m.image_size} frames, '
+        f'{m.num_frames}-frame windows at frame stride '
+        f'{scene.get("frame_stride", 1)}, {m.patch_size}-px patches, '
+        f'{m.num_gaussians} Gaussians, colour deltas '
+        f'{"on" if m.delta_color else "off"}, mask ratio {m.mask_ratio}; '
+        f'pretrained {recorded.total_steps} steps x batch '
+        f'{recorded.batch_size} on {scene.synthetic_num_train} synthetic '
+        'videos); the pixel-MAE baseline pretrained here with that same '
+        'config')
+  return (f'Scale: {encoders} (camera pan '
           f'{"on" if scene.synthetic_camera_pan else "off"}, texture scale '
           f'{scene.synthetic_texture_scale:g}, for every run); readouts '
           f'{r.total_steps} steps x batch {r.batch_size} x {r.num_tracks} '
@@ -308,7 +389,7 @@ def write_tables(workdir: str, config: ml_collections.ConfigDict,
            f'Command: `{command}`', '',
            f'Wall time: {wall_time_s / 60:.1f} min on '
            f'{jax.devices()[0].device_kind} ({os.cpu_count()} cores).', '',
-           describe_scale(config), '',
+           results.get('scale') or describe_scale(config), '',
            *[format_table(t) + '\n' for t in results['tables']],
            'Runs (wall s): ' + ', '.join(
                f'{k} {v:.0f}' for k, v in results['wall'].items())]

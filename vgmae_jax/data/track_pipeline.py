@@ -11,11 +11,12 @@ T = config.model.num_frames, S = config.model.image_size):
 Every query is visible at its query frame (frame 0, the paper's setting, or a
 random visible frame with `config.data.query_frame='random'`).
 
-Per video (`make_track_example`): the first T frames, the distorted-box crop
-(`sample_crop_box`: a random box of area fraction in [crop_area_min,
-crop_area_max] of the frame and aspect ratio w / h in [crop_aspect_min,
-crop_aspect_max], log-uniform, integer pixel bounds) resized to S x S with
-the antialiased bilinear resize of `transforms.resize` (half-pixel centres),
+Per video (`make_track_example`): the first T frames (or, with
+`config.data.window_start='random'`, a random T-frame window), the
+distorted-box crop (`sample_crop_box`: a random box of area fraction in
+[crop_area_min, crop_area_max] of the frame and aspect ratio w / h in
+[crop_aspect_min, crop_aspect_max], log-uniform, integer pixel bounds)
+resized to S x S with the antialiased bilinear resize of `transforms.resize` (half-pixel centres),
 so a point at source raster position u maps to (u - left) * S / w exactly;
 points outside the crop become occluded. Then Q tracks visible at the query
 frame are drawn without replacement (with replacement if fewer exist; a
@@ -114,6 +115,7 @@ def make_track_example(video: np.ndarray, points: np.ndarray,
                        occluded: np.ndarray, rng: np.random.Generator, *,
                        num_frames: int, image_size: int, num_tracks: int,
                        query_frame: str = 'first', crop: bool = True,
+                       window_start: str = 'first',
                        area_range: tuple[float, float] = (0.3, 1.0),
                        aspect_range: tuple[float, float] = (0.5, 2.0)
                        ) -> dict[str, np.ndarray] | None:
@@ -123,11 +125,15 @@ def make_track_example(video: np.ndarray, points: np.ndarray,
     video: uint8 [T_src, H, W, 3].
     points: float [N, T_src, 2] (x, y) in [0, 1]; occluded: bool [N, T_src].
     rng: generator for the crop and the track choice.
-    num_frames: T (the first T frames are used).
+    num_frames: T (a T-frame window of the video, see `window_start`).
     image_size: S.
     num_tracks: Q.
     query_frame: 'first' (frame 0) or 'random' (a random visible frame).
     crop: apply the distorted-box crop (else resize the whole frame).
+    window_start: 'first' (frames 0..T-1, the paper's setting) or 'random'
+      (frames s..s+T-1, s uniform in [0, T_src - T], drawn from `rng` before
+      the crop; short windows then see every part of the source video, as
+      the chained evaluator queries them).
     area_range, aspect_range: see `sample_crop_box`.
 
   Returns:
@@ -141,8 +147,15 @@ def make_track_example(video: np.ndarray, points: np.ndarray,
   if query_frame not in ('first', 'random'):
     raise ValueError(f"query_frame: expected 'first' or 'random', got "
                      f'{query_frame!r}')
-  video = video[:num_frames]
-  points, occluded = points[:, :num_frames], occluded[:, :num_frames]
+  if window_start not in ('first', 'random'):
+    raise ValueError(f"window_start: expected 'first' or 'random', got "
+                     f'{window_start!r}')
+  start = 0
+  if window_start == 'random':
+    start = int(rng.integers(video.shape[0] - num_frames + 1))
+  window = slice(start, start + num_frames)
+  video = video[window]
+  points, occluded = points[:, window], occluded[:, window]
   height, width = video.shape[1:3]
   box = (0, 0, height, width)
   if crop:
@@ -181,6 +194,7 @@ def _example_kwargs(config) -> dict[str, Any]:
   return dict(num_frames=config.model.num_frames,
               image_size=config.model.image_size, num_tracks=d.num_tracks,
               query_frame=d.query_frame, crop=d.crop,
+              window_start=d.get('window_start', 'first'),
               area_range=(d.crop_area_min, d.crop_area_max),
               aspect_range=(d.crop_aspect_min, d.crop_aspect_max))
 
