@@ -51,6 +51,7 @@ def get_config(arg=None):
   ro.warmup_steps = 30
   ro.lr = 1e-3
   ro.log_every = 50
+  ro.window_start = 'first'            # readout data.window_start
   config.readout = ro
 
   ev = ml_collections.ConfigDict()     # held-out synthetic evaluation
@@ -81,12 +82,17 @@ def get_config(arg=None):
   if arg.shipped:
     # Tables 1-2 on pretrained/tiny_2frame.npz (README "Shipped checkpoint":
     # 2-frame windows, 25k steps, motion emerged). The pixel-MAE baseline
-    # gets the same 25k steps on the same 1024 videos; readouts train 5000
-    # steps (frozen: 8.1 AJ on these videos where 400 steps give 6.9).
+    # gets the same 25k steps on the same 1024 videos. Readouts: 5000 steps
+    # on random 2-frame windows of the 24-frame videos. Measured with
+    # configs/readout.py:tiny on this encoder (16 held-out videos, zero
+    # motion 7.16 AJ): frozen 6.87 at 400 steps, 8.08 at 5000 (8.10 random
+    # windows); finetune 5000 steps 7.56 on the first 2 frames of 256 videos
+    # (7.30 at lr 3e-4), 8.14 on random windows.
     config.base_checkpoint = 'pretrained/tiny_2frame.npz'
     ro.total_steps = 5000
     ro.warmup_steps = 100
     ro.log_every = 500
+    ro.window_start = 'random'
     ev.num_videos = 16
     config.tables = '1,2'
 

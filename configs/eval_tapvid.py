@@ -63,6 +63,9 @@ def get_config(arg=None):
   config.synthetic_camera_pan = False
   config.synthetic_texture_scale = 1.0  # texture frequency multiplier
   config.num_videos = -1               # -1 = all (synthetic: 8)
+  # Synthetic: eval-split videos synthetic_first_video .. + num_videos - 1
+  # (e.g. 100: validation videos disjoint from the reported 0..15).
+  config.synthetic_first_video = 0
 
   config.protocol = arg.protocol
   config.query_mode = arg.query_mode

@@ -48,6 +48,7 @@ def test_row_configs_apply_the_switches():
   ro = comparisons.readout_config(config, pre, mode='finetune',
                                   init_from='/x')
   assert ro.mode == 'finetune' and ro.init_from == '/x'
+  assert ro.data.window_start == 'first'
   assert ro.model.to_dict() == pre.model.to_dict()
   assert ro.total_steps == config.readout.total_steps
   assert ro.eval.num_videos == config.eval.num_videos
@@ -129,6 +130,7 @@ def test_checkpoint_configs_use_the_recorded_budget():
                                   init_from=gmae.init_from)
   assert ro.model.num_frames == 2 and not ro.model.delta_color
   assert ro.data.synthetic_num_train == 1024
+  assert ro.data.window_start == 'random'
   with config.unlocked():
     config.base_checkpoint = 'no/such/file.npz'
   with pytest.raises(FileNotFoundError,

@@ -185,6 +185,23 @@ def test_evaluate_cli_writes_named_outputs(tmp_path):
   assert header['dataset'] == 'synthetic'
 
 
+def test_create_examples_synthetic_first_video():
+  config = eval_tapvid.get_config('dataset=synthetic,runlocal')
+  with config.unlocked():
+    config.num_videos = 2
+    config.synthetic_num_frames = 4
+    config.synthetic_num_points = 6
+    config.resolution = 32
+  default = list(evaluate.create_examples(config))
+  with config.unlocked():
+    config.synthetic_first_video = 1
+  later = list(evaluate.create_examples(config))
+  assert len(later) == 2
+  # Video 1 of the default set is the first of the offset set.
+  np.testing.assert_array_equal(later[0]['video'], default[1]['video'])
+  assert not np.array_equal(later[0]['video'], default[0]['video'])
+
+
 def test_eval_config_builds_and_locks():
   for arg in (None, 'dataset=davis,protocol=paper',
               'dataset=kubric,query_mode=random,tracker=zero_motion'):

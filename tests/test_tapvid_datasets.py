@@ -173,6 +173,14 @@ def test_synthetic_eval_videos_are_the_eval_split_with_its_scene_options():
   assert not np.array_equal(plain['video'], panned[0]['video'])
   with pytest.raises(ValueError, match='num_videos: expected >= 0, got -1'):
     list(tapvid_datasets.synthetic_eval_videos(-1))
+  # A later first video: the same videos by eval-split index.
+  later = list(tapvid_datasets.synthetic_eval_videos(
+      2, camera_pan=True, texture_scale=0.35, first_video=1, **kwargs))
+  assert [v['video_name'] for v in later] == ['synthetic_eval/1',
+                                              'synthetic_eval/2']
+  np.testing.assert_array_equal(later[0]['video'], panned[1]['video'])
+  with pytest.raises(ValueError, match='first_video: expected >= 0, got -2'):
+    list(tapvid_datasets.synthetic_eval_videos(1, first_video=-2))
 
 
 def test_kubric_random_queries_are_scaled(monkeypatch):

@@ -132,6 +132,7 @@ def readout_config(config: ml_collections.ConfigDict,
       c[key] = r[key]
     c.checkpoint_every = r.total_steps
     c.data.num_tracks = r.num_tracks
+    c.data.window_start = r.get('window_start', 'first')
     for key in _SCENE_KEYS + ('synthetic_resolution', 'synthetic_num_train'):
       c.data[key] = pre.data[key]
     for key in ('num_videos', 'synthetic_num_frames', 'synthetic_resolution',
@@ -251,7 +252,14 @@ def _pre_name(model_name, frames, deltas):
 
 def run_comparisons(config: ml_collections.ConfigDict, workdir: str
                     ) -> dict[str, Any]:
-  """Runs the configured tables; returns {'tables': [...], 'wall': {...}}."""
+  """Runs the configured tables.
+
+  Table 3 always pretrains its encoders with `config.pretrain` (also when
+  `config.base_checkpoint` sets the Tables 1-2 encoder).
+
+  Returns:
+    {'tables': [...], 'wall': {run: seconds}, 'scale': the scale line}.
+  """
   tables = [t.strip() for t in str(config.tables).split(',') if t.strip()]
   f0 = int(config.base_frames)
   base = pretrain_config(config, frames=f0)

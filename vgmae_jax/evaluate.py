@@ -281,7 +281,8 @@ def create_examples(config):
         num_frames=config.synthetic_num_frames, resolution=config.resolution,
         num_points=config.synthetic_num_points,
         camera_pan=config.synthetic_camera_pan,
-        texture_scale=config.get('synthetic_texture_scale', 1.0))
+        texture_scale=config.get('synthetic_texture_scale', 1.0),
+        first_video=config.get('synthetic_first_video', 0))
     return tapvid_datasets.create_synthetic_dataset(videos, mode, res)
   if config.dataset == 'davis':
     return tapvid_datasets.create_davis_dataset(config.davis_path, mode, res)

@@ -345,9 +345,10 @@ SYNTHETIC_EVAL_ALL = 8
 def synthetic_eval_videos(num_videos: int, *, num_frames: int = 24,
                           resolution: int = 256, num_points: int = 256,
                           camera_pan: bool = False,
-                          texture_scale: float = 1.0
+                          texture_scale: float = 1.0, first_video: int = 0
                           ) -> Iterator[Dict[str, Any]]:
-  """The held-out synthetic videos 0..num_videos-1, named for the evaluator.
+  """The held-out synthetic videos first_video .. first_video + num_videos - 1
+  (default 0..num_videos-1), named for the evaluator.
 
   One definition of "the synthetic eval set" for every evaluation path (the
   trainer's zero-shot hook, `vgmae_jax.evaluate`, the readout scoring):
@@ -356,19 +357,24 @@ def synthetic_eval_videos(num_videos: int, *, num_frames: int = 24,
   camera_pan and texture_scale so the held-out clips match it. Imports no
   TensorFlow.
 
+  A later `first_video` gives a disjoint set, e.g. validation videos for
+  choosing a checkpoint apart from the videos that are reported.
+
   Yields:
     {'video': uint8 [T, R, R, 3], 'points': float32 [N, T, 2] in [0, 1],
-     'occluded': bool [N, T], 'video_name': 'synthetic_eval/<i>'}; feed them
-    to `create_synthetic_dataset`.
+     'occluded': bool [N, T], 'video_name': 'synthetic_eval/<i>'} (i the
+    eval-split index); feed them to `create_synthetic_dataset`.
   """
   from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
   if num_videos < 0:
     raise ValueError(f'num_videos: expected >= 0, got {num_videos}')
+  if first_video < 0:
+    raise ValueError(f'first_video: expected >= 0, got {first_video}')
   videos = synthetic.generate_split(
-      'eval', num_videos, resolution=resolution, num_frames=num_frames,
-      num_points=num_points, camera_pan=camera_pan,
+      'eval', num_videos, start=first_video, resolution=resolution,
+      num_frames=num_frames, num_points=num_points, camera_pan=camera_pan,
       texture_scale=texture_scale)
-  for i, video in enumerate(videos):
+  for i, video in enumerate(videos, start=first_video):
     yield dict(video, video_name=f'synthetic_eval/{i}')
 
 
