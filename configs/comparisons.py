@@ -52,6 +52,8 @@ def get_config(arg=None):
   ro.lr = 1e-3
   ro.log_every = 50
   ro.window_start = 'first'            # readout data.window_start
+  # Readout training videos; 0 = those of the encoder's pretraining config.
+  ro.synthetic_num_train = 0
   config.readout = ro
 
   ev = ml_collections.ConfigDict()     # held-out synthetic evaluation
@@ -70,6 +72,9 @@ def get_config(arg=None):
   config.table3_mode = 'finetune'      # the paper's Table 3 is finetuned
   config.short_stride = 2              # Table 3 right: 'Stride = 2' column
   config.random_encoder_row = True     # Table 1 control: no pretraining
+  # Readouts per row, seeds config.seed + 0..n-1 (same encoder); n > 1
+  # reports mean ± sd and every seed's AJ.
+  config.readout_repeats = 1
   config.tables = '1,2,3'
   # A pretrained Video-GMAE checkpoint (.npz + .json, workdir or checkpoint
   # dir; relative paths also resolve from the repository root) used as the
@@ -87,8 +92,12 @@ def get_config(arg=None):
     # configs/readout.py:tiny on this encoder (16 held-out videos, zero
     # motion 7.16 AJ): frozen 6.87 at 400 steps, 8.08 at 5000 (8.10 random
     # windows); finetune 5000 steps 7.56 on the first 2 frames of 256 videos
-    # (7.30 at lr 3e-4), 8.14 on random windows.
+    # (7.30 at lr 3e-4), 8.14 on random windows. Single readout seeds vary
+    # by more than the encoders differ (random encoder, 256 videos: 7.74;
+    # Video-GMAE frozen on the checkpoint's 1024 videos: 7.37), so every
+    # row is read out with 3 seeds.
     config.base_checkpoint = 'pretrained/tiny_2frame.npz'
+    config.readout_repeats = 3
     ro.total_steps = 5000
     ro.warmup_steps = 100
     ro.log_every = 500

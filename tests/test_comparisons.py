@@ -59,6 +59,26 @@ def test_row_configs_apply_the_switches():
       == (True, 0.35)
 
 
+def test_seed_cells():
+  assert comparisons._seed_cells([[7.24, 13.0, 90.0]]) == [7.24, 13.0, 90.0]
+  cells = comparisons._seed_cells([[7.0, 13.0, 90.0], [8.0, 13.0, 91.0],
+                                   [9.0, 13.0, 92.0]])
+  assert cells == ['8.0 ± 1.0', '13.0 ± 0.0', '91.0 ± 1.0', '7.0, 8.0, 9.0']
+  config = comparisons_config.get_config()
+  assert comparisons._seed_columns(config) == []
+  shipped = comparisons_config.get_config('shipped')
+  assert comparisons._seed_columns(shipped) == ['AJ per seed (3 seeds)']
+  pre = comparisons.pretrain_config(config)
+  ro = [comparisons.readout_config(config, pre, mode='frozen', init_from='',
+                                   repeat=i) for i in range(2)]
+  assert (ro[0].seed, ro[1].seed) == (config.seed, config.seed + 1)
+  assert ro[0].data.synthetic_num_train == pre.data.synthetic_num_train
+  with config.unlocked():
+    config.readout.synthetic_num_train = 64
+  assert comparisons.readout_config(
+      config, pre, mode='frozen', init_from='').data.synthetic_num_train == 64
+
+
 def test_format_table():
   text = comparisons.format_table({
       'title': 'T', 'columns': ['a', 'AJ'], 'rows': [['x', 12.345], [2, 0.0]]})
@@ -164,11 +184,28 @@ def test_quick_run_on_a_checkpoint(tmp_path):
     config.base_frames = 4        # ignored: the checkpoint's window counts
     config.tables = '1,2'
     config.random_encoder_row = False
+    config.readout_repeats = 2
+    config.readout.synthetic_num_train = 4
   workdir = str(tmp_path / 'cmp')
   results = comparisons.run_comparisons(config, workdir)
   tables = {t['name']: t for t in results['tables']}
   assert [r[0] for r in tables['table1']['rows']] == [
       'pixel-MAE (MAE-ST style)', 'Video-GMAE (ckpt.npz)']
+  # Two readout seeds per row: 'mean ± sd' cells and both seeds' AJ.
+  assert tables['table1']['columns'][4] == 'AJ per seed (2 seeds)'
+  for row in tables['table1']['rows'] + tables['table2']['rows'][1:3]:
+    assert all(' ± ' in cell for cell in row[1:4]), row
+    per_seed = [float(v) for v in row[4].split(', ')]
+    assert len(per_seed) == 2
+    assert abs(float(row[1].split(' ± ')[0]) - sum(per_seed) / 2) < 0.051
+  for key, seed in (('vgmae_checkpoint_frozen', 0),
+                    ('vgmae_checkpoint_frozen_s1', 1),
+                    ('vgmae_checkpoint_finetune_s1', 1)):
+    with open(os.path.join(workdir, 'readout', key,
+                           'final_metrics.json')) as f:
+      assert json.load(f)['seed'] == seed, key
+    with open(os.path.join(workdir, 'readout', key, 'config.json')) as f:
+      assert json.load(f)['data']['synthetic_num_train'] == 4, key
   # The checkpoint is read out as it is (an evaluation-only run scores its
   # PSNR); the pixel-MAE baseline is pretrained with the recorded steps.
   assert 'dB (floor' in tables['table1']['rows'][1][-1]

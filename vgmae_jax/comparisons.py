@@ -34,6 +34,7 @@ from absl import flags
 from absl import logging
 import jax
 import ml_collections
+import numpy as np
 
 from vgmae_jax import eval_lib
 from vgmae_jax import evaluate
@@ -118,13 +119,16 @@ def checkpoint_pretrain_config(config: ml_collections.ConfigDict, *,
 
 def readout_config(config: ml_collections.ConfigDict,
                    pre: ml_collections.ConfigDict, *, mode: str,
-                   init_from: str) -> ml_collections.ConfigDict:
-  """configs/readout.py:tiny on `pre`'s encoder with `config.readout`."""
+                   init_from: str, repeat: int = 0
+                   ) -> ml_collections.ConfigDict:
+  """configs/readout.py:tiny on `pre`'s encoder with `config.readout`;
+  `repeat` i trains with seed config.seed + i (readout init, data order,
+  crops and windows; same encoder)."""
   from configs import readout  # pylint: disable=g-import-not-at-top
   r, e = config.readout, config.eval
   c = readout.get_config(f'tiny,mode={mode}')
   with c.unlocked():
-    c.seed = config.seed
+    c.seed = config.seed + int(repeat)
     c.model = ml_collections.ConfigDict(pre.model.to_dict())
     c.init_from = init_from
     for key in ('batch_size', 'total_steps', 'warmup_steps', 'lr',
@@ -135,6 +139,8 @@ def readout_config(config: ml_collections.ConfigDict,
     c.data.window_start = r.get('window_start', 'first')
     for key in _SCENE_KEYS + ('synthetic_resolution', 'synthetic_num_train'):
       c.data[key] = pre.data[key]
+    if r.get('synthetic_num_train', 0):
+      c.data.synthetic_num_train = r.synthetic_num_train
     for key in ('num_videos', 'synthetic_num_frames', 'synthetic_resolution',
                 'synthetic_num_points', 'resolution', 'query_mode'):
       c.eval[key] = e[key]
@@ -184,12 +190,15 @@ class Runner:
     return self._pre[name]
 
   def readout(self, name: str, pre_name: str | None,
-              pre: ml_collections.ConfigDict, mode: str) -> dict[str, Any]:
-    """Trains the `mode` readout on `pre_name`'s encoder (None = random)."""
-    key = f'{pre_name or "random"}_{mode}'
+              pre: ml_collections.ConfigDict, mode: str, repeat: int = 0
+              ) -> dict[str, Any]:
+    """Trains the `mode` readout on `pre_name`'s encoder (None = random);
+    `repeat` i > 0: the same with readout seed config.seed + i."""
+    key = f'{pre_name or "random"}_{mode}' + (f'_s{repeat}' if repeat else '')
     if key not in self._readouts:
       init = self.pretrain(pre_name, pre)['init'] if pre_name else ''
-      config = readout_config(self.config, pre, mode=mode, init_from=init)
+      config = readout_config(self.config, pre, mode=mode, init_from=init,
+                              repeat=repeat)
       start = time.time()
       print(f'== readout {key} ({name})', flush=True)
       state, final = readout_train.train_and_evaluate(
@@ -200,6 +209,13 @@ class Runner:
                              'model': readout_train.create_model(config),
                              'params': state.params}
     return self._readouts[key]
+
+  def readouts(self, name: str, pre_name: str | None,
+               pre: ml_collections.ConfigDict, mode: str
+               ) -> list[dict[str, Any]]:
+    """`readout` for each of the `config.readout_repeats` readout seeds."""
+    return [self.readout(name, pre_name, pre, mode, repeat=i)
+            for i in range(int(self.config.get('readout_repeats', 1)))]
 
   def zero_shot(self, pre_name: str, pre: ml_collections.ConfigDict
                 ) -> dict[str, Any]:
@@ -232,6 +248,28 @@ class Runner:
 
 def _metrics(final: Mapping[str, Any], tracker: str) -> list[float]:
   return [100 * float(final[f'eval/{tracker}/{key}']) for _, key in METRICS]
+
+
+def _seed_cells(values: Sequence[Sequence[float]]) -> list[float | str]:
+  """Table cells of per-seed metric rows [seeds][metrics]: the values for
+  one seed, else 'mean ± sd' strings (sample sd) and then a last cell with
+  every seed's first metric (AJ)."""
+  if len(values) == 1:
+    return list(values[0])
+  arr = np.asarray(values, np.float64)
+  return [*(f'{m:.1f} ± {sd:.1f}'
+            for m, sd in zip(arr.mean(0), arr.std(0, ddof=1))),
+          ', '.join(f'{v:.1f}' for v in arr[:, 0])]
+
+
+def _readout_cells(runs: Sequence[Mapping[str, Any]]) -> list[float | str]:
+  return _seed_cells([_metrics(run['final'], 'readout') for run in runs])
+
+
+def _seed_columns(config: ml_collections.ConfigDict) -> list[str]:
+  """The extra column of readout tables with several readout seeds."""
+  n = int(config.get('readout_repeats', 1))
+  return [f'AJ per seed ({n} seeds)'] if n > 1 else []
 
 
 def _means(means: Mapping[str, float]) -> list[float]:
@@ -282,53 +320,62 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
     for label, name, pre in (
         ('pixel-MAE (MAE-ST style)', pix_name, pix),
         (gmae_label, base_name, base)):
-      run = runner.readout(label, name, pre, 'frozen')
-      rows.append([label, *_metrics(run['final'], 'readout'),
+      runs = runner.readouts(label, name, pre, 'frozen')
+      rows.append([label, *_readout_cells(runs),
                    _psnr(runner.pretrain(name, pre)['final'])])
     if config.random_encoder_row:
-      run = runner.readout('no pretraining', None, base, 'frozen')
-      rows.append(['random encoder (control)',
-                   *_metrics(run['final'], 'readout'), '-'])
+      runs = runner.readouts('no pretraining', None, base, 'frozen')
+      rows.append(['random encoder (control)', *_readout_cells(runs), '-'])
     out.append({'name': 'table1', 'title': 'Table 1: frozen readout, '
                 'Video-GMAE vs pixel-MAE encoder (same pretraining budget)',
-                'columns': ['encoder', *cols, 'pretrain eval'],
+                'columns': ['encoder', *cols, *_seed_columns(config),
+                            'pretrain eval'],
                 'rows': rows})
   if '2' in tables:
     means = runner.zero_shot(base_name, base)
-    frozen = runner.readout('frozen', base_name, base, 'frozen')['final']
-    tuned = runner.readout('finetune', base_name, base, 'finetune')['final']
+    frozen = runner.readouts('frozen', base_name, base, 'frozen')
+    tuned = runner.readouts('finetune', base_name, base, 'finetune')
+    # Deterministic rows fill the per-seed column with their single value.
+    extra = [[f'{100 * means[k]["average_jaccard"]:.1f}'] * len(
+        _seed_columns(config)) for k in ('zero_shot', 'zero_motion')]
     out.append({'name': 'table2', 'title': 'Table 2: our rows on held-out '
                 'synthetic videos (TAP-Vid strided, 256x256)',
-                'columns': ['method', *cols],
-                'rows': [['Video-GMAE zero-shot', *_means(means['zero_shot'])],
-                         ['Video-GMAE frozen', *_metrics(frozen, 'readout')],
-                         ['Video-GMAE finetune', *_metrics(tuned, 'readout')],
-                         ['zero-motion floor',
-                          *_means(means['zero_motion'])]]})
+                'columns': ['method', *cols, *_seed_columns(config)],
+                'rows': [['Video-GMAE zero-shot', *_means(means['zero_shot']),
+                          *extra[0]],
+                         ['Video-GMAE frozen', *_readout_cells(frozen)],
+                         ['Video-GMAE finetune', *_readout_cells(tuned)],
+                         ['zero-motion floor', *_means(means['zero_motion']),
+                          *extra[1]]]})
   if '3' in tables:
     mode = config.table3_mode
     rows = []
     for deltas in config.delta_variants:
       name = _pre_name('vgmae', f0, deltas)
       pre = pretrain_config(config, frames=f0, deltas=deltas)
-      final = runner.readout(deltas, name, pre, mode)['final']
+      runs = runner.readouts(deltas, name, pre, mode)
       mean_on, color_on = DELTAS[deltas]
+      cells = _readout_cells(runs)
       rows.append(['yes' if mean_on else '-', 'yes' if color_on else '-',
-                   _metrics(final, 'readout')[0]])
+                   cells[0], *cells[len(cols):]])
     out.append({'name': 'table3_deltas', 'title': f'Table 3 (left): delta '
                 f'ablations, {mode} readout AJ', 'columns': [
-                    'delta mean', 'delta colour', 'AJ'], 'rows': rows})
+                    'delta mean', 'delta colour', 'AJ',
+                    *_seed_columns(config)], 'rows': rows})
     rows = []
     short = int(config.short_stride)
     for frames in config.frames:
       name = _pre_name('vgmae', frames, 'mean+color')
       pre = pretrain_config(config, frames=frames)
-      run = runner.readout(f'F={frames}', name, pre, mode)
+      runs = runner.readouts(f'F={frames}', name, pre, mode)
       row = [frames]
       for score_frames in (frames, short):
-        means = runner.paper_protocol(run, frames, score_frames)
-        row += [100 * means[k]['average_jaccard']
-                for k in ('readout', 'zero_motion')]
+        per_seed = [runner.paper_protocol(run, frames, score_frames)
+                    for run in runs]
+        # Readout AJ over seeds (mean ± sd), zero motion (one value).
+        row += [_seed_cells([[100 * m['readout']['average_jaccard']]
+                             for m in per_seed])[0],
+                100 * per_seed[0]['zero_motion']['average_jaccard']]
       rows.append(row)
     out.append({'name': 'table3_frames', 'title': f'Table 3 (right): frames '
                 f'F, {mode} readout AJ, windowed protocol (zero motion on '

@@ -377,7 +377,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
     return state, {'step': int(jax.device_get(state.step)), 'stopped': True}
   final = {'step': int(jax.device_get(state.step)), 'mode': config.mode,
            'lr': config.lr, 'init_from': config.init_from,
-           'wall_time_s': timer.elapsed()}
+           'seed': config.seed, 'wall_time_s': timer.elapsed()}
   if examples:
     evaluation, row = run_eval(final['step'], state.params)
     final.update(row)
