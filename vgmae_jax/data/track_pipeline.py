@@ -16,8 +16,8 @@ Per video (`make_track_example`): the first T frames (or, with
 distorted-box crop (`sample_crop_box`: a random box of area fraction in
 [crop_area_min, crop_area_max] of the frame and aspect ratio w / h in
 [crop_aspect_min, crop_aspect_max], log-uniform, integer pixel bounds)
-resized to S x S with the antialiased bilinear resize of `transforms.resize` (half-pixel centres),
-so a point at source raster position u maps to (u - left) * S / w exactly;
+resized to S x S with the antialiased bilinear resize of
+`transforms.resize` (half-pixel centres), so a point at source raster position u maps to (u - left) * S / w exactly;
 points outside the crop become occluded. Then Q tracks visible at the query
 frame are drawn without replacement (with replacement if fewer exist; a
 video with none is replaced by a deterministic fallback draw).
