@@ -1,6 +1,7 @@
 """Tests for vgmae_jax.comparisons (the Tables 1-3 script) and its config."""
 import json
 import os
+import types
 
 import jax
 import jax.numpy as jnp
@@ -77,6 +78,26 @@ def test_seed_cells():
     config.readout.synthetic_num_train = 64
   assert comparisons.readout_config(
       config, pre, mode='frozen', init_from='').data.synthetic_num_train == 64
+
+
+def test_a_stopped_run_stops_the_comparisons(tmp_path, monkeypatch):
+  # A preempted pretraining or readout (checkpoint saved, step < total) ends
+  # the script with a resume message instead of reading missing metrics.
+  config = comparisons_config.get_config('quick')
+  runner = comparisons.Runner(config, str(tmp_path))
+  pre = comparisons.pretrain_config(config)
+  monkeypatch.setattr(comparisons.train, 'train_and_evaluate',
+                      lambda c, w: types.SimpleNamespace(step=1))
+  with pytest.raises(comparisons.StoppedError,
+                     match=r'pretraining vgmae_f2 stopped at step 1/2; .*'
+                           'rerun the same command to resume'):
+    runner.pretrain('vgmae_f2', pre)
+  monkeypatch.setattr(comparisons.readout_train, 'train_and_evaluate',
+                      lambda c, w, examples: (None, {'step': 1,
+                                                     'stopped': True}))
+  with pytest.raises(comparisons.StoppedError,
+                     match=r'readout random_frozen stopped at step 1/2'):
+    runner.readout('control', None, pre, 'frozen')
 
 
 def test_format_table():

@@ -149,6 +149,10 @@ def readout_config(config: ml_collections.ConfigDict,
   return c
 
 
+class StoppedError(RuntimeError):
+  """A run stopped early (SIGTERM / preemption) after saving a checkpoint."""
+
+
 class Runner:
   """Runs (or resumes) pretraining and readout runs under one workdir."""
 
@@ -178,8 +182,13 @@ class Runner:
       print(f'== pretraining {name} ({pre.model_name}, '
             f'{pre.model.num_frames} frames, deltas mean={pre.model.delta_mean}'
             f' colour={pre.model.delta_color})', flush=True)
-      train.train_and_evaluate(pre, workdir)
+      state = train.train_and_evaluate(pre, workdir)
       self.wall[f'pretrain/{name}'] = time.time() - start
+      if int(jax.device_get(state.step)) < pre.total_steps:
+        raise StoppedError(
+            f'pretraining {name} stopped at step '
+            f'{int(jax.device_get(state.step))}/{pre.total_steps}; its '
+            f'checkpoint is in {workdir}: rerun the same command to resume')
       with open(os.path.join(workdir, 'final_metrics.json')) as f:
         final = json.load(f)
       init = workdir
@@ -205,6 +214,10 @@ class Runner:
           config, os.path.join(self.workdir, 'readout', key),
           examples=self.examples)
       self.wall[f'readout/{key}'] = time.time() - start
+      if final.get('stopped'):
+        raise StoppedError(
+            f'readout {key} stopped at step {final["step"]}/'
+            f'{config.total_steps}; rerun the same command to resume')
       self._readouts[key] = {'config': config, 'final': final,
                              'model': readout_train.create_model(config),
                              'params': state.params}
@@ -467,7 +480,11 @@ def main(argv: Sequence[str]) -> None:
   if config is None:
     config = comparisons.get_config('quick' if flags.FLAGS.quick else None)
   start = time.time()
-  results = run_comparisons(config, flags.FLAGS.workdir)
+  try:
+    results = run_comparisons(config, flags.FLAGS.workdir)
+  except StoppedError as e:   # preempted: checkpoints saved, no tables yet
+    logging.warning('%s', e)
+    return
   command = 'python -m vgmae_jax.comparisons ' + ' '.join(sys.argv[1:])
   text = write_tables(flags.FLAGS.workdir, config, results, command,
                       time.time() - start)
