@@ -95,9 +95,9 @@ def get_config(arg=None):
     # (7.30 at lr 3e-4), 8.14 on random windows. Single readout seeds vary
     # by more than the encoders differ (random encoder, 256 videos: 7.74;
     # Video-GMAE frozen on the checkpoint's 1024 videos: 7.37), so every
-    # row is read out with 3 seeds.
+    # row is read out with 2 seeds (a third adds ~30 min on 2 cores).
     config.base_checkpoint = 'pretrained/tiny_2frame.npz'
-    config.readout_repeats = 3
+    config.readout_repeats = 2
     ro.total_steps = 5000
     ro.warmup_steps = 100
     ro.log_every = 500

@@ -68,7 +68,7 @@ def test_seed_cells():
   config = comparisons_config.get_config()
   assert comparisons._seed_columns(config) == []
   shipped = comparisons_config.get_config('shipped')
-  assert comparisons._seed_columns(shipped) == ['AJ per seed (3 seeds)']
+  assert comparisons._seed_columns(shipped) == ['AJ per seed (2 seeds)']
   pre = comparisons.pretrain_config(config)
   ro = [comparisons.readout_config(config, pre, mode='frozen', init_from='',
                                    repeat=i) for i in range(2)]
