@@ -3,7 +3,7 @@ r"""The paper's Tables 1-3 at a 2-core-CPU scale (vgmae_jax.comparisons).
   python -m vgmae_jax.comparisons --workdir=/tmp/comparisons        # ~65 min on 2 CPU cores
   python -m vgmae_jax.comparisons --workdir=/tmp/cmp_quick --quick  # smoke test
   python -m vgmae_jax.comparisons --workdir=/tmp/cmp_shipped \
-      --config=configs/comparisons.py:shipped     # Tables 1-2 on the shipped encoder
+      --config=configs/comparisons.py:shipped  # Tables 1-2, shipped encoder, ~2 h
   python -m vgmae_jax.comparisons --config=configs/comparisons.py \
       --config.pretrain.total_steps=400 --workdir=/tmp/cmp_long     # longer
 
