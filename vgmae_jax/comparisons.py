@@ -34,24 +34,22 @@ from absl import flags
 from absl import logging
 import jax
 import ml_collections
-import numpy as np
 
+from vgmae_jax import comparison_tables
 from vgmae_jax import eval_lib
 from vgmae_jax import evaluate
 from vgmae_jax import readout_predict
 from vgmae_jax import readout_train
 from vgmae_jax import train
-from vgmae_jax import trainer_utils
+from vgmae_jax.comparison_tables import (  # pylint: disable=unused-import
+    METRICS, _means, _metrics, _psnr, _readout_cells, _seed_cells,
+    _seed_columns, format_table)
 
 DELTAS = {'mean+color': (True, True), 'mean': (True, False),
           'color': (False, True), 'none': (False, False)}
 # Scene parameters of the synthetic data, shared by pretraining, readout
 # training and the held-out videos.
 _SCENE_KEYS = ('synthetic_camera_pan', 'synthetic_texture_scale')
-METRICS = (('AJ', 'average_jaccard'), ('<d_avg>', 'average_pts_within_thresh'),
-           ('OA', 'occlusion_accuracy'))
-
-
 def pretrain_config(config: ml_collections.ConfigDict, *,
                     model_name: str = 'vgmae', frames: int | None = None,
                     deltas: str = 'mean+color') -> ml_collections.ConfigDict:
@@ -184,10 +182,10 @@ class Runner:
             f' colour={pre.model.delta_color})', flush=True)
       state = train.train_and_evaluate(pre, workdir)
       self.wall[f'pretrain/{name}'] = time.time() - start
-      if int(jax.device_get(state.step)) < pre.total_steps:
+      step = int(jax.device_get(state.step))
+      if step < pre.total_steps:
         raise StoppedError(
-            f'pretraining {name} stopped at step '
-            f'{int(jax.device_get(state.step))}/{pre.total_steps}; its '
+            f'pretraining {name} stopped at step {step}/{pre.total_steps}; its '
             f'checkpoint is in {workdir}: rerun the same command to resume')
       with open(os.path.join(workdir, 'final_metrics.json')) as f:
         final = json.load(f)
@@ -257,43 +255,6 @@ class Runner:
         resolution=self.config.eval.resolution, window=window,
         score_frames=score_frames)
     return evaluation['means']
-
-
-def _metrics(final: Mapping[str, Any], tracker: str) -> list[float]:
-  return [100 * float(final[f'eval/{tracker}/{key}']) for _, key in METRICS]
-
-
-def _seed_cells(values: Sequence[Sequence[float]]) -> list[float | str]:
-  """Table cells of per-seed metric rows [seeds][metrics]: the values for
-  one seed, else 'mean ± sd' strings (sample sd) and then a last cell with
-  every seed's first metric (AJ)."""
-  if len(values) == 1:
-    return list(values[0])
-  arr = np.asarray(values, np.float64)
-  return [*(f'{m:.1f} ± {sd:.1f}'
-            for m, sd in zip(arr.mean(0), arr.std(0, ddof=1))),
-          ', '.join(f'{v:.1f}' for v in arr[:, 0])]
-
-
-def _readout_cells(runs: Sequence[Mapping[str, Any]]) -> list[float | str]:
-  return _seed_cells([_metrics(run['final'], 'readout') for run in runs])
-
-
-def _seed_columns(config: ml_collections.ConfigDict) -> list[str]:
-  """The extra column of readout tables with several readout seeds."""
-  n = int(config.get('readout_repeats', 1))
-  return [f'AJ per seed ({n} seeds)'] if n > 1 else []
-
-
-def _means(means: Mapping[str, float]) -> list[float]:
-  return [100 * float(means[key]) for _, key in METRICS]
-
-
-def _psnr(final: Mapping[str, Any]) -> str:
-  if 'eval/psnr' not in final:
-    return f'loss {float(final.get("eval/loss", float("nan"))):.4f}'
-  return (f'{float(final["eval/psnr"]):.2f} dB (floor '
-          f'{float(final["eval/psnr_floor"]):.2f})')
 
 
 def _pre_name(model_name, frames, deltas):
@@ -401,18 +362,6 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
           'scale': describe_scale(config, recorded)}
 
 
-def format_table(table: Mapping[str, Any]) -> str:
-  """One table as markdown (numbers with 1 decimal)."""
-  def cell(v):
-    return f'{v:.1f}' if isinstance(v, float) else str(v)
-  lines = [f'**{table["title"]}**', '',
-           '| ' + ' | '.join(table['columns']) + ' |',
-           '|' + '---|' * len(table['columns'])]
-  lines += ['| ' + ' | '.join(cell(v) for v in row) + ' |'
-            for row in table['rows']]
-  return '\n'.join(lines)
-
-
 def describe_scale(config: ml_collections.ConfigDict,
                    recorded: ml_collections.ConfigDict | None = None) -> str:
   """The scale line of tables.md; `recorded`: the base checkpoint's
@@ -452,24 +401,13 @@ def describe_scale(config: ml_collections.ConfigDict,
 def write_tables(workdir: str, config: ml_collections.ConfigDict,
                  results: Mapping[str, Any], command: str,
                  wall_time_s: float) -> str:
-  """Writes tables.md / tables.json; returns the markdown."""
-  parts = [f'# Video-GMAE comparisons (small scale)', '',
-           f'Command: `{command}`', '',
-           f'Wall time: {wall_time_s / 60:.1f} min on '
-           f'{jax.devices()[0].device_kind} ({os.cpu_count()} cores).', '',
-           results.get('scale') or describe_scale(config), '',
-           *[format_table(t) + '\n' for t in results['tables']],
-           'Runs (wall s): ' + ', '.join(
-               f'{k} {v:.0f}' for k, v in results['wall'].items())]
-  text = '\n'.join(parts) + '\n'
-  if jax.process_index() == 0:
-    os.makedirs(workdir, exist_ok=True)
-    with open(os.path.join(workdir, 'tables.md'), 'w') as f:
-      f.write(text)
-    trainer_utils.write_json(os.path.join(workdir, 'tables.json'), {
-        'command': command, 'wall_time_s': wall_time_s,
-        'config': json.loads(config.to_json_best_effort()), **results})
-  return text
+  """Writes tables.md / tables.json (`comparison_tables.write_tables`, with
+  the scale line of `describe_scale` if `results` has none); returns the
+  markdown."""
+  results = {**results, 'scale': results.get('scale')
+             or describe_scale(config)}
+  return comparison_tables.write_tables(workdir, config, results, command,
+                                        wall_time_s)
 
 
 def main(argv: Sequence[str]) -> None:
