@@ -4,5 +4,5 @@
 # Output goes to ${WORKDIR:-runs/demo}; extra arguments go to vgmae_jax.main.
 set -euo pipefail
 cd "$(dirname "$0")"
-source launch/setup_venv.sh train,test
+source launch/setup_venv.sh train,test,photos
 exec bash launch/local_cpu.sh "${WORKDIR:-runs/demo}" "$@"

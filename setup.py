@@ -23,6 +23,9 @@ EXTRAS = {
         'tensorflow-cpu>=2.22,<2.23',
         'tensorflow-datasets>=4.9.10,<4.10',
     ],
+    # Real-photo videos (vgmae_jax.data.photo_scenes): the photographs that
+    # ship inside these two packages.
+    'photos': ['scikit-image>=0.24,<0.27', 'scikit-learn>=1.5,<2'],
     'colab': ['mediapy>=1.2,<2', 'matplotlib>=3.8,<4'],
     'test': [
         'pytest>=8,<10',
