@@ -66,6 +66,11 @@ def get_config(arg=None):
   # Synthetic: eval-split videos synthetic_first_video .. + num_videos - 1
   # (e.g. 100: validation videos disjoint from the reported 0..15).
   config.synthetic_first_video = 0
+  # Generator of 'synthetic' (data.scenes: 'shapes' | 'photos'; dataset=photos
+  # is the same as synthetic with 'photos') and its held-out split: 'eval'
+  # (photos: validation photos, for choosing) or 'test' (for reporting).
+  config.synthetic_scene = 'shapes'
+  config.synthetic_split = 'eval'
 
   config.protocol = arg.protocol
   config.query_mode = arg.query_mode

@@ -65,6 +65,7 @@ def get_config(arg=None):
   model.render_tile_size = 16          # renderer tiling (performance only)
   model.dropout = 0.0
   model.norm_pix_loss = False          # pixel_mae: per-patch normalised targets
+  model.loss_pyramid_levels = 1        # >1: coarse-to-fine MSE (losses.pyramid_mse)
   config.model = model
 
   # ----------------------------------------------------------------- data
@@ -78,6 +79,7 @@ def get_config(arg=None):
   data.synthetic_num_eval = 64
   data.synthetic_camera_pan = False
   data.synthetic_texture_scale = 1.0   # texture frequency multiplier (synthetic.generate_video)
+  data.synthetic_scene = 'shapes'      # 'shapes' | 'photos' (real photographs, data.scenes)
   data.shuffle_buffer = 256
   data.random_flip = False
   data.frame_stride = 1                # clip = every frame_stride-th frame
@@ -94,6 +96,7 @@ def get_config(arg=None):
   config.b1 = 0.9
   config.b2 = 0.95
   config.grad_clip = 2.0
+  config.delta_lr_mult = 1.0           # delta head's lr multiplier (no weight decay when != 1)
 
   # ---------------------------------------------------- logging / ckpts
   config.log_every = 50

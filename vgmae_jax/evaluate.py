@@ -225,7 +225,8 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
   examples = tapvid_datasets.synthetic_eval_videos(
       track.num_videos, num_frames=config.data.synthetic_num_frames,
       resolution=resolution, camera_pan=config.data.synthetic_camera_pan,
-      texture_scale=config.data.get('synthetic_texture_scale', 1.0))
+      texture_scale=config.data.get('synthetic_texture_scale', 1.0),
+      scene=config.data.get('synthetic_scene', 'shapes'))
   settings = dict(top_k=track.top_k, tau_vis=track.tau_vis, beta=track.beta)
   model = models.create_model(config.model_name, config.model)
   header = {'dataset': 'synthetic_eval', 'model_window':
@@ -274,7 +275,11 @@ def create_examples(config):
   mode = config.query_mode
   if config.protocol == 'paper':
     mode = 'strided'  # queries are re-sampled from the ground truth
-  if config.dataset == 'synthetic':
+  if config.dataset in ('synthetic', 'photos'):
+    # 'photos' = the real-photo generator (data.scenes), split by
+    # config.synthetic_split ('eval' = validation photos, 'test').
+    scene = ('photos' if config.dataset == 'photos'
+             else config.get('synthetic_scene', 'shapes'))
     videos = tapvid_datasets.synthetic_eval_videos(
         (tapvid_datasets.SYNTHETIC_EVAL_ALL if config.num_videos < 0
          else config.num_videos),
@@ -282,7 +287,8 @@ def create_examples(config):
         num_points=config.synthetic_num_points,
         camera_pan=config.synthetic_camera_pan,
         texture_scale=config.get('synthetic_texture_scale', 1.0),
-        first_video=config.get('synthetic_first_video', 0))
+        first_video=config.get('synthetic_first_video', 0), scene=scene,
+        split=config.get('synthetic_split', 'eval'))
     return tapvid_datasets.create_synthetic_dataset(videos, mode, res)
   if config.dataset == 'davis':
     return tapvid_datasets.create_davis_dataset(config.davis_path, mode, res)
@@ -293,7 +299,7 @@ def create_examples(config):
     return tapvid_datasets.create_kubric_dataset(
         config.kubric_data_dir, config.kubric_split, mode, res,
         max_videos=None if config.num_videos < 0 else config.num_videos)
-  raise ValueError(f'config.dataset must be synthetic|davis|kinetics|kubric, '
+  raise ValueError(f'config.dataset must be synthetic|photos|davis|kinetics|kubric, '
                    f'got {config.dataset!r}')
 
 

@@ -12,7 +12,8 @@
 `psnr_floor`: every clip replaced by its mean colour over all its pixels and
 frames, PSNR averaged over clips the same way as 'psnr'.
 """
-from typing import Any
+import functools
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -44,9 +45,44 @@ def mean_color_psnr(video: jax.Array) -> jax.Array:
   return jnp.mean(psnr_per_clip(jnp.broadcast_to(mean, video.shape), video))
 
 
+def avg_pool_frames(video: jax.Array, factor: int) -> jax.Array:
+  """[..., H, W, C] -> [..., H / factor, W / factor, C] box average."""
+  if factor == 1:
+    return video
+  *lead, h, w, c = video.shape
+  if h % factor or w % factor:
+    raise ValueError(f'video: H and W must be divisible by {factor}, got '
+                     f'{video.shape}')
+  v = video.reshape(*lead, h // factor, factor, w // factor, factor, c)
+  return jnp.mean(v, axis=(-4, -2))
+
+
+def pyramid_mse(render: jax.Array, video: jax.Array, levels: int) -> jax.Array:
+  """Mean over pyramid levels l < levels of MSE(pool_2^l(render),
+  pool_2^l(video)); levels = 1 is the plain MSE.
+
+  Coarse levels compare box-averaged images, so a Gaussian that is misplaced
+  by more than its own size still gets a gradient toward its content
+  (coarse-to-fine). Not in the paper (config `model.loss_pyramid_levels`).
+  """
+  if levels < 1:
+    raise ValueError(f'loss_pyramid_levels: expected >= 1, got {levels}')
+  total = 0.
+  for level in range(levels):
+    f = 2**level
+    total = total + jnp.mean(
+        (avg_pool_frames(render, f) - avg_pool_frames(video, f))**2)
+  return total / levels
+
+
 def vgmae_loss(out: dict[str, jax.Array], aux: dict[str, Any],
-               batch: dict[str, Any]) -> tuple[jax.Array, Metrics]:
-  """MSE(render, video) over all pixels and frames; see module docstring."""
+               batch: dict[str, Any], *,
+               pyramid_levels: int = 1) -> tuple[jax.Array, Metrics]:
+  """MSE(render, video) over all pixels and frames; see module docstring.
+
+  With pyramid_levels > 1 the loss is `pyramid_mse` (the 'loss_rgb' metric
+  stays the full-resolution MSE).
+  """
   del aux
   render = out['render']
   video = jnp.asarray(batch['video'], render.dtype)
@@ -54,8 +90,10 @@ def vgmae_loss(out: dict[str, jax.Array], aux: dict[str, Any],
     raise ValueError(
         f"batch['video']: expected shape {render.shape} (the render), got "
         f'{video.shape}')
-  loss = jnp.mean((render - video)**2)
-  metrics = {'loss_rgb': loss,
+  mse = jnp.mean((render - video)**2)
+  loss = (mse if pyramid_levels == 1
+          else pyramid_mse(render, video, pyramid_levels))
+  metrics = {'loss_rgb': mse,
              'psnr': jnp.mean(psnr_per_clip(render, video))}
   return loss, metrics
 
@@ -75,3 +113,18 @@ LOSSES = {
     'vgmae': vgmae_loss,
     'pixel_mae': pixel_mae_loss,
 }
+
+
+def make_loss_fn(model_name: str, model_config: Any) -> Callable:
+  """LOSSES[model_name] with its config options bound (vgmae:
+  `model_config.loss_pyramid_levels`, default 1)."""
+  if model_name not in LOSSES:
+    raise ValueError(f'model_name: expected one of {sorted(LOSSES)}, got '
+                     f'{model_name!r}')
+  if model_name == 'vgmae':
+    levels = int(model_config.get('loss_pyramid_levels', 1))
+    if levels < 1:
+      raise ValueError('config.model.loss_pyramid_levels: expected >= 1, got '
+                       f'{levels}')
+    return functools.partial(vgmae_loss, pyramid_levels=levels)
+  return LOSSES[model_name]

@@ -141,13 +141,16 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
   res = (e.resolution, e.resolution)
   mode = 'strided' if e.protocol == 'paper' else e.query_mode
   num = None if e.num_videos < 0 else e.num_videos
-  if e.dataset == 'synthetic':
+  if e.dataset in ('synthetic', 'photos'):
     videos = tapvid_datasets.synthetic_eval_videos(
         tapvid_datasets.SYNTHETIC_EVAL_ALL if num is None else num,
         num_frames=e.synthetic_num_frames,
         resolution=e.synthetic_resolution, num_points=e.synthetic_num_points,
         camera_pan=e.get('synthetic_camera_pan', False),
-        texture_scale=e.get('synthetic_texture_scale', 1.0))
+        texture_scale=e.get('synthetic_texture_scale', 1.0),
+        scene=('photos' if e.dataset == 'photos'
+               else e.get('synthetic_scene', 'shapes')),
+        split=e.get('synthetic_split', 'eval'))
     return list(tapvid_datasets.create_synthetic_dataset(videos, mode, res))
   if e.dataset == 'davis':
     examples = tapvid_datasets.create_davis_dataset(e.davis_path, mode, res)

@@ -97,10 +97,30 @@ def create_optimizer(config: ml_collections.ConfigDict
   parts = []
   if config.grad_clip > 0:
     parts.append(optax.clip_by_global_norm(config.grad_clip))
-  parts.append(optax.adamw(lr_fn, b1=config.b1, b2=config.b2,
-                           weight_decay=config.weight_decay,
-                           mask=weight_decay_mask))
+  adamw = optax.adamw(lr_fn, b1=config.b1, b2=config.b2,
+                      weight_decay=config.weight_decay,
+                      mask=weight_decay_mask)
+  mult = float(config.get('delta_lr_mult', 1.0))
+  if mult <= 0:
+    raise ValueError(f'config.delta_lr_mult: expected > 0, got {mult}')
+  if mult != 1.0:
+    # The delta head trains at its own rate without weight decay, as 3-D
+    # Gaussian splatting trains positions with their own rate.
+    delta_adam = optax.adam(lambda s: mult * lr_fn(s), b1=config.b1,
+                            b2=config.b2)
+    adamw = optax.multi_transform({'default': adamw, 'delta': delta_adam},
+                                  delta_head_labels)
+  parts.append(adamw)
   return optax.chain(*parts), lr_fn
+
+
+def delta_head_labels(params: Any) -> Any:
+  """'delta' for the per-frame delta head(s) of Video-GMAE, else 'default'."""
+  def label(path, _):
+    names = [getattr(k, 'key', str(k)) for k in path]
+    return 'delta' if any(n in ('delta_head', 'delta_mean_head')
+                          for n in names) else 'default'
+  return jax.tree_util.tree_map_with_path(label, params)
 
 
 def _init_fn(rng: jax.Array, *, model: Any, tx: Any,
@@ -289,7 +309,7 @@ def jit_steps(model: Any, loss_fn: Callable, lr_fn: Callable,
 
 
 _OPTIMIZER_FIELDS = ('lr', 'warmup_steps', 'total_steps', 'end_lr_ratio',
-                     'weight_decay', 'b1', 'b2', 'grad_clip')
+                     'weight_decay', 'b1', 'b2', 'grad_clip', 'delta_lr_mult')
 
 
 @functools.lru_cache(maxsize=4)
@@ -305,7 +325,9 @@ def _cached_components(model_name, model_config, optimizer_items, mesh):
   model = models.create_model(model_name, model_config)
   tx, lr_fn = create_optimizer(config)
   abstract = abstract_train_state(config, mesh, model=model, tx=tx)
-  train_fn, eval_fn = jit_steps(model, losses.LOSSES[model_name], lr_fn,
+  train_fn, eval_fn = jit_steps(model,
+                                losses.make_loss_fn(model_name, model_config),
+                                lr_fn,
                                 jax.tree.map(lambda x: x.sharding, abstract),
                                 mesh)
   return model, tx, lr_fn, train_fn, eval_fn
@@ -412,7 +434,7 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher):
   local_batch = sharding.local_batch_size(config.batch_size, mesh)
   model, tx, _, p_train_step, p_eval_step = _cached_components(
       config.model_name, ml_collections.FrozenConfigDict(config.model),
-      tuple((k, config[k]) for k in _OPTIMIZER_FIELDS), mesh)
+      tuple((k, config[k]) for k in _OPTIMIZER_FIELDS if k in config), mesh)
   ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
                                     keep=config.keep_checkpoints)
   state, start, how = _restore_or_initialize(config, mesh, model, tx, ckpt)

@@ -36,6 +36,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 from tensorflow_datasets.core import utils as tfds_utils
 
+from vgmae_jax.data import scenes
 from vgmae_jax.data import synthetic
 
 _ZLIB = tfds.features.Encoding.ZLIB
@@ -51,12 +52,14 @@ class SyntheticVideosConfig(tfds.core.BuilderConfig):
   num_points: int = 256
   camera_pan: bool = False
   texture_scale: float = 1.0
+  scene: str = 'shapes'
 
 
 def make_config(*, resolution: int = 64, num_frames: int = 24,
                 num_train: int = 256, num_eval: int = 16,
                 num_points: int = 256, camera_pan: bool = False,
-                texture_scale: float = 1.0) -> SyntheticVideosConfig:
+                texture_scale: float = 1.0,
+                scene: str = 'shapes') -> SyntheticVideosConfig:
   """Returns the BuilderConfig for these sizes (the name encodes them)."""
   for name, value in (('resolution', resolution), ('num_frames', num_frames),
                       ('num_train', num_train), ('num_points', num_points)):
@@ -69,13 +72,15 @@ def make_config(*, resolution: int = 64, num_frames: int = 24,
   name = (f'r{resolution}_f{num_frames}_n{num_train}_e{num_eval}'
           f'_p{num_points}' + ('_pan' if camera_pan else '')
           + (f'_ts{float(texture_scale):g}'.replace('.', 'p')
-             if float(texture_scale) != 1.0 else ''))
+             if float(texture_scale) != 1.0 else '')
+          + ('' if scenes.check_scene(scene) == 'shapes' else f'_{scene}'))
   return SyntheticVideosConfig(
       name=name, resolution=int(resolution), num_frames=int(num_frames),
       num_train=int(num_train), num_eval=int(num_eval),
       num_points=int(num_points), camera_pan=bool(camera_pan),
-      texture_scale=float(texture_scale),
-      description='Procedural textured shapes with ground-truth tracks.')
+      texture_scale=float(texture_scale), scene=scene,
+      description='Videos with ground-truth tracks (scene generator '
+      f'{scene!r}, vgmae_jax.data.scenes).')
 
 
 class SyntheticVideos(tfds.core.GeneratorBasedBuilder,
@@ -119,11 +124,12 @@ class SyntheticVideos(tfds.core.GeneratorBasedBuilder,
 
   def _generate_examples(self, split: str, num_videos: int):
     c = self.builder_config
-    videos = synthetic.generate_split(
-        split, num_videos, num_frames=c.num_frames, resolution=c.resolution,
-        num_points=c.num_points, camera_pan=c.camera_pan,
-        texture_scale=c.texture_scale)
+    videos = scenes.generate_split(
+        c.scene, split, num_videos, num_frames=c.num_frames,
+        resolution=c.resolution, num_points=c.num_points,
+        camera_pan=c.camera_pan, texture_scale=c.texture_scale)
     for i, ex in enumerate(videos):
+      ex = {k: ex[k] for k in ('video', 'points', 'occluded')}
       ex['seed'] = synthetic.split_seed(split, i)
       yield i, ex
 
@@ -192,6 +198,7 @@ def load_synthetic(data_dir: str, split: str = 'train', *,
                    num_train: int = 256, num_eval: int = 16,
                    camera_pan: bool = False, num_points: int = 256,
                    texture_scale: float = 1.0,
+                   scene: str = 'shapes',
                    process_index: int | None = None,
                    shuffle_files: bool = False,
                    as_numpy: bool = False):
@@ -215,7 +222,7 @@ def load_synthetic(data_dir: str, split: str = 'train', *,
       data_dir, process_index=process_index, resolution=resolution,
       num_frames=num_frames, num_train=num_train, num_eval=num_eval,
       num_points=num_points, camera_pan=camera_pan,
-      texture_scale=texture_scale)
+      texture_scale=texture_scale, scene=scene)
   ds = builder.as_dataset(split=split, shuffle_files=shuffle_files)
   return tfds.as_numpy(ds) if as_numpy else ds
 
@@ -223,7 +230,7 @@ def load_synthetic(data_dir: str, split: str = 'train', *,
 @functools.lru_cache(maxsize=4)
 def _cached_arrays(data_dir, split, num_videos, resolution, num_frames,
                    num_train, num_eval, camera_pan, num_points, with_tracks,
-                   process_index, texture_scale=1.0):
+                   process_index, texture_scale=1.0, scene='shapes'):
   """Whole split as numpy arrays; see `load_synthetic_arrays`."""
   keys = ('video', 'points', 'occluded') if with_tracks else ('video',)
   if data_dir:
@@ -231,14 +238,14 @@ def _cached_arrays(data_dir, split, num_videos, resolution, num_frames,
         data_dir, split, resolution=resolution, num_frames=num_frames,
         num_train=num_train, num_eval=num_eval, camera_pan=camera_pan,
         num_points=num_points, process_index=process_index,
-        texture_scale=texture_scale)
+        texture_scale=texture_scale, scene=scene)
     if not with_tracks:
       ds = ds.map(lambda ex: {'video': ex['video']})
     examples = list(tfds.as_numpy(ds.take(num_videos)))
   else:
-    examples = list(synthetic.generate_split(
-        split, num_videos, num_frames=num_frames, resolution=resolution,
-        num_points=num_points, camera_pan=camera_pan,
+    examples = list(scenes.generate_split(
+        scene, split, num_videos, num_frames=num_frames,
+        resolution=resolution, num_points=num_points, camera_pan=camera_pan,
         texture_scale=texture_scale))
   out = {k: np.stack([ex[k] for ex in examples]) for k in keys}
   for v in out.values():
@@ -252,7 +259,8 @@ def load_synthetic_arrays(split: str = 'train', *, data_dir: str | None = None,
                           camera_pan: bool = False, num_points: int = 256,
                           with_tracks: bool = False,
                           process_index: int | None = None,
-                          texture_scale: float = 1.0
+                          texture_scale: float = 1.0,
+                          scene: str = 'shapes'
                           ) -> dict[str, np.ndarray]:
   """Returns a whole split in memory, read from tfds or generated directly.
 
@@ -280,7 +288,8 @@ def load_synthetic_arrays(split: str = 'train', *, data_dir: str | None = None,
   return _cached_arrays(
       data_dir or '', split, int(num_videos), int(resolution), int(num_frames),
       int(num_train), int(num_eval), bool(camera_pan), int(num_points),
-      bool(with_tracks), process_index, float(texture_scale))
+      bool(with_tracks), process_index, float(texture_scale),
+      scenes.check_scene(scene))
 
 
 def synthetic_tracks_iterator(*, split: str = 'eval',
@@ -289,7 +298,8 @@ def synthetic_tracks_iterator(*, split: str = 'eval',
                               num_points: int = 256, camera_pan: bool = False,
                               data_dir: str | None = None,
                               num_train: int = 256, num_eval: int = 16,
-                              start: int = 0, texture_scale: float = 1.0
+                              start: int = 0, texture_scale: float = 1.0,
+                              scene: str = 'shapes'
                               ) -> Iterator[dict[str, Any]]:
   """Yields synthetic videos in the TAP-Vid pickle layout, for evaluation.
 
@@ -315,12 +325,12 @@ def synthetic_tracks_iterator(*, split: str = 'eval',
         data_dir, f'{split}[{start}:{start + num_videos}]',
         resolution=resolution, num_frames=num_frames, num_train=num_train,
         num_eval=num_eval, camera_pan=camera_pan, num_points=num_points,
-        texture_scale=texture_scale)
+        texture_scale=texture_scale, scene=scene)
     for ex in tfds.as_numpy(ds):
       yield {k: ex[k] for k in ('video', 'points', 'occluded')}
     return
-  yield from synthetic.generate_split(
-      split, num_videos, start=start, num_frames=num_frames,
+  yield from scenes.generate_split(
+      scene, split, num_videos, start=start, num_frames=num_frames,
       resolution=resolution, num_points=num_points, camera_pan=camera_pan,
       texture_scale=texture_scale)
 
