@@ -22,7 +22,7 @@ from configs import common
 def get_config(arg=None):
   """Returns the locked pretraining config for `arg` (see module docstring)."""
   arg = common.parse_arg(arg, variant='tiny', dataset='synthetic',
-                         runlocal=False, model_name='vgmae')
+                         runlocal=False, model_name='vgmae', scene='shapes')
   config = ml_collections.ConfigDict()
   config.variant = arg.variant
   config.seed = 0
@@ -103,6 +103,10 @@ def get_config(arg=None):
   config.checkpoint_every = 1000
   config.keep_checkpoints = 3
   config.init_from = ''                # checkpoint dir to initialise params from
+  # Multiplies the delta head's kernel after init_from: when the delta bound
+  # changes from b0 to b1, b0 / b1 keeps the small-motion response
+  # (b * tanh(r) ~ b * r) while the larger bound stops saturating.
+  config.init_delta_scale = 1.0
   config.eval_every = 0                # 0 = only at the end
   config.eval_num_clips = 16           # held-out clips for PSNR vs mean-colour floor
 
@@ -175,7 +179,12 @@ def get_config(arg=None):
     # The shipped longer run (README "Shipped checkpoint"): 2-frame windows,
     # 25k steps; its zero-shot column sits beside this run's.
     track.pretrained_checkpoint = 'pretrained/tiny_2frame.npz'
-  elif arg.variant not in ('base', 'large'):
+  if arg.scene == 'photos':
+    _photos_recipe(config)
+  elif arg.scene != 'shapes':
+    raise ValueError(f"config argument scene: expected 'shapes' or 'photos', "
+                     f'got {arg.scene!r}')
+  if arg.variant not in ('tiny', 'base', 'large'):
     raise ValueError(f'config variant must be tiny|base|large, got {arg.variant!r}')
 
   if arg.runlocal:
@@ -184,3 +193,43 @@ def get_config(arg=None):
     config.log_every = 2
   config.lock()
   return config
+
+
+def _photos_recipe(config: ml_collections.ConfigDict) -> None:
+  """`scene=photos`: pretraining on the real-photo videos (data.scenes).
+
+  For `tiny`, the shipped `pretrained/tiny_photos.npz` recipe (docs/
+  checkpoints.md): continue the shipped synthetic checkpoint
+  (`pretrained/tiny_2frame.npz`, same architecture: 2-frame windows, no
+  colour deltas, 64 Gaussians) on real-photo clips at frame stride 1 (the
+  evaluator's adjacent frames), with a 4x larger delta bound (the synthetic
+  bound saturates at 2 px per frame at 64x64; the head kernel is scaled by
+  1/4 so small motions keep their response), a 3-level coarse-to-fine loss,
+  the delta head at 3x the learning rate, and a fine-tuning schedule.
+  Other variants only switch the data.
+  """
+  config.data.synthetic_scene = 'photos'
+  config.data.synthetic_camera_pan = False   # photos: the camera always moves
+  config.data.synthetic_texture_scale = 1.0
+  if config.variant != 'tiny':
+    return
+  m = config.model
+  m.num_frames = 2
+  m.delta_color = False
+  m.color_init = 'visible'
+  m.delta_mean_bound = 2.0
+  m.loss_pyramid_levels = 3
+  config.init_from = 'pretrained/tiny_2frame.npz'
+  config.init_delta_scale = 0.25
+  config.delta_lr_mult = 3.0
+  config.data.frame_stride = 1
+  config.data.synthetic_num_train = 768
+  config.data.synthetic_num_eval = 16
+  config.lr = 3e-4
+  config.warmup_steps = 200
+  config.total_steps = 8000
+  config.log_every = 250
+  config.checkpoint_every = 1000
+  config.eval_every = 2000
+  config.track_eval.num_videos = 16
+  config.track_eval.pretrained_checkpoint = ''

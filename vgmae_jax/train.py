@@ -114,6 +114,15 @@ def create_optimizer(config: ml_collections.ConfigDict
   return optax.chain(*parts), lr_fn
 
 
+def scale_delta_head(params: Any, scale: float) -> Any:
+  """params with every delta-head kernel multiplied by `scale`."""
+  if scale == 1.0:
+    return params
+  labels = delta_head_labels(params)
+  return jax.tree.map(lambda p, l: p * scale if l == 'delta' else p,
+                      params, labels)
+
+
 def delta_head_labels(params: Any) -> Any:
   """'delta' for the per-frame delta head(s) of Video-GMAE, else 'default'."""
   def label(path, _):
@@ -388,6 +397,8 @@ def _restore_or_initialize(config, mesh, model, tx, ckpt):
                              model=model, tx=tx)
   if config.init_from:
     params = trainer_utils.load_init_params(config.init_from, abstract)
+    params = scale_delta_head(params, float(config.get('init_delta_scale',
+                                                       1.0)))
     return (state.replace(params=params), 0,
             f'params initialised from {config.init_from}')
   return state, 0, 'initialised from scratch'
