@@ -227,7 +227,7 @@ def _photos_recipe(config: ml_collections.ConfigDict) -> None:
   config.data.synthetic_num_eval = 16
   config.lr = 3e-4
   config.warmup_steps = 200
-  config.total_steps = 4000
+  config.total_steps = 3000
   config.log_every = 250
   config.checkpoint_every = 1000
   config.eval_every = 1000
