@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import pytest
 
 from configs import comparisons as comparisons_config
+from vgmae_jax import comparison_tables
 from vgmae_jax import comparisons
 from vgmae_jax import models
 
@@ -61,14 +62,15 @@ def test_row_configs_apply_the_switches():
 
 
 def test_seed_cells():
-  assert comparisons._seed_cells([[7.24, 13.0, 90.0]]) == [7.24, 13.0, 90.0]
-  cells = comparisons._seed_cells([[7.0, 13.0, 90.0], [8.0, 13.0, 91.0],
-                                   [9.0, 13.0, 92.0]])
+  assert comparison_tables.seed_cells([[7.24, 13.0, 90.0]]) == [
+      7.24, 13.0, 90.0]
+  cells = comparison_tables.seed_cells([[7.0, 13.0, 90.0], [8.0, 13.0, 91.0],
+                                        [9.0, 13.0, 92.0]])
   assert cells == ['8.0 ± 1.0', '13.0 ± 0.0', '91.0 ± 1.0', '7.0, 8.0, 9.0']
   config = comparisons_config.get_config()
-  assert comparisons._seed_columns(config) == []
+  assert comparison_tables.seed_columns(config) == []
   shipped = comparisons_config.get_config('shipped')
-  assert comparisons._seed_columns(shipped) == ['AJ per seed (2 seeds)']
+  assert comparison_tables.seed_columns(shipped) == ['AJ per seed (2 seeds)']
   pre = comparisons.pretrain_config(config)
   ro = [comparisons.readout_config(config, pre, mode='frozen', init_from='',
                                    repeat=i) for i in range(2)]
@@ -101,7 +103,7 @@ def test_a_stopped_run_stops_the_comparisons(tmp_path, monkeypatch):
 
 
 def test_format_table():
-  text = comparisons.format_table({
+  text = comparison_tables.format_table({
       'title': 'T', 'columns': ['a', 'AJ'], 'rows': [['x', 12.345], [2, 0.0]]})
   assert text.splitlines() == ['**T**', '', '| a | AJ |', '|---|---|',
                                '| x | 12.3 |', '| 2 | 0.0 |']

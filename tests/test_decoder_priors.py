@@ -17,6 +17,7 @@ import test_models
 from vgmae_jax import models
 from vgmae_jax.data import synthetic
 from vgmae_jax.data import synthetic_builder
+from vgmae_jax.models import decoder_priors
 from vgmae_jax.models import vgmae
 
 B, T, S, P = 2, 4, 32, 8
@@ -44,17 +45,17 @@ def apply_model(cfg, video, mask_ratio=0.):
 
 def test_query_cells_are_the_patches_under_the_grid():
   cfg = grid_config()
-  cells = vgmae.query_patch_cells(cfg)
+  cells = decoder_priors.query_patch_cells(cfg)
   assert cells.shape == (T * N,)
   # 16 Gaussians on the 4 x 4 patch grid: query (t, i) sits on patch (t, i).
   np.testing.assert_array_equal(cells, np.arange(T * L))
   with pytest.raises(ValueError, match='mean_init'):
-    vgmae.query_patch_cells(grid_config(mean_init='none'))
+    decoder_priors.query_patch_cells(grid_config(mean_init='none'))
 
 
 def test_locality_bias_structure():
   cfg = grid_config(decoder_locality=1.0)
-  bias = vgmae.locality_bias(cfg, 4)
+  bias = decoder_priors.locality_bias(cfg, 4)
   assert bias.shape == (4, T * N, T * L)
   # Widths double per head; the last head is global.
   np.testing.assert_array_equal(bias[-1], 0.)
@@ -67,7 +68,7 @@ def test_locality_bias_structure():
   # One frame away counts like one patch away.
   np.testing.assert_allclose(bias[0, 0, L], -0.5, rtol=1e-6)
   with pytest.raises(ValueError, match='decoder_locality'):
-    vgmae.locality_bias(grid_config(decoder_locality=0.), 4)
+    decoder_priors.locality_bias(grid_config(decoder_locality=0.), 4)
 
 
 def test_locality_bias_reaches_the_decoder():
@@ -155,7 +156,7 @@ def test_color_init_needs_patch_colors_and_a_known_name():
     model.init(jax.random.key(0), visible, method=model.decode)
   bad = grid_config(color_init='nearest')
   with pytest.raises(ValueError, match='color_init'):
-    vgmae.visible_color_prior(bad, jnp.zeros((B, 4, 3)),
+    decoder_priors.visible_color_prior(bad, jnp.zeros((B, 4, 3)),
                               jnp.zeros((B, 4), jnp.int32))
 
 

@@ -359,15 +359,21 @@ def test_evaluate_after_training_scores_a_pretrained_checkpoint_beside(
                                                                  'setup.py')
 
 
-def test_importing_evaluate_next_to_main_defines_no_clashing_flags():
-  """The trainer's post-training hook imports vgmae_jax.evaluate inside
-  vgmae_jax.main's absl program; both must not define --config/--workdir."""
+def test_trainer_and_evaluator_do_not_import_each_other():
+  """train never imports the evaluator (main passes its hook), eval_lib
+  never imports train; main and evaluate define no clashing absl flags."""
   import subprocess  # pylint: disable=g-import-not-at-top
   import sys  # pylint: disable=g-import-not-at-top
-  code = ('import vgmae_jax.main, vgmae_jax.evaluate, vgmae_jax.eval_lib as e;'
-          'assert callable(e.evaluate_after_training)')
-  subprocess.run([sys.executable, '-c', code], check=True,
-                 cwd=str(__import__('pathlib').Path(__file__).parents[1]))
+  evaluator = ('vgmae_jax.eval_lib', 'vgmae_jax.evaluate')
+  checks = [
+      ('import sys, vgmae_jax.eval_lib;'
+       "assert 'vgmae_jax.train' not in sys.modules"),
+      (f'import sys, vgmae_jax.train; assert not set({evaluator!r}) & '
+       'set(sys.modules); import vgmae_jax.main, vgmae_jax.evaluate'),
+  ]
+  for code in checks:
+    subprocess.run([sys.executable, '-c', code], check=True,
+                   cwd=str(__import__('pathlib').Path(__file__).parents[1]))
 
 
 def test_readout_tracker_needs_its_checkpoint(tmp_path):

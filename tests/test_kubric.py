@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from vgmae_jax.data import kubric
+from vgmae_jax.data import kubric_features
 
 H = W = 32
 T = 8
@@ -137,7 +138,7 @@ def write_fake_movi_e(data_dir):
 
     def _info(self):
       return tfds.core.DatasetInfo(
-          builder=self, features=kubric.movi_e_features(T, H, W))
+          builder=self, features=kubric_features.movi_e_features(T, H, W))
 
     def _split_generators(self, dl_manager):
       return {split: self._generate_examples(split) for split in SPLITS}

@@ -17,6 +17,7 @@ from configs import pretrain
 from vgmae_jax import losses
 from vgmae_jax import models
 from vgmae_jax import render
+from vgmae_jax.models import decoder_priors
 from vgmae_jax.models import gaussians as gaussians_lib
 from vgmae_jax.models import pixel_mae
 from vgmae_jax.models import vgmae
@@ -413,7 +414,7 @@ def test_grid_init_tiles_the_view_and_pos_embed_matches_patches():
               + 0.5) * P                      # patch centres (x, y)
   np.testing.assert_allclose(uv, expected, atol=0.05 * P)
   np.testing.assert_allclose(np.asarray(depth), cfg.camera_tz, atol=0.05)
-  token_pos, query_pos = vgmae.decoder_position_embeddings(cfg, 128)
+  token_pos, query_pos = decoder_priors.decoder_position_embeddings(cfg, 128)
   sim = query_pos[:L] @ token_pos[:L].T
   np.testing.assert_array_equal(np.argmax(sim, 1), np.arange(L))
   # Frame t's queries match frame t's patches best.

@@ -22,6 +22,7 @@ from vgmae_jax import readout_predict
 from vgmae_jax import readout_train
 from vgmae_jax import sharding
 from vgmae_jax.data import track_pipeline
+from vgmae_jax.tracking import windows
 
 
 def tiny_config(mode='frozen', **overrides):
@@ -379,7 +380,7 @@ def test_chain_windows_covers_video_and_hands_over():
 
   query_t = np.asarray([0, 4, 6])
   query_xy = np.asarray([[10.0, 5.0], [20.0, 5.0], [30.0, 5.0]])
-  tracks, occ = readout_predict.chain_windows(7, 3, query_t, query_xy, run)
+  tracks, occ = windows.chain_windows(7, 3, query_t, query_xy, run)
   assert tracks.shape == (3, 7, 2) and not occ.any()
   for q in range(3):
     expect = query_xy[q, 0] + np.arange(7) - query_t[q]

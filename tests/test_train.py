@@ -18,6 +18,7 @@ import optax
 import pytest
 
 from vgmae_jax import checkpointing
+from vgmae_jax import evaluate
 from vgmae_jax import losses
 from vgmae_jax import metric_writers
 from vgmae_jax import models
@@ -270,10 +271,14 @@ def test_train_and_evaluate_synthetic(tmp_path):
     config.data.synthetic_num_train = 8
     config.data.synthetic_num_eval = 8
     config.data.data_dir = str(tmp_path / 'tfds')
-    config.track_eval.enabled = True  # skipped cleanly if not available
+    config.track_eval.enabled = True
   workdir = str(tmp_path / 'run')
-  state = train.train_and_evaluate(config, workdir)
+  state = train.train_and_evaluate(
+      config, workdir, after_training=evaluate.evaluate_after_training)
   assert int(state.step) == 2
+  with open(os.path.join(workdir, 'final_metrics.json')) as f:
+    final = json.load(f)
+  assert 'track_eval/zero_shot/average_jaccard' in final, sorted(final)
   rows = metric_writers.read_jsonl(os.path.join(workdir, 'metrics.jsonl'))
   train_rows = [r for r in rows if 'loss' in r]
   assert [r['step'] for r in train_rows] == [1, 2]
@@ -287,3 +292,28 @@ def test_train_and_evaluate_synthetic(tmp_path):
                'config.json'):
     assert os.path.exists(os.path.join(workdir, name)), name
   assert os.listdir(os.path.join(workdir, 'tensorboard'))
+
+
+def test_post_training_hook_is_the_callback():
+  config = tiny_config()
+  state = types.SimpleNamespace(params={'w': 1})
+  calls = []
+
+  def after(cfg, workdir, params):
+    calls.append((cfg, workdir, params))
+    return {'track_eval/zero_shot/average_jaccard': 0.5}
+
+  assert train.run_post_training_eval(config, 'w', state, after) is None
+  assert not calls  # track_eval.enabled is False in the tiny config
+  with config.unlocked():
+    config.track_eval.enabled = True
+  assert train.run_post_training_eval(config, 'w', state) is None
+  out = train.run_post_training_eval(config, 'w', state, after)
+  assert out == {'track_eval/zero_shot/average_jaccard': 0.5}
+  assert calls == [(config, 'w', {'w': 1})]
+
+  def broken(*_):
+    raise RuntimeError('boom')
+
+  assert train.run_post_training_eval(config, 'w', state, broken) == {
+      'track_eval/error': 'RuntimeError: boom'}

@@ -161,6 +161,39 @@ class Checkpointer:
         }))
     return restored[_STATE], dict(restored[_META])
 
+  def restore_params(self, abstract_params: Any,
+                     step: int | None = None) -> Any:
+    """Restores only the `params` of the saved state (no optimiser state).
+
+    For evaluation and export: the caller builds `abstract_params` from the
+    model alone (`jax.eval_shape` of its init), without the optimiser.
+
+    Args:
+      abstract_params: the params pytree as `jax.ShapeDtypeStruct`s with
+        `.sharding` set.
+      step: the step to restore, or None for the latest.
+
+    Returns:
+      The params pytree, placed as in `abstract_params`.
+
+    Raises:
+      FileNotFoundError: if there is no checkpoint.
+    """
+    if step is None:
+      step = self.latest_step()
+    if step is None:
+      raise FileNotFoundError(f'no checkpoint in {self.directory}')
+    item = {'params': abstract_params}
+    restored = self._manager.restore(
+        int(step),
+        args=ocp.args.Composite(**{
+            _STATE: ocp.args.PyTreeRestore(
+                item=item,
+                restore_args=ocp.checkpoint_utils.construct_restore_args(item),
+                partial_restore=True),
+        }))
+    return restored[_STATE]['params']
+
   def restore_meta(self, step: int | None = None) -> dict[str, Any]:
     """Reads only the JSON metadata of `step` (default: latest)."""
     if step is None:

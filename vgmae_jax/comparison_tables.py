@@ -1,7 +1,7 @@
 """Table cells and the tables.md / tables.json writer of vgmae_jax.comparisons.
 
 Cells: readout metrics in percent, one value per metric for one seed, else
-'mean ± sd' strings and a per-seed AJ cell (`_seed_cells`).
+'mean ± sd' strings and a per-seed AJ cell (`seed_cells`).
 """
 import json
 import os
@@ -17,11 +17,12 @@ METRICS = (('AJ', 'average_jaccard'), ('<d_avg>', 'average_pts_within_thresh'),
            ('OA', 'occlusion_accuracy'))
 
 
-def _metrics(final: Mapping[str, Any], tracker: str) -> list[float]:
+def metric_cells(final: Mapping[str, Any], tracker: str) -> list[float]:
+  """METRICS of `tracker` in a final_metrics dict, in percent."""
   return [100 * float(final[f'eval/{tracker}/{key}']) for _, key in METRICS]
 
 
-def _seed_cells(values: Sequence[Sequence[float]]) -> list[float | str]:
+def seed_cells(values: Sequence[Sequence[float]]) -> list[float | str]:
   """Table cells of per-seed metric rows [seeds][metrics]: the values for
   one seed, else 'mean ± sd' strings (sample sd) and then a last cell with
   every seed's first metric (AJ)."""
@@ -33,21 +34,24 @@ def _seed_cells(values: Sequence[Sequence[float]]) -> list[float | str]:
           ', '.join(f'{v:.1f}' for v in arr[:, 0])]
 
 
-def _readout_cells(runs: Sequence[Mapping[str, Any]]) -> list[float | str]:
-  return _seed_cells([_metrics(run['final'], 'readout') for run in runs])
+def readout_cells(runs: Sequence[Mapping[str, Any]]) -> list[float | str]:
+  """`seed_cells` of the readout metrics of runs (one per readout seed)."""
+  return seed_cells([metric_cells(run['final'], 'readout') for run in runs])
 
 
-def _seed_columns(config: ml_collections.ConfigDict) -> list[str]:
+def seed_columns(config: ml_collections.ConfigDict) -> list[str]:
   """The extra column of readout tables with several readout seeds."""
   n = int(config.get('readout_repeats', 1))
   return [f'AJ per seed ({n} seeds)'] if n > 1 else []
 
 
-def _means(means: Mapping[str, float]) -> list[float]:
+def mean_cells(means: Mapping[str, float]) -> list[float]:
+  """METRICS of a dataset-means dict (fractions), in percent."""
   return [100 * float(means[key]) for _, key in METRICS]
 
 
-def _psnr(final: Mapping[str, Any]) -> str:
+def psnr_cell(final: Mapping[str, Any]) -> str:
+  """'<psnr> dB (floor <floor>)' of a pretraining run (else its eval loss)."""
   if 'eval/psnr' not in final:
     return f'loss {float(final.get("eval/loss", float("nan"))):.4f}'
   return (f'{float(final["eval/psnr"]):.2f} dB (floor '

@@ -41,9 +41,6 @@ from vgmae_jax import evaluate
 from vgmae_jax import readout_predict
 from vgmae_jax import readout_train
 from vgmae_jax import train
-from vgmae_jax.comparison_tables import (  # pylint: disable=unused-import
-    METRICS, _means, _metrics, _psnr, _readout_cells, _seed_cells,
-    _seed_columns, format_table)
 
 DELTAS = {'mean+color': (True, True), 'mean': (True, False),
           'color': (False, True), 'none': (False, False)}
@@ -286,7 +283,10 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
     gmae_label = f'Video-GMAE ({os.path.basename(base.init_from)})'
   runner = Runner(config, workdir, scene=base.data)
   out = []
-  cols = [m for m, _ in METRICS]
+  cols = [m for m, _ in comparison_tables.METRICS]
+  seed_cols = comparison_tables.seed_columns(config)
+  readout_cells = comparison_tables.readout_cells
+  mean_cells = comparison_tables.mean_cells
   if '1' in tables:
     if not config.get('base_checkpoint', ''):
       pix = pretrain_config(config, model_name='pixel_mae', frames=f0)
@@ -295,15 +295,14 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
         ('pixel-MAE (MAE-ST style)', pix_name, pix),
         (gmae_label, base_name, base)):
       runs = runner.readouts(label, name, pre, 'frozen')
-      rows.append([label, *_readout_cells(runs),
-                   _psnr(runner.pretrain(name, pre)['final'])])
+      rows.append([label, *readout_cells(runs), comparison_tables.psnr_cell(
+          runner.pretrain(name, pre)['final'])])
     if config.random_encoder_row:
       runs = runner.readouts('no pretraining', None, base, 'frozen')
-      rows.append(['random encoder (control)', *_readout_cells(runs), '-'])
+      rows.append(['random encoder (control)', *readout_cells(runs), '-'])
     out.append({'name': 'table1', 'title': 'Table 1: frozen readout, '
                 'Video-GMAE vs pixel-MAE encoder (same pretraining budget)',
-                'columns': ['encoder', *cols, *_seed_columns(config),
-                            'pretrain eval'],
+                'columns': ['encoder', *cols, *seed_cols, 'pretrain eval'],
                 'rows': rows})
   if '2' in tables:
     means = runner.zero_shot(base_name, base)
@@ -311,16 +310,16 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
     tuned = runner.readouts('finetune', base_name, base, 'finetune')
     # Deterministic rows fill the per-seed column with their single value.
     extra = [[f'{100 * means[k]["average_jaccard"]:.1f}'] * len(
-        _seed_columns(config)) for k in ('zero_shot', 'zero_motion')]
+        seed_cols) for k in ('zero_shot', 'zero_motion')]
     out.append({'name': 'table2', 'title': 'Table 2: our rows on held-out '
                 'synthetic videos (TAP-Vid strided, 256x256)',
-                'columns': ['method', *cols, *_seed_columns(config)],
-                'rows': [['Video-GMAE zero-shot', *_means(means['zero_shot']),
-                          *extra[0]],
-                         ['Video-GMAE frozen', *_readout_cells(frozen)],
-                         ['Video-GMAE finetune', *_readout_cells(tuned)],
-                         ['zero-motion floor', *_means(means['zero_motion']),
-                          *extra[1]]]})
+                'columns': ['method', *cols, *seed_cols],
+                'rows': [['Video-GMAE zero-shot',
+                          *mean_cells(means['zero_shot']), *extra[0]],
+                         ['Video-GMAE frozen', *readout_cells(frozen)],
+                         ['Video-GMAE finetune', *readout_cells(tuned)],
+                         ['zero-motion floor',
+                          *mean_cells(means['zero_motion']), *extra[1]]]})
   if '3' in tables:
     mode = config.table3_mode
     rows = []
@@ -329,13 +328,13 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
       pre = pretrain_config(config, frames=f0, deltas=deltas)
       runs = runner.readouts(deltas, name, pre, mode)
       mean_on, color_on = DELTAS[deltas]
-      cells = _readout_cells(runs)
+      cells = readout_cells(runs)
       rows.append(['yes' if mean_on else '-', 'yes' if color_on else '-',
                    cells[0], *cells[len(cols):]])
     out.append({'name': 'table3_deltas', 'title': f'Table 3 (left): delta '
                 f'ablations, {mode} readout AJ', 'columns': [
                     'delta mean', 'delta colour', 'AJ',
-                    *_seed_columns(config)], 'rows': rows})
+                    *seed_cols], 'rows': rows})
     rows = []
     short = int(config.short_stride)
     for frames in config.frames:
@@ -347,8 +346,9 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
         per_seed = [runner.paper_protocol(run, frames, score_frames)
                     for run in runs]
         # Readout AJ over seeds (mean ± sd), zero motion (one value).
-        row += [_seed_cells([[100 * m['readout']['average_jaccard']]
-                             for m in per_seed])[0],
+        row += [comparison_tables.seed_cells(
+                    [[100 * m['readout']['average_jaccard']]
+                     for m in per_seed])[0],
                 100 * per_seed[0]['zero_motion']['average_jaccard']]
       rows.append(row)
     out.append({'name': 'table3_frames', 'title': f'Table 3 (right): frames '

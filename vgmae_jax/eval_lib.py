@@ -32,8 +32,10 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from vgmae_jax import checkpointing
 from vgmae_jax import evals
 from vgmae_jax import models
+from vgmae_jax import sharding
 from vgmae_jax.models import vgmae
 from vgmae_jax.tracking import baselines
 from vgmae_jax.tracking import windows
@@ -77,7 +79,6 @@ def load_model(checkpoint: str, *, step: int = -1,
   Raises:
     FileNotFoundError / ValueError: missing checkpoint or config.
   """
-  from vgmae_jax import checkpointing  # pylint: disable=g-import-not-at-top
   config = load_pretrain_config(pretrain_config) if pretrain_config else None
   if checkpoint.endswith('.npz'):
     if not os.path.isfile(checkpoint):
@@ -92,8 +93,6 @@ def load_model(checkpoint: str, *, step: int = -1,
                        f"'configs/pretrain.py:tiny') or write {sidecar!r}")
     params = jax.tree.map(jnp.asarray, checkpointing.load_npz(checkpoint))
   else:
-    from vgmae_jax import sharding  # pylint: disable=g-import-not-at-top
-    from vgmae_jax import train  # pylint: disable=g-import-not-at-top
     directory = checkpoint
     if os.path.isdir(os.path.join(checkpoint, 'checkpoints')):
       directory = os.path.join(checkpoint, 'checkpoints')
@@ -101,12 +100,36 @@ def load_model(checkpoint: str, *, step: int = -1,
       wanted = None if step < 0 else step
       if config is None:
         config = ml_collections.ConfigDict(ckpt.restore_meta(wanted)['config'])
-      mesh = sharding.make_mesh(jax.devices()[:1])
-      abstract = train.abstract_train_state(config, mesh)
-      state, _ = ckpt.restore(abstract, wanted)
-    params = state.params
+      model = models.create_model(config.model_name, config.model)
+      params = ckpt.restore_params(_abstract_params(model, config.model),
+                                   wanted)
+    return config, model, params
   model = models.create_model(config.model_name, config.model)
   return config, model, params
+
+
+def _abstract_params(model: Any, model_config: ml_collections.ConfigDict
+                     ) -> Any:
+  """The model's params as ShapeDtypeStructs, replicated on one device.
+
+  The restore target of `load_model` for checkpoint directories: built from
+  the model alone (no optimiser state), so loading needs no trainer.
+  """
+  m = model_config
+  video = jax.ShapeDtypeStruct((1, m.num_frames, m.image_size, m.image_size,
+                                3), jnp.float32)
+
+  def init(rng):
+    keys = jax.random.split(rng, 3)  # the 'params' and the model's streams
+    rngs = {'params': keys[0], 'masking': keys[1], 'dropout': keys[2]}
+    return model.init(rngs, jnp.zeros(video.shape, video.dtype),
+                      train=False)['params']
+
+  abstract = jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
+  replicated = sharding.replicated_sharding(
+      sharding.make_mesh(jax.devices()[:1]))
+  return checkpointing.abstract_with_shardings(
+      abstract, jax.tree.map(lambda _: replicated, abstract))
 
 
 def make_gaussian_predictor(model: Any, params: Any, *,
@@ -352,17 +375,3 @@ def run_zero_shot_eval(model: Any, params: Any, model_config: Any,
       examples, fns, protocol=protocol, query_mode=query_mode,
       resolution=resolution, window=int(model_config.num_frames),
       max_videos=max_videos, on_video=on_video)
-
-
-_MOVED_TO_EVALUATE = ('output_tag', 'write_metrics', 'format_side_by_side',
-                      'save_predictions', 'draw_overlay', 'save_overlay',
-                      'evaluate_after_training')
-
-
-def __getattr__(name: str):
-  # Output writers live in `vgmae_jax.evaluate`; lazy aliases (PEP 562) keep
-  # `eval_lib.<name>` working for notebooks written against either module.
-  if name in _MOVED_TO_EVALUATE:
-    from vgmae_jax import evaluate  # pylint: disable=g-import-not-at-top
-    return getattr(evaluate, name)
-  raise AttributeError(f'module {__name__!r} has no attribute {name!r}')

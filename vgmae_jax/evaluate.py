@@ -37,9 +37,6 @@ from vgmae_jax import eval_lib
 from vgmae_jax import evals
 from vgmae_jax import models
 
-# Re-exported for the trainer and notebooks.
-run_zero_shot_eval = eval_lib.run_zero_shot_eval
-
 _FLAGS = {}
 
 

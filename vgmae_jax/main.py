@@ -3,8 +3,9 @@ r"""Entry point: `python -m vgmae_jax.main --config=configs/pretrain.py:tiny
 
 Kept short on purpose (flax examples): parse flags, start the multi-process
 runtime when the environment is a multi-host job, log the device layout and
-call `train.train_and_evaluate`. Multi-host: `--multihost=auto` (default)
-calls `jax.distributed.initialize()` (which reads SLURM, Open MPI, TPU-VM and
+call `train.train_and_evaluate` with the evaluator's post-training tracking
+hook (`evaluate.evaluate_after_training`). Multi-host: `--multihost=auto`
+(default) calls `jax.distributed.initialize()` (which reads SLURM, Open MPI, TPU-VM and
 JAX_COORDINATOR_ADDRESS settings itself) when one of those environments says
 there is more than one process; `--multihost=true|false` forces it.
 """
@@ -14,6 +15,7 @@ from absl import logging
 import jax
 from ml_collections import config_flags
 
+from vgmae_jax import evaluate
 from vgmae_jax import sharding
 from vgmae_jax import train
 
@@ -43,7 +45,9 @@ def main(argv):
                jax.process_index(), jax.process_count(),
                jax.local_device_count(), jax.device_count(),
                jax.devices()[0].platform)
-  train.train_and_evaluate(FLAGS.config, FLAGS.workdir)
+  train.train_and_evaluate(
+      FLAGS.config, FLAGS.workdir,
+      after_training=evaluate.evaluate_after_training)
 
 
 if __name__ == '__main__':

@@ -46,10 +46,6 @@ def _jitted(model: readout.TrackingModel):
   return encode, decode
 
 
-# The generic chaining lives with the zero-shot tracker's windows.
-chain_windows = windows.chain_windows
-
-
 def predict_readout(model: readout.TrackingModel, params: Any, video: Any,
                     query_points: Any, *, min_bucket: int = 16
                     ) -> tuple[np.ndarray, np.ndarray]:
@@ -111,7 +107,7 @@ def predict_readout(model: readout.TrackingModel, params: Any, video: Any,
     return (np.asarray(out['tracks'][0, :n]) * size,
             np.asarray(out['occlusion_logit'][0, :n]) > 0.0)
 
-  tracks, occluded = chain_windows(num_frames, k, query_t,
+  tracks, occluded = windows.chain_windows(num_frames, k, query_t,
                                    query_points[:, [2, 1]] * to_model, run)
   return (tracks / to_model).astype(np.float32), occluded
 

@@ -52,10 +52,6 @@ from vgmae_jax import train
 from vgmae_jax import trainer_utils
 from vgmae_jax.models import readout
 
-# The evaluator's hook (see readout_predict).
-predict_readout = readout_predict.predict_readout
-make_readout_tracker = readout_predict.make_readout_tracker
-
 ENCODER_FIELDS = ('variant', 'image_size', 'patch_size', 'num_frames',
                   'time_embedding')
 _OPTIMIZER_FIELDS = ('lr', 'warmup_steps', 'total_steps', 'end_lr_ratio',

@@ -311,17 +311,22 @@ def _cached_components(model_name, model_config, optimizer_items, mesh):
   return model, tx, lr_fn, train_fn, eval_fn
 
 
+AfterTrainingFn = Callable[[ml_collections.ConfigDict, str, Any],
+                           Mapping[str, Any] | None]
+
+
 def run_post_training_eval(config: ml_collections.ConfigDict, workdir: str,
-                           state: TrainState) -> dict[str, Any] | None:
+                           state: TrainState,
+                           after_training: AfterTrainingFn | None = None
+                           ) -> dict[str, Any] | None:
   """Optional zero-shot tracking eval after pretraining (the hook).
 
-  If `config.track_eval.enabled`, calls `evaluate_after_training(config,
-  workdir, params)` from `vgmae_jax.eval_lib` (the library behind
-  `python -m vgmae_jax.evaluate`; imported lazily, and not the CLI module,
-  whose absl flags would clash with main's). Skips with a log line when the
-  module or function is not there. An exception inside the eval is logged
-  and reported as {'track_eval/error': message}: the pretraining results
-  are already on disk and must not be lost to it.
+  If `config.track_eval.enabled` and `after_training` is given, calls
+  `after_training(config, workdir, params)` (`python -m vgmae_jax.main`
+  passes `evaluate.evaluate_after_training`; the trainer never imports the
+  evaluator). An exception inside the eval is logged and reported as
+  {'track_eval/error': message}: the pretraining results are already on
+  disk and must not be lost to it.
 
   Returns:
     The dict it returns (merged into final_metrics.json), or None.
@@ -329,19 +334,12 @@ def run_post_training_eval(config: ml_collections.ConfigDict, workdir: str,
   if not config.track_eval.enabled:
     logging.info('Zero-shot tracking eval disabled (track_eval.enabled).')
     return None
-  try:
-    from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
-  except ImportError as e:
-    logging.info('Skipping zero-shot tracking eval: vgmae_jax.eval_lib is '
-                 'not available (%s).', e)
-    return None
-  fn = getattr(eval_lib, 'evaluate_after_training', None)
-  if fn is None:
-    logging.info('Skipping zero-shot tracking eval: vgmae_jax.eval_lib has '
-                 'no evaluate_after_training(config, workdir, params).')
+  if after_training is None:
+    logging.info('Skipping zero-shot tracking eval: no after_training '
+                 'callback was passed to train_and_evaluate.')
     return None
   try:
-    return fn(config, workdir, state.params)
+    return after_training(config, workdir, state.params)
   except Exception as e:  # pylint: disable=broad-except
     logging.exception('Zero-shot tracking eval failed.')
     return {'track_eval/error': f'{type(e).__name__}: {e}'}
@@ -373,7 +371,9 @@ def _restore_or_initialize(config, mesh, model, tx, ckpt):
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                        stop_at_step: int | None = None,
-                       preemption: Any = None) -> TrainState:
+                       preemption: Any = None,
+                       after_training: AfterTrainingFn | None = None
+                       ) -> TrainState:
   """Trains (resuming if possible), evaluates and writes the run's files.
 
   Args:
@@ -385,6 +385,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
       on preemption; a later call resumes). For time-limited jobs and tests.
     preemption: a `checkpointing.PreemptionWatcher` (default: a new one
       handling SIGTERM).
+    after_training: `(config, workdir, params) -> metrics dict or None`,
+      run after the final eval when `config.track_eval.enabled`
+      (`run_post_training_eval`); its metrics join final_metrics.json.
 
   Returns:
     The final (or last saved) TrainState.
@@ -395,13 +398,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   """
   watcher = preemption or checkpointing.PreemptionWatcher()
   try:
-    return _train_and_evaluate(config, workdir, stop_at_step, watcher)
+    return _train_and_evaluate(config, workdir, stop_at_step, watcher,
+                               after_training)
   finally:
     if preemption is None:
       watcher.restore_handlers()
 
 
-def _train_and_evaluate(config, workdir, stop_at_step, watcher):
+def _train_and_evaluate(config, workdir, stop_at_step, watcher,
+                        after_training):
   """The body of `train_and_evaluate`."""
   # Imported here: it pulls in TensorFlow, which `train` itself never needs.
   # pylint: disable-next=g-import-not-at-top
@@ -469,7 +474,7 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher):
   if is_main:
     trainer_utils.write_json(os.path.join(workdir, 'final_metrics.json'),
                              final)
-  tracking = run_post_training_eval(config, workdir, state)
+  tracking = run_post_training_eval(config, workdir, state, after_training)
   if is_main:
     if tracking:
       final.update({k if '/' in k else f'track/{k}': v

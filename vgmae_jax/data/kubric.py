@@ -95,8 +95,6 @@ TRACK_FEATURES = {
 }
 
 
-movi_e_features = kubric_features.movi_e_features
-
 
 def load_builder(data_dir: str, builder_name: str = BUILDER_NAME):
   """Returns the tfds builder of `builder_name` restored from `data_dir`.

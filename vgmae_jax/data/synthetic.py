@@ -23,8 +23,8 @@ the same video, sampled more or less finely. Output tracks follow TAP-Vid:
 x_norm = u / W, y_norm = v / H, both in [0, 1] for in-frame points.
 
 Public entry point: `generate_video`. The tfds builder, `load_synthetic` and
-`synthetic_tracks_iterator` live in `synthetic_builder` and are re-exported
-here lazily (importing this module does not import TensorFlow).
+`synthetic_tracks_iterator` live in `synthetic_builder` (which imports
+TensorFlow; this module does not).
 """
 from __future__ import annotations
 
@@ -410,13 +410,3 @@ def generate_video(seed: int, *, num_frames: int = 24,
                                        local[:, 1]),
                   'scene': scene}
   return out
-
-
-def __getattr__(name: str):
-  # Lazy re-exports (PEP 562): the tfds builder pulls in TensorFlow.
-  if name in ('SyntheticVideos', 'SyntheticVideosConfig', 'make_config',
-              'prepare_synthetic', 'load_synthetic', 'load_synthetic_arrays',
-              'synthetic_tracks_iterator'):
-    from vgmae_jax.data import synthetic_builder
-    return getattr(synthetic_builder, name)
-  raise AttributeError(f'module {__name__!r} has no attribute {name!r}')

@@ -121,7 +121,7 @@ def query_patch_positions(model_config: Any) -> tuple[np.ndarray, np.ndarray]:
   return v / p, u / p
 
 
-def _all_if_none(keep_idx: Optional[jax.Array], b: int, k: int,
+def all_if_none(keep_idx: Optional[jax.Array], b: int, k: int,
                  num_tokens: Optional[int] = None) -> jax.Array:
   """keep_idx, or all tokens in order [B, K] when None (K must be T*L)."""
   if keep_idx is not None:

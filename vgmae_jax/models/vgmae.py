@@ -35,11 +35,7 @@ import numpy as np
 from vgmae_jax import render
 from vgmae_jax.models import gaussians as gaussians_lib
 from vgmae_jax.models import vit
-# Re-exported: these were defined here first and are used as vgmae.<name>.
-from vgmae_jax.models.decoder_priors import (  # pylint: disable=unused-import
-    _all_if_none, decoder_position_embeddings, initial_mean_offset,
-    locality_bias, mean_bounds, patch_mean_colors, query_patch_cells,
-    query_patch_positions, query_patch_sq_dist, visible_color_prior)
+from vgmae_jax.models import decoder_priors
 
 
 def make_camera(model_config: Any) -> 'render.Camera':
@@ -175,14 +171,15 @@ class Model(nn.Module):
     num_tokens = cfg.num_frames * self.tokens_per_frame
     full = jnp.zeros((b, num_tokens, dim), tokens.dtype)
     full = full.at[jnp.arange(b)[:, None], keep_idx].set(tokens)
-    return full[:, query_patch_cells(cfg)]
+    return full[:, decoder_priors.query_patch_cells(cfg)]
 
   def _locality_bias(self, keep_idx: jax.Array) -> jax.Array:
     """[B, heads, K + T*n, K + T*n] logit bias (see `locality_bias`) for
     the visible tokens keep_idx int [B, K]."""
     b, k = keep_idx.shape
     heads = vit.decode_variant(self.config.variant)['decoder_num_heads']
-    table = jnp.asarray(locality_bias(self.config, heads))  # [H, T*n, T*L]
+    # [H, T*n, T*L]
+    table = jnp.asarray(decoder_priors.locality_bias(self.config, heads))
     q_on_tokens = jnp.moveaxis(table[:, :, keep_idx], 2, 0)   # [B,H,T*n,K]
     tq = table.shape[1]
     rows_tokens = jnp.zeros((b, heads, k, k + tq), table.dtype)
@@ -227,11 +224,12 @@ class Model(nn.Module):
     if keep_idx is None and (
         cfg.decoder_pos_embed or cfg.get('decoder_locality', 0.)
         or cfg.get('query_from_patches', False) or color_init != 'none'):
-      keep_idx = _all_if_none(None, b, k, t * self.tokens_per_frame)
+      keep_idx = decoder_priors.all_if_none(None, b, k,
+                                            t * self.tokens_per_frame)
     queries = self.mask_token + self.query_embed          # [T*n, dec]
     tokens = self.decoder_embed(visible)
     if cfg.decoder_pos_embed:
-      token_pos, query_pos = decoder_position_embeddings(
+      token_pos, query_pos = decoder_priors.decoder_position_embeddings(
           cfg, tokens.shape[-1])
       tokens = tokens + jnp.asarray(token_pos)[keep_idx]
       queries = queries + query_pos
@@ -268,16 +266,17 @@ class Model(nn.Module):
         raise ValueError("color_init='visible_all' sets every frame's colour "
                          'and needs delta_color=True (got False); use '
                          "'visible' for frame 0 only")
-      prior = visible_color_prior(cfg, patch_colors, keep_idx,
-                                  all_frames=all_frames)
+      prior = decoder_priors.visible_color_prior(
+          cfg, patch_colors, keep_idx, all_frames=all_frames)
       if all_frames:  # [B, T, n, 3]; deltas are relative to frame 0
         raw_delta = raw_delta.at[..., 3:6].add(prior[:, 1:] - prior[:, :1])
         prior = prior[:, 0]
       raw0 = raw0.at[..., 10:13].add(prior)
     first = gaussians_lib.frame0(
-        raw0, mean_bound=mean_bounds(cfg),
+        raw0, mean_bound=decoder_priors.mean_bounds(cfg),
         scale_min=cfg.scale_min, scale_max=cfg.scale_max,
-        opacity_bias=cfg.opacity_bias, mean_offset=initial_mean_offset(cfg))
+        opacity_bias=cfg.opacity_bias,
+        mean_offset=decoder_priors.initial_mean_offset(cfg))
     return gaussians_lib.integrate(
         first, raw_delta,
         delta_mean_bound=cfg.delta_mean_bound, delta_mean=cfg.delta_mean,
@@ -313,7 +312,8 @@ class Model(nn.Module):
     patch_colors = None
     if cfg.get('color_init', 'none') != 'none':
       patch_colors = jnp.take_along_axis(
-          patch_mean_colors(video, cfg.patch_size), keep_idx[..., None], 1)
+          decoder_priors.patch_mean_colors(video, cfg.patch_size),
+          keep_idx[..., None], 1)
     gaussians, delta_means = self.decode(visible, train=train,
                                          keep_idx=keep_idx,
                                          patch_colors=patch_colors)
