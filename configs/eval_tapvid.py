@@ -28,7 +28,7 @@ Protocols (docs/tracking.md):
           window scored. `query_mode` does not apply (outputs say
           'window_first').
 
-Reference numbers (REFERENCE.md): the paper reports zero-shot AJ 41.3 on
+Reference numbers: the paper reports zero-shot AJ 41.3 on
 DAVIS and 60.1 on Kinetics under its own protocol ('paper'); the 'tapvid'
 protocol is what other trackers report. Runtime on a 2-core CPU: tiny
 model, 8 synthetic 24-frame videos, a few minutes (docs/tracking.md).

@@ -60,7 +60,7 @@ def get_config(arg=None):
   readout.fourier_scale = 1.0          # measured (docs/readout.md); module: 10
   config.readout = readout
 
-  loss = ml_collections.ConfigDict()   # REFERENCE.md (authors' code)
+  loss = ml_collections.ConfigDict()   # as in the authors' code
   loss.huber_weight = 100.0            # Huber on normalised (x, y)
   loss.huber_delta = 1.0
   loss.occlusion_weight = 0.1          # BCE on the occlusion logit

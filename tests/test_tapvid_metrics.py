@@ -302,7 +302,7 @@ def test_format_metrics():
 
 
 def _loop_metrics(query, gt_occ, gt, pred_occ, pred, mode):
-  """Plain-Python restatement of TAPVID_SPEC.md for one video [n, T]."""
+  """Plain-Python restatement of the TAP-Vid metrics, one video [n, T]."""
   num_frames = gt_occ.shape[1]
   out = {}
   pairs = []

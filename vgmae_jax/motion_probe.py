@@ -1,6 +1,6 @@
 r"""Does a pretrained Video-GMAE move its Gaussians with the content?
 
-The diagnostic behind README "What the demo shows": on held-out synthetic
+The diagnostic behind docs/findings.md, "The demo": on held-out synthetic
 clips (which carry ground-truth tracks) it compares the frame-0 -> frame-(k-1)
 displacement of the projected Gaussian means with the tracks' displacement,
 and reports the per-frame reconstruction PSNR above the mean-colour floor. A

@@ -13,10 +13,10 @@ and no update: `optax.multi_transform` sends the encoder subtree to
 warm-up + cosine, clipping, no decay on 1-D params) with the readout
 config's values.
 
-Loss (`readout_loss`, REFERENCE.md): huber_weight (100) x Huber(delta 1) on
-normalised (x, y), averaged over the coordinates of points visible in the
-target, + occlusion_weight (0.1) x BCE(occlusion logit, target occluded)
-averaged over all points and frames.
+Loss (`readout_loss`, as in the authors' code): huber_weight (100) x
+Huber(delta 1) on normalised (x, y), averaged over the coordinates of points
+visible in the target, + occlusion_weight (0.1) x BCE(occlusion logit,
+target occluded) averaged over all points and frames.
 
 Training mirrors `vgmae_jax.train`: one pure `train_step(state, batch)`,
 jitted with the batch sharded over the 'data' mesh axis and the state

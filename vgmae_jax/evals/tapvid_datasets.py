@@ -30,7 +30,8 @@ Every reader yields, per video (leading batch axis of 1):
   'video_name':    str
 Points are scaled by (w, h) of the resized frame, so at the default 256x256
 they are the raster pixels `compute_tapvid_metrics` expects. Query sampling
-('first', 'strided' with stride 5) follows `shared/TAPVID_SPEC.md`.
+('first', 'strided' with stride 5) follows the TAP-Vid protocol (tapnet
+`evaluation_datasets`).
 """
 
 import glob

@@ -14,7 +14,7 @@
 
 """TAP-Vid 2-D point-tracking metrics, with the reference semantics.
 
-Re-implemented from the metric definition (`shared/TAPVID_SPEC.md`), matching
+Re-implemented from the metric definition (TAP-Vid paper, section 3), matching
 the TAP-Vid reference evaluation (tapnet `compute_tapvid_metrics`) that every
 published number comes from. Conventions, stated once:
 
