@@ -32,6 +32,15 @@ import numpy as np
 
 NUM_CHANNELS = 14
 NUM_DELTA_CHANNELS = 6
+# Frame-0 head channels (module docstring).
+MEAN = slice(0, 3)
+SCALE = slice(3, 6)
+ROTATION = slice(6, 10)
+COLOR = slice(10, 13)
+OPACITY = 13
+# Delta head channels.
+DELTA_MEAN = slice(0, 3)
+DELTA_COLOR = slice(3, 6)
 
 
 def frame0(raw: jax.Array, *, mean_bound: Any, scale_min: float,
@@ -59,18 +68,18 @@ def frame0(raw: jax.Array, *, mean_bound: Any, scale_min: float,
     raise ValueError(
         f'scale_min/scale_max: expected 0 <= min < max, got {scale_min}, '
         f'{scale_max}')
-  quat = raw[..., 6:10] + jnp.asarray([1., 0., 0., 0.], raw.dtype)
+  quat = raw[..., ROTATION] + jnp.asarray([1., 0., 0., 0.], raw.dtype)
   quat = quat * jax.lax.rsqrt(jnp.sum(quat**2, -1, keepdims=True) + 1e-12)
-  color_logits = raw[..., 10:13]
-  mean_raw = raw[..., 0:3]
+  color_logits = raw[..., COLOR]
+  mean_raw = raw[..., MEAN]
   if mean_offset is not None:
     mean_raw = mean_raw + jnp.asarray(mean_offset, raw.dtype)
   return {
       'means': jnp.asarray(mean_bound, raw.dtype) * jnp.tanh(mean_raw),
       'scales': scale_min + (scale_max - scale_min) * jax.nn.sigmoid(
-          raw[..., 3:6]),
+          raw[..., SCALE]),
       'quats': quat,
-      'opacities': jax.nn.sigmoid(raw[..., 13] + opacity_bias),
+      'opacities': jax.nn.sigmoid(raw[..., OPACITY] + opacity_bias),
       'colors': jax.nn.sigmoid(color_logits),
       'color_logits': color_logits,
   }
@@ -137,13 +146,14 @@ def integrate(first: dict[str, jax.Array], delta_raw: jax.Array, *,
   mean0 = first['means'][:, None]                      # [B, 1, N, 3]
   logit0 = first['color_logits'][:, None]
   if delta_mean:
-    delta_means = delta_mean_bound * jnp.tanh(delta_raw[..., 0:3])
+    delta_means = delta_mean_bound * jnp.tanh(delta_raw[..., DELTA_MEAN])
   else:
-    delta_means = jnp.zeros_like(delta_raw[..., 0:3])
+    delta_means = jnp.zeros_like(delta_raw[..., DELTA_MEAN])
   means = jnp.concatenate(
       [mean0, mean0 + jnp.cumsum(delta_means, axis=1)], 1)
   if delta_color:
-    logits = jnp.concatenate([logit0, logit0 + delta_raw[..., 3:6]], 1)
+    logits = jnp.concatenate(
+        [logit0, logit0 + delta_raw[..., DELTA_COLOR]], 1)
   else:
     logits = jnp.broadcast_to(
         logit0, (logit0.shape[0], delta_raw.shape[1] + 1) + logit0.shape[2:])

@@ -1,6 +1,6 @@
 """Video-GMAE: a masked video autoencoder predicting moving 3-D Gaussians.
 
-Pipeline (paper section 3, REFERENCE.md "Model"):
+Pipeline (paper section 3, "Model"):
   1. ImageNet-normalise the [0, 1] video, embed frame-level p x p patches,
      add the 2-D sin-cos spatial and the time embedding (frame 0: zero).
   2. MAE shuffle, uniform over all T x L tokens; the encoder sees only the
@@ -105,8 +105,9 @@ class Model(nn.Module):
 
   Config fields used: variant, image_size, patch_size, num_frames,
   num_gaussians, mask_ratio, time_embedding, causal_decoder, delta_mean,
-  decoder_pos_embed and the optional small-budget priors (models/
-  decoder_priors.py, all off when absent): decoder_locality (0 = off),
+  decoder_pos_embed and the small-budget priors (models/decoder_priors.py;
+  configs/pretrain.py defines every field, off by default): decoder_locality
+  (0 = off),
   query_from_patches, color_init ('none' | 'visible' | 'visible_all'),
   color_init_sigma,
   head_centering,
@@ -142,7 +143,7 @@ class Model(nn.Module):
         'query_embed', query_init, (cfg.num_frames * cfg.num_gaussians, dec))
     self.decoder = vit.Transformer(
         sizes['decoder_depth'], sizes['decoder_num_heads'],
-        sizes['decoder_mlp_dim'], cfg.get('dropout', 0.))
+        sizes['decoder_mlp_dim'], cfg.dropout)
     self.gaussian_head = nn.Dense(
         gaussians_lib.NUM_CHANNELS, use_bias=False,
         kernel_init=nn.initializers.variance_scaling(
@@ -152,7 +153,7 @@ class Model(nn.Module):
     self.delta_head = nn.Dense(
         gaussians_lib.NUM_DELTA_CHANNELS, use_bias=False,
         kernel_init=delta_init)
-    if cfg.get('head_centering', False):
+    if cfg.head_centering:
       self.gaussian_mean_head = nn.Dense(
           gaussians_lib.NUM_CHANNELS, use_bias=False,
           kernel_init=nn.initializers.variance_scaling(
@@ -208,6 +209,15 @@ class Model(nn.Module):
                  dict[str, jax.Array], jax.Array]:
     """Encoder tokens [B, K, D] -> (gaussians G, delta_means [B,T-1,N,3]).
 
+    The paper's decoder (section 2.2): embed the visible tokens, append T*n
+    learnable queries, run the transformer, read frame 0's queries with the
+    Gaussian head and frames 1..T-1's with the delta head, activate and
+    integrate the deltas. Each small-budget option (configs/pretrain.py,
+    off by default) is one named piece: `_embed` (decoder_pos_embed,
+    query_from_patches), `_transformer` (causal_decoder, decoder_locality),
+    `_heads` (head_centering), `_add_color_prior` (color_init) and
+    `_activate` (mean_init via `decoder_priors.initial_mean_offset`).
+
     Args:
       visible: float [B, K, D] encoder outputs of the visible tokens.
       train: enables dropout.
@@ -218,14 +228,33 @@ class Model(nn.Module):
         for `color_init` 'visible' / 'visible_all'.
     """
     cfg = self.config
-    t, n = cfg.num_frames, cfg.num_gaussians
     b, k = visible.shape[:2]
-    color_init = cfg.get('color_init', 'none')
-    if keep_idx is None and (
-        cfg.decoder_pos_embed or cfg.get('decoder_locality', 0.)
-        or cfg.get('query_from_patches', False) or color_init != 'none'):
-      keep_idx = decoder_priors.all_if_none(None, b, k,
-                                            t * self.tokens_per_frame)
+    if keep_idx is None and self._uses_token_positions():
+      keep_idx = decoder_priors.all_if_none(
+          None, b, k, cfg.num_frames * self.tokens_per_frame)
+    tokens, queries = self._embed(visible, keep_idx)
+    x = self._transformer(tokens, queries, keep_idx, train=train)
+    raw0, raw_delta = self._heads(x)
+    if cfg.color_init != 'none':
+      raw0, raw_delta = self._add_color_prior(raw0, raw_delta, keep_idx,
+                                              patch_colors)
+    return self._activate(raw0, raw_delta)
+
+  def _uses_token_positions(self) -> bool:
+    """Whether an option needs each visible token's index (keep_idx)."""
+    cfg = self.config
+    return bool(cfg.decoder_pos_embed or cfg.decoder_locality
+                or cfg.query_from_patches or cfg.color_init != 'none')
+
+  def _embed(self, visible: jax.Array, keep_idx: Optional[jax.Array]
+             ) -> tuple[jax.Array, jax.Array]:
+    """Decoder inputs: tokens [B, K, dec] and queries [B, T*n, dec].
+
+    Queries are mask token + per-query embedding; `decoder_pos_embed` adds
+    fixed sin-cos (x, y, t) embeddings to both, `query_from_patches` adds
+    the embedded visible token under each query's grid cell.
+    """
+    cfg = self.config
     queries = self.mask_token + self.query_embed          # [T*n, dec]
     tokens = self.decoder_embed(visible)
     if cfg.decoder_pos_embed:
@@ -233,45 +262,76 @@ class Model(nn.Module):
           cfg, tokens.shape[-1])
       tokens = tokens + jnp.asarray(token_pos)[keep_idx]
       queries = queries + query_pos
-    queries = jnp.broadcast_to(queries[None], (b,) + queries.shape)
-    if cfg.get('query_from_patches', False):
+    queries = jnp.broadcast_to(queries[None],
+                               (tokens.shape[0],) + queries.shape)
+    if cfg.query_from_patches:
       queries = queries + self._patch_tokens_at_queries(tokens, keep_idx)
+    return tokens, queries
+
+  def _transformer(self, tokens: jax.Array, queries: jax.Array,
+                   keep_idx: Optional[jax.Array], *, train: bool
+                   ) -> jax.Array:
+    """The decoder transformer; returns the query outputs [B, T, n, dec].
+
+    `causal_decoder` masks frame t's queries from later frames' queries;
+    `decoder_locality` > 0 biases query->token attention to nearby patches.
+    """
+    cfg = self.config
+    t, n = cfg.num_frames, cfg.num_gaussians
+    b, k = tokens.shape[:2]
     x = jnp.concatenate([tokens, queries], 1)
     mask = (jnp.asarray(causal_mask(k, t, n)) if cfg.causal_decoder
             else None)
-    bias = None
-    if cfg.get('decoder_locality', 0.):
-      bias = self._locality_bias(keep_idx)
-    x = self.decoder(x, mask, train=train, bias=bias)[:, k:].reshape(
-        b, t, n, -1)
-    if cfg.get('head_centering', False):
-      # Per clip and frame: heads on the deviation from the mean over the n
-      # query outputs, plus heads on that mean (same function class, but the
-      # per-Gaussian head no longer sees the dominant shared component).
-      x_mean = jnp.mean(x, axis=2, keepdims=True)
-      x = x - x_mean
-      raw0 = self.gaussian_head(x[:, 0]) + self.gaussian_mean_head(
-          x_mean[:, 0])
-      raw_delta = self.delta_head(x[:, 1:]) + self.delta_mean_head(
-          x_mean[:, 1:])
-    else:
-      raw0 = self.gaussian_head(x[:, 0])
-      raw_delta = self.delta_head(x[:, 1:])
-    if color_init != 'none':
-      if patch_colors is None:
-        raise ValueError("patch_colors: needed for color_init="
-                         f"{cfg.color_init!r}")
-      all_frames = color_init == 'visible_all'
-      if all_frames and not cfg.delta_color:
-        raise ValueError("color_init='visible_all' sets every frame's colour "
-                         'and needs delta_color=True (got False); use '
-                         "'visible' for frame 0 only")
-      prior = decoder_priors.visible_color_prior(
-          cfg, patch_colors, keep_idx, all_frames=all_frames)
-      if all_frames:  # [B, T, n, 3]; deltas are relative to frame 0
-        raw_delta = raw_delta.at[..., 3:6].add(prior[:, 1:] - prior[:, :1])
-        prior = prior[:, 0]
-      raw0 = raw0.at[..., 10:13].add(prior)
+    bias = self._locality_bias(keep_idx) if cfg.decoder_locality else None
+    x = self.decoder(x, mask, train=train, bias=bias)[:, k:]
+    return x.reshape(b, t, n, -1)
+
+  def _heads(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Raw head outputs: frame 0 [B, n, 14], deltas [B, T-1, n, 6].
+
+    With `head_centering`, per clip and frame the heads read the deviation
+    from the mean over the n query outputs, plus heads on that mean (same
+    function class, but the per-Gaussian head no longer sees the dominant
+    shared component).
+    """
+    if not self.config.head_centering:
+      return self.gaussian_head(x[:, 0]), self.delta_head(x[:, 1:])
+    x_mean = jnp.mean(x, axis=2, keepdims=True)
+    x = x - x_mean
+    raw0 = self.gaussian_head(x[:, 0]) + self.gaussian_mean_head(
+        x_mean[:, 0])
+    raw_delta = self.delta_head(x[:, 1:]) + self.delta_mean_head(
+        x_mean[:, 1:])
+    return raw0, raw_delta
+
+  def _add_color_prior(self, raw0: jax.Array, raw_delta: jax.Array,
+                       keep_idx: jax.Array, patch_colors: Optional[jax.Array]
+                       ) -> tuple[jax.Array, jax.Array]:
+    """`color_init`: colour logits start at nearby visible pixels' colours
+    (`decoder_priors.visible_color_prior`); 'visible_all' sets every frame's
+    colour through the delta-colour channels."""
+    cfg = self.config
+    if patch_colors is None:
+      raise ValueError("patch_colors: needed for color_init="
+                       f"{cfg.color_init!r}")
+    all_frames = cfg.color_init == 'visible_all'
+    if all_frames and not cfg.delta_color:
+      raise ValueError("color_init='visible_all' sets every frame's colour "
+                       'and needs delta_color=True (got False); use '
+                       "'visible' for frame 0 only")
+    prior = decoder_priors.visible_color_prior(
+        cfg, patch_colors, keep_idx, all_frames=all_frames)
+    if all_frames:  # [B, T, n, 3]; deltas are relative to frame 0
+      raw_delta = raw_delta.at[..., gaussians_lib.DELTA_COLOR].add(
+          prior[:, 1:] - prior[:, :1])
+      prior = prior[:, 0]
+    raw0 = raw0.at[..., gaussians_lib.COLOR].add(prior)
+    return raw0, raw_delta
+
+  def _activate(self, raw0: jax.Array, raw_delta: jax.Array
+                ) -> tuple[dict[str, jax.Array], jax.Array]:
+    """Head activations and delta integration (models/gaussians.py)."""
+    cfg = self.config
     first = gaussians_lib.frame0(
         raw0, mean_bound=decoder_priors.mean_bounds(cfg),
         scale_min=cfg.scale_min, scale_max=cfg.scale_max,
@@ -310,7 +370,7 @@ class Model(nn.Module):
         mask_ratio=cfg.mask_ratio if mask_ratio is None else mask_ratio)
     visible = self.encoder(video, keep_idx, train=train)
     patch_colors = None
-    if cfg.get('color_init', 'none') != 'none':
+    if cfg.color_init != 'none':
       patch_colors = jnp.take_along_axis(
           decoder_priors.patch_mean_colors(video, cfg.patch_size),
           keep_idx[..., None], 1)
