@@ -68,7 +68,8 @@ class Model(nn.Module):
         cfg.num_frames, dec, cfg.time_embedding)
     self.decoder = vit.Transformer(
         sizes['decoder_depth'], sizes['decoder_num_heads'],
-        sizes['decoder_mlp_dim'], cfg.get('dropout', 0.))
+        sizes['decoder_mlp_dim'], cfg.get('dropout', 0.),
+        **vit.block_options(cfg))
     self.decoder_pred = nn.Dense(
         cfg.patch_size**2 * 3, kernel_init=nn.initializers.xavier_uniform())
 

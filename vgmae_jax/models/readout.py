@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vgmae_jax.models import attention as attention_lib
 from vgmae_jax.models import vit
 
 
@@ -58,12 +59,14 @@ class Readout(nn.Module):
     fourier_dim: Fourier feature count (64).
     fourier_scale: stddev of the Fourier frequencies (cycles per unit).
     mlp_ratio: MLP hidden = mlp_ratio * D.
+    attention: the cross-attention implementation (models/attention.py).
   """
   num_frames: int
   num_heads: int = 16
   fourier_dim: int = 64
   fourier_scale: float = 10.
   mlp_ratio: int = 4
+  attention: str = 'xla'
 
   @nn.compact
   def __call__(self, tokens: jax.Array, queries: jax.Array, *,
@@ -107,6 +110,7 @@ class Readout(nn.Module):
 
     x = q + nn.MultiHeadDotProductAttention(
         num_heads=self.num_heads, kernel_init=nn.initializers.xavier_uniform(),
+        attention_fn=attention_lib.attention_fn(self.attention),
         name='cross_attention')(q, kv)
     x = x + vit.MlpBlock(self.mlp_ratio * d, name='mlp')(
         nn.LayerNorm(epsilon=vit.LN_EPS, name='mlp_norm')(x), train=False)
@@ -141,8 +145,10 @@ class TrackingModel(nn.Module):
 
   def setup(self):
     self.encoder = vit.make_encoder(self.config)
-    self.readout = Readout(self.config.num_frames, self.num_heads,
-                           self.fourier_dim, self.fourier_scale)
+    self.readout = Readout(
+        self.config.num_frames, self.num_heads, self.fourier_dim,
+        self.fourier_scale,
+        attention=vit.block_options(self.config)['attention'])
 
   def encode(self, video: jax.Array, *, train: bool = False) -> jax.Array:
     """Encoder tokens [B, T, L, D] for video [B, T, S, S, 3] in [0, 1]."""

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vgmae_jax import render
+from vgmae_jax.models import attention
 from vgmae_jax.models import gaussians as gaussians_lib
 from vgmae_jax.models import vit
 # Re-exported: these were defined here first and are used as vgmae.<name>.
@@ -104,6 +105,16 @@ def causal_mask(num_visible: int, num_frames: int,
   return allowed[None, None]
 
 
+def causal_block_mask(num_visible: int, num_frames: int,
+                      num_gaussians: int) -> attention.BlockCausalMask:
+  """`causal_mask` as a per-block structure (never an S x S array for
+  'blockwise' attention; `attention.dense` gives the [1, 1, S, S] array)."""
+  groups = np.concatenate([
+      np.full(num_visible, -1),
+      np.repeat(np.arange(num_frames), num_gaussians)]).astype(np.int32)
+  return attention.BlockCausalMask(jnp.asarray(groups))
+
+
 class Model(nn.Module):
   """Video-GMAE; `config` is `config.model` (configs/pretrain.py).
 
@@ -146,7 +157,8 @@ class Model(nn.Module):
         'query_embed', query_init, (cfg.num_frames * cfg.num_gaussians, dec))
     self.decoder = vit.Transformer(
         sizes['decoder_depth'], sizes['decoder_num_heads'],
-        sizes['decoder_mlp_dim'], cfg.get('dropout', 0.))
+        sizes['decoder_mlp_dim'], cfg.get('dropout', 0.),
+        **vit.block_options(cfg))
     self.gaussian_head = nn.Dense(
         gaussians_lib.NUM_CHANNELS, use_bias=False,
         kernel_init=nn.initializers.variance_scaling(
@@ -177,18 +189,14 @@ class Model(nn.Module):
     full = full.at[jnp.arange(b)[:, None], keep_idx].set(tokens)
     return full[:, query_patch_cells(cfg)]
 
-  def _locality_bias(self, keep_idx: jax.Array) -> jax.Array:
-    """[B, heads, K + T*n, K + T*n] logit bias (see `locality_bias`) for
-    the visible tokens keep_idx int [B, K]."""
-    b, k = keep_idx.shape
+  def _locality_bias(self, keep_idx: jax.Array) -> attention.QueryOnTokenBias:
+    """The decoder's logit bias (see `locality_bias`) for the visible tokens
+    keep_idx int [B, K], as a per-block structure: it equals the dense
+    [B, heads, K + T*n, K + T*n] array (zero except query rows on token
+    columns) but 'blockwise' attention never materialises that array."""
     heads = vit.decode_variant(self.config.variant)['decoder_num_heads']
     table = jnp.asarray(locality_bias(self.config, heads))  # [H, T*n, T*L]
-    q_on_tokens = jnp.moveaxis(table[:, :, keep_idx], 2, 0)   # [B,H,T*n,K]
-    tq = table.shape[1]
-    rows_tokens = jnp.zeros((b, heads, k, k + tq), table.dtype)
-    rows_queries = jnp.concatenate(
-        [q_on_tokens, jnp.zeros((b, heads, tq, tq), table.dtype)], -1)
-    return jnp.concatenate([rows_tokens, rows_queries], 2)
+    return attention.QueryOnTokenBias(table, keep_idx)
 
   @property
   def tokens_per_frame(self) -> int:
@@ -239,8 +247,7 @@ class Model(nn.Module):
     if cfg.get('query_from_patches', False):
       queries = queries + self._patch_tokens_at_queries(tokens, keep_idx)
     x = jnp.concatenate([tokens, queries], 1)
-    mask = (jnp.asarray(causal_mask(k, t, n)) if cfg.causal_decoder
-            else None)
+    mask = causal_block_mask(k, t, n) if cfg.causal_decoder else None
     bias = None
     if cfg.get('decoder_locality', 0.):
       bias = self._locality_bias(keep_idx)

@@ -14,13 +14,14 @@ Contents:
 Token layout everywhere: frame-major, token index = t * L + l with
 l = row * (W / p) + col the raster index of the patch in frame t.
 """
-import functools
 from typing import Any, Optional
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from vgmae_jax.models import attention as attention_lib
 
 # ImageNet statistics; models normalise their [0, 1] input with these.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -235,59 +236,98 @@ class MlpBlock(nn.Module):
   """Dense(mlp_dim) -> GELU -> Dense(in_dim), with dropout."""
   mlp_dim: int
   dropout: float = 0.
+  dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
     init = nn.initializers.xavier_uniform()
-    y = nn.Dense(self.mlp_dim, kernel_init=init, name='fc1')(x)
+    y = nn.Dense(self.mlp_dim, kernel_init=init, dtype=self.dtype,
+                 name='fc1')(x)
     y = nn.gelu(y, approximate=False)
     y = nn.Dropout(self.dropout)(y, deterministic=not train)
-    y = nn.Dense(x.shape[-1], kernel_init=init, name='fc2')(y)
+    y = nn.Dense(x.shape[-1], kernel_init=init, dtype=self.dtype,
+                 name='fc2')(y)
     return nn.Dropout(self.dropout)(y, deterministic=not train)
 
 
 class Encoder1DBlock(nn.Module):
-  """Pre-LN transformer block: x + MHSA(LN(x)); x + MLP(LN(x))."""
+  """Pre-LN transformer block: x + MHSA(LN(x)); x + MLP(LN(x)).
+
+  Attributes:
+    attention: 'xla' | 'cudnn' | 'blockwise' | 'auto' (models/attention.py).
+    dtype: compute dtype (parameters stay float32).
+  """
   num_heads: int
   mlp_dim: int
   dropout: float = 0.
+  attention: str = 'xla'
+  dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x: jax.Array, mask: Optional[jax.Array] = None, *,
-               train: bool, bias: Optional[jax.Array] = None) -> jax.Array:
+  def __call__(self, x: jax.Array, mask: Any = None, bias: Any = None,
+               train: bool = False) -> jax.Array:
     """x [B, S, D]; mask bool broadcastable to [B, heads, S, S] (True =
-    attend); bias float broadcastable to [B, heads, S, S], added to the
+    attend) or an attention.BlockCausalMask; bias float broadcastable to
+    [B, heads, S, S] or an attention.QueryOnTokenBias, added to the
     attention logits."""
-    y = nn.LayerNorm(epsilon=LN_EPS, name='norm1')(x)
-    attention_fn = nn.dot_product_attention
-    if bias is not None:
-      attention_fn = functools.partial(nn.dot_product_attention, bias=bias)
+    y = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name='norm1')(x)
     y = nn.MultiHeadDotProductAttention(
-        num_heads=self.num_heads, use_bias=True,
+        num_heads=self.num_heads, use_bias=True, dtype=self.dtype,
         kernel_init=nn.initializers.xavier_uniform(),
-        attention_fn=attention_fn,
-        dropout_rate=0., deterministic=True, name='attn')(y, y, mask=mask)
+        attention_fn=attention_lib.attention_fn(self.attention, mask, bias),
+        dropout_rate=0., deterministic=True, name='attn')(y, y)
     x = x + nn.Dropout(self.dropout)(y, deterministic=not train)
-    y = nn.LayerNorm(epsilon=LN_EPS, name='norm2')(x)
-    return x + MlpBlock(self.mlp_dim, self.dropout, name='mlp')(
-        y, train=train)
+    y = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name='norm2')(x)
+    return x + MlpBlock(self.mlp_dim, self.dropout, dtype=self.dtype,
+                        name='mlp')(y, train=train)
+
+
+# model.remat: what each transformer block keeps for the backward pass.
+# 'save_dots' keeps the outputs of the weight matmuls (no batch dimensions),
+# so attention scores and elementwise ops are recomputed.
+REMAT_POLICIES = {
+    'none': None,
+    'full': jax.checkpoint_policies.nothing_saveable,
+    'save_dots': jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
+}
+
+
+def block_class(remat: str) -> type:
+  """Encoder1DBlock, or it wrapped in `nn.remat` with a named policy."""
+  if remat not in REMAT_POLICIES:
+    raise ValueError(
+        f'model.remat: expected one of {sorted(REMAT_POLICIES)}, got '
+        f'{remat!r}')
+  if remat == 'none':
+    return Encoder1DBlock
+  # static_argnums counts self: (self, x, mask, bias, train).
+  return nn.remat(Encoder1DBlock, policy=REMAT_POLICIES[remat],
+                  static_argnums=(4,))
 
 
 class Transformer(nn.Module):
-  """`depth` blocks then a final LayerNorm ('norm'). x: [B, S, D]."""
+  """`depth` blocks then a final LayerNorm ('norm'). x: [B, S, D].
+
+  attention, remat ('none' | 'full' | 'save_dots') and dtype apply to every
+  block; the output is float32.
+  """
   depth: int
   num_heads: int
   mlp_dim: int
   dropout: float = 0.
+  attention: str = 'xla'
+  remat: str = 'none'
+  dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x: jax.Array, mask: Optional[jax.Array] = None, *,
-               train: bool, bias: Optional[jax.Array] = None) -> jax.Array:
+  def __call__(self, x: jax.Array, mask: Any = None, *,
+               train: bool, bias: Any = None) -> jax.Array:
+    block = block_class(self.remat)
+    x = x.astype(self.dtype)
     for i in range(self.depth):
-      x = Encoder1DBlock(self.num_heads, self.mlp_dim, self.dropout,
-                         name=f'block{i:02d}')(x, mask, train=train,
-                                               bias=bias)
-    return nn.LayerNorm(epsilon=LN_EPS, name='norm')(x)
+      x = block(self.num_heads, self.mlp_dim, self.dropout, self.attention,
+                self.dtype, name=f'block{i:02d}')(x, mask, bias, train)
+    return nn.LayerNorm(epsilon=LN_EPS, name='norm')(x.astype(jnp.float32))
 
 
 class VideoEncoder(nn.Module):
@@ -310,6 +350,9 @@ class VideoEncoder(nn.Module):
   mlp_dim: int
   time_embedding: str = 'learnable'
   dropout: float = 0.
+  attention: str = 'xla'
+  remat: str = 'none'
+  dtype: Any = jnp.float32
 
   @property
   def grid(self) -> int:
@@ -354,6 +397,7 @@ class VideoEncoder(nn.Module):
     if keep_idx is not None:
       x = jnp.take_along_axis(x, keep_idx[..., None], axis=1)
     return Transformer(self.depth, self.num_heads, self.mlp_dim, self.dropout,
+                       self.attention, self.remat, self.dtype,
                        name='transformer')(x, train=train)
 
 
@@ -365,4 +409,24 @@ def make_encoder(config: Any, name: str = 'encoder') -> VideoEncoder:
       num_frames=config.num_frames, width=sizes['width'],
       depth=sizes['depth'], num_heads=sizes['num_heads'],
       mlp_dim=sizes['mlp_dim'], time_embedding=config.time_embedding,
-      dropout=config.get('dropout', 0.), name=name)
+      dropout=config.get('dropout', 0.), name=name, **block_options(config))
+
+
+COMPUTE_DTYPES = ('float32', 'bfloat16', 'float16')
+
+
+def block_options(config: Any) -> dict[str, Any]:
+  """attention, remat and dtype of the transformer blocks from a model
+  config (`model.attention`, `model.remat`, `model.dtype`; defaults 'xla',
+  'none', 'float32' for configs that predate them)."""
+  dtype = config.get('dtype', 'float32')
+  if dtype not in COMPUTE_DTYPES:
+    raise ValueError(
+        f'model.dtype: expected one of {COMPUTE_DTYPES}, got {dtype!r}')
+  name = config.get('attention', 'xla')
+  if name not in attention_lib.ATTENTIONS:
+    raise ValueError(f'model.attention: expected one of '
+                     f'{attention_lib.ATTENTIONS}, got {name!r}')
+  block_class(config.get('remat', 'none'))   # validates
+  return dict(attention=name, remat=config.get('remat', 'none'),
+              dtype=jnp.dtype(dtype))
