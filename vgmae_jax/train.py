@@ -26,6 +26,7 @@ import numpy as np
 import optax
 
 from vgmae_jax import checkpointing
+from vgmae_jax import grad_accum
 from vgmae_jax import losses
 from vgmae_jax import metric_writers
 from vgmae_jax import models
@@ -183,7 +184,8 @@ def step_rngs(rng: jax.Array, step: jax.Array) -> dict[str, jax.Array]:
 
 
 def train_step(state: TrainState, batch: Mapping[str, jax.Array], *,
-               model: Any, loss_fn: Callable, lr_fn: Callable
+               model: Any, loss_fn: Callable, lr_fn: Callable,
+               grad_accum_steps: int = 1
                ) -> tuple[TrainState, dict[str, jax.Array]]:
   """One optimiser update (pure; bind keywords with functools.partial).
 
@@ -193,6 +195,8 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array], *,
     model: the linen module; called as `apply(..., video, train=True)`.
     loss_fn: `losses.LOSSES[name]`, (out, aux, batch) -> (loss, metrics).
     lr_fn: the schedule (for logging the lr of this update).
+    grad_accum_steps: micro-batches averaged into this update
+      (vgmae_jax/grad_accum.py; micro-batch i folds i into the rngs).
 
   Returns:
     (new_state, metrics): metrics are float32 scalars: 'loss', the loss
@@ -201,14 +205,15 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array], *,
   """
   rngs = step_rngs(state.rng, state.step)
 
-  def compute_loss(params):
-    out, aux = model.apply({'params': params}, batch['video'], train=True,
-                           rngs=rngs)
-    loss, metrics = loss_fn(out, aux, batch)
-    return loss, metrics
+  def compute_loss(params, micro_batch, index):
+    micro_rngs = rngs if grad_accum_steps == 1 else {
+        k: jax.random.fold_in(key, index) for k, key in rngs.items()}
+    out, aux = model.apply({'params': params}, micro_batch['video'],
+                           train=True, rngs=micro_rngs)
+    return loss_fn(out, aux, micro_batch)
 
-  (loss, metrics), grads = jax.value_and_grad(compute_loss, has_aux=True)(
-      state.params)
+  (loss, metrics), grads = grad_accum.value_and_grad(
+      compute_loss, state.params, batch, grad_accum_steps)
   updates, opt_state = state.tx.update(grads, state.opt_state, state.params)
   params = optax.apply_updates(state.params, updates)
   metrics = {
@@ -263,8 +268,8 @@ def eval_step(params: Any, batch: Mapping[str, jax.Array], rng: jax.Array, *,
 
 
 def jit_steps(model: Any, loss_fn: Callable, lr_fn: Callable,
-              state_shardings: Any, mesh: jax.sharding.Mesh
-              ) -> tuple[Callable, Callable]:
+              state_shardings: Any, mesh: jax.sharding.Mesh,
+              grad_accum_steps: int = 1) -> tuple[Callable, Callable]:
   """Jits `train_step` and `eval_step` with explicit shardings.
 
   Args:
@@ -279,7 +284,8 @@ def jit_steps(model: Any, loss_fn: Callable, lr_fn: Callable,
   data_sh = sharding.data_sharding(mesh)
   rep = sharding.replicated_sharding(mesh)
   train_fn = jax.jit(
-      functools.partial(train_step, model=model, loss_fn=loss_fn, lr_fn=lr_fn),
+      functools.partial(train_step, model=model, loss_fn=loss_fn, lr_fn=lr_fn,
+                        grad_accum_steps=grad_accum_steps),
       in_shardings=(state_shardings, data_sh),
       out_shardings=(state_shardings, rep), donate_argnums=0)
   eval_fn = jax.jit(
@@ -289,7 +295,8 @@ def jit_steps(model: Any, loss_fn: Callable, lr_fn: Callable,
 
 
 _OPTIMIZER_FIELDS = ('lr', 'warmup_steps', 'total_steps', 'end_lr_ratio',
-                     'weight_decay', 'b1', 'b2', 'grad_clip')
+                     'weight_decay', 'b1', 'b2', 'grad_clip',
+                     'grad_accum_steps')
 
 
 @functools.lru_cache(maxsize=4)
@@ -307,7 +314,7 @@ def _cached_components(model_name, model_config, optimizer_items, mesh):
   abstract = abstract_train_state(config, mesh, model=model, tx=tx)
   train_fn, eval_fn = jit_steps(model, losses.LOSSES[model_name], lr_fn,
                                 jax.tree.map(lambda x: x.sharding, abstract),
-                                mesh)
+                                mesh, config.get('grad_accum_steps', 1))
   return model, tx, lr_fn, train_fn, eval_fn
 
 
@@ -410,6 +417,8 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher):
   logging.info('Devices: %s', sharding.describe(mesh))
   is_main = jax.process_index() == 0
   local_batch = sharding.local_batch_size(config.batch_size, mesh)
+  grad_accum.check_batch(config.batch_size, config.grad_accum_steps,
+                         mesh.devices.size)
   model, tx, _, p_train_step, p_eval_step = _cached_components(
       config.model_name, ml_collections.FrozenConfigDict(config.model),
       tuple((k, config[k]) for k in _OPTIMIZER_FIELDS), mesh)
