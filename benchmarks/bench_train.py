@@ -3,6 +3,10 @@ r"""Training-step benchmark: tiny speed on this machine, base/large sizing.
   .venv/bin/python -m benchmarks.bench_train                  # all parts
   .venv/bin/python -m benchmarks.bench_train --parts=tiny --steps=10
   .venv/bin/python -m benchmarks.bench_train --parts=base,large --json=out.json
+  .venv/bin/python -m benchmarks.bench_train --parts=base --no_stub \
+      --attention=xla,blockwise --remat=none,full,save_dots --batch_sizes=1,2
+  .venv/bin/python -m benchmarks.bench_train --parts=tiny_choices \
+      --tiny_choices=xla:none,auto:none
 
 Parts:
   tiny         steps/s and clips/s of the jitted train step (configs/pretrain.py
@@ -11,7 +15,8 @@ Parts:
                step with `render_video` replaced by a trivial stand-in
                (share = 1 - t_stub / t_full), (b) the renderer alone, forward +
                backward on the model's own initial Gaussians for one batch.
-  base, large  per clip (global batch 1 on one device, params never
+  tiny_choices the tiny step time for each attention:remat pair, one run.
+  base, large  per attention x remat x batch size (one device, params never
                allocated: eval_shape + lower with ShapeDtypeStructs) the
                compiled train-step FLOPs from XLA's cost analysis, with and
                without the renderer, and the memory the compiled step needs on
@@ -174,28 +179,39 @@ def _flops(compiled) -> float:
   return float(cost.get('flops', float('nan')))
 
 
-def bench_size(variant: str) -> dict:
-  """Compiled FLOPs and memory for one clip of `variant` (no allocation)."""
+def bench_size(variant: str, attention: str = 'xla', remat: str = 'none',
+               batch_size: int = 1, stub: bool = True) -> dict:
+  """Compiled FLOPs and memory of one train step of `variant` at
+  `batch_size` clips on one device, with the given model.attention and
+  model.remat (no allocation). `stub` adds the renderer-stubbed compile."""
   config = pretrain.get_config(variant)
   with config.unlocked():
-    config.batch_size = 1
+    config.batch_size = batch_size
+    config.model.attention = attention
+    config.model.remat = remat
   mesh = sharding.make_mesh(jax.local_devices()[:1])
   m = config.model
   batch = {'video': jax.ShapeDtypeStruct(
-      (1, m.num_frames, m.image_size, m.image_size, 3), jnp.float32,
+      (batch_size, m.num_frames, m.image_size, m.image_size, 3), jnp.float32,
       sharding=sharding.data_sharding(mesh))}
-  result = {'config': variant, 'video': [m.num_frames, m.image_size,
-                                         m.image_size],
-            'num_gaussians': m.num_gaussians}
-  for label, ctx in (('', contextlib.nullcontext()),
-                     ('_renderer_stubbed', stub_renderer())):
+  result = {'config': variant, 'attention': attention, 'remat': remat,
+            'batch_size': batch_size,
+            'video': [m.num_frames, m.image_size, m.image_size],
+            'num_gaussians': m.num_gaussians, 'mask_ratio': m.mask_ratio}
+  variants = [('', contextlib.nullcontext())]
+  if stub:
+    variants.append(('_renderer_stubbed', stub_renderer()))
+  for label, ctx in variants:
     with ctx:
       _, _, abstract, step_fn = _step_fn(config, mesh)
       t0 = time.perf_counter()
       compiled = step_fn.lower(abstract, batch).compile()
       result[f'compile_s{label}'] = time.perf_counter() - t0
-      result[f'train_flops_per_clip{label}'] = _flops(compiled)
+      result[f'train_flops{label}'] = _flops(compiled)
+      result[f'train_flops_per_clip{label}'] = _flops(compiled) / batch_size
       result[f'memory{label}'] = _memory(compiled)
+      result[f'temp_bytes_per_clip{label}'] = result[f'memory{label}'].get(
+          'temp_size_in_bytes', 0) / batch_size
   result['num_params'] = int(sum(
       np.prod(x.shape) for x in jax.tree.leaves(abstract.params)))
   result['state_bytes'] = int(sum(
@@ -203,22 +219,88 @@ def bench_size(variant: str) -> dict:
   return result
 
 
+def bench_tiny_choices(steps: int, choices) -> list[dict]:
+  """Tiny train-step time for each (attention, remat), side by side."""
+  out = []
+  for attention, remat in choices:
+    config = pretrain.get_config('tiny')
+    with config.unlocked():
+      config.model.attention = attention
+      config.model.remat = remat
+    mesh = sharding.make_mesh(jax.local_devices())
+    m = config.model
+    batch = {'video': np.random.default_rng(0).random(
+        (config.batch_size, m.num_frames, m.image_size, m.image_size, 3),
+        dtype=np.float32)}
+    compile_s, t, cpu, _, _ = _time_steps(config, mesh, batch, steps)
+    out.append({'config': 'tiny', 'attention': attention, 'remat': remat,
+                'batch_size': config.batch_size, 'compile_s': compile_s,
+                'step_s': t, 'step_cpu_s': cpu})
+  return out
+
+
+def format_table(records: list[dict]) -> str:
+  """A markdown table of bench_size records."""
+  lines = ['| config | attention | remat | batch | temporaries / clip (GB) '
+           '| whole step (GB) | train state (GB) | TFLOP / clip |',
+           '|---|---|---|---|---|---|---|---|']
+  for r in records:
+    mem = r['memory']
+    lines.append(
+        f"| {r['config']} | {r['attention']} | {r['remat']} | "
+        f"{r['batch_size']} | {r['temp_bytes_per_clip'] / 1e9:.2f} | "
+        f"{mem.get('peak_estimate_bytes', 0) / 1e9:.2f} | "
+        f"{r['state_bytes'] / 1e9:.2f} | "
+        f"{r['train_flops_per_clip'] / 1e12:.3f} |")
+  return '\n'.join(lines)
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
   parser.add_argument('--parts', default='tiny,base,large')
   parser.add_argument('--steps', type=int, default=5)
+  parser.add_argument('--attention', default='xla',
+                      help='comma list for base/large (xla,blockwise,...)')
+  parser.add_argument('--remat', default='none',
+                      help='comma list for base/large (none,full,save_dots)')
+  parser.add_argument('--batch_sizes', default='1',
+                      help='comma list of clips per step for base/large')
+  parser.add_argument('--no_stub', action='store_true',
+                      help='skip the renderer-stubbed compile of base/large')
+  parser.add_argument('--tiny_choices', default='',
+                      help="e.g. 'xla:none,auto:none': tiny step time per "
+                           'choice, side by side (part tiny_choices)')
   parser.add_argument('--json', default='')
   args = parser.parse_args()
   results = []
-  for part in args.parts.split(','):
-    t0 = time.perf_counter()
-    res = bench_tiny(args.steps) if part == 'tiny' else bench_size(part)
-    res['bench_wall_s'] = time.perf_counter() - t0
+
+  def emit(res):
     print(json.dumps(res, indent=1), flush=True)
     results.append(res)
-  if args.json:
-    with open(args.json, 'w') as f:
-      json.dump(results, f, indent=1)
+    if args.json:   # rewritten after every record: a long run keeps them
+      with open(args.json, 'w') as f:
+        json.dump(results, f, indent=1)
+
+  for part in args.parts.split(','):
+    t0 = time.perf_counter()
+    if part == 'tiny':
+      emit(dict(bench_tiny(args.steps), bench_wall_s=0.))
+    elif part == 'tiny_choices':
+      choices = [c.split(':') for c in args.tiny_choices.split(',')]
+      for res in bench_tiny_choices(args.steps, choices):
+        emit(res)
+    else:
+      for batch_size in (int(b) for b in args.batch_sizes.split(',')):
+        for attention in args.attention.split(','):
+          for remat in args.remat.split(','):
+            t0 = time.perf_counter()
+            res = bench_size(part, attention, remat, batch_size,
+                             stub=not args.no_stub)
+            res['bench_wall_s'] = time.perf_counter() - t0
+            emit(res)
+  sized = [r for r in results if 'memory' in r]
+  if sized:
+    print(format_table(sized))
 
 
 if __name__ == '__main__':

@@ -64,6 +64,9 @@ def get_config(arg=None):
   model.camera_tz = 8.0                # world-to-camera translation along z
   model.render_tile_size = 16          # renderer tiling (performance only)
   model.dropout = 0.0
+  model.attention = 'auto'             # 'xla' | 'cudnn' | 'blockwise' | 'auto' (models/attention.py)
+  model.remat = 'none'                 # per block: 'none' | 'full' | 'save_dots' (docs/training.md)
+  model.dtype = 'float32'              # compute dtype; params/optimiser/renderer/loss stay float32
   model.norm_pix_loss = False          # pixel_mae: per-patch normalised targets
   config.model = model
 
@@ -94,6 +97,7 @@ def get_config(arg=None):
   config.b1 = 0.9
   config.b2 = 0.95
   config.grad_clip = 2.0
+  config.grad_accum_steps = 1          # micro-batches per update (vgmae_jax/grad_accum.py)
 
   # ---------------------------------------------------- logging / ckpts
   config.log_every = 50
