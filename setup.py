@@ -37,7 +37,8 @@ setuptools.setup(
     name='vgmae_jax',
     version='0.1.0',
     description='Video-GMAE in JAX: masked video autoencoding with moving 3-D Gaussians.',
-    packages=setuptools.find_packages(include=['vgmae_jax', 'vgmae_jax.*', 'configs']),
+    # configs/ is loaded by path (vgmae_jax.config_files), not installed.
+    packages=setuptools.find_packages(include=['vgmae_jax', 'vgmae_jax.*']),
     python_requires='>=3.11',
     install_requires=INSTALL_REQUIRES,
     extras_require=EXTRAS,

@@ -19,7 +19,9 @@ docs/readout.md.
 """
 import ml_collections
 
-from configs import common
+from vgmae_jax import config_files
+
+common = config_files.sibling(__file__, 'common')
 
 
 def get_config(arg=None):

@@ -35,7 +35,10 @@ model, 8 synthetic 24-frame videos, a few minutes (docs/tracking.md).
 """
 import ml_collections
 
-from configs import common
+from vgmae_jax import config_files
+from vgmae_jax.tracking import zero_shot
+
+common = config_files.sibling(__file__, 'common')
 
 
 def get_config(arg=None):
@@ -73,9 +76,9 @@ def get_config(arg=None):
   config.paper_score_frames = 5        # 'paper': frames scored per window
 
   config.trackers = arg.tracker        # comma-separated
-  config.top_k = 8
-  config.tau_vis = 0.5
-  config.beta = 0.3
+  config.top_k = zero_shot.TOP_K       # the paper's tracker settings
+  config.tau_vis = zero_shot.TAU_VIS
+  config.beta = zero_shot.BETA
   config.flow_source = 'render'        # 'render' (paper) | 'weights'
   config.mask_ratio = 0.0              # the model sees every token
   config.seed = 0                      # masking rng when mask_ratio > 0

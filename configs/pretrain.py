@@ -16,7 +16,10 @@ in code, never here.
 """
 import ml_collections
 
-from configs import common
+from vgmae_jax import config_files
+from vgmae_jax.tracking import zero_shot
+
+common = config_files.sibling(__file__, 'common')
 
 
 def get_config(arg=None):
@@ -108,9 +111,9 @@ def get_config(arg=None):
   track.enabled = True
   track.num_videos = 8
   track.query_mode = 'strided'
-  track.top_k = 8
-  track.tau_vis = 0.5
-  track.beta = 0.3
+  track.top_k = zero_shot.TOP_K       # the paper's tracker settings
+  track.tau_vis = zero_shot.TAU_VIS
+  track.beta = zero_shot.BETA
   # A checkpoint (workdir, checkpoint dir or .npz + .json) scored beside the
   # model just trained, as the column 'zero_shot_pretrained'; relative paths
   # also resolve from the repository root ('' = none).

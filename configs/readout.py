@@ -29,8 +29,10 @@ not). Speed at tiny scale (64x64, 8 frames, frozen) on the shared 2-core CPU:
 """
 import ml_collections
 
-from configs import common
-from configs import pretrain
+from vgmae_jax import config_files
+
+common = config_files.sibling(__file__, 'common')
+pretrain = config_files.sibling(__file__, 'pretrain')
 
 
 def get_config(arg=None):

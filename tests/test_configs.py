@@ -1,12 +1,11 @@
 """Every configs/*.py builds and locks for each variant; overrides are checked.
 
 Config files are discovered dynamically. The config-argument keys and their
-defaults are recorded by wrapping `configs.common.parse_arg`; every boolean
+defaults are recorded by wrapping the file's `common.parse_arg`; every boolean
 key (e.g. `runlocal`) is also built switched on, and the string values listed
 in KNOWN_VALUES are built for the files that have those keys.
 """
 import glob
-import importlib
 import os
 
 from absl import flags
@@ -14,7 +13,7 @@ import ml_collections
 from ml_collections import config_flags
 import pytest
 
-from configs import common
+from vgmae_jax import config_files
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONFIG_FILES = sorted(
@@ -28,13 +27,13 @@ KNOWN_VALUES = {
 
 
 def _module(path):
-  return importlib.import_module(
-      'configs.' + os.path.splitext(os.path.basename(path))[0])
+  return config_files.load_module(path)
 
 
 def _arg_spec(module, monkeypatch):
   """The parse_arg spec (key -> default) that `module.get_config` uses."""
   seen = {}
+  common = module.common  # the file's sibling configs/common.py
   real = common.parse_arg
 
   def recording(arg, lazy=False, **spec):
@@ -124,3 +123,16 @@ def test_multihost_detection():
   assert detect({'TPU_WORKER_HOSTNAMES': 'a,b,c,d'})
   assert not detect({'TPU_WORKER_HOSTNAMES': 'localhost'})
   assert detect({'JAX_COORDINATOR_ADDRESS': '10.0.0.1:1234'})
+
+
+def test_configs_load_by_path_from_any_directory(tmp_path):
+  """No `configs` package is needed: a config given by absolute path loads
+  from another directory (as `python -m vgmae_jax.main --config=/abs/...`)."""
+  import subprocess  # pylint: disable=g-import-not-at-top
+  import sys  # pylint: disable=g-import-not-at-top
+  path = os.path.join(ROOT, 'configs', 'readout.py')
+  code = ('import sys; from vgmae_jax import config_files; '
+          f'c = config_files.load_config({path + ":tiny"!r}); '
+          "assert c.is_locked and 'configs' not in sys.modules, sys.modules")
+  subprocess.run([sys.executable, '-c', code], check=True, cwd=str(tmp_path),
+                 env={**os.environ, 'PYTHONPATH': ROOT})

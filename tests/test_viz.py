@@ -1,6 +1,7 @@
 """Tests for vgmae_jax.viz / viz_video: pixel conventions, markers, files."""
 import json
 
+import matplotlib
 import numpy as np
 import pytest
 
@@ -251,3 +252,40 @@ def test_upscale_keeps_raster_coordinates():
   np.testing.assert_allclose(_centroid(big[..., 0]), (6.0, 10.0))
   assert viz.video_grid([[_black(3, 4, 5), _black(3, 4, 5)]], gap=1).shape == (
       3, 4, 11, 3)
+
+
+def _clip(t=4, h=16):
+  x = np.linspace(0, 1, h, dtype=np.float32)
+  return np.stack([np.stack(list(np.meshgrid(np.roll(x, i), x))
+                            + [np.full((h, h), 0.5, np.float32)], -1)
+                   for i in range(t)])
+
+
+def test_reconstruction_figure_has_its_colour_bar_and_rows():
+  from vgmae_jax import viz_figures  # pylint: disable=g-import-not-at-top
+  inputs = _clip()
+  # Tiny errors with a large vmax: the error row stays dark, so the top
+  # colour of the colormap can only come from the colour bar.
+  renders = np.clip(inputs + 0.001, 0, 1)
+  image = viz_figures.reconstruction_figure(inputs, renders, error_vmax=1.0)
+  top = np.asarray(matplotlib.colormaps[viz_figures.ERROR_CMAP](0.995)
+                   )[:3] * 255
+  assert (np.abs(image.astype(float) - top).max(-1) < 12).sum() > 20
+  with_mask = viz_figures.reconstruction_figure(
+      inputs, renders, masked=inputs * 0.5, error_vmax=1.0)
+  assert with_mask.shape[0] > image.shape[0]  # one more labelled row
+  with pytest.raises(ValueError, match='renders'):
+    viz_figures.reconstruction_figure(inputs, renders[:2])
+
+
+def test_labelled_grid_checks_its_labels():
+  from vgmae_jax import viz_figures  # pylint: disable=g-import-not-at-top
+  frames = _clip(2)
+  with pytest.raises(ValueError, match='row_labels'):
+    viz_figures.labelled_grid([list(frames)], row_labels=['a', 'b'])
+  with pytest.raises(ValueError, match='col_labels'):
+    viz_figures.labelled_grid([list(frames)], row_labels=['a'],
+                              col_labels=['only one'])
+  image = viz_figures.track_overlay_figure(frames, frames, [0, 1],
+                                           title='AJ 8.3')
+  assert image.dtype == np.uint8 and image.ndim == 3

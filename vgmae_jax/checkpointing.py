@@ -133,6 +133,14 @@ class Checkpointer:
         }),
         force=True)
 
+  def _step_or_latest(self, step: int | None) -> int:
+    """`step`, or the newest one when None; FileNotFoundError if none."""
+    if step is None:
+      step = self.latest_step()
+    if step is None:
+      raise FileNotFoundError(f'no checkpoint in {self.directory}')
+    return step
+
   def restore(self, abstract_state: Any,
               step: int | None = None) -> tuple[Any, dict[str, Any]]:
     """Restores `step` (default: latest) into the layout of `abstract_state`.
@@ -149,10 +157,7 @@ class Checkpointer:
     Raises:
       FileNotFoundError: if there is no checkpoint.
     """
-    if step is None:
-      step = self.latest_step()
-    if step is None:
-      raise FileNotFoundError(f'no checkpoint in {self.directory}')
+    step = self._step_or_latest(step)
     restored = self._manager.restore(
         int(step),
         args=ocp.args.Composite(**{
@@ -179,10 +184,7 @@ class Checkpointer:
     Raises:
       FileNotFoundError: if there is no checkpoint.
     """
-    if step is None:
-      step = self.latest_step()
-    if step is None:
-      raise FileNotFoundError(f'no checkpoint in {self.directory}')
+    step = self._step_or_latest(step)
     item = {'params': abstract_params}
     restored = self._manager.restore(
         int(step),
@@ -196,10 +198,7 @@ class Checkpointer:
 
   def restore_meta(self, step: int | None = None) -> dict[str, Any]:
     """Reads only the JSON metadata of `step` (default: latest)."""
-    if step is None:
-      step = self.latest_step()
-    if step is None:
-      raise FileNotFoundError(f'no checkpoint in {self.directory}')
+    step = self._step_or_latest(step)
     restored = self._manager.restore(
         int(step), args=ocp.args.Composite(**{_META: ocp.args.JsonRestore()}))
     return dict(restored[_META])

@@ -36,6 +36,7 @@ import jax
 import ml_collections
 
 from vgmae_jax import comparison_tables
+from vgmae_jax import config_files
 from vgmae_jax import eval_lib
 from vgmae_jax import evaluate
 from vgmae_jax import readout_predict
@@ -51,7 +52,7 @@ def pretrain_config(config: ml_collections.ConfigDict, *,
                     model_name: str = 'vgmae', frames: int | None = None,
                     deltas: str = 'mean+color') -> ml_collections.ConfigDict:
   """configs/pretrain.py:tiny with `config.pretrain` and the row's switches."""
-  from configs import pretrain  # pylint: disable=g-import-not-at-top
+  pretrain = config_files.load_module('configs/pretrain.py')
   p = config.pretrain
   c = pretrain.get_config(f'tiny,model_name={model_name}')
   with c.unlocked():
@@ -119,7 +120,7 @@ def readout_config(config: ml_collections.ConfigDict,
   """configs/readout.py:tiny on `pre`'s encoder with `config.readout`;
   `repeat` i trains with seed config.seed + i (readout init, data order,
   crops and windows; same encoder)."""
-  from configs import readout  # pylint: disable=g-import-not-at-top
+  readout = config_files.load_module('configs/readout.py')
   r, e = config.readout, config.eval
   c = readout.get_config(f'tiny,mode={mode}')
   with c.unlocked():
@@ -413,10 +414,11 @@ def write_tables(workdir: str, config: ml_collections.ConfigDict,
 def main(argv: Sequence[str]) -> None:
   if len(argv) > 1:
     raise app.UsageError(f'Unexpected arguments: {argv[1:]}')
-  from configs import comparisons  # pylint: disable=g-import-not-at-top
+  comparisons_config = config_files.load_module('configs/comparisons.py')
   config = flags.FLAGS.config
   if config is None:
-    config = comparisons.get_config('quick' if flags.FLAGS.quick else None)
+    config = comparisons_config.get_config(
+        'quick' if flags.FLAGS.quick else None)
   start = time.time()
   try:
     results = run_comparisons(config, flags.FLAGS.workdir)

@@ -33,12 +33,15 @@ import ml_collections
 import numpy as np
 
 from vgmae_jax import checkpointing
+from vgmae_jax import config_files
 from vgmae_jax import evals
 from vgmae_jax import models
 from vgmae_jax import sharding
+from vgmae_jax.evals import tapvid_datasets
 from vgmae_jax.models import vgmae
 from vgmae_jax.tracking import baselines
 from vgmae_jax.tracking import windows
+from vgmae_jax.tracking import zero_shot
 
 TrackFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 PROTOCOLS = ('tapvid', 'paper')
@@ -48,15 +51,12 @@ QUERY_MODES = ('first', 'strided', 'random')
 
 # ------------------------------------------------------------- model loading
 def load_pretrain_config(spec: str) -> ml_collections.ConfigDict:
-  """'configs/pretrain.py:tiny' -> that file's get_config('tiny')."""
-  import importlib.util  # pylint: disable=g-import-not-at-top
-  path, _, arg = spec.partition(':')
-  if not os.path.isfile(path):
-    raise FileNotFoundError(f'pretrain_config file not found: {path!r}')
-  module_spec = importlib.util.spec_from_file_location('_pretrain_cfg', path)
-  module = importlib.util.module_from_spec(module_spec)
-  module_spec.loader.exec_module(module)
-  return module.get_config(arg or None)
+  """'configs/pretrain.py:tiny' -> that file's get_config('tiny').
+
+  Raises:
+    FileNotFoundError: no such file (`config_files.resolve`).
+  """
+  return config_files.load_config(spec)
 
 
 def load_model(checkpoint: str, *, step: int = -1,
@@ -162,8 +162,10 @@ def make_gaussian_predictor(model: Any, params: Any, *,
 
 
 def make_trackers(names: Sequence[str], *, predictor: Any = None,
-                  model_config: Any = None, top_k: int = 8,
-                  tau_vis: float = 0.5, beta: float = 0.3,
+                  model_config: Any = None,
+                  top_k: int = zero_shot.TOP_K,
+                  tau_vis: float = zero_shot.TAU_VIS,
+                  beta: float = zero_shot.BETA,
                   flow_source: str = 'render') -> dict[str, TrackFn]:
   """Builds the named trackers (see module docstring for the interface)."""
   trackers = {}
@@ -197,7 +199,6 @@ def as_eval_example(example: Mapping[str, Any], query_mode: str,
     return dict(example)
   mode = 'strided' if query_mode == 'random' else query_mode
   name = str(example.get('video_name', f'video/{index}'))
-  from vgmae_jax.evals import tapvid_datasets  # pylint: disable=g-import-not-at-top
   return tapvid_datasets.convert_example(example, name, mode,
                                          (resolution, resolution))
 
@@ -338,8 +339,10 @@ def evaluate_examples(examples: Iterable[Mapping[str, Any]],
 def run_zero_shot_eval(model: Any, params: Any, model_config: Any,
                        examples: Iterable[Mapping[str, Any]], *,
                        protocol: str = 'tapvid', query_mode: str = 'strided',
-                       resolution: int = 256, top_k: int = 8,
-                       tau_vis: float = 0.5, beta: float = 0.3,
+                       resolution: int = 256,
+                       top_k: int = zero_shot.TOP_K,
+                       tau_vis: float = zero_shot.TAU_VIS,
+                       beta: float = zero_shot.BETA,
                        flow_source: str = 'render', mask_ratio: float = 0.0,
                        trackers: Sequence[str] = TRACKERS,
                        extra_trackers: Mapping[str, TrackFn] | None = None,

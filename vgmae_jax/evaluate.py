@@ -36,6 +36,10 @@ import numpy as np
 from vgmae_jax import eval_lib
 from vgmae_jax import evals
 from vgmae_jax import models
+from vgmae_jax import readout_predict
+from vgmae_jax import viz
+from vgmae_jax import viz_figures
+from vgmae_jax.evals import tapvid_datasets
 
 _FLAGS = {}
 
@@ -123,8 +127,12 @@ def save_predictions(path: str, result: Mapping[str, Any],
 
 
 def draw_overlay(video: np.ndarray, result: Mapping[str, Any],
-                 max_points: int = 32) -> tuple[np.ndarray, np.ndarray]:
+                 max_points: int = 32, title: str = ''
+                 ) -> tuple[np.ndarray, np.ndarray]:
   """Ground truth (top) vs prediction (bottom) strip, and prediction video.
+
+  The strip names its rows and frames; its title is `title` and the video's
+  AJ in percent.
 
   The one place that draws; swap in other `viz` calls here.
 
@@ -133,11 +141,11 @@ def draw_overlay(video: np.ndarray, result: Mapping[str, Any],
       first window's scored tracks cover).
     result: a protocol result (tracks [Q, T', 2] with T' = len(video)).
     max_points: tracks drawn (evenly subsampled).
+    title: the start of the strip's title (e.g. video and tracker).
 
   Returns:
-    (strip uint8 [2H + gap, W', 3], frames uint8 [T, H, W, 3]).
+    (strip uint8 [H', W', 3], frames uint8 [T, H, W, 3]).
   """
-  from vgmae_jax import viz  # pylint: disable=g-import-not-at-top
   num = len(result['query_points'])
   pick = np.unique(np.linspace(0, max(num - 1, 0), min(num, max_points))
                    .astype(int)) if num else np.zeros((0,), int)
@@ -147,7 +155,10 @@ def draw_overlay(video: np.ndarray, result: Mapping[str, Any],
   pred = viz.draw_tracks(video, result['pred_tracks'][pick],
                          result['pred_occluded'][pick], colors=colors)
   frames = np.unique(np.round(np.linspace(0, len(video) - 1, 6)).astype(int))
-  strip = viz.image_grid([list(gt[frames]), list(pred[frames])])
+  aj = eval_lib.score(result)['average_jaccard'] if num else float('nan')
+  strip = viz_figures.track_overlay_figure(
+      gt[frames], pred[frames], frames,
+      title=f'{title + ": " if title else ""}AJ {100 * aj:.1f}')
   return strip, pred
 
 
@@ -155,7 +166,6 @@ def save_overlay(outdir: str, stem: str, example: Mapping[str, Any],
                  result: Mapping[str, Any], max_points: int = 32,
                  video_file: bool = True) -> None:
   """Writes <stem>.png (GT vs prediction strip) and <stem>.mp4."""
-  from vgmae_jax import viz  # pylint: disable=g-import-not-at-top
   video = eval_lib.unbatch(example)[0]
   if 'window_start' in result:  # 'paper': the first window's scored frames
     if not len(result['window_start']):
@@ -166,7 +176,7 @@ def save_overlay(outdir: str, stem: str, example: Mapping[str, Any],
     video = video[start:start + n]
     result = {k: (v[first] if isinstance(v, np.ndarray) else v)
               for k, v in result.items()}
-  strip, frames = draw_overlay(video, result, max_points)
+  strip, frames = draw_overlay(video, result, max_points, title=stem)
   os.makedirs(outdir, exist_ok=True)
   viz.save_png(strip, os.path.join(outdir, stem + '.png'))
   if video_file:
@@ -216,7 +226,6 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
     logging.info('Zero-shot tracking needs Gaussians; skipped for %s.',
                  config.model_name)
     return None
-  from vgmae_jax.evals import tapvid_datasets  # pylint: disable=g-import-not-at-top
   track = config.track_eval
   resolution = 256
   examples = tapvid_datasets.synthetic_eval_videos(
@@ -266,7 +275,6 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
 # ---------------------------------------------------------------- the CLI
 def create_examples(config):
   """The configured dataset's eval examples (tapnet layout), lazily."""
-  from vgmae_jax.evals import tapvid_datasets  # pylint: disable=g-import-not-at-top
   res = (config.resolution, config.resolution)
   mode = config.query_mode
   if config.protocol == 'paper':
@@ -324,7 +332,6 @@ def evaluate(config, workdir: str) -> dict:
   if 'readout' in names:
     # The frozen / finetuned cross-attention readout (issue 5), chained over
     # windows exactly like the zero-shot tracker.
-    from vgmae_jax import readout_predict  # pylint: disable=g-import-not-at-top
     if not config.readout_checkpoint:
       raise ValueError("tracker 'readout' needs --config.readout_checkpoint "
                        '(a readout_train workdir or checkpoint dir)')

@@ -1,4 +1,4 @@
-"""Metric writers for the training loop: stdout, TensorBoard, JSONL, PNG curve.
+"""Metric writers for the training loop: stdout, TensorBoard and JSONL.
 
 Only process 0 writes (other processes get no-op writers). Files in `workdir`:
   `metrics.jsonl`: one JSON object per logging step (train rows: `step`,
@@ -6,7 +6,8 @@ Only process 0 writes (other processes get no-op writers). Files in `workdir`:
     eval rows: `step`, `eval/psnr`, `eval/psnr_floor`, ...);
   `tensorboard/`: TensorBoard event files (tag `train/<key>` or `eval/<key>`;
     written with core TensorFlow, the `tensorboard` package is not needed);
-  `training_curve.png`: loss and PSNR (with the mean-colour floor) vs step.
+  (`training_curve.png` is drawn from `metrics.jsonl` by
+  `viz.plot_training_curves`.)
 """
 import json
 import math
@@ -157,46 +158,3 @@ def read_jsonl(path: str) -> list[dict[str, Any]]:
       except json.JSONDecodeError:
         logging.warning('Skipping malformed line in %s: %r', path, line[:80])
   return rows
-
-
-def plot_training_curve(jsonl_path: str, png_path: str) -> bool:
-  """Plots loss and PSNR (train, eval, mean-colour floor) vs step.
-
-  Returns:
-    True if the PNG was written.
-  """
-  rows = read_jsonl(jsonl_path)
-  train = [r for r in rows if isinstance(r.get('loss'), (int, float))]
-  evals = [r for r in rows if 'eval/psnr' in r]
-  if not train and not evals:
-    return False
-  import matplotlib  # pylint: disable=g-import-not-at-top
-  matplotlib.use('Agg')
-  import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
-  fig, (ax_loss, ax_psnr) = plt.subplots(1, 2, figsize=(10, 3.6))
-  steps = [r['step'] for r in train]
-  ax_loss.plot(steps, [r['loss'] for r in train], label='train loss')
-  ax_loss.set_xlabel('step')
-  ax_loss.set_ylabel('loss')
-  ax_loss.set_yscale('log')
-  ax_loss.legend()
-  for key, label, style in (('psnr', 'train PSNR', '-'),
-                            ('psnr_floor', 'train mean-colour floor', ':')):
-    pts = [(r['step'], r[key]) for r in train
-           if isinstance(r.get(key), (int, float))]
-    if pts:
-      ax_psnr.plot(*zip(*pts), style, label=label)
-  for key, label, style in (('eval/psnr', 'eval PSNR', 'o-'),
-                            ('eval/psnr_floor', 'eval mean-colour floor',
-                             's--')):
-    pts = [(r['step'], r[key]) for r in evals
-           if isinstance(r.get(key), (int, float))]
-    if pts:
-      ax_psnr.plot(*zip(*pts), style, label=label)
-  ax_psnr.set_xlabel('step')
-  ax_psnr.set_ylabel('PSNR (dB)')
-  ax_psnr.legend(fontsize=8)
-  fig.tight_layout()
-  fig.savefig(png_path, dpi=100)
-  plt.close(fig)
-  return True

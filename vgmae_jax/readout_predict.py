@@ -26,6 +26,7 @@ import ml_collections
 import numpy as np
 
 from vgmae_jax import eval_lib
+from vgmae_jax.evals import tapvid_datasets
 from vgmae_jax.models import readout
 from vgmae_jax.tracking import windows
 
@@ -67,19 +68,8 @@ def predict_readout(model: readout.TrackingModel, params: Any, video: Any,
   Raises:
     ValueError: malformed video or queries.
   """
-  shape = tuple(np.shape(video))
-  if len(shape) != 4 or shape[-1] != 3:
-    raise ValueError(f'video: expected [T, H, W, 3], got {shape}')
-  num_frames, height, width = shape[:3]
-  query_points = np.asarray(query_points, np.float32)
-  if query_points.ndim != 2 or query_points.shape[1] != 3:
-    raise ValueError(f'query_points: expected [Q, 3] (t, y, x), got '
-                     f'{query_points.shape}')
-  query_t = np.round(query_points[:, 0]).astype(np.int64)
-  if len(query_t) and (query_t.min() < 0 or query_t.max() >= num_frames):
-    raise ValueError(f'query_points[:, 0]: frames must be in [0, '
-                     f'{num_frames - 1}], got [{query_t.min()}, '
-                     f'{query_t.max()}]')
+  num_frames, height, width, query_points, query_t = (
+      windows.check_video_and_queries(video, query_points))
   k, size = int(model.config.num_frames), int(model.config.image_size)
   to_model = np.asarray([size / width, size / height], np.float32)
   encode, decode = _jitted(model)
@@ -132,7 +122,6 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
   reference Kubric protocol). The list is materialised so several trackers
   and models see the same examples (keep num_videos small for big sets).
   """
-  from vgmae_jax.evals import tapvid_datasets  # pylint: disable=g-import-not-at-top
   e = eval_config
   res = (e.resolution, e.resolution)
   mode = 'strided' if e.protocol == 'paper' else e.query_mode

@@ -31,6 +31,7 @@ from vgmae_jax import metric_writers
 from vgmae_jax import models
 from vgmae_jax import sharding
 from vgmae_jax import trainer_utils
+from vgmae_jax import viz
 
 RNG_STREAMS = ('masking', 'dropout')
 
@@ -62,19 +63,16 @@ def create_learning_rate_fn(config: ml_collections.ConfigDict
   is not wasted with lr 0), then
   lr(s) = end + (lr - end) * (1 + cos(pi * p)) / 2, p = (s - warmup) /
   (total_steps - warmup) clipped to [0, 1], end = lr * end_lr_ratio.
-  `s` is the index of the update (0-based).
+  `s` is the index of the update (0-based). Built from optax's linear and
+  cosine schedules (`optax.warmup_cosine_decay_schedule` starts at lr 0 and
+  ends its warm-up one update later).
   """
   base, warmup = float(config.lr), int(config.warmup_steps)
-  total, end = int(config.total_steps), float(config.lr * config.end_lr_ratio)
-
-  def lr_fn(step):
-    step = jnp.asarray(step, jnp.float32)
-    warm = base * jnp.minimum(1.0, (step + 1.0) / max(1, warmup))
-    progress = jnp.clip((step - warmup) / max(1, total - warmup), 0.0, 1.0)
-    cosine = end + (base - end) * 0.5 * (1.0 + jnp.cos(jnp.pi * progress))
-    return jnp.where(step < warmup, warm, cosine)
-
-  return lr_fn
+  total = int(config.total_steps)
+  warm = optax.linear_schedule(base / max(1, warmup), base, max(0, warmup - 1))
+  cosine = optax.cosine_decay_schedule(base, max(1, total - warmup),
+                                       alpha=float(config.end_lr_ratio))
+  return optax.join_schedules([warm, cosine], [warmup])
 
 
 def weight_decay_mask(params: Any) -> Any:
@@ -124,6 +122,18 @@ def _video_shape(config) -> tuple[int, ...]:
   return (1, m.num_frames, m.image_size, m.image_size, 3)
 
 
+def _state_init(config, model, tx) -> tuple[Callable, TrainState]:
+  """(init(rng) -> TrainState, its abstract value); None model / tx mean
+  `models.create_model` / `create_optimizer`."""
+  if model is None:
+    model = models.create_model(config.model_name, config.model)
+  if tx is None:
+    tx = create_optimizer(config)[0]
+  init = functools.partial(_init_fn, model=model, tx=tx,
+                           video_shape=_video_shape(config))
+  return init, jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
+
+
 def abstract_train_state(config: ml_collections.ConfigDict,
                          mesh: jax.sharding.Mesh, *, model: Any = None,
                          tx: Any = None) -> TrainState:
@@ -132,13 +142,7 @@ def abstract_train_state(config: ml_collections.ConfigDict,
   Nothing is allocated (`jax.eval_shape`); used as the restore target and
   for compiled cost analysis.
   """
-  if model is None:
-    model = models.create_model(config.model_name, config.model)
-  if tx is None:
-    tx = create_optimizer(config)[0]
-  init = functools.partial(_init_fn, model=model, tx=tx,
-                           video_shape=_video_shape(config))
-  abstract = jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
+  _, abstract = _state_init(config, model, tx)
   return checkpointing.abstract_with_shardings(
       abstract, sharding.state_shardings(abstract, mesh))
 
@@ -163,13 +167,7 @@ def create_train_state(config: ml_collections.ConfigDict, rng: jax.Array,
   Returns:
     TrainState with step 0.
   """
-  if model is None:
-    model = models.create_model(config.model_name, config.model)
-  if tx is None:
-    tx = create_optimizer(config)[0]
-  init = functools.partial(_init_fn, model=model, tx=tx,
-                           video_shape=_video_shape(config))
-  abstract = jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
+  init, abstract = _state_init(config, model, tx)
   shardings = sharding.state_shardings(abstract, mesh)
   rng = sharding.replicate(np.asarray(jax.device_get(rng), np.uint32), mesh)
   return jax.jit(init, in_shardings=sharding.replicated_sharding(mesh),
@@ -481,8 +479,8 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
                     for k, v in dict(tracking).items()})
       trainer_utils.write_json(os.path.join(workdir, 'final_metrics.json'),
                                final)
-    metric_writers.plot_training_curve(
-        writer.jsonl_path, os.path.join(workdir, 'training_curve.png'))
+    viz.plot_training_curves(writer.jsonl_path,
+                             os.path.join(workdir, 'training_curve.png'))
     try:
       trainer_utils.save_reconstruction_png(
           model, jax.device_get(state.params), eval_clips,

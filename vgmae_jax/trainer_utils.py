@@ -19,6 +19,8 @@ import numpy as np
 from vgmae_jax import checkpointing
 from vgmae_jax import metric_writers
 from vgmae_jax import sharding
+from vgmae_jax import viz
+from vgmae_jax import viz_figures
 
 
 def average_rows(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
@@ -303,8 +305,6 @@ def save_reconstruction_png(model: Any, params: Any, clips: np.ndarray,
     rng: masking key (the training mask ratio is used, as in eval).
     num_clips: how many clips (rows of panels) to draw.
   """
-  # pylint: disable-next=g-import-not-at-top
-  from vgmae_jax import viz
   video = jnp.asarray(clips[:num_clips])
   out, aux = jax.jit(lambda p, v: model.apply(
       {'params': p}, v, train=False, rngs={'masking': rng}))(params, video)
@@ -318,5 +318,6 @@ def save_reconstruction_png(model: Any, params: Any, clips: np.ndarray,
   for i in range(renders.shape[0]):
     masked = viz.mask_video(clips[i], mask[i], grid=(clips.shape[1], side,
                                                      side))
-    panels.append(viz.renders_vs_inputs(clips[i], renders[i], masked=masked))
-  viz.save_png(viz.upscale(viz.image_grid([[p] for p in panels]), 3), path)
+    panels.append(viz_figures.reconstruction_figure(
+        clips[i], renders[i], masked=masked, title=f'held-out clip {i}'))
+  viz.save_png(viz.image_grid([[p] for p in panels]), path)

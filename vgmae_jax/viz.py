@@ -98,11 +98,54 @@ def error_map(a: ArrayLike, b: ArrayLike, *, vmax: float | None = None,
   return viz_video.to_uint8(rgb[..., :3])
 
 
+def reconstruction_rows(inputs: ArrayLike, renders: ArrayLike, *,
+                        masked: ArrayLike | None = None, num_frames: int = 8,
+                        error_vmax: float | None = None
+                        ) -> tuple[list[list[np.ndarray]], list[str],
+                                   np.ndarray, float]:
+  """The rows of `renders_vs_inputs` with their names and frames.
+
+  Args: as `renders_vs_inputs`.
+
+  Returns:
+    (rows, labels, frame indices [n], vmax): rows of n frames each named by
+    labels ('input', 'masked input' if given, 'render', '|error|'); vmax is
+    the error shown as the brightest colour.
+
+  Raises:
+    ValueError: mismatched shapes.
+  """
+  inputs = viz_video.check_video(inputs, 'inputs')
+  renders = viz_video.check_video(renders, 'renders')
+  if renders.shape != inputs.shape:
+    raise ValueError(f'renders: expected shape {inputs.shape} like inputs, '
+                     f'got {renders.shape}')
+  idx = viz_video.frame_indices(len(inputs), num_frames)
+  err = np.abs(viz_video.to_float01(inputs[idx])
+               - viz_video.to_float01(renders[idx])).mean(-1)
+  vmax = max(float(err.max()) if error_vmax is None else float(error_vmax),
+             1e-6)
+  rows, labels = [list(inputs[idx])], ['input']
+  if masked is not None:
+    masked = viz_video.check_video(masked, 'masked')
+    if masked.shape != inputs.shape:
+      raise ValueError(f'masked: expected shape {inputs.shape}, got '
+                       f'{masked.shape}')
+    rows.append(list(masked[idx]))
+    labels.append('masked input')
+  rows += [list(renders[idx]),
+           list(error_map(inputs[idx], renders[idx], vmax=vmax))]
+  return rows, labels + ['render', '|error|'], idx, vmax
+
+
 def renders_vs_inputs(inputs: ArrayLike, renders: ArrayLike, *,
                       masked: ArrayLike | None = None, num_frames: int = 8,
                       error_vmax: float | None = None,
                       gap: int = 2) -> np.ndarray:
   """Grid of frames: input, masked input (if given), render, |error| rows.
+
+  Unlabelled; `viz_figures.reconstruction_figure` draws the same rows with
+  row labels, frame numbers and the error's colour bar.
 
   Args:
     inputs: [T, H, W, 3] uint8 or float in [0, 1].
@@ -116,21 +159,9 @@ def renders_vs_inputs(inputs: ArrayLike, renders: ArrayLike, *,
   Returns:
     uint8 [R * H + (R - 1) * gap, n * W + (n - 1) * gap, 3], R = 3 or 4.
   """
-  inputs = viz_video.check_video(inputs, 'inputs')
-  renders = viz_video.check_video(renders, 'renders')
-  if renders.shape != inputs.shape:
-    raise ValueError(f'renders: expected shape {inputs.shape} like inputs, '
-                     f'got {renders.shape}')
-  idx = viz_video.frame_indices(len(inputs), num_frames)
-  rows = [list(inputs[idx])]
-  if masked is not None:
-    masked = viz_video.check_video(masked, 'masked')
-    if masked.shape != inputs.shape:
-      raise ValueError(f'masked: expected shape {inputs.shape}, got '
-                       f'{masked.shape}')
-    rows.append(list(masked[idx]))
-  rows.append(list(renders[idx]))
-  rows.append(list(error_map(inputs[idx], renders[idx], vmax=error_vmax)))
+  rows, _, _, _ = reconstruction_rows(inputs, renders, masked=masked,
+                                      num_frames=num_frames,
+                                      error_vmax=error_vmax)
   return viz_video.image_grid(rows, gap=gap)
 
 

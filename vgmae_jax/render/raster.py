@@ -259,9 +259,15 @@ def _sequential_vmap(fn):
   return wrapped
 
 
-@functools.lru_cache(maxsize=None)
+# Bounded: one entry per static TileConfig (image size, Gaussian count, tile
+# options) a process renders with; a few per run, 32 covers sweeps.
+@functools.lru_cache(maxsize=32)
 def _kernels(cfg):
-  """(forward, backward) for a static config, sequential under vmap."""
+  """(forward, backward) for a static config, sequential under vmap.
+
+  Cached so that repeated renders with the same config reuse the same
+  function objects (and so JAX's tracing caches).
+  """
   forward = functools.partial(_forward, cfg)
   backward = functools.partial(_backward, cfg)
   if cfg.sequential_batch:

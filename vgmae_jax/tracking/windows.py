@@ -127,6 +127,39 @@ def _squeeze_gaussians(gaussians: Mapping[str, Array],
   return out
 
 
+def check_video_and_queries(video: Any, query_points: Any, *,
+                            name: str = 'video'
+                            ) -> tuple[int, int, int, np.ndarray, np.ndarray]:
+  """Validates a whole video and its queries (the whole-video trackers).
+
+  Args:
+    video: [T, H, W, 3] frames (any array type; only the shape is read).
+    query_points: [Q, 3] (t, y, x); t must round into [0, T).
+    name: the video argument's name in error messages.
+
+  Returns:
+    (T, H, W, query_points float32 [Q, 3], query_t int64 [Q] rounded t).
+
+  Raises:
+    ValueError: naming the argument, the expected shape or range and what
+      was given.
+  """
+  shape = tuple(np.shape(video))
+  if len(shape) != 4 or shape[-1] != 3:
+    raise ValueError(f'{name} must have shape [T, H, W, 3], got {shape}')
+  num_frames, height, width = shape[:3]
+  query_points = np.asarray(query_points, np.float32)
+  if query_points.ndim != 2 or query_points.shape[1] != 3:
+    raise ValueError(f'query_points must have shape [Q, 3] (t, y, x), got '
+                     f'{query_points.shape}')
+  query_t = np.round(query_points[:, 0]).astype(np.int64)
+  if len(query_t) and (query_t.min() < 0 or query_t.max() >= num_frames):
+    raise ValueError(f'query_points[:, 0] must round into [0, '
+                     f'{num_frames - 1}], got [{query_t.min()}, '
+                     f'{query_t.max()}]')
+  return num_frames, height, width, query_points, query_t
+
+
 def chain_windows(num_frames: int, window: int, query_t: np.ndarray,
                   query_xy: np.ndarray,
                   run: Callable[[int, np.ndarray, np.ndarray],
@@ -192,9 +225,9 @@ def track_long_video(frames: Any,
                      camera: render.Camera,
                      *,
                      window: int,
-                     top_k: int = 8,
-                     tau_vis: float = 0.5,
-                     beta: float = 0.3,
+                     top_k: int = zero_shot.TOP_K,
+                     tau_vis: float = zero_shot.TAU_VIS,
+                     beta: float = zero_shot.BETA,
                      flow_source: str = 'render',
                      min_bucket: int = 16) -> tuple[np.ndarray, np.ndarray]:
   """Tracks queries through a whole video by chaining model windows.
@@ -220,20 +253,9 @@ def track_long_video(frames: Any,
   Raises:
     ValueError: on malformed inputs.
   """
-  shape = tuple(frames.shape)
-  if len(shape) != 4 or shape[-1] != 3:
-    raise ValueError(f'frames must have shape [T, H, W, 3], got {shape}')
-  num_frames, height, width = shape[:3]
-  query_points = np.asarray(query_points, np.float32)
-  if query_points.ndim != 2 or query_points.shape[1] != 3:
-    raise ValueError(f'query_points must have shape [Q, 3] (t, y, x), got '
-                     f'{query_points.shape}')
+  num_frames, height, width, query_points, query_t = check_video_and_queries(
+      frames, query_points, name='frames')
   num_queries = len(query_points)
-  query_t = np.round(query_points[:, 0]).astype(np.int64)
-  if num_queries and (query_t.min() < 0 or query_t.max() >= num_frames):
-    raise ValueError(f'query_points[:, 0] must round into [0, '
-                     f'{num_frames - 1}], got [{query_t.min()}, '
-                     f'{query_t.max()}]')
   if num_queries == 0:
     return (np.zeros((0, num_frames, 2), np.float32),
             np.ones((0, num_frames), bool))

@@ -71,6 +71,11 @@ EPS = 1e-12
 # real contribution is at least ~4e-7 times a bilinear factor).
 MIN_ANCHOR_MASS = 1e-6
 FLOW_SOURCES = ('render', 'weights')
+# The paper's tracker settings (section 4), the one home of these defaults:
+# anchors per query, visibility threshold, and the occlusion weight's beta.
+TOP_K = 8
+TAU_VIS = 0.5
+BETA = 0.3
 
 
 def bilinear_sample(image: Array, points: Array) -> Array:
@@ -255,9 +260,9 @@ def track_zero_shot(means: Array,
                     camera: render.Camera,
                     query_points: Array,
                     *,
-                    top_k: int = 8,
-                    tau_vis: float = 0.5,
-                    beta: float = 0.3,
+                    top_k: int = TOP_K,
+                    tau_vis: float = TAU_VIS,
+                    beta: float = BETA,
                     flow_source: str = 'render') -> tuple[Array, Array]:
   """Tracks query points through one window of predicted Gaussians.
 
