@@ -24,6 +24,8 @@ EXTRAS = {
         'tensorflow-datasets>=4.9.10,<4.10',
     ],
     'colab': ['mediapy>=1.2,<2', 'matplotlib>=3.8,<4'],
+    # The classical 'lucas_kanade' tracker (tested with 5.1.0, 2026-12-16).
+    'lk': ['opencv-python-headless>=5.1,<6'],
     'test': [
         'pytest>=8,<10',
         'nbclient>=0.10,<0.12',

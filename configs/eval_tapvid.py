@@ -4,7 +4,8 @@ Config argument (big_vision style, all optional):
   dataset     synthetic | davis | kinetics | kubric          (synthetic)
   protocol    tapvid | paper                                 (tapvid)
   query_mode  strided | first (kubric also: random)          (strided)
-  tracker     comma list of zero_shot, zero_motion, readout  (zero_shot,zero_motion)
+  tracker     comma list of zero_shot, zero_motion, readout, (zero_shot,zero_motion)
+              lucas_kanade (classical OpenCV LK, extra 'lk')
   runlocal    2 videos, for smoke tests
 
 Examples:

@@ -108,6 +108,7 @@ def get_config(arg=None):
   track.enabled = True
   track.num_videos = 8
   track.query_mode = 'strided'
+  track.trackers = 'zero_shot,zero_motion'  # comma list (+ lucas_kanade)
   track.top_k = 8
   track.tau_vis = 0.5
   track.beta = 0.3

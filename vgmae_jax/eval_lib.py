@@ -4,8 +4,9 @@ A tracker is a callable `track_fn(video, query_points) -> (tracks, occluded)`
 with video float32 [T, H, W, 3] in [0, 1] at the scoring resolution,
 query_points [Q, 3] (t, y, x) and outputs [Q, T, 2] (x, y) / [Q, T] bool in
 the same raster pixels. `make_trackers` builds 'zero_shot' (model windows
-chained by `tracking.windows`) and 'zero_motion' (`tracking.baselines`); a
-readout tracker plugs in the same way.
+chained by `tracking.windows`), 'zero_motion' (`tracking.baselines`) and
+'lucas_kanade' (classical pyramidal LK, `tracking.lucas_kanade`; needs the
+`lk` extra); a readout tracker plugs in the same way.
 
 Protocols (docs/tracking.md):
   'tapvid': each example is tracked whole and scored with
@@ -22,6 +23,7 @@ Scores are at the example's resolution (256 x 256 for TAP-Vid readers).
 Model loading (`load_model`) and the Gaussian predictor import no
 TensorFlow, so `track_video` can use them.
 """
+import functools
 import json
 import os
 from typing import Any, Callable, Iterable, Mapping, Sequence
@@ -36,11 +38,13 @@ from vgmae_jax import evals
 from vgmae_jax import models
 from vgmae_jax.models import vgmae
 from vgmae_jax.tracking import baselines
+from vgmae_jax.tracking import lucas_kanade
 from vgmae_jax.tracking import windows
 
 TrackFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 PROTOCOLS = ('tapvid', 'paper')
-TRACKERS = ('zero_shot', 'zero_motion')
+TRACKERS = ('zero_shot', 'zero_motion', 'lucas_kanade')
+DEFAULT_TRACKERS = ('zero_shot', 'zero_motion')
 QUERY_MODES = ('first', 'strided', 'random')
 
 
@@ -141,13 +145,24 @@ def make_gaussian_predictor(model: Any, params: Any, *,
 def make_trackers(names: Sequence[str], *, predictor: Any = None,
                   model_config: Any = None, top_k: int = 8,
                   tau_vis: float = 0.5, beta: float = 0.3,
-                  flow_source: str = 'render') -> dict[str, TrackFn]:
-  """Builds the named trackers (see module docstring for the interface)."""
+                  flow_source: str = 'render',
+                  lk_settings: Mapping[str, Any] | None = None
+                  ) -> dict[str, TrackFn]:
+  """Builds the named trackers (see module docstring for the interface).
+
+  `lk_settings` are keyword arguments of
+  `lucas_kanade.track_lucas_kanade` (window, pyramid, forward-backward
+  threshold) for the 'lucas_kanade' tracker.
+  """
   trackers = {}
   for name in names:
     if name == 'zero_motion':
       trackers[name] = lambda video, q: baselines.track_zero_motion(
           q, video.shape[0])
+    elif name == 'lucas_kanade':
+      lucas_kanade.import_cv2()  # fail before any video, with the extra
+      trackers[name] = functools.partial(lucas_kanade.track_lucas_kanade,
+                                         **dict(lk_settings or {}))
     elif name == 'zero_shot':
       if predictor is None or model_config is None:
         raise ValueError("tracker 'zero_shot' needs a model: pass predictor "
@@ -318,7 +333,7 @@ def run_zero_shot_eval(model: Any, params: Any, model_config: Any,
                        resolution: int = 256, top_k: int = 8,
                        tau_vis: float = 0.5, beta: float = 0.3,
                        flow_source: str = 'render', mask_ratio: float = 0.0,
-                       trackers: Sequence[str] = TRACKERS,
+                       trackers: Sequence[str] = DEFAULT_TRACKERS,
                        extra_trackers: Mapping[str, TrackFn] | None = None,
                        max_videos: int = -1,
                        on_video: Callable[..., None] | None = None

@@ -204,8 +204,9 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
 
   Uses `config.track_eval` (num_videos, query_mode, top_k, tau_vis, beta)
   and the eval split of the synthetic generator, scored under the 'tapvid'
-  protocol at 256 x 256. Trackers, side by side on the same videos:
-  'zero_shot' (the model just trained), 'zero_motion' and, when
+  protocol at 256 x 256. Trackers, side by side on the same videos: those
+  of `track_eval.trackers` ('zero_shot' = the model just trained,
+  'zero_motion', 'lucas_kanade') and, when
   `track_eval.pretrained_checkpoint` names a checkpoint (`eval_lib.load_model`:
   workdir, checkpoint dir or .npz with its .json config),
   'zero_shot_pretrained' (that model, with its own window). Writes
@@ -249,6 +250,7 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
   evaluation = eval_lib.run_zero_shot_eval(
       model, flax.core.unfreeze(params), config.model, examples,
       protocol='tapvid', query_mode=track.query_mode, resolution=resolution,
+      trackers=[n.strip() for n in track.trackers.split(',') if n.strip()],
       extra_trackers=extra, on_video=on_video, **settings)
   outdir = os.path.join(workdir, 'track_eval',
                         output_tag('synthetic', evaluation['header']))
