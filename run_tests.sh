@@ -3,6 +3,6 @@
 # Extra arguments go to pytest, e.g. `bash run_tests.sh -m "not slow"`.
 set -euo pipefail
 cd "$(dirname "$0")"
-source launch/setup_venv.sh train,test,photos
+source launch/setup_venv.sh train,test,photos,lk
 export TF_CPP_MIN_LOG_LEVEL=3
 python -m pytest -q tests "$@"

@@ -46,3 +46,36 @@ def parse_arg(arg, lazy=False, **spec):
       value = type(default)(ast.literal_eval(value))
     result[key] = value
   return result
+
+
+def add_photo_fields(data, **overrides):
+  """Adds the real-photo video fields (`vgmae_jax.data.photo_sets`) to `data`.
+
+  One definition for every config that can read dataset 'photos'; the
+  motion and photometric ranges are `photo_scenes.generate_video`'s defaults
+  (brightness, blur and noise off). Pass overrides as `resolution=128`.
+
+  Args:
+    data: the config section to extend (a ConfigDict, unlocked).
+    **overrides: field values by name without the 'photo_' prefix.
+  """
+  fields = dict(
+      resolution=64,          # videos are generated at this size (square)
+      num_frames=24,          # frames per video
+      num_points=256,         # tracks per video
+      num_train=256,          # train-split videos
+      num_eval=16,            # validation-split videos (held-out clips)
+      max_pan=0.03,           # camera speed, view widths / frame
+      max_zoom=0.01,          # |d log zoom / d frame|
+      max_rotation=0.01,      # camera rad / frame (sprites 3x)
+      max_sprite_speed=0.04,  # width units / frame (10 px at 256^2)
+      brightness=0.0,         # smooth global log-gain amplitude
+      blur=0.0,               # Gaussian blur sigma, width units
+      noise=0.0)              # pixel noise std
+  unknown = set(overrides) - set(fields)
+  if unknown:
+    raise ValueError(f'add_photo_fields: unknown fields {sorted(unknown)}; '
+                     f'known: {sorted(fields)}')
+  fields.update(overrides)
+  for name, value in fields.items():
+    data[f'photo_{name}'] = value

@@ -1,7 +1,7 @@
 r"""Zero-shot tracking evaluation on TAP-Vid (and the synthetic dataset).
 
 Config argument (big_vision style, all optional):
-  dataset     synthetic | davis | kinetics | kubric          (synthetic)
+  dataset     synthetic | photos | davis | kinetics | kubric (synthetic)
   protocol    tapvid | paper                                 (tapvid)
   query_mode  strided | first (kubric also: random)          (strided)
   tracker     comma list of zero_shot, zero_motion, readout, (zero_shot,zero_motion)
@@ -67,6 +67,13 @@ def get_config(arg=None):
   # Synthetic: eval-split videos synthetic_first_video .. + num_videos - 1
   # (e.g. 100: validation videos disjoint from the reported 0..15).
   config.synthetic_first_video = 0
+  # Photos (data/photo_sets.py): real-photo videos generated at `resolution`
+  # from the split's photos: 'validation' for model selection, 'test' for
+  # reporting (photos never seen in training); num_videos -1 = 16.
+  config.photo_split = 'test'
+  config.photo_num_frames = 24
+  config.photo_num_points = 256
+  config.photo_first_video = 0
 
   config.protocol = arg.protocol
   config.query_mode = arg.query_mode
@@ -88,6 +95,8 @@ def get_config(arg=None):
     config.num_videos = 2
     config.synthetic_num_frames = 12
     config.synthetic_num_points = 32
+    config.photo_num_frames = 12
+    config.photo_num_points = 32
     config.num_overlays = 1
   config.lock()
   return config

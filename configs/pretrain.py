@@ -69,7 +69,7 @@ def get_config(arg=None):
 
   # ----------------------------------------------------------------- data
   data = ml_collections.ConfigDict()
-  data.dataset = arg.dataset           # 'synthetic' | 'video_files' | 'kubric'
+  data.dataset = arg.dataset           # 'synthetic' | 'photos' | 'video_files' | 'kubric'
   data.data_dir = ''                   # tfds data_dir ('' = <workdir>/tfds for synthetic)
   data.video_glob = ''                 # for 'video_files': glob or comma-separated list
   data.synthetic_resolution = 256      # synthetic videos are generated at this size
@@ -82,6 +82,7 @@ def get_config(arg=None):
   data.random_flip = False
   data.frame_stride = 1                # clip = every frame_stride-th frame
   data.eval_video_glob = ''            # 'video_files' held-out clips ('' = video_glob)
+  common.add_photo_fields(data)        # 'photos': data.photo_* (photo_sets)
   config.data = data
 
   # ------------------------------------------------------------ optimiser

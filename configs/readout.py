@@ -3,7 +3,7 @@ r"""Supervised tracking readout on a pretrained encoder (paper section 5).
 Config argument (big_vision style, all optional):
   variant   tiny | base | large                         (tiny)
   mode      frozen | finetune                           (frozen)
-  dataset   synthetic | kubric                          (synthetic)
+  dataset   synthetic | photos | kubric                 (synthetic)
   runlocal  a few steps, for smoke tests
 
 Examples:
@@ -39,9 +39,9 @@ def get_config(arg=None):
                          dataset='synthetic', runlocal=False)
   if arg.mode not in ('frozen', 'finetune'):
     raise ValueError(f"config mode must be frozen|finetune, got {arg.mode!r}")
-  if arg.dataset not in ('synthetic', 'kubric'):
+  if arg.dataset not in ('synthetic', 'photos', 'kubric'):
     raise ValueError(
-        f'config dataset must be synthetic|kubric, got {arg.dataset!r}')
+        f'config dataset must be synthetic|photos|kubric, got {arg.dataset!r}')
   pre = pretrain.get_config(arg.variant)
   config = ml_collections.ConfigDict()
   config.variant = arg.variant
@@ -67,7 +67,7 @@ def get_config(arg=None):
   config.loss = loss
 
   data = ml_collections.ConfigDict()
-  data.dataset = arg.dataset           # 'synthetic' | 'kubric'
+  data.dataset = arg.dataset           # 'synthetic' | 'photos' | 'kubric'
   data.num_tracks = 16                 # per video (paper)
   # 'random': each query on a random visible frame (what the TAP-Vid
   # protocol's strided queries and chained windows need); 'first': frame 0,
@@ -86,6 +86,7 @@ def get_config(arg=None):
   data.synthetic_num_points = 256
   data.synthetic_camera_pan = False
   data.synthetic_texture_scale = 1.0  # texture frequency multiplier
+  common.add_photo_fields(data, resolution=256)  # 'photos' (photo_sets)
   data.kubric_data_dir = ''            # tfds data_dir with movi_e/256x256
   data.kubric_split = 'train'
   data.kubric_candidate_tracks = 64    # computed per video, then sampled
@@ -115,7 +116,7 @@ def get_config(arg=None):
   config.keep_checkpoints = 2
 
   evaluation = ml_collections.ConfigDict()   # held-out AJ (also the sweep)
-  evaluation.dataset = 'synthetic'     # synthetic | davis | kinetics | kubric
+  evaluation.dataset = 'synthetic'     # synthetic | photos | davis | kinetics | kubric
   evaluation.num_videos = 16
   evaluation.protocol = 'tapvid'       # 'tapvid' | 'paper'
   evaluation.query_mode = 'strided'
@@ -125,6 +126,8 @@ def get_config(arg=None):
   evaluation.synthetic_num_points = 256
   evaluation.synthetic_camera_pan = False
   evaluation.synthetic_texture_scale = 1.0
+  evaluation.photo_split = 'validation'  # 'photos': validation | test
+  common.add_photo_fields(evaluation, resolution=256)
   evaluation.davis_path = ''           # tapvid_davis.pkl
   evaluation.kinetics_path = ''        # dir of TAP-Vid-Kinetics *_of_*.pkl
   evaluation.kubric_data_dir = ''      # tfds data_dir with movi_e/256x256
@@ -147,11 +150,14 @@ def get_config(arg=None):
     config.checkpoint_every = 200
     evaluation.num_videos = 8
     evaluation.synthetic_resolution = 64
+    data.photo_resolution = 64         # as configs/pretrain.py:tiny
   if arg.runlocal:
     config.total_steps = 4
     config.log_every = 2
     evaluation.num_videos = 1
     evaluation.synthetic_num_frames = 12
     evaluation.synthetic_num_points = 32
+    evaluation.photo_num_frames = 12
+    evaluation.photo_num_points = 32
   config.lock()
   return config

@@ -203,7 +203,8 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
   """The trainer's post-pretraining zero-shot eval on held-out synthetic data.
 
   Uses `config.track_eval` (num_videos, query_mode, top_k, tau_vis, beta)
-  and the eval split of the synthetic generator, scored under the 'tapvid'
+  and the eval split of the synthetic generator (dataset 'photos': the
+  photo validation split, `photo_sets`), scored under the 'tapvid'
   protocol at 256 x 256. Trackers, side by side on the same videos: those
   of `track_eval.trackers` ('zero_shot' = the model just trained,
   'zero_motion', 'lucas_kanade') and, when
@@ -223,13 +224,22 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
   from vgmae_jax.evals import tapvid_datasets  # pylint: disable=g-import-not-at-top
   track = config.track_eval
   resolution = 256
-  examples = tapvid_datasets.synthetic_eval_videos(
-      track.num_videos, num_frames=config.data.synthetic_num_frames,
-      resolution=resolution, camera_pan=config.data.synthetic_camera_pan,
-      texture_scale=config.data.get('synthetic_texture_scale', 1.0))
+  source = 'synthetic'
+  if config.data.dataset == 'photos':  # validation photos: model selection
+    from vgmae_jax.data import photo_sets  # pylint: disable=g-import-not-at-top
+    source = 'photos'
+    examples = photo_sets.photo_eval_videos(
+        track.num_videos, split='validation',
+        **{**photo_sets.generator_kwargs(config.data),
+           'resolution': resolution})
+  else:
+    examples = tapvid_datasets.synthetic_eval_videos(
+        track.num_videos, num_frames=config.data.synthetic_num_frames,
+        resolution=resolution, camera_pan=config.data.synthetic_camera_pan,
+        texture_scale=config.data.get('synthetic_texture_scale', 1.0))
   settings = dict(top_k=track.top_k, tau_vis=track.tau_vis, beta=track.beta)
   model = models.create_model(config.model_name, config.model)
-  header = {'dataset': 'synthetic_eval', 'model_window':
+  header = {'dataset': f'{source}_eval', 'model_window':
             int(config.model.num_frames), **settings}
   extra = {}
   pretrained = resolve_pretrained(track.get('pretrained_checkpoint', ''))
@@ -253,15 +263,15 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
       trackers=[n.strip() for n in track.trackers.split(',') if n.strip()],
       extra_trackers=extra, on_video=on_video, **settings)
   outdir = os.path.join(workdir, 'track_eval',
-                        output_tag('synthetic', evaluation['header']))
+                        output_tag(source, evaluation['header']))
   write_metrics(outdir, evaluation, header)
   for index, example, results in first_video:
     for name in results:
       if name != 'zero_motion':
         save_overlay(os.path.join(outdir, 'overlays'), f'{index:03d}_{name}',
                      example, results[name], video_file=False)
-  logging.info('Zero-shot tracking (synthetic eval, %s):\n%s',
-               output_tag('synthetic', evaluation['header']),
+  logging.info('Zero-shot tracking (%s eval, %s):\n%s', source,
+               output_tag(source, evaluation['header']),
                format_side_by_side(evaluation['means']))
   return {f'track_eval/{name}/{metric}': value
           for name, means in evaluation['means'].items()
@@ -286,6 +296,14 @@ def create_examples(config):
         texture_scale=config.get('synthetic_texture_scale', 1.0),
         first_video=config.get('synthetic_first_video', 0))
     return tapvid_datasets.create_synthetic_dataset(videos, mode, res)
+  if config.dataset == 'photos':
+    from vgmae_jax.data import photo_sets  # pylint: disable=g-import-not-at-top
+    videos = photo_sets.photo_eval_videos(
+        config.num_videos, split=config.photo_split,
+        first_video=config.photo_first_video, resolution=config.resolution,
+        num_frames=config.photo_num_frames,
+        num_points=config.photo_num_points)
+    return tapvid_datasets.create_synthetic_dataset(videos, mode, res)
   if config.dataset == 'davis':
     return tapvid_datasets.create_davis_dataset(config.davis_path, mode, res)
   if config.dataset == 'kinetics':
@@ -295,8 +313,8 @@ def create_examples(config):
     return tapvid_datasets.create_kubric_dataset(
         config.kubric_data_dir, config.kubric_split, mode, res,
         max_videos=None if config.num_videos < 0 else config.num_videos)
-  raise ValueError(f'config.dataset must be synthetic|davis|kinetics|kubric, '
-                   f'got {config.dataset!r}')
+  raise ValueError(f'config.dataset must be synthetic|photos|davis|kinetics|'
+                   f'kubric, got {config.dataset!r}')
 
 
 def evaluate(config, workdir: str) -> dict:

@@ -126,6 +126,8 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
                          ) -> list[dict[str, Any]]:
   """Held-out evaluation examples (tapnet layout) for `config.eval`.
 
+  'photos': videos 0..num_videos-1 of eval.photo_split ('validation' or
+  'test', photos never seen in training) from eval.photo_* (photo_sets);
   'synthetic': eval-split videos 0..num_videos-1 generated at
   eval.synthetic_resolution (camera pan and texture scale from
   eval.synthetic_camera_pan / synthetic_texture_scale, as the training data)
@@ -149,6 +151,12 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
         camera_pan=e.get('synthetic_camera_pan', False),
         texture_scale=e.get('synthetic_texture_scale', 1.0))
     return list(tapvid_datasets.create_synthetic_dataset(videos, mode, res))
+  if e.dataset == 'photos':
+    from vgmae_jax.data import photo_sets  # pylint: disable=g-import-not-at-top
+    videos = photo_sets.photo_eval_videos(
+        -1 if num is None else num, split=e.photo_split,
+        **photo_sets.generator_kwargs(e))
+    return list(tapvid_datasets.create_synthetic_dataset(videos, mode, res))
   if e.dataset == 'davis':
     examples = tapvid_datasets.create_davis_dataset(e.davis_path, mode, res)
   elif e.dataset == 'kinetics':
@@ -158,7 +166,7 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
     examples = tapvid_datasets.create_kubric_dataset(
         e.kubric_data_dir, e.kubric_split, mode, res, max_videos=num)
   else:
-    raise ValueError(f'config.eval.dataset: expected synthetic|davis|'
+    raise ValueError(f'config.eval.dataset: expected synthetic|photos|davis|'
                      f'kinetics|kubric, got {e.dataset!r}')
   return [ex for _, ex in zip(range(num or 10**9), examples)]
 

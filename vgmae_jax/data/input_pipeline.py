@@ -5,7 +5,9 @@
 config.batch_size // process_count, T = config.model.num_frames and
 H = W = config.model.image_size. TensorFlow never reaches the caller.
 
-Sampling ('synthetic' and 'video_files': random access by position). The
+Sampling ('synthetic', 'photos' and 'video_files': random access by
+position; 'photos' are the real-photo videos of `photo_sets`, held-out clips
+from their validation split). The
 global example stream is a sequence of positions g = 0, 1, 2, ...; step s
 consumes positions [s * B, (s + 1) * B) of it (B = config.batch_size) and host
 p takes the slice [s * B + p * B_local, s * B + (p + 1) * B_local). Position g
@@ -39,11 +41,12 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from vgmae_jax.data import photo_sets
 from vgmae_jax.data import synthetic_builder
 from vgmae_jax.data import transforms
 from vgmae_jax.data import video_files
 
-DATASETS = ('synthetic', 'video_files', 'kubric')
+DATASETS = ('synthetic', 'photos', 'video_files', 'kubric')
 _MAX_FALLBACKS = 64  # unreadable files tried per position before giving up
 logger = logging.getLogger(__name__)
 
@@ -191,16 +194,27 @@ def _synthetic_videos(split: str, data_dir: str, image_size: int,
   return videos
 
 
+def _memory_videos(config, split, data_dir, image_size, process_index):
+  """uint8 [V, T_gen, S, S, 3] of dataset 'synthetic' or 'photos'."""
+  if config.data.dataset == 'photos':
+    return photo_sets.training_videos(config.data, split, image_size,
+                                      data_dir=data_dir,
+                                      process_index=process_index)
+  return _synthetic_videos(split, data_dir, image_size, process_index,
+                           **_synthetic_kwargs(config))
+
+
 def _synthetic_batch_fn(config, *, split, seed, process_index, process_count,
                         data_dir):
-  videos = _synthetic_videos(split, data_dir, config.model.image_size,
-                             process_index, **_synthetic_kwargs(config))
+  videos = _memory_videos(config, split, data_dir, config.model.image_size,
+                          process_index)
   num, total = videos.shape[0], videos.shape[1]
   t, stride = config.model.num_frames, config.data.frame_stride
   if _clip_span(t, stride) > total:
     raise ValueError(
         f'config.model.num_frames={t} with frame_stride={stride} needs '
-        f'{_clip_span(t, stride)} frames; synthetic videos have {total}')
+        f'{_clip_span(t, stride)} frames; {config.data.dataset} videos have '
+        f'{total}')
   b_local = _local_batch_size(config, process_count)
 
   def clip(position):
@@ -357,7 +371,7 @@ def create_pretrain_iterator(config, *, split: str = 'train', seed: int,
   dataset = config.data.dataset
   if dataset == 'kubric':
     return _kubric_iterator(config, start_step=start_step, **kwargs)
-  if dataset == 'synthetic':
+  if dataset in ('synthetic', 'photos'):
     data_dir = config.data.data_dir if data_dir is None else data_dir
     batch_fn = _synthetic_batch_fn(config, data_dir=data_dir, **kwargs)
   else:
@@ -386,14 +400,13 @@ def create_eval_clips(config, num_clips: int, *,
   t, size = config.model.num_frames, config.model.image_size
   stride = config.data.frame_stride
   dataset = config.data.dataset
-  if dataset == 'synthetic':
+  if dataset in ('synthetic', 'photos'):
     data_dir = config.data.data_dir if data_dir is None else data_dir
-    videos = _synthetic_videos('eval', data_dir or '', size, None,
-                               **_synthetic_kwargs(config))
+    videos = _memory_videos(config, 'eval', data_dir or '', size, None)
     total, span = videos.shape[1], _clip_span(t, stride)
     if span > total:
       raise ValueError(f'config.model.num_frames={t} (stride {stride}) '
-                       f'exceeds the {total} synthetic frames')
+                       f'exceeds the {total} {dataset} frames')
     rng = np.random.default_rng([0, 4])
     clips = []
     for i in range(num_clips):
@@ -431,17 +444,27 @@ def create_eval_clips(config, num_clips: int, *,
 
 def create_eval_tracks(config, num_videos: int, *,
                        data_dir: str | None = None) -> list[dict[str, Any]]:
-  """Held-out synthetic videos with tracks (TAP-Vid layout), full length.
+  """Held-out synthetic (or photo) videos with tracks (TAP-Vid layout).
+
+  'photos': validation-split videos 0..num_videos-1 of config.data.photo_*.
 
   Videos are eval-split videos 0..num_videos-1 at
   config.data.synthetic_resolution with all synthetic_num_frames frames:
   {'video': uint8 [T, R, R, 3], 'points': float32 [N, T, 2] (x, y) in [0, 1],
    'occluded': bool [N, T]}.
   """
+  data_dir = config.data.data_dir if data_dir is None else data_dir
+  if config.data.dataset == 'photos':  # validation-split videos
+    arrays = photo_sets.load_config_arrays(config.data, 'eval',
+                                           data_dir=data_dir,
+                                           with_tracks=True)
+    if num_videos > len(arrays['video']):
+      raise ValueError(f'num_videos={num_videos} exceeds '
+                       f'photo_num_eval={len(arrays["video"])}')
+    return [{k: v[i] for k, v in arrays.items()} for i in range(num_videos)]
   if config.data.dataset != 'synthetic':
     raise ValueError("create_eval_tracks needs config.data.dataset="
-                     f"'synthetic', got {config.data.dataset!r}")
-  data_dir = config.data.data_dir if data_dir is None else data_dir
+                     f"'synthetic' or 'photos', got {config.data.dataset!r}")
   kwargs = _synthetic_kwargs(config)
   if num_videos > kwargs['num_eval'] and data_dir:
     raise ValueError(f'num_videos={num_videos} exceeds '

@@ -39,6 +39,7 @@ from typing import Any, Iterator, Mapping
 import numpy as np
 
 from vgmae_jax.data import input_pipeline
+from vgmae_jax.data import photo_sets
 from vgmae_jax.data import synthetic_builder
 from vgmae_jax.data import transforms
 
@@ -209,13 +210,15 @@ def _permutation(seed: int, epoch: int, num: int) -> np.ndarray:
 
 
 def synthetic_track_arrays(config) -> dict[str, np.ndarray]:
-  """The synthetic train split with tracks, in memory (cached, read-only).
+  """The synthetic (or 'photos') train split with tracks, in memory (cached).
 
   Returns:
     {'video': uint8 [V, T_src, R, R, 3], 'points': float32 [V, N, T_src, 2],
      'occluded': bool [V, N, T_src]} with R = data.synthetic_resolution.
   """
   d = config.data
+  if d.dataset == 'photos':  # the real-photo train split (photo_sets)
+    return photo_sets.load_config_arrays(d, 'train', with_tracks=True)
   return synthetic_builder.load_synthetic_arrays(
       'train', data_dir=None, resolution=d.synthetic_resolution,
       num_frames=d.synthetic_num_frames, num_train=d.synthetic_num_train,
@@ -334,7 +337,7 @@ def create_track_iterator(config, *, seed: int, start_step: int = 0,
   if config.batch_size % process_count:
     raise ValueError(f'config.batch_size={config.batch_size} must be '
                      f'divisible by the process count {process_count}')
-  if config.data.dataset == 'synthetic':
+  if config.data.dataset in ('synthetic', 'photos'):
     batch_fn = _synthetic_batch_fn(config, seed=seed,
                                    process_index=process_index,
                                    process_count=process_count)
@@ -346,8 +349,8 @@ def create_track_iterator(config, *, seed: int, start_step: int = 0,
                        "data_dir holding movi_e/256x256 for dataset 'kubric'")
     return _KubricIterator(config, seed=seed, process_index=process_index,
                            process_count=process_count, start_step=start_step)
-  raise ValueError(f"config.data.dataset must be 'synthetic' or 'kubric', "
-                   f'got {config.data.dataset!r}')
+  raise ValueError(f"config.data.dataset must be 'synthetic', 'photos' or "
+                   f"'kubric', got {config.data.dataset!r}")
 
 
 def batch_at(config, step: int, *, seed: int = 0) -> dict[str, np.ndarray]:

@@ -1,0 +1,237 @@
+"""Tests for the real-photo videos: exact tracks, disjoint splits, consumers.
+
+Generator checks use `photo_scenes.generate_video` with brightness, blur and
+noise off (its defaults), so a material point keeps its colour on every
+frame where it is visible. Consumer checks run every place the synthetic set
+plugs in (pretraining batches and held-out clips, the tfds builder, the
+readout's track batches, the evaluator and the trainer's hook) on tiny
+photo videos.
+"""
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip('skimage')
+pytest.importorskip('sklearn')
+
+# pylint: disable=g-import-not-at-top,wrong-import-position
+from configs import eval_tapvid
+from configs import readout as readout_configs
+from vgmae_jax import evaluate
+from vgmae_jax import readout_predict
+from vgmae_jax.data import input_pipeline
+from vgmae_jax.data import photo_scenes
+from vgmae_jax.data import photo_sets
+from vgmae_jax.data import track_pipeline
+import tiny_configs
+
+
+def bilinear(image, x, y):
+  """image [H, W, C] sampled at raster (x, y) [P] (pixel centres at +0.5)."""
+  h, w = image.shape[:2]
+  u, v = np.clip(x - 0.5, 0, w - 1), np.clip(y - 0.5, 0, h - 1)
+  j0, i0 = np.floor(u).astype(int), np.floor(v).astype(int)
+  j1, i1 = np.minimum(j0 + 1, w - 1), np.minimum(i0 + 1, h - 1)
+  a, b = (u - j0)[:, None], (v - i0)[:, None]
+  return ((1 - a) * (1 - b) * image[i0, j0] + a * (1 - b) * image[i0, j1]
+          + (1 - a) * b * image[i1, j0] + a * b * image[i1, j1])
+
+
+@pytest.fixture(scope='module')
+def video96():
+  return photo_scenes.generate_video(3, split='train', resolution=96,
+                                     num_frames=8, num_points=128,
+                                     edge='hard', return_aux=True)
+
+
+def test_splits_share_no_photo_and_videos_use_their_split():
+  splits = photo_scenes.PHOTO_SPLITS
+  assert set(splits) == {'train', 'validation', 'test'}
+  for a in splits:
+    for b in splits:
+      if a < b:
+        assert not set(splits[a]) & set(splits[b]), (a, b)
+  for split in splits:
+    for index in range(2):
+      scene = photo_scenes.generate_video(
+          photo_scenes.split_seed(split, index), split=split, resolution=8,
+          num_frames=2, num_points=1, return_aux=True)['aux']['scene']
+      used = {scene['background']} | {s['photo'] for s in scene['sprites']}
+      assert used <= set(splits[split]), (split, used)
+  seeds = {s: {photo_scenes.split_seed(s, i) for i in range(50)}
+           for s in splits}
+  assert not seeds['train'] & seeds['validation'] & seeds['test']
+  assert photo_sets.canonical_split('eval') == 'validation'
+
+
+def test_colour_is_preserved_along_visible_tracks(video96):
+  ex = video96
+  size, num_frames = 96, 8
+  video = ex['video'].astype(np.float32) / 255.0
+  xy = ex['points'] * size
+  occluded, tq = ex['occluded'], ex['aux']['query_frame']
+  rows = np.arange(len(tq))
+  reference = np.concatenate([
+      bilinear(video[t], xy[i:i + 1, t, 0], xy[i:i + 1, t, 1])
+      for i, t in zip(rows, tq)])
+  errors, shifted = [], []
+  for t in range(num_frames):
+    vis = ~occluded[:, t]
+    other = t + 1 if t + 1 < num_frames else t - 1
+    errors.append(np.abs(bilinear(video[t], xy[vis, t, 0], xy[vis, t, 1])
+                         - reference[vis]).mean(-1))
+    shifted.append(np.abs(bilinear(video[t], xy[vis, other, 0],
+                                   xy[vis, other, 1])
+                          - reference[vis]).mean(-1))
+  errors, shifted = np.concatenate(errors), np.concatenate(shifted)
+  assert len(errors) > 500
+  # Up to interpolation (bilinear between pixel centres of a mip-sampled
+  # photo): ~0.01 mean, while the track of the next frame is ~0.08 off.
+  assert errors.mean() < 0.03 and np.median(errors) < 0.01
+  assert shifted.mean() > 3 * errors.mean()
+
+
+def test_occlusion_matches_depth_order(video96):
+  ex = video96
+  size = 96
+  layer, owner = ex['aux']['layer'], ex['aux']['owner']
+  xy = ex['points'] * size
+  inside = ((xy[..., 0] >= 0) & (xy[..., 0] < size) & (xy[..., 1] >= 0) &
+            (xy[..., 1] < size))
+  col = np.clip(np.floor(xy[..., 0]).astype(int), 0, size - 1)
+  row = np.clip(np.floor(xy[..., 1]).astype(int), 0, size - 1)
+  frames = np.arange(layer.shape[0])[None]
+  visible_layer = layer[frames, row, col]
+  expected = ~inside | (visible_layer != owner[:, None])
+  # Out-of-frame points are occluded; inside, a point is visible exactly
+  # where its own layer is the front one.
+  assert ex['occluded'][~inside].all()
+  # Away from layer boundaries (a constant 3x3 neighbourhood) the match is
+  # exact; on boundary pixels the sub-pixel position decides.
+  padded = np.pad(layer, ((0, 0), (1, 1), (1, 1)), mode='edge')
+  same = np.ones_like(visible_layer, bool)
+  for di in (0, 1, 2):
+    for dj in (0, 1, 2):
+      same &= padded[frames, row + di, col + dj] == visible_layer
+  interior = inside & same
+  assert interior.mean() > 0.6
+  np.testing.assert_array_equal(ex['occluded'][interior], expected[interior])
+  assert (ex['occluded'] == expected).mean() > 0.98
+  assert 0.02 < ex['occluded'].mean() < 0.5  # sprites do occlude
+
+
+def test_missing_photo_package_gives_one_line(monkeypatch):
+  monkeypatch.setitem(sys.modules, 'skimage', None)
+  with pytest.raises(ImportError) as info:
+    photo_scenes.load_photo.__wrapped__('astronaut')  # bypass the cache
+  message = str(info.value)
+  assert '\n' not in message and 'vgmae_jax[photos]' in message
+
+
+# ------------------------------------------------------------- consumers
+def photo_pretrain_config():
+  config = tiny_configs.tiny_config()
+  with config.unlocked():
+    config.data.dataset = 'photos'
+    config.data.photo_resolution = 16
+    config.data.photo_num_frames = 4
+    config.data.photo_num_points = 8
+    config.data.photo_num_train = 2
+    config.data.photo_num_eval = 1
+    config.batch_size = 2
+  return config
+
+
+def test_pretraining_batches_clips_and_tracks():
+  config = photo_pretrain_config()
+  it = input_pipeline.create_pretrain_iterator(
+      config, seed=0, process_index=0, process_count=1, data_dir='',
+      prefetch=0)
+  batch = next(it)
+  assert batch['video'].shape == (2, 2, 16, 16, 3)
+  assert batch['video'].dtype == np.float32
+  train = photo_sets.load_photo_arrays('train', 2, **photo_sets.
+                                       generator_kwargs(config.data))
+  # Every clip is two consecutive frames of a train-split photo video.
+  clip = np.round(batch['video'][0] * 255).astype(np.uint8)
+  assert any(np.array_equal(clip, v[s:s + 2]) for v in train['video']
+             for s in range(3))
+  clips = input_pipeline.create_eval_clips(config, 2, data_dir='')
+  validation = photo_scenes.generate_video(
+      photo_scenes.split_seed('validation', 0), split='validation',
+      **photo_sets.generator_kwargs(config.data))
+  np.testing.assert_array_equal(
+      np.round(clips[0] * 255).astype(np.uint8), validation['video'][:2])
+  tracks = input_pipeline.create_eval_tracks(config, 1, data_dir='')
+  np.testing.assert_array_equal(tracks[0]['points'], validation['points'])
+
+
+@pytest.mark.slow
+def test_tfds_builder_matches_in_memory(tmp_path):
+  config = photo_pretrain_config()
+  kwargs = photo_sets.generator_kwargs(config.data)
+  built = photo_sets.load_photo_arrays(
+      'validation', 1, data_dir=str(tmp_path), with_tracks=True,
+      process_index=0, counts=(1, 1, 1), **kwargs)
+  direct = photo_sets.load_photo_arrays('validation', 1, with_tracks=True,
+                                        **kwargs)
+  for key in ('video', 'points', 'occluded'):
+    np.testing.assert_array_equal(built[key], direct[key])
+  assert (tmp_path / 'photo_videos').is_dir()
+
+
+def test_readout_track_batches_on_photos():
+  config = readout_configs.get_config('tiny,dataset=photos,runlocal')
+  with config.unlocked():
+    for key, value in dict(resolution=16, num_frames=4, num_points=8,
+                           num_train=2).items():
+      config.data[f'photo_{key}'] = value
+    config.model.image_size = 16
+    config.model.patch_size = 8
+    config.model.num_frames = 2
+    config.data.num_tracks = 4
+    config.batch_size = 2
+  batch = track_pipeline.batch_at(config, 0)
+  assert batch['video'].shape == (2, 2, 16, 16, 3)
+  assert batch['target_tracks'].shape == (2, 4, 2, 2)
+  with config.unlocked():
+    config.eval.dataset = 'photos'
+    config.eval.resolution = 16
+    config.eval.photo_resolution = 16
+    config.eval.photo_num_frames = 4
+    config.eval.photo_num_points = 8
+  examples = readout_predict.create_eval_examples(config.eval)
+  assert len(examples) == 1
+  assert examples[0]['video_name'] == 'photos_validation/0'
+
+
+def test_evaluator_on_photo_test_videos_with_lk(tmp_path):
+  pytest.importorskip('cv2')
+  config = eval_tapvid.get_config('dataset=photos,query_mode=first,runlocal')
+  with config.unlocked():
+    config.trackers = 'zero_motion,lucas_kanade'
+    config.num_videos = 1
+    config.resolution = 32
+    config.photo_num_frames = 4
+    config.photo_num_points = 8
+  evaluation = evaluate.evaluate(config, str(tmp_path))
+  assert list(evaluation['means']) == ['zero_motion', 'lucas_kanade']
+  row = evaluation['rows']['lucas_kanade'][0]
+  assert row['video_name'] == 'photos_test/0'
+  assert (tmp_path / 'photos_tapvid_first_32x32' / 'metrics.json').is_file()
+  with config.unlocked():
+    config.photo_split = 'validation'
+  example = next(iter(evaluate.create_examples(config)))
+  assert example['video_name'] == 'photos_validation/0'
+
+
+def test_trainer_hook_scores_photo_validation_videos(tmp_path):
+  config = photo_pretrain_config()
+  with config.unlocked():
+    config.track_eval.num_videos = 1
+    config.track_eval.trackers = 'zero_motion'
+  out = evaluate.evaluate_after_training(config, str(tmp_path), params=None)
+  assert set(out) >= {'track_eval/zero_motion/average_jaccard'}
+  assert (tmp_path / 'track_eval' / 'photos_tapvid_strided_256x256' /
+          'metrics.json').is_file()

@@ -1,0 +1,212 @@
+"""tfds builder for the real-photo videos (`photo_scenes`), the sibling of
+`synthetic_builder`.
+
+`PhotoVideos` is a `tfds.core.GeneratorBasedBuilder` that writes
+`photo_scenes.generate_video` outputs into a local data_dir (nothing is
+downloaded: the photos ship inside scikit-image / scikit-learn). Splits
+'train', 'validation' and 'test' hold videos
+`photo_scenes.split_seed(split, i)`, i < num_train / num_validation /
+num_test; photo pools and seeds of the splits are disjoint. One example:
+
+  {'video': uint8 [T, R, R, 3], 'points': float32 [N, T, 2] (x, y) in [0, 1],
+   'occluded': bool [N, T], 'seed': int64}
+
+Each variant (sizes and generator ranges) is its own BuilderConfig, named
+e.g. 'r64_f24_n256_v16_t16_p256' plus a short hash of any non-default motion
+or photometric range, so several coexist in one data_dir. The class is not
+added to the global tfds registry. Multi-host: as
+`synthetic_builder.prepare_synthetic` (process 0 builds, the others wait).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import time
+from typing import Any
+
+import numpy as np
+import tensorflow_datasets as tfds
+from tensorflow_datasets.core import utils as tfds_utils
+
+from vgmae_jax.data import photo_sets
+
+_ZLIB = tfds.features.Encoding.ZLIB
+_SIZE_FIELDS = ('resolution', 'num_frames', 'num_points')
+
+
+@dataclasses.dataclass(eq=False)
+class PhotoVideosConfig(tfds.core.BuilderConfig):
+  """One photo dataset variant (see `make_config`)."""
+  resolution: int = 64
+  num_frames: int = 24
+  num_points: int = 256
+  num_train: int = 256
+  num_validation: int = 16
+  num_test: int = 16
+  ranges_json: str = '{}'  # motion / photometric generator kwargs
+
+
+def make_config(*, resolution: int = 64, num_frames: int = 24,
+                num_points: int = 256, num_train: int = 256,
+                num_validation: int = 16, num_test: int = 16,
+                **ranges: float) -> PhotoVideosConfig:
+  """The BuilderConfig for these sizes and generator ranges.
+
+  Args:
+    resolution, num_frames, num_points: video sizes.
+    num_train, num_validation, num_test: videos per split (>= 1, >= 0, >= 0).
+    **ranges: other `generate_video` kwargs (max_pan, ..., noise).
+
+  Raises:
+    ValueError: on non-positive sizes or unknown range names.
+  """
+  for name, value in (('resolution', resolution), ('num_frames', num_frames),
+                      ('num_points', num_points), ('num_train', num_train)):
+    if int(value) < 1:
+      raise ValueError(f'{name}: expected >= 1, got {value}')
+  if int(num_validation) < 0 or int(num_test) < 0:
+    raise ValueError(f'num_validation and num_test: expected >= 0, got '
+                     f'{num_validation} and {num_test}')
+  unknown = set(ranges) - set(photo_sets.GENERATOR_FIELDS)
+  if unknown:
+    raise ValueError(f'ranges: expected names in {photo_sets.GENERATOR_FIELDS}'
+                     f', got {sorted(unknown)}')
+  ranges_json = json.dumps({k: float(v) for k, v in sorted(ranges.items())})
+  name = (f'r{resolution}_f{num_frames}_n{num_train}_v{num_validation}'
+          f'_t{num_test}_p{num_points}')
+  if ranges:
+    name += '_' + hashlib.sha1(ranges_json.encode()).hexdigest()[:8]
+  return PhotoVideosConfig(
+      name=name, resolution=int(resolution), num_frames=int(num_frames),
+      num_points=int(num_points), num_train=int(num_train),
+      num_validation=int(num_validation), num_test=int(num_test),
+      ranges_json=ranges_json,
+      description=f'Real-photo videos with exact tracks ({ranges_json}).')
+
+
+class PhotoVideos(tfds.core.GeneratorBasedBuilder, skip_registration=True):
+  """Real-photo videos with TAP-Vid-layout ground-truth tracks."""
+
+  VERSION = tfds.core.Version('1.0.0')
+  RELEASE_NOTES = {'1.0.0': 'Initial release.'}
+  BUILDER_CONFIGS = [make_config()]
+
+  @tfds_utils.classproperty
+  @classmethod
+  def code_path(cls):  # nothing downloaded: no checksum files
+    return None
+
+  def _info(self) -> tfds.core.DatasetInfo:
+    c = self.builder_config
+    r, t, n = c.resolution, c.num_frames, c.num_points
+    return self.dataset_info_from_configs(
+        description=__doc__,
+        disable_shuffling=True,  # keep examples in seed order
+        features=tfds.features.FeaturesDict({
+            'video': tfds.features.Tensor(shape=(t, r, r, 3), dtype=np.uint8,
+                                          encoding=_ZLIB),
+            'points': tfds.features.Tensor(shape=(n, t, 2), dtype=np.float32,
+                                           encoding=_ZLIB),
+            'occluded': tfds.features.Tensor(shape=(n, t), dtype=np.bool_,
+                                             encoding=_ZLIB),
+            'seed': tfds.features.Scalar(dtype=np.int64),
+        }),
+    )
+
+  def _split_generators(self, dl_manager):
+    del dl_manager  # nothing to download
+    c = self.builder_config
+    return {'train': self._generate_examples('train', c.num_train),
+            'validation': self._generate_examples('validation',
+                                                  c.num_validation),
+            'test': self._generate_examples('test', c.num_test)}
+
+  def _generate_examples(self, split: str, num_videos: int):
+    from vgmae_jax.data import photo_scenes  # pylint: disable=g-import-not-at-top
+    c = self.builder_config
+    kwargs = dict(json.loads(c.ranges_json), resolution=c.resolution,
+                  num_frames=c.num_frames, num_points=c.num_points)
+    for i, ex in enumerate(photo_scenes.generate_split(split, num_videos,
+                                                       **kwargs)):
+      ex['seed'] = photo_scenes.split_seed(split, i)
+      yield i, ex
+
+
+def _make_builder(data_dir: str, config: PhotoVideosConfig) -> PhotoVideos:
+  if config.name in PhotoVideos.builder_configs:
+    return PhotoVideos(data_dir=data_dir, config=config.name)
+  return PhotoVideos(data_dir=data_dir, config=config)
+
+
+def prepare_photos(data_dir: str, *, process_index: int | None = None,
+                   wait_timeout_s: float = 7200.0, poll_s: float = 5.0,
+                   **sizes: Any) -> PhotoVideos:
+  """A prepared builder, generated on process 0 if needed.
+
+  Args:
+    data_dir: tfds data directory (shared by all hosts).
+    process_index: this host (default `jax.process_index()`); only 0 builds.
+    wait_timeout_s, poll_s: how long / how often the others poll.
+    **sizes: `make_config` keyword arguments.
+
+  Raises:
+    ValueError: empty data_dir. TimeoutError: process 0 did not finish.
+  """
+  if not data_dir:
+    raise ValueError('data_dir: expected a directory path, got an empty '
+                     'string')
+  config = make_config(**sizes)
+  builder = _make_builder(data_dir, config)
+  if builder.is_prepared():
+    return builder
+  if process_index is None:
+    import jax  # pylint: disable=g-import-not-at-top
+    process_index = jax.process_index()
+  if process_index == 0:
+    start = time.time()
+    logging.info('Generating photo videos %s into %s', config.name, data_dir)
+    builder.download_and_prepare()
+    logging.info('Generated %s in %.1f s', config.name, time.time() - start)
+    return builder
+  deadline = time.time() + wait_timeout_s
+  while not builder.is_prepared():
+    if time.time() > deadline:
+      raise TimeoutError(f'process {process_index} waited {wait_timeout_s:.0f}'
+                         f' s for process 0 to build {config.name} in '
+                         f'{data_dir}; is data_dir shared?')
+    time.sleep(poll_s)
+    builder = _make_builder(data_dir, config)
+  return builder
+
+
+def read_split(data_dir: str, split: str, num_videos: int, *,
+               counts: tuple[int, int, int], process_index: int | None = None,
+               **kwargs: Any) -> list[dict[str, np.ndarray]]:
+  """Videos 0..num_videos-1 of a split from the tfds build (built if needed).
+
+  Args:
+    data_dir: tfds data_dir.
+    split: 'train', 'validation' ('eval') or 'test'.
+    num_videos: >= 1, at most the split's count.
+    counts: (num_train, num_validation, num_test) of the build.
+    process_index: see `prepare_photos`.
+    **kwargs: `generate_video` keyword arguments.
+
+  Returns:
+    A list of {'video', 'points', 'occluded'} numpy dicts.
+  """
+  split = photo_sets.canonical_split(split)
+  sizes = {k: kwargs.pop(k) for k in _SIZE_FIELDS if k in kwargs}
+  builder = prepare_photos(
+      data_dir, process_index=process_index, num_train=int(counts[0]),
+      num_validation=int(counts[1]), num_test=int(counts[2]), **sizes,
+      **kwargs)
+  available = builder.info.splits[split].num_examples
+  if int(num_videos) > available:
+    raise ValueError(f'num_videos: split {split!r} of {data_dir} holds '
+                     f'{available} videos, {num_videos} requested')
+  ds = builder.as_dataset(split=f'{split}[:{int(num_videos)}]')
+  return [{k: ex[k] for k in ('video', 'points', 'occluded')}
+          for ex in tfds.as_numpy(ds)]

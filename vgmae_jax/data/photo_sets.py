@@ -1,0 +1,200 @@
+"""The real-photo video sets every consumer reads (no TensorFlow here).
+
+One place maps a config to `photo_scenes.generate_video` arguments, so the
+pretraining pipeline, its held-out clips, the readout's track batches, the
+trainer's tracking hook and the evaluator all see the same videos:
+
+* `generator_kwargs(data)`: a config's `photo_*` fields -> generator keyword
+  arguments (resolution, frames, points, motion and photometric ranges).
+* `load_photo_arrays(split, num_videos, ...)`: a whole split in memory
+  (cached, read-only), generated directly or read from the tfds builder
+  (`photo_builder`, only when a data_dir is given).
+* `photo_eval_videos(num_videos, split=...)`: held-out videos in the TAP-Vid
+  pickle layout with a 'video_name', for the evaluators.
+
+Splits: 'train', 'validation' (model selection; 'eval' is its alias, the
+name the pretraining pipeline uses for held-out data) and 'test'
+(reporting). The photo pools of the splits are disjoint
+(`photo_scenes.PHOTO_SPLITS`) and so are their seeds; video i of a split is
+`photo_scenes.generate_video(photo_scenes.split_seed(split, i), ...)`.
+
+Config fields (`configs/pretrain.py`, `configs/readout.py`, under `data`):
+  photo_resolution, photo_num_frames, photo_num_points   video sizes
+  photo_num_train, photo_num_eval                          split sizes
+  photo_max_pan, photo_max_zoom, photo_max_rotation,
+  photo_max_sprite_speed, photo_brightness, photo_blur,
+  photo_noise                                              generator ranges
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any, Iterator
+
+import numpy as np
+
+# Generator arguments a config may set, as `photo_<name>` fields.
+GENERATOR_FIELDS = ('resolution', 'num_frames', 'num_points', 'max_pan',
+                    'max_zoom', 'max_rotation', 'max_sprite_speed',
+                    'brightness', 'blur', 'noise')
+SPLITS = ('train', 'validation', 'test')
+# How many photo eval videos a config's `num_videos = -1` ("all") means.
+PHOTO_EVAL_ALL = 16
+
+
+def canonical_split(split: str) -> str:
+  """'train' | 'validation' | 'test'; 'eval' means 'validation'."""
+  name = 'validation' if split == 'eval' else split
+  if name not in SPLITS:
+    raise ValueError(f"split: expected one of {SPLITS} (or 'eval'), got "
+                     f'{split!r}')
+  return name
+
+
+def generator_kwargs(data: Any) -> dict[str, Any]:
+  """A config section's `photo_*` fields -> `generate_video` kwargs.
+
+  Args:
+    data: a ConfigDict (or mapping) holding photo_<name> for every name in
+      `GENERATOR_FIELDS`.
+
+  Returns:
+    {'resolution': int, 'num_frames': int, 'num_points': int, 'max_pan':
+     float, ...}.
+  """
+  out = {}
+  for name in GENERATOR_FIELDS:
+    value = data[f'photo_{name}']
+    out[name] = (int(value) if name in ('resolution', 'num_frames',
+                                        'num_points') else float(value))
+  return out
+
+
+def split_size(data: Any, split: str) -> int:
+  """photo_num_train for 'train', photo_num_eval for 'validation'/'eval'."""
+  split = canonical_split(split)
+  if split == 'test':
+    raise ValueError("split: training configs hold no 'test' size; the test "
+                     'videos are for reporting (photo_eval_videos)')
+  return int(data['photo_num_train'] if split == 'train' else
+             data['photo_num_eval'])
+
+
+def _generate_split(split, num_videos, start=0, **kwargs):
+  from vgmae_jax.data import photo_scenes  # pylint: disable=g-import-not-at-top
+  return photo_scenes.generate_split(canonical_split(split), num_videos,
+                                     start=start, **kwargs)
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_arrays(split, num_videos, data_dir, with_tracks, process_index,
+                   counts, items):
+  kwargs = dict(items)
+  keys = ('video', 'points', 'occluded') if with_tracks else ('video',)
+  if data_dir:
+    from vgmae_jax.data import photo_builder  # pylint: disable=g-import-not-at-top
+    examples = photo_builder.read_split(
+        data_dir, split, num_videos, counts=counts or (
+            (num_videos, 0, 0) if split == 'train' else
+            (1, num_videos, 0) if split == 'validation' else
+            (1, 0, num_videos)), process_index=process_index, **kwargs)
+  else:
+    examples = list(_generate_split(split, num_videos, **kwargs))
+  out = {k: np.stack([ex[k] for ex in examples]) for k in keys}
+  for v in out.values():
+    v.setflags(write=False)  # shared through the cache
+  return out
+
+
+def load_photo_arrays(split: str, num_videos: int, *,
+                      data_dir: str | None = None, with_tracks: bool = False,
+                      process_index: int | None = None,
+                      counts: tuple[int, int, int] | None = None,
+                      **kwargs: Any) -> dict[str, np.ndarray]:
+  """Videos 0..num_videos-1 of a split in memory (cached, read-only).
+
+  Args:
+    split: 'train', 'validation' ('eval') or 'test'.
+    num_videos: >= 1.
+    data_dir: a tfds data_dir to build / read the split from
+      (`photo_builder`); None or '' generates in memory (identical arrays).
+    with_tracks: also return 'points' and 'occluded'.
+    process_index: see `photo_builder.prepare_photos` (data_dir only).
+    counts: (num_train, num_validation, num_test) of the tfds build
+      (data_dir only; default: just this split's num_videos).
+    **kwargs: `generate_video` keyword arguments (`generator_kwargs`).
+
+  Returns:
+    {'video': uint8 [V, T, R, R, 3]} (+ 'points' float32 [V, N, T, 2] (x, y)
+    in [0, 1], 'occluded' bool [V, N, T] with `with_tracks`).
+  """
+  split = canonical_split(split)
+  if int(num_videos) < 1:
+    raise ValueError(f'num_videos: expected >= 1, got {num_videos}')
+  return _cached_arrays(split, int(num_videos), data_dir or '',
+                        bool(with_tracks), process_index,
+                        tuple(counts) if counts else None,
+                        tuple(sorted(kwargs.items())))
+
+
+def load_config_arrays(data: Any, split: str, *, data_dir: str | None = None,
+                       with_tracks: bool = False,
+                       process_index: int | None = None
+                       ) -> dict[str, np.ndarray]:
+  """`load_photo_arrays` for a config section (sizes from its fields)."""
+  return load_photo_arrays(
+      split, split_size(data, split), data_dir=data_dir,
+      with_tracks=with_tracks, process_index=process_index,
+      counts=(split_size(data, 'train'), split_size(data, 'validation'), 0),
+      **generator_kwargs(data))
+
+
+@functools.lru_cache(maxsize=4)
+def _resized(split, image_size, data_dir, process_index, fields):
+  from vgmae_jax.data import transforms  # pylint: disable=g-import-not-at-top
+  videos = load_config_arrays(dict(fields), split, data_dir=data_dir,
+                              process_index=process_index)['video']
+  if videos.shape[2:4] != (image_size, image_size):
+    videos = np.stack([transforms.resize(v, image_size) for v in videos])
+    videos.setflags(write=False)
+  return videos
+
+
+def training_videos(data: Any, split: str, image_size: int, *,
+                    data_dir: str | None = None,
+                    process_index: int | None = None) -> np.ndarray:
+  """uint8 [V, T, S, S, 3]: a config's split resized to S once (cached).
+
+  Args:
+    data: the config section with the photo_* fields (`config.data`).
+    split: 'train' or 'eval' / 'validation' (held-out clips).
+    image_size: S, the model's input size.
+    data_dir, process_index: as `load_photo_arrays`.
+  """
+  fields = tuple(sorted((k, v) for k, v in dict(data).items()
+                        if k.startswith('photo_')))
+  return _resized(canonical_split(split), int(image_size), data_dir or '',
+                  process_index, fields)
+
+
+def photo_eval_videos(num_videos: int, *, split: str = 'validation',
+                      first_video: int = 0,
+                      **kwargs: Any) -> Iterator[dict[str, Any]]:
+  """Held-out photo videos first_video .. first_video + num_videos - 1.
+
+  Args:
+    num_videos: how many (-1 = `PHOTO_EVAL_ALL`).
+    split: 'validation' (model selection) or 'test' (reporting); 'train'
+      is accepted for diagnostics.
+    first_video: index of the first video in the split.
+    **kwargs: `generate_video` keyword arguments.
+
+  Yields:
+    {'video': uint8 [T, R, R, 3], 'points': float32 [N, T, 2] (x, y) in
+     [0, 1], 'occluded': bool [N, T], 'video_name': 'photos_<split>/<i>'};
+    feed them to `tapvid_datasets.create_synthetic_dataset`.
+  """
+  split = canonical_split(split)
+  num = PHOTO_EVAL_ALL if num_videos < 0 else int(num_videos)
+  videos = _generate_split(split, num, start=int(first_video), **kwargs)
+  for i, video in enumerate(videos, start=int(first_video)):
+    yield dict(video, video_name=f'photos_{split}/{i}')
