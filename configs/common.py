@@ -8,6 +8,11 @@ import ast
 
 import ml_collections
 
+# The shipped checkpoint (+ its .json config), relative to the repository
+# root: the one place that names it (track_eval.pretrained_checkpoint,
+# configs/comparisons.py:shipped, the notebooks and track_video read it).
+SHIPPED_CHECKPOINT = 'pretrained/tiny_2frame.npz'
+
 
 def parse_arg(arg, lazy=False, **spec):
   """Parses `"a,b=1,c=x"` into a ConfigDict with defaults from `spec`.

@@ -96,7 +96,7 @@ def get_config(arg=None):
     # by more than the encoders differ (random encoder, 256 videos: 7.74;
     # Video-GMAE frozen on the checkpoint's 1024 videos: 7.37), so every
     # row is read out with 2 seeds (a third adds ~30 min on 2 cores).
-    config.base_checkpoint = 'pretrained/tiny_2frame.npz'
+    config.base_checkpoint = common.SHIPPED_CHECKPOINT
     config.readout_repeats = 2
     ro.total_steps = 5000
     ro.warmup_steps = 100

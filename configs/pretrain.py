@@ -173,7 +173,7 @@ def get_config(arg=None):
     track.num_videos = 16
     # The shipped longer run (README "Shipped checkpoint"): 2-frame windows,
     # 25k steps; its zero-shot column sits beside this run's.
-    track.pretrained_checkpoint = 'pretrained/tiny_2frame.npz'
+    track.pretrained_checkpoint = common.SHIPPED_CHECKPOINT
   elif arg.variant not in ('base', 'large'):
     raise ValueError(f'config variant must be tiny|base|large, got {arg.variant!r}')
 

@@ -5,8 +5,9 @@ pytest (jupyter_client starts `sys.executable -m ipykernel_launcher`), the
 repository root as working directory and on PYTHONPATH, one CPU device (as in
 Colab) and `VGMAE_NOTEBOOK_FAST=1` (tiny settings read by each notebook's
 settings cell). zero_shot_tracking loads an `.npz` written here (the
-checkpoint path, `eval_lib.load_model`), tapvid_eval starts from untrained
-weights, reconstruction trains two steps through `train.train_and_evaluate`.
+checkpoint path, `eval_lib.load_model`), tapvid_eval runs its default, the
+shipped checkpoint, on held-out videos like its training data, and
+reconstruction trains two steps through `train.train_and_evaluate`.
 """
 import os
 import pathlib
@@ -115,13 +116,15 @@ def test_zero_shot_tracking_runs(monkeypatch, npz_checkpoint, tmp_path):
 def test_tapvid_eval_runs(monkeypatch):
   nb = _execute('tapvid_eval', monkeypatch, {})
   text = ''.join(o.get('text', '') for o in _outputs(nb, 'stream'))
+  assert 'Trained on synthetic videos' in text  # the shipped checkpoint
   assert 'average_jaccard' in text and 'zero_motion' in text
   assert len(_outputs(nb, 'display_data')) >= 2  # Best and worst videos.
 
 
 @pytest.mark.slow
 def test_reconstruction_runs(monkeypatch):
-  nb = _execute('reconstruction', monkeypatch, {})
+  nb = _execute('reconstruction', monkeypatch,
+                {'VGMAE_NOTEBOOK_CHECKPOINT': ''})  # '' = train here
   text = ''.join(o.get('text', '') for o in _outputs(nb, 'stream'))
   assert 'PSNR' in text
   assert len(_outputs(nb, 'display_data')) >= 4

@@ -1,12 +1,14 @@
 r"""Zero-shot tracking of points in a user's video file.
 
+  python -m vgmae_jax.track_video --video=in.mp4 --grid=10 --out=/tmp/tracks
   python -m vgmae_jax.track_video --checkpoint=/tmp/tiny --video=in.mp4 \
       --grid=10 --out=/tmp/tracks
   python -m vgmae_jax.track_video --checkpoint=weights.npz \
       --pretrain_config=configs/pretrain.py:tiny --video=in.mp4 \
       --points=points.csv --out=/tmp/tracks
 
-Queries: `--grid=N` puts N x N points on cell centres of frame `--grid_frame`;
+Without --checkpoint the shipped checkpoint (`configs.common.
+SHIPPED_CHECKPOINT`) is used. Queries: `--grid=N` puts N x N points on cell centres of frame `--grid_frame`;
 `--points=file.csv` has a header naming the columns `t,x,y` (any order;
 t a frame index, x, y raster pixels of the input video, pixel centres at
 +0.5).
@@ -26,24 +28,32 @@ frame, see `tracking.windows`); the overlay pass decodes the video again and
 encodes it chunk by chunk. Query counts are padded to powers of two, so a
 new number of points does not recompile. Non-square videos are squeezed to
 the model's square input; tracks are mapped back exactly by (W / S, H / S).
+Before tracking it prints what the model was trained on and at what
+resolution (`checkpoint_info.describe_training`, from the checkpoint's
+config or `.json`), and on videos of more than a few windows it prints
+progress (windows done, frames covered, elapsed time).
 This path imports no TensorFlow.
 """
 import collections
 import csv
 import os
-from typing import Any
+import sys
+import time
+from typing import Any, Callable
 
 from absl import app
 from absl import flags
 from absl import logging
 import numpy as np
 
+from vgmae_jax import checkpoint_info
 from vgmae_jax import eval_lib
 from vgmae_jax.models import vgmae
 from vgmae_jax.tracking import windows
 
-_CHECKPOINT = flags.DEFINE_string('checkpoint', None, 'Checkpoint dir, '
-                                  'workdir or params .npz.')
+_CHECKPOINT = flags.DEFINE_string('checkpoint', '', 'Checkpoint dir, '
+                                  'workdir or params .npz (default: the '
+                                  'shipped checkpoint).')
 _PRETRAIN_CONFIG = flags.DEFINE_string(
     'pretrain_config', '', "Model config for .npz, e.g. "
     "'configs/pretrain.py:tiny'.")
@@ -210,6 +220,42 @@ def write_overlay(path: str, frames: VideoFrames, tracks: np.ndarray,
   writer.close()
 
 
+def with_progress(predictor: Any, num_frames: int, window: int, *,
+                  min_windows: int = 5, every: int = 0,
+                  write: Callable[[str], None] | None = None) -> Any:
+  """Wraps a Gaussian predictor so that it reports tracking progress.
+
+  Args:
+    predictor: window [k, S, S, 3] -> Gaussians (`make_gaussian_predictor`).
+    num_frames: T, the video length.
+    window: k, the model's window.
+    min_windows: report only when the video needs at least this many
+      windows (short videos stay quiet).
+    every: report every this many windows (0 = about every 10 %).
+    write: sink for the lines (default: stderr).
+
+  Returns:
+    The predictor (unchanged when the video is short).
+  """
+  total = len(windows.window_starts(int(num_frames), int(window)))
+  if total < min_windows:
+    return predictor
+  every = every or max(1, -(-total // 10))  # ceil: <= 10 lines + the last
+  write = write or (lambda line: print(line, file=sys.stderr, flush=True))
+  state = {'calls': 0, 'start': time.time()}
+
+  def predict(clip):
+    out = predictor(clip)
+    state['calls'] += 1
+    calls = state['calls']
+    if calls % every == 0 or calls == total:
+      write(f'tracking: window {min(calls, total)}/{total} '
+            f'({num_frames} frames, {time.time() - state["start"]:.0f} s)')
+    return out
+
+  return predict
+
+
 def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
                model_config: Any, out: str, *, grid: int = 10,
                grid_frame: int = 0, max_frames: int = -1,
@@ -239,6 +285,8 @@ def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
   query_points = np.asarray(query_points, np.float32).reshape(-1, 3)
   to_model = np.asarray([1.0, camera.height / height, camera.width / width],
                         np.float32)
+  predictor = with_progress(predictor, frames.shape[0],
+                            int(model_config.num_frames))
   tracks, occluded = windows.track_long_video(
       frames, query_points * to_model, predictor, camera,
       window=int(model_config.num_frames), **tracker_kwargs)
@@ -258,8 +306,15 @@ def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError('Too many command-line arguments.')
+  checkpoint = _CHECKPOINT.value or checkpoint_info.shipped_checkpoint()
+  if not checkpoint:
+    raise app.UsageError('--checkpoint is empty and the shipped checkpoint '
+                         'is not in this install; pass --checkpoint=...')
   pretrain, model, params = eval_lib.load_model(
-      _CHECKPOINT.value, pretrain_config=_PRETRAIN_CONFIG.value)
+      checkpoint, pretrain_config=_PRETRAIN_CONFIG.value)
+  print(f'model {checkpoint}: {pretrain.model_name}, trained on '
+        f'{checkpoint_info.describe_training(pretrain)}', file=sys.stderr,
+        flush=True)
   predictor = eval_lib.make_gaussian_predictor(model, params)
   queries = read_points_csv(_POINTS.value) if _POINTS.value else None
   result = track_file(
@@ -273,5 +328,5 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  flags.mark_flags_as_required(['checkpoint', 'video', 'out'])
+  flags.mark_flags_as_required(['video', 'out'])
   app.run(main)

@@ -1,0 +1,67 @@
+"""Tests for `checkpoint_info` and `track_video`'s model line and progress."""
+import json
+import os
+
+import numpy as np
+
+from configs import common
+from configs import pretrain
+from vgmae_jax import checkpoint_info
+from vgmae_jax import track_video
+from vgmae_jax.data import synthetic
+
+
+def test_shipped_checkpoint_is_read_from_one_place():
+  path = checkpoint_info.shipped_checkpoint()
+  assert path.endswith(common.SHIPPED_CHECKPOINT) and os.path.isfile(path)
+  assert (pretrain.get_config('tiny').track_eval.pretrained_checkpoint
+          == common.SHIPPED_CHECKPOINT)
+
+
+def test_describe_training_of_the_shipped_json_and_a_photo_config():
+  with open(checkpoint_info.shipped_checkpoint()[:-4] + '.json') as f:
+    shipped = json.load(f)
+  line = checkpoint_info.describe_training(shipped)
+  model, data = shipped['model'], shipped['data']
+  size = model['image_size']
+  assert line.startswith('synthetic videos')
+  assert f'at {size}x{size}' in line
+  assert f"{model['num_frames']}-frame windows" in line
+  assert f"{shipped['total_steps']} steps" in line
+  if data['frame_stride'] != 1:
+    assert f"frame stride {data['frame_stride']}" in line
+  config = pretrain.get_config('tiny')
+  with config.unlocked():
+    config.data.dataset = 'photos'
+    config.model.image_size = 128
+  line = checkpoint_info.describe_training(config)
+  assert line.startswith('real-photo videos') and 'at 128x128' in line
+
+
+def test_held_out_video_matches_the_training_data():
+  config = pretrain.get_config('tiny')  # camera pan, texture scale 0.35
+  video = checkpoint_info.held_out_video(config, 2, num_frames=3,
+                                         resolution=16, num_points=4)
+  expected = synthetic.generate_video(
+      synthetic.split_seed('eval', 2), num_frames=3, resolution=16,
+      num_points=4, camera_pan=True,
+      texture_scale=config.data.synthetic_texture_scale)
+  np.testing.assert_array_equal(video['video'], expected['video'])
+
+
+def test_progress_on_long_videos_only():
+  lines = []
+  calls = []
+
+  def predictor(clip):
+    calls.append(clip)
+    return {}
+
+  wrapped = track_video.with_progress(predictor, 40, 2, write=lines.append)
+  total = 39  # windows of 2 frames sharing one frame
+  for _ in range(total):
+    wrapped(None)
+  assert len(calls) == total
+  assert lines and lines[-1].startswith(f'tracking: window {total}/{total}')
+  assert 3 <= len(lines) <= 11
+  assert track_video.with_progress(predictor, 4, 2) is predictor
