@@ -58,6 +58,7 @@ def get_config(arg=None):
   readout.num_heads = 16               # paper
   readout.fourier_dim = 64             # paper
   readout.fourier_scale = 1.0          # measured (docs/readout.md); module: 10
+  readout.position_head = 'absolute'   # | 'offset': query + displacement (models/readout.py)
   config.readout = readout
 
   loss = ml_collections.ConfigDict()   # REFERENCE.md (authors' code)
@@ -78,8 +79,9 @@ def get_config(arg=None):
   # computed on the first T frames, so there it is 'first' either way).
   # Measured on the shipped 2-frame encoder (5000 steps, docs/readout.md):
   # frozen 8.08 / 8.10 AJ (first / random), finetune 7.56 / 8.14: the
-  # finetuned encoder overfits the first frame pairs.
-  data.window_start = 'first'
+  # finetuned encoder overfits the first frame pairs. 'random' is the
+  # default: evaluation chains windows over every frame of a video.
+  data.window_start = 'random'
   data.synthetic_resolution = 256      # source videos (cropped, resized)
   data.synthetic_num_frames = 24
   data.synthetic_num_train = 2000

@@ -101,3 +101,35 @@ def test_tracking_model_frozen_gradients():
   assert norm(g_frozen['readout']) > 0.
   g_finetune = grads(readout.TrackingModel(cfg, frozen=False))
   assert norm(g_finetune['encoder']) > 0.
+
+
+def test_offset_position_head_starts_at_the_query():
+  tokens = jax.random.normal(jax.random.key(0), (B, T, L, D))
+  queries = jax.random.uniform(jax.random.key(1), (B, Q, 3))
+  outs = {}
+  for name in readout.POSITION_HEADS:
+    head = readout.Readout(num_frames=T, position_head=name)
+    params = head.init(jax.random.key(2), tokens, queries)
+    # A head whose outputs are all zero: 'offset' predicts zero motion (the
+    # query's own (x, y) on every frame), 'absolute' the image centre.
+    params = jax.tree_util.tree_map_with_path(
+        lambda path, x: jnp.zeros_like(x) if 'head' in str(path) else x,
+        params)
+    outs[name] = head.apply(params, tokens, queries)['tracks']
+  expected = np.broadcast_to(np.asarray(queries)[:, :, None, [2, 1]],
+                             (B, Q, T, 2))
+  np.testing.assert_allclose(outs['offset'], expected, atol=1e-6)
+  np.testing.assert_allclose(outs['absolute'], 0.5, atol=1e-6)
+  with pytest.raises(ValueError, match='position_head'):
+    readout.Readout(num_frames=T, position_head='polar').init(
+        jax.random.key(2), tokens, queries)
+
+
+def test_readout_config_selects_the_position_head():
+  from configs import readout as readout_configs  # pylint: disable=g-import-not-at-top
+  from vgmae_jax import readout_train  # pylint: disable=g-import-not-at-top
+  config = readout_configs.get_config('tiny,runlocal')
+  assert config.readout.position_head == 'absolute'
+  with config.unlocked():
+    config.readout.position_head = 'offset'
+  assert readout_train.create_model(config).position_head == 'offset'

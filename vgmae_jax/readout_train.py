@@ -115,7 +115,9 @@ def create_model(config: ml_collections.ConfigDict) -> readout.TrackingModel:
   return readout.TrackingModel(
       encoder_config(config.model), frozen=config.mode == 'frozen',
       num_heads=r.num_heads, fourier_dim=r.fourier_dim,
-      fourier_scale=r.fourier_scale)
+      fourier_scale=r.fourier_scale,
+      # Configs saved before the option existed used the absolute head.
+      position_head=r.get('position_head', 'absolute'))
 
 
 def param_labels(params: Any, mode: str) -> Any:

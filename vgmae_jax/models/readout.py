@@ -14,7 +14,13 @@ embedding [T, D]; queries -> fixed random Fourier features (64 = 32 sin +
 Dense(D), repeated over the T frames + learnable query temporal embedding,
 LayerNorm; one 16-head cross-attention of the Q * T query tokens on all
 T * L tokens, residual; residual MLP (LayerNorm, 4D, GELU); Dense(3):
-sigmoid of the first two = (x, y), the third is the occlusion logit.
+the first two give (x, y), the third is the occlusion logit.
+
+Position head (`position_head`): 'absolute' (the authors' code) = sigmoid of
+the two outputs, a position in [0, 1]; 'offset' = the query's own (x, y)
+plus the two outputs, a displacement from the query (unbounded), so an
+untrained head predicts zero motion instead of pulling every track toward
+the image centre (issue 13 measured +1 AJ held-out with it).
 """
 from typing import Any
 
@@ -24,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from vgmae_jax.models import vit
+
+POSITION_HEADS = ('absolute', 'offset')
 
 
 def normalize_queries(query_points: jax.Array, num_frames: int, height: int,
@@ -58,12 +66,14 @@ class Readout(nn.Module):
     fourier_dim: Fourier feature count (64).
     fourier_scale: stddev of the Fourier frequencies (cycles per unit).
     mlp_ratio: MLP hidden = mlp_ratio * D.
+    position_head: 'absolute' or 'offset' (module docstring).
   """
   num_frames: int
   num_heads: int = 16
   fourier_dim: int = 64
   fourier_scale: float = 10.
   mlp_ratio: int = 4
+  position_head: str = 'absolute'
 
   @nn.compact
   def __call__(self, tokens: jax.Array, queries: jax.Array, *,
@@ -88,6 +98,9 @@ class Readout(nn.Module):
       raise ValueError(
           f'queries: expected [{b}, Q, 3] (t, y, x) in [0, 1], got '
           f'{queries.shape}')
+    if self.position_head not in POSITION_HEADS:
+      raise ValueError(f'position_head: expected one of {POSITION_HEADS}, '
+                       f'got {self.position_head!r}')
     if d % self.num_heads:
       raise ValueError(
           f'tokens: width {d} must be divisible by num_heads {self.num_heads}')
@@ -111,8 +124,13 @@ class Readout(nn.Module):
     x = x + vit.MlpBlock(self.mlp_ratio * d, name='mlp')(
         nn.LayerNorm(epsilon=vit.LN_EPS, name='mlp_norm')(x), train=False)
     logits = nn.Dense(3, name='head')(x).reshape(b, num_q, t, 3)
+    if self.position_head == 'offset':  # query (x, y) + displacement
+      tracks = queries[:, :, None, 2:0:-1].astype(jnp.float32) + logits[
+          ..., :2]
+    else:
+      tracks = jax.nn.sigmoid(logits[..., :2])
     return {
-        'tracks': jax.nn.sigmoid(logits[..., :2]),
+        'tracks': tracks,
         'occlusion_logit': logits[..., 2],
         'occlusion': jax.nn.sigmoid(logits[..., 2]),
     }
@@ -131,18 +149,20 @@ class TrackingModel(nn.Module):
     frozen: stop gradients at the encoder tokens (`jax.lax.stop_gradient`;
       the trainer should also mask the optimiser so weight decay does not
       move the encoder).
-    num_heads, fourier_dim, fourier_scale: Readout settings.
+    num_heads, fourier_dim, fourier_scale, position_head: Readout settings.
   """
   config: Any
   frozen: bool = True
   num_heads: int = 16
   fourier_dim: int = 64
   fourier_scale: float = 10.
+  position_head: str = 'absolute'
 
   def setup(self):
     self.encoder = vit.make_encoder(self.config)
     self.readout = Readout(self.config.num_frames, self.num_heads,
-                           self.fourier_dim, self.fourier_scale)
+                           self.fourier_dim, self.fourier_scale,
+                           position_head=self.position_head)
 
   def encode(self, video: jax.Array, *, train: bool = False) -> jax.Array:
     """Encoder tokens [B, T, L, D] for video [B, T, S, S, 3] in [0, 1]."""
