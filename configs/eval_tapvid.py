@@ -67,13 +67,11 @@ def get_config(arg=None):
   # Synthetic: eval-split videos synthetic_first_video .. + num_videos - 1
   # (e.g. 100: validation videos disjoint from the reported 0..15).
   config.synthetic_first_video = 0
-  # Photos (data/photo_sets.py): real-photo videos generated at `resolution`
-  # from the split's photos: 'validation' for model selection, 'test' for
-  # reporting (photos never seen in training); num_videos -1 = 16.
-  config.photo_split = 'test'
-  config.photo_num_frames = 24
-  config.photo_num_points = 256
-  config.photo_first_video = 0
+  # Generator of 'synthetic' (data.scenes: 'shapes' | 'photos'; dataset=photos
+  # is the same as synthetic with 'photos') and its held-out split: 'eval'
+  # (photos: validation photos, for choosing) or 'test' (for reporting).
+  config.synthetic_scene = 'shapes'
+  config.synthetic_split = 'eval'
 
   config.protocol = arg.protocol
   config.query_mode = arg.query_mode
@@ -95,8 +93,6 @@ def get_config(arg=None):
     config.num_videos = 2
     config.synthetic_num_frames = 12
     config.synthetic_num_points = 32
-    config.photo_num_frames = 12
-    config.photo_num_points = 32
     config.num_overlays = 1
   config.lock()
   return config

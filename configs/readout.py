@@ -128,8 +128,6 @@ def get_config(arg=None):
   evaluation.synthetic_num_points = 256
   evaluation.synthetic_camera_pan = False
   evaluation.synthetic_texture_scale = 1.0
-  evaluation.photo_split = 'validation'  # 'photos': validation | test
-  common.add_photo_fields(evaluation, resolution=256)
   evaluation.davis_path = ''           # tapvid_davis.pkl
   evaluation.kinetics_path = ''        # dir of TAP-Vid-Kinetics *_of_*.pkl
   evaluation.kubric_data_dir = ''      # tfds data_dir with movi_e/256x256
@@ -159,7 +157,5 @@ def get_config(arg=None):
     evaluation.num_videos = 1
     evaluation.synthetic_num_frames = 12
     evaluation.synthetic_num_points = 32
-    evaluation.photo_num_frames = 12
-    evaluation.photo_num_points = 32
   config.lock()
   return config

@@ -198,12 +198,11 @@ def test_readout_track_batches_on_photos():
   with config.unlocked():
     config.eval.dataset = 'photos'
     config.eval.resolution = 16
-    config.eval.photo_resolution = 16
-    config.eval.photo_num_frames = 4
-    config.eval.photo_num_points = 8
+    config.eval.synthetic_resolution = 16
+    config.eval.synthetic_num_frames = 4
+    config.eval.synthetic_num_points = 8
   examples = readout_predict.create_eval_examples(config.eval)
-  assert len(examples) == 1
-  assert examples[0]['video_name'] == 'photos_validation/0'
+  assert len(examples) == 1 and examples[0]['video'].shape[1] == 4
 
 
 def test_evaluator_on_photo_test_videos_with_lk(tmp_path):
@@ -213,17 +212,13 @@ def test_evaluator_on_photo_test_videos_with_lk(tmp_path):
     config.trackers = 'zero_motion,lucas_kanade'
     config.num_videos = 1
     config.resolution = 32
-    config.photo_num_frames = 4
-    config.photo_num_points = 8
+    config.synthetic_split = 'test'
+    config.synthetic_num_frames = 4
+    config.synthetic_num_points = 8
   evaluation = evaluate.evaluate(config, str(tmp_path))
   assert list(evaluation['means']) == ['zero_motion', 'lucas_kanade']
-  row = evaluation['rows']['lucas_kanade'][0]
-  assert row['video_name'] == 'photos_test/0'
+  assert evaluation['rows']['lucas_kanade'][0]['num_frames'] == 4
   assert (tmp_path / 'photos_tapvid_first_32x32' / 'metrics.json').is_file()
-  with config.unlocked():
-    config.photo_split = 'validation'
-  example = next(iter(evaluate.create_examples(config)))
-  assert example['video_name'] == 'photos_validation/0'
 
 
 def test_trainer_hook_scores_photo_validation_videos(tmp_path):

@@ -236,7 +236,8 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
     examples = tapvid_datasets.synthetic_eval_videos(
         track.num_videos, num_frames=config.data.synthetic_num_frames,
         resolution=resolution, camera_pan=config.data.synthetic_camera_pan,
-        texture_scale=config.data.get('synthetic_texture_scale', 1.0))
+        texture_scale=config.data.get('synthetic_texture_scale', 1.0),
+        scene=config.data.get('synthetic_scene', 'shapes'))
   settings = dict(top_k=track.top_k, tau_vis=track.tau_vis, beta=track.beta)
   model = models.create_model(config.model_name, config.model)
   header = {'dataset': f'{source}_eval', 'model_window':
@@ -286,7 +287,11 @@ def create_examples(config):
   mode = config.query_mode
   if config.protocol == 'paper':
     mode = 'strided'  # queries are re-sampled from the ground truth
-  if config.dataset == 'synthetic':
+  if config.dataset in ('synthetic', 'photos'):
+    # 'photos' = the real-photo generator (data.scenes), split by
+    # config.synthetic_split ('eval' = validation photos, 'test').
+    scene = ('photos' if config.dataset == 'photos'
+             else config.get('synthetic_scene', 'shapes'))
     videos = tapvid_datasets.synthetic_eval_videos(
         (tapvid_datasets.SYNTHETIC_EVAL_ALL if config.num_videos < 0
          else config.num_videos),
@@ -294,15 +299,8 @@ def create_examples(config):
         num_points=config.synthetic_num_points,
         camera_pan=config.synthetic_camera_pan,
         texture_scale=config.get('synthetic_texture_scale', 1.0),
-        first_video=config.get('synthetic_first_video', 0))
-    return tapvid_datasets.create_synthetic_dataset(videos, mode, res)
-  if config.dataset == 'photos':
-    from vgmae_jax.data import photo_sets  # pylint: disable=g-import-not-at-top
-    videos = photo_sets.photo_eval_videos(
-        config.num_videos, split=config.photo_split,
-        first_video=config.photo_first_video, resolution=config.resolution,
-        num_frames=config.photo_num_frames,
-        num_points=config.photo_num_points)
+        first_video=config.get('synthetic_first_video', 0), scene=scene,
+        split=config.get('synthetic_split', 'eval'))
     return tapvid_datasets.create_synthetic_dataset(videos, mode, res)
   if config.dataset == 'davis':
     return tapvid_datasets.create_davis_dataset(config.davis_path, mode, res)
@@ -313,8 +311,8 @@ def create_examples(config):
     return tapvid_datasets.create_kubric_dataset(
         config.kubric_data_dir, config.kubric_split, mode, res,
         max_videos=None if config.num_videos < 0 else config.num_videos)
-  raise ValueError(f'config.dataset must be synthetic|photos|davis|kinetics|'
-                   f'kubric, got {config.dataset!r}')
+  raise ValueError(f'config.dataset must be synthetic|photos|davis|kinetics|kubric, '
+                   f'got {config.dataset!r}')
 
 
 def evaluate(config, workdir: str) -> dict:

@@ -126,8 +126,6 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
                          ) -> list[dict[str, Any]]:
   """Held-out evaluation examples (tapnet layout) for `config.eval`.
 
-  'photos': videos 0..num_videos-1 of eval.photo_split ('validation' or
-  'test', photos never seen in training) from eval.photo_* (photo_sets);
   'synthetic': eval-split videos 0..num_videos-1 generated at
   eval.synthetic_resolution (camera pan and texture scale from
   eval.synthetic_camera_pan / synthetic_texture_scale, as the training data)
@@ -143,19 +141,16 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
   res = (e.resolution, e.resolution)
   mode = 'strided' if e.protocol == 'paper' else e.query_mode
   num = None if e.num_videos < 0 else e.num_videos
-  if e.dataset == 'synthetic':
+  if e.dataset in ('synthetic', 'photos'):
     videos = tapvid_datasets.synthetic_eval_videos(
         tapvid_datasets.SYNTHETIC_EVAL_ALL if num is None else num,
         num_frames=e.synthetic_num_frames,
         resolution=e.synthetic_resolution, num_points=e.synthetic_num_points,
         camera_pan=e.get('synthetic_camera_pan', False),
-        texture_scale=e.get('synthetic_texture_scale', 1.0))
-    return list(tapvid_datasets.create_synthetic_dataset(videos, mode, res))
-  if e.dataset == 'photos':
-    from vgmae_jax.data import photo_sets  # pylint: disable=g-import-not-at-top
-    videos = photo_sets.photo_eval_videos(
-        -1 if num is None else num, split=e.photo_split,
-        **photo_sets.generator_kwargs(e))
+        texture_scale=e.get('synthetic_texture_scale', 1.0),
+        scene=('photos' if e.dataset == 'photos'
+               else e.get('synthetic_scene', 'shapes')),
+        split=e.get('synthetic_split', 'eval'))
     return list(tapvid_datasets.create_synthetic_dataset(videos, mode, res))
   if e.dataset == 'davis':
     examples = tapvid_datasets.create_davis_dataset(e.davis_path, mode, res)
