@@ -27,6 +27,8 @@ EXTRAS = {
     # ship inside these two packages.
     'photos': ['scikit-image>=0.24,<0.27', 'scikit-learn>=1.5,<2'],
     'colab': ['mediapy>=1.2,<2', 'matplotlib>=3.8,<4'],
+    # The classical 'lucas_kanade' tracker (tested with 5.1.0, 2026-12-16).
+    'lk': ['opencv-python-headless>=5.1,<6'],
     'test': [
         'pytest>=8,<10',
         'nbclient>=0.10,<0.12',

@@ -76,7 +76,7 @@ def get_config(arg=None):
 
   # ----------------------------------------------------------------- data
   data = ml_collections.ConfigDict()
-  data.dataset = arg.dataset           # 'synthetic' | 'video_files' | 'kubric'
+  data.dataset = arg.dataset           # 'synthetic' | 'photos' | 'video_files' | 'kubric'
   data.data_dir = ''                   # tfds data_dir ('' = <workdir>/tfds for synthetic)
   data.video_glob = ''                 # for 'video_files': glob or comma-separated list
   data.synthetic_resolution = 256      # synthetic videos are generated at this size
@@ -90,6 +90,7 @@ def get_config(arg=None):
   data.random_flip = False
   data.frame_stride = 1                # clip = every frame_stride-th frame
   data.eval_video_glob = ''            # 'video_files' held-out clips ('' = video_glob)
+  common.add_photo_fields(data)        # 'photos': data.photo_* (photo_sets)
   config.data = data
 
   # ------------------------------------------------------------ optimiser
@@ -122,6 +123,7 @@ def get_config(arg=None):
   track.enabled = True
   track.num_videos = 8
   track.query_mode = 'strided'
+  track.trackers = 'zero_shot,zero_motion'  # comma list (+ lucas_kanade)
   track.top_k = zero_shot.TOP_K       # the paper's tracker settings
   track.tau_vis = zero_shot.TAU_VIS
   track.beta = zero_shot.BETA
@@ -185,7 +187,7 @@ def get_config(arg=None):
     track.num_videos = 16
     # The shipped longer run (README "Shipped checkpoint"): 2-frame windows,
     # 25k steps; its zero-shot column sits beside this run's.
-    track.pretrained_checkpoint = 'pretrained/tiny_2frame.npz'
+    track.pretrained_checkpoint = common.SHIPPED_CHECKPOINT
   if arg.scene == 'photos':
     _photos_recipe(config)
   elif arg.scene != 'shapes':

@@ -3,7 +3,7 @@ r"""Supervised tracking readout on a pretrained encoder (paper section 5).
 Config argument (big_vision style, all optional):
   variant   tiny | base | large                         (tiny)
   mode      frozen | finetune                           (frozen)
-  dataset   synthetic | kubric                          (synthetic)
+  dataset   synthetic | photos | kubric                 (synthetic)
   runlocal  a few steps, for smoke tests
 
 Examples:
@@ -41,9 +41,9 @@ def get_config(arg=None):
                          dataset='synthetic', runlocal=False)
   if arg.mode not in ('frozen', 'finetune'):
     raise ValueError(f"config mode must be frozen|finetune, got {arg.mode!r}")
-  if arg.dataset not in ('synthetic', 'kubric'):
+  if arg.dataset not in ('synthetic', 'photos', 'kubric'):
     raise ValueError(
-        f'config dataset must be synthetic|kubric, got {arg.dataset!r}')
+        f'config dataset must be synthetic|photos|kubric, got {arg.dataset!r}')
   pre = pretrain.get_config(arg.variant)
   config = ml_collections.ConfigDict()
   config.variant = arg.variant
@@ -60,6 +60,7 @@ def get_config(arg=None):
   readout.num_heads = 16               # paper
   readout.fourier_dim = 64             # paper
   readout.fourier_scale = 1.0          # measured (docs/readout.md); module: 10
+  readout.position_head = 'absolute'   # | 'offset': query + displacement (models/readout.py)
   config.readout = readout
 
   loss = ml_collections.ConfigDict()   # as in the authors' code
@@ -69,7 +70,7 @@ def get_config(arg=None):
   config.loss = loss
 
   data = ml_collections.ConfigDict()
-  data.dataset = arg.dataset           # 'synthetic' | 'kubric'
+  data.dataset = arg.dataset           # 'synthetic' | 'photos' | 'kubric'
   data.num_tracks = 16                 # per video (paper)
   # 'random': each query on a random visible frame (what the TAP-Vid
   # protocol's strided queries and chained windows need); 'first': frame 0,
@@ -80,14 +81,16 @@ def get_config(arg=None):
   # computed on the first T frames, so there it is 'first' either way).
   # Measured on the shipped 2-frame encoder (5000 steps, docs/readout.md):
   # frozen 8.08 / 8.10 AJ (first / random), finetune 7.56 / 8.14: the
-  # finetuned encoder overfits the first frame pairs.
-  data.window_start = 'first'
+  # finetuned encoder overfits the first frame pairs. 'random' is the
+  # default: evaluation chains windows over every frame of a video.
+  data.window_start = 'random'
   data.synthetic_resolution = 256      # source videos (cropped, resized)
   data.synthetic_num_frames = 24
   data.synthetic_num_train = 2000
   data.synthetic_num_points = 256
   data.synthetic_camera_pan = False
   data.synthetic_texture_scale = 1.0  # texture frequency multiplier
+  common.add_photo_fields(data, resolution=256)  # 'photos' (photo_sets)
   data.kubric_data_dir = ''            # tfds data_dir with movi_e/256x256
   data.kubric_split = 'train'
   data.kubric_candidate_tracks = 64    # computed per video, then sampled
@@ -117,7 +120,7 @@ def get_config(arg=None):
   config.keep_checkpoints = 2
 
   evaluation = ml_collections.ConfigDict()   # held-out AJ (also the sweep)
-  evaluation.dataset = 'synthetic'     # synthetic | davis | kinetics | kubric
+  evaluation.dataset = 'synthetic'     # synthetic | photos | davis | kinetics | kubric
   evaluation.num_videos = 16
   evaluation.protocol = 'tapvid'       # 'tapvid' | 'paper'
   evaluation.query_mode = 'strided'
@@ -149,6 +152,7 @@ def get_config(arg=None):
     config.checkpoint_every = 200
     evaluation.num_videos = 8
     evaluation.synthetic_resolution = 64
+    data.photo_resolution = 64         # as configs/pretrain.py:tiny
   if arg.runlocal:
     config.total_steps = 4
     config.log_every = 2

@@ -146,7 +146,7 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
     examples = tapvid_datasets.create_kubric_dataset(
         e.kubric_data_dir, e.kubric_split, mode, res, max_videos=num)
   else:
-    raise ValueError(f'config.eval.dataset: expected synthetic|davis|'
+    raise ValueError(f'config.eval.dataset: expected synthetic|photos|davis|'
                      f'kinetics|kubric, got {e.dataset!r}')
   return [ex for _, ex in zip(range(num or 10**9), examples)]
 
