@@ -94,6 +94,8 @@ def get_config(arg=None):
   config.b1 = 0.9
   config.b2 = 0.95
   config.grad_clip = 2.0
+  config.on_nonfinite = 'stop'         # 'stop' | 'skip' a non-finite update (finite_guard)
+  config.max_nonfinite_skips = 10      # 'skip': consecutive skips before stopping
 
   # ---------------------------------------------------- logging / ckpts
   config.log_every = 50

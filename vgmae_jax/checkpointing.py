@@ -10,7 +10,9 @@ with two items:
 Saves are asynchronous (device->host copy is synchronous, file writes happen
 in a background thread), atomic (orbax writes to a temporary directory and
 renames it when complete, so a crash never leaves a half-written step that
-restore would pick), and only the last `keep` steps are kept.
+restore would pick), and only the last `keep` steps are kept. A state with
+a non-finite leaf is never saved (`save` raises), so keep-N never deletes
+the newest finite checkpoint for a broken one.
 
 Restores go into an abstract target (`jax.ShapeDtypeStruct`s carrying the
 CURRENT mesh's shardings, from `jax.eval_shape`), so a checkpoint written on 4
@@ -37,6 +39,8 @@ import jax
 from jax.experimental import multihost_utils
 import numpy as np
 import orbax.checkpoint as ocp
+
+from vgmae_jax import finite_guard
 
 _STATE = 'state'
 _META = 'meta'
@@ -108,9 +112,20 @@ class Checkpointer:
 
     Returns:
       True if a save was started (False if `step` is already saved).
+
+    Raises:
+      FloatingPointError: `state` has a non-finite floating leaf. It is not
+        saved, so keep-N never deletes the newest finite checkpoint.
     """
     if step in self._manager.all_steps():
       return False
+    if not finite_guard.tree_all_finite(state):
+      bad, total = finite_guard.count_nonfinite_leaves(state)
+      self.wait_until_finished()
+      raise FloatingPointError(
+          f'Refusing to save step {step}: {bad} of {total} state arrays are '
+          f'non-finite; the newest finite checkpoint is step '
+          f'{self.latest_step()} in {self.directory}.')
     meta = {
         'step': int(step),
         'data': {'start_step': int(step if data_position is None

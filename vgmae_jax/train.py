@@ -26,6 +26,7 @@ import numpy as np
 import optax
 
 from vgmae_jax import checkpointing
+from vgmae_jax import finite_guard
 from vgmae_jax import losses
 from vgmae_jax import metric_writers
 from vgmae_jax import models
@@ -40,7 +41,8 @@ class TrainState:
   """Everything that changes during training (one pytree; `tx` is static).
 
   Attributes:
-    step: int32 scalar, number of completed optimiser updates.
+    step: int32 scalar, number of batches consumed (= completed optimiser
+      updates, unless the finite guard skipped some; `finite_guard`).
     params: the model's 'params' collection.
     opt_state: the optax state of `tx`.
     rng: uint32 [2] root key of the training randomness (per-step keys are
@@ -197,7 +199,9 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array], *,
   Returns:
     (new_state, metrics): metrics are float32 scalars: 'loss', the loss
     function's metrics (e.g. 'psnr'), 'psnr_floor' (mean-colour PSNR of the
-    batch), 'lr', 'l2_grads', 'l2_params' (after the update), 'l2_updates'.
+    batch), 'lr', 'l2_grads', 'l2_params' (after the update), 'l2_updates'
+    and 'nonfinite' (`finite_guard.nonfinite_code`: 0 = the update was
+    applied; otherwise params and opt_state are those of `state`).
   """
   rngs = step_rngs(state.rng, state.step)
 
@@ -211,6 +215,10 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array], *,
       state.params)
   updates, opt_state = state.tx.update(grads, state.opt_state, state.params)
   params = optax.apply_updates(state.params, updates)
+  # One fused finiteness check; a non-finite update is not applied.
+  code = finite_guard.nonfinite_code(loss, grads, params)
+  params, opt_state = finite_guard.keep_if_nonfinite(
+      code, (state.params, state.opt_state), (params, opt_state))
   metrics = {
       'loss': loss,
       **metrics,
@@ -219,6 +227,7 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array], *,
       'l2_grads': optax.global_norm(grads),
       'l2_params': optax.global_norm(params),
       'l2_updates': optax.global_norm(updates),
+      finite_guard.CODE_KEY: code,
   }
   new_state = state.replace(step=state.step + 1, params=params,
                             opt_state=opt_state)

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vgmae_jax import checkpointing
+from vgmae_jax import finite_guard
 from vgmae_jax import metric_writers
 from vgmae_jax import sharding
 
@@ -207,9 +208,12 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
   """The training loop from update `start + 1` to `config.total_steps`.
 
   Per step: next batch -> `shard_batch` -> `train_fn`; metrics stay on device
-  until a logging/checkpoint/stop step, where every step's loss since the
-  last check is tested for NaN/Inf (before anything is saved), a row is
-  written (`writer`), and/or the state is saved (`ckpt`).
+  until a logging/checkpoint/stop step, where every step since the last
+  check is tested (before anything is saved): with the train step's
+  `finite_guard` code by `config.on_nonfinite` (skipped steps are left out
+  of the averages and counted as 'skipped_steps'), else the loss for
+  NaN/Inf; then a row is written (`writer`), and/or the state is saved
+  (`ckpt`).
 
   Args:
     config: the run's config (total_steps, log_every, checkpoint_every,
@@ -232,7 +236,9 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
     whether the loop stopped early (preemption/stop_at_step; saved).
 
   Raises:
-    FloatingPointError: a non-finite loss (never saved).
+    FloatingPointError: a non-finite step under 'stop' (or too many skips);
+      one line naming the step, what went non-finite and the checkpoint to
+      resume from. Nothing non-finite is ever saved.
   """
   total = int(config.total_steps)
   if eval_every is None:
@@ -242,15 +248,31 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
   last_row, window, window_start = {}, [], start + 1
   is_main = jax.process_index() == 0
 
+  guard = finite_guard.Monitor.from_config(config)
+
+  def resume_hint():
+    ckpt.wait_until_finished()
+    latest = ckpt.latest_step()
+    if latest is None:
+      return ('no checkpoint was saved yet (rerunning starts from '
+              'config.init_from or scratch)')
+    return (f'the last good checkpoint is step {latest} in {ckpt.directory} '
+            '(rerunning resumes from it)')
+
   def check_window():
-    bad = first_non_finite(jax.device_get(window), window_start)
+    """The applied (finite) rows of the window; raises on a bad state."""
+    rows = jax.device_get(window)
+    if rows and finite_guard.CODE_KEY in rows[0]:
+      kept = guard.observe(rows, window_start, resume_hint)
+      skipped = len(rows) - len(kept)
+      return kept, skipped
+    bad = first_non_finite(rows, window_start)
     if bad is not None:
-      ckpt.wait_until_finished()
       raise FloatingPointError(
           f'Non-finite {bad[1]} = {bad[2]} at step {bad[0]}: stopping. The '
-          f'state was not saved; the last good checkpoint is step '
-          f'{ckpt.latest_step()} in {ckpt.directory} (rerunning resumes from '
-          f'it; lower config.lr or raise config.warmup_steps).')
+          f'state was not saved; {resume_hint()} (lower config.lr or raise '
+          'config.warmup_steps).')
+    return rows, None
 
   for step in range(start + 1, total + 1):  # step = updates done after it
     batch = next(iterator)
@@ -267,13 +289,20 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
     stop = step < total and (watcher.should_stop(step)
                              or step == stop_at_step)
     if is_log or is_ckpt or stop:
-      check_window()
+      kept, skipped = check_window()
     if is_log:
-      last_row = average_rows(jax.device_get(window))
+      last_row = average_rows(kept)
+      last_row.pop(finite_guard.CODE_KEY, None)
+      if skipped is not None:
+        last_row['skipped_steps'] = float(skipped)
       last_row.update(timer.rates(step, config.batch_size))
       writer.write(step, last_row)
       if is_main:
-        print(format_line(step, total, last_row), flush=True)
+        line = format_line(step, total, last_row)
+        if last_row.get('skipped_steps'):
+          line += (f" | {int(last_row['skipped_steps'])} non-finite "
+                   'update(s) skipped')
+        print(line, flush=True)
       window, window_start = [], step + 1
     if (is_ckpt or stop) and last_saved != step:
       ckpt.save(step, state, config=config, data_position=step)

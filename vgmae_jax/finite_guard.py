@@ -1,0 +1,151 @@
+"""Finite-state guard: a non-finite update is never applied, logged or saved.
+
+Device side (inside the jitted train step):
+  `nonfinite_code(loss, grads, params)` is one fused check of the loss, the
+  gradients and the updated parameters; it returns a float32 bit mask
+  (0 = all finite, +1 loss, +2 gradients, +4 parameters).
+  `keep_if_nonfinite(code, old, new)` selects `old` wherever the code is not
+  0, so the state after a bad step is the state before it (the step counter,
+  i.e. the data position, still advances: the bad batch is consumed).
+Host side (the training loop, `trainer_utils.run_steps`):
+  `Monitor` reads the per-step codes at logging/checkpoint steps (no extra
+  device sync) and, by `config.on_nonfinite`:
+    'stop': raises `FloatingPointError` at the first non-finite step (one
+      line naming the step, what went non-finite and the checkpoint to
+      resume from); nothing after the last check is saved.
+    'skip': the update is dropped and counted (`skipped_steps` in the logged
+      row); more than `config.max_nonfinite_skips` consecutive skips stops
+      the run as above.
+  Skipped steps are left out of the logged averages.
+`tree_all_finite` is the host check `checkpointing.Checkpointer.save` runs
+before every save, so keep-N never replaces a finite checkpoint with a
+broken one.
+"""
+from typing import Any, Callable, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+LOSS, GRADS, PARAMS = 1, 2, 4
+CODE_KEY = 'nonfinite'
+MODES = ('stop', 'skip')
+_NAMES = ((LOSS, 'loss'), (GRADS, 'gradients'), (PARAMS, 'parameters'))
+
+
+def _all_finite(tree: Any) -> jax.Array:
+  leaves = [jnp.isfinite(x).all() for x in jax.tree.leaves(tree)
+            if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
+  return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def nonfinite_code(loss: jax.Array, grads: Any, params: Any) -> jax.Array:
+  """float32 scalar bit mask: +1 loss, +2 grads, +4 updated params non-finite.
+
+  Args:
+    loss: the scalar loss.
+    grads: the gradient pytree.
+    params: the parameters after the update.
+  """
+  bad = [~_all_finite(loss), ~_all_finite(grads), ~_all_finite(params)]
+  weights = jnp.asarray([LOSS, GRADS, PARAMS], jnp.float32)
+  return jnp.sum(jnp.stack(bad).astype(jnp.float32) * weights)
+
+
+def keep_if_nonfinite(code: jax.Array, old: Any, new: Any) -> Any:
+  """`new` if `code` is 0, else `old` (same pytree structure), on device."""
+  ok = code == 0
+  return jax.tree.map(lambda a, b: jnp.where(ok, b, a), old, new)
+
+
+def describe(code: float) -> str:
+  """E.g. 'gradients and parameters' for code 6."""
+  names = [name for bit, name in _NAMES if int(code) & bit]
+  if len(names) > 1:
+    return ', '.join(names[:-1]) + ' and ' + names[-1]
+  return names[0] if names else 'nothing'
+
+
+def tree_all_finite(tree: Any) -> bool:
+  """True if every floating leaf of `tree` is finite (syncs to host)."""
+  return bool(jax.device_get(_all_finite(tree)))
+
+
+def count_nonfinite_leaves(tree: Any) -> tuple[int, int]:
+  """(non-finite floating leaves, floating leaves) of `tree` (host)."""
+  leaves = [x for x in jax.tree.leaves(tree)
+            if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
+  bad = sum(not np.isfinite(np.asarray(jax.device_get(x))).all()
+            for x in leaves)
+  return bad, len(leaves)
+
+
+class Monitor:
+  """Host-side bookkeeping of the per-step codes (see module docstring).
+
+  Attributes:
+    mode: 'stop' or 'skip'.
+    max_consecutive: the longest run of skipped steps tolerated ('skip').
+    skipped: total skipped steps so far (this process).
+    consecutive: length of the current run of skipped steps.
+  """
+
+  def __init__(self, mode: str = 'stop', max_consecutive: int = 10):
+    if mode not in MODES:
+      raise ValueError(f"config.on_nonfinite must be one of {MODES}, got "
+                       f'{mode!r}')
+    if max_consecutive < 0:
+      raise ValueError('config.max_nonfinite_skips must be >= 0, got '
+                       f'{max_consecutive}')
+    self.mode = mode
+    self.max_consecutive = int(max_consecutive)
+    self.skipped = 0
+    self.consecutive = 0
+
+  @classmethod
+  def from_config(cls, config: Any) -> 'Monitor':
+    """From `config.on_nonfinite` / `config.max_nonfinite_skips` (defaults
+    'stop' / 10 for configs without them, e.g. older readout configs)."""
+    return cls(str(config.get('on_nonfinite', 'stop')),
+               int(config.get('max_nonfinite_skips', 10)))
+
+  def observe(self, rows: Sequence[Mapping[str, Any]], first_step: int,
+              resume_hint: Callable[[], str]) -> list[Mapping[str, Any]]:
+    """Checks rows[i] (the metrics of step first_step + i).
+
+    Args:
+      rows: host metric dicts with the CODE_KEY entry.
+      first_step: the step of rows[0] (1-based, the state after it).
+      resume_hint: called only on failure (it may wait for pending saves),
+        e.g. -> 'the last good checkpoint is step 10 in DIR'.
+
+    Returns:
+      The rows of applied (finite) steps.
+
+    Raises:
+      FloatingPointError: one line; 'stop' at the first non-finite step,
+        'skip' when the consecutive-skip limit is passed.
+    """
+    kept = []
+    for i, row in enumerate(rows):
+      code = float(row[CODE_KEY])
+      if code == 0:
+        self.consecutive = 0
+        kept.append(row)
+        continue
+      step = first_step + i
+      what = describe(code)
+      if self.mode == 'stop':
+        raise FloatingPointError(
+            f"Non-finite {what} at step {step} (config.on_nonfinite='stop'): "
+            f'the update was not applied and nothing after it was saved; '
+            f'{resume_hint()} (lower config.lr or raise config.warmup_steps).')
+      self.skipped += 1
+      self.consecutive += 1
+      if self.consecutive > self.max_consecutive:
+        raise FloatingPointError(
+            f'Non-finite {what} at step {step}: {self.consecutive} '
+            f'consecutive updates skipped (config.max_nonfinite_skips='
+            f'{self.max_consecutive}): stopping; {resume_hint()} (lower '
+            f'config.lr or raise config.warmup_steps).')
+    return kept
