@@ -286,4 +286,11 @@ def test_train_and_evaluate_synthetic(tmp_path):
   for name in ('final_metrics.json', 'training_curve.png', 'reconstruction.png',
                'config.json'):
     assert os.path.exists(os.path.join(workdir, name)), name
+  final = json.load(open(os.path.join(workdir, 'final_metrics.json')))
+  assert 'track_eval/error' not in final, final.get('track_eval/error')
+  for metric in ('average_jaccard', 'average_pts_within_thresh',
+                 'occlusion_accuracy'):
+    for tracker in ('zero_shot', 'zero_motion'):
+      value = final[f'track_eval/{tracker}/{metric}']
+      assert np.isfinite(value), (tracker, metric, value)
   assert os.listdir(os.path.join(workdir, 'tensorboard'))

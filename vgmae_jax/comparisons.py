@@ -29,12 +29,12 @@ import sys
 import time
 from typing import Any, Mapping, Sequence
 
-from absl import app
 from absl import flags
 from absl import logging
 import jax
 import ml_collections
 
+from vgmae_jax import cli
 from vgmae_jax import comparison_tables
 from vgmae_jax import eval_lib
 from vgmae_jax import evaluate
@@ -411,8 +411,7 @@ def write_tables(workdir: str, config: ml_collections.ConfigDict,
 
 
 def main(argv: Sequence[str]) -> None:
-  if len(argv) > 1:
-    raise app.UsageError(f'Unexpected arguments: {argv[1:]}')
+  del argv  # cli.run rejects extra arguments
   from configs import comparisons  # pylint: disable=g-import-not-at-top
   config = flags.FLAGS.config
   if config is None:
@@ -432,17 +431,12 @@ def main(argv: Sequence[str]) -> None:
 
 def _define_flags():
   """CLI flags (only when run as a script; shared names are reused)."""
-  from ml_collections import config_flags  # pylint: disable=g-import-not-at-top
-  if 'config' not in flags.FLAGS:
-    config_flags.DEFINE_config_file(
-        'config', None, 'configs/comparisons.py[:quick] (default: built in).',
-        lock_config=True)
-  if 'workdir' not in flags.FLAGS:
-    flags.DEFINE_string('workdir', None, 'Output directory.')
+  cli.define_config_and_workdir(
+      'configs/comparisons.py[:quick] (default: built in).',
+      'Output directory.', config_required=False)
   flags.DEFINE_bool('quick', False, 'Tiny smoke-test scale (tests).')
-  flags.mark_flags_as_required(['workdir'])
 
 
 if __name__ == '__main__':
   _define_flags()
-  app.run(main)
+  cli.run(main)

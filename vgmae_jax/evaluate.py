@@ -24,15 +24,14 @@ import json
 import os
 from typing import Any, Mapping
 
-from absl import app
 from absl import flags
 from absl import logging
 import flax
 import jax
 import ml_collections
-from ml_collections import config_flags
 import numpy as np
 
+from vgmae_jax import cli
 from vgmae_jax import eval_lib
 from vgmae_jax import evals
 from vgmae_jax import models
@@ -40,18 +39,43 @@ from vgmae_jax import models
 # Re-exported for the trainer and notebooks.
 run_zero_shot_eval = eval_lib.run_zero_shot_eval
 
-_FLAGS = {}
+_DATASET_PATHS = {'davis': ('davis_path', 'TAP-Vid DAVIS pickle'),
+                  'kinetics': ('kinetics_path', 'TAP-Vid Kinetics shards'),
+                  'kubric': ('kubric_data_dir', 'tfds data_dir (MOVi-E)')}
 
 
 def define_flags() -> None:
   """Defines --config and --workdir (only when run as the CLI, so importing
   this module next to another absl program, e.g. vgmae_jax.main, is safe)."""
-  if not _FLAGS:
-    _FLAGS['config'] = config_flags.DEFINE_config_file(
-        'config', None, 'Evaluation config (configs/eval_tapvid.py).',
-        lock_config=True)
-    _FLAGS['workdir'] = flags.DEFINE_string('workdir', None,
-                                            'Output directory.')
+  cli.define_config_and_workdir(
+      'Evaluation config (configs/eval_tapvid.py).', 'Output directory.')
+
+
+def check_config(config: ml_collections.ConfigDict) -> None:
+  """Usage errors found before any model is loaded or compiled.
+
+  Raises:
+    cli.UsageError: naming the flag (`--config.<field>`): an unknown
+      dataset/protocol, a missing dataset path, checkpoint or readout
+      checkpoint.
+  """
+  datasets = ('synthetic', *_DATASET_PATHS)
+  if config.dataset not in datasets:
+    raise cli.UsageError(f'--config.dataset: expected one of {datasets}, '
+                         f'got {config.dataset!r}')
+  if config.dataset in _DATASET_PATHS:
+    field, what = _DATASET_PATHS[config.dataset]
+    cli.require_path(f'config.{field}', config[field], what)
+  names = [n.strip() for n in config.trackers.split(',') if n.strip()]
+  if not names:
+    raise cli.UsageError('--config.trackers: empty (e.g. zero_shot,'
+                         'zero_motion)')
+  if 'zero_shot' in names:
+    cli.require_path('config.checkpoint', config.checkpoint,
+                     'checkpoint (workdir, checkpoint dir or .npz)')
+  if 'readout' in names:
+    cli.require_path('config.readout_checkpoint', config.readout_checkpoint,
+                     'readout_train workdir or checkpoint dir')
 
 
 # ------------------------------------------------------------------ outputs
@@ -371,13 +395,16 @@ def evaluate(config, workdir: str) -> dict:
 
 
 def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError('Too many command-line arguments.')
+  del argv  # cli.run rejects extra arguments
+  config, workdir = flags.FLAGS.config, flags.FLAGS.workdir
+  check_config(config)
   logging.info('JAX devices: %s', jax.devices())
-  evaluate(_FLAGS['config'].value, _FLAGS['workdir'].value)
+  evaluation = evaluate(config, workdir)
+  print(f"outputs in {os.path.abspath(evaluation['outdir'])}: metrics.json, "
+        'metrics_<tracker>.csv, summary.txt, predictions/, overlays/',
+        flush=True)
 
 
 if __name__ == '__main__':
   define_flags()
-  flags.mark_flags_as_required(['config', 'workdir'])
-  app.run(main)
+  cli.run(main)

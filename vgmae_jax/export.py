@@ -13,8 +13,9 @@ are small and load on any device count.
 import json
 import os
 
-from absl import app
 from absl import flags
+
+from vgmae_jax import cli
 
 
 def export_checkpoint(checkpoint: str, out: str, *, step: int = -1) -> str:
@@ -41,8 +42,12 @@ def export_checkpoint(checkpoint: str, out: str, *, step: int = -1) -> str:
 
 
 def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f'Unexpected arguments: {argv[1:]}')
+  del argv  # cli.run rejects extra arguments
+  cli.require_path('checkpoint', flags.FLAGS.checkpoint,
+                   'training workdir, checkpoint directory or .npz')
+  out_dir = os.path.dirname(os.path.abspath(flags.FLAGS.out))
+  if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+    raise cli.UsageError(f'--out: {out_dir!r} is not a directory')
   path = export_checkpoint(flags.FLAGS.checkpoint, flags.FLAGS.out,
                            step=flags.FLAGS.step)
   print(f'wrote {path} ({os.path.getsize(path) / 2**20:.1f} MiB) and '
@@ -55,4 +60,4 @@ if __name__ == '__main__':
   flags.DEFINE_string('out', None, 'output .npz path')
   flags.DEFINE_integer('step', -1, 'checkpoint step (-1 = newest)')
   flags.mark_flags_as_required(['checkpoint', 'out'])
-  app.run(main)
+  cli.run(main)

@@ -3,22 +3,30 @@ r"""Entry point: `python -m vgmae_jax.main --config=configs/pretrain.py:tiny
 
 Kept short on purpose (flax examples): parse flags, start the multi-process
 runtime when the environment is a multi-host job, log the device layout and
-call `train.train_and_evaluate`. Multi-host: `--multihost=auto` (default)
+call `train.train_and_evaluate`; a finished workdir is not rewritten (one
+line says so, exit 0) and `--eval_only` reruns only the post-training
+tracking evaluation on its newest checkpoint (`vgmae_jax.run_status`). Bad
+input is one line on stderr (`vgmae_jax.cli`; `--verbose` for tracebacks).
+Multi-host: `--multihost=auto` (default)
 calls `jax.distributed.initialize()` (which reads SLURM, Open MPI, TPU-VM and
 JAX_COORDINATOR_ADDRESS settings itself) when one of those environments says
 there is more than one process; `--multihost=true|false` forces it.
 """
-from absl import app
 from absl import flags
 from absl import logging
 import jax
 from ml_collections import config_flags
 
+from vgmae_jax import cli
+from vgmae_jax import run_status
 from vgmae_jax import sharding
 from vgmae_jax import train
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string('workdir', None, 'Run directory (checkpoints, metrics).')
+flags.DEFINE_bool('eval_only', False,
+                  'Only (re)run the post-training tracking evaluation on the '
+                  "workdir's newest checkpoint.")
 flags.DEFINE_enum('multihost', 'auto', ['auto', 'true', 'false'],
                   'Call jax.distributed.initialize() (auto: if the env shows '
                   'a multi-process job).')
@@ -29,8 +37,7 @@ flags.mark_flags_as_required(['config', 'workdir'])
 
 
 def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f'Unexpected arguments: {argv[1:]}')
+  del argv  # cli.run rejects extra arguments
   if FLAGS.multihost == 'true' or (FLAGS.multihost == 'auto'
                                    and sharding.multihost_from_env()):
     jax.distributed.initialize()
@@ -43,9 +50,17 @@ def main(argv):
                jax.process_index(), jax.process_count(),
                jax.local_device_count(), jax.device_count(),
                jax.devices()[0].platform)
-  train.train_and_evaluate(FLAGS.config, FLAGS.workdir)
+  if FLAGS.eval_only:
+    run_status.evaluate_only(FLAGS.config, FLAGS.workdir)
+  elif run_status.is_finished(FLAGS.config, FLAGS.workdir):
+    print(run_status.finished_line(FLAGS.workdir), flush=True)
+    return
+  else:
+    train.train_and_evaluate(FLAGS.config, FLAGS.workdir)
+  if jax.process_index() == 0:
+    print(run_status.outputs_line(FLAGS.workdir), flush=True)
 
 
 if __name__ == '__main__':
   jax.config.config_with_absl()
-  app.run(main)
+  cli.run(main)

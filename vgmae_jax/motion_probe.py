@@ -15,12 +15,12 @@ coordinates (docs/DESIGN.md).
 """
 from typing import Any
 
-from absl import app
 from absl import flags
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vgmae_jax import cli
 from vgmae_jax import losses
 from vgmae_jax import render
 
@@ -147,7 +147,11 @@ FLAGS = flags.FLAGS
 
 
 def main(argv):
-  del argv
+  del argv  # cli.run rejects extra arguments
+  cli.require_path('checkpoint', FLAGS.checkpoint,
+                   'training workdir, checkpoint directory or .npz')
+  if FLAGS.num_clips < 1:
+    raise cli.UsageError(f'--num_clips: expected >= 1, got {FLAGS.num_clips}')
   from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
   config, model, params = eval_lib.load_model(FLAGS.checkpoint)
   for ratio, r in probe(model, params, config, num_clips=FLAGS.num_clips,
@@ -166,4 +170,4 @@ if __name__ == '__main__':
   flags.DEFINE_integer('frame_stride', None, 'clip frame stride (default: '
                        "the checkpoint's data.frame_stride)")
   flags.mark_flag_as_required('checkpoint')
-  app.run(main)
+  cli.run(main)

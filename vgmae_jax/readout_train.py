@@ -32,18 +32,17 @@ import json
 import os
 from typing import Any, Callable, Mapping, Sequence
 
-from absl import app
 from absl import flags
 from absl import logging
 import flax
 import jax
 import jax.numpy as jnp
 import ml_collections
-from ml_collections import config_flags
 import numpy as np
 import optax
 
 from vgmae_jax import checkpointing
+from vgmae_jax import cli
 from vgmae_jax import eval_lib
 from vgmae_jax import metric_writers
 from vgmae_jax import readout_predict
@@ -425,24 +424,35 @@ def sweep_lrs(config: ml_collections.ConfigDict, workdir: str,
   return summary
 
 
+def check_config(config: ml_collections.ConfigDict) -> None:
+  """Usage errors found before anything is built: missing input paths.
+
+  Raises:
+    cli.UsageError: naming `--config.init_from` or
+      `--config.data.kubric_data_dir`.
+  """
+  if config.init_from:
+    cli.require_path('config.init_from', config.init_from,
+                     'pretraining checkpoint (workdir, checkpoint dir or '
+                     '.npz)')
+  if config.data.dataset == 'kubric':
+    cli.require_path('config.data.kubric_data_dir',
+                     config.data.kubric_data_dir, 'tfds data_dir (MOVi-E)')
+
+
 def _define_flags():
   """CLI flags, defined only when run as a script (importing this module
   next to another entry point never clashes; shared names are reused)."""
-  if 'config' not in flags.FLAGS:
-    config_flags.DEFINE_config_file(
-        'config', None, 'Readout config (configs/readout.py).',
-        lock_config=True)
-  if 'workdir' not in flags.FLAGS:
-    flags.DEFINE_string('workdir', None, 'Run directory.')
+  cli.define_config_and_workdir('Readout config (configs/readout.py).',
+                                'Run directory.')
   flags.DEFINE_bool('sweep', False,
                     'Run config.sweep_lrs and report the best.')
-  flags.mark_flags_as_required(['config', 'workdir'])
 
 
 def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f'Unexpected arguments: {argv[1:]}')
+  del argv  # cli.run rejects extra arguments
   config, workdir = flags.FLAGS.config, flags.FLAGS.workdir
+  check_config(config)
   if flags.FLAGS.sweep:
     sweep_lrs(config, workdir, tuple(config.sweep_lrs))
   else:
@@ -452,4 +462,4 @@ def main(argv):
 
 if __name__ == '__main__':
   _define_flags()
-  app.run(main)
+  cli.run(main)

@@ -30,6 +30,7 @@ from vgmae_jax import finite_guard
 from vgmae_jax import losses
 from vgmae_jax import metric_writers
 from vgmae_jax import models
+from vgmae_jax import run_status
 from vgmae_jax import sharding
 from vgmae_jax import trainer_utils
 
@@ -320,42 +321,6 @@ def _cached_components(model_name, model_config, optimizer_items, mesh):
   return model, tx, lr_fn, train_fn, eval_fn
 
 
-def run_post_training_eval(config: ml_collections.ConfigDict, workdir: str,
-                           state: TrainState) -> dict[str, Any] | None:
-  """Optional zero-shot tracking eval after pretraining (the hook).
-
-  If `config.track_eval.enabled`, calls `evaluate_after_training(config,
-  workdir, params)` from `vgmae_jax.eval_lib` (the library behind
-  `python -m vgmae_jax.evaluate`; imported lazily, and not the CLI module,
-  whose absl flags would clash with main's). Skips with a log line when the
-  module or function is not there. An exception inside the eval is logged
-  and reported as {'track_eval/error': message}: the pretraining results
-  are already on disk and must not be lost to it.
-
-  Returns:
-    The dict it returns (merged into final_metrics.json), or None.
-  """
-  if not config.track_eval.enabled:
-    logging.info('Zero-shot tracking eval disabled (track_eval.enabled).')
-    return None
-  try:
-    from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
-  except ImportError as e:
-    logging.info('Skipping zero-shot tracking eval: vgmae_jax.eval_lib is '
-                 'not available (%s).', e)
-    return None
-  fn = getattr(eval_lib, 'evaluate_after_training', None)
-  if fn is None:
-    logging.info('Skipping zero-shot tracking eval: vgmae_jax.eval_lib has '
-                 'no evaluate_after_training(config, workdir, params).')
-    return None
-  try:
-    return fn(config, workdir, state.params)
-  except Exception as e:  # pylint: disable=broad-except
-    logging.exception('Zero-shot tracking eval failed.')
-    return {'track_eval/error': f'{type(e).__name__}: {e}'}
-
-
 def _restore_or_initialize(config, mesh, model, tx, ckpt):
   """Resume order: workdir checkpoint, then config.init_from, then scratch.
 
@@ -398,9 +363,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   Returns:
     The final (or last saved) TrainState.
 
+  A finished workdir (`run_status.is_finished`) is not rewritten: the
+  restored state is returned.
+
   Raises:
-    FloatingPointError: a non-finite loss; the newest checkpoint is the
-      last finite one (a non-finite state is never saved).
+    FloatingPointError: a non-finite step (`finite_guard`); the newest
+      checkpoint is the last finite one (a non-finite state is never saved).
+    run_status.TrackEvalError: the post-training tracking eval failed; the
+      training outputs and checkpoint are written first.
   """
   watcher = preemption or checkpointing.PreemptionWatcher()
   try:
@@ -425,6 +395,10 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher):
   ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
                                     keep=config.keep_checkpoints)
   state, start, how = _restore_or_initialize(config, mesh, model, tx, ckpt)
+  if start >= config.total_steps and run_status.is_finished(config, workdir):
+    logging.info('%s', run_status.finished_line(workdir))
+    ckpt.close()
+    return state  # finished: final_metrics.json etc. are not rewritten
   logging.info('Train state %s (%d params).', how, sum(
       x.size for x in jax.tree.leaves(state.params)))
   writer = metric_writers.MetricWriter(workdir, enabled=is_main)
@@ -478,7 +452,13 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher):
   if is_main:
     trainer_utils.write_json(os.path.join(workdir, 'final_metrics.json'),
                              final)
-  tracking = run_post_training_eval(config, workdir, state)
+  try:
+    tracking, tracking_error = run_status.run_post_training_eval(
+        config, workdir, state), None
+  except run_status.TrackEvalError as e:
+    cause = e.__cause__
+    tracking = {'track_eval/error': f'{type(cause).__name__}: {cause}'}
+    tracking_error = e
   if is_main:
     if tracking:
       final.update({k if '/' in k else f'track/{k}': v
@@ -494,4 +474,6 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher):
     except Exception:  # pylint: disable=broad-except
       logging.exception('Could not draw reconstruction.png.')
   writer.close()
+  if tracking_error is not None:
+    raise tracking_error
   return state

@@ -31,6 +31,9 @@ published number comes from. Conventions, stated once:
 * Every metric is a ratio of counts pooled over all evaluated (point, frame)
   pairs of one video (or of one track with `get_trackwise_metrics=True`).
   Division by zero is not guarded: 0/0 is NaN, exactly as in the reference.
+  In particular zero query points (n = 0) give NaN for every metric (no
+  error, no warning: the library contract); the command-line tools reject an
+  empty query list before they get here.
 """
 
 from typing import Dict, Mapping, Optional, Sequence

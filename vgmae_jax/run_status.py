@@ -1,0 +1,156 @@
+"""Where a pretraining workdir stands: finished runs, eval-only reruns.
+
+A workdir is *finished* when `final_metrics.json` holds the training keys
+(`step` = config.total_steps and `wall_time_s`). `vgmae_jax.main` then says
+so in one line and exits 0 instead of rewriting it; `--eval_only` reruns
+only the post-training tracking evaluation (`run_post_training_eval`, the
+trainer's hook)
+on the newest checkpoint and merges its metrics into final_metrics.json.
+A failing tracking evaluation raises `TrackEvalError` (after the training
+outputs are written), so the job exits non-zero with a line saying how to
+rerun only the evaluation.
+"""
+import json
+import os
+from typing import Any
+
+from absl import logging
+import jax
+import ml_collections
+
+FINAL = 'final_metrics.json'
+_OUTPUTS = ('final_metrics.json', 'metrics.jsonl', 'checkpoints',
+            'track_eval', 'training_curve.png', 'reconstruction.png',
+            'tensorboard')
+
+
+class TrackEvalError(RuntimeError):
+  """The post-training tracking evaluation failed (training is saved)."""
+
+
+def read_final(workdir: str) -> dict[str, Any] | None:
+  """final_metrics.json as a dict, or None if absent or unreadable."""
+  path = os.path.join(workdir, FINAL)
+  try:
+    with open(path) as f:
+      return json.load(f)
+  except (OSError, ValueError):
+    return None
+
+
+def is_finished(config: ml_collections.ConfigDict, workdir: str) -> bool:
+  """True if the training run in `workdir` reached config.total_steps."""
+  final = read_final(workdir)
+  return bool(final) and 'wall_time_s' in final and int(
+      final.get('step', -1)) >= int(config.total_steps)
+
+
+def finished_line(workdir: str) -> str:
+  """The one line printed for a finished workdir."""
+  final = read_final(workdir) or {}
+  line = (f"{workdir} is finished (step {final.get('step')}); nothing "
+          f'rewritten. Results: {os.path.join(workdir, FINAL)}. Pass '
+          '--eval_only to rerun the tracking evaluation, or use a new '
+          '--workdir.')
+  if 'track_eval/error' in final:
+    line += f" Its tracking evaluation failed: {final['track_eval/error']}."
+  return line
+
+
+def outputs_line(workdir: str) -> str:
+  """'outputs in DIR: a, b, c' for the outputs that exist."""
+  present = [name + ('/' if os.path.isdir(os.path.join(workdir, name))
+                     else '')
+             for name in _OUTPUTS
+             if os.path.exists(os.path.join(workdir, name))]
+  return f"outputs in {os.path.abspath(workdir)}: {', '.join(present)}"
+
+
+def eval_failed_message(error: BaseException, workdir: str,
+                        step: int) -> str:
+  """The one line for a failed post-training tracking evaluation."""
+  return (f'zero-shot tracking evaluation failed ({type(error).__name__}: '
+          f'{error}); training is complete and its checkpoint (step {step} '
+          f"in {os.path.join(workdir, 'checkpoints')}) is intact; rerun only "
+          'the evaluation with the same command plus --eval_only.')
+
+
+def run_post_training_eval(config: ml_collections.ConfigDict, workdir: str,
+                           state: Any) -> dict[str, Any] | None:
+  """Optional zero-shot tracking eval after pretraining (the hook).
+
+  If `config.track_eval.enabled`, calls `evaluate_after_training(config,
+  workdir, params)` from `vgmae_jax.eval_lib` (the library behind
+  `python -m vgmae_jax.evaluate`; imported lazily, and not the CLI module,
+  whose absl flags would clash with main's). Skips with a log line when the
+  module or function is not there.
+
+  Returns:
+    The dict it returns (merged into final_metrics.json), or None.
+
+  Raises:
+    TrackEvalError: the eval failed (the caller writes the
+      training results first, then lets the job fail).
+  """
+  if not config.track_eval.enabled:
+    logging.info('Zero-shot tracking eval disabled (track_eval.enabled).')
+    return None
+  try:
+    from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
+  except ImportError as e:
+    logging.info('Skipping zero-shot tracking eval: vgmae_jax.eval_lib is '
+                 'not available (%s).', e)
+    return None
+  fn = getattr(eval_lib, 'evaluate_after_training', None)
+  if fn is None:
+    logging.info('Skipping zero-shot tracking eval: vgmae_jax.eval_lib has '
+                 'no evaluate_after_training(config, workdir, params).')
+    return None
+  try:
+    return fn(config, workdir, state.params)
+  except Exception as e:  # pylint: disable=broad-except
+    logging.exception('Zero-shot tracking eval failed.')
+    raise TrackEvalError(eval_failed_message(
+        e, workdir, int(jax.device_get(state.step)))) from e
+
+
+def evaluate_only(config: ml_collections.ConfigDict,
+                  workdir: str) -> dict[str, Any] | None:
+  """Reruns the post-training tracking eval on the newest checkpoint.
+
+  Args:
+    config: the run's pretraining config.
+    workdir: the training workdir (with checkpoints/).
+
+  Returns:
+    The tracking metrics (also merged into final_metrics.json), or None.
+
+  Raises:
+    ValueError: no checkpoint in `workdir`.
+    TrackEvalError: the evaluation failed.
+  """
+  # pylint: disable=g-import-not-at-top
+  from vgmae_jax import checkpointing
+  from vgmae_jax import sharding
+  from vgmae_jax import train
+  from vgmae_jax import trainer_utils
+  # pylint: enable=g-import-not-at-top
+  directory = os.path.join(workdir, 'checkpoints')
+  if not os.path.isdir(directory):
+    raise ValueError(f'--workdir: no checkpoints/ in {workdir!r} to '
+                     'evaluate (train first)')
+  with checkpointing.Checkpointer(directory, read_only=True) as ckpt:
+    step = ckpt.latest_step()
+    if step is None:
+      raise ValueError(f'--workdir: no checkpoint in {directory!r} to '
+                       'evaluate (train first)')
+    abstract = train.abstract_train_state(config, sharding.make_mesh())
+    state, _ = ckpt.restore(abstract, step)
+  tracking = run_post_training_eval(config, workdir, state)
+  if tracking and jax.process_index() == 0:
+    final = read_final(workdir) or {'step': step}
+    final = {k: v for k, v in final.items()
+             if not k.startswith('track_eval/')}
+    final.update(tracking)
+    trainer_utils.write_json(os.path.join(workdir, FINAL), final)
+  return tracking
