@@ -6,6 +6,10 @@ r"""Zero-shot tracking of points in a user's video file.
       --pretrain_config=configs/pretrain.py:tiny --video=in.mp4 \
       --points=points.csv --out=/tmp/tracks
 
+Bad input (a missing, corrupt or non-video file, queries outside the video,
+an empty points file) is one line naming the flag, before the model loads;
+`--clip_queries` clips outside queries with a warning instead.
+
 Queries: `--grid=N` puts N x N points on cell centres of frame `--grid_frame`;
 `--points=file.csv` has a header naming the columns `t,x,y` (any order;
 t a frame index, x, y raster pixels of the input video, pixel centres at
@@ -32,12 +36,13 @@ import collections
 import csv
 import os
 from typing import Any
+import warnings
 
-from absl import app
 from absl import flags
 from absl import logging
 import numpy as np
 
+from vgmae_jax import cli
 from vgmae_jax import eval_lib
 from vgmae_jax.models import vgmae
 from vgmae_jax.tracking import windows
@@ -60,6 +65,9 @@ _OVERLAY = flags.DEFINE_enum('overlay', 'mp4', ['mp4', 'gif', 'none'],
 _TOP_K = flags.DEFINE_integer('top_k', 8, 'Anchors per query.')
 _TAU_VIS = flags.DEFINE_float('tau_vis', 0.5, 'Visibility threshold.')
 _BETA = flags.DEFINE_float('beta', 0.3, 'Anchor blend.')
+_CLIP_QUERIES = flags.DEFINE_bool(
+    'clip_queries', False, 'Clip query points outside the video into it '
+    '(with a warning) instead of stopping with an error.')
 _FLOW_SOURCE = flags.DEFINE_enum('flow_source', 'render',
                                  ['render', 'weights'], 'Flow evaluation.')
 
@@ -151,6 +159,77 @@ def grid_queries(num: int, height: int, width: int,
                   -1).astype(np.float32)
 
 
+def probe_video(path: str, max_frames: int = -1,
+                flag: str = 'video') -> tuple[int, int, int]:
+  """(num_frames, height, width) of a video file, or a one-line UsageError.
+
+  Runs before anything else in the CLI (no model, no JAX backend), so a
+  missing, corrupt or non-video file costs nothing and prints no ffmpeg
+  output.
+  """
+  import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
+  cli.require_file(flag, path, 'video file')
+  try:
+    reader = imageio_ffmpeg.read_frames(path)
+    meta = next(reader)
+    reader.close()
+    width, height = meta['source_size']
+    count, _ = imageio_ffmpeg.count_frames_and_secs(path)
+  except (RuntimeError, OSError, StopIteration, KeyError, ValueError,
+          TypeError):
+    raise cli.UsageError(
+        f'--{flag}: {path!r} is not a video ffmpeg can decode') from None
+  if max_frames >= 0:
+    count = min(count, max_frames)
+  if count < 1:
+    raise cli.UsageError(f'--{flag}: {path!r} has no frames')
+  return int(count), int(height), int(width)
+
+
+def check_queries(query_points: np.ndarray, num_frames: int, height: int,
+                  width: int, *, clip: bool = False,
+                  name: str = 'query_points') -> np.ndarray:
+  """Queries [Q, 3] (t, y, x) that lie in the video, or a ValueError.
+
+  Inside means round(t) in [0, num_frames - 1], x in [0, width] and y in
+  [0, height] (raster pixels of the input video, pixel edges included).
+
+  Args:
+    query_points: [Q, 3] (t, y, x); Q must be >= 1.
+    num_frames, height, width: the video's size.
+    clip: clip outside queries into the video (with a warning) instead.
+    name: the argument (or flag) named in errors.
+
+  Returns:
+    float32 [Q, 3], clipped if `clip`.
+  """
+  query_points = np.asarray(query_points, np.float32).reshape(-1, 3)
+  if not len(query_points):
+    raise ValueError(f'{name}: no query points (expected [Q, 3] (t, y, x) '
+                     'with Q >= 1)')
+  low = np.asarray([0, 0, 0], np.float32)
+  high = np.asarray([num_frames - 1, height, width], np.float32)
+  t = np.round(query_points[:, 0])
+  bad = ((t < 0) | (t > num_frames - 1)
+         | np.any(query_points[:, 1:] < 0, -1)
+         | (query_points[:, 1] > height) | (query_points[:, 2] > width)
+         | ~np.all(np.isfinite(query_points), -1))
+  if bad.any():
+    first = int(np.flatnonzero(bad)[0])
+    q = query_points[first]
+    what = (f'{int(bad.sum())} of {len(query_points)} queries lie outside '
+            f'the {width}x{height} video with {num_frames} frames (first: '
+            f'#{first} t={q[0]:g}, x={q[2]:g}, y={q[1]:g}; valid: t in '
+            f'[0, {num_frames - 1}], x in [0, {width}], y in [0, {height}])')
+    if not clip:
+      raise ValueError(f'{name}: {what}; pass --clip_queries (clip=True) to '
+                       'clip them into the video')
+    logging.warning('%s: %s; clipped into the video (--clip_queries).',
+                    name, what)
+    query_points = np.clip(np.nan_to_num(query_points), low, high)
+  return query_points
+
+
 def read_points_csv(path: str) -> np.ndarray:
   """Queries [Q, 3] (t, y, x) from a CSV with a 't,x,y' header."""
   with open(path, newline='') as f:
@@ -213,7 +292,8 @@ def write_overlay(path: str, frames: VideoFrames, tracks: np.ndarray,
 def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
                model_config: Any, out: str, *, grid: int = 10,
                grid_frame: int = 0, max_frames: int = -1,
-               overlay: str = 'mp4', **tracker_kwargs) -> dict[str, Any]:
+               overlay: str = 'mp4', clip_queries: bool = False,
+               **tracker_kwargs) -> dict[str, Any]:
   """Tracks queries (or a grid) through a video file and writes the outputs.
 
   Args:
@@ -226,6 +306,8 @@ def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
     grid, grid_frame: grid queries when `query_points` is None.
     max_frames: track only the first frames (-1 = all).
     overlay: 'mp4', 'gif' or 'none'.
+    clip_queries: clip queries outside the video (with a warning) instead
+      of raising ValueError (`check_queries`).
     **tracker_kwargs: top_k, tau_vis, beta, flow_source.
 
   Returns:
@@ -236,7 +318,8 @@ def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
   height, width = frames.source_height, frames.source_width
   if query_points is None:
     query_points = grid_queries(grid, height, width, grid_frame)
-  query_points = np.asarray(query_points, np.float32).reshape(-1, 3)
+  query_points = check_queries(query_points, len(frames), height, width,
+                               clip=clip_queries)
   to_model = np.asarray([1.0, camera.height / height, camera.width / width],
                         np.float32)
   tracks, occluded = windows.track_long_video(
@@ -256,22 +339,51 @@ def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
 
 
 def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError('Too many command-line arguments.')
+  del argv  # cli.run rejects extra arguments
+  # ffmpeg runs as a subprocess (fork + exec at once), which JAX's at-fork
+  # warning cannot tell from a bare fork.
+  warnings.filterwarnings('ignore', message=r'os\.fork\(\) was called',
+                          category=RuntimeWarning)
+  # Every input is checked before the model is loaded (or JAX started).
+  cli.require_path('checkpoint', _CHECKPOINT.value,
+                   'checkpoint (workdir, checkpoint dir or .npz)')
+  if _PRETRAIN_CONFIG.value:
+    cli.require_file('pretrain_config', _PRETRAIN_CONFIG.value.split(':')[0],
+                     'config file')
+  num_frames, height, width = probe_video(_VIDEO.value, _MAX_FRAMES.value)
+  if _POINTS.value:
+    cli.require_file('points', _POINTS.value, 'CSV file')
+    queries, flag = read_points_csv(_POINTS.value), 'points'
+    if not len(queries):
+      raise cli.UsageError(f'--points: {_POINTS.value!r} has a header but '
+                           'no query rows (expected lines t,x,y)')
+  else:
+    queries, flag = None, 'grid_frame'
+    if _GRID.value < 1:
+      raise cli.UsageError(f'--grid: expected >= 1, got {_GRID.value}')
+  try:
+    queries = check_queries(
+        grid_queries(_GRID.value, height, width, _GRID_FRAME.value)
+        if queries is None else queries, num_frames, height, width,
+        clip=_CLIP_QUERIES.value, name=f'--{flag}')
+  except ValueError as e:
+    raise cli.UsageError(str(e)) from None
   pretrain, model, params = eval_lib.load_model(
       _CHECKPOINT.value, pretrain_config=_PRETRAIN_CONFIG.value)
   predictor = eval_lib.make_gaussian_predictor(model, params)
-  queries = read_points_csv(_POINTS.value) if _POINTS.value else None
   result = track_file(
       _VIDEO.value, queries, predictor, pretrain.model, _OUT.value,
-      grid=_GRID.value, grid_frame=_GRID_FRAME.value,
       max_frames=_MAX_FRAMES.value, overlay=_OVERLAY.value,
-      top_k=_TOP_K.value, tau_vis=_TAU_VIS.value, beta=_BETA.value,
+      clip_queries=_CLIP_QUERIES.value, top_k=_TOP_K.value,
+      tau_vis=_TAU_VIS.value, beta=_BETA.value,
       flow_source=_FLOW_SOURCE.value)
-  logging.info('Tracked %d points over %d frames -> %s',
-               *result['tracks'].shape[:2], _OUT.value)
+  print(f"tracked {result['tracks'].shape[0]} points over "
+        f"{result['tracks'].shape[1]} frames; outputs in "
+        f'{os.path.abspath(_OUT.value)}: tracks.npz, tracks.csv'
+        + ('' if _OVERLAY.value == 'none' else f', overlay.{_OVERLAY.value}'),
+        flush=True)
 
 
 if __name__ == '__main__':
   flags.mark_flags_as_required(['checkpoint', 'video', 'out'])
-  app.run(main)
+  cli.run(main)
