@@ -11,8 +11,10 @@ Variants (config argument, big_vision style):
   large  ViT-L/16 encoder, same decoder.
 
 Any field can be overridden: `--config.total_steps=200 --config.model.mask_ratio=0.9`.
-Derived quantities (steps per epoch, mask counts, per-device batch) are computed
-in code, never here.
+Derived quantities (mask counts, per-device batch) are computed in code, never
+here. Training length is `config.total_steps`; nothing converts epochs to steps
+(the paper's 90 epochs of Kinetics-400, ~240k clips, at batch 128 are ~170k steps; set
+`--config.total_steps` to match a dataset).
 """
 import ml_collections
 
@@ -42,6 +44,7 @@ def get_config(arg=None):
   model.causal_decoder = False         # authors' code: True
   model.delta_mean = True              # Table 3 ablation switches
   model.delta_color = True
+  model.color_delta_form = 'authors'   # 'authors': logit_0 + d_t | 'paper': cumulative
   model.mean_bound = 5.0               # mean = mean_bound * tanh (x, y)
   model.mean_bound_z = 5.0             # same for z (depth = camera_tz + z)
   model.mean_init = 'none'             # 'none' | 'grid' (start tiling the view)

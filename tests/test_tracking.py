@@ -208,13 +208,18 @@ def test_all_anchors_and_zero_threshold_is_pure_flow_advection():
     for t in range(t0, 0, -1):
       expected[q, t - 1] = expected[q, t] + np_bilinear(flows_bwd[t],
                                                         *expected[q, t])
-  # The paper's reduction holds for any beta (the default included).
-  for source, beta in (('render', 0.0), ('weights', 0.0), ('render', 0.3)):
-    out, occluded = track(g, queries, top_k=n, tau_vis=0.0, beta=beta,
+  # The paper's reduction is the explicit mode beta = 0 ...
+  for source in ('render', 'weights'):
+    out, occluded = track(g, queries, top_k=n, tau_vis=0.0, beta=0.0,
                           flow_source=source)
     np.testing.assert_allclose(out, expected, atol=1e-3)
     inside = ((expected >= 0) & (expected <= SIZE)).all(-1)
     np.testing.assert_array_equal(occluded, ~inside)
+  # ... and k = n, tau_vis = 0 with beta != 0 is an error, not a silent
+  # beta = 0.
+  with pytest.raises(ValueError, match='pure flow-advection mode, which '
+                     'needs beta = 0; got beta = 0.3'):
+    track(g, queries, top_k=n, tau_vis=0.0, beta=0.3)
 
 
 def reference_tracker(g, queries, top_k, tau_vis, beta):

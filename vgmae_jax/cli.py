@@ -21,6 +21,7 @@ import difflib
 import importlib.util
 import os
 import sys
+import traceback
 from typing import Any, Callable, Sequence
 
 from absl import app
@@ -192,12 +193,14 @@ def _wrap(main: Callable[[list[str]], Any]) -> Callable[[list[str]], Any]:
     except (SystemExit, KeyboardInterrupt):
       raise
     except Exception as e:  # pylint: disable=broad-except
-      if flags.FLAGS['verbose'].value:
-        raise
       code = exit_code(e)
-      message = str(e) if isinstance(e, (UsageError, app.UsageError,
-                                         FloatingPointError)) else (
-                                             f'{type(e).__name__}: {e}')
+      if flags.FLAGS['verbose'].value:
+        traceback.print_exc()
+        sys.exit(code)
+      plain = (UsageError, app.UsageError, FloatingPointError,
+               FileNotFoundError)
+      message = str(e) if isinstance(e, plain) else (
+          f'{type(e).__name__}: {e}')
       if code == FAILURE_EXIT:
         message += ' (rerun with --verbose for the traceback)'
       fail(message, code)

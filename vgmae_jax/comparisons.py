@@ -416,6 +416,13 @@ def main(argv: Sequence[str]) -> None:
   config = flags.FLAGS.config
   if config is None:
     config = comparisons.get_config('quick' if flags.FLAGS.quick else None)
+  base = config.get('base_checkpoint', '')
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  if base and not any(os.path.exists(p) for p in (base,
+                                                  os.path.join(root, base))):
+    raise cli.UsageError(f'--config.base_checkpoint: no such checkpoint: '
+                         f'{base!r} (tried the working directory and the '
+                         'repository root)')
   start = time.time()
   try:
     results = run_comparisons(config, flags.FLAGS.workdir)

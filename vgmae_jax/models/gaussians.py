@@ -110,10 +110,14 @@ def grid_mean_offset(num_gaussians: int, *, mean_bound: Any,
   return offset.astype(np.float32)
 
 
+COLOR_DELTA_FORMS = ('authors', 'paper')
+
+
 def integrate(first: dict[str, jax.Array], delta_raw: jax.Array, *,
               delta_mean_bound: float, delta_mean: bool = True,
-              delta_color: bool = True) -> tuple[dict[str, jax.Array],
-                                                  jax.Array]:
+              delta_color: bool = True,
+              color_delta_form: str = 'authors'
+              ) -> tuple[dict[str, jax.Array], jax.Array]:
   """Integrates per-frame deltas into per-frame Gaussians.
 
   Args:
@@ -122,6 +126,10 @@ def integrate(first: dict[str, jax.Array], delta_raw: jax.Array, *,
     delta_mean_bound: delta-mean = delta_mean_bound * tanh(raw).
     delta_mean: integrate mean deltas (else means are static).
     delta_color: apply colour deltas (else colours are static).
+    color_delta_form: how colour deltas apply (the colour logits l_t, colour
+      = sigmoid(l_t)): 'authors' (their code): l_t = l_0 + delta_t, each
+      delta relative to frame 0; 'paper' (the paper's G_t = dG_t + G_{t-1}):
+      l_t = l_{t-1} + delta_t, cumulative like the means.
 
   Returns:
     (G, delta_means): G = {'means' [B,T,N,3], 'scales' [B,N,3],
@@ -142,8 +150,14 @@ def integrate(first: dict[str, jax.Array], delta_raw: jax.Array, *,
     delta_means = jnp.zeros_like(delta_raw[..., 0:3])
   means = jnp.concatenate(
       [mean0, mean0 + jnp.cumsum(delta_means, axis=1)], 1)
+  if color_delta_form not in COLOR_DELTA_FORMS:
+    raise ValueError(f'color_delta_form must be one of {COLOR_DELTA_FORMS}, '
+                     f'got {color_delta_form!r}')
   if delta_color:
-    logits = jnp.concatenate([logit0, logit0 + delta_raw[..., 3:6]], 1)
+    delta_logits = delta_raw[..., 3:6]
+    if color_delta_form == 'paper':
+      delta_logits = jnp.cumsum(delta_logits, axis=1)
+    logits = jnp.concatenate([logit0, logit0 + delta_logits], 1)
   else:
     logits = jnp.broadcast_to(
         logit0, (logit0.shape[0], delta_raw.shape[1] + 1) + logit0.shape[2:])

@@ -224,6 +224,8 @@ class Model(nn.Module):
     t, n = cfg.num_frames, cfg.num_gaussians
     b, k = visible.shape[:2]
     color_init = cfg.get('color_init', 'none')
+    # Older configs (release .json files) predate the field: 'authors'.
+    color_form = cfg.get('color_delta_form', 'authors')
     if keep_idx is None and (
         cfg.decoder_pos_embed or cfg.get('decoder_locality', 0.)
         or cfg.get('query_from_patches', False) or color_init != 'none'):
@@ -270,8 +272,10 @@ class Model(nn.Module):
                          "'visible' for frame 0 only")
       prior = visible_color_prior(cfg, patch_colors, keep_idx,
                                   all_frames=all_frames)
-      if all_frames:  # [B, T, n, 3]; deltas are relative to frame 0
-        raw_delta = raw_delta.at[..., 3:6].add(prior[:, 1:] - prior[:, :1])
+      if all_frames:  # [B, T, n, 3]; deltas as color_delta_form applies
+        step = (jnp.diff(prior, axis=1) if color_form == 'paper'
+                else prior[:, 1:] - prior[:, :1])
+        raw_delta = raw_delta.at[..., 3:6].add(step)
         prior = prior[:, 0]
       raw0 = raw0.at[..., 10:13].add(prior)
     first = gaussians_lib.frame0(
@@ -281,7 +285,7 @@ class Model(nn.Module):
     return gaussians_lib.integrate(
         first, raw_delta,
         delta_mean_bound=cfg.delta_mean_bound, delta_mean=cfg.delta_mean,
-        delta_color=cfg.delta_color)
+        delta_color=cfg.delta_color, color_delta_form=color_form)
 
   def __call__(self, video: jax.Array, *, train: bool,
                mask_ratio: Optional[float] = None,

@@ -274,8 +274,9 @@ def track_zero_shot(means: Array,
     top_k: number of anchor Gaussians per query, 1 <= top_k <= N.
     tau_vis: anchor-mass threshold for visibility (>= 0).
     beta: blend of the anchor proposal into flow advection, in [0, 1].
-      With top_k = N and tau_vis = 0 the update is pure flow advection
-      (beta is ignored), as the paper states.
+      top_k = N, tau_vis = 0, beta = 0 is the paper's pure flow-advection
+      mode; top_k = N and tau_vis = 0 with beta != 0 raises ValueError
+      (the paper's reduction needs beta = 0; nothing is changed silently).
     flow_source: 'render' (the paper: bilinear sample of the rendered flow
       field) or 'weights' (F(p) = sum_i w_i(p) d_i from the compositing
       weights at p: the same quantity without the dense render, see
@@ -315,12 +316,16 @@ def track_zero_shot(means: Array,
   if not isinstance(beta, jax.core.Tracer) and not 0 <= float(beta) <= 1:
     raise ValueError(f'beta must be in [0, 1], got {beta}')
   if (int(top_k) >= num_gaussians and not isinstance(tau_vis, jax.core.Tracer)
-      and float(tau_vis) == 0.0):
+      and float(tau_vis) == 0.0 and not isinstance(beta, jax.core.Tracer)
+      and float(beta) != 0.0):
     # The paper: "setting k = n and tau_vis = 0 recovers a pure flow-based
-    # update that ignores occlusions". Its update rule keeps the anchor term
-    # for beta > 0, so the stated reduction is implemented explicitly: with
-    # every Gaussian an anchor and no visibility threshold, p <- p + F(p).
-    beta = 0.0
+    # update that ignores occlusions". Under its update rule that holds only
+    # with beta = 0 (the anchor term stays otherwise), so the mode is asked
+    # for explicitly instead of silently changing beta.
+    raise ValueError(
+        f'top_k = N = {num_gaussians} with tau_vis = 0 is the pure '
+        f'flow-advection mode, which needs beta = 0; got beta = {beta} '
+        '(pass beta=0, or tau_vis > 0 / top_k < N for the anchor update)')
   if not isinstance(query_points, jax.core.Tracer):
     frames = np.round(np.asarray(query_points, np.float64)[:, 0])
     if frames.size and (frames.min() < 0 or frames.max() > num_frames - 1):
