@@ -107,8 +107,10 @@ def test_every_entry_usage_errors(args, pattern):
 
 @pytest.mark.parametrize('which,pattern', [
     ('nope', "--video: no such video file"),
-    ('corrupt', 'is not a video ffmpeg can decode'),
-    ('empty', 'has a header but no query rows'),
+    pytest.param('corrupt', 'is not a video ffmpeg can decode',
+                 marks=pytest.mark.slow),
+    pytest.param('empty', 'has a header but no query rows',
+                 marks=pytest.mark.slow),
     ('outside', '--points: 1 of 1 queries lie outside the 64x64 video with '
      '6 frames (first: #0 t=0, x=500, y=500'),
 ])
