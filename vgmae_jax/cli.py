@@ -11,7 +11,8 @@
   * exit codes: 2 for usage errors (bad flags, bad config fields, missing or
     unreadable files, bad values: `UsageError`, `ValueError`, `OSError`
     about files), 1 for failures while running (e.g. a diverged run,
-    `FloatingPointError`), 130 for Ctrl-C.
+    `FloatingPointError`, or a `ReportedError` such as a failed tracking
+    evaluation), 130 for Ctrl-C.
 Checks that name a flag (`require_file`, `require_path`) run before any
 model is built or compiled, so a mistyped path costs no compile time.
 `define_config_and_workdir` defines the `--config`/`--workdir` pair the
@@ -32,6 +33,10 @@ USAGE_EXIT, FAILURE_EXIT = 2, 1
 
 class UsageError(ValueError):
   """Bad input from the command line (exit code 2); the message is a line."""
+
+
+class ReportedError(RuntimeError):
+  """A failure whose message says all (exit code 1, no --verbose hint)."""
 
 
 def define_config_and_workdir(config_help: str, workdir_help: str, *,
@@ -198,10 +203,10 @@ def _wrap(main: Callable[[list[str]], Any]) -> Callable[[list[str]], Any]:
         traceback.print_exc()
         sys.exit(code)
       plain = (UsageError, app.UsageError, FloatingPointError,
-               FileNotFoundError)
+               FileNotFoundError, ReportedError)
       message = str(e) if isinstance(e, plain) else (
           f'{type(e).__name__}: {e}')
-      if code == FAILURE_EXIT:
+      if code == FAILURE_EXIT and not isinstance(e, plain):
         message += ' (rerun with --verbose for the traceback)'
       fail(message, code)
   return wrapped

@@ -18,13 +18,15 @@ from absl import logging
 import jax
 import ml_collections
 
+from vgmae_jax import cli
+
 FINAL = 'final_metrics.json'
 _OUTPUTS = ('final_metrics.json', 'metrics.jsonl', 'checkpoints',
             'track_eval', 'training_curve.png', 'reconstruction.png',
             'tensorboard')
 
 
-class TrackEvalError(RuntimeError):
+class TrackEvalError(cli.ReportedError):
   """The post-training tracking evaluation failed (training is saved)."""
 
 
