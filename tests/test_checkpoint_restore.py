@@ -43,6 +43,7 @@ def _assert_same(a, b):
     np.testing.assert_array_equal(la[key], lb[key], err_msg=key)
 
 
+@pytest.mark.slow
 def test_stepped_state_restores_leaf_for_leaf(tmp_path):
   config = tiny_configs.tiny_config(total_steps=10)
   mesh = sharding.make_mesh(jax.devices()[:1])
