@@ -29,12 +29,12 @@ import sys
 import time
 from typing import Any, Mapping, Sequence
 
-from absl import app
 from absl import flags
 from absl import logging
 import jax
 import ml_collections
 
+from vgmae_jax import cli
 from vgmae_jax import comparison_tables
 from vgmae_jax import config_files
 from vgmae_jax import eval_lib
@@ -412,13 +412,18 @@ def write_tables(workdir: str, config: ml_collections.ConfigDict,
 
 
 def main(argv: Sequence[str]) -> None:
-  if len(argv) > 1:
-    raise app.UsageError(f'Unexpected arguments: {argv[1:]}')
+  del argv  # cli.run rejects extra arguments
   comparisons_config = config_files.load_module('configs/comparisons.py')
   config = flags.FLAGS.config
   if config is None:
-    config = comparisons_config.get_config(
-        'quick' if flags.FLAGS.quick else None)
+    config = comparisons_config.get_config('quick' if flags.FLAGS.quick else None)
+  base = config.get('base_checkpoint', '')
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  if base and not any(os.path.exists(p) for p in (base,
+                                                  os.path.join(root, base))):
+    raise cli.UsageError(f'--config.base_checkpoint: no such checkpoint: '
+                         f'{base!r} (tried the working directory and the '
+                         'repository root)')
   start = time.time()
   try:
     results = run_comparisons(config, flags.FLAGS.workdir)
@@ -434,17 +439,12 @@ def main(argv: Sequence[str]) -> None:
 
 def _define_flags():
   """CLI flags (only when run as a script; shared names are reused)."""
-  from ml_collections import config_flags  # pylint: disable=g-import-not-at-top
-  if 'config' not in flags.FLAGS:
-    config_flags.DEFINE_config_file(
-        'config', None, 'configs/comparisons.py[:quick] (default: built in).',
-        lock_config=True)
-  if 'workdir' not in flags.FLAGS:
-    flags.DEFINE_string('workdir', None, 'Output directory.')
+  cli.define_config_and_workdir(
+      'configs/comparisons.py[:quick] (default: built in).',
+      'Output directory.', config_required=False)
   flags.DEFINE_bool('quick', False, 'Tiny smoke-test scale (tests).')
-  flags.mark_flags_as_required(['workdir'])
 
 
 if __name__ == '__main__':
   _define_flags()
-  app.run(main)
+  cli.run(main)

@@ -27,9 +27,11 @@ import optax
 
 from vgmae_jax import checkpointing
 from vgmae_jax import grad_accum
+from vgmae_jax import finite_guard
 from vgmae_jax import losses
 from vgmae_jax import metric_writers
 from vgmae_jax import models
+from vgmae_jax import run_status
 from vgmae_jax import sharding
 from vgmae_jax import trainer_utils
 from vgmae_jax import viz
@@ -42,7 +44,8 @@ class TrainState:
   """Everything that changes during training (one pytree; `tx` is static).
 
   Attributes:
-    step: int32 scalar, number of completed optimiser updates.
+    step: int32 scalar, number of batches consumed (= completed optimiser
+      updates, unless the finite guard skipped some; `finite_guard`).
     params: the model's 'params' collection.
     opt_state: the optax state of `tx`.
     rng: uint32 [2] root key of the training randomness (per-step keys are
@@ -228,7 +231,9 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array], *,
   Returns:
     (new_state, metrics): metrics are float32 scalars: 'loss', the loss
     function's metrics (e.g. 'psnr'), 'psnr_floor' (mean-colour PSNR of the
-    batch), 'lr', 'l2_grads', 'l2_params' (after the update), 'l2_updates'.
+    batch), 'lr', 'l2_grads', 'l2_params' (after the update), 'l2_updates'
+    and 'nonfinite' (`finite_guard.nonfinite_code`: 0 = the update was
+    applied; otherwise params and opt_state are those of `state`).
   """
   rngs = step_rngs(state.rng, state.step)
 
@@ -243,6 +248,10 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array], *,
       compute_loss, state.params, batch, grad_accum_steps)
   updates, opt_state = state.tx.update(grads, state.opt_state, state.params)
   params = optax.apply_updates(state.params, updates)
+  # One fused finiteness check; a non-finite update is not applied.
+  code = finite_guard.nonfinite_code(loss, grads, params)
+  params, opt_state = finite_guard.keep_if_nonfinite(
+      code, (state.params, state.opt_state), (params, opt_state))
   metrics = {
       'loss': loss,
       **metrics,
@@ -251,6 +260,7 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array], *,
       'l2_grads': optax.global_norm(grads),
       'l2_params': optax.global_norm(params),
       'l2_updates': optax.global_norm(updates),
+      finite_guard.CODE_KEY: code,
   }
   new_state = state.replace(step=state.step + 1, params=params,
                             opt_state=opt_state)
@@ -347,40 +357,6 @@ def _cached_components(model_name, model_config, optimizer_items, mesh):
   return model, tx, lr_fn, train_fn, eval_fn
 
 
-AfterTrainingFn = Callable[[ml_collections.ConfigDict, str, Any],
-                           Mapping[str, Any] | None]
-
-
-def run_post_training_eval(config: ml_collections.ConfigDict, workdir: str,
-                           state: TrainState,
-                           after_training: AfterTrainingFn | None = None
-                           ) -> dict[str, Any] | None:
-  """Optional zero-shot tracking eval after pretraining (the hook).
-
-  If `config.track_eval.enabled` and `after_training` is given, calls
-  `after_training(config, workdir, params)` (`python -m vgmae_jax.main`
-  passes `evaluate.evaluate_after_training`; the trainer never imports the
-  evaluator). An exception inside the eval is logged and reported as
-  {'track_eval/error': message}: the pretraining results are already on
-  disk and must not be lost to it.
-
-  Returns:
-    The dict it returns (merged into final_metrics.json), or None.
-  """
-  if not config.track_eval.enabled:
-    logging.info('Zero-shot tracking eval disabled (track_eval.enabled).')
-    return None
-  if after_training is None:
-    logging.info('Skipping zero-shot tracking eval: no after_training '
-                 'callback was passed to train_and_evaluate.')
-    return None
-  try:
-    return after_training(config, workdir, state.params)
-  except Exception as e:  # pylint: disable=broad-except
-    logging.exception('Zero-shot tracking eval failed.')
-    return {'track_eval/error': f'{type(e).__name__}: {e}'}
-
-
 def _restore_or_initialize(config, mesh, model, tx, ckpt):
   """Resume order: workdir checkpoint, then config.init_from, then scratch.
 
@@ -410,7 +386,7 @@ def _restore_or_initialize(config, mesh, model, tx, ckpt):
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                        stop_at_step: int | None = None,
                        preemption: Any = None,
-                       after_training: AfterTrainingFn | None = None
+                       after_training: run_status.AfterTrainingFn | None = None
                        ) -> TrainState:
   """Trains (resuming if possible), evaluates and writes the run's files.
 
@@ -430,9 +406,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   Returns:
     The final (or last saved) TrainState.
 
+  A finished workdir (`run_status.is_finished`) is not rewritten: the
+  restored state is returned.
+
   Raises:
-    FloatingPointError: a non-finite loss; the newest checkpoint is the
-      last finite one (a non-finite state is never saved).
+    FloatingPointError: a non-finite step (`finite_guard`); the newest
+      checkpoint is the last finite one (a non-finite state is never saved).
+    run_status.TrackEvalError: the post-training tracking eval failed; the
+      training outputs and checkpoint are written first.
   """
   watcher = preemption or checkpointing.PreemptionWatcher()
   try:
@@ -461,6 +442,10 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
   ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
                                     keep=config.keep_checkpoints)
   state, start, how = _restore_or_initialize(config, mesh, model, tx, ckpt)
+  if start >= config.total_steps and run_status.is_finished(config, workdir):
+    logging.info('%s', run_status.finished_line(workdir))
+    ckpt.close()
+    return state  # finished: final_metrics.json etc. are not rewritten
   logging.info('Train state %s (%d params).', how, sum(
       x.size for x in jax.tree.leaves(state.params)))
   writer = metric_writers.MetricWriter(workdir, enabled=is_main)
@@ -514,7 +499,13 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
   if is_main:
     trainer_utils.write_json(os.path.join(workdir, 'final_metrics.json'),
                              final)
-  tracking = run_post_training_eval(config, workdir, state, after_training)
+  try:
+    tracking, tracking_error = run_status.run_post_training_eval(
+        config, workdir, state, after_training), None
+  except run_status.TrackEvalError as e:
+    cause = e.__cause__
+    tracking = {'track_eval/error': f'{type(cause).__name__}: {cause}'}
+    tracking_error = e
   if is_main:
     if tracking:
       final.update({k if '/' in k else f'track/{k}': v
@@ -530,4 +521,6 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
     except Exception:  # pylint: disable=broad-except
       logging.exception('Could not draw reconstruction.png.')
   writer.close()
+  if tracking_error is not None:
+    raise tracking_error
   return state

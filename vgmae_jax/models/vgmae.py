@@ -111,6 +111,12 @@ def causal_block_mask(num_visible: int, num_frames: int,
   return attention.BlockCausalMask(jnp.asarray(groups))
 
 
+def color_delta_form(model_config: Any) -> str:
+  """'authors' | 'paper' (release .json files that predate the field:
+  'authors')."""
+  return model_config.get('color_delta_form', 'authors')
+
+
 class Model(nn.Module):
   """Video-GMAE; `config` is `config.model` (configs/pretrain.py).
 
@@ -327,9 +333,10 @@ class Model(nn.Module):
                        "'visible' for frame 0 only")
     prior = decoder_priors.visible_color_prior(
         cfg, patch_colors, keep_idx, all_frames=all_frames)
-    if all_frames:  # [B, T, n, 3]; deltas are relative to frame 0
-      raw_delta = raw_delta.at[..., gaussians_lib.DELTA_COLOR].add(
-          prior[:, 1:] - prior[:, :1])
+    if all_frames:  # [B, T, n, 3]; deltas as color_delta_form applies
+      step = (jnp.diff(prior, axis=1) if color_delta_form(cfg) == 'paper'
+              else prior[:, 1:] - prior[:, :1])
+      raw_delta = raw_delta.at[..., gaussians_lib.DELTA_COLOR].add(step)
       prior = prior[:, 0]
     raw0 = raw0.at[..., gaussians_lib.COLOR].add(prior)
     return raw0, raw_delta
@@ -346,7 +353,8 @@ class Model(nn.Module):
     return gaussians_lib.integrate(
         first, raw_delta,
         delta_mean_bound=cfg.delta_mean_bound, delta_mean=cfg.delta_mean,
-        delta_color=cfg.delta_color)
+        delta_color=cfg.delta_color,
+        color_delta_form=color_delta_form(cfg))
 
   def __call__(self, video: jax.Array, *, train: bool,
                mask_ratio: Optional[float] = None,
