@@ -6,6 +6,7 @@ import ml_collections
 import numpy as np
 import pytest
 
+from vgmae_jax import delta_head
 from vgmae_jax import losses
 from vgmae_jax import train
 
@@ -91,7 +92,7 @@ def test_scale_delta_head_touches_only_delta_kernels():
   params = {'delta_head': {'kernel': jnp.full((2, 6), 2.)},
             'decoder': {'delta_head_like': jnp.ones(3)},
             'gaussian_head': {'kernel': jnp.ones((2, 14))}}
-  out = train.scale_delta_head(params, 0.25)
+  out = delta_head.scale_delta_head(params, 0.25)
   np.testing.assert_allclose(out['delta_head']['kernel'], 0.5)
   np.testing.assert_allclose(out['gaussian_head']['kernel'], 1.)
   np.testing.assert_allclose(out['decoder']['delta_head_like'], 1.)

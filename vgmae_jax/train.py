@@ -26,6 +26,7 @@ import numpy as np
 import optax
 
 from vgmae_jax import checkpointing
+from vgmae_jax import delta_head
 from vgmae_jax import grad_accum
 from vgmae_jax import finite_guard
 from vgmae_jax import losses
@@ -102,36 +103,9 @@ def create_optimizer(config: ml_collections.ConfigDict
   adamw = optax.adamw(lr_fn, b1=config.b1, b2=config.b2,
                       weight_decay=config.weight_decay,
                       mask=weight_decay_mask)
-  mult = float(config.get('delta_lr_mult', 1.0))
-  if mult <= 0:
-    raise ValueError(f'config.delta_lr_mult: expected > 0, got {mult}')
-  if mult != 1.0:
-    # The delta head trains at its own rate without weight decay, as 3-D
-    # Gaussian splatting trains positions with their own rate.
-    delta_adam = optax.adam(lambda s: mult * lr_fn(s), b1=config.b1,
-                            b2=config.b2)
-    adamw = optax.multi_transform({'default': adamw, 'delta': delta_adam},
-                                  delta_head_labels)
+  adamw = delta_head.with_delta_head_rate(adamw, config, lr_fn)
   parts.append(adamw)
   return optax.chain(*parts), lr_fn
-
-
-def scale_delta_head(params: Any, scale: float) -> Any:
-  """params with every delta-head kernel multiplied by `scale`."""
-  if scale == 1.0:
-    return params
-  labels = delta_head_labels(params)
-  return jax.tree.map(lambda p, l: p * scale if l == 'delta' else p,
-                      params, labels)
-
-
-def delta_head_labels(params: Any) -> Any:
-  """'delta' for the per-frame delta head(s) of Video-GMAE, else 'default'."""
-  def label(path, _):
-    names = [getattr(k, 'key', str(k)) for k in path]
-    return 'delta' if any(n in ('delta_head', 'delta_mean_head')
-                          for n in names) else 'default'
-  return jax.tree_util.tree_map_with_path(label, params)
 
 
 def _init_fn(rng: jax.Array, *, model: Any, tx: Any,
@@ -376,7 +350,7 @@ def _restore_or_initialize(config, mesh, model, tx, ckpt):
                              model=model, tx=tx)
   if config.init_from:
     params = trainer_utils.load_init_params(config.init_from, abstract)
-    params = scale_delta_head(params, float(config.get('init_delta_scale',
+    params = delta_head.scale_delta_head(params, float(config.get('init_delta_scale',
                                                        1.0)))
     return (state.replace(params=params), 0,
             f'params initialised from {config.init_from}')
