@@ -62,7 +62,7 @@ def test_splits_share_no_photo_and_videos_use_their_split():
   seeds = {s: {photo_scenes.split_seed(s, i) for i in range(50)}
            for s in splits}
   assert not seeds['train'] & seeds['validation'] & seeds['test']
-  assert photo_sets.canonical_split('eval') == 'validation'
+  assert photo_scenes.canonical_split('eval') == 'validation'
 
 
 def test_colour_is_preserved_along_visible_tracks(video96):

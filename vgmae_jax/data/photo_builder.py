@@ -30,7 +30,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 from tensorflow_datasets.core import utils as tfds_utils
 
-from vgmae_jax.data import photo_sets
+from vgmae_jax.data import photo_scenes
 
 _ZLIB = tfds.features.Encoding.ZLIB
 _SIZE_FIELDS = ('resolution', 'num_frames', 'num_points')
@@ -69,9 +69,9 @@ def make_config(*, resolution: int = 64, num_frames: int = 24,
   if int(num_validation) < 0 or int(num_test) < 0:
     raise ValueError(f'num_validation and num_test: expected >= 0, got '
                      f'{num_validation} and {num_test}')
-  unknown = set(ranges) - set(photo_sets.GENERATOR_FIELDS)
+  unknown = set(ranges) - set(photo_scenes.GENERATOR_FIELDS)
   if unknown:
-    raise ValueError(f'ranges: expected names in {photo_sets.GENERATOR_FIELDS}'
+    raise ValueError(f'ranges: expected names in {photo_scenes.GENERATOR_FIELDS}'
                      f', got {sorted(unknown)}')
   ranges_json = json.dumps({k: float(v) for k, v in sorted(ranges.items())})
   name = (f'r{resolution}_f{num_frames}_n{num_train}_v{num_validation}'
@@ -124,7 +124,6 @@ class PhotoVideos(tfds.core.GeneratorBasedBuilder, skip_registration=True):
             'test': self._generate_examples('test', c.num_test)}
 
   def _generate_examples(self, split: str, num_videos: int):
-    from vgmae_jax.data import photo_scenes  # pylint: disable=g-import-not-at-top
     c = self.builder_config
     kwargs = dict(json.loads(c.ranges_json), resolution=c.resolution,
                   num_frames=c.num_frames, num_points=c.num_points)
@@ -197,7 +196,7 @@ def read_split(data_dir: str, split: str, num_videos: int, *,
   Returns:
     A list of {'video', 'points', 'occluded'} numpy dicts.
   """
-  split = photo_sets.canonical_split(split)
+  split = photo_scenes.canonical_split(split)
   sizes = {k: kwargs.pop(k) for k in _SIZE_FIELDS if k in kwargs}
   builder = prepare_photos(
       data_dir, process_index=process_index, num_train=int(counts[0]),

@@ -38,6 +38,8 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from vgmae_jax.data import photo_warps
+
 # Disjoint photo splits. Names are `skimage.data` functions, except
 # 'motorcycle' (the left image of skimage.data.stereo_motorcycle) and
 # 'china' / 'flower' (scikit-learn's sample images). skimage's 'cat' is the
@@ -56,6 +58,10 @@ _SPLIT_ALIASES = {'eval': 'validation'}
 SPLIT_SEED_OFFSET = {'train': 0, 'validation': 1_000_000_000,
                      'test': 2_000_000_000}
 _PYRAMID_LEVELS = 7
+# Generator arguments that configs set as `photo_<name>` fields (data.photo_sets).
+GENERATOR_FIELDS = ('resolution', 'num_frames', 'num_points', 'max_pan',
+                    'max_zoom', 'max_rotation', 'max_sprite_speed',
+                    'brightness', 'blur', 'noise')
 _MISSING = ("the real-photo videos need scikit-image and scikit-learn: "
             "pip install 'vgmae_jax[photos]'")
 
@@ -165,12 +171,6 @@ def _sample_photo(pyramid: Sequence[np.ndarray], px: np.ndarray,
   return out
 
 
-def _rot(angle: np.ndarray) -> np.ndarray:
-  """[..., 2, 2] rotation matrices."""
-  c, s = np.cos(angle), np.sin(angle)
-  return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
-
-
 # ------------------------------------------------------------------ scene
 def _sample_camera(rng, num_frames, aspect, photo_shape, max_pan, max_zoom,
                    max_rotation):
@@ -195,7 +195,7 @@ def _sample_camera(rng, num_frames, aspect, photo_shape, max_pan, max_zoom,
     offset -= offset.mean(0, keepdims=True)
     theta = theta0 + omega * (t - (num_frames - 1) / 2.)
     # Extent of the view (in photo px) relative to its centre, every frame.
-    rel = np.einsum('tij,cj->tci', _rot(theta), corners) * (
+    rel = np.einsum('tij,cj->tci', photo_warps.rot(theta), corners) * (
         zoom * view)[:, None, None]
     lo = -(rel.min(1) + offset).min(0)       # centre must be >= lo
     hi = np.array([wp, hp]) - (rel.max(1) + offset).max(0)
@@ -269,65 +269,14 @@ def _sample_scene(rng, split, num_frames, aspect, *, num_sprites, max_pan,
   return scene
 
 
-# ------------------------------------------------------------------ warps
-def _camera_to_photo(cam, t, x, y, aspect):
-  """Width-unit image coords (x, y) at frame t -> photo px (level 0)."""
-  rot = _rot(cam['theta'][t])
-  dx, dy = x - 0.5, y - 0.5 * aspect
-  s = cam['zoom'][t] * cam['view']
-  px = cam['centre'][t, 0] + s * (rot[..., 0, 0] * dx + rot[..., 0, 1] * dy)
-  py = cam['centre'][t, 1] + s * (rot[..., 1, 0] * dx + rot[..., 1, 1] * dy)
-  return px, py
-
-
-def _photo_to_camera(cam, t, px, py, aspect):
-  """Inverse of `_camera_to_photo`; t may be an array broadcasting with px."""
-  rot = _rot(cam['theta'][t])
-  s = cam['zoom'][t] * cam['view']
-  ex = (px - cam['centre'][t, 0]) / s
-  ey = (py - cam['centre'][t, 1]) / s
-  # R^T e
-  dx = rot[..., 0, 0] * ex + rot[..., 1, 0] * ey
-  dy = rot[..., 0, 1] * ex + rot[..., 1, 1] * ey
-  return dx + 0.5, dy + 0.5 * aspect
-
-
-def _to_local(sprite, t, x, y):
-  rot = _rot(sprite['angle'][t])
-  ex = (x - sprite['pos'][t, 0]) / sprite['scale'][t]
-  ey = (y - sprite['pos'][t, 1]) / sprite['scale'][t]
-  return (rot[..., 0, 0] * ex + rot[..., 1, 0] * ey,
-          rot[..., 0, 1] * ex + rot[..., 1, 1] * ey)
-
-
-def _from_local(sprite, t, lx, ly):
-  rot = _rot(sprite['angle'][t])
-  s = sprite['scale'][t]
-  return (sprite['pos'][t, 0] + s * (rot[..., 0, 0] * lx + rot[..., 0, 1] * ly),
-          sprite['pos'][t, 1] + s * (rot[..., 1, 0] * lx + rot[..., 1, 1] * ly))
-
-
-def _shape_margin(sprite, lx, ly):
-  """Signed distance-like margin R(angle) - rho (> 0 inside the shape)."""
-  sx = np.asarray(lx / sprite['stretch'], np.float32)
-  sy = np.asarray(ly * sprite['stretch'], np.float32)
-  rho = np.hypot(sx, sy)
-  ang = np.arctan2(sy, sx)
-  boundary = 1.
-  for k in range(3):
-    boundary = boundary + np.float32(sprite['harmonics'][k]) * np.cos(
-        (k + 2) * ang + np.float32(sprite['phases'][k]))
-  return boundary - rho
-
-
 def _alpha(sprite, lx, ly, pixel_local):
   """Coverage in [0, 1]; exactly 0.5 on the shape boundary."""
   width = max(sprite['softness'], pixel_local)
-  return np.clip(0.5 + _shape_margin(sprite, lx, ly) / width, 0., 1.)
+  return np.clip(0.5 + photo_warps.shape_margin(sprite, lx, ly) / width, 0., 1.)
 
 
 def _sprite_colour(sprite, lx, ly, footprint):
-  rot = _rot(np.asarray(sprite['crop_angle']))
+  rot = photo_warps.rot(np.asarray(sprite['crop_angle']))
   r = sprite['crop_radius']
   px = sprite['crop_centre'][0] + r * (rot[0, 0] * lx + rot[0, 1] * ly)
   py = sprite['crop_centre'][1] + r * (rot[1, 0] * lx + rot[1, 1] * ly)
@@ -346,11 +295,11 @@ def _render(scene, height, width, num_frames):
   frames = np.empty((num_frames, height, width, 3), np.float32)
   layer = np.full((num_frames, height, width), -1, np.int8)
   for t in range(num_frames):
-    px, py = _camera_to_photo(cam, t, xx, yy, aspect)
+    px, py = photo_warps.camera_to_photo(cam, t, xx, yy, aspect)
     footprint = cam['zoom'][t] * cam['view'] / width
     img = _sample_photo(bg_pyr, px, py, footprint)
     for j, sprite in enumerate(scene['sprites']):
-      lx, ly = _to_local(sprite, t, xx, yy)
+      lx, ly = photo_warps.to_local(sprite, t, xx, yy)
       pixel_local = 1. / (width * sprite['scale'][t])
       alpha = _alpha(sprite, lx, ly, pixel_local)
       inside = alpha > 0.
@@ -414,45 +363,6 @@ def _sample_points(rng, scene, layer, num_points, foreground_fraction, width):
   y = (rows + 0.5) / width
   owner = layer[tq, rows, cols].astype(np.int64)
   return tq, x, y, owner
-
-
-def material_coords(scene, owner, tq, x, y, aspect):
-  """Material coordinates [N, 2] of points (x, y) at frames tq owned by
-  `owner` (-1: photo px of the background; j: sprite-j local coords)."""
-  out = np.zeros((len(owner), 2))
-  bg = owner < 0
-  if bg.any():
-    out[bg, 0], out[bg, 1] = _camera_to_photo(scene['camera'], tq[bg], x[bg],
-                                              y[bg], aspect)
-  for j, sprite in enumerate(scene['sprites']):
-    m = owner == j
-    if m.any():
-      out[m, 0], out[m, 1] = _to_local(sprite, tq[m], x[m], y[m])
-  return out
-
-
-def track_material_points(scene, owner, material, num_frames, aspect):
-  """Positions [N, T, 2] (width units) and occlusion [N, T] of material
-  points (see `material_coords`) in every frame."""
-  n = len(owner)
-  t = np.arange(num_frames)[None, :]
-  xy = np.zeros((n, num_frames, 2))
-  bg = owner < 0
-  if bg.any():
-    xy[bg, :, 0], xy[bg, :, 1] = _photo_to_camera(
-        scene['camera'], t, material[bg, :1], material[bg, 1:], aspect)
-  for j, sprite in enumerate(scene['sprites']):
-    m = owner == j
-    if m.any():
-      xy[m, :, 0], xy[m, :, 1] = _from_local(
-          sprite, t, material[m, :1], material[m, 1:])
-  occluded = ((xy[..., 0] < 0) | (xy[..., 0] > 1) | (xy[..., 1] < 0)
-              | (xy[..., 1] > aspect))
-  for j, sprite in enumerate(scene['sprites']):
-    lx, ly = _to_local(sprite, t, xy[..., 0], xy[..., 1])
-    covers = _shape_margin(sprite, lx, ly) >= 0.
-    occluded |= covers & (owner[:, None] < j)
-  return xy, occluded
 
 
 def generate_video(seed: int, *, split: str = 'train', num_frames: int = 24,
@@ -539,8 +449,8 @@ def generate_video(seed: int, *, split: str = 'train', num_frames: int = 24,
   point_rng = np.random.default_rng([int(seed), 9])
   tq, x, y, owner = _sample_points(point_rng, scene, layer, num_points,
                                    foreground_fraction, width)
-  material = material_coords(scene, owner, tq, x, y, aspect)
-  xy, occluded = track_material_points(scene, owner, material, num_frames,
+  material = photo_warps.material_coords(scene, owner, tq, x, y, aspect)
+  xy, occluded = photo_warps.track_material_points(scene, owner, material, num_frames,
                                        aspect)
   points = np.stack([xy[..., 0], xy[..., 1] / aspect], -1)
   occluded[np.arange(num_points), tq] = False   # visible where sampled

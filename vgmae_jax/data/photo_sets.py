@@ -32,22 +32,11 @@ from typing import Any, Iterator
 
 import numpy as np
 
-# Generator arguments a config may set, as `photo_<name>` fields.
-GENERATOR_FIELDS = ('resolution', 'num_frames', 'num_points', 'max_pan',
-                    'max_zoom', 'max_rotation', 'max_sprite_speed',
-                    'brightness', 'blur', 'noise')
+from vgmae_jax.data import photo_scenes
+
 SPLITS = ('train', 'validation', 'test')
 # How many photo eval videos a config's `num_videos = -1` ("all") means.
 PHOTO_EVAL_ALL = 16
-
-
-def canonical_split(split: str) -> str:
-  """'train' | 'validation' | 'test'; 'eval' means 'validation'."""
-  name = 'validation' if split == 'eval' else split
-  if name not in SPLITS:
-    raise ValueError(f"split: expected one of {SPLITS} (or 'eval'), got "
-                     f'{split!r}')
-  return name
 
 
 def generator_kwargs(data: Any) -> dict[str, Any]:
@@ -55,14 +44,14 @@ def generator_kwargs(data: Any) -> dict[str, Any]:
 
   Args:
     data: a ConfigDict (or mapping) holding photo_<name> for every name in
-      `GENERATOR_FIELDS`.
+      `photo_scenes.GENERATOR_FIELDS`.
 
   Returns:
     {'resolution': int, 'num_frames': int, 'num_points': int, 'max_pan':
      float, ...}.
   """
   out = {}
-  for name in GENERATOR_FIELDS:
+  for name in photo_scenes.GENERATOR_FIELDS:
     value = data[f'photo_{name}']
     out[name] = (int(value) if name in ('resolution', 'num_frames',
                                         'num_points') else float(value))
@@ -71,7 +60,7 @@ def generator_kwargs(data: Any) -> dict[str, Any]:
 
 def split_size(data: Any, split: str) -> int:
   """photo_num_train for 'train', photo_num_eval for 'validation'/'eval'."""
-  split = canonical_split(split)
+  split = photo_scenes.canonical_split(split)
   if split == 'test':
     raise ValueError("split: training configs hold no 'test' size; the test "
                      'videos are for reporting (photo_eval_videos)')
@@ -80,8 +69,7 @@ def split_size(data: Any, split: str) -> int:
 
 
 def _generate_split(split, num_videos, start=0, **kwargs):
-  from vgmae_jax.data import photo_scenes  # pylint: disable=g-import-not-at-top
-  return photo_scenes.generate_split(canonical_split(split), num_videos,
+  return photo_scenes.generate_split(photo_scenes.canonical_split(split), num_videos,
                                      start=start, **kwargs)
 
 
@@ -127,7 +115,7 @@ def load_photo_arrays(split: str, num_videos: int, *,
     {'video': uint8 [V, T, R, R, 3]} (+ 'points' float32 [V, N, T, 2] (x, y)
     in [0, 1], 'occluded' bool [V, N, T] with `with_tracks`).
   """
-  split = canonical_split(split)
+  split = photo_scenes.canonical_split(split)
   if int(num_videos) < 1:
     raise ValueError(f'num_videos: expected >= 1, got {num_videos}')
   return _cached_arrays(split, int(num_videos), data_dir or '',
@@ -172,7 +160,7 @@ def training_videos(data: Any, split: str, image_size: int, *,
   """
   fields = tuple(sorted((k, v) for k, v in dict(data).items()
                         if k.startswith('photo_')))
-  return _resized(canonical_split(split), int(image_size), data_dir or '',
+  return _resized(photo_scenes.canonical_split(split), int(image_size), data_dir or '',
                   process_index, fields)
 
 
@@ -193,7 +181,7 @@ def photo_eval_videos(num_videos: int, *, split: str = 'validation',
      [0, 1], 'occluded': bool [N, T], 'video_name': 'photos_<split>/<i>'};
     feed them to `tapvid_datasets.create_synthetic_dataset`.
   """
-  split = canonical_split(split)
+  split = photo_scenes.canonical_split(split)
   num = PHOTO_EVAL_ALL if num_videos < 0 else int(num_videos)
   videos = _generate_split(split, num, start=int(first_video), **kwargs)
   for i, video in enumerate(videos, start=int(first_video)):
