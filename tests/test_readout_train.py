@@ -355,7 +355,7 @@ def test_train_and_evaluate_from_npz_and_resume(tmp_path):
   np.testing.assert_array_equal(
       np.asarray(params['readout']['head']['kernel']),
       np.asarray(state.params['readout']['head']['kernel']))
-  tracks, _ = readout_train.predict_readout(
+  tracks, _ = readout_predict.predict_readout(
       model, params, np.zeros((3, 16, 16, 3), np.uint8),
       np.asarray([[0, 8.0, 8.0]]))
   assert tracks.shape == (1, 3, 2)

@@ -5,7 +5,6 @@ import os
 import pytest
 
 from vgmae_jax import checkpointing
-from vgmae_jax import eval_lib
 from vgmae_jax import run_status
 from vgmae_jax import train
 
@@ -24,14 +23,12 @@ def test_failed_eval_fails_finished_run_untouched_eval_only(
   def broken(config, workdir, params):
     raise ValueError('no videos')
 
-  monkeypatch.setattr(eval_lib, 'evaluate_after_training', broken,
-                      raising=False)
   with pytest.raises(run_status.TrackEvalError, match=(
       r'^zero-shot tracking evaluation failed \(ValueError: no videos\); '
       r'training is complete and its checkpoint \(step 2 in .*checkpoints\) '
       r'is intact; rerun only the evaluation with the same command plus '
       r'--eval_only\.$')):
-    train.train_and_evaluate(config, workdir)
+    train.train_and_evaluate(config, workdir, after_training=broken)
   final_path = os.path.join(workdir, 'final_metrics.json')
   final = json.load(open(final_path))
   assert final['step'] == 2 and 'wall_time_s' in final
@@ -55,9 +52,7 @@ def test_failed_eval_fails_finished_run_untouched_eval_only(
     seen.append(params)
     return {'track_eval/zero_shot/average_jaccard': 0.5}
 
-  monkeypatch.setattr(eval_lib, 'evaluate_after_training', working,
-                      raising=False)
-  run_status.evaluate_only(config, workdir)
+  run_status.evaluate_only(config, workdir, after_training=working)
   final = json.load(open(final_path))
   assert len(seen) == 1 and 'track_eval/error' not in final
   assert final['track_eval/zero_shot/average_jaccard'] == 0.5

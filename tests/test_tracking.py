@@ -160,7 +160,9 @@ def test_zero_anchor_weight_keeps_position(tau_vis):
   assert np.isfinite(out).all()
   np.testing.assert_allclose(out[0], np.tile([[30.0, 2.0]], (NUM_FRAMES, 1)),
                              atol=1e-6)
-  out, occluded = track(g, [query], tau_vis=tau_vis)
+  # tau_vis = 0 with top_k = N is the pure flow-advection mode (beta = 0).
+  out, occluded = track(g, [query], tau_vis=tau_vis,
+                        beta=0.3 if tau_vis > 0 else 0.0)
   np.testing.assert_allclose(out[0], np.tile([[30.0, 2.0]], (NUM_FRAMES, 1)),
                              atol=1e-6)
   assert occluded.all() == (tau_vis > 0)
