@@ -23,6 +23,7 @@ from vgmae_jax import losses
 from vgmae_jax import metric_writers
 from vgmae_jax import models
 from vgmae_jax import sharding
+from vgmae_jax import run_status
 from vgmae_jax import train
 
 import tiny_configs
@@ -314,24 +315,24 @@ def test_train_and_evaluate_synthetic(tmp_path):
 
 def test_post_training_hook_is_the_callback():
   config = tiny_config()
-  state = types.SimpleNamespace(params={'w': 1})
+  state = types.SimpleNamespace(params={'w': 1}, step=3)
   calls = []
 
   def after(cfg, workdir, params):
     calls.append((cfg, workdir, params))
     return {'track_eval/zero_shot/average_jaccard': 0.5}
 
-  assert train.run_post_training_eval(config, 'w', state, after) is None
+  assert run_status.run_post_training_eval(config, 'w', state, after) is None
   assert not calls  # track_eval.enabled is False in the tiny config
   with config.unlocked():
     config.track_eval.enabled = True
-  assert train.run_post_training_eval(config, 'w', state) is None
-  out = train.run_post_training_eval(config, 'w', state, after)
+  assert run_status.run_post_training_eval(config, 'w', state) is None
+  out = run_status.run_post_training_eval(config, 'w', state, after)
   assert out == {'track_eval/zero_shot/average_jaccard': 0.5}
   assert calls == [(config, 'w', {'w': 1})]
 
   def broken(*_):
     raise RuntimeError('boom')
 
-  assert train.run_post_training_eval(config, 'w', state, broken) == {
-      'track_eval/error': 'RuntimeError: boom'}
+  with pytest.raises(run_status.TrackEvalError, match='RuntimeError: boom'):
+    run_status.run_post_training_eval(config, 'w', state, broken)
