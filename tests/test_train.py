@@ -237,7 +237,7 @@ def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, fake_pipeline):
   fake_pipeline['nan_from'] = 3
   config = tiny_config(total_steps=4, checkpoint_every=2, log_every=3)
   workdir = str(tmp_path)
-  with pytest.raises(FloatingPointError, match=r'Non-finite loss .* step 4.*'
+  with pytest.raises(FloatingPointError, match=r'Non-finite loss.* step 4.*'
                      r'last good checkpoint is step 2'):
     train.train_and_evaluate(config, workdir)
   with checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
