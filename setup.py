@@ -31,6 +31,7 @@ EXTRAS = {
     'lk': ['opencv-python-headless>=5.1,<6'],
     'test': [
         'pytest>=8,<10',
+        'pytest-xdist>=3.6,<4',  # the suite runs on every core (-n)
         'nbclient>=0.10,<0.12',
         'nbformat>=5.10,<6',
         'ipykernel>=6.29,<8',
