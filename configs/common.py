@@ -53,7 +53,7 @@ def parse_arg(arg, lazy=False, **spec):
   return result
 
 
-def add_photo_fields(data, **overrides):
+def add_photo_fields(data, *, split_sizes=True, **overrides):
   """Adds the real-photo video fields (`vgmae_jax.data.photo_sets`) to `data`.
 
   One definition for every config that can read dataset 'photos'; the
@@ -62,14 +62,18 @@ def add_photo_fields(data, **overrides):
 
   Args:
     data: the config section to extend (a ConfigDict, unlocked).
+    split_sizes: also add photo_num_train / photo_num_eval (training
+      configs); evaluators pick their videos by num_videos and a split.
     **overrides: field values by name without the 'photo_' prefix.
   """
+  sizes = dict(
+      num_train=256,          # train-split videos
+      num_eval=16)            # validation-split videos (held-out clips)
   fields = dict(
       resolution=64,          # videos are generated at this size (square)
       num_frames=24,          # frames per video
       num_points=256,         # tracks per video
-      num_train=256,          # train-split videos
-      num_eval=16,            # validation-split videos (held-out clips)
+      **(sizes if split_sizes else {}),
       max_pan=0.03,           # camera speed, view widths / frame
       max_zoom=0.01,          # |d log zoom / d frame|
       max_rotation=0.01,      # camera rad / frame (sprites 3x)

@@ -70,11 +70,13 @@ def get_config(arg=None):
   # Synthetic: eval-split videos synthetic_first_video .. + num_videos - 1
   # (e.g. 100: validation videos disjoint from the reported 0..15).
   config.synthetic_first_video = 0
-  # Generator of 'synthetic' (data.scenes: 'shapes' | 'photos'; dataset=photos
-  # is the same as synthetic with 'photos') and its held-out split: 'eval'
-  # (photos: validation photos, for choosing) or 'test' (for reporting).
-  config.synthetic_scene = 'shapes'
+  # Held-out split of 'synthetic' ('eval'; 'test' names the same videos).
   config.synthetic_split = 'eval'
+  # dataset=photos: the real-photo videos (data.photo_sets) of split
+  # photo_split ('validation': for choosing, 'test': for reporting; none of
+  # their photos is in training), generated at photo_resolution.
+  config.photo_split = 'validation'
+  common.add_photo_fields(config, split_sizes=False, resolution=256)
 
   config.protocol = arg.protocol
   config.query_mode = arg.query_mode
@@ -96,6 +98,8 @@ def get_config(arg=None):
     config.num_videos = 2
     config.synthetic_num_frames = 12
     config.synthetic_num_points = 32
+    config.photo_num_frames = 12
+    config.photo_num_points = 32
     config.num_overlays = 1
   config.lock()
   return config

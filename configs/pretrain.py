@@ -10,6 +10,10 @@ Variants (config argument, big_vision style):
              --config.data.video_glob='/data/kinetics/train/*.mp4' --workdir=gs://...
   large  ViT-L/16 encoder, same decoder.
 
+  scene=photos  (with any variant) the real-photo fine-tuning recipe:
+         data.dataset='photos' (data.photo_*; tiny: 768 train videos,
+         continuing the shipped checkpoint; docs/real_imagery.md).
+
 Any field can be overridden: `--config.total_steps=200 --config.model.mask_ratio=0.9`.
 Derived quantities (mask counts, per-device batch) are computed in code, never
 here. Training length is `config.total_steps`; nothing converts epochs to steps
@@ -88,7 +92,6 @@ def get_config(arg=None):
   data.synthetic_num_eval = 64
   data.synthetic_camera_pan = False
   data.synthetic_texture_scale = 1.0   # texture frequency multiplier (synthetic.generate_video)
-  data.synthetic_scene = 'shapes'      # 'shapes' | 'photos' (real photographs, data.scenes)
   data.shuffle_buffer = 256
   data.random_flip = False
   data.frame_stride = 1                # clip = every frame_stride-th frame
@@ -210,7 +213,7 @@ def get_config(arg=None):
 
 
 def _photos_recipe(config: ml_collections.ConfigDict) -> None:
-  """`scene=photos`: pretraining on the real-photo videos (data.scenes).
+  """`scene=photos`: pretraining on the real-photo videos (data.photo_sets).
 
   For `tiny`, the shipped `pretrained/tiny_photos.npz` recipe (docs/
   checkpoints.md): continue the shipped synthetic checkpoint
@@ -220,11 +223,15 @@ def _photos_recipe(config: ml_collections.ConfigDict) -> None:
   bound saturates at 2 px per frame at 64x64; the head kernel is scaled by
   1/4 so small motions keep their response), a 3-level coarse-to-fine loss,
   the delta head at 3x the learning rate, and a fine-tuning schedule.
-  Other variants only switch the data.
+  Other variants only switch the data (photos of the sizes of the variant's
+  synthetic set).
   """
-  config.data.synthetic_scene = 'photos'
-  config.data.synthetic_camera_pan = False   # photos: the camera always moves
-  config.data.synthetic_texture_scale = 1.0
+  d = config.data
+  d.dataset = 'photos'
+  d.photo_resolution = d.synthetic_resolution
+  d.photo_num_frames = d.synthetic_num_frames
+  d.photo_num_train = d.synthetic_num_train
+  d.photo_num_eval = d.synthetic_num_eval
   if config.variant != 'tiny':
     return
   m = config.model
@@ -236,9 +243,9 @@ def _photos_recipe(config: ml_collections.ConfigDict) -> None:
   config.init_from = 'pretrained/tiny_2frame.npz'
   config.init_delta_scale = 0.25
   config.delta_lr_mult = 3.0
-  config.data.frame_stride = 1
-  config.data.synthetic_num_train = 768
-  config.data.synthetic_num_eval = 16
+  d.frame_stride = 1
+  d.photo_num_train = 768
+  d.photo_num_eval = 16
   config.lr = 3e-4
   config.warmup_steps = 200
   config.total_steps = 3000

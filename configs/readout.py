@@ -130,6 +130,8 @@ def get_config(arg=None):
   evaluation.synthetic_num_points = 256
   evaluation.synthetic_camera_pan = False
   evaluation.synthetic_texture_scale = 1.0
+  evaluation.photo_split = 'validation'  # 'photos': 'validation' | 'test'
+  common.add_photo_fields(evaluation, split_sizes=False, resolution=256)
   evaluation.davis_path = ''           # tapvid_davis.pkl
   evaluation.kinetics_path = ''        # dir of TAP-Vid-Kinetics *_of_*.pkl
   evaluation.kubric_data_dir = ''      # tfds data_dir with movi_e/256x256
@@ -152,12 +154,14 @@ def get_config(arg=None):
     config.checkpoint_every = 200
     evaluation.num_videos = 8
     evaluation.synthetic_resolution = 64
-    data.photo_resolution = 64         # as configs/pretrain.py:tiny
+    data.photo_resolution = evaluation.photo_resolution = 64  # as pretrain.py:tiny
   if arg.runlocal:
     config.total_steps = 4
     config.log_every = 2
     evaluation.num_videos = 1
     evaluation.synthetic_num_frames = 12
     evaluation.synthetic_num_points = 32
+    evaluation.photo_num_frames = 12
+    evaluation.photo_num_points = 32
   config.lock()
   return config

@@ -16,8 +16,11 @@ pytest.importorskip('skimage')
 pytest.importorskip('sklearn')
 
 # pylint: disable=g-import-not-at-top,wrong-import-position
+from configs import common
 from configs import eval_tapvid
+from configs import pretrain
 from configs import readout as readout_configs
+from vgmae_jax import eval_lib
 from vgmae_jax import evaluate
 from vgmae_jax import readout_predict
 from vgmae_jax.data import input_pipeline
@@ -130,15 +133,15 @@ def test_missing_photo_package_gives_one_line(monkeypatch):
 
 
 # ------------------------------------------------------------- consumers
+TINY_PHOTOS = dict(resolution=16, num_frames=4, num_points=8)
+
+
 def photo_pretrain_config():
   config = tiny_configs.tiny_config()
   with config.unlocked():
     config.data.dataset = 'photos'
-    config.data.photo_resolution = 16
-    config.data.photo_num_frames = 4
-    config.data.photo_num_points = 8
-    config.data.photo_num_train = 2
-    config.data.photo_num_eval = 1
+    common.add_photo_fields(config.data, num_train=2, num_eval=1,
+                            **TINY_PHOTOS)
     config.batch_size = 2
   return config
 
@@ -184,9 +187,7 @@ def test_tfds_builder_matches_in_memory(tmp_path):
 def test_readout_track_batches_on_photos():
   config = readout_configs.get_config('tiny,dataset=photos,runlocal')
   with config.unlocked():
-    for key, value in dict(resolution=16, num_frames=4, num_points=8,
-                           num_train=2).items():
-      config.data[f'photo_{key}'] = value
+    common.add_photo_fields(config.data, num_train=2, **TINY_PHOTOS)
     config.model.image_size = 16
     config.model.patch_size = 8
     config.model.num_frames = 2
@@ -198,11 +199,15 @@ def test_readout_track_batches_on_photos():
   with config.unlocked():
     config.eval.dataset = 'photos'
     config.eval.resolution = 16
-    config.eval.synthetic_resolution = 16
-    config.eval.synthetic_num_frames = 4
-    config.eval.synthetic_num_points = 8
+    common.add_photo_fields(config.eval, split_sizes=False, **TINY_PHOTOS)
   examples = readout_predict.create_eval_examples(config.eval)
   assert len(examples) == 1 and examples[0]['video'].shape[1] == 4
+  validation = photo_scenes.generate_video(
+      photo_scenes.split_seed('validation', 0), split='validation',
+      **photo_sets.generator_kwargs(config.eval))
+  # Validation video 0 of the eval section's photo_* fields.
+  np.testing.assert_allclose(examples[0]['video'][0],
+                             validation['video'] / 255. * 2 - 1, atol=1e-6)
 
 
 def test_evaluator_on_photo_test_videos_with_lk(tmp_path):
@@ -212,9 +217,9 @@ def test_evaluator_on_photo_test_videos_with_lk(tmp_path):
     config.trackers = 'zero_motion,lucas_kanade'
     config.num_videos = 1
     config.resolution = 32
-    config.synthetic_split = 'test'
-    config.synthetic_num_frames = 4
-    config.synthetic_num_points = 8
+    config.photo_split = 'test'
+    common.add_photo_fields(config, split_sizes=False, resolution=32,
+                            num_frames=4, num_points=8)
   evaluation = evaluate.evaluate(config, str(tmp_path))
   assert list(evaluation['means']) == ['zero_motion', 'lucas_kanade']
   assert evaluation['rows']['lucas_kanade'][0]['num_frames'] == 4
@@ -230,3 +235,29 @@ def test_trainer_hook_scores_photo_validation_videos(tmp_path):
   assert set(out) >= {'track_eval/zero_motion/average_jaccard'}
   assert (tmp_path / 'track_eval' / 'photos_tapvid_strided_256x256' /
           'metrics.json').is_file()
+
+
+def test_photos_recipe_is_dataset_photos():
+  config = pretrain.get_config('tiny,scene=photos')
+  assert config.data.dataset == 'photos'
+  assert config.data.photo_num_train == 768
+  assert config.data.photo_num_eval == 16
+  assert 'synthetic_scene' not in config.data
+
+
+def test_stored_synthetic_scene_photos_reads_as_dataset_photos():
+  stored = pretrain.get_config('tiny').to_dict()
+  stored['data'].update(synthetic_scene='photos', synthetic_num_train=768,
+                        photo_max_pan=0.5)  # unused by the old route
+  config = eval_lib.read_stored_config(stored)
+  fresh = pretrain.get_config('tiny,scene=photos').data
+  assert config.data.dataset == 'photos'
+  assert 'synthetic_scene' not in config.data
+  assert (photo_sets.generator_kwargs(config.data)
+          == photo_sets.generator_kwargs(fresh))
+  assert config.data.photo_num_train == 768
+  stored['data']['synthetic_scene'] = 'shapes'
+  assert eval_lib.read_stored_config(stored).data.dataset == 'synthetic'
+  stored['data']['synthetic_scene'] = 'clouds'
+  with pytest.raises(ValueError, match='synthetic_scene'):
+    eval_lib.read_stored_config(stored)

@@ -85,9 +85,8 @@ def held_out_video(config: Any, index: int = 0, *, num_frames: int = 24,
                num_points=int(num_points))
   if data['dataset'] == 'photos':
     from vgmae_jax.data import photo_sets  # pylint: disable=g-import-not-at-top
-    kwargs = {**photo_sets.generator_kwargs(data), **sizes}
-    return next(photo_sets.photo_eval_videos(1, split='validation',
-                                             first_video=index, **kwargs))
+    return next(photo_sets.photo_eval_videos(
+        data, 'validation', num_videos=1, first_video=index, **sizes))
   from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
   pan, scale = False, 1.0
   if data['dataset'] == 'synthetic':
@@ -96,3 +95,4 @@ def held_out_video(config: Any, index: int = 0, *, num_frames: int = 24,
   return synthetic.generate_video(
       synthetic.split_seed('eval', index), camera_pan=pan,
       texture_scale=scale, **sizes)
+

@@ -24,6 +24,7 @@ Model loading (`load_model`) and the Gaussian predictor import no
 TensorFlow, so `track_video` can use them.
 """
 import functools
+import inspect
 import json
 import os
 from typing import Any, Callable, Iterable, Mapping, Sequence
@@ -39,6 +40,7 @@ from vgmae_jax import config_files
 from vgmae_jax import evals
 from vgmae_jax import models
 from vgmae_jax import sharding
+from vgmae_jax.data import photo_scenes
 from vgmae_jax.evals import tapvid_datasets
 from vgmae_jax.models import vgmae
 from vgmae_jax.tracking import baselines
@@ -61,6 +63,43 @@ def load_pretrain_config(spec: str) -> ml_collections.ConfigDict:
     FileNotFoundError: no such file (`config_files.resolve`).
   """
   return config_files.load_config(spec)
+
+
+def read_stored_config(stored: Mapping[str, Any]
+                       ) -> ml_collections.ConfigDict:
+  """A checkpoint's stored pretraining config, in today's fields.
+
+  Configs written before the photo videos had one route chose them with
+  data.synthetic_scene = 'photos' (sizes in data.synthetic_*, the
+  generator's default ranges); they are read as the same videos under
+  data.dataset = 'photos' (data.photo_*). data.synthetic_scene = 'shapes'
+  was the synthetic set: the field is dropped.
+
+  Raises:
+    ValueError: a data.synthetic_scene other than 'shapes' / 'photos'.
+  """
+  config = ml_collections.ConfigDict(stored)
+  data = config.get('data')
+  if data is None or 'synthetic_scene' not in data:
+    return config
+  scene = data.synthetic_scene
+  if scene not in ('shapes', 'photos'):
+    raise ValueError(f'stored config: data.synthetic_scene={scene!r} is not '
+                     "a generator this code has ('shapes' | 'photos')")
+  fields = data.to_dict()
+  del fields['synthetic_scene']
+  if scene == 'photos' and fields['dataset'] == 'synthetic':
+    defaults = inspect.signature(photo_scenes.generate_video).parameters
+    fields.update({f'photo_{name}': defaults[name].default
+                   for name in photo_scenes.GENERATOR_FIELDS})
+    fields.update(
+        dataset='photos', photo_resolution=fields['synthetic_resolution'],
+        photo_num_frames=fields['synthetic_num_frames'],
+        photo_num_points=fields.get('synthetic_num_points', 256),
+        photo_num_train=fields['synthetic_num_train'],
+        photo_num_eval=fields['synthetic_num_eval'])
+  config.data = ml_collections.ConfigDict(fields)
+  return config
 
 
 def load_model(checkpoint: str, *, step: int = -1,
@@ -90,7 +129,7 @@ def load_model(checkpoint: str, *, step: int = -1,
     sidecar = checkpoint[:-4] + '.json'
     if config is None and os.path.isfile(sidecar):
       with open(sidecar) as f:
-        config = ml_collections.ConfigDict(json.load(f))
+        config = read_stored_config(json.load(f))
     if config is None:
       raise ValueError(f'checkpoint {checkpoint!r} is an .npz without a '
                        f'config: pass pretrain_config (e.g. '
@@ -103,7 +142,7 @@ def load_model(checkpoint: str, *, step: int = -1,
     with checkpointing.Checkpointer(directory, read_only=True) as ckpt:
       wanted = None if step < 0 else step
       if config is None:
-        config = ml_collections.ConfigDict(ckpt.restore_meta(wanted)['config'])
+        config = read_stored_config(ckpt.restore_meta(wanted)['config'])
       model = models.create_model(config.model_name, config.model)
       params = ckpt.restore_params(_abstract_params(model, config.model),
                                    wanted)

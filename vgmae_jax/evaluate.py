@@ -38,6 +38,7 @@ from vgmae_jax import models
 from vgmae_jax import readout_predict
 from vgmae_jax import viz
 from vgmae_jax import viz_figures
+from vgmae_jax.data import photo_sets
 from vgmae_jax.evals import tapvid_datasets
 
 _DATASET_PATHS = {'davis': ('davis_path', 'TAP-Vid DAVIS pickle'),
@@ -256,18 +257,15 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
   resolution = 256
   source = 'synthetic'
   if config.data.dataset == 'photos':  # validation photos: model selection
-    from vgmae_jax.data import photo_sets  # pylint: disable=g-import-not-at-top
     source = 'photos'
     examples = photo_sets.photo_eval_videos(
-        track.num_videos, split='validation',
-        **{**photo_sets.generator_kwargs(config.data),
-           'resolution': resolution})
+        config.data, 'validation', num_videos=track.num_videos,
+        resolution=resolution)
   else:
     examples = tapvid_datasets.synthetic_eval_videos(
         track.num_videos, num_frames=config.data.synthetic_num_frames,
         resolution=resolution, camera_pan=config.data.synthetic_camera_pan,
-        texture_scale=config.data.get('synthetic_texture_scale', 1.0),
-        scene=config.data.get('synthetic_scene', 'shapes'))
+        texture_scale=config.data.get('synthetic_texture_scale', 1.0))
   settings = dict(top_k=track.top_k, tau_vis=track.tau_vis, beta=track.beta)
   model = models.create_model(config.model_name, config.model)
   header = {'dataset': f'{source}_eval', 'model_window':
@@ -316,11 +314,11 @@ def create_examples(config):
   mode = config.query_mode
   if config.protocol == 'paper':
     mode = 'strided'  # queries are re-sampled from the ground truth
-  if config.dataset in ('synthetic', 'photos'):
-    # 'photos' = the real-photo generator (data.scenes), split by
-    # config.synthetic_split ('eval' = validation photos, 'test').
-    scene = ('photos' if config.dataset == 'photos'
-             else config.get('synthetic_scene', 'shapes'))
+  if config.dataset == 'photos':
+    videos = photo_sets.photo_eval_videos(config, config.photo_split,
+                                          num_videos=config.num_videos)
+    return tapvid_datasets.create_synthetic_dataset(videos, mode, res)
+  if config.dataset == 'synthetic':
     videos = tapvid_datasets.synthetic_eval_videos(
         (tapvid_datasets.SYNTHETIC_EVAL_ALL if config.num_videos < 0
          else config.num_videos),
@@ -328,7 +326,7 @@ def create_examples(config):
         num_points=config.synthetic_num_points,
         camera_pan=config.synthetic_camera_pan,
         texture_scale=config.get('synthetic_texture_scale', 1.0),
-        first_video=config.get('synthetic_first_video', 0), scene=scene,
+        first_video=config.get('synthetic_first_video', 0),
         split=config.get('synthetic_split', 'eval'))
     return tapvid_datasets.create_synthetic_dataset(videos, mode, res)
   if config.dataset == 'davis':

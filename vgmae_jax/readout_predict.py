@@ -26,6 +26,7 @@ import ml_collections
 import numpy as np
 
 from vgmae_jax import eval_lib
+from vgmae_jax.data import photo_sets
 from vgmae_jax.evals import tapvid_datasets
 from vgmae_jax.models import readout
 from vgmae_jax.tracking import windows
@@ -116,6 +117,8 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
   eval.synthetic_resolution (camera pan and texture scale from
   eval.synthetic_camera_pan / synthetic_texture_scale, as the training data)
   and resized to eval.resolution for scoring (disjoint seeds from training);
+  'photos': videos of split eval.photo_split ('validation' | 'test') with
+  the eval.photo_* fields (`photo_sets.photo_eval_videos`);
   'davis' / 'kinetics': the TAP-Vid pickles (eval.davis_path /
   eval.kinetics_path); 'kubric': tfds MOVi-E from
   eval.kubric_data_dir, split eval.kubric_split (query_mode 'random' is the
@@ -126,16 +129,17 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
   res = (e.resolution, e.resolution)
   mode = 'strided' if e.protocol == 'paper' else e.query_mode
   num = None if e.num_videos < 0 else e.num_videos
-  if e.dataset in ('synthetic', 'photos'):
+  if e.dataset == 'photos':
+    videos = photo_sets.photo_eval_videos(e, e.photo_split,
+                                          num_videos=-1 if num is None else num)
+    return list(tapvid_datasets.create_synthetic_dataset(videos, mode, res))
+  if e.dataset == 'synthetic':
     videos = tapvid_datasets.synthetic_eval_videos(
         tapvid_datasets.SYNTHETIC_EVAL_ALL if num is None else num,
         num_frames=e.synthetic_num_frames,
         resolution=e.synthetic_resolution, num_points=e.synthetic_num_points,
         camera_pan=e.get('synthetic_camera_pan', False),
-        texture_scale=e.get('synthetic_texture_scale', 1.0),
-        scene=('photos' if e.dataset == 'photos'
-               else e.get('synthetic_scene', 'shapes')),
-        split=e.get('synthetic_split', 'eval'))
+        texture_scale=e.get('synthetic_texture_scale', 1.0))
     return list(tapvid_datasets.create_synthetic_dataset(videos, mode, res))
   if e.dataset == 'davis':
     examples = tapvid_datasets.create_davis_dataset(e.davis_path, mode, res)

@@ -1,4 +1,5 @@
-"""Input data: synthetic scenes, video files, Kubric MOVi-E and pipelines.
+"""Input data: synthetic and real-photo videos, video files, Kubric MOVi-E
+and pipelines.
 
 Modules (imported explicitly; importing this package imports nothing heavy):
   synthetic          procedural videos with ground-truth tracks (numpy only):
@@ -6,6 +7,12 @@ Modules (imported explicitly; importing this package imports nothing heavy):
   synthetic_textures the scenes' textures (sample_texture, texture_colour)
   synthetic_builder  tfds builder SyntheticVideos, load_synthetic,
                      load_synthetic_arrays, synthetic_tracks_iterator
+  photo_scenes       real photos under a moving camera, exact tracks (numpy):
+                     generate_video, generate_split (warps in photo_warps)
+  photo_sets         config -> photo videos for every consumer
+                     (training_videos, load_config_arrays, photo_eval_videos)
+  photo_builder      tfds builder PhotoVideos, read_split
+  tfds_builds        what the two tfds builders share (features, prepare)
   video_files        mp4/... readers: list_video_files, load_clip,
                      video_clip_generator, create_video_files_dataset
   kubric             MOVi-E pretraining clips and point tracks (tfds)

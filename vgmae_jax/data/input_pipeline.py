@@ -176,8 +176,7 @@ def _synthetic_kwargs(config) -> dict[str, Any]:
               num_frames=d.synthetic_num_frames,
               num_train=d.synthetic_num_train, num_eval=d.synthetic_num_eval,
               camera_pan=d.synthetic_camera_pan,
-              texture_scale=d.get('synthetic_texture_scale', 1.0),
-              scene=d.get('synthetic_scene', 'shapes'))
+              texture_scale=d.get('synthetic_texture_scale', 1.0))
 
 
 @functools.lru_cache(maxsize=4)
@@ -474,5 +473,4 @@ def create_eval_tracks(config, num_videos: int, *,
       split='eval', num_videos=num_videos, data_dir=data_dir or None,
       resolution=kwargs['resolution'], num_frames=kwargs['num_frames'],
       camera_pan=kwargs['camera_pan'], num_train=kwargs['num_train'],
-      num_eval=kwargs['num_eval'], texture_scale=kwargs['texture_scale'],
-      scene=kwargs['scene']))
+      num_eval=kwargs['num_eval'], texture_scale=kwargs['texture_scale']))

@@ -14,16 +14,14 @@ num_test; photo pools and seeds of the splits are disjoint. One example:
 Each variant (sizes and generator ranges) is its own BuilderConfig, named
 e.g. 'r64_f24_n256_v16_t16_p256' plus a short hash of any non-default motion
 or photometric range, so several coexist in one data_dir. The class is not
-added to the global tfds registry. Multi-host: as
-`synthetic_builder.prepare_synthetic` (process 0 builds, the others wait).
+added to the global tfds registry. Multi-host: `tfds_builds.prepare`
+(process 0 builds, the others wait).
 """
 from __future__ import annotations
 
 import dataclasses
 import hashlib
 import json
-import logging
-import time
 from typing import Any
 
 import numpy as np
@@ -31,8 +29,8 @@ import tensorflow_datasets as tfds
 from tensorflow_datasets.core import utils as tfds_utils
 
 from vgmae_jax.data import photo_scenes
+from vgmae_jax.data import tfds_builds
 
-_ZLIB = tfds.features.Encoding.ZLIB
 _SIZE_FIELDS = ('resolution', 'num_frames', 'num_points')
 
 
@@ -99,21 +97,7 @@ class PhotoVideos(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     return None
 
   def _info(self) -> tfds.core.DatasetInfo:
-    c = self.builder_config
-    r, t, n = c.resolution, c.num_frames, c.num_points
-    return self.dataset_info_from_configs(
-        description=__doc__,
-        disable_shuffling=True,  # keep examples in seed order
-        features=tfds.features.FeaturesDict({
-            'video': tfds.features.Tensor(shape=(t, r, r, 3), dtype=np.uint8,
-                                          encoding=_ZLIB),
-            'points': tfds.features.Tensor(shape=(n, t, 2), dtype=np.float32,
-                                           encoding=_ZLIB),
-            'occluded': tfds.features.Tensor(shape=(n, t), dtype=np.bool_,
-                                             encoding=_ZLIB),
-            'seed': tfds.features.Scalar(dtype=np.int64),
-        }),
-    )
+    return tfds_builds.track_info(self, __doc__)
 
   def _split_generators(self, dl_manager):
     del dl_manager  # nothing to download
@@ -133,12 +117,6 @@ class PhotoVideos(tfds.core.GeneratorBasedBuilder, skip_registration=True):
       yield i, ex
 
 
-def _make_builder(data_dir: str, config: PhotoVideosConfig) -> PhotoVideos:
-  if config.name in PhotoVideos.builder_configs:
-    return PhotoVideos(data_dir=data_dir, config=config.name)
-  return PhotoVideos(data_dir=data_dir, config=config)
-
-
 def prepare_photos(data_dir: str, *, process_index: int | None = None,
                    wait_timeout_s: float = 7200.0, poll_s: float = 5.0,
                    **sizes: Any) -> PhotoVideos:
@@ -146,38 +124,16 @@ def prepare_photos(data_dir: str, *, process_index: int | None = None,
 
   Args:
     data_dir: tfds data directory (shared by all hosts).
-    process_index: this host (default `jax.process_index()`); only 0 builds.
-    wait_timeout_s, poll_s: how long / how often the others poll.
+    process_index, wait_timeout_s, poll_s: see `tfds_builds.prepare`.
     **sizes: `make_config` keyword arguments.
 
   Raises:
     ValueError: empty data_dir. TimeoutError: process 0 did not finish.
   """
-  if not data_dir:
-    raise ValueError('data_dir: expected a directory path, got an empty '
-                     'string')
-  config = make_config(**sizes)
-  builder = _make_builder(data_dir, config)
-  if builder.is_prepared():
-    return builder
-  if process_index is None:
-    import jax  # pylint: disable=g-import-not-at-top
-    process_index = jax.process_index()
-  if process_index == 0:
-    start = time.time()
-    logging.info('Generating photo videos %s into %s', config.name, data_dir)
-    builder.download_and_prepare()
-    logging.info('Generated %s in %.1f s', config.name, time.time() - start)
-    return builder
-  deadline = time.time() + wait_timeout_s
-  while not builder.is_prepared():
-    if time.time() > deadline:
-      raise TimeoutError(f'process {process_index} waited {wait_timeout_s:.0f}'
-                         f' s for process 0 to build {config.name} in '
-                         f'{data_dir}; is data_dir shared?')
-    time.sleep(poll_s)
-    builder = _make_builder(data_dir, config)
-  return builder
+  return tfds_builds.prepare(
+      PhotoVideos, data_dir, make_config(**sizes),
+      process_index=process_index, wait_timeout_s=wait_timeout_s,
+      poll_s=poll_s)
 
 
 def read_split(data_dir: str, split: str, num_videos: int, *,

@@ -39,6 +39,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from vgmae_jax.data import photo_warps
+from vgmae_jax.data import synthetic
 
 # Disjoint photo splits. Names are `skimage.data` functions, except
 # 'motorcycle' (the left image of skimage.data.stereo_motorcycle) and
@@ -414,17 +415,8 @@ def generate_video(seed: int, *, split: str = 'train', num_frames: int = 24,
     ImportError: scikit-image / scikit-learn missing.
   """
   split = canonical_split(split)
-  if isinstance(resolution, (int, np.integer)):
-    height = width = int(resolution)
-  else:
-    height, width = (int(r) for r in resolution)
-  if height < 1 or width < 1:
-    raise ValueError(f'resolution: expected positive sizes, got {resolution!r}')
-  if num_frames < 1 or num_points < 0:
-    raise ValueError('num_frames must be >= 1 and num_points >= 0, got '
-                     f'{num_frames} and {num_points}')
-  if not 0 <= num_sprites[0] <= num_sprites[1]:
-    raise ValueError(f'num_sprites: expected (min, max), got {num_sprites!r}')
+  height, width = synthetic.check_video_args(
+      seed, resolution, num_frames, num_points, num_sprites=num_sprites)
   if edge not in ('hard', 'soft', 'mixed'):
     raise ValueError(f"edge: expected 'hard', 'soft' or 'mixed', got {edge!r}")
   for name, value in (('max_pan', max_pan), ('max_zoom', max_zoom),
@@ -434,8 +426,6 @@ def generate_video(seed: int, *, split: str = 'train', num_frames: int = 24,
                       ('noise', noise)):
     if not value >= 0:
       raise ValueError(f'{name}: expected >= 0, got {value!r}')
-  if int(seed) < 0:
-    raise ValueError(f'seed: expected a non-negative int, got {seed}')
   aspect = height / width
   rng = np.random.default_rng([int(seed), 7])
   scene = _sample_scene(rng, split, num_frames, aspect,

@@ -9,8 +9,8 @@ trainer's tracking hook and the evaluator all see the same videos:
 * `load_photo_arrays(split, num_videos, ...)`: a whole split in memory
   (cached, read-only), generated directly or read from the tfds builder
   (`photo_builder`, only when a data_dir is given).
-* `photo_eval_videos(num_videos, split=...)`: held-out videos in the TAP-Vid
-  pickle layout with a 'video_name', for the evaluators.
+* `photo_eval_videos(data, split, num_videos=...)`: held-out videos in the
+  TAP-Vid pickle layout with a 'video_name', for the evaluators.
 
 Splits: 'train', 'validation' (model selection; 'eval' is its alias, the
 name the pretraining pipeline uses for held-out data) and 'test'
@@ -18,7 +18,9 @@ name the pretraining pipeline uses for held-out data) and 'test'
 (`photo_scenes.PHOTO_SPLITS`) and so are their seeds; video i of a split is
 `photo_scenes.generate_video(photo_scenes.split_seed(split, i), ...)`.
 
-Config fields (`configs/pretrain.py`, `configs/readout.py`, under `data`):
+Config fields (`configs/common.add_photo_fields`: under `data` in
+`configs/pretrain.py` and `configs/readout.py`, in `configs/eval_tapvid.py`
+and the readout's `eval` without the split sizes):
   photo_resolution, photo_num_frames, photo_num_points   video sizes
   photo_num_train, photo_num_eval                          split sizes
   photo_max_pan, photo_max_zoom, photo_max_rotation,
@@ -68,11 +70,6 @@ def split_size(data: Any, split: str) -> int:
              data['photo_num_eval'])
 
 
-def _generate_split(split, num_videos, start=0, **kwargs):
-  return photo_scenes.generate_split(photo_scenes.canonical_split(split), num_videos,
-                                     start=start, **kwargs)
-
-
 @functools.lru_cache(maxsize=4)
 def _cached_arrays(split, num_videos, data_dir, with_tracks, process_index,
                    counts, items):
@@ -86,7 +83,7 @@ def _cached_arrays(split, num_videos, data_dir, with_tracks, process_index,
             (1, num_videos, 0) if split == 'validation' else
             (1, 0, num_videos)), process_index=process_index, **kwargs)
   else:
-    examples = list(_generate_split(split, num_videos, **kwargs))
+    examples = list(photo_scenes.generate_split(split, num_videos, **kwargs))
   out = {k: np.stack([ex[k] for ex in examples]) for k in keys}
   for v in out.values():
     v.setflags(write=False)  # shared through the cache
@@ -164,17 +161,25 @@ def training_videos(data: Any, split: str, image_size: int, *,
                   process_index, fields)
 
 
-def photo_eval_videos(num_videos: int, *, split: str = 'validation',
-                      first_video: int = 0,
-                      **kwargs: Any) -> Iterator[dict[str, Any]]:
+def photo_eval_videos(data: Any, split: str = 'validation', *,
+                      num_videos: int = -1, first_video: int = 0,
+                      **overrides: Any) -> Iterator[dict[str, Any]]:
   """Held-out photo videos first_video .. first_video + num_videos - 1.
 
+  The one definition of "the photo eval set" for every evaluation path (the
+  trainer's tracking hook, `vgmae_jax.evaluate`, the readout scoring,
+  `checkpoint_info.held_out_video`).
+
   Args:
+    data: a config section holding the photo_* generator fields
+      (`configs/common.add_photo_fields`; `config.data` of a training
+      config, the evaluator config itself).
+    split: 'validation' ('eval'; model selection) or 'test' (reporting);
+      'train' is accepted for diagnostics.
     num_videos: how many (-1 = `PHOTO_EVAL_ALL`).
-    split: 'validation' (model selection) or 'test' (reporting); 'train'
-      is accepted for diagnostics.
     first_video: index of the first video in the split.
-    **kwargs: `generate_video` keyword arguments.
+    **overrides: `generate_video` keyword arguments that replace the
+      config's (e.g. resolution=256, the scoring resolution).
 
   Yields:
     {'video': uint8 [T, R, R, 3], 'points': float32 [N, T, 2] (x, y) in
@@ -182,7 +187,10 @@ def photo_eval_videos(num_videos: int, *, split: str = 'validation',
     feed them to `tapvid_datasets.create_synthetic_dataset`.
   """
   split = photo_scenes.canonical_split(split)
+  if int(first_video) < 0:
+    raise ValueError(f'first_video: expected >= 0, got {first_video}')
   num = PHOTO_EVAL_ALL if num_videos < 0 else int(num_videos)
-  videos = _generate_split(split, num, start=int(first_video), **kwargs)
+  kwargs = {**generator_kwargs(data), **overrides}
+  videos = photo_scenes.generate_split(split, num, start=int(first_video), **kwargs)
   for i, video in enumerate(videos, start=int(first_video)):
     yield dict(video, video_name=f'photos_{split}/{i}')

@@ -315,6 +315,41 @@ def _track_points(scene, owner, local, height, width):
   return np.stack([x, y], -1), occluded
 
 
+def check_video_args(seed: int, resolution: int | Sequence[int],
+                     num_frames: int, num_points: int,
+                     **count_ranges: Sequence[int]) -> tuple[int, int]:
+  """Checks the arguments every video generator shares; returns (H, W).
+
+  Used by `generate_video` here and in `photo_scenes`.
+
+  Args:
+    seed: a non-negative int.
+    resolution: H = W (int) or (H, W), positive.
+    num_frames: T >= 1.
+    num_points: N >= 0.
+    **count_ranges: inclusive (min, max) ranges by name (num_objects=(2, 6)),
+      with 0 <= min <= max.
+
+  Raises:
+    ValueError: naming the first argument out of range.
+  """
+  if isinstance(resolution, (int, np.integer)):
+    height = width = int(resolution)
+  else:
+    height, width = (int(r) for r in resolution)
+  if height < 1 or width < 1:
+    raise ValueError(f'resolution: expected positive sizes, got {resolution!r}')
+  if num_frames < 1 or num_points < 0:
+    raise ValueError('num_frames must be >= 1 and num_points >= 0, got '
+                     f'{num_frames} and {num_points}')
+  for name, count in count_ranges.items():
+    if not 0 <= count[0] <= count[1]:
+      raise ValueError(f'{name}: expected (min, max), got {count!r}')
+  if int(seed) < 0:
+    raise ValueError(f'seed: expected a non-negative int, got {seed}')
+  return height, width
+
+
 def generate_video(seed: int, *, num_frames: int = 24,
                    resolution: int | Sequence[int] = 64,
                    num_points: int = 256, camera_pan: bool = False,
@@ -363,25 +398,14 @@ def generate_video(seed: int, *, num_frames: int = 24,
   Raises:
     ValueError: on out-of-range arguments.
   """
-  if isinstance(resolution, (int, np.integer)):
-    height = width = int(resolution)
-  else:
-    height, width = (int(r) for r in resolution)
-  if height < 1 or width < 1:
-    raise ValueError(f'resolution must be positive, got {resolution!r}')
-  if num_frames < 1 or num_points < 0:
-    raise ValueError('num_frames must be >= 1 and num_points >= 0, got '
-                     f'{num_frames} and {num_points}')
-  if not 0 <= num_objects[0] <= num_objects[1]:
-    raise ValueError(f'num_objects must be (min, max), got {num_objects!r}')
+  height, width = check_video_args(seed, resolution, num_frames, num_points,
+                                   num_objects=num_objects)
   for name, chosen, allowed in (('shapes', shapes, SHAPES),
                                 ('textures', textures, TEXTURES),
                                 ('backgrounds', backgrounds, BACKGROUNDS)):
     if not chosen or not set(chosen) <= set(allowed):
       raise ValueError(f'{name} must be a non-empty subset of {allowed}, got '
                        f'{chosen!r}')
-  if int(seed) < 0:
-    raise ValueError(f'seed must be non-negative, got {seed}')
   if not texture_scale > 0:
     raise ValueError(f'texture_scale must be > 0, got {texture_scale!r}')
   rng = np.random.default_rng(int(seed))

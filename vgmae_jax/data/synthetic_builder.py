@@ -15,10 +15,8 @@ data_dir. The class is not added to the global tfds registry: construct it
 directly (`SyntheticVideos(data_dir=..., config=make_config(...))`).
 
 Multi-host: `prepare_synthetic` builds on process 0 only; the other processes
-poll until the finished dataset appears (tfds writes into a temporary directory
-and renames it when complete), which requires a data_dir on a filesystem that
-all hosts share. With host-local disks, pass `process_index=0` on every host
-(each builds its own identical copy; generation is deterministic).
+wait for it (`tfds_builds.prepare`: a data_dir that all hosts share, or
+`process_index=0` on every host with host-local disks).
 
 Without a data_dir, `load_synthetic_arrays` and `synthetic_tracks_iterator`
 generate in memory; the arrays are bit-identical to the tfds ones.
@@ -27,19 +25,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import logging
-import os
-import time
 from typing import Any, Iterator
 
 import numpy as np
 import tensorflow_datasets as tfds
 from tensorflow_datasets.core import utils as tfds_utils
 
-from vgmae_jax.data import scenes
 from vgmae_jax.data import synthetic
-
-_ZLIB = tfds.features.Encoding.ZLIB
+from vgmae_jax.data import tfds_builds
 
 
 @dataclasses.dataclass(eq=False)
@@ -52,14 +45,12 @@ class SyntheticVideosConfig(tfds.core.BuilderConfig):
   num_points: int = 256
   camera_pan: bool = False
   texture_scale: float = 1.0
-  scene: str = 'shapes'
 
 
 def make_config(*, resolution: int = 64, num_frames: int = 24,
                 num_train: int = 256, num_eval: int = 16,
                 num_points: int = 256, camera_pan: bool = False,
-                texture_scale: float = 1.0,
-                scene: str = 'shapes') -> SyntheticVideosConfig:
+                texture_scale: float = 1.0) -> SyntheticVideosConfig:
   """Returns the BuilderConfig for these sizes (the name encodes them)."""
   for name, value in (('resolution', resolution), ('num_frames', num_frames),
                       ('num_train', num_train), ('num_points', num_points)):
@@ -72,15 +63,14 @@ def make_config(*, resolution: int = 64, num_frames: int = 24,
   name = (f'r{resolution}_f{num_frames}_n{num_train}_e{num_eval}'
           f'_p{num_points}' + ('_pan' if camera_pan else '')
           + (f'_ts{float(texture_scale):g}'.replace('.', 'p')
-             if float(texture_scale) != 1.0 else '')
-          + ('' if scenes.check_scene(scene) == 'shapes' else f'_{scene}'))
+             if float(texture_scale) != 1.0 else ''))
   return SyntheticVideosConfig(
       name=name, resolution=int(resolution), num_frames=int(num_frames),
       num_train=int(num_train), num_eval=int(num_eval),
       num_points=int(num_points), camera_pan=bool(camera_pan),
-      texture_scale=float(texture_scale), scene=scene,
-      description='Videos with ground-truth tracks (scene generator '
-      f'{scene!r}, vgmae_jax.data.scenes).')
+      texture_scale=float(texture_scale),
+      description='Procedural videos with ground-truth tracks '
+      '(vgmae_jax.data.synthetic).')
 
 
 class SyntheticVideos(tfds.core.GeneratorBasedBuilder,
@@ -100,21 +90,7 @@ class SyntheticVideos(tfds.core.GeneratorBasedBuilder,
     return None
 
   def _info(self) -> tfds.core.DatasetInfo:
-    c = self.builder_config
-    r, t, n = c.resolution, c.num_frames, c.num_points
-    return self.dataset_info_from_configs(
-        description=__doc__,
-        disable_shuffling=True,  # keep examples in seed order
-        features=tfds.features.FeaturesDict({
-            'video': tfds.features.Tensor(shape=(t, r, r, 3), dtype=np.uint8,
-                                          encoding=_ZLIB),
-            'points': tfds.features.Tensor(shape=(n, t, 2), dtype=np.float32,
-                                           encoding=_ZLIB),
-            'occluded': tfds.features.Tensor(shape=(n, t), dtype=np.bool_,
-                                             encoding=_ZLIB),
-            'seed': tfds.features.Scalar(dtype=np.int64),
-        }),
-    )
+    return tfds_builds.track_info(self, __doc__)
 
   def _split_generators(self, dl_manager):
     del dl_manager  # nothing to download
@@ -124,31 +100,14 @@ class SyntheticVideos(tfds.core.GeneratorBasedBuilder,
 
   def _generate_examples(self, split: str, num_videos: int):
     c = self.builder_config
-    videos = scenes.generate_split(
-        c.scene, split, num_videos, num_frames=c.num_frames,
+    videos = synthetic.generate_split(
+        split, num_videos, num_frames=c.num_frames,
         resolution=c.resolution, num_points=c.num_points,
         camera_pan=c.camera_pan, texture_scale=c.texture_scale)
     for i, ex in enumerate(videos):
       ex = {k: ex[k] for k in ('video', 'points', 'occluded')}
       ex['seed'] = synthetic.split_seed(split, i)
       yield i, ex
-
-
-def _make_builder(data_dir: str,
-                  config: SyntheticVideosConfig) -> SyntheticVideos:
-  # tfds refuses a custom config object that shares a predefined config's
-  # name, so predefined ones are passed by name.
-  if config.name in SyntheticVideos.builder_configs:
-    return SyntheticVideos(data_dir=data_dir, config=config.name)
-  return SyntheticVideos(data_dir=data_dir, config=config)
-
-
-def _default_process_index() -> int:
-  try:
-    import jax  # pylint: disable=g-import-not-at-top
-    return jax.process_index()
-  except Exception:  # pylint: disable=broad-except
-    return 0
 
 
 def prepare_synthetic(data_dir: str, *, process_index: int | None = None,
@@ -158,39 +117,16 @@ def prepare_synthetic(data_dir: str, *, process_index: int | None = None,
 
   Args:
     data_dir: tfds data directory (shared by all hosts, see module doc).
-    process_index: this host's index (default `jax.process_index()`); only
-      index 0 generates, the others wait.
-    wait_timeout_s: how long non-zero processes wait for process 0.
-    poll_s: polling interval in seconds.
+    process_index, wait_timeout_s, poll_s: see `tfds_builds.prepare`.
     **sizes: keyword arguments of `make_config`.
 
   Raises:
     TimeoutError: a non-zero process waited longer than `wait_timeout_s`.
   """
-  if not data_dir:
-    raise ValueError('data_dir must be a directory path, got an empty string')
-  config = make_config(**sizes)
-  builder = _make_builder(data_dir, config)
-  if builder.is_prepared():
-    return builder
-  if process_index is None:
-    process_index = _default_process_index()
-  if process_index == 0:
-    start = time.time()
-    logging.info('Generating synthetic videos %s into %s', config.name,
-                 data_dir)
-    builder.download_and_prepare()
-    logging.info('Generated %s in %.1f s', config.name, time.time() - start)
-    return builder
-  deadline = time.time() + wait_timeout_s
-  while not builder.is_prepared():
-    if time.time() > deadline:
-      raise TimeoutError(
-          f'process {process_index} waited {wait_timeout_s:.0f} s for process 0'
-          f' to build {config.name} in {data_dir}; is data_dir shared?')
-    time.sleep(poll_s)
-    builder = _make_builder(data_dir, config)
-  return builder
+  return tfds_builds.prepare(
+      SyntheticVideos, data_dir, make_config(**sizes),
+      process_index=process_index, wait_timeout_s=wait_timeout_s,
+      poll_s=poll_s)
 
 
 def load_synthetic(data_dir: str, split: str = 'train', *,
@@ -198,7 +134,6 @@ def load_synthetic(data_dir: str, split: str = 'train', *,
                    num_train: int = 256, num_eval: int = 16,
                    camera_pan: bool = False, num_points: int = 256,
                    texture_scale: float = 1.0,
-                   scene: str = 'shapes',
                    process_index: int | None = None,
                    shuffle_files: bool = False,
                    as_numpy: bool = False):
@@ -222,7 +157,7 @@ def load_synthetic(data_dir: str, split: str = 'train', *,
       data_dir, process_index=process_index, resolution=resolution,
       num_frames=num_frames, num_train=num_train, num_eval=num_eval,
       num_points=num_points, camera_pan=camera_pan,
-      texture_scale=texture_scale, scene=scene)
+      texture_scale=texture_scale)
   ds = builder.as_dataset(split=split, shuffle_files=shuffle_files)
   return tfds.as_numpy(ds) if as_numpy else ds
 
@@ -230,7 +165,7 @@ def load_synthetic(data_dir: str, split: str = 'train', *,
 @functools.lru_cache(maxsize=4)
 def _cached_arrays(data_dir, split, num_videos, resolution, num_frames,
                    num_train, num_eval, camera_pan, num_points, with_tracks,
-                   process_index, texture_scale=1.0, scene='shapes'):
+                   process_index, texture_scale=1.0):
   """Whole split as numpy arrays; see `load_synthetic_arrays`."""
   keys = ('video', 'points', 'occluded') if with_tracks else ('video',)
   if data_dir:
@@ -238,13 +173,13 @@ def _cached_arrays(data_dir, split, num_videos, resolution, num_frames,
         data_dir, split, resolution=resolution, num_frames=num_frames,
         num_train=num_train, num_eval=num_eval, camera_pan=camera_pan,
         num_points=num_points, process_index=process_index,
-        texture_scale=texture_scale, scene=scene)
+        texture_scale=texture_scale)
     if not with_tracks:
       ds = ds.map(lambda ex: {'video': ex['video']})
     examples = list(tfds.as_numpy(ds.take(num_videos)))
   else:
-    examples = list(scenes.generate_split(
-        scene, split, num_videos, num_frames=num_frames,
+    examples = list(synthetic.generate_split(
+        split, num_videos, num_frames=num_frames,
         resolution=resolution, num_points=num_points, camera_pan=camera_pan,
         texture_scale=texture_scale))
   out = {k: np.stack([ex[k] for ex in examples]) for k in keys}
@@ -259,8 +194,7 @@ def load_synthetic_arrays(split: str = 'train', *, data_dir: str | None = None,
                           camera_pan: bool = False, num_points: int = 256,
                           with_tracks: bool = False,
                           process_index: int | None = None,
-                          texture_scale: float = 1.0,
-                          scene: str = 'shapes'
+                          texture_scale: float = 1.0
                           ) -> dict[str, np.ndarray]:
   """Returns a whole split in memory, read from tfds or generated directly.
 
@@ -288,8 +222,7 @@ def load_synthetic_arrays(split: str = 'train', *, data_dir: str | None = None,
   return _cached_arrays(
       data_dir or '', split, int(num_videos), int(resolution), int(num_frames),
       int(num_train), int(num_eval), bool(camera_pan), int(num_points),
-      bool(with_tracks), process_index, float(texture_scale),
-      scenes.check_scene(scene))
+      bool(with_tracks), process_index, float(texture_scale))
 
 
 def synthetic_tracks_iterator(*, split: str = 'eval',
@@ -298,8 +231,7 @@ def synthetic_tracks_iterator(*, split: str = 'eval',
                               num_points: int = 256, camera_pan: bool = False,
                               data_dir: str | None = None,
                               num_train: int = 256, num_eval: int = 16,
-                              start: int = 0, texture_scale: float = 1.0,
-                              scene: str = 'shapes'
+                              start: int = 0, texture_scale: float = 1.0
                               ) -> Iterator[dict[str, Any]]:
   """Yields synthetic videos in the TAP-Vid pickle layout, for evaluation.
 
@@ -325,12 +257,12 @@ def synthetic_tracks_iterator(*, split: str = 'eval',
         data_dir, f'{split}[{start}:{start + num_videos}]',
         resolution=resolution, num_frames=num_frames, num_train=num_train,
         num_eval=num_eval, camera_pan=camera_pan, num_points=num_points,
-        texture_scale=texture_scale, scene=scene)
+        texture_scale=texture_scale)
     for ex in tfds.as_numpy(ds):
       yield {k: ex[k] for k in ('video', 'points', 'occluded')}
     return
-  yield from scenes.generate_split(
-      scene, split, num_videos, start=start, num_frames=num_frames,
+  yield from synthetic.generate_split(
+      split, num_videos, start=start, num_frames=num_frames,
       resolution=resolution, num_points=num_points, camera_pan=camera_pan,
       texture_scale=texture_scale)
 

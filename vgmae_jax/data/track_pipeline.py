@@ -223,8 +223,7 @@ def synthetic_track_arrays(config) -> dict[str, np.ndarray]:
       'train', data_dir=None, resolution=d.synthetic_resolution,
       num_frames=d.synthetic_num_frames, num_train=d.synthetic_num_train,
       camera_pan=d.synthetic_camera_pan, num_points=d.synthetic_num_points,
-      texture_scale=d.get('synthetic_texture_scale', 1.0), with_tracks=True,
-      scene=d.get('synthetic_scene', 'shapes'))
+      texture_scale=d.get('synthetic_texture_scale', 1.0), with_tracks=True)
 
 
 def _synthetic_batch_fn(config, *, seed, process_index, process_count):

@@ -42,6 +42,8 @@ from typing import Any, Dict, Iterable, Iterator, Mapping, Optional, Tuple
 
 import numpy as np
 
+from vgmae_jax.data import synthetic
+
 DEFAULT_RESOLUTION = (256, 256)
 QUERY_STRIDE = 5
 
@@ -347,7 +349,7 @@ def synthetic_eval_videos(num_videos: int, *, num_frames: int = 24,
                           resolution: int = 256, num_points: int = 256,
                           camera_pan: bool = False,
                           texture_scale: float = 1.0, first_video: int = 0,
-                          scene: str = 'shapes', split: str = 'eval'
+                          split: str = 'eval'
                           ) -> Iterator[Dict[str, Any]]:
   """The held-out synthetic videos first_video .. first_video + num_videos - 1
   (default 0..num_videos-1), named for the evaluator.
@@ -357,34 +359,29 @@ def synthetic_eval_videos(num_videos: int, *, num_frames: int = 24,
   `synthetic.generate_split('eval', ...)` (the videos the tfds builder stores
   as its eval split) with these parameters; pass the training data's
   camera_pan and texture_scale so the held-out clips match it. Imports no
-  TensorFlow.
+  TensorFlow. (The real-photo eval set is `photo_sets.photo_eval_videos`.)
 
   A later `first_video` gives a disjoint set, e.g. validation videos for
-  choosing a checkpoint apart from the videos that are reported.
-  `scene` picks the generator (`data.scenes`: 'shapes' | 'photos') and
-  `split` its held-out split ('eval' | 'test'; for 'photos' these show
-  different photos, none of them in training).
+  choosing a checkpoint apart from the videos that are reported. `split`
+  only names the videos ('eval' | 'test' are the same eval seeds).
 
   Yields:
     {'video': uint8 [T, R, R, 3], 'points': float32 [N, T, 2] in [0, 1],
-     'occluded': bool [N, T], 'video_name': 'synthetic_eval/<i>'} (i the
+     'occluded': bool [N, T], 'video_name': 'synthetic_<split>/<i>'} (i the
     eval-split index); feed them to `create_synthetic_dataset`.
   """
-  from vgmae_jax.data import scenes  # pylint: disable=g-import-not-at-top
   if num_videos < 0:
     raise ValueError(f'num_videos: expected >= 0, got {num_videos}')
   if first_video < 0:
     raise ValueError(f'first_video: expected >= 0, got {first_video}')
   if split not in ('eval', 'test'):
     raise ValueError(f"split: expected 'eval' or 'test', got {split!r}")
-  videos = scenes.generate_split(
-      scene, split, num_videos, start=first_video, resolution=resolution,
+  videos = synthetic.generate_split(
+      split, num_videos, start=first_video, resolution=resolution,
       num_frames=num_frames, num_points=num_points, camera_pan=camera_pan,
       texture_scale=texture_scale)
-  prefix = 'synthetic' if scene == 'shapes' else scene
   for i, video in enumerate(videos, start=first_video):
-    video = {k: video[k] for k in ('video', 'points', 'occluded')}
-    yield dict(video, video_name=f'{prefix}_{split}/{i}')
+    yield dict(video, video_name=f'synthetic_{split}/{i}')
 
 
 def create_kubric_dataset(
