@@ -39,11 +39,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from configs import pretrain
-from vgmae_jax import losses
 from vgmae_jax import models
-from vgmae_jax import sharding
-from vgmae_jax import train
 from vgmae_jax.models import vgmae
+from vgmae_jax.train import losses
+from vgmae_jax.train import sharding
+from vgmae_jax.train import train_state
+from vgmae_jax.train import trainer
 
 
 def _stub_render_video(gaussians, camera, background, **unused):
@@ -73,17 +74,17 @@ def stub_renderer():
 
 def _step_fn(config, mesh, state_shardings=None):
   model = models.create_model(config.model_name, config.model)
-  tx, lr_fn = train.create_optimizer(config)
-  abstract = train.abstract_train_state(config, mesh, model=model, tx=tx)
+  tx, lr_fn = train_state.create_optimizer(config)
+  abstract = train_state.abstract_train_state(config, mesh, model=model, tx=tx)
   shardings = state_shardings or jax.tree.map(lambda x: x.sharding, abstract)
-  step_fn, _ = train.jit_steps(model, losses.LOSSES[config.model_name],
+  step_fn, _ = trainer.jit_steps(model, losses.LOSSES[config.model_name],
                                lr_fn, shardings, mesh)
   return model, tx, abstract, step_fn
 
 
 def _time_steps(config, mesh, batch, steps):
   model, tx, _, step_fn = _step_fn(config, mesh)
-  state = train.create_train_state(config, jax.random.PRNGKey(0), mesh,
+  state = train_state.create_train_state(config, jax.random.PRNGKey(0), mesh,
                                    model=model, tx=tx)
   gbatch = sharding.shard_batch(batch, mesh)
   t0 = time.perf_counter()

@@ -43,10 +43,10 @@ import numpy as np
 import optax
 
 from configs import pretrain
-from vgmae_jax import motion_probe
 from vgmae_jax.data import synthetic
 from vgmae_jax.models import pixel_mae
 from vgmae_jax.models import vgmae
+from vgmae_jax.tools import motion_probe
 
 
 class Regressor(nn.Module):

@@ -1,17 +1,18 @@
-r"""The paper's Tables 1-3 at a 2-core-CPU scale (vgmae_jax.comparisons).
+r"""The paper's Tables 1-3 at a 2-core-CPU scale (vgmae_jax.tools.comparisons).
 
-  python -m vgmae_jax.comparisons --workdir=/tmp/comparisons        # ~65 min on 2 CPU cores
-  python -m vgmae_jax.comparisons --workdir=/tmp/cmp_quick --quick  # smoke test
-  python -m vgmae_jax.comparisons --workdir=/tmp/cmp_shipped \
+  python -m vgmae_jax.tools.comparisons --workdir=/tmp/comparisons        # ~65 min on 2 CPU cores
+  python -m vgmae_jax.tools.comparisons --workdir=/tmp/cmp_quick --quick  # smoke test
+  python -m vgmae_jax.tools.comparisons --workdir=/tmp/cmp_shipped \
       --config=configs/comparisons.py:shipped  # Tables 1-2, shipped encoder, ~2 h
-  python -m vgmae_jax.comparisons --config=configs/comparisons.py \
+  python -m vgmae_jax.tools.comparisons --config=configs/comparisons.py \
       --config.pretrain.total_steps=400 --workdir=/tmp/cmp_long     # longer
 
 Every row uses the same code paths as a full-scale run: pretraining through
-`train.train_and_evaluate` (configs/pretrain.py:tiny + `pretrain` overrides,
-the same budget for every encoder), readouts through
-`readout_train.train_and_evaluate` (configs/readout.py:tiny + `readout`
-overrides), zero-shot tracking and scoring through `eval_lib`. Held-out data:
+`train.trainer.train_and_evaluate` (configs/pretrain.py:tiny + `pretrain`
+overrides, the same budget for every encoder), readouts through
+`readout.train.train_and_evaluate` (configs/readout.py:tiny + `readout`
+overrides), zero-shot tracking and scoring through `evals.protocols`.
+Held-out data:
 eval-split synthetic videos (seeds disjoint from training), TAP-Vid metrics at
 256x256. Runs resume from `<workdir>/pretrain/*` and `<workdir>/readout/*`,
 so a rerun only re-evaluates. Full-scale settings for every row:

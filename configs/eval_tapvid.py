@@ -52,7 +52,7 @@ def get_config(arg=None):
   # checkpoints/), or a flat .npz of params (checkpointing.export_npz).
   config.checkpoint = ''
   config.checkpoint_step = -1          # -1 = newest (checkpoint dirs only)
-  config.readout_checkpoint = ''       # readout_train workdir (tracker 'readout')
+  config.readout_checkpoint = ''       # readout.train workdir (tracker 'readout')
   # Pretraining config ('configs/pretrain.py:tiny') that builds the model
   # when the checkpoint carries none (.npz), or to override the stored one.
   config.pretrain_config = ''

@@ -110,7 +110,7 @@ def get_config(arg=None):
   config.b2 = 0.95
   config.grad_clip = 2.0
   config.delta_lr_mult = 1.0           # delta head's lr multiplier (no weight decay when != 1)
-  config.grad_accum_steps = 1          # micro-batches per update (vgmae_jax/grad_accum.py)
+  config.grad_accum_steps = 1          # micro-batches per update (vgmae_jax/train/grad_accum.py)
   config.on_nonfinite = 'stop'         # 'stop' | 'skip' a non-finite update (finite_guard)
   config.max_nonfinite_skips = 10      # 'skip': consecutive skips before stopping
 

@@ -1,4 +1,4 @@
-"""Tests for `checkpoint_info` and `track_video`'s model line and progress."""
+"""Tests for `evals.checkpoint_info` and `track_video`'s model line and progress."""
 import json
 import os
 
@@ -6,9 +6,9 @@ import numpy as np
 
 from configs import common
 from configs import pretrain
-from vgmae_jax import checkpoint_info
-from vgmae_jax import track_video
 from vgmae_jax.data import synthetic
+from vgmae_jax.evals import checkpoint_info
+from vgmae_jax.tools import track_video
 
 
 def test_shipped_checkpoint_is_read_from_one_place():

@@ -10,15 +10,15 @@ import numpy as np
 import optax
 import pytest
 
-from vgmae_jax import checkpointing
-from vgmae_jax import sharding
-from vgmae_jax import train
+from vgmae_jax.train import checkpointing
+from vgmae_jax.train import sharding
+from vgmae_jax.train import train_state
 
 import tiny_configs
 
 
 def _stepped_state(config, mesh, steps=3):
-  state = train.create_train_state(config, jax.random.PRNGKey(7), mesh)
+  state = train_state.create_train_state(config, jax.random.PRNGKey(7), mesh)
   state = jax.device_get(state)
   rng = np.random.RandomState(0)
   params, opt_state = state.params, state.opt_state
@@ -57,7 +57,7 @@ def test_stepped_state_restores_leaf_for_leaf(tmp_path):
     ckpt.save(3, state, config=config, data_position=3)
   with checkpointing.Checkpointer(str(tmp_path / 'ckpt'),
                                   read_only=True) as ckpt:
-    restored, meta = ckpt.restore(train.abstract_train_state(config, mesh))
+    restored, meta = ckpt.restore(train_state.abstract_train_state(config, mesh))
   assert meta['data']['start_step'] == 3 and meta['step'] == 3
   _assert_same(state, restored)   # params, mu, nu, counts, step, rng
   assert int(restored.step) == 3

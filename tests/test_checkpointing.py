@@ -6,9 +6,9 @@ import jax
 import numpy as np
 import pytest
 
-from vgmae_jax import checkpointing
-from vgmae_jax import sharding
-from vgmae_jax import train
+from vgmae_jax.train import checkpointing
+from vgmae_jax.train import sharding
+from vgmae_jax.train import train_state
 
 import tiny_configs
 
@@ -24,7 +24,7 @@ def states():
   out = {}
   for n in (1, 4):
     mesh = sharding.make_mesh(jax.devices()[:n])
-    out[n] = (config, mesh, train.create_train_state(
+    out[n] = (config, mesh, train_state.create_train_state(
         config, jax.random.PRNGKey(3), mesh))
   return out
 
@@ -44,7 +44,7 @@ def test_restore_on_other_device_count(tmp_path, states, write_devices,
   with checkpointing.Checkpointer(str(tmp_path / 'ckpt'),
                                   read_only=True) as ckpt:
     assert ckpt.latest_step() == 5
-    abstract = train.abstract_train_state(config, mesh_r)
+    abstract = train_state.abstract_train_state(config, mesh_r)
     restored, meta = ckpt.restore(abstract)
   assert meta['data']['start_step'] == 5
   assert meta['config']['model']['num_gaussians'] == 8
@@ -64,7 +64,7 @@ def test_keep_last_n_and_restore_step(tmp_path, states):
     ckpt.wait_until_finished()
     assert ckpt.all_steps() == [2, 3]
     assert not ckpt.save(3, state)  # already saved
-    restored, meta = ckpt.restore(train.abstract_train_state(config, mesh), 2)
+    restored, meta = ckpt.restore(train_state.abstract_train_state(config, mesh), 2)
   assert int(restored.step) == 2 and meta['step'] == 2
   # No temporary (non-atomic) leftovers.
   assert sorted(os.listdir(tmp_path)) == ['2', '3']
@@ -78,15 +78,15 @@ def test_npz_roundtrip_and_init_from(tmp_path, states):
   _assert_trees_equal(state.params, loaded)
   with np.load(path, allow_pickle=False) as data:
     assert any(k.startswith('encoder/') for k in data.files), data.files
-  from vgmae_jax import trainer_utils  # pylint: disable=g-import-not-at-top
-  abstract = train.abstract_train_state(config, mesh)
-  params = trainer_utils.load_init_params(path, abstract)
+  from vgmae_jax.train import train_state  # pylint: disable=g-import-not-at-top
+  abstract = train_state.abstract_train_state(config, mesh)
+  params = train_state.load_init_params(path, abstract)
   _assert_trees_equal(state.params, params)
   other = tiny_config()
   with other.unlocked():
     other.model.num_gaussians = 4
   with pytest.raises(ValueError, match='init_from'):
-    trainer_utils.load_init_params(path, train.abstract_train_state(other,
+    train_state.load_init_params(path, train_state.abstract_train_state(other,
                                                                     mesh))
 
 
@@ -102,8 +102,8 @@ def test_preemption_watcher_sigterm():
 
 
 def test_export_writes_a_release_pair_that_loads_alone(tmp_path, states):
-  from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
-  from vgmae_jax import export  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.evals import loading  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.tools import export  # pylint: disable=g-import-not-at-top
   config, _, state = states[4]
   with checkpointing.Checkpointer(str(tmp_path / 'run' / 'checkpoints'),
                                   keep=2) as ckpt:
@@ -114,6 +114,6 @@ def test_export_writes_a_release_pair_that_loads_alone(tmp_path, states):
                                  str(tmp_path / 'rel' / 'model'), step=3)
   assert out == str(tmp_path / 'rel' / 'model.npz')
   assert sorted(os.listdir(tmp_path / 'rel')) == ['model.json', 'model.npz']
-  loaded_config, _, params = eval_lib.load_model(out)  # no other argument
+  loaded_config, _, params = loading.load_model(out)  # no other argument
   assert loaded_config.to_dict() == config.to_dict()
   _assert_trees_equal(jax.tree.map(lambda x: x + 3, state.params), params)

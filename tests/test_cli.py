@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from vgmae_jax import cli
-from vgmae_jax import track_video
 from vgmae_jax.evals import tapvid_metrics
+from vgmae_jax.tools import track_video
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NPZ = os.path.join(ROOT, 'pretrained', 'tiny_2frame.npz')
@@ -88,17 +88,17 @@ def test_main_usage_errors(args, pattern):
     (('vgmae_jax.evaluate',
       '--config=configs/eval_tapvid.py:dataset=synthetic', '--workdir=W',
       '--config.top_kk=3'), 'did you mean --config.top_k?'),
-    (('vgmae_jax.readout_train', '--config=configs/readout.py:tiny',
+    (('vgmae_jax.readout.train', '--config=configs/readout.py:tiny',
       '--workdir=W', '--config.init_from=/nope'),
      "--config.init_from: no such pretraining checkpoint"),
-    (('vgmae_jax.comparisons', '--config=configs/comparisons.py:quick',
+    (('vgmae_jax.tools.comparisons', '--config=configs/comparisons.py:quick',
       '--workdir=W', '--config.base_checkpoint=/nope.npz'),
      "--config.base_checkpoint: no such checkpoint: '/nope.npz'"),
-    (('vgmae_jax.export', '--checkpoint=/nope', '--out=W/x.npz'),
+    (('vgmae_jax.tools.export', '--checkpoint=/nope', '--out=W/x.npz'),
      "--checkpoint: no such training workdir"),
-    (('vgmae_jax.motion_probe', '--checkpoint=/nope'),
+    (('vgmae_jax.tools.motion_probe', '--checkpoint=/nope'),
      "--checkpoint: no such training workdir"),
-    (('vgmae_jax.export', '--checkpoint=/nope', '--out=W/x.npz', 'extra'),
+    (('vgmae_jax.tools.export', '--checkpoint=/nope', '--out=W/x.npz', 'extra'),
      "unexpected arguments ['extra']"),
 ])
 def test_every_entry_usage_errors(args, pattern):
@@ -128,7 +128,7 @@ def test_track_video_bad_input(files, which, pattern):
 
 @pytest.mark.slow
 def test_verbose_shows_the_traceback():
-  proc = run_cli('vgmae_jax.export', '--checkpoint=/nope', '--out=/tmp/x.npz',
+  proc = run_cli('vgmae_jax.tools.export', '--checkpoint=/nope', '--out=/tmp/x.npz',
                  '--verbose')
   assert proc.returncode == 2 and 'Traceback' in proc.stderr
 

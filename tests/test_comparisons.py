@@ -1,4 +1,4 @@
-"""Tests for vgmae_jax.comparisons (the Tables 1-3 script) and its config."""
+"""Tests for vgmae_jax.tools.comparisons (the Tables 1-3 script) and its config."""
 import json
 import os
 import types
@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import pytest
 
 from configs import comparisons as comparisons_config
-from vgmae_jax import comparison_tables
-from vgmae_jax import comparisons
 from vgmae_jax import models
+from vgmae_jax.tools import comparison_tables
+from vgmae_jax.tools import comparisons
 
 
 def test_configs_build_and_lock():
@@ -88,7 +88,7 @@ def test_a_stopped_run_stops_the_comparisons(tmp_path, monkeypatch):
   config = comparisons_config.get_config('quick')
   runner = comparisons.Runner(config, str(tmp_path))
   pre = comparisons.pretrain_config(config)
-  monkeypatch.setattr(comparisons.train, 'train_and_evaluate',
+  monkeypatch.setattr(comparisons.trainer, 'train_and_evaluate',
                       lambda c, w: types.SimpleNamespace(step=1))
   with pytest.raises(comparisons.StoppedError,
                      match=r'pretraining vgmae_f2 stopped at step 1/2; .*'
@@ -184,7 +184,7 @@ def test_checkpoint_configs_use_the_recorded_budget():
 
 def _write_checkpoint(tmp_path, config):
   """A quick-scale Video-GMAE .npz + .json (random params, 2 frames)."""
-  from vgmae_jax import checkpointing  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.train import checkpointing  # pylint: disable=g-import-not-at-top
   pre = comparisons.pretrain_config(config, frames=2)
   m = pre.model
   model = models.create_model('vgmae', m)

@@ -113,7 +113,7 @@ def test_config_flag_overrides(monkeypatch):
 def test_multihost_detection():
   # (vgmae_jax.main itself is not imported: its absl flags would clash with
   # other entry points imported by other tests in the same process.)
-  from vgmae_jax import sharding  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.train import sharding  # pylint: disable=g-import-not-at-top
   detect = sharding.multihost_from_env
   assert not detect({})
   assert not detect({'SLURM_NTASKS': '1', 'SLURM_JOB_ID': '7'})

@@ -17,13 +17,15 @@ import pytest
 
 from configs import eval_tapvid
 from configs import pretrain
-from vgmae_jax import checkpointing
-from vgmae_jax import eval_lib
-from vgmae_jax import evals
-from vgmae_jax import evaluate
-from vgmae_jax import models
-from vgmae_jax import track_video
 from vgmae_jax.data import synthetic
+from vgmae_jax import evals
+from vgmae_jax.evals import evaluator
+from vgmae_jax.evals import post_training
+from vgmae_jax.evals import protocols
+from vgmae_jax.evals import result_files
+from vgmae_jax import models
+from vgmae_jax.tools import track_video
+from vgmae_jax.train import checkpointing
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -65,10 +67,10 @@ def static_example(num_frames=12, num_points=5, size=64):
 def test_zero_motion_tapvid_protocol_matches_direct_metrics():
   example = synthetic.generate_video(5, num_frames=8, resolution=64,
                                      num_points=20)
-  evaluation = eval_lib.evaluate_examples(
-      [example], eval_lib.make_trackers(['zero_motion']),
+  evaluation = protocols.evaluate_examples(
+      [example], protocols.make_trackers(['zero_motion']),
       protocol='tapvid', query_mode='first', resolution=64)
-  converted = eval_lib.as_eval_example(example, 'first', 64)
+  converted = protocols.as_eval_example(example, 'first', 64)
   q = converted['query_points']
   tracks = np.repeat(q[:, :, None, ::-1][..., :2], 8, axis=2)
   direct = evals.compute_tapvid_metrics(
@@ -88,10 +90,10 @@ def test_paper_protocol_windows_and_scoring():
 
   def zero_motion(video, queries):
     calls.append((video.shape[0], queries.copy()))
-    return eval_lib.make_trackers(['zero_motion'])['zero_motion'](video,
+    return protocols.make_trackers(['zero_motion'])['zero_motion'](video,
                                                                   queries)
 
-  evaluation = eval_lib.evaluate_examples(
+  evaluation = protocols.evaluate_examples(
       [example], {'zero_motion': zero_motion}, protocol='paper', window=4,
       score_frames=3)
   # Windows [0,4), [4,8), [8,12): track 0 is occluded at frame 0 only.
@@ -113,7 +115,7 @@ def test_run_zero_shot_eval_side_by_side(tmp_path):
                                             num_points=12),
                    video_name=f'v{i}') for i in range(2)]
   seen = []
-  evaluation = eval_lib.run_zero_shot_eval(
+  evaluation = protocols.run_zero_shot_eval(
       model, params, config.model, examples, query_mode='strided',
       resolution=64, flow_source='weights',
       on_video=lambda i, ex, res: seen.append((i, ex, res)))
@@ -130,13 +132,13 @@ def test_run_zero_shot_eval_side_by_side(tmp_path):
   assert np.isfinite(result['pred_tracks']).all()
   # Outputs: CSV + JSON + per-video npz re-scores to the same numbers.
   outdir = tmp_path / 'out'
-  evaluate.write_metrics(str(outdir), evaluation, {'dataset': 'synthetic'})
+  result_files.write_metrics(str(outdir), evaluation, {'dataset': 'synthetic'})
   path = tmp_path / 'pred.npz'
-  evaluate.save_predictions(str(path), result, evaluation['header'], 'v0')
+  result_files.save_predictions(str(path), result, evaluation['header'], 'v0')
   with np.load(path) as data:
     assert str(data['protocol']) == 'tapvid'
     assert str(data['resolution']) == '64x64'
-    rescored = eval_lib.score({k: data[k] for k in data.files} | {
+    rescored = protocols.score({k: data[k] for k in data.files} | {
         'metric_mode': str(data['metric_mode'])})
   for key, value in rescored.items():
     np.testing.assert_allclose(value, evaluation['rows']['zero_shot'][0][key])
@@ -171,7 +173,7 @@ def test_evaluate_cli_writes_named_outputs(tmp_path):
   config.resolution = 64
   config.flow_source = 'weights'
   config.lock()
-  evaluation = evaluate.evaluate(config, str(tmp_path / 'eval'))
+  evaluation = evaluator.evaluate(config, str(tmp_path / 'eval'))
   outdir = tmp_path / 'eval' / 'synthetic_tapvid_first_64x64'
   assert evaluation['outdir'] == str(outdir)
   for name in ('metrics_zero_shot.csv', 'metrics_zero_motion.csv',
@@ -192,10 +194,10 @@ def test_create_examples_synthetic_first_video():
     config.synthetic_num_frames = 4
     config.synthetic_num_points = 6
     config.resolution = 32
-  default = list(evaluate.create_examples(config))
+  default = list(evaluator.create_examples(config))
   with config.unlocked():
     config.synthetic_first_video = 1
-  later = list(evaluate.create_examples(config))
+  later = list(evaluator.create_examples(config))
   assert len(later) == 2
   # Video 1 of the default set is the first of the offset set.
   np.testing.assert_array_equal(later[0]['video'], default[1]['video'])
@@ -214,11 +216,11 @@ def test_eval_config_builds_and_locks():
 
 def test_bad_protocol_and_tracker():
   with pytest.raises(ValueError, match='protocol'):
-    eval_lib.evaluate_examples([], {}, protocol='nope')
+    protocols.evaluate_examples([], {}, protocol='nope')
   with pytest.raises(ValueError, match='tracker'):
-    eval_lib.make_trackers(['readout_v9'])
+    protocols.make_trackers(['readout_v9'])
   with pytest.raises(ValueError, match='needs a model'):
-    eval_lib.make_trackers(['zero_shot'])
+    protocols.make_trackers(['zero_shot'])
 
 
 def test_grid_and_points_csv(tmp_path):
@@ -236,13 +238,13 @@ def test_grid_and_points_csv(tmp_path):
 
 @pytest.mark.slow
 def test_track_video_end_to_end(tmp_path):
-  from vgmae_jax import viz  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.viz import media_io  # pylint: disable=g-import-not-at-top
   config, model, params = tiny_model()
   frames = synthetic.generate_video(3, num_frames=9, resolution=(48, 64),
                                     num_points=0)['video']
   video = str(tmp_path / 'in.mp4')
-  viz.save_video(frames, video, fps=5)
-  predictor = eval_lib.make_gaussian_predictor(model, params)
+  media_io.save_video(frames, video, fps=5)
+  predictor = protocols.make_gaussian_predictor(model, params)
   lazy = track_video.VideoFrames(video, 32, 32, keep=4)
   assert lazy.shape == (9, 32, 32, 3)
   np.testing.assert_array_equal(lazy[2:5][1], lazy[3:4][0])  # restart path
@@ -263,7 +265,7 @@ def test_track_video_end_to_end(tmp_path):
 
 def test_track_video_imports_no_tensorflow():
   code = ('import sys; import vgmae_jax.track_video; '
-          'import vgmae_jax.eval_lib; '
+          'import vgmae_jax.evals.loading, vgmae_jax.evals.protocols; '
           "assert 'tensorflow' not in sys.modules, 'tensorflow imported'; "
           "print('ok')")
   out = subprocess.run([sys.executable, '-c', code], cwd=REPO,
@@ -275,17 +277,16 @@ def test_track_video_imports_no_tensorflow():
 
 @pytest.mark.slow
 def test_track_video_cli_in_subprocess_without_tensorflow(tmp_path):
-  from vgmae_jax import viz  # pylint: disable=g-import-not-at-top
   checkpoint = export_tiny(tmp_path)
   frames = synthetic.generate_video(4, num_frames=6, resolution=40,
                                     num_points=0)['video']
   video = str(tmp_path / 'in.mp4')
-  viz.save_video(frames, video, fps=5)
+  media_io.save_video(frames, video, fps=5)
   out = str(tmp_path / 'out')
   argv = ['track_video', f'--checkpoint={checkpoint}', f'--video={video}',
           '--grid=3', f'--out={out}', '--flow_source=weights']
   code = ('import sys; from absl import flags; '
-          'from vgmae_jax import track_video; '
+          'from vgmae_jax.tools import track_video; '
           f'flags.FLAGS({argv!r}); track_video.main([sys.argv[0]]); '
           "assert 'tensorflow' not in sys.modules, 'tensorflow imported'; "
           "print('ok')")
@@ -307,7 +308,7 @@ def test_evaluate_after_training_hook(tmp_path):
     config.data.synthetic_num_frames = 5
     config.track_eval.num_videos = 1
     config.track_eval.pretrained_checkpoint = ''
-  out = evaluate.evaluate_after_training(config, str(tmp_path), params)
+  out = post_training.evaluate_after_training(config, str(tmp_path), params)
   assert {k.split('/')[1] for k in out} == {'zero_shot', 'zero_motion'}
   assert (tmp_path / 'track_eval' / 'synthetic_tapvid_strided_256x256' /
           'metrics.json').is_file()
@@ -334,7 +335,7 @@ def test_evaluate_after_training_scores_a_pretrained_checkpoint_beside(
     config.data.synthetic_num_frames = 5
     config.track_eval.num_videos = 1
     config.track_eval.pretrained_checkpoint = npz
-  out = evaluate.evaluate_after_training(config, str(tmp_path / 'w'), params)
+  out = post_training.evaluate_after_training(config, str(tmp_path / 'w'), params)
   assert {k.split('/')[1] for k in out} == {'zero_shot', 'zero_motion',
                                             'zero_shot_pretrained'}
   outdir = tmp_path / 'w' / 'track_eval' / 'synthetic_tapvid_strided_256x256'
@@ -351,25 +352,25 @@ def test_evaluate_after_training_scores_a_pretrained_checkpoint_beside(
   # A missing file is skipped with a warning, not an error.
   with config.unlocked():
     config.track_eval.pretrained_checkpoint = 'pretrained/does_not_exist.npz'
-  assert evaluate.resolve_pretrained(
+  assert post_training.resolve_pretrained(
       config.track_eval.pretrained_checkpoint) is None
   # Relative paths resolve from the repository root, from any directory.
   monkeypatch.chdir(tmp_path)
-  assert evaluate.resolve_pretrained('setup.py') == os.path.join(REPO,
+  assert post_training.resolve_pretrained('setup.py') == os.path.join(REPO,
                                                                  'setup.py')
 
 
 def test_trainer_and_evaluator_do_not_import_each_other():
-  """train never imports the evaluator (main passes its hook), eval_lib
-  never imports train; main and evaluate define no clashing absl flags."""
+  """train never imports evals (main passes its hook), model loading never
+  imports the trainer; main and evaluate define no clashing absl flags."""
   import subprocess  # pylint: disable=g-import-not-at-top
   import sys  # pylint: disable=g-import-not-at-top
-  evaluator = ('vgmae_jax.eval_lib', 'vgmae_jax.evaluate')
   checks = [
-      ('import sys, vgmae_jax.eval_lib;'
-       "assert 'vgmae_jax.train' not in sys.modules"),
-      (f'import sys, vgmae_jax.train; assert not set({evaluator!r}) & '
-       'set(sys.modules); import vgmae_jax.main, vgmae_jax.evaluate'),
+      ('import sys, vgmae_jax.evals.loading, vgmae_jax.evals.protocols;'
+       "assert 'vgmae_jax.train.trainer' not in sys.modules"),
+      ('import sys, vgmae_jax.train.trainer, vgmae_jax.train.run_status; '
+       "assert not [m for m in sys.modules if m.startswith('vgmae_jax.evals')]"
+       '; import vgmae_jax.main, vgmae_jax.evaluate'),
   ]
   for code in checks:
     subprocess.run([sys.executable, '-c', code], check=True,
@@ -380,4 +381,4 @@ def test_readout_tracker_needs_its_checkpoint(tmp_path):
   config = eval_tapvid.get_config('dataset=synthetic')
   config.trackers = 'zero_motion,readout'
   with pytest.raises(ValueError, match='readout_checkpoint'):
-    evaluate.evaluate(config, str(tmp_path))
+    evaluator.evaluate(config, str(tmp_path))

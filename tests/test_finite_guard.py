@@ -10,13 +10,14 @@ import jax
 import numpy as np
 import pytest
 
-from vgmae_jax import checkpointing
-from vgmae_jax import finite_guard
-from vgmae_jax import losses
-from vgmae_jax import metric_writers
 from vgmae_jax import models
-from vgmae_jax import sharding
-from vgmae_jax import train
+from vgmae_jax.train import checkpointing
+from vgmae_jax.train import finite_guard
+from vgmae_jax.train import losses
+from vgmae_jax.train import metric_writers
+from vgmae_jax.train import sharding
+from vgmae_jax.train import train_state
+from vgmae_jax.train import trainer
 
 import tiny_configs
 from test_train import fake_pipeline  # pylint: disable=unused-import
@@ -31,7 +32,7 @@ def _restore(config, workdir):
   with checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
                                   read_only=True) as ckpt:
     steps = ckpt.all_steps()
-    state, _ = ckpt.restore(train.abstract_train_state(
+    state, _ = ckpt.restore(train_state.abstract_train_state(
         config, sharding.make_mesh()))
   return steps, state
 
@@ -63,11 +64,11 @@ def test_train_step_never_applies_a_nonfinite_update(tmp_path):
   """An inf parameter and a NaN batch: params/opt_state stay, step advances."""
   config = tiny_configs.tiny_config()
   model = models.create_model(config.model_name, config.model)
-  tx, lr_fn = train.create_optimizer(config)
+  tx, lr_fn = train_state.create_optimizer(config)
   mesh = sharding.make_mesh(jax.devices()[:1])
-  state = train.create_train_state(config, jax.random.PRNGKey(0), mesh,
+  state = train_state.create_train_state(config, jax.random.PRNGKey(0), mesh,
                                    model=model, tx=tx)
-  step = jax.jit(lambda s, b: train.train_step(
+  step = jax.jit(lambda s, b: trainer.train_step(
       s, b, model=model, loss_fn=losses.LOSSES['vgmae'], lr_fn=lr_fn))
   good = {'video': fake_video(config, 0)}
   new, metrics = step(state, good)
@@ -108,13 +109,13 @@ def test_lr_1e30_from_good_checkpoint_stops_and_keeps_it(tmp_path,
   config = tiny_configs.tiny_config(total_steps=4, checkpoint_every=2,
                                     keep_checkpoints=1)
   workdir = str(tmp_path)
-  train.train_and_evaluate(config, workdir, stop_at_step=2)
+  trainer.train_and_evaluate(config, workdir, stop_at_step=2)
   bad = tiny_configs.tiny_config(total_steps=8, checkpoint_every=1,
                                  keep_checkpoints=1, lr=1e30, log_every=4)
   with pytest.raises(FloatingPointError, match=(
       r"^Non-finite .*parameters at step \d+ \(config.on_nonfinite='stop'\)"
       r'.*last good checkpoint is step \d+ in ')) as info:
-    train.train_and_evaluate(bad, workdir)
+    trainer.train_and_evaluate(bad, workdir)
   assert '\n' not in str(info.value)
   steps, state = _restore(config, workdir)
   assert len(steps) == 1 and int(state.step) == steps[0] >= 2
@@ -128,7 +129,7 @@ def test_nan_batches_skipped_not_logged_not_saved(tmp_path, fake_pipeline):
       total_steps=5, checkpoint_every=1, keep_checkpoints=1, log_every=4,
       on_nonfinite='skip', max_nonfinite_skips=2)
   workdir = str(tmp_path)
-  state = train.train_and_evaluate(config, workdir, stop_at_step=4)
+  state = trainer.train_and_evaluate(config, workdir, stop_at_step=4)
   assert int(state.step) == 4 and _finite(state)
   rows = [r for r in metric_writers.read_jsonl(
       os.path.join(workdir, 'metrics.jsonl')) if 'loss' in r]

@@ -1,4 +1,4 @@
-"""Tests for gradient accumulation (vgmae_jax/grad_accum.py)."""
+"""Tests for gradient accumulation (vgmae_jax/train/grad_accum.py)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -6,11 +6,12 @@ import optax
 import pytest
 
 import tiny_configs
-from vgmae_jax import grad_accum
-from vgmae_jax import losses
 from vgmae_jax import models
-from vgmae_jax import sharding
-from vgmae_jax import train
+from vgmae_jax.train import grad_accum
+from vgmae_jax.train import losses
+from vgmae_jax.train import sharding
+from vgmae_jax.train import train_state
+from vgmae_jax.train import trainer
 
 
 def test_value_and_grad_equals_the_full_batch():
@@ -47,7 +48,7 @@ def test_train_step_accumulated_equals_full_batch():
   with config.unlocked():
     config.model.mask_ratio = 0.
   model = models.create_model(config.model_name, config.model)
-  lr_fn = train.create_learning_rate_fn(config)
+  lr_fn = train_state.create_learning_rate_fn(config)
   tx = optax.chain(optax.clip_by_global_norm(config.grad_clip),
                    optax.sgd(1.0))
   mesh = sharding.make_mesh(jax.devices()[:1])
@@ -56,9 +57,9 @@ def test_train_step_accumulated_equals_full_batch():
       (8, m.num_frames, m.image_size, m.image_size, 3), dtype=np.float32)}
   results = []
   for steps in (1, 4):
-    state = train.create_train_state(config, jax.random.PRNGKey(0), mesh,
+    state = train_state.create_train_state(config, jax.random.PRNGKey(0), mesh,
                                      model=model, tx=tx)
-    step_fn, _ = train.jit_steps(model, losses.LOSSES['vgmae'], lr_fn,
+    step_fn, _ = trainer.jit_steps(model, losses.LOSSES['vgmae'], lr_fn,
                                  jax.tree.map(lambda x: x.sharding, state),
                                  mesh, grad_accum_steps=steps)
     new_state, metrics = step_fn(state, sharding.shard_batch(batch, mesh))

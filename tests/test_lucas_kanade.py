@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import tiny_configs
 
-from vgmae_jax import eval_lib
-from vgmae_jax import evaluate
+from vgmae_jax.evals import post_training
+from vgmae_jax.evals import protocols
 from vgmae_jax.tracking import lucas_kanade
 
 pytest.importorskip('cv2')
@@ -96,7 +96,7 @@ def test_bad_inputs_name_the_argument():
 def test_missing_opencv_gives_one_line_naming_the_extra(monkeypatch):
   monkeypatch.setitem(sys.modules, 'cv2', None)  # import cv2 -> ImportError
   with pytest.raises(ImportError) as info:
-    eval_lib.make_trackers(['lucas_kanade'])
+    protocols.make_trackers(['lucas_kanade'])
   message = str(info.value)
   assert '\n' not in message and "vgmae_jax[lk]" in message
   assert 'opencv-python-headless' in message
@@ -111,9 +111,9 @@ def test_evaluator_scores_lk_beside_zero_motion():
   example = {'video': np.round(video * 255).astype(np.uint8),
              'points': points.astype(np.float32),
              'occluded': np.zeros(points.shape[:2], bool)}
-  trackers = eval_lib.make_trackers(['zero_motion', 'lucas_kanade'],
+  trackers = protocols.make_trackers(['zero_motion', 'lucas_kanade'],
                                     lk_settings={'win_size': 15})
-  evaluation = eval_lib.evaluate_examples(
+  evaluation = protocols.evaluate_examples(
       [example], trackers, protocol='tapvid', query_mode='first',
       resolution=64)
   means = evaluation['means']
@@ -128,7 +128,7 @@ def test_trainer_hook_runs_the_configured_tracker_list(tmp_path):
     config.data.synthetic_num_frames = 4
     config.track_eval.num_videos = 1
     config.track_eval.trackers = 'zero_motion,lucas_kanade'
-  out = evaluate.evaluate_after_training(config, str(tmp_path), params=None)
+  out = post_training.evaluate_after_training(config, str(tmp_path), params=None)
   assert {k.split('/')[1] for k in out} == {'zero_motion', 'lucas_kanade'}
   summary = (tmp_path / 'track_eval' / 'synthetic_tapvid_strided_256x256' /
              'summary.txt').read_text()

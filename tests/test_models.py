@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 
 from configs import pretrain
-from vgmae_jax import losses
 from vgmae_jax import models
-from vgmae_jax import render
 from vgmae_jax.models import decoder_priors
 from vgmae_jax.models import gaussians as gaussians_lib
 from vgmae_jax.models import pixel_mae
 from vgmae_jax.models import vgmae
 from vgmae_jax.models import vit
+from vgmae_jax import render
+from vgmae_jax.train import losses
 
 B, T, S, P, N = 2, 4, 32, 8, 16
 L = (S // P)**2

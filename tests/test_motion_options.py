@@ -6,9 +6,9 @@ import ml_collections
 import numpy as np
 import pytest
 
-from vgmae_jax import delta_head
-from vgmae_jax import losses
-from vgmae_jax import train
+from vgmae_jax.train import delta_head
+from vgmae_jax.train import losses
+from vgmae_jax.train import train_state
 
 
 def test_pyramid_mse_one_level_is_mse_and_levels_average():
@@ -71,8 +71,8 @@ def test_delta_lr_mult_scales_delta_head_updates_without_weight_decay():
             'gaussian_head': {'kernel': jnp.ones((3, 14))}}
   zero = jax.tree.map(jnp.zeros_like, params)
   grads = jax.tree.map(jnp.ones_like, params)
-  tx1, _ = train.create_optimizer(_opt_config(1.0))
-  tx5, _ = train.create_optimizer(_opt_config(5.0))
+  tx1, _ = train_state.create_optimizer(_opt_config(1.0))
+  tx5, _ = train_state.create_optimizer(_opt_config(5.0))
   up1, _ = tx1.update(grads, tx1.init(params), params)
   up5, _ = tx5.update(grads, tx5.init(params), params)
   # Other params: unchanged behaviour.
@@ -85,7 +85,7 @@ def test_delta_lr_mult_scales_delta_head_updates_without_weight_decay():
   np.testing.assert_allclose(still['delta_head']['kernel'], 0., atol=1e-12)
   assert float(jnp.abs(still['gaussian_head']['kernel']).max()) > 0
   with pytest.raises(ValueError, match='delta_lr_mult'):
-    train.create_optimizer(_opt_config(0.0))
+    train_state.create_optimizer(_opt_config(0.0))
 
 
 def test_scale_delta_head_touches_only_delta_kernels():

@@ -1,4 +1,4 @@
-"""Tests for vgmae_jax.motion_probe (Gaussian motion vs ground-truth tracks)."""
+"""Tests for vgmae_jax.tools.motion_probe (Gaussian motion vs ground-truth tracks)."""
 import os
 
 import jax
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from vgmae_jax import models
-from vgmae_jax import motion_probe
 from vgmae_jax.models import vgmae
+from vgmae_jax.tools import motion_probe
 
 import tiny_configs
 
@@ -119,12 +119,12 @@ def test_the_shipped_checkpoint_moves_its_gaussians_with_the_content():
   # (README "Shipped checkpoint"): it must load alone, be a model of the demo's
   # scenes, and its Gaussians must follow the held-out clips' motion.
   from configs import pretrain  # pylint: disable=g-import-not-at-top
-  from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
-  from vgmae_jax import evaluate  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.evals import loading  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.evals import post_training  # pylint: disable=g-import-not-at-top
   demo = pretrain.get_config('tiny')
-  path = evaluate.resolve_pretrained(demo.track_eval.pretrained_checkpoint)
+  path = post_training.resolve_pretrained(demo.track_eval.pretrained_checkpoint)
   assert path is not None and os.path.getsize(path) < 10 * 2**20
-  config, model, params = eval_lib.load_model(path)
+  config, model, params = loading.load_model(path)
   assert config.model.num_frames == 2 and config.data.frame_stride == 3
   for key in ('synthetic_resolution', 'synthetic_camera_pan',
               'synthetic_texture_scale'):

@@ -5,9 +5,9 @@ pytest (jupyter_client starts `sys.executable -m ipykernel_launcher`), the
 repository root as working directory and on PYTHONPATH, one CPU device (as in
 Colab) and `VGMAE_NOTEBOOK_FAST=1` (tiny settings read by each notebook's
 settings cell). zero_shot_tracking loads an `.npz` written here (the
-checkpoint path, `eval_lib.load_model`), tapvid_eval runs its default, the
+checkpoint path, `evals.loading.load_model`), tapvid_eval runs its default, the
 shipped checkpoint, on held-out videos like its training data, and
-reconstruction trains two steps through `train.train_and_evaluate`.
+reconstruction trains two steps through `trainer.train_and_evaluate`.
 """
 import os
 import pathlib
@@ -65,11 +65,12 @@ def npz_checkpoint(tmp_path_factory):
   """Untrained tiny-model params as `.npz` plus its `.json` config sidecar."""
   import jax  # pylint: disable=g-import-not-at-top
   from configs import pretrain  # pylint: disable=g-import-not-at-top
-  from vgmae_jax import checkpointing  # pylint: disable=g-import-not-at-top
-  from vgmae_jax import sharding  # pylint: disable=g-import-not-at-top
-  from vgmae_jax import train  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.train import checkpointing  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.train import sharding  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.train import train_state  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.train import trainer  # pylint: disable=g-import-not-at-top
   config = pretrain.get_config('tiny')
-  state = train.create_train_state(config, jax.random.PRNGKey(0),
+  state = train_state.create_train_state(config, jax.random.PRNGKey(0),
                                    sharding.make_mesh())
   path = str(tmp_path_factory.mktemp('ckpt') / 'tiny_init.npz')
   checkpointing.export_npz(state.params, path)

@@ -7,12 +7,12 @@ ground truth at the first frame of the clip it was given, and only for the
 first `score_frames` frames (after that it is 100 px off). Scoring an extra
 frame per window, re-querying from the wrong window's ground truth, slicing
 the wrong frames or starting windows off by one each change the numbers
-below (mutations checked by hand against `eval_lib.run_paper_protocol`).
+below (mutations checked by hand against `protocols.run_paper_protocol`).
 """
 import numpy as np
 import pytest
 
-from vgmae_jax import eval_lib
+from vgmae_jax.evals import protocols
 
 T, SIZE, WINDOW, SCORE = 12, 64, 4, 3
 
@@ -58,7 +58,7 @@ def oracle(gt_tracks, calls):
 def test_paper_protocol_on_moving_scene():
   example, tracks = moving_example()
   calls = []
-  result = eval_lib.run_paper_protocol(example, oracle(tracks, calls),
+  result = protocols.run_paper_protocol(example, oracle(tracks, calls),
                                        WINDOW, SCORE)
   # Three complete windows, each clip starting at its own window start.
   assert [(c[0], c[1]) for c in calls] == [(0, 4), (4, 4), (8, 4)]
@@ -72,22 +72,22 @@ def test_paper_protocol_on_moving_scene():
   assert result['target_points'].shape == (14, SCORE, 2)
   np.testing.assert_allclose(result['target_points'][5:9],
                              tracks[[0, 1, 3, 4], 4:4 + SCORE])
-  row = eval_lib.score(result)
+  row = protocols.score(result)
   assert row['average_jaccard'] == 1.0
   assert row['average_pts_within_thresh'] == 1.0
 
 
 def test_paper_protocol_scores_through_evaluate_examples():
   example, tracks = moving_example()
-  evaluation = eval_lib.evaluate_examples(
+  evaluation = protocols.evaluate_examples(
       [example], {'oracle': oracle(tracks, [])}, protocol='paper',
       window=WINDOW, score_frames=SCORE)
   row = evaluation['rows']['oracle'][0]
   assert row['num_queries'] == 14
   assert row['average_jaccard'] == pytest.approx(1.0)
   # Zero motion is wrong on every moving point after the query frame.
-  zero = eval_lib.evaluate_examples(
-      [example], eval_lib.make_trackers(['zero_motion']), protocol='paper',
+  zero = protocols.evaluate_examples(
+      [example], protocols.make_trackers(['zero_motion']), protocol='paper',
       window=WINDOW, score_frames=SCORE)['rows']['zero_motion'][0]
   assert zero['pts_within_1'] < 0.5
 
@@ -98,7 +98,7 @@ def test_incomplete_last_window_is_dropped():
              v[:, :, :10] if k in ('target_points', 'occluded') else v)
          for k, v in example.items()}
   calls = []
-  result = eval_lib.run_paper_protocol(cut, oracle(tracks, calls), WINDOW,
+  result = protocols.run_paper_protocol(cut, oracle(tracks, calls), WINDOW,
                                        SCORE)
   assert [c[0] for c in calls] == [0, 4]    # [8, 10) is incomplete
   assert len(result['query_points']) == 9

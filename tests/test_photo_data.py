@@ -20,13 +20,14 @@ from configs import common
 from configs import eval_tapvid
 from configs import pretrain
 from configs import readout as readout_configs
-from vgmae_jax import eval_lib
-from vgmae_jax import evaluate
-from vgmae_jax import readout_predict
 from vgmae_jax.data import input_pipeline
 from vgmae_jax.data import photo_scenes
 from vgmae_jax.data import photo_sets
 from vgmae_jax.data import track_pipeline
+from vgmae_jax.evals import evaluator
+from vgmae_jax.evals import loading
+from vgmae_jax.evals import post_training
+from vgmae_jax.readout import predict as readout_predict
 import tiny_configs
 
 
@@ -220,7 +221,7 @@ def test_evaluator_on_photo_test_videos_with_lk(tmp_path):
     config.photo_split = 'test'
     common.add_photo_fields(config, split_sizes=False, resolution=32,
                             num_frames=4, num_points=8)
-  evaluation = evaluate.evaluate(config, str(tmp_path))
+  evaluation = evaluator.evaluate(config, str(tmp_path))
   assert list(evaluation['means']) == ['zero_motion', 'lucas_kanade']
   assert evaluation['rows']['lucas_kanade'][0]['num_frames'] == 4
   assert (tmp_path / 'photos_tapvid_first_32x32' / 'metrics.json').is_file()
@@ -231,7 +232,7 @@ def test_trainer_hook_scores_photo_validation_videos(tmp_path):
   with config.unlocked():
     config.track_eval.num_videos = 1
     config.track_eval.trackers = 'zero_motion'
-  out = evaluate.evaluate_after_training(config, str(tmp_path), params=None)
+  out = post_training.evaluate_after_training(config, str(tmp_path), params=None)
   assert set(out) >= {'track_eval/zero_motion/average_jaccard'}
   assert (tmp_path / 'track_eval' / 'photos_tapvid_strided_256x256' /
           'metrics.json').is_file()
@@ -249,7 +250,7 @@ def test_stored_synthetic_scene_photos_reads_as_dataset_photos():
   stored = pretrain.get_config('tiny').to_dict()
   stored['data'].update(synthetic_scene='photos', synthetic_num_train=768,
                         photo_max_pan=0.5)  # unused by the old route
-  config = eval_lib.read_stored_config(stored)
+  config = loading.read_stored_config(stored)
   fresh = pretrain.get_config('tiny,scene=photos').data
   assert config.data.dataset == 'photos'
   assert 'synthetic_scene' not in config.data
@@ -257,7 +258,7 @@ def test_stored_synthetic_scene_photos_reads_as_dataset_photos():
           == photo_sets.generator_kwargs(fresh))
   assert config.data.photo_num_train == 768
   stored['data']['synthetic_scene'] = 'shapes'
-  assert eval_lib.read_stored_config(stored).data.dataset == 'synthetic'
+  assert loading.read_stored_config(stored).data.dataset == 'synthetic'
   stored['data']['synthetic_scene'] = 'clouds'
   with pytest.raises(ValueError, match='synthetic_scene'):
-    eval_lib.read_stored_config(stored)
+    loading.read_stored_config(stored)

@@ -127,9 +127,9 @@ def test_offset_position_head_starts_at_the_query():
 
 def test_readout_config_selects_the_position_head():
   from configs import readout as readout_configs  # pylint: disable=g-import-not-at-top
-  from vgmae_jax import readout_train  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.readout import predict as readout_predict  # pylint: disable=g-import-not-at-top
   config = readout_configs.get_config('tiny,runlocal')
   assert config.readout.position_head == 'absolute'
   with config.unlocked():
     config.readout.position_head = 'offset'
-  assert readout_train.create_model(config).position_head == 'offset'
+  assert readout_predict.create_model(config).position_head == 'offset'

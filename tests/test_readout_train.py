@@ -16,13 +16,13 @@ import pytest
 
 from configs import pretrain
 from configs import readout as readout_config
-from vgmae_jax import checkpointing
-from vgmae_jax import models
-from vgmae_jax import readout_predict
-from vgmae_jax import readout_train
-from vgmae_jax import sharding
 from vgmae_jax.data import track_pipeline
+from vgmae_jax import models
+from vgmae_jax.readout import predict as readout_predict
+from vgmae_jax.readout import train as readout_train
 from vgmae_jax.tracking import windows
+from vgmae_jax.train import checkpointing
+from vgmae_jax.train import sharding
 
 
 def tiny_config(mode='frozen', **overrides):
@@ -350,7 +350,7 @@ def test_train_and_evaluate_from_npz_and_resume(tmp_path):
       np.asarray(state.params['encoder']['patch_embed']['kernel']),
       np.asarray(pre_params['encoder']['patch_embed']['kernel']))
   # The evaluator's loader restores the trained readout.
-  loaded_config, model, params = readout_train.load_readout(workdir)
+  loaded_config, model, params = readout_predict.load_readout(workdir)
   assert loaded_config.mode == 'frozen'
   np.testing.assert_array_equal(
       np.asarray(params['readout']['head']['kernel']),
@@ -431,7 +431,7 @@ def test_all_synthetic_eval_videos_is_one_fixed_set_for_both_evaluators():
   # num_videos = -1 ("all") means tapvid_datasets.SYNTHETIC_EVAL_ALL videos in
   # the readout scoring and in `python -m vgmae_jax.evaluate`.
   from configs import eval_tapvid  # pylint: disable=g-import-not-at-top
-  from vgmae_jax import evaluate  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.evals import evaluator  # pylint: disable=g-import-not-at-top
   from vgmae_jax.evals import tapvid_datasets  # pylint: disable=g-import-not-at-top
   e = readout_config.get_config('tiny').eval
   with e.unlocked():
@@ -445,4 +445,4 @@ def test_all_synthetic_eval_videos_is_one_fixed_set_for_both_evaluators():
   want = [f'synthetic_eval/{i}'
           for i in range(tapvid_datasets.SYNTHETIC_EVAL_ALL)]
   assert names == want
-  assert [ex['video_name'] for ex in evaluate.create_examples(c)] == want
+  assert [ex['video_name'] for ex in evaluator.create_examples(c)] == want

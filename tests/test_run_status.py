@@ -4,9 +4,10 @@ import os
 
 import pytest
 
-from vgmae_jax import checkpointing
-from vgmae_jax import run_status
-from vgmae_jax import train
+from vgmae_jax.evals import post_training
+from vgmae_jax.train import checkpointing
+from vgmae_jax.train import run_status
+from vgmae_jax.train import trainer
 
 import tiny_configs
 from test_train import fake_pipeline  # pylint: disable=unused-import
@@ -28,7 +29,7 @@ def test_failed_eval_fails_finished_run_untouched_eval_only(
       r'training is complete and its checkpoint \(step 2 in .*checkpoints\) '
       r'is intact; rerun only the evaluation with the same command plus '
       r'--eval_only\.$')):
-    train.train_and_evaluate(config, workdir, after_training=broken)
+    trainer.train_and_evaluate(config, workdir, after_training=broken)
   final_path = os.path.join(workdir, 'final_metrics.json')
   final = json.load(open(final_path))
   assert final['step'] == 2 and 'wall_time_s' in final
@@ -41,7 +42,7 @@ def test_failed_eval_fails_finished_run_untouched_eval_only(
   assert 'is finished (step 2)' in run_status.finished_line(workdir)
   before = open(final_path).read()
   mtime = os.path.getmtime(final_path)
-  state = train.train_and_evaluate(config, workdir)
+  state = trainer.train_and_evaluate(config, workdir)
   assert int(state.step) == 2
   assert open(final_path).read() == before
   assert os.path.getmtime(final_path) == mtime
@@ -52,7 +53,7 @@ def test_failed_eval_fails_finished_run_untouched_eval_only(
     seen.append(params)
     return {'track_eval/zero_shot/average_jaccard': 0.5}
 
-  run_status.evaluate_only(config, workdir, after_training=working)
+  post_training.evaluate_only(config, workdir, after_training=working)
   final = json.load(open(final_path))
   assert len(seen) == 1 and 'track_eval/error' not in final
   assert final['track_eval/zero_shot/average_jaccard'] == 0.5

@@ -17,14 +17,15 @@ import numpy as np
 import optax
 import pytest
 
-from vgmae_jax import checkpointing
-from vgmae_jax import evaluate
-from vgmae_jax import losses
-from vgmae_jax import metric_writers
+from vgmae_jax.evals import post_training
 from vgmae_jax import models
-from vgmae_jax import sharding
-from vgmae_jax import run_status
-from vgmae_jax import train
+from vgmae_jax.train import checkpointing
+from vgmae_jax.train import losses
+from vgmae_jax.train import metric_writers
+from vgmae_jax.train import run_status
+from vgmae_jax.train import sharding
+from vgmae_jax.train import train_state
+from vgmae_jax.train import trainer
 
 import tiny_configs
 
@@ -103,7 +104,7 @@ def _opt_counts(state):
 def test_optimizer_schedule_and_decay_mask():
   config = tiny_config(total_steps=10, warmup_steps=4, lr=1.0,
                        end_lr_ratio=0.1)
-  lr_fn = train.create_learning_rate_fn(config)
+  lr_fn = train_state.create_learning_rate_fn(config)
   lrs = [float(lr_fn(s)) for s in range(11)]
   np.testing.assert_allclose(lrs[:4], [0.25, 0.5, 0.75, 1.0], rtol=1e-6)
   assert lrs[4] == pytest.approx(1.0)
@@ -118,11 +119,11 @@ def test_optimizer_schedule_and_decay_mask():
     want = np.where(
         steps < warmup, 3e-4 * (steps + 1) / max(1, warmup),
         3e-5 + (3e-4 - 3e-5) * 0.5 * (1 + np.cos(np.pi * progress)))
-    got = [float(train.create_learning_rate_fn(config)(s)) for s in steps]
+    got = [float(train_state.create_learning_rate_fn(config)(s)) for s in steps]
     np.testing.assert_allclose(got, want, rtol=1e-6, err_msg=f'{warmup=}')
   params = {'dense': {'kernel': np.ones((2, 3)), 'bias': np.ones(3)},
             'norm': {'scale': np.ones(3)}, 'embed': np.ones((4, 2, 3))}
-  mask = train.weight_decay_mask(params)
+  mask = train_state.weight_decay_mask(params)
   assert mask == {'dense': {'kernel': True, 'bias': False},
                   'norm': {'scale': False}, 'embed': True}
 
@@ -135,7 +136,7 @@ def test_eval_step_masked_and_unmasked_psnr():
                        'masking': jax.random.PRNGKey(1)}, video,
                       train=False)['params']
   rng = jax.random.PRNGKey(5)
-  got = train.eval_step(params, {'video': video}, rng, model=model,
+  got = trainer.eval_step(params, {'video': video}, rng, model=model,
                         loss_fn=losses.LOSSES['vgmae'])
   masked, _ = model.apply({'params': params}, video, train=False,
                           rngs={'masking': rng})
@@ -162,7 +163,7 @@ def test_same_update_on_1_and_4_devices():
   """
   config = tiny_config()
   model = models.create_model(config.model_name, config.model)
-  lr_fn = train.create_learning_rate_fn(config)
+  lr_fn = train_state.create_learning_rate_fn(config)
   # Learning rate 1 so that the update (= -clipped gradient) is far above the
   # float32 spacing of the parameters it is added to.
   tx = optax.chain(optax.clip_by_global_norm(config.grad_clip),
@@ -171,10 +172,10 @@ def test_same_update_on_1_and_4_devices():
   results = []
   for n in (1, 4):
     mesh = sharding.make_mesh(jax.devices()[:n])
-    state = train.create_train_state(config, jax.random.PRNGKey(0), mesh,
+    state = train_state.create_train_state(config, jax.random.PRNGKey(0), mesh,
                                      model=model, tx=tx)
     params0 = jax.device_get(state.params)
-    step_fn, _ = train.jit_steps(model, losses.LOSSES['vgmae'], lr_fn,
+    step_fn, _ = trainer.jit_steps(model, losses.LOSSES['vgmae'], lr_fn,
                                  jax.tree.map(lambda x: x.sharding, state),
                                  mesh)
     gbatch = sharding.shard_batch(batch, mesh)
@@ -206,12 +207,12 @@ def test_same_update_on_1_and_4_devices():
 @pytest.mark.slow
 def test_resume_matches_uninterrupted(tmp_path, fake_pipeline):
   config = tiny_config(total_steps=4, checkpoint_every=2)
-  full = train.train_and_evaluate(config, str(tmp_path / 'full'))
+  full = trainer.train_and_evaluate(config, str(tmp_path / 'full'))
   part = str(tmp_path / 'part')
-  stopped = train.train_and_evaluate(config, part, stop_at_step=2)
+  stopped = trainer.train_and_evaluate(config, part, stop_at_step=2)
   assert int(stopped.step) == 2 and set(_opt_counts(stopped)) == {2}
   assert not os.path.exists(os.path.join(part, 'final_metrics.json'))
-  resumed = train.train_and_evaluate(config, part)
+  resumed = trainer.train_and_evaluate(config, part)
   assert fake_pipeline['start_steps'] == [0, 0, 2]
   full_rows, part_rows = _train_rows(tmp_path / 'full'), _train_rows(part)
   assert [r['step'] for r in full_rows] == [1, 2, 3, 4]
@@ -239,12 +240,12 @@ def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, fake_pipeline):
   workdir = str(tmp_path)
   with pytest.raises(FloatingPointError, match=r'Non-finite loss.* step 4.*'
                      r'last good checkpoint is step 2'):
-    train.train_and_evaluate(config, workdir)
+    trainer.train_and_evaluate(config, workdir)
   with checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
                                   read_only=True) as ckpt:
     assert ckpt.all_steps() == [2]
     mesh = sharding.make_mesh()
-    state, _ = ckpt.restore(train.abstract_train_state(config, mesh))
+    state, _ = ckpt.restore(train_state.abstract_train_state(config, mesh))
   assert int(state.step) == 2
   assert all(np.isfinite(np.asarray(x)).all()
              for x in jax.tree.leaves(state.params))
@@ -257,7 +258,7 @@ def test_sigterm_saves_and_resumes(tmp_path, fake_pipeline):
   watcher = checkpointing.PreemptionWatcher()
   try:
     os.kill(os.getpid(), signal.SIGTERM)  # handled: sets the flag
-    state = train.train_and_evaluate(config, workdir, preemption=watcher)
+    state = trainer.train_and_evaluate(config, workdir, preemption=watcher)
   finally:
     watcher.restore_handlers()
   assert int(state.step) == 1
@@ -265,7 +266,7 @@ def test_sigterm_saves_and_resumes(tmp_path, fake_pipeline):
                                   read_only=True) as ckpt:
     assert ckpt.all_steps() == [1]
     assert ckpt.restore_meta()['data']['start_step'] == 1
-  state = train.train_and_evaluate(config, workdir)
+  state = trainer.train_and_evaluate(config, workdir)
   assert int(state.step) == 4
   assert fake_pipeline['start_steps'] == [0, 1]
   assert [r['step'] for r in _train_rows(workdir)] == [1, 2, 3, 4]
@@ -285,8 +286,8 @@ def test_train_and_evaluate_synthetic(tmp_path):
     config.data.data_dir = str(tmp_path / 'tfds')
     config.track_eval.enabled = True
   workdir = str(tmp_path / 'run')
-  state = train.train_and_evaluate(
-      config, workdir, after_training=evaluate.evaluate_after_training)
+  state = trainer.train_and_evaluate(
+      config, workdir, after_training=post_training.evaluate_after_training)
   assert int(state.step) == 2
   with open(os.path.join(workdir, 'final_metrics.json')) as f:
     final = json.load(f)

@@ -1,11 +1,16 @@
-"""Tests for vgmae_jax.viz / viz_video: pixel conventions, markers, files."""
+"""Tests for vgmae_jax.viz (media_io, draw, model_pictures, plots): pixel
+conventions, markers, files."""
 import json
 
 import matplotlib
 import numpy as np
 import pytest
 
-from vgmae_jax import viz
+from vgmae_jax.train import metric_writers
+from vgmae_jax.viz import draw
+from vgmae_jax.viz import media_io
+from vgmae_jax.viz import model_pictures
+from vgmae_jax.viz import plots
 
 WHITE = (1.0, 1.0, 1.0)
 
@@ -27,7 +32,7 @@ def _centroid(channel):
 
 def test_filled_marker_on_the_right_pixel():
   # Pixel (row 3, col 5) has its centre at (x, y) = (5.5, 3.5).
-  out = viz.draw_tracks(_black(), _one_point(5.5, 3.5), trail=0,
+  out = draw.draw_tracks(_black(), _one_point(5.5, 3.5), trail=0,
                         colors=[WHITE], radius=2.0)
   assert out.dtype == np.uint8 and out.shape == (1, 16, 16, 3)
   frame = out[0, ..., 0]
@@ -38,7 +43,7 @@ def test_filled_marker_on_the_right_pixel():
 
 
 def test_marker_on_pixel_corner_is_symmetric():
-  out = viz.draw_tracks(_black(), _one_point(5.0, 3.0), trail=0,
+  out = draw.draw_tracks(_black(), _one_point(5.0, 3.0), trail=0,
                         colors=[WHITE], radius=2.0)[0, ..., 0]
   np.testing.assert_allclose(_centroid(out), (5.0, 3.0), atol=1e-6)
   assert out[2, 4] == out[2, 5] == out[3, 4] == out[3, 5] > 0
@@ -46,9 +51,9 @@ def test_marker_on_pixel_corner_is_symmetric():
 
 def test_hollow_marker_when_occluded():
   tracks = _one_point(8.5, 8.5)
-  vis = viz.draw_tracks(_black(), tracks, np.array([[False]]), trail=0,
+  vis = draw.draw_tracks(_black(), tracks, np.array([[False]]), trail=0,
                         colors=[WHITE], radius=3.0, line_width=1.0)[0, ..., 0]
-  occ = viz.draw_tracks(_black(), tracks, np.array([[True]]), trail=0,
+  occ = draw.draw_tracks(_black(), tracks, np.array([[True]]), trail=0,
                         colors=[WHITE], radius=3.0, line_width=1.0)[0, ..., 0]
   assert vis[8, 8] == 255
   assert occ[8, 8] == 0 and occ[8, 7] == 0 and occ[7, 8] == 0  # Centre empty.
@@ -59,7 +64,7 @@ def test_hollow_marker_when_occluded():
 
 def test_default_colors_differ_per_track():
   tracks = np.concatenate([_one_point(4.5, 8.5), _one_point(12.5, 8.5)])
-  out = viz.draw_tracks(_black(), tracks, trail=0, radius=2.0)[0]
+  out = draw.draw_tracks(_black(), tracks, trail=0, radius=2.0)[0]
   assert not np.array_equal(out[8, 4], out[8, 12])
   assert out[8, 4].max() > 200 and out[8, 12].max() > 200
 
@@ -67,13 +72,13 @@ def test_default_colors_differ_per_track():
 def test_trail_joins_past_positions_and_fades():
   # Moves right along row 8: x = 2.5, 6.5, 10.5.
   tracks = np.array([[[2.5, 8.5], [6.5, 8.5], [10.5, 8.5]]])
-  out = viz.draw_tracks(_black(3), tracks, trail=2, colors=[WHITE],
+  out = draw.draw_tracks(_black(3), tracks, trail=2, colors=[WHITE],
                         radius=1.0, line_width=1.0)
   last = out[2, ..., 0]
   assert last[8, 4] > 0 and last[8, 8] > 0  # Both segments drawn.
   assert last[8, 8] > last[8, 4]  # Newer segment is more opaque.
   assert last[4, 4] == 0
-  no_trail = viz.draw_tracks(_black(3), tracks, trail=0, colors=[WHITE],
+  no_trail = draw.draw_tracks(_black(3), tracks, trail=0, colors=[WHITE],
                              radius=1.0)[2, ..., 0]
   assert no_trail[8, 4] == 0 and no_trail[8, 8] == 0
   assert out[0, 8, 8, 0] == 0  # Frame 0 shows no future positions.
@@ -81,7 +86,7 @@ def test_trail_joins_past_positions_and_fades():
 
 def test_points_outside_frame_and_nan():
   tracks = np.array([[[-1.0, 8.5]], [[1e6, -1e6]], [[np.nan, 3.0]]])
-  out = viz.draw_tracks(_black(), tracks, colors=np.ones((3, 3)),
+  out = draw.draw_tracks(_black(), tracks, colors=np.ones((3, 3)),
                         radius=2.0)[0, ..., 0]
   assert out[8, 0] > 0  # Marker partly inside the left edge.
   assert out[:, 3:].sum() == 0  # Nothing else drawn.
@@ -89,19 +94,19 @@ def test_points_outside_frame_and_nan():
 
 def test_float_video_kept_and_shape_errors():
   video = np.full((2, 8, 8, 3), 0.5, np.float32)
-  out = viz.draw_tracks(video, np.full((1, 2, 2), 100.0))
+  out = draw.draw_tracks(video, np.full((1, 2, 2), 100.0))
   assert out.dtype == np.uint8 and np.all(out == 128)
   with pytest.raises(ValueError, match='tracks'):
-    viz.draw_tracks(video, np.zeros((1, 3, 2)))
+    draw.draw_tracks(video, np.zeros((1, 3, 2)))
   with pytest.raises(ValueError, match='occluded'):
-    viz.draw_tracks(video, np.zeros((1, 2, 2)), np.zeros((2, 2), bool))
+    draw.draw_tracks(video, np.zeros((1, 2, 2)), np.zeros((2, 2), bool))
   with pytest.raises(ValueError, match=r'\[-1, 1\]'):
-    viz.to_uint8(np.full((2, 2, 3), -1.0))
+    media_io.to_uint8(np.full((2, 2, 3), -1.0))
 
 
 def test_draw_points_hollow_and_alpha():
   image = np.zeros((16, 16, 3), np.uint8)
-  out = viz.draw_points(image, [[4.5, 4.5], [11.5, 11.5]], colors=WHITE,
+  out = draw.draw_points(image, [[4.5, 4.5], [11.5, 11.5]], colors=WHITE,
                         radius=3.0, hollow=[False, True], alpha=[0.5, 1.0])
   assert out[4, 4, 0] == 128 and out[11, 11, 0] == 0
 
@@ -111,32 +116,32 @@ def test_save_video_reads_back(tmp_path, suffix):
   frames = np.zeros((5, 24, 32, 3), np.uint8)
   frames[:, :, :16] = (200, 30, 30)
   frames[2] = 255
-  path = viz.save_video(frames, tmp_path / f'sub/v{suffix}', fps=5)
-  back = viz.read_video(path)
+  path = media_io.save_video(frames, tmp_path / f'sub/v{suffix}', fps=5)
+  back = media_io.read_video(path)
   assert back.shape == frames.shape
   assert np.abs(back.astype(int) - frames).mean() < 8
   assert back[2].min() > 230
 
 
 def test_save_mp4_pads_odd_size(tmp_path):
-  back = viz.read_video(viz.save_video(np.zeros((2, 7, 9, 3)),
+  back = media_io.read_video(media_io.save_video(np.zeros((2, 7, 9, 3)),
                                        tmp_path / 'odd.mp4'))
   assert back.shape == (2, 8, 10, 3)
   with pytest.raises(ValueError, match='.mp4 or .gif'):
-    viz.save_video(np.zeros((2, 8, 8, 3)), tmp_path / 'x.avi')
+    media_io.save_video(np.zeros((2, 8, 8, 3)), tmp_path / 'x.avi')
 
 
 def test_save_png_exact(tmp_path):
   from PIL import Image  # pylint: disable=g-import-not-at-top
   image = np.random.default_rng(0).integers(0, 256, (5, 7, 3), np.uint8)
-  path = viz.save_png(image, tmp_path / 'a/b.png')
+  path = media_io.save_png(image, tmp_path / 'a/b.png')
   np.testing.assert_array_equal(np.asarray(Image.open(path)), image)
 
 
 def test_track_strip_and_grid_shapes():
   video = _black(10, 12, 16)
   tracks = np.tile(np.array([[[8.0, 6.0]]]), (2, 10, 1))
-  strip = viz.track_strip(video, tracks, num_frames=4, gap=2)
+  strip = draw.track_strip(video, tracks, num_frames=4, gap=2)
   assert strip.shape == (12, 4 * 16 + 3 * 2, 3) and strip.dtype == np.uint8
   assert np.all(strip[:, 16:18] == 255)  # White gutter.
 
@@ -144,13 +149,13 @@ def test_track_strip_and_grid_shapes():
 def test_renders_vs_inputs_rows():
   rng = np.random.default_rng(0)
   inputs = rng.random((6, 8, 10, 3)).astype(np.float32)
-  grid = viz.renders_vs_inputs(inputs, inputs, num_frames=3, gap=1)
+  grid = model_pictures.renders_vs_inputs(inputs, inputs, num_frames=3, gap=1)
   assert grid.shape == (3 * 8 + 2, 3 * 10 + 2, 3)
-  np.testing.assert_array_equal(grid[9:17, :10], viz.to_uint8(inputs[0]))
+  np.testing.assert_array_equal(grid[9:17, :10], media_io.to_uint8(inputs[0]))
   err = grid[18:, :10]
   assert np.all(err == err[0, 0])  # Zero error is one colour.
-  masked = viz.mask_video(inputs, np.ones((3, 2, 2), bool))
-  grid = viz.renders_vs_inputs(inputs, 1 - inputs, masked=masked,
+  masked = model_pictures.mask_video(inputs, np.ones((3, 2, 2), bool))
+  grid = model_pictures.renders_vs_inputs(inputs, 1 - inputs, masked=masked,
                                num_frames=3, gap=1)
   assert grid.shape == (4 * 8 + 3, 3 * 10 + 2, 3)
   assert np.all(grid[9:17, :10] == 128)
@@ -160,28 +165,28 @@ def test_mask_video_flat_grid():
   video = np.zeros((4, 8, 8, 3), np.uint8)
   mask = np.zeros((2, 2, 2), bool)
   mask[1, 0, 1] = True  # Frames 2-3, rows 0-3, cols 4-7.
-  out = viz.mask_video(video, mask.reshape(-1), grid=(2, 2, 2), fill=WHITE)
+  out = model_pictures.mask_video(video, mask.reshape(-1), grid=(2, 2, 2), fill=WHITE)
   assert np.all(out[2:, :4, 4:] == 255)
   assert out.sum() == 2 * 4 * 4 * 3 * 255
   with pytest.raises(ValueError, match='divide'):
-    viz.mask_video(video, np.zeros((3, 2, 2), bool))
+    model_pictures.mask_video(video, np.zeros((3, 2, 2), bool))
 
 
 def test_ellipse_axes_follow_x_y_convention():
   frame = np.zeros((33, 33, 3), np.uint8)
   # Centre of pixel (16, 16); sigma_x = 4, sigma_y = 2 -> 2-sigma semi-axes
   # 8 along x (columns) and 4 along y (rows).
-  out = viz.draw_gaussian_ellipses(frame, [[16.5, 16.5]],
+  out = model_pictures.draw_gaussian_ellipses(frame, [[16.5, 16.5]],
                                    [[[16.0, 0.0], [0.0, 4.0]]],
                                    colors=[WHITE], n_sigma=2.0)[..., 0]
   assert out[16, 24] > 200 and out[16, 8] > 200
   assert out[20, 16] > 200 and out[12, 16] > 200
   assert out[16, 16] == 0 and out[24, 16] == 0 and out[16, 20] == 0
-  half = viz.draw_gaussian_ellipses(frame, [[16.5, 16.5]],
+  half = model_pictures.draw_gaussian_ellipses(frame, [[16.5, 16.5]],
                                     [[[16.0, 0.0], [0.0, 4.0]]],
                                     colors=[WHITE], opacities=[0.5])[..., 0]
   assert 100 < half[16, 24] < 150
-  flat = viz.draw_gaussian_ellipses(frame, [[16.5, 16.5]], [[16.0, 0.0, 4.0]],
+  flat = model_pictures.draw_gaussian_ellipses(frame, [[16.5, 16.5]], [[16.0, 0.0, 4.0]],
                                     colors=[WHITE])[..., 0]
   np.testing.assert_array_equal(flat, out)
 
@@ -190,7 +195,7 @@ def test_rotated_ellipse():
   frame = np.zeros((33, 33, 3), np.uint8)
   rot = np.array([[1.0, -1.0], [1.0, 1.0]]) / np.sqrt(2.0)  # 45 degrees.
   cov = rot @ np.diag([16.0, 1.0]) @ rot.T  # Major axis along +x +y.
-  out = viz.draw_gaussian_ellipses(frame, [[16.5, 16.5]], cov[None],
+  out = model_pictures.draw_gaussian_ellipses(frame, [[16.5, 16.5]], cov[None],
                                    colors=[WHITE])[..., 0]
   off = int(round(8 / np.sqrt(2.0)))  # 2-sigma = 8 px along the diagonal.
   assert out[16 + off, 16 + off] > 100 and out[16 - off, 16 - off] > 100
@@ -201,7 +206,7 @@ def test_gaussian_trajectories():
   frame = np.zeros((16, 24, 3), np.uint8)
   centres = np.stack([np.stack([np.linspace(2.5, 20.5, 4),
                                 np.full(4, 4.5)], -1)], 1)  # [T=4, N=1, 2]
-  out = viz.gaussian_trajectories(frame, centres, colors=[WHITE],
+  out = model_pictures.gaussian_trajectories(frame, centres, colors=[WHITE],
                                   radius=0)[..., 0]
   assert out[4, 3] > 0 and out[4, 19] > 0 and out[4, 19] > out[4, 3]
   assert out[10].sum() == 0
@@ -210,7 +215,7 @@ def test_gaussian_trajectories():
 def test_flow_to_rgb_directions():
   flow = np.array([[[1, 0], [0, 1], [-1, 0], [0, -1], [0, 0], [0.5, 0]]],
                   np.float64)
-  rgb = viz.flow_to_rgb(flow).astype(int)
+  rgb = model_pictures.flow_to_rgb(flow).astype(int)
   assert rgb.shape == (1, 6, 3)
   right, down, left, up, zero, half = rgb[0]
   colours = {tuple(c) for c in (right, down, left, up)}
@@ -219,11 +224,11 @@ def test_flow_to_rgb_directions():
   assert right[0] == 255 and right[1:].max() < 30  # Right is red.
   assert left[2] == 255 and left[0] < 30  # Left is cyan-blue.
   assert np.all(half >= right) and half[1] > right[1]  # Less saturated.
-  dark = viz.flow_to_rgb(flow, max_flow=0.25)[0, 0].astype(int)
+  dark = model_pictures.flow_to_rgb(flow, max_flow=0.25)[0, 0].astype(int)
   assert dark[0] < 255  # Beyond max_flow: darkened.
-  legend = viz.flow_legend(33).astype(int)
+  legend = model_pictures.flow_legend(33).astype(int)
   np.testing.assert_array_equal(legend[16, 16], (255, 255, 255))
-  np.testing.assert_array_equal(legend[16, 32], viz.flow_to_rgb(
+  np.testing.assert_array_equal(legend[16, 32], model_pictures.flow_to_rgb(
       np.array([[[16.0, 0.0]]]), max_flow=16.5)[0, 0])  # Right edge ~ red.
   assert legend[16, 32, 0] > 240 and legend[32, 16, 2] < 60  # Down: yellow.
 
@@ -234,23 +239,24 @@ def test_plot_training_curves(tmp_path):
   rows.append({'step': 45, 'eval/psnr': 20.0, 'eval/psnr_floor': 12.0})
   path = tmp_path / 'metrics.jsonl'
   path.write_text('\n'.join(json.dumps(r) for r in rows) + '\n')
-  image = viz.plot_training_curves(path, tmp_path / 'curves.png')
+  image = plots.plot_training_curves(metric_writers.read_jsonl(str(path)),
+                                     tmp_path / 'curves.png')
   assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
   assert (tmp_path / 'curves.png').stat().st_size > 1000
   assert image.std() > 5
-  viz.plot_training_curves(rows[:1])  # Single point, no crash.
+  plots.plot_training_curves(rows[:1])  # Single point, no crash.
 
 
 def test_upscale_keeps_raster_coordinates():
   image = np.zeros((4, 4, 3), np.uint8)
   point = np.array([[1.5, 2.5]])  # Pixel (row 2, col 1).
-  small = viz.draw_points(image, point, colors=WHITE, radius=0.5,
+  small = draw.draw_points(image, point, colors=WHITE, radius=0.5,
                           antialias=False)
-  big = viz.draw_points(viz.upscale(image, 4), point * 4, colors=WHITE,
+  big = draw.draw_points(model_pictures.upscale(image, 4), point * 4, colors=WHITE,
                         radius=2.0, antialias=False)
   assert small[2, 1, 0] == 255 and big[10, 6, 0] == 255
   np.testing.assert_allclose(_centroid(big[..., 0]), (6.0, 10.0))
-  assert viz.video_grid([[_black(3, 4, 5), _black(3, 4, 5)]], gap=1).shape == (
+  assert model_pictures.video_grid([[_black(3, 4, 5), _black(3, 4, 5)]], gap=1).shape == (
       3, 4, 11, 3)
 
 
@@ -262,30 +268,28 @@ def _clip(t=4, h=16):
 
 
 def test_reconstruction_figure_has_its_colour_bar_and_rows():
-  from vgmae_jax import viz_figures  # pylint: disable=g-import-not-at-top
   inputs = _clip()
   # Tiny errors with a large vmax: the error row stays dark, so the top
   # colour of the colormap can only come from the colour bar.
   renders = np.clip(inputs + 0.001, 0, 1)
-  image = viz_figures.reconstruction_figure(inputs, renders, error_vmax=1.0)
-  top = np.asarray(matplotlib.colormaps[viz_figures.ERROR_CMAP](0.995)
+  image = plots.reconstruction_figure(inputs, renders, error_vmax=1.0)
+  top = np.asarray(matplotlib.colormaps[plots.ERROR_CMAP](0.995)
                    )[:3] * 255
   assert (np.abs(image.astype(float) - top).max(-1) < 12).sum() > 20
-  with_mask = viz_figures.reconstruction_figure(
+  with_mask = plots.reconstruction_figure(
       inputs, renders, masked=inputs * 0.5, error_vmax=1.0)
   assert with_mask.shape[0] > image.shape[0]  # one more labelled row
   with pytest.raises(ValueError, match='renders'):
-    viz_figures.reconstruction_figure(inputs, renders[:2])
+    plots.reconstruction_figure(inputs, renders[:2])
 
 
 def test_labelled_grid_checks_its_labels():
-  from vgmae_jax import viz_figures  # pylint: disable=g-import-not-at-top
   frames = _clip(2)
   with pytest.raises(ValueError, match='row_labels'):
-    viz_figures.labelled_grid([list(frames)], row_labels=['a', 'b'])
+    plots.labelled_grid([list(frames)], row_labels=['a', 'b'])
   with pytest.raises(ValueError, match='col_labels'):
-    viz_figures.labelled_grid([list(frames)], row_labels=['a'],
+    plots.labelled_grid([list(frames)], row_labels=['a'],
                               col_labels=['only one'])
-  image = viz_figures.track_overlay_figure(frames, frames, [0, 1],
+  image = plots.track_overlay_figure(frames, frames, [0, 1],
                                            title='AJ 8.3')
   assert image.dtype == np.uint8 and image.ndim == 3

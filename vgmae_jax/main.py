@@ -3,9 +3,9 @@ r"""Entry point: `python -m vgmae_jax.main --config=configs/pretrain.py:tiny
 
 Kept short on purpose (flax examples): parse flags, start the multi-process
 runtime when the environment is a multi-host job, log the device layout and
-call `train.train_and_evaluate`; a finished workdir is not rewritten (one
-line says so, exit 0) and `--eval_only` reruns only the post-training
-tracking evaluation on its newest checkpoint (`vgmae_jax.run_status`). Bad
+call `train.trainer.train_and_evaluate`; a finished workdir is not rewritten
+(one line says so, exit 0) and `--eval_only` reruns only the post-training
+tracking evaluation on its newest checkpoint (`evals.post_training`). Bad
 input is one line on stderr (`vgmae_jax.cli`; `--verbose` for tracebacks).
 Multi-host: `--multihost=auto` (default)
 calls `jax.distributed.initialize()` (which reads SLURM, Open MPI, TPU-VM and
@@ -18,10 +18,10 @@ import jax
 from ml_collections import config_flags
 
 from vgmae_jax import cli
-from vgmae_jax import evaluate
-from vgmae_jax import run_status
-from vgmae_jax import sharding
-from vgmae_jax import train
+from vgmae_jax.evals import post_training
+from vgmae_jax.train import run_status
+from vgmae_jax.train import sharding
+from vgmae_jax.train import trainer
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string('workdir', None, 'Run directory (checkpoints, metrics).')
@@ -52,16 +52,16 @@ def main(argv):
                jax.local_device_count(), jax.device_count(),
                jax.devices()[0].platform)
   if FLAGS.eval_only:
-    run_status.evaluate_only(
+    post_training.evaluate_only(
         FLAGS.config, FLAGS.workdir,
-        after_training=evaluate.evaluate_after_training)
+        after_training=post_training.evaluate_after_training)
   elif run_status.is_finished(FLAGS.config, FLAGS.workdir):
     print(run_status.finished_line(FLAGS.workdir), flush=True)
     return
   else:
-    train.train_and_evaluate(
+    trainer.train_and_evaluate(
         FLAGS.config, FLAGS.workdir,
-        after_training=evaluate.evaluate_after_training)
+        after_training=post_training.evaluate_after_training)
   if jax.process_index() == 0:
     print(run_status.outputs_line(FLAGS.workdir), flush=True)
 

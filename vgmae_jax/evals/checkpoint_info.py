@@ -19,13 +19,12 @@ import os
 from typing import Any
 
 from configs import common
-
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from vgmae_jax import config_files
 
 
 def shipped_checkpoint() -> str:
   """Absolute path of the shipped checkpoint, or '' if it is absent."""
-  path = os.path.join(REPO_ROOT, common.SHIPPED_CHECKPOINT)
+  path = os.path.join(config_files.REPO_ROOT, common.SHIPPED_CHECKPOINT)
   return path if os.path.isfile(path) else ''
 
 

@@ -1,4 +1,4 @@
-"""Tracking evaluation library: model loading, trackers, protocols, scoring.
+"""Tracking evaluation: trackers, protocols and scoring.
 
 A tracker is a callable `track_fn(video, query_points) -> (tracks, occluded)`
 with video float32 [T, H, W, 3] in [0, 1] at the scoring resolution,
@@ -6,7 +6,8 @@ query_points [Q, 3] (t, y, x) and outputs [Q, T, 2] (x, y) / [Q, T] bool in
 the same raster pixels. `make_trackers` builds 'zero_shot' (model windows
 chained by `tracking.windows`), 'zero_motion' (`tracking.baselines`) and
 'lucas_kanade' (classical pyramidal LK, `tracking.lucas_kanade`; needs the
-`lk` extra); a readout tracker plugs in the same way.
+`lk` extra); a readout tracker plugs in the same way
+(`readout.predict.make_readout_tracker`).
 
 Protocols (docs/tracking.md):
   'tapvid': each example is tracked whole and scored with
@@ -20,28 +21,19 @@ Protocols (docs/tracking.md):
     row (their queries stacked, T = score_frames, query mode 'first').
 Scores are at the example's resolution (256 x 256 for TAP-Vid readers).
 
-Model loading (`load_model`) and the Gaussian predictor import no
-TensorFlow, so `track_video` can use them.
+The Gaussian predictor (and `loading.load_model`) import no TensorFlow, so
+`track_video` can use them.
 """
 import functools
-import inspect
-import json
-import os
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from absl import logging
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 
-from vgmae_jax import checkpointing
-from vgmae_jax import config_files
-from vgmae_jax import evals
-from vgmae_jax import models
-from vgmae_jax import sharding
-from vgmae_jax.data import photo_scenes
 from vgmae_jax.evals import tapvid_datasets
+from vgmae_jax.evals import tapvid_metrics
 from vgmae_jax.models import vgmae
 from vgmae_jax.tracking import baselines
 from vgmae_jax.tracking import lucas_kanade
@@ -53,126 +45,6 @@ PROTOCOLS = ('tapvid', 'paper')
 TRACKERS = ('zero_shot', 'zero_motion', 'lucas_kanade')
 DEFAULT_TRACKERS = ('zero_shot', 'zero_motion')
 QUERY_MODES = ('first', 'strided', 'random')
-
-
-# ------------------------------------------------------------- model loading
-def load_pretrain_config(spec: str) -> ml_collections.ConfigDict:
-  """'configs/pretrain.py:tiny' -> that file's get_config('tiny').
-
-  Raises:
-    FileNotFoundError: no such file (`config_files.resolve`).
-  """
-  return config_files.load_config(spec)
-
-
-def read_stored_config(stored: Mapping[str, Any]
-                       ) -> ml_collections.ConfigDict:
-  """A checkpoint's stored pretraining config, in today's fields.
-
-  Configs written before the photo videos had one route chose them with
-  data.synthetic_scene = 'photos' (sizes in data.synthetic_*, the
-  generator's default ranges); they are read as the same videos under
-  data.dataset = 'photos' (data.photo_*). data.synthetic_scene = 'shapes'
-  was the synthetic set: the field is dropped.
-
-  Raises:
-    ValueError: a data.synthetic_scene other than 'shapes' / 'photos'.
-  """
-  config = ml_collections.ConfigDict(stored)
-  data = config.get('data')
-  if data is None or 'synthetic_scene' not in data:
-    return config
-  scene = data.synthetic_scene
-  if scene not in ('shapes', 'photos'):
-    raise ValueError(f'stored config: data.synthetic_scene={scene!r} is not '
-                     "a generator this code has ('shapes' | 'photos')")
-  fields = data.to_dict()
-  del fields['synthetic_scene']
-  if scene == 'photos' and fields['dataset'] == 'synthetic':
-    defaults = inspect.signature(photo_scenes.generate_video).parameters
-    fields.update({f'photo_{name}': defaults[name].default
-                   for name in photo_scenes.GENERATOR_FIELDS})
-    fields.update(
-        dataset='photos', photo_resolution=fields['synthetic_resolution'],
-        photo_num_frames=fields['synthetic_num_frames'],
-        photo_num_points=fields.get('synthetic_num_points', 256),
-        photo_num_train=fields['synthetic_num_train'],
-        photo_num_eval=fields['synthetic_num_eval'])
-  config.data = ml_collections.ConfigDict(fields)
-  return config
-
-
-def load_model(checkpoint: str, *, step: int = -1,
-               pretrain_config: str = '') -> tuple[Any, Any, Any]:
-  """Restores (pretrain config, model, params) from a checkpoint.
-
-  Args:
-    checkpoint: a checkpoint directory (`checkpointing.Checkpointer`), a
-      training workdir holding `checkpoints/`, or a flat `.npz` of params
-      (`checkpointing.export_npz`).
-    step: checkpoint step, -1 = newest (directories only).
-    pretrain_config: 'path.py[:arg]' building the pretraining config; needed
-      for `.npz` files (unless `<file>.json` holds the config), otherwise it
-      overrides the config stored in the checkpoint.
-
-  Returns:
-    (config, model, params): the pretraining ConfigDict, the flax module and
-    its 'params' collection (host-placed jax arrays).
-
-  Raises:
-    FileNotFoundError / ValueError: missing checkpoint or config.
-  """
-  config = load_pretrain_config(pretrain_config) if pretrain_config else None
-  if checkpoint.endswith('.npz'):
-    if not os.path.isfile(checkpoint):
-      raise FileNotFoundError(f'checkpoint .npz not found: {checkpoint!r}')
-    sidecar = checkpoint[:-4] + '.json'
-    if config is None and os.path.isfile(sidecar):
-      with open(sidecar) as f:
-        config = read_stored_config(json.load(f))
-    if config is None:
-      raise ValueError(f'checkpoint {checkpoint!r} is an .npz without a '
-                       f'config: pass pretrain_config (e.g. '
-                       f"'configs/pretrain.py:tiny') or write {sidecar!r}")
-    params = jax.tree.map(jnp.asarray, checkpointing.load_npz(checkpoint))
-  else:
-    directory = checkpoint
-    if os.path.isdir(os.path.join(checkpoint, 'checkpoints')):
-      directory = os.path.join(checkpoint, 'checkpoints')
-    with checkpointing.Checkpointer(directory, read_only=True) as ckpt:
-      wanted = None if step < 0 else step
-      if config is None:
-        config = read_stored_config(ckpt.restore_meta(wanted)['config'])
-      model = models.create_model(config.model_name, config.model)
-      params = ckpt.restore_params(_abstract_params(model, config.model),
-                                   wanted)
-    return config, model, params
-  model = models.create_model(config.model_name, config.model)
-  return config, model, params
-
-
-def _abstract_params(model: Any, model_config: ml_collections.ConfigDict
-                     ) -> Any:
-  """The model's params as ShapeDtypeStructs, replicated on one device.
-
-  The restore target of `load_model` for checkpoint directories: built from
-  the model alone (no optimiser state), so loading needs no trainer.
-  """
-  m = model_config
-  video = jax.ShapeDtypeStruct((1, m.num_frames, m.image_size, m.image_size,
-                                3), jnp.float32)
-
-  def init(rng):
-    keys = jax.random.split(rng, 3)  # the 'params' and the model's streams
-    rngs = {'params': keys[0], 'masking': keys[1], 'dropout': keys[2]}
-    return model.init(rngs, jnp.zeros(video.shape, video.dtype),
-                      train=False)['params']
-
-  abstract = jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
-  replicated = sharding.replicated_sharding(
-      sharding.make_mesh(jax.devices()[:1]))
-  return checkpointing.abstract_with_shardings(
-      abstract, jax.tree.map(lambda _: replicated, abstract))
 
 
 def make_gaussian_predictor(model: Any, params: Any, *,
@@ -312,7 +184,7 @@ def run_paper_protocol(example, track_fn, window, score_frames):
 
 def score(result: Mapping[str, Any]) -> dict[str, float]:
   """Per-video TAP-Vid metrics (fractions) of one protocol result."""
-  metrics = evals.compute_tapvid_metrics(
+  metrics = tapvid_metrics.compute_tapvid_metrics(
       result['query_points'][None], result['gt_occluded'][None],
       result['target_points'][None], result['pred_occluded'][None],
       result['pred_tracks'][None], str(result['metric_mode']))
@@ -375,8 +247,8 @@ def evaluate_examples(examples: Iterable[Mapping[str, Any]],
   means = {}
   for name, name_rows in rows.items():
     if name_rows:
-      names = evals.tapvid_metrics.METRIC_NAMES
-      means[name] = evals.average_over_videos(
+      names = tapvid_metrics.METRIC_NAMES
+      means[name] = tapvid_metrics.average_over_videos(
           [{k: v for k, v in r.items() if k in names} for r in name_rows])
   size = 'x'.join(str(int(s)) for s in height) if height is not None else (
       f'{resolution}x{resolution}')

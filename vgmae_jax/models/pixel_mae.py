@@ -16,6 +16,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from vgmae_jax.models import mae
 from vgmae_jax.models import vit
 
 
@@ -47,41 +48,23 @@ def to_pixels(patches: jax.Array) -> jax.Array:
   return x.reshape(shape)
 
 
-class Model(nn.Module):
+class Model(mae.MaskedAutoencoder):
   """Pixel MAE. `config` is `config.model` (configs/pretrain.py).
 
   Config fields used: variant, image_size, patch_size, num_frames,
   mask_ratio, time_embedding, dropout, norm_pix_loss (default False).
+  The encoder, decoder embedding, mask token, decoder and `encode` are
+  `mae.MaskedAutoencoder`'s.
   """
-  config: Any
 
   def setup(self):
+    super().setup()
     cfg = self.config
-    sizes = vit.decode_variant(cfg.variant)
-    dec = sizes['decoder_width']
-    self.encoder = vit.make_encoder(cfg)
-    self.decoder_embed = nn.Dense(
-        dec, kernel_init=nn.initializers.xavier_uniform())
-    self.mask_token = self.param(
-        'mask_token', nn.initializers.normal(0.02), (dec,))
+    dec = vit.decode_variant(cfg.variant)['decoder_width']
     self.decoder_time_embed = vit.TimeEmbedding(
         cfg.num_frames, dec, cfg.time_embedding)
-    self.decoder = vit.Transformer(
-        sizes['decoder_depth'], sizes['decoder_num_heads'],
-        sizes['decoder_mlp_dim'], cfg.get('dropout', 0.),
-        **vit.block_options(cfg))
     self.decoder_pred = nn.Dense(
         cfg.patch_size**2 * 3, kernel_init=nn.initializers.xavier_uniform())
-
-  @property
-  def tokens_per_frame(self) -> int:
-    return (self.config.image_size // self.config.patch_size)**2
-
-  def encode(self, video: jax.Array, *, train: bool = False) -> jax.Array:
-    """Unmasked encoder tokens [B, T, L, D] (after the final LayerNorm)."""
-    tokens = self.encoder(video, train=train)
-    return tokens.reshape(tokens.shape[0], self.config.num_frames,
-                          self.tokens_per_frame, -1)
 
   def __call__(self, video: jax.Array, *, train: bool,
                mask_ratio: Optional[float] = None,

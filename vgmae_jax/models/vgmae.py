@@ -35,6 +35,7 @@ import numpy as np
 from vgmae_jax import render
 from vgmae_jax.models import attention
 from vgmae_jax.models import gaussians as gaussians_lib
+from vgmae_jax.models import mae
 from vgmae_jax.models import vit
 from vgmae_jax.models import decoder_priors
 
@@ -117,7 +118,7 @@ def color_delta_form(model_config: Any) -> str:
   return model_config.get('color_delta_form', 'authors')
 
 
-class Model(nn.Module):
+class Model(mae.MaskedAutoencoder):
   """Video-GMAE; `config` is `config.model` (configs/pretrain.py).
 
   Config fields used: variant, image_size, patch_size, num_frames,
@@ -138,17 +139,11 @@ class Model(nn.Module):
   [dec], 'query_embed' [T*n, dec], 'decoder', 'gaussian_head' [dec, 14],
   'delta_head' [dec, 6].
   """
-  config: Any
 
   def setup(self):
+    super().setup()   # encoder, decoder_embed, mask_token, decoder
     cfg = self.config
-    sizes = vit.decode_variant(cfg.variant)
-    dec = sizes['decoder_width']
-    self.encoder = vit.make_encoder(cfg)
-    self.decoder_embed = nn.Dense(
-        dec, kernel_init=nn.initializers.xavier_uniform())
-    self.mask_token = self.param(
-        'mask_token', nn.initializers.normal(0.02), (dec,))
+    dec = vit.decode_variant(cfg.variant)['decoder_width']
     if cfg.query_init == 'uniform':
       query_init = nn.initializers.uniform(1.0)     # U[0, 1)
     elif cfg.query_init == 'normal':
@@ -158,9 +153,6 @@ class Model(nn.Module):
           f"query_init: expected 'uniform' or 'normal', got {cfg.query_init!r}")
     self.query_embed = self.param(
         'query_embed', query_init, (cfg.num_frames * cfg.num_gaussians, dec))
-    self.decoder = vit.Transformer(
-        sizes['decoder_depth'], sizes['decoder_num_heads'],
-        sizes['decoder_mlp_dim'], cfg.dropout, **vit.block_options(cfg))
     self.gaussian_head = nn.Dense(
         gaussians_lib.NUM_CHANNELS, use_bias=False,
         kernel_init=nn.initializers.variance_scaling(
@@ -200,21 +192,6 @@ class Model(nn.Module):
     # [H, T*n, T*L]
     table = jnp.asarray(decoder_priors.locality_bias(self.config, heads))
     return attention.QueryOnTokenBias(table, keep_idx)
-
-  @property
-  def tokens_per_frame(self) -> int:
-    return (self.config.image_size // self.config.patch_size)**2
-
-  def encode(self, video: jax.Array, *, train: bool = False) -> jax.Array:
-    """Unmasked encoder tokens [B, T, L, D] (after the final LayerNorm).
-
-    Args:
-      video: float32 [B, T, S, S, 3] in [0, 1].
-      train: enables dropout.
-    """
-    tokens = self.encoder(video, train=train)
-    b = tokens.shape[0]
-    return tokens.reshape(b, self.config.num_frames, self.tokens_per_frame, -1)
 
   def decode(self, visible: jax.Array, *, train: bool = False,
              keep_idx: Optional[jax.Array] = None,

@@ -1,7 +1,10 @@
-"""Readout inference: tracks for whole videos, and held-out TAP-Vid scoring.
+"""Readout inference: the model from its config, loading, whole-video tracks
+and held-out TAP-Vid scoring.
 
+`create_model(config)` builds the TrackingModel of a readout config and
+`load_readout(checkpoint)` restores a trained one (params only, no trainer).
 `predict_readout(model, params, video, query_points)` is the tracker the
-evaluator calls (`eval_lib` TrackFn interface: video [T, H, W, 3] at the
+evaluator calls (`protocols` TrackFn interface: video [T, H, W, 3] at the
 scoring resolution, queries (t, y, x) raster pixels of it, tracks (x, y)
 pixels and occlusion flags back). `make_readout_tracker(model, params)` binds
 it.
@@ -25,11 +28,13 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from vgmae_jax import eval_lib
 from vgmae_jax.data import photo_sets
+from vgmae_jax.evals import loading
+from vgmae_jax.evals import protocols
 from vgmae_jax.evals import tapvid_datasets
 from vgmae_jax.models import readout
 from vgmae_jax.tracking import windows
+from vgmae_jax.train import checkpointing
 
 TrackFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -159,9 +164,9 @@ def evaluate_trackers(eval_config: ml_collections.ConfigDict,
                       trackers: Mapping[str, TrackFn],
                       examples: Iterable[Mapping[str, Any]], *,
                       window: int) -> dict[str, Any]:
-  """`eval_lib.evaluate_examples` under `config.eval`'s protocol."""
+  """`protocols.evaluate_examples` under `config.eval`'s protocol."""
   e = eval_config
-  return eval_lib.evaluate_examples(
+  return protocols.evaluate_examples(
       examples, trackers, protocol=e.protocol, query_mode=e.query_mode,
       resolution=e.resolution, window=window,
       score_frames=e.paper_score_frames)
@@ -173,13 +178,68 @@ def evaluate_readout(config: ml_collections.ConfigDict, model: Any,
   """Readout (and zero-motion) metrics on the held-out examples.
 
   Returns:
-    The `eval_lib.evaluate_examples` dict: 'header', 'rows', 'means'
+    The `protocols.evaluate_examples` dict: 'header', 'rows', 'means'
     ({'readout': {...}, 'zero_motion': {...}}, fractions).
   """
   if examples is None:
     examples = create_eval_examples(config.eval)
   trackers = {'readout': make_readout_tracker(model, params)}
   if with_baseline:
-    trackers.update(eval_lib.make_trackers(['zero_motion']))
+    trackers.update(protocols.make_trackers(['zero_motion']))
   return evaluate_trackers(config.eval, trackers, examples,
                            window=int(config.model.num_frames))
+
+
+ENCODER_FIELDS = ('variant', 'image_size', 'patch_size', 'num_frames',
+                  'time_embedding')
+
+
+def encoder_config(model_config: Any) -> ml_collections.FrozenConfigDict:
+  """The encoder fields (+ dropout) of a pretraining `config.model`."""
+  fields = {k: model_config[k] for k in ENCODER_FIELDS}
+  fields['dropout'] = float(model_config.get('dropout', 0.0))
+  return ml_collections.FrozenConfigDict(fields)
+
+
+def create_model(config: ml_collections.ConfigDict) -> readout.TrackingModel:
+  """The TrackingModel of `config` (mode, model, readout fields)."""
+  if config.mode not in ('frozen', 'finetune'):
+    raise ValueError(f"config.mode: expected 'frozen' or 'finetune', got "
+                     f'{config.mode!r}')
+  r = config.readout
+  return readout.TrackingModel(
+      encoder_config(config.model), frozen=config.mode == 'frozen',
+      num_heads=r.num_heads, fourier_dim=r.fourier_dim,
+      fourier_scale=r.fourier_scale,
+      # Configs saved before the option existed used the absolute head.
+      position_head=r.get('position_head', 'absolute'))
+
+
+def load_readout(checkpoint: str, *, step: int = -1
+                 ) -> tuple[ml_collections.ConfigDict, readout.TrackingModel,
+                            Any]:
+  """Restores a trained readout for inference (the evaluator's loader).
+
+  Only the params are restored (no optimiser state, no trainer import).
+
+  Args:
+    checkpoint: a readout workdir (with checkpoints/) or its checkpoint dir.
+    step: checkpoint step, -1 = newest.
+
+  Returns:
+    (readout config, TrackingModel, params) on one device; use with
+    `predict_readout(model, params, video, query_points)`.
+  """
+  wanted = None if step < 0 else step
+  with checkpointing.Checkpointer(
+      checkpointing.checkpoint_directory(checkpoint), read_only=True) as ckpt:
+    config = ml_collections.ConfigDict(ckpt.restore_meta(wanted)['config'])
+    model = create_model(config)
+    m = config.model
+    video = jnp.zeros((1, m.num_frames, m.image_size, m.image_size, 3),
+                      jnp.float32)
+    queries = jnp.zeros((1, config.data.num_tracks, 3), jnp.float32)
+    params = ckpt.restore_params(loading.abstract_params(
+        lambda rng: model.init({'params': rng}, video, queries)['params']),
+        wanted)
+  return config, model, params

@@ -1,6 +1,6 @@
 r"""Supervised tracking readout: frozen or finetuned encoder (paper section 5).
 
-  python -m vgmae_jax.readout_train --config=configs/readout.py:tiny \
+  python -m vgmae_jax.readout.train --config=configs/readout.py:tiny \
       --config.init_from=/tmp/tiny --workdir=/tmp/tiny_readout [--sweep]
 
 Model: `readout.TrackingModel` (encoder without masking + cross-attention
@@ -9,22 +9,22 @@ params['encoder'] (Video-GMAE or the pixel-MAE baseline; `config.init_from`).
 Modes: 'frozen' (the encoder gets no gradient, `stop_gradient` in the model,
 and no update: `optax.multi_transform` sends the encoder subtree to
 `optax.set_to_zero`, so AdamW's weight decay cannot move it either) and
-'finetune' (everything trains). Optimiser: `train.create_optimizer` (AdamW,
-warm-up + cosine, clipping, no decay on 1-D params) with the readout
-config's values.
+'finetune' (everything trains). Optimiser: `train_state.create_optimizer`
+(AdamW, warm-up + cosine, clipping, no decay on 1-D params) with the
+readout config's values.
 
 Loss (`readout_loss`, as in the authors' code): huber_weight (100) x
 Huber(delta 1) on normalised (x, y), averaged over the coordinates of points
 visible in the target, + occlusion_weight (0.1) x BCE(occlusion logit,
 target occluded) averaged over all points and frames.
 
-Training mirrors `vgmae_jax.train`: one pure `train_step(state, batch)`,
+Training mirrors `train.trainer`: one pure `train_step(state, batch)`,
 jitted with the batch sharded over the 'data' mesh axis and the state
-replicated (`vgmae_jax.sharding`); resume order workdir checkpoint, then
+replicated (`train.sharding`); resume order workdir checkpoint, then
 `init_from`, then a random encoder; `metrics.jsonl` + TensorBoard via
 `metric_writers`; Orbax checkpoints via `checkpointing` (state + config +
 data position; data is deterministic per step, `track_pipeline`). At the end
-the readout is scored on held-out videos (`readout_predict`, TAP-Vid
+the readout is scored on held-out videos (`readout.predict`, TAP-Vid
 metrics, next to the zero-motion floor) and `final_metrics.json` is written.
 """
 import functools
@@ -41,18 +41,16 @@ import ml_collections
 import numpy as np
 import optax
 
-from vgmae_jax import checkpointing
 from vgmae_jax import cli
-from vgmae_jax import eval_lib
-from vgmae_jax import metric_writers
-from vgmae_jax import readout_predict
-from vgmae_jax import sharding
-from vgmae_jax import train
-from vgmae_jax import trainer_utils
+from vgmae_jax.evals import loading
 from vgmae_jax.models import readout
+from vgmae_jax.readout import predict as readout_predict
+from vgmae_jax.train import checkpointing
+from vgmae_jax.train import loop
+from vgmae_jax.train import metric_writers
+from vgmae_jax.train import sharding
+from vgmae_jax.train import train_state
 
-ENCODER_FIELDS = ('variant', 'image_size', 'patch_size', 'num_frames',
-                  'time_embedding')
 _OPTIMIZER_FIELDS = ('lr', 'warmup_steps', 'total_steps', 'end_lr_ratio',
                      'weight_decay', 'b1', 'b2', 'grad_clip')
 
@@ -94,27 +92,6 @@ def readout_loss(out: Mapping[str, jax.Array], batch: Mapping[str, Any], *,
   return loss, metrics
 
 
-def encoder_config(model_config: Any) -> ml_collections.FrozenConfigDict:
-  """The encoder fields (+ dropout) of a pretraining `config.model`."""
-  fields = {k: model_config[k] for k in ENCODER_FIELDS}
-  fields['dropout'] = float(model_config.get('dropout', 0.0))
-  return ml_collections.FrozenConfigDict(fields)
-
-
-def create_model(config: ml_collections.ConfigDict) -> readout.TrackingModel:
-  """The TrackingModel of `config` (mode, model, readout fields)."""
-  if config.mode not in ('frozen', 'finetune'):
-    raise ValueError(f"config.mode: expected 'frozen' or 'finetune', got "
-                     f'{config.mode!r}')
-  r = config.readout
-  return readout.TrackingModel(
-      encoder_config(config.model), frozen=config.mode == 'frozen',
-      num_heads=r.num_heads, fourier_dim=r.fourier_dim,
-      fourier_scale=r.fourier_scale,
-      # Configs saved before the option existed used the absolute head.
-      position_head=r.get('position_head', 'absolute'))
-
-
 def param_labels(params: Any, mode: str) -> Any:
   """'frozen' for params['encoder'] leaves in frozen mode, else 'train'."""
   return {k: jax.tree.map(
@@ -124,8 +101,8 @@ def param_labels(params: Any, mode: str) -> Any:
 
 def create_optimizer(config: ml_collections.ConfigDict
                      ) -> tuple[optax.GradientTransformation, Callable]:
-  """`train.create_optimizer`; frozen: the encoder goes to set_to_zero."""
-  tx, lr_fn = train.create_optimizer(config)
+  """`train_state.create_optimizer`; frozen: the encoder goes to set_to_zero."""
+  tx, lr_fn = train_state.create_optimizer(config)
   if config.mode == 'frozen':
     tx = optax.multi_transform(
         {'train': tx, 'frozen': optax.set_to_zero()},
@@ -140,7 +117,7 @@ def _init_fn(rng, *, model, tx, shapes):
                          jnp.zeros(video_shape, jnp.float32),
                          jnp.zeros(query_shape, jnp.float32))
   params = flax.core.unfreeze(variables)['params']
-  return train.TrainState(step=jnp.zeros((), jnp.int32), params=params,
+  return train_state.TrainState(step=jnp.zeros((), jnp.int32), params=params,
                           opt_state=tx.init(params), rng=state_rng, tx=tx)
 
 
@@ -160,10 +137,10 @@ def _abstract_and_init(config, mesh, model, tx):
                   out_shardings=shardings))
 
 
-def train_step(state: train.TrainState, batch: Mapping[str, jax.Array], *,
+def train_step(state: train_state.TrainState, batch: Mapping[str, jax.Array], *,
                model: readout.TrackingModel, lr_fn: Callable,
                loss_weights: Mapping[str, float]
-               ) -> tuple[train.TrainState, dict[str, jax.Array]]:
+               ) -> tuple[train_state.TrainState, dict[str, jax.Array]]:
   """One update (pure; bind keywords with functools.partial).
 
   Args:
@@ -177,7 +154,7 @@ def train_step(state: train.TrainState, batch: Mapping[str, jax.Array], *,
     (new_state, metrics): 'loss', the `readout_loss` metrics, 'lr',
     'l2_grads', 'l2_params', 'l2_updates' (float32 scalars).
   """
-  rngs = train.step_rngs(state.rng, state.step)
+  rngs = train_state.step_rngs(state.rng, state.step)
 
   def compute_loss(params):
     out = model.apply({'params': params}, batch['video'], batch['queries'],
@@ -204,7 +181,7 @@ def train_step(state: train.TrainState, batch: Mapping[str, jax.Array], *,
 def _components(frozen_config, mesh):
   """(model, abstract state, init_fn, train_fn), reused within a process."""
   config = ml_collections.ConfigDict(frozen_config)
-  model = create_model(config)
+  model = readout_predict.create_model(config)
   tx, lr_fn = create_optimizer(config)
   abstract, init_fn = _abstract_and_init(config, mesh, model, tx)
   state_sh = jax.tree.map(lambda x: x.sharding, abstract)
@@ -220,7 +197,8 @@ def _components(frozen_config, mesh):
 def components(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh):
   """(model, abstract_state, init_fn, train_fn) for `config` on `mesh`."""
   key = ml_collections.FrozenConfigDict({
-      'mode': config.mode, 'model': encoder_config(config.model),
+      'mode': config.mode,
+      'model': readout_predict.encoder_config(config.model),
       'readout': config.readout, 'loss': config.loss,
       'data': {'num_tracks': config.data.num_tracks},
       **{k: config[k] for k in _OPTIMIZER_FIELDS}})
@@ -237,8 +215,9 @@ def load_encoder_params(config: ml_collections.ConfigDict) -> Any:
   pre_cfg = ''
   if path.endswith('.npz') and not os.path.isfile(path[:-4] + '.json'):
     pre_cfg = config.pretrain_config
-  pre, _, params = eval_lib.load_model(path, pretrain_config=pre_cfg)
-  wrong = {k: (pre.model[k], config.model[k]) for k in ENCODER_FIELDS
+  pre, _, params = loading.load_model(path, pretrain_config=pre_cfg)
+  wrong = {k: (pre.model[k], config.model[k])
+           for k in readout_predict.ENCODER_FIELDS
            if pre.model[k] != config.model[k]}
   if wrong:
     raise ValueError(
@@ -247,31 +226,6 @@ def load_encoder_params(config: ml_collections.ConfigDict) -> Any:
                     for k, (a, b) in wrong.items())
         + '; pass --config.model.<field>=<value> to match it')
   return jax.device_get(flax.core.unfreeze(params)['encoder'])
-
-
-def load_readout(checkpoint: str, *, step: int = -1
-                 ) -> tuple[ml_collections.ConfigDict, readout.TrackingModel,
-                            Any]:
-  """Restores a trained readout for inference (the evaluator's loader).
-
-  Args:
-    checkpoint: a readout workdir (with checkpoints/) or its checkpoint dir.
-    step: checkpoint step, -1 = newest.
-
-  Returns:
-    (readout config, TrackingModel, params) on one device; use with
-    `predict_readout(model, params, video, query_points)`.
-  """
-  directory = checkpoint
-  if os.path.isdir(os.path.join(checkpoint, 'checkpoints')):
-    directory = os.path.join(checkpoint, 'checkpoints')
-  wanted = None if step < 0 else step
-  with checkpointing.Checkpointer(directory, read_only=True) as ckpt:
-    config = ml_collections.ConfigDict(ckpt.restore_meta(wanted)['config'])
-    mesh = sharding.make_mesh(jax.devices()[:1])
-    model, abstract, _, _ = components(config, mesh)
-    state, _ = ckpt.restore(abstract, wanted)
-  return config, model, state.params
 
 
 def _with_encoder(state, encoder, abstract):
@@ -304,7 +258,7 @@ def _eval_row(evaluation):
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                        examples: Any = None, stop_at_step: int | None = None
-                       ) -> tuple[train.TrainState, dict[str, Any]]:
+                       ) -> tuple[train_state.TrainState, dict[str, Any]]:
   """Trains the readout (resuming), evaluates, writes the run's files.
 
   Args:
@@ -354,12 +308,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
             flush=True)
     return evaluation, row
 
-  timer = trainer_utils.StepTimer(int(config.total_steps))
+  timer = loop.StepTimer(int(config.total_steps))
   iterator = track_pipeline.create_track_iterator(config, seed=config.seed,
                                                   start_step=start)
   watcher = checkpointing.PreemptionWatcher()
   try:
-    state, _, stopped = trainer_utils.run_steps(
+    state, _, stopped = loop.run_steps(
         config, state, train_fn, iterator, start=start, mesh=mesh, ckpt=ckpt,
         writer=writer, watcher=watcher, timer=timer, stop_at_step=stop_at_step,
         run_eval=run_eval,
@@ -379,12 +333,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
     evaluation, row = run_eval(final['step'], state.params)
     final.update(row)
     if is_main:  # per-video rows, re-scorable with the header's protocol
-      trainer_utils.write_json(os.path.join(workdir, 'eval_metrics.json'), {
+      metric_writers.write_json(os.path.join(workdir, 'eval_metrics.json'), {
           'header': {**evaluation['header'], 'dataset': config.eval.dataset,
                      'mode': config.mode, 'step': final['step']},
           'means': evaluation['means'], 'per_video': evaluation['rows']})
   if is_main:
-    trainer_utils.write_json(os.path.join(workdir, 'final_metrics.json'),
+    metric_writers.write_json(os.path.join(workdir, 'final_metrics.json'),
                              final)
   writer.close()
   return state, final
@@ -415,7 +369,7 @@ def sweep_lrs(config: ml_collections.ConfigDict, workdir: str,
   summary = {'best_lr': float(best), 'best_average_jaccard': results[best].get(
       'eval/readout/average_jaccard'), 'results': results}
   if jax.process_index() == 0:
-    trainer_utils.write_json(os.path.join(workdir, 'sweep.json'), summary)
+    metric_writers.write_json(os.path.join(workdir, 'sweep.json'), summary)
     print('lr sweep (held-out AJ): ' + ', '.join(
         f'{k}: {100 * v.get("eval/readout/average_jaccard", float("nan")):.2f}'
         for k, v in results.items()) + f' -> best {best}', flush=True)

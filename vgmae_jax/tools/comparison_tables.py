@@ -1,4 +1,4 @@
-"""Table cells and the tables.md / tables.json writer of vgmae_jax.comparisons.
+"""Table cells and the tables.md / tables.json writer of `comparisons`.
 
 Cells: readout metrics in percent, one value per metric for one seed, else
 'mean ± sd' strings and a per-seed AJ cell (`seed_cells`).
@@ -11,7 +11,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from vgmae_jax import trainer_utils
+from vgmae_jax.train import metric_writers
 
 METRICS = (('AJ', 'average_jaccard'), ('<d_avg>', 'average_pts_within_thresh'),
            ('OA', 'occlusion_accuracy'))
@@ -87,7 +87,7 @@ def write_tables(workdir: str, config: ml_collections.ConfigDict,
     os.makedirs(workdir, exist_ok=True)
     with open(os.path.join(workdir, 'tables.md'), 'w') as f:
       f.write(text)
-    trainer_utils.write_json(os.path.join(workdir, 'tables.json'), {
+    metric_writers.write_json(os.path.join(workdir, 'tables.json'), {
         'command': command, 'wall_time_s': wall_time_s,
         'config': json.loads(config.to_json_best_effort()), **results})
   return text

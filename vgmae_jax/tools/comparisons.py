@@ -1,8 +1,8 @@
 r"""The paper's Tables 1-3 at small scale: pretrain, read out, score, tabulate.
 
-  python -m vgmae_jax.comparisons --workdir=DIR [--quick] \
+  python -m vgmae_jax.tools.comparisons --workdir=DIR [--quick] \
       [--config=configs/comparisons.py --config.pretrain.total_steps=400]
-  python -m vgmae_jax.comparisons --workdir=DIR \
+  python -m vgmae_jax.tools.comparisons --workdir=DIR \
       --config=configs/comparisons.py:shipped   # on pretrained/tiny_2frame.npz
 
 Tables (held-out synthetic videos, TAP-Vid metrics at 256x256, percent):
@@ -12,7 +12,7 @@ Tables (held-out synthetic videos, TAP-Vid metrics at 256x256, percent):
      readouts, and the zero-motion floor.
   3  left: delta ablations (mean / colour deltas integrated or not), AJ of
      the readout in `table3_mode` (the paper: finetuned); right: number of
-     frames F, scored with the authors' windowed protocol (`eval_lib`
+     frames F, scored with the authors' windowed protocol (`evals.protocols`
      'paper': non-overlapping F-frame windows re-queried at their first
      frame) on the first F frames ('Stride = F') and the first
      `short_stride` frames ('Stride = 2') of each window.
@@ -35,13 +35,14 @@ import jax
 import ml_collections
 
 from vgmae_jax import cli
-from vgmae_jax import comparison_tables
 from vgmae_jax import config_files
-from vgmae_jax import eval_lib
-from vgmae_jax import evaluate
-from vgmae_jax import readout_predict
-from vgmae_jax import readout_train
-from vgmae_jax import train
+from vgmae_jax.evals import loading
+from vgmae_jax.evals import post_training
+from vgmae_jax.evals import protocols
+from vgmae_jax.readout import predict as readout_predict
+from vgmae_jax.readout import train as readout_train
+from vgmae_jax.tools import comparison_tables
+from vgmae_jax.train import trainer
 
 DELTAS = {'mean+color': (True, True), 'mean': (True, False),
           'color': (False, True), 'none': (False, False)}
@@ -91,13 +92,13 @@ def checkpoint_pretrain_config(config: ml_collections.ConfigDict, *,
   Raises:
     FileNotFoundError: no checkpoint at `config.base_checkpoint`.
   """
-  path = evaluate.resolve_pretrained(config.base_checkpoint)
+  path = post_training.resolve_pretrained(config.base_checkpoint)
   if not path:
     raise FileNotFoundError(
         f'config.base_checkpoint: no checkpoint at '
         f'{config.base_checkpoint!r} (from the working directory or the '
         'repository root)')
-  recorded, _, _ = eval_lib.load_model(path)
+  recorded, _, _ = loading.load_model(path)
   c = ml_collections.ConfigDict(recorded.to_dict())
   with c.unlocked():
     c.model_name = model_name
@@ -178,7 +179,7 @@ class Runner:
       print(f'== pretraining {name} ({pre.model_name}, '
             f'{pre.model.num_frames} frames, deltas mean={pre.model.delta_mean}'
             f' colour={pre.model.delta_color})', flush=True)
-      state = train.train_and_evaluate(pre, workdir)
+      state = trainer.train_and_evaluate(pre, workdir)
       self.wall[f'pretrain/{name}'] = time.time() - start
       step = int(jax.device_get(state.step))
       if step < pre.total_steps:
@@ -215,7 +216,7 @@ class Runner:
             f'readout {key} stopped at step {final["step"]}/'
             f'{config.total_steps}; rerun the same command to resume')
       self._readouts[key] = {'config': config, 'final': final,
-                             'model': readout_train.create_model(config),
+                             'model': readout_predict.create_model(config),
                              'params': state.params}
     return self._readouts[key]
 
@@ -232,8 +233,8 @@ class Runner:
     run = self.pretrain(pre_name, pre)
     start = time.time()
     print(f'== zero-shot tracking with {pre_name}', flush=True)
-    cfg, model, params = eval_lib.load_model(run['init'])
-    evaluation = eval_lib.run_zero_shot_eval(
+    cfg, model, params = loading.load_model(run['init'])
+    evaluation = protocols.run_zero_shot_eval(
         model, params, cfg.model, self.examples, protocol='tapvid',
         query_mode=self.config.eval.query_mode,
         resolution=self.config.eval.resolution)
@@ -245,10 +246,10 @@ class Runner:
     """Means of the readout and of zero motion (same windows, same scored
     frames) under the authors' windowed protocol: {'readout': ...,
     'zero_motion': ...}."""
-    trackers = eval_lib.make_trackers(['zero_motion'])
+    trackers = protocols.make_trackers(['zero_motion'])
     trackers['readout'] = readout_predict.make_readout_tracker(
         readout_run['model'], readout_run['params'])
-    evaluation = eval_lib.evaluate_examples(
+    evaluation = protocols.evaluate_examples(
         self.examples, trackers, protocol='paper',
         resolution=self.config.eval.resolution, window=window,
         score_frames=score_frames)
@@ -418,7 +419,7 @@ def main(argv: Sequence[str]) -> None:
   if config is None:
     config = comparisons_config.get_config('quick' if flags.FLAGS.quick else None)
   base = config.get('base_checkpoint', '')
-  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  root = config_files.REPO_ROOT
   if base and not any(os.path.exists(p) for p in (base,
                                                   os.path.join(root, base))):
     raise cli.UsageError(f'--config.base_checkpoint: no such checkpoint: '
@@ -430,7 +431,7 @@ def main(argv: Sequence[str]) -> None:
   except StoppedError as e:   # preempted: checkpoints saved, no tables yet
     logging.warning('%s', e)
     return
-  command = 'python -m vgmae_jax.comparisons ' + ' '.join(sys.argv[1:])
+  command = 'python -m vgmae_jax.tools.comparisons ' + ' '.join(sys.argv[1:])
   text = write_tables(flags.FLAGS.workdir, config, results, command,
                       time.time() - start)
   logging.info('Wrote %s', os.path.join(flags.FLAGS.workdir, 'tables.md'))

@@ -1,10 +1,10 @@
 r"""Exports a training checkpoint as a release file: `.npz` params + `.json` config.
 
-  python -m vgmae_jax.export --checkpoint=/tmp/tiny_run \
+  python -m vgmae_jax.tools.export --checkpoint=/tmp/tiny_run \
       --out=pretrained/tiny_2frame.npz [--step=-1]
 
 Writes `<out>.npz` (flat '/'-joined keys, no pickle; `checkpointing.export_npz`)
-and `<out>.json` (the pretraining config), the pair `eval_lib.load_model`
+and `<out>.json` (the pretraining config), the pair `loading.load_model`
 reads without any other argument, e.g. `--config.checkpoint=<out>.npz` for
 `python -m vgmae_jax.evaluate` or `track_eval.pretrained_checkpoint` for the
 trainer. Only the model parameters are kept (no optimiser state), so the files
@@ -16,6 +16,8 @@ import os
 from absl import flags
 
 from vgmae_jax import cli
+from vgmae_jax.evals import loading
+from vgmae_jax.train import checkpointing
 
 
 def export_checkpoint(checkpoint: str, out: str, *, step: int = -1) -> str:
@@ -23,15 +25,13 @@ def export_checkpoint(checkpoint: str, out: str, *, step: int = -1) -> str:
 
   Args:
     checkpoint: a training workdir, checkpoint directory or .npz
-      (`eval_lib.load_model`).
+      (`loading.load_model`).
     out: output path; '.npz' is appended if missing.
     step: checkpoint step, -1 = newest.
   """
-  from vgmae_jax import checkpointing  # pylint: disable=g-import-not-at-top
-  from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
   if not out.endswith('.npz'):
     out += '.npz'
-  config, _, params = eval_lib.load_model(checkpoint, step=step)
+  config, _, params = loading.load_model(checkpoint, step=step)
   checkpointing.export_npz(params, out)
   sidecar = out[:-4] + '.json'
   tmp = sidecar + '.tmp'

@@ -7,7 +7,7 @@ and reports the per-frame reconstruction PSNR above the mean-colour floor. A
 model whose Gaussians follow the camera pan has slope ~1; static Gaussians
 have slope 0 (and then the zero-shot tracker cannot beat zero motion).
 
-  python -m vgmae_jax.motion_probe --checkpoint=/tmp/tiny [--num_clips=8]
+  python -m vgmae_jax.tools.motion_probe --checkpoint=/tmp/tiny [--num_clips=8]
       [--frame_stride=N]   (default: the training clips' stride)
 
 Conventions: pixels of the model's input resolution, (x, y) raster
@@ -21,8 +21,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from vgmae_jax import cli
-from vgmae_jax import losses
 from vgmae_jax import render
+from vgmae_jax.data import transforms
+from vgmae_jax.evals import loading
+from vgmae_jax.models import vgmae
+from vgmae_jax.train import losses
 
 
 def clip_motion(points: np.ndarray, occluded: np.ndarray) -> np.ndarray:
@@ -85,7 +88,7 @@ def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
   """Motion fit and per-frame PSNR minus floor on held-out synthetic clips.
 
   Args:
-    model, params, config: from `eval_lib.load_model` (config = pretraining
+    model, params, config: from `loading.load_model` (config = pretraining
       config; its `data.synthetic_*` fields define the clips).
     num_clips: eval-split videos (`input_pipeline.create_eval_tracks`,
       generated in memory; frames 0, stride, ..., (num_frames-1) * stride).
@@ -99,9 +102,8 @@ def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
     {mask_ratio: {'slope', 'rms_error_px', 'mean_gt_motion_px',
     'psnr_minus_floor_per_frame' [T]}}.
   """
+  # TensorFlow (the data pipeline) is only needed here.
   from vgmae_jax.data import input_pipeline  # pylint: disable=g-import-not-at-top
-  from vgmae_jax.data import transforms  # pylint: disable=g-import-not-at-top
-  from vgmae_jax.models import vgmae  # pylint: disable=g-import-not-at-top
   m = config.model
   t, s = int(m.num_frames), int(m.image_size)
   stride = int(config.data.get('frame_stride', 1) if frame_stride is None
@@ -152,8 +154,7 @@ def main(argv):
                    'training workdir, checkpoint directory or .npz')
   if FLAGS.num_clips < 1:
     raise cli.UsageError(f'--num_clips: expected >= 1, got {FLAGS.num_clips}')
-  from vgmae_jax import eval_lib  # pylint: disable=g-import-not-at-top
-  config, model, params = eval_lib.load_model(FLAGS.checkpoint)
+  config, model, params = loading.load_model(FLAGS.checkpoint)
   for ratio, r in probe(model, params, config, num_clips=FLAGS.num_clips,
                         frame_stride=FLAGS.frame_stride).items():
     frames = ' '.join(f'{v:+.2f}' for v in r['psnr_minus_floor_per_frame'])
@@ -165,7 +166,7 @@ def main(argv):
 
 if __name__ == '__main__':
   flags.DEFINE_string('checkpoint', None, 'training workdir, checkpoint '
-                      'directory or .npz (see eval_lib.load_model)')
+                      'directory or .npz (see loading.load_model)')
   flags.DEFINE_integer('num_clips', 8, 'held-out synthetic clips')
   flags.DEFINE_integer('frame_stride', None, 'clip frame stride (default: '
                        "the checkpoint's data.frame_stride)")

@@ -50,11 +50,14 @@ from absl import flags
 from absl import logging
 import numpy as np
 
-from vgmae_jax import checkpoint_info
 from vgmae_jax import cli
-from vgmae_jax import eval_lib
+from vgmae_jax.evals import checkpoint_info
+from vgmae_jax.evals import loading
+from vgmae_jax.evals import protocols
 from vgmae_jax.models import vgmae
 from vgmae_jax.tracking import windows
+from vgmae_jax.tracking import zero_shot
+from vgmae_jax.viz import draw
 
 _CHECKPOINT = flags.DEFINE_string('checkpoint', '', 'Checkpoint dir, '
                                   'workdir or params .npz (default: the '
@@ -72,9 +75,10 @@ _MAX_FRAMES = flags.DEFINE_integer('max_frames', -1, 'Track only the first '
                                    'frames (-1 = all).')
 _OVERLAY = flags.DEFINE_enum('overlay', 'mp4', ['mp4', 'gif', 'none'],
                              'Overlay video format.')
-_TOP_K = flags.DEFINE_integer('top_k', 8, 'Anchors per query.')
-_TAU_VIS = flags.DEFINE_float('tau_vis', 0.5, 'Visibility threshold.')
-_BETA = flags.DEFINE_float('beta', 0.3, 'Anchor blend.')
+_TOP_K = flags.DEFINE_integer('top_k', zero_shot.TOP_K, 'Anchors per query.')
+_TAU_VIS = flags.DEFINE_float('tau_vis', zero_shot.TAU_VIS,
+                              'Visibility threshold.')
+_BETA = flags.DEFINE_float('beta', zero_shot.BETA, 'Anchor blend.')
 _CLIP_QUERIES = flags.DEFINE_bool(
     'clip_queries', False, 'Clip query points outside the video into it '
     '(with a warning) instead of stopping with an error.')
@@ -275,7 +279,6 @@ def write_overlay(path: str, frames: VideoFrames, tracks: np.ndarray,
                   occluded: np.ndarray, *, chunk: int = 32,
                   trail: int = 8) -> None:
   """Streams the overlay: decode, draw, encode `chunk` frames at a time."""
-  from vgmae_jax import viz  # pylint: disable=g-import-not-at-top
   height, width = frames.shape[1:3]
   pad_h, pad_w = height + height % 2, width + width % 2
   writer = frames._ffmpeg.write_frames(  # pylint: disable=protected-access
@@ -283,12 +286,12 @@ def write_overlay(path: str, frames: VideoFrames, tracks: np.ndarray,
       codec='gif' if path.endswith('.gif') else None,
       pix_fmt_out='rgb8' if path.endswith('.gif') else 'yuv420p')
   writer.send(None)
-  colors = viz.track_colors(tracks.shape[0])
+  colors = draw.track_colors(tracks.shape[0])
   num_frames = frames.shape[0]
   for start in range(0, num_frames, chunk):
     stop = min(start + chunk, num_frames)
     context = max(0, start - trail)
-    drawn = viz.draw_tracks(frames[context:stop], tracks[:, context:stop],
+    drawn = draw.draw_tracks(frames[context:stop], tracks[:, context:stop],
                             occluded[:, context:stop], trail=trail,
                             colors=colors)[start - context:]
     if (pad_h, pad_w) != (height, width):
@@ -346,7 +349,7 @@ def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
     video: path of the input video.
     query_points: [Q, 3] (t, y, x) pixels of the input video, or None for a
       `grid` x `grid` grid on frame `grid_frame`.
-    predictor: `eval_lib.make_gaussian_predictor(...)` output.
+    predictor: `protocols.make_gaussian_predictor(...)` output.
     model_config: the model's `config.model`.
     out: output directory.
     grid, grid_frame: grid queries when `query_points` is None.
@@ -420,12 +423,12 @@ def main(argv):
         clip=_CLIP_QUERIES.value, name=f'--{flag}')
   except ValueError as e:
     raise cli.UsageError(str(e)) from None
-  pretrain, model, params = eval_lib.load_model(
+  pretrain, model, params = loading.load_model(
       checkpoint, pretrain_config=_PRETRAIN_CONFIG.value)
   print(f'model {checkpoint}: {pretrain.model_name}, trained on '
         f'{checkpoint_info.describe_training(pretrain)}', file=sys.stderr,
         flush=True)
-  predictor = eval_lib.make_gaussian_predictor(model, params)
+  predictor = protocols.make_gaussian_predictor(model, params)
   result = track_file(
       _VIDEO.value, queries, predictor, pretrain.model, _OUT.value,
       max_frames=_MAX_FRAMES.value, overlay=_OVERLAY.value,
@@ -439,6 +442,12 @@ def main(argv):
         flush=True)
 
 
-if __name__ == '__main__':
+def run() -> None:
+  """`python -m vgmae_jax.track_video`: requires --video / --out, runs
+  `main`."""
   flags.mark_flags_as_required(['video', 'out'])
   cli.run(main)
+
+
+if __name__ == '__main__':
+  run()

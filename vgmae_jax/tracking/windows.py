@@ -168,7 +168,7 @@ def chain_windows(num_frames: int, window: int, query_t: np.ndarray,
   """Chains per-window tracking over a whole video (module docstring).
 
   Shared by the zero-shot tracker (`track_long_video`) and the readout
-  (`readout_predict.predict_readout`).
+  (`readout.predict.predict_readout`).
 
   Args:
     num_frames: T.

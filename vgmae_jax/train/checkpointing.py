@@ -40,7 +40,7 @@ from jax.experimental import multihost_utils
 import numpy as np
 import orbax.checkpoint as ocp
 
-from vgmae_jax import finite_guard
+from vgmae_jax.train import finite_guard
 
 _STATE = 'state'
 _META = 'meta'
@@ -232,6 +232,13 @@ class Checkpointer:
 
   def __exit__(self, *exc) -> None:
     self.close()
+
+
+def checkpoint_directory(path: str) -> str:
+  """The checkpoint directory of `path`: `path/checkpoints` when `path` is a
+  training workdir (it has one), else `path` itself."""
+  inner = os.path.join(path, 'checkpoints')
+  return inner if os.path.isdir(inner) else path
 
 
 def abstract_with_shardings(abstract_tree: Any, shardings: Any) -> Any:

@@ -7,7 +7,7 @@ Device side (inside the jitted train step):
   `keep_if_nonfinite(code, old, new)` selects `old` wherever the code is not
   0, so the state after a bad step is the state before it (the step counter,
   i.e. the data position, still advances: the bad batch is consumed).
-Host side (the training loop, `trainer_utils.run_steps`):
+Host side (the training loop, `train.loop.run_steps`):
   `Monitor` reads the per-step codes at logging/checkpoint steps (no extra
   device sync) and, by `config.on_nonfinite`:
     'stop': raises `FloatingPointError` at the first non-finite step (one

@@ -1,27 +1,21 @@
-"""Helpers for `vgmae_jax.train` (no model code here).
+"""The training loop shared by pretraining (`trainer`) and the readout.
 
-The step loop (`run_steps`), held-out evaluation over clips
-(`evaluate_clips`), finite checks, step timing / ETA, metric averaging,
-`config.init_from` loading and JSON output.
+`run_steps` runs the updates from a start step to config.total_steps:
+batches sharded over the mesh, finite checks at logging steps
+(`finite_guard`), metric rows (`average_rows`, `StepTimer` rates and ETA),
+checkpoints, preemption and periodic held-out evaluation. No model code.
 """
-import json
 import math
-import os
 import time
 from typing import Any, Callable, Mapping, Sequence
 
 from absl import logging
-import flax
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from vgmae_jax import checkpointing
-from vgmae_jax import finite_guard
-from vgmae_jax import metric_writers
-from vgmae_jax import sharding
-from vgmae_jax import viz
-from vgmae_jax import viz_figures
+from vgmae_jax.train import finite_guard
+from vgmae_jax.train import metric_writers
+from vgmae_jax.train import sharding
 
 
 def average_rows(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
@@ -80,125 +74,6 @@ class StepTimer:
     return time.time() - self._start_time
 
 
-def _check_same_structure(loaded: Any, abstract: Any, source: str) -> None:
-  flat_loaded = flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
-                                                sep='/')
-  flat_abstract = flax.traverse_util.flatten_dict(
-      flax.core.unfreeze(abstract), sep='/')
-  missing = sorted(set(flat_abstract) - set(flat_loaded))
-  unexpected = sorted(set(flat_loaded) - set(flat_abstract))
-  wrong = sorted(k for k in set(flat_abstract) & set(flat_loaded)
-                 if tuple(np.shape(flat_loaded[k]))
-                 != tuple(flat_abstract[k].shape))
-  if missing or unexpected or wrong:
-    shapes = [(k, np.shape(flat_loaded[k]), flat_abstract[k].shape)
-              for k in wrong[:5]]
-    raise ValueError(
-        f'config.init_from={source!r} does not match the model: missing '
-        f'{missing[:5]}, unexpected {unexpected[:5]}, wrong shapes {shapes}')
-
-
-def load_init_params(path: str, abstract_state: Any) -> Any:
-  """Params for `config.init_from`, placed like `abstract_state.params`.
-
-  Args:
-    path: an `.npz` from `checkpointing.export_npz`, a checkpoint directory,
-      or a workdir containing `checkpoints/` (the newest step is used; its
-      state must have the structure of `abstract_state`).
-    abstract_state: TrainState of ShapeDtypeStructs with shardings.
-
-  Returns:
-    The params pytree (jax.Arrays in the abstract shardings).
-  """
-  target = abstract_state.params
-  if path.endswith('.npz'):
-    loaded = checkpointing.load_npz(path)
-    _check_same_structure(loaded, target, path)
-    flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
-                                           sep='/')
-    flat_target = flax.traverse_util.flatten_dict(
-        flax.core.unfreeze(target), sep='/')
-    def place(value, target):  # every process has the whole file
-      value = np.asarray(value, target.dtype)
-      return jax.make_array_from_callback(value.shape, target.sharding,
-                                          lambda index: value[index])
-    arrays = [place(flat[k], flat_target[k]) for k in flat_target]
-    return flax.traverse_util.unflatten_dict(dict(zip(flat_target, arrays)),
-                                             sep='/')
-  ckpt_dir = path
-  if os.path.isdir(os.path.join(path, 'checkpoints')):
-    ckpt_dir = os.path.join(path, 'checkpoints')
-  with checkpointing.Checkpointer(ckpt_dir, read_only=True) as ckpt:
-    state, _ = ckpt.restore(abstract_state)
-  return state.params
-
-
-def write_json(path: str, obj: Mapping[str, Any]) -> None:
-  """Atomically writes a JSON file (non-finite floats become strings)."""
-  def clean(v):
-    if isinstance(v, dict):
-      return {k: clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-      return [clean(x) for x in v]
-    if isinstance(v, (np.floating, np.integer, np.ndarray)):
-      v = np.asarray(v).tolist()
-    if isinstance(v, float) and not math.isfinite(v):
-      return str(v)
-    return v
-  tmp = path + '.tmp'
-  with open(tmp, 'w') as f:
-    json.dump(clean(dict(obj)), f, indent=2, sort_keys=True)
-  os.replace(tmp, path)
-
-
-def log_eval_side_by_side(step: int, metrics: Mapping[str, float]) -> str:
-  """Prints (process 0) and returns the eval line: PSNR next to the floor.
-
-  'eval @ step s: reconstruction PSNR x dB vs mean-colour floor y dB (+z dB)'
-  and, where present, '; unmasked x' dB (+z' dB)' (`eval/psnr_full`).
-  """
-  if 'eval/psnr' not in metrics:
-    loss = metrics.get('eval/loss', float('nan'))
-    line = f'eval @ step {step}: loss {loss:.4f}'
-  else:
-    psnr, floor = metrics['eval/psnr'], metrics['eval/psnr_floor']
-    line = (f'eval @ step {step}: reconstruction PSNR {psnr:.2f} dB vs '
-            f'mean-colour floor {floor:.2f} dB ({psnr - floor:+.2f} dB)')
-    if 'eval/psnr_full' in metrics:
-      full = metrics['eval/psnr_full']
-      line += f'; unmasked {full:.2f} dB ({full - floor:+.2f} dB)'
-  if jax.process_index() == 0:
-    print(line, flush=True)
-  return line
-
-
-def evaluate_clips(eval_fn: Callable, params: Any, clips: np.ndarray,
-                   mesh: jax.sharding.Mesh, rng: jax.Array,
-                   batch_size: int) -> dict[str, float]:
-  """Means of `eval_fn` per-clip metrics over `clips` [n, T, H, W, 3].
-
-  Every process holds all clips (deterministic); chunks are padded to a
-  multiple of the device count and the padding is dropped.
-  """
-  ndev = mesh.devices.size
-  chunk = max(ndev, -(-min(batch_size, len(clips)) // ndev) * ndev)
-  data_sharding = sharding.data_sharding(mesh)
-  sums, count = {}, 0
-  for i, start in enumerate(range(0, len(clips), chunk)):
-    part = np.asarray(clips[start:start + chunk], np.float32)
-    valid = len(part)
-    if valid < chunk:
-      part = np.concatenate([part, np.repeat(part[:1], chunk - valid, 0)])
-    video = jax.make_array_from_callback(part.shape, data_sharding,
-                                         lambda idx, p=part: p[idx])
-    key = sharding.replicate(jax.device_get(jax.random.fold_in(rng, i)), mesh)
-    out = jax.device_get(eval_fn(params, {'video': video}, key))
-    for k, v in out.items():
-      sums[k] = sums.get(k, 0.0) + float(np.sum(v[:valid]))
-    count += valid
-  return {f'eval/{k}': v / max(count, 1) for k, v in sums.items()}
-
-
 def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
               start: int, mesh: jax.sharding.Mesh, ckpt: Any, writer: Any,
               watcher: Any, timer: StepTimer, stop_at_step: int | None,
@@ -222,7 +97,7 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
       batch_size and, unless `eval_every` is given, eval_every); pretraining
       and the readout share this loop.
     state: the (restored or fresh) TrainState at step `start`.
-    train_fn: the jitted `train.train_step` (donates `state`).
+    train_fn: the jitted `train.trainer.train_step` (donates `state`).
     iterator: yields this process's batches from step `start` on (None if
       start >= total_steps).
     start: the number of updates already done.
@@ -320,33 +195,3 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
   return state, last_row, False
 
 
-def save_reconstruction_png(model: Any, params: Any, clips: np.ndarray,
-                            path: str, *, rng: jax.Array,
-                            num_clips: int = 2) -> None:
-  """Writes held-out input frames next to their masked input and renders.
-
-  Args:
-    model: the pretraining model (vgmae: `out['render']`; other models are
-      skipped).
-    params: its params (replicated or host-local).
-    clips: float32 [n, T, S, S, 3] in [0, 1] held-out clips.
-    path: output PNG.
-    rng: masking key (the training mask ratio is used, as in eval).
-    num_clips: how many clips (rows of panels) to draw.
-  """
-  video = jnp.asarray(clips[:num_clips])
-  out, aux = jax.jit(lambda p, v: model.apply(
-      {'params': p}, v, train=False, rngs={'masking': rng}))(params, video)
-  if 'render' not in out:
-    logging.info('No render to draw for this model; skipping %s.', path)
-    return
-  renders = np.clip(np.asarray(jax.device_get(out['render'])), 0., 1.)
-  mask = np.asarray(jax.device_get(aux['mask']))
-  side = clips.shape[2] // model.config.patch_size
-  panels = []
-  for i in range(renders.shape[0]):
-    masked = viz.mask_video(clips[i], mask[i], grid=(clips.shape[1], side,
-                                                     side))
-    panels.append(viz_figures.reconstruction_figure(
-        clips[i], renders[i], masked=masked, title=f'held-out clip {i}'))
-  viz.save_png(viz.image_grid([[p] for p in panels]), path)

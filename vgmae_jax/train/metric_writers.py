@@ -1,4 +1,4 @@
-"""Metric writers for the training loop: stdout, TensorBoard and JSONL.
+"""Metric writers for the training loop: stdout, TensorBoard, JSONL, JSON.
 
 Only process 0 writes (other processes get no-op writers). Files in `workdir`:
   `metrics.jsonl`: one JSON object per logging step (train rows: `step`,
@@ -6,8 +6,9 @@ Only process 0 writes (other processes get no-op writers). Files in `workdir`:
     eval rows: `step`, `eval/psnr`, `eval/psnr_floor`, ...);
   `tensorboard/`: TensorBoard event files (tag `train/<key>` or `eval/<key>`;
     written with core TensorFlow, the `tensorboard` package is not needed);
-  (`training_curve.png` is drawn from `metrics.jsonl` by
-  `viz.plot_training_curves`.)
+  `final_metrics.json` and other result files: `write_json` (atomic);
+  (`training_curve.png` is drawn from `read_jsonl(metrics.jsonl)` by
+  `viz.plots.plot_training_curves`.)
 """
 import json
 import math
@@ -158,3 +159,21 @@ def read_jsonl(path: str) -> list[dict[str, Any]]:
       except json.JSONDecodeError:
         logging.warning('Skipping malformed line in %s: %r', path, line[:80])
   return rows
+
+
+def write_json(path: str, obj: Mapping[str, Any]) -> None:
+  """Atomically writes a JSON file (non-finite floats become strings)."""
+  def clean(v):
+    if isinstance(v, dict):
+      return {k: clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+      return [clean(x) for x in v]
+    if isinstance(v, (np.floating, np.integer, np.ndarray)):
+      v = np.asarray(v).tolist()
+    if isinstance(v, float) and not math.isfinite(v):
+      return str(v)
+    return v
+  tmp = path + '.tmp'
+  with open(tmp, 'w') as f:
+    json.dump(clean(dict(obj)), f, indent=2, sort_keys=True)
+  os.replace(tmp, path)

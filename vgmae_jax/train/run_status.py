@@ -1,18 +1,17 @@
-"""Where a pretraining workdir stands: finished runs, eval-only reruns.
+"""Where a pretraining workdir stands: finished runs, the post-training hook.
 
 A workdir is *finished* when `final_metrics.json` holds the training keys
 (`step` = config.total_steps and `wall_time_s`). `vgmae_jax.main` then says
 so in one line and exits 0 instead of rewriting it; `--eval_only` reruns
 only the post-training tracking evaluation (`run_post_training_eval`, the
-trainer's hook)
-on the newest checkpoint and merges its metrics into final_metrics.json.
+trainer's hook; `evals.post_training.evaluate_only`) on the newest
+checkpoint and merges its metrics into final_metrics.json.
 A failing tracking evaluation raises `TrackEvalError` (after the training
 outputs are written), so the job exits non-zero with a line saying how to
 rerun only the evaluation.
 """
 import json
 import os
-import types
 from typing import Any, Callable, Mapping
 
 from absl import logging
@@ -90,8 +89,8 @@ def run_post_training_eval(config: ml_collections.ConfigDict, workdir: str,
 
   If `config.track_eval.enabled` and `after_training` is given, calls
   `after_training(config, workdir, params)` (`python -m vgmae_jax.main`
-  passes `evaluate.evaluate_after_training`; the trainer never imports the
-  evaluator).
+  passes `evals.post_training.evaluate_after_training`; the trainer never
+  imports the evaluator).
 
   Returns:
     The dict it returns (merged into final_metrics.json), or None.
@@ -116,44 +115,3 @@ def run_post_training_eval(config: ml_collections.ConfigDict, workdir: str,
         e, workdir, int(jax.device_get(state.step)))) from e
 
 
-def evaluate_only(config: ml_collections.ConfigDict, workdir: str, *,
-                  after_training: AfterTrainingFn | None = None
-                  ) -> dict[str, Any] | None:
-  """Reruns the post-training tracking eval on the newest checkpoint.
-
-  Args:
-    config: the run's pretraining config.
-    workdir: the training workdir (with checkpoints/).
-    after_training: the evaluation (as for `run_post_training_eval`).
-
-  Returns:
-    The tracking metrics (also merged into final_metrics.json), or None.
-
-  Raises:
-    ValueError: no checkpoint in `workdir`.
-    TrackEvalError: the evaluation failed.
-  """
-  # pylint: disable=g-import-not-at-top
-  from vgmae_jax import checkpointing
-  from vgmae_jax import eval_lib
-  from vgmae_jax import trainer_utils
-  # pylint: enable=g-import-not-at-top
-  directory = os.path.join(workdir, 'checkpoints')
-  if not os.path.isdir(directory):
-    raise ValueError(f'--workdir: no checkpoints/ in {workdir!r} to '
-                     'evaluate (train first)')
-  with checkpointing.Checkpointer(directory, read_only=True) as ckpt:
-    step = ckpt.latest_step()
-    if step is None:
-      raise ValueError(f'--workdir: no checkpoint in {directory!r} to '
-                       'evaluate (train first)')
-  _, _, params = eval_lib.load_model(workdir, step=step)
-  state = types.SimpleNamespace(params=params, step=step)
-  tracking = run_post_training_eval(config, workdir, state, after_training)
-  if tracking and jax.process_index() == 0:
-    final = read_final(workdir) or {'step': step}
-    final = {k: v for k, v in final.items()
-             if not k.startswith('track_eval/')}
-    final.update(tracking)
-    trainer_utils.write_json(os.path.join(workdir, FINAL), final)
-  return tracking

@@ -1,7 +1,11 @@
-"""Video-GMAE pretraining: train state, pure train/eval steps and the loop.
+"""Video-GMAE pretraining: pure train/eval steps and `train_and_evaluate`.
+
+The state and optimiser are `train_state`'s, the loop is `loop.run_steps`
+(shared with the readout); this module adds the pretraining steps, the
+held-out reconstruction eval (`evaluate_clips`) and the run's outputs.
 
 Data parallelism is `jax.jit` + `NamedSharding` over a 1-D `'data'` mesh
-(`vgmae_jax.sharding`): the batch is split over devices along axis 0, the
+(`train.sharding`): the batch is split over devices along axis 0, the
 train state is replicated, XLA inserts the gradient all-reduce. The same code
 runs on 1 CPU, on N forced CPU devices and on many hosts after
 `jax.distributed.initialize()` (see `vgmae_jax.main`, docs/training.md).
@@ -18,179 +22,33 @@ import os
 from typing import Any, Callable, Mapping
 
 from absl import logging
-import flax
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
 
-from vgmae_jax import checkpointing
-from vgmae_jax import delta_head
-from vgmae_jax import grad_accum
-from vgmae_jax import finite_guard
-from vgmae_jax import losses
-from vgmae_jax import metric_writers
 from vgmae_jax import models
-from vgmae_jax import run_status
-from vgmae_jax import sharding
-from vgmae_jax import trainer_utils
-from vgmae_jax import viz
-
-RNG_STREAMS = ('masking', 'dropout')
-
-
-@flax.struct.dataclass
-class TrainState:
-  """Everything that changes during training (one pytree; `tx` is static).
-
-  Attributes:
-    step: int32 scalar, number of batches consumed (= completed optimiser
-      updates, unless the finite guard skipped some; `finite_guard`).
-    params: the model's 'params' collection.
-    opt_state: the optax state of `tx`.
-    rng: uint32 [2] root key of the training randomness (per-step keys are
-      `fold_in(rng, step)`), constant over training.
-    tx: the optax transformation (not a pytree node, not checkpointed).
-  """
-  step: jax.Array
-  params: Any
-  opt_state: Any
-  rng: jax.Array
-  tx: optax.GradientTransformation = flax.struct.field(pytree_node=False)
+from vgmae_jax.train import checkpointing
+from vgmae_jax.train import delta_head
+from vgmae_jax.train import finite_guard
+from vgmae_jax.train import grad_accum
+from vgmae_jax.train import loop
+from vgmae_jax.train import losses
+from vgmae_jax.train import metric_writers
+from vgmae_jax.train import run_status
+from vgmae_jax.train import sharding
+from vgmae_jax.train import train_state
+from vgmae_jax.viz import draw
+from vgmae_jax.viz import media_io
+from vgmae_jax.viz import model_pictures
+from vgmae_jax.viz import plots
 
 
-def create_learning_rate_fn(config: ml_collections.ConfigDict
-                            ) -> Callable[[jax.Array], jax.Array]:
-  """Linear warm-up to `config.lr`, then cosine decay to lr * end_lr_ratio.
-
-  lr(s) = lr * (s + 1) / warmup_steps for s < warmup_steps (the first update
-  is not wasted with lr 0), then
-  lr(s) = end + (lr - end) * (1 + cos(pi * p)) / 2, p = (s - warmup) /
-  (total_steps - warmup) clipped to [0, 1], end = lr * end_lr_ratio.
-  `s` is the index of the update (0-based). Built from optax's linear and
-  cosine schedules (`optax.warmup_cosine_decay_schedule` starts at lr 0 and
-  ends its warm-up one update later).
-  """
-  base, warmup = float(config.lr), int(config.warmup_steps)
-  total = int(config.total_steps)
-  warm = optax.linear_schedule(base / max(1, warmup), base, max(0, warmup - 1))
-  cosine = optax.cosine_decay_schedule(base, max(1, total - warmup),
-                                       alpha=float(config.end_lr_ratio))
-  return optax.join_schedules([warm, cosine], [warmup])
-
-
-def weight_decay_mask(params: Any) -> Any:
-  """True for params that get weight decay: kernels/embeddings (ndim > 1).
-
-  Biases, LayerNorm scales and other 1-D (or scalar) params are excluded.
-  """
-  return jax.tree.map(lambda p: jnp.ndim(p) > 1, params)
-
-
-def create_optimizer(config: ml_collections.ConfigDict
-                     ) -> tuple[optax.GradientTransformation, Callable]:
-  """AdamW + global-norm clipping with the warm-up/cosine schedule.
-
-  Returns:
-    (tx, lr_fn): `tx` = clip_by_global_norm(grad_clip) (skipped if <= 0) then
-    AdamW(lr_fn, b1, b2, weight_decay, mask=weight_decay_mask).
-  """
-  lr_fn = create_learning_rate_fn(config)
-  parts = []
-  if config.grad_clip > 0:
-    parts.append(optax.clip_by_global_norm(config.grad_clip))
-  adamw = optax.adamw(lr_fn, b1=config.b1, b2=config.b2,
-                      weight_decay=config.weight_decay,
-                      mask=weight_decay_mask)
-  adamw = delta_head.with_delta_head_rate(adamw, config, lr_fn)
-  parts.append(adamw)
-  return optax.chain(*parts), lr_fn
-
-
-def _init_fn(rng: jax.Array, *, model: Any, tx: Any,
-             video_shape: tuple[int, ...]) -> TrainState:
-  init_rng, state_rng = jax.random.split(rng)
-  keys = jax.random.split(init_rng, 1 + len(RNG_STREAMS))
-  rngs = {'params': keys[0], **dict(zip(RNG_STREAMS, keys[1:]))}
-  variables = model.init(rngs, jnp.zeros(video_shape, jnp.float32),
-                         train=False)
-  extra = set(variables) - {'params'}
-  if extra:
-    raise ValueError(f'model has non-param collections {sorted(extra)}; the '
-                     'trainer only handles params')
-  params = variables['params']
-  return TrainState(step=jnp.zeros((), jnp.int32), params=params,
-                    opt_state=tx.init(params), rng=state_rng, tx=tx)
-
-
-def _video_shape(config) -> tuple[int, ...]:
-  m = config.model
-  return (1, m.num_frames, m.image_size, m.image_size, 3)
-
-
-def _state_init(config, model, tx) -> tuple[Callable, TrainState]:
-  """(init(rng) -> TrainState, its abstract value); None model / tx mean
-  `models.create_model` / `create_optimizer`."""
-  if model is None:
-    model = models.create_model(config.model_name, config.model)
-  if tx is None:
-    tx = create_optimizer(config)[0]
-  init = functools.partial(_init_fn, model=model, tx=tx,
-                           video_shape=_video_shape(config))
-  return init, jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
-
-
-def abstract_train_state(config: ml_collections.ConfigDict,
-                         mesh: jax.sharding.Mesh, *, model: Any = None,
-                         tx: Any = None) -> TrainState:
-  """The train state as `jax.ShapeDtypeStruct`s with the mesh's shardings.
-
-  Nothing is allocated (`jax.eval_shape`); used as the restore target and
-  for compiled cost analysis.
-  """
-  _, abstract = _state_init(config, model, tx)
-  return checkpointing.abstract_with_shardings(
-      abstract, sharding.state_shardings(abstract, mesh))
-
-
-def create_train_state(config: ml_collections.ConfigDict, rng: jax.Array,
-                       mesh: jax.sharding.Mesh, *, model: Any = None,
-                       tx: Any = None) -> TrainState:
-  """Initialises the train state directly in its (replicated) sharding.
-
-  `jax.eval_shape` gives the structure, `jax.jit(init, out_shardings=...)`
-  materialises it on every device of `mesh` at once, so parameters never sit
-  on one device first.
-
-  Args:
-    config: the pretraining config (uses model_name, model, optimiser fields).
-    rng: uint32 [2] key (`jax.random.PRNGKey(seed)`); split into the init key
-      and the state's training key.
-    mesh: the device mesh.
-    model: optional prebuilt module (default: `models.create_model`).
-    tx: optional optax transformation (default: `create_optimizer`).
-
-  Returns:
-    TrainState with step 0.
-  """
-  init, abstract = _state_init(config, model, tx)
-  shardings = sharding.state_shardings(abstract, mesh)
-  rng = sharding.replicate(np.asarray(jax.device_get(rng), np.uint32), mesh)
-  return jax.jit(init, in_shardings=sharding.replicated_sharding(mesh),
-                 out_shardings=shardings)(rng)
-
-
-def step_rngs(rng: jax.Array, step: jax.Array) -> dict[str, jax.Array]:
-  """Named per-step keys: split(fold_in(rng, step)) into RNG_STREAMS."""
-  keys = jax.random.split(jax.random.fold_in(rng, step), len(RNG_STREAMS))
-  return dict(zip(RNG_STREAMS, keys))
-
-
-def train_step(state: TrainState, batch: Mapping[str, jax.Array], *,
+def train_step(state: train_state.TrainState, batch: Mapping[str, jax.Array], *,
                model: Any, loss_fn: Callable, lr_fn: Callable,
                grad_accum_steps: int = 1
-               ) -> tuple[TrainState, dict[str, jax.Array]]:
+               ) -> tuple[train_state.TrainState, dict[str, jax.Array]]:
   """One optimiser update (pure; bind keywords with functools.partial).
 
   Args:
@@ -200,7 +58,7 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array], *,
     loss_fn: `losses.LOSSES[name]`, (out, aux, batch) -> (loss, metrics).
     lr_fn: the schedule (for logging the lr of this update).
     grad_accum_steps: micro-batches averaged into this update
-      (vgmae_jax/grad_accum.py; micro-batch i folds i into the rngs).
+      (vgmae_jax/train/grad_accum.py; micro-batch i folds i into the rngs).
 
   Returns:
     (new_state, metrics): metrics are float32 scalars: 'loss', the loss
@@ -209,7 +67,7 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array], *,
     and 'nonfinite' (`finite_guard.nonfinite_code`: 0 = the update was
     applied; otherwise params and opt_state are those of `state`).
   """
-  rngs = step_rngs(state.rng, state.step)
+  rngs = train_state.step_rngs(state.rng, state.step)
 
   def compute_loss(params, micro_batch, index):
     micro_rngs = rngs if grad_accum_steps == 1 else {
@@ -285,7 +143,7 @@ def jit_steps(model: Any, loss_fn: Callable, lr_fn: Callable,
 
   Args:
     model, loss_fn, lr_fn: bound into the steps with functools.partial.
-    state_shardings: TrainState of NamedShardings (e.g. replicated).
+    state_shardings: train_state.TrainState of NamedShardings (e.g. replicated).
     mesh: the mesh; batches are sharded over 'data'.
 
   Returns:
@@ -321,8 +179,8 @@ def _cached_components(model_name, model_config, optimizer_items, mesh):
       {'model_name': model_name, 'model': model_config.as_configdict(),
        **dict(optimizer_items)})
   model = models.create_model(model_name, model_config)
-  tx, lr_fn = create_optimizer(config)
-  abstract = abstract_train_state(config, mesh, model=model, tx=tx)
+  tx, lr_fn = train_state.create_optimizer(config)
+  abstract = train_state.abstract_train_state(config, mesh, model=model, tx=tx)
   train_fn, eval_fn = jit_steps(model,
                                 losses.make_loss_fn(model_name, model_config),
                                 lr_fn,
@@ -337,7 +195,7 @@ def _restore_or_initialize(config, mesh, model, tx, ckpt):
   Returns:
     (state, start_step, description).
   """
-  abstract = abstract_train_state(config, mesh, model=model, tx=tx)
+  abstract = train_state.abstract_train_state(config, mesh, model=model, tx=tx)
   latest = ckpt.latest_step()
   if latest is not None:
     state, meta = ckpt.restore(abstract, latest)
@@ -346,10 +204,10 @@ def _restore_or_initialize(config, mesh, model, tx, ckpt):
       raise ValueError(f'checkpoint {latest} in {ckpt.directory} holds state '
                        f'step {int(state.step)}')
     return state, start, f'resumed from {ckpt.directory} at step {latest}'
-  state = create_train_state(config, jax.random.PRNGKey(config.seed), mesh,
-                             model=model, tx=tx)
+  state = train_state.create_train_state(
+      config, jax.random.PRNGKey(config.seed), mesh, model=model, tx=tx)
   if config.init_from:
-    params = trainer_utils.load_init_params(config.init_from, abstract)
+    params = train_state.load_init_params(config.init_from, abstract)
     params = delta_head.scale_delta_head(params, float(config.get('init_delta_scale',
                                                        1.0)))
     return (state.replace(params=params), 0,
@@ -361,7 +219,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                        stop_at_step: int | None = None,
                        preemption: Any = None,
                        after_training: run_status.AfterTrainingFn | None = None
-                       ) -> TrainState:
+                       ) -> train_state.TrainState:
   """Trains (resuming if possible), evaluates and writes the run's files.
 
   Args:
@@ -436,13 +294,13 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
     if eval_clips is None:
       eval_clips = input_pipeline.create_eval_clips(config,
                                                     config.eval_num_clips)
-    metrics = trainer_utils.evaluate_clips(p_eval_step, params, eval_clips,
+    metrics = evaluate_clips(p_eval_step, params, eval_clips,
                                            mesh, eval_rng, config.batch_size)
     writer.write(step, metrics, prefix='eval')
-    trainer_utils.log_eval_side_by_side(step, metrics)
+    log_eval_side_by_side(step, metrics)
     return metrics
 
-  timer = trainer_utils.StepTimer(config.total_steps)
+  timer = loop.StepTimer(config.total_steps)
   iterator = None
   if start < config.total_steps:
     iterator = input_pipeline.create_pretrain_iterator(
@@ -452,7 +310,7 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
     logging.info('Training steps %d..%d, global batch %d (%d per process).',
                  start + 1, config.total_steps, config.batch_size, local_batch)
   try:
-    state, last_row, stopped = trainer_utils.run_steps(
+    state, last_row, stopped = loop.run_steps(
         config, state, p_train_step, iterator, start=start, mesh=mesh,
         ckpt=ckpt, writer=writer, watcher=watcher, timer=timer,
         stop_at_step=stop_at_step, run_eval=run_eval)
@@ -471,7 +329,7 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
   final.update(run_eval(final_step, state.params))
   ckpt.close()
   if is_main:
-    trainer_utils.write_json(os.path.join(workdir, 'final_metrics.json'),
+    metric_writers.write_json(os.path.join(workdir, 'final_metrics.json'),
                              final)
   try:
     tracking, tracking_error = run_status.run_post_training_eval(
@@ -484,12 +342,12 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
     if tracking:
       final.update({k if '/' in k else f'track/{k}': v
                     for k, v in dict(tracking).items()})
-      trainer_utils.write_json(os.path.join(workdir, 'final_metrics.json'),
+      metric_writers.write_json(os.path.join(workdir, 'final_metrics.json'),
                                final)
-    viz.plot_training_curves(writer.jsonl_path,
+    plots.plot_training_curves(metric_writers.read_jsonl(writer.jsonl_path),
                              os.path.join(workdir, 'training_curve.png'))
     try:
-      trainer_utils.save_reconstruction_png(
+      save_reconstruction_png(
           model, jax.device_get(state.params), eval_clips,
           os.path.join(workdir, 'reconstruction.png'), rng=eval_rng)
     except Exception:  # pylint: disable=broad-except
@@ -498,3 +356,83 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
   if tracking_error is not None:
     raise tracking_error
   return state
+
+
+def log_eval_side_by_side(step: int, metrics: Mapping[str, float]) -> str:
+  """Prints (process 0) and returns the eval line: PSNR next to the floor.
+
+  'eval @ step s: reconstruction PSNR x dB vs mean-colour floor y dB (+z dB)'
+  and, where present, '; unmasked x' dB (+z' dB)' (`eval/psnr_full`).
+  """
+  if 'eval/psnr' not in metrics:
+    loss = metrics.get('eval/loss', float('nan'))
+    line = f'eval @ step {step}: loss {loss:.4f}'
+  else:
+    psnr, floor = metrics['eval/psnr'], metrics['eval/psnr_floor']
+    line = (f'eval @ step {step}: reconstruction PSNR {psnr:.2f} dB vs '
+            f'mean-colour floor {floor:.2f} dB ({psnr - floor:+.2f} dB)')
+    if 'eval/psnr_full' in metrics:
+      full = metrics['eval/psnr_full']
+      line += f'; unmasked {full:.2f} dB ({full - floor:+.2f} dB)'
+  if jax.process_index() == 0:
+    print(line, flush=True)
+  return line
+
+
+def evaluate_clips(eval_fn: Callable, params: Any, clips: np.ndarray,
+                   mesh: jax.sharding.Mesh, rng: jax.Array,
+                   batch_size: int) -> dict[str, float]:
+  """Means of `eval_fn` per-clip metrics over `clips` [n, T, H, W, 3].
+
+  Every process holds all clips (deterministic); chunks are padded to a
+  multiple of the device count and the padding is dropped.
+  """
+  ndev = mesh.devices.size
+  chunk = max(ndev, -(-min(batch_size, len(clips)) // ndev) * ndev)
+  data_sharding = sharding.data_sharding(mesh)
+  sums, count = {}, 0
+  for i, start in enumerate(range(0, len(clips), chunk)):
+    part = np.asarray(clips[start:start + chunk], np.float32)
+    valid = len(part)
+    if valid < chunk:
+      part = np.concatenate([part, np.repeat(part[:1], chunk - valid, 0)])
+    video = jax.make_array_from_callback(part.shape, data_sharding,
+                                         lambda idx, p=part: p[idx])
+    key = sharding.replicate(jax.device_get(jax.random.fold_in(rng, i)), mesh)
+    out = jax.device_get(eval_fn(params, {'video': video}, key))
+    for k, v in out.items():
+      sums[k] = sums.get(k, 0.0) + float(np.sum(v[:valid]))
+    count += valid
+  return {f'eval/{k}': v / max(count, 1) for k, v in sums.items()}
+
+
+def save_reconstruction_png(model: Any, params: Any, clips: np.ndarray,
+                            path: str, *, rng: jax.Array,
+                            num_clips: int = 2) -> None:
+  """Writes held-out input frames next to their masked input and renders.
+
+  Args:
+    model: the pretraining model (vgmae: `out['render']`; other models are
+      skipped).
+    params: its params (replicated or host-local).
+    clips: float32 [n, T, S, S, 3] in [0, 1] held-out clips.
+    path: output PNG.
+    rng: masking key (the training mask ratio is used, as in eval).
+    num_clips: how many clips (rows of panels) to draw.
+  """
+  video = jnp.asarray(clips[:num_clips])
+  out, aux = jax.jit(lambda p, v: model.apply(
+      {'params': p}, v, train=False, rngs={'masking': rng}))(params, video)
+  if 'render' not in out:
+    logging.info('No render to draw for this model; skipping %s.', path)
+    return
+  renders = np.clip(np.asarray(jax.device_get(out['render'])), 0., 1.)
+  mask = np.asarray(jax.device_get(aux['mask']))
+  side = clips.shape[2] // model.config.patch_size
+  panels = []
+  for i in range(renders.shape[0]):
+    masked = model_pictures.mask_video(clips[i], mask[i],
+                                       grid=(clips.shape[1], side, side))
+    panels.append(plots.reconstruction_figure(
+        clips[i], renders[i], masked=masked, title=f'held-out clip {i}'))
+  media_io.save_png(draw.image_grid([[p] for p in panels]), path)

@@ -1,8 +1,11 @@
-"""Pictures of videos, renders, Gaussians and tracks (numpy + matplotlib).
+"""Pictures of what the model produces: renders, masks, Gaussians, flow.
 
-Used by the notebooks, the main job and the evaluator. Pure numpy drawing (no
-cv2, no JAX); matplotlib only for colormaps and the training-curve figure
-(drawn on an Agg canvas, so the global backend is never changed).
+Reconstructions next to their inputs (`reconstruction_rows`,
+`renders_vs_inputs`, `error_map`, `mask_video`, `video_grid`, `upscale`),
+Gaussian ellipses and centre trajectories over frames, and flow fields as
+colours (`flow_to_rgb`, `flow_legend`). Used by the notebooks, the trainer
+(reconstruction.png) and the evaluator. Pure numpy drawing (no cv2, no
+JAX); matplotlib only for colormaps.
 
 Conventions (docs/DESIGN.md):
   * Images [H, W, 3] / videos [T, H, W, 3]: uint8 in [0, 255] or float in
@@ -15,31 +18,19 @@ Conventions (docs/DESIGN.md):
   * Colours: [N, 3] uint8 or float in [0, 1]; default one colour per
     track/Gaussian from a matplotlib colormap.
 
-Conversion, raster primitives, track overlays, grids and files live in
-`vgmae_jax.viz_video`; their public names are re-exported here, so callers
-only need `from vgmae_jax import viz`.
+Conversion and files are `viz.media_io`'s, raster primitives, track
+overlays and grids `viz.draw`'s, matplotlib figures `viz.plots`'.
 """
 from typing import Any, Sequence
 
 import matplotlib
 import numpy as np
 
-from vgmae_jax import viz_video
+from vgmae_jax.viz import draw
+from vgmae_jax.viz import media_io
 
 ArrayLike = Any
 
-to_uint8 = viz_video.to_uint8
-save_png = viz_video.save_png
-save_video = viz_video.save_video
-read_video = viz_video.read_video
-show_video = viz_video.show_video
-show_images = viz_video.show_images
-configure_mediapy = viz_video.configure_mediapy
-track_colors = viz_video.track_colors
-draw_points = viz_video.draw_points
-draw_tracks = viz_video.draw_tracks
-track_strip = viz_video.track_strip
-image_grid = viz_video.image_grid
 
 
 def upscale(images: ArrayLike, factor: int) -> np.ndarray:
@@ -55,7 +46,7 @@ def upscale(images: ArrayLike, factor: int) -> np.ndarray:
   factor = int(factor)
   if factor < 1:
     raise ValueError(f'factor must be an int >= 1, got {factor}')
-  arr = viz_video.to_uint8(images)
+  arr = media_io.to_uint8(images)
   if arr.ndim < 3 or arr.shape[-1] != 3:
     raise ValueError(f'images: expected [..., H, W, 3], got shape {arr.shape}')
   return arr.repeat(factor, axis=-3).repeat(factor, axis=-2)
@@ -67,12 +58,12 @@ def video_grid(rows: Sequence[Sequence[ArrayLike]], *, gap: int = 2,
 
   All videos need the same T, H and W. Returns uint8 [T, H', W', 3].
   """
-  rows = [[viz_video.check_video(v, 'rows') for v in row] for row in rows]
+  rows = [[media_io.check_video(v, 'rows') for v in row] for row in rows]
   lengths = {len(v) for row in rows for v in row}
   if len(lengths) != 1:
     raise ValueError(f'rows: all videos need the same length, got {lengths}')
   return np.stack([
-      viz_video.image_grid([[v[t] for v in row] for row in rows], gap=gap,
+      draw.image_grid([[v[t] for v in row] for row in rows], gap=gap,
                            background=background)
       for t in range(lengths.pop())])
 
@@ -89,13 +80,13 @@ def error_map(a: ArrayLike, b: ArrayLike, *, vmax: float | None = None,
   Returns:
     uint8 [..., H, W, 3].
   """
-  fa, fb = viz_video.to_float01(a), viz_video.to_float01(b)
+  fa, fb = media_io.to_float01(a), media_io.to_float01(b)
   if fa.shape != fb.shape:
     raise ValueError(f'error_map: shapes differ, {fa.shape} vs {fb.shape}')
   err = np.abs(fa - fb).mean(axis=-1)
   vmax = max(float(err.max()) if vmax is None else float(vmax), 1e-6)
   rgb = np.asarray(matplotlib.colormaps[cmap](np.clip(err / vmax, 0, 1)))
-  return viz_video.to_uint8(rgb[..., :3])
+  return media_io.to_uint8(rgb[..., :3])
 
 
 def reconstruction_rows(inputs: ArrayLike, renders: ArrayLike, *,
@@ -115,19 +106,19 @@ def reconstruction_rows(inputs: ArrayLike, renders: ArrayLike, *,
   Raises:
     ValueError: mismatched shapes.
   """
-  inputs = viz_video.check_video(inputs, 'inputs')
-  renders = viz_video.check_video(renders, 'renders')
+  inputs = media_io.check_video(inputs, 'inputs')
+  renders = media_io.check_video(renders, 'renders')
   if renders.shape != inputs.shape:
     raise ValueError(f'renders: expected shape {inputs.shape} like inputs, '
                      f'got {renders.shape}')
-  idx = viz_video.frame_indices(len(inputs), num_frames)
-  err = np.abs(viz_video.to_float01(inputs[idx])
-               - viz_video.to_float01(renders[idx])).mean(-1)
+  idx = draw.frame_indices(len(inputs), num_frames)
+  err = np.abs(media_io.to_float01(inputs[idx])
+               - media_io.to_float01(renders[idx])).mean(-1)
   vmax = max(float(err.max()) if error_vmax is None else float(error_vmax),
              1e-6)
   rows, labels = [list(inputs[idx])], ['input']
   if masked is not None:
-    masked = viz_video.check_video(masked, 'masked')
+    masked = media_io.check_video(masked, 'masked')
     if masked.shape != inputs.shape:
       raise ValueError(f'masked: expected shape {inputs.shape}, got '
                        f'{masked.shape}')
@@ -144,7 +135,7 @@ def renders_vs_inputs(inputs: ArrayLike, renders: ArrayLike, *,
                       gap: int = 2) -> np.ndarray:
   """Grid of frames: input, masked input (if given), render, |error| rows.
 
-  Unlabelled; `viz_figures.reconstruction_figure` draws the same rows with
+  Unlabelled; `viz.plots.reconstruction_figure` draws the same rows with
   row labels, frame numbers and the error's colour bar.
 
   Args:
@@ -162,7 +153,7 @@ def renders_vs_inputs(inputs: ArrayLike, renders: ArrayLike, *,
   rows, _, _, _ = reconstruction_rows(inputs, renders, masked=masked,
                                       num_frames=num_frames,
                                       error_vmax=error_vmax)
-  return viz_video.image_grid(rows, gap=gap)
+  return draw.image_grid(rows, gap=gap)
 
 
 def mask_video(video: ArrayLike, mask: ArrayLike, *,
@@ -181,7 +172,7 @@ def mask_video(video: ArrayLike, mask: ArrayLike, *,
   Returns:
     uint8 [T, H, W, 3].
   """
-  frames = viz_video.check_video(video)
+  frames = media_io.check_video(video)
   m = np.asarray(mask, bool)
   if grid is not None:
     grid = tuple(int(g) for g in grid)
@@ -197,7 +188,7 @@ def mask_video(video: ArrayLike, mask: ArrayLike, *,
     raise ValueError(f'mask: grid {m.shape} must divide video (T, H, W) = '
                      f'{frames.shape[:3]}')
   full = m.repeat(reps[0], 0).repeat(reps[1], 1).repeat(reps[2], 2)
-  fill = viz_video.to_uint8(np.asarray(fill).reshape(3), name='fill')
+  fill = media_io.to_uint8(np.asarray(fill).reshape(3), name='fill')
   return np.where(full[..., None], fill, frames)
 
 
@@ -232,16 +223,16 @@ def draw_gaussian_ellipses(frame: ArrayLike, means2d: ArrayLike,
   Returns:
     uint8 [H, W, 3].
   """
-  canvas = viz_video.to_float01(viz_video.check_image(frame)).copy()
+  canvas = media_io.to_float01(draw.check_image(frame)).copy()
   n = np.shape(means2d)[0] if np.ndim(means2d) else 0
-  means = viz_video.check_points(means2d, (n,), 'means2d')
+  means = draw.check_points(means2d, (n,), 'means2d')
   cov = np.asarray(cov2d, np.float64)
   if cov.shape == (n, 3):  # (xx, xy, yy), as `render.project_gaussians`.
     cov = np.stack([cov[:, :2], cov[:, 1:]], axis=1)
   if cov.shape != (n, 2, 2):
     raise ValueError(f'cov2d: expected [{n}, 2, 2] or [{n}, 3] (xx, xy, yy) '
                      f'pixels^2, got shape {cov.shape}')
-  cols = viz_video.resolve_colors(colors, n, cmap)
+  cols = draw.resolve_colors(colors, n, cmap)
   alpha = (np.ones(n) if opacities is None
            else np.clip(np.asarray(opacities, np.float64).reshape(n), 0, 1))
   half = 0.5 * line_width
@@ -251,7 +242,7 @@ def draw_gaussian_ellipses(frame: ArrayLike, means2d: ArrayLike,
       continue
     ext = n_sigma * np.sqrt(np.maximum(np.diag(c), 0.0)) + half + 1.0
     mx, my = means[i]
-    box = viz_video.pixel_box(canvas, mx - ext[0], mx + ext[0],
+    box = draw.pixel_box(canvas, mx - ext[0], mx + ext[0],
                               my - ext[1], my + ext[1])
     if box is None:
       continue
@@ -259,7 +250,7 @@ def draw_gaussian_ellipses(frame: ArrayLike, means2d: ArrayLike,
       prec = np.linalg.inv(c)
     except np.linalg.LinAlgError:
       continue
-    xs, ys = viz_video.pixel_centres(box)
+    xs, ys = draw.pixel_centres(box)
     dx, dy = xs - mx, ys - my
     pdx = prec[0, 0] * dx + prec[0, 1] * dy
     pdy = prec[1, 0] * dx + prec[1, 1] * dy
@@ -267,13 +258,13 @@ def draw_gaussian_ellipses(frame: ArrayLike, means2d: ArrayLike,
     # |grad maha| = |P d| / maha, so pixel distance ~ |maha - n| maha / |P d|.
     grad = np.hypot(pdx, pdy) / np.maximum(maha, 1e-12)
     dist = np.abs(maha - n_sigma) / np.maximum(grad, 1e-12)
-    cov_px = viz_video.coverage(half - dist, antialias)
+    cov_px = draw.coverage(half - dist, antialias)
     if fill_alpha > 0:
-      inside = viz_video.coverage(
+      inside = draw.coverage(
           (n_sigma - maha) / np.maximum(grad, 1e-12), antialias)
-      viz_video.blend(canvas, box, inside, cols[i], fill_alpha * alpha[i])
-    viz_video.blend(canvas, box, cov_px, cols[i], alpha[i])
-  return viz_video.to_uint8(canvas)
+      draw.blend(canvas, box, inside, cols[i], fill_alpha * alpha[i])
+    draw.blend(canvas, box, cov_px, cols[i], alpha[i])
+  return media_io.to_uint8(canvas)
 
 
 def gaussian_trajectories(frame: ArrayLike, centres: ArrayLike, *,
@@ -303,14 +294,14 @@ def gaussian_trajectories(frame: ArrayLike, centres: ArrayLike, *,
   Returns:
     uint8 [H, W, 3].
   """
-  canvas = viz_video.to_float01(viz_video.check_image(frame)).copy()
+  canvas = media_io.to_float01(draw.check_image(frame)).copy()
   h, w = canvas.shape[:2]
   c = np.asarray(centres, np.float64)
   if c.ndim != 3 or c.shape[-1] != 2:
     raise ValueError(f'centres: expected [T, N, 2] (x, y) pixels, got shape '
                      f'{c.shape}')
   t_len, n, _ = c.shape
-  cols = viz_video.resolve_colors(colors, n, cmap)
+  cols = draw.resolve_colors(colors, n, cmap)
   alpha = (np.ones(n) if opacities is None
            else np.clip(np.asarray(opacities, np.float64).reshape(n), 0, 1))
   vis = np.all(np.isfinite(c), axis=-1)
@@ -324,14 +315,14 @@ def gaussian_trajectories(frame: ArrayLike, centres: ArrayLike, *,
     f = (s + 1) / (t_len - 1) if fade else 1.0
     for i in range(n):
       if vis[s, i] and vis[s + 1, i] and alpha[i] > 0:
-        viz_video.paint_segment(canvas, c[s, i], c[s + 1, i], cols[i],
+        draw.paint_segment(canvas, c[s, i], c[s + 1, i], cols[i],
                                 f * alpha[i], line_width, antialias)
   if radius > 0:
     for i in range(n):
       if vis[-1, i] and alpha[i] > 0:
-        viz_video.paint_disc(canvas, c[-1, i, 0], c[-1, i, 1], radius,
+        draw.paint_disc(canvas, c[-1, i, 0], c[-1, i, 1], radius,
                              cols[i], alpha[i], antialias=antialias)
-  return viz_video.to_uint8(canvas)
+  return media_io.to_uint8(canvas)
 
 
 # ---------------------------------------------------------------- flow
@@ -391,7 +382,7 @@ def flow_to_rgb(flow: ArrayLike, *,
   col = (1 - frac) * wheel[k0] + frac * wheel[k1]
   r = rad[..., None]
   col = np.where(r <= 1, 1 - r * (1 - col), col * 0.75)
-  return viz_video.to_uint8(col)
+  return media_io.to_uint8(col)
 
 
 def flow_legend(size: int = 64) -> np.ndarray:
@@ -408,80 +399,3 @@ def flow_legend(size: int = 64) -> np.ndarray:
 # -------------------------------------------------------------- curves
 
 
-def _read_metrics(metrics) -> list[dict[str, Any]]:
-  if isinstance(metrics, (str, bytes)) or hasattr(metrics, '__fspath__'):
-    import json  # pylint: disable=g-import-not-at-top
-    with open(metrics, encoding='utf-8') as f:
-      return [json.loads(line) for line in f if line.strip()]
-  return [dict(m) for m in metrics]
-
-
-def _series(rows, key):
-  pts = [(r['step'], float(r[key])) for r in rows
-         if key in r and 'step' in r and r[key] is not None]
-  return np.array(pts, np.float64).reshape(-1, 2)
-
-
-def plot_training_curves(metrics: Any, out_png: Any = None, *,
-                         title: str | None = None) -> np.ndarray:
-  """Loss and PSNR against step, with eval rows and the PSNR floor.
-
-  Keys are matched by name: a key (after any 'train/' or 'eval/...' prefix)
-  containing 'loss' goes to the loss panel (log scale), one containing 'psnr'
-  to the PSNR panel; keys containing 'psnr_floor' (PSNR of predicting the
-  mean colour) are drawn dashed. Rows whose keys start with 'eval/' are drawn
-  with markers. Rows need a 'step' key.
-
-  Args:
-    metrics: path to a metrics.jsonl file (one JSON object per line) or a
-      list of dicts.
-    out_png: optional output PNG path.
-    title: optional figure title.
-
-  Returns:
-    The figure as uint8 [H, W, 3] (show it with `show_images`).
-  """
-  # pylint: disable=g-import-not-at-top
-  from matplotlib import figure
-  from matplotlib.backends import backend_agg
-  # pylint: enable=g-import-not-at-top
-  rows = _read_metrics(metrics)
-  keys = sorted({k for r in rows for k, v in r.items()
-                 if k != 'step' and isinstance(v, (int, float))})
-  fig = figure.Figure(figsize=(10, 3.6), dpi=100)
-  backend_agg.FigureCanvasAgg(fig)
-  ax_loss, ax_psnr = fig.subplots(1, 2)
-  for key in keys:
-    leaf = key.split('/')[-1]
-    is_eval = key.startswith('eval')
-    if 'loss' in leaf:
-      ax = ax_loss
-    elif 'psnr' in leaf:
-      ax = ax_psnr
-    else:
-      continue
-    pts = _series(rows, key)
-    if not len(pts):
-      continue
-    style = dict(label=key, lw=1.2)
-    if 'floor' in leaf:
-      style.update(ls='--', color='gray')
-    if is_eval:
-      style.update(marker='o', ms=4)
-    ax.plot(pts[:, 0], pts[:, 1], **style)
-  for ax, name in ((ax_loss, 'loss'), (ax_psnr, 'PSNR (dB)')):
-    ax.set_xlabel('step')
-    ax.set_ylabel(name)
-    ax.grid(alpha=0.3)
-    if ax.lines:
-      ax.legend(fontsize=7)
-  if ax_loss.lines and all(np.all(l.get_ydata() > 0) for l in ax_loss.lines):
-    ax_loss.set_yscale('log')
-  if title:
-    fig.suptitle(title)
-  fig.tight_layout()
-  fig.canvas.draw()
-  image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-  if out_png is not None:
-    viz_video.save_png(image, out_png)
-  return image

@@ -2,7 +2,7 @@
 
 Built with matplotlib's object-oriented API (`Figure` + the Agg canvas), so
 drawing never switches the process's backend. Every function returns the
-figure as uint8 [H, W, 3] (save it with `viz.save_png`).
+figure as uint8 [H, W, 3] (save it with `media_io.save_png`).
 
   `labelled_grid`          rows of equally sized images with row labels,
                            column labels, a title and an optional colour bar.
@@ -10,8 +10,9 @@ figure as uint8 [H, W, 3] (save it with `viz.save_png`).
                            frame numbers and the error's colour bar.
   `track_overlay_figure`   ground truth vs prediction rows, frame numbers and
                            the metric in the title.
+  `plot_training_curves`   loss and PSNR against step (training_curve.png).
 """
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 from matplotlib import cm
 from matplotlib import colors as mcolors
@@ -19,11 +20,11 @@ from matplotlib import figure
 from matplotlib.backends import backend_agg
 import numpy as np
 
-from vgmae_jax import viz
-from vgmae_jax import viz_video
+from vgmae_jax.viz import media_io
+from vgmae_jax.viz import model_pictures
 
 ArrayLike = Any
-ERROR_CMAP = 'inferno'  # `viz.error_map`'s default
+ERROR_CMAP = 'inferno'  # `model_pictures.error_map`'s default
 
 
 def labelled_grid(rows: Sequence[Sequence[ArrayLike]], *,
@@ -49,7 +50,7 @@ def labelled_grid(rows: Sequence[Sequence[ArrayLike]], *,
   Raises:
     ValueError: ragged rows or labels that do not match.
   """
-  rows = [[viz_video.to_uint8(im) for im in row] for row in rows]
+  rows = [[media_io.to_uint8(im) for im in row] for row in rows]
   ncols = len(rows[0]) if rows else 0
   if not rows or not ncols or any(len(r) != ncols for r in rows):
     raise ValueError(f'rows: expected R >= 1 rows of the same C >= 1 '
@@ -105,7 +106,7 @@ def reconstruction_figure(inputs: ArrayLike, renders: ArrayLike, *,
   Args:
     inputs: [T, H, W, 3] uint8 or float in [0, 1].
     renders: [T, H, W, 3], same shape.
-    masked: optional [T, H, W, 3] masked input (`viz.mask_video`).
+    masked: optional [T, H, W, 3] masked input (`model_pictures.mask_video`).
     num_frames: columns.
     error_vmax: error shown as the brightest colour (default: the largest
       error in the shown frames).
@@ -117,7 +118,7 @@ def reconstruction_figure(inputs: ArrayLike, renders: ArrayLike, *,
   Raises:
     ValueError: mismatched shapes.
   """
-  rows, labels, idx, vmax = viz.reconstruction_rows(
+  rows, labels, idx, vmax = model_pictures.reconstruction_rows(
       inputs, renders, masked=masked, num_frames=num_frames,
       error_vmax=error_vmax)
   return labelled_grid(rows, row_labels=labels,
@@ -143,3 +144,71 @@ def track_overlay_figure(gt_frames: ArrayLike, pred_frames: ArrayLike,
                        row_labels=['ground truth', 'prediction'],
                        col_labels=[f'frame {t}' for t in frame_numbers],
                        title=title)
+
+
+def _series(rows, key):
+  pts = [(r['step'], float(r[key])) for r in rows
+         if key in r and 'step' in r and r[key] is not None]
+  return np.array(pts, np.float64).reshape(-1, 2)
+
+
+def plot_training_curves(rows: Sequence[Mapping[str, Any]],
+                         out_png: Any = None, *,
+                         title: str | None = None) -> np.ndarray:
+  """Loss and PSNR against step, with eval rows and the PSNR floor.
+
+  Keys are matched by name: a key (after any 'train/' or 'eval/...' prefix)
+  containing 'loss' goes to the loss panel (log scale), one containing 'psnr'
+  to the PSNR panel; keys containing 'psnr_floor' (PSNR of predicting the
+  mean colour) are drawn dashed. Rows whose keys start with 'eval/' are drawn
+  with markers. Rows need a 'step' key.
+
+  Args:
+    rows: the metric rows (one dict per logging step), e.g.
+      `train.metric_writers.read_jsonl(path)` of a run's metrics.jsonl.
+    out_png: optional output PNG path.
+    title: optional figure title.
+
+  Returns:
+    The figure as uint8 [H, W, 3] (show it with `show_images`).
+  """
+  rows = [dict(r) for r in rows]
+  keys = sorted({k for r in rows for k, v in r.items()
+                 if k != 'step' and isinstance(v, (int, float))})
+  fig = figure.Figure(figsize=(10, 3.6), dpi=100)
+  backend_agg.FigureCanvasAgg(fig)
+  ax_loss, ax_psnr = fig.subplots(1, 2)
+  for key in keys:
+    leaf = key.split('/')[-1]
+    is_eval = key.startswith('eval')
+    if 'loss' in leaf:
+      ax = ax_loss
+    elif 'psnr' in leaf:
+      ax = ax_psnr
+    else:
+      continue
+    pts = _series(rows, key)
+    if not len(pts):
+      continue
+    style = dict(label=key, lw=1.2)
+    if 'floor' in leaf:
+      style.update(ls='--', color='gray')
+    if is_eval:
+      style.update(marker='o', ms=4)
+    ax.plot(pts[:, 0], pts[:, 1], **style)
+  for ax, name in ((ax_loss, 'loss'), (ax_psnr, 'PSNR (dB)')):
+    ax.set_xlabel('step')
+    ax.set_ylabel(name)
+    ax.grid(alpha=0.3)
+    if ax.lines:
+      ax.legend(fontsize=7)
+  if ax_loss.lines and all(np.all(l.get_ydata() > 0) for l in ax_loss.lines):
+    ax_loss.set_yscale('log')
+  if title:
+    fig.suptitle(title)
+  fig.tight_layout()
+  fig.canvas.draw()
+  image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+  if out_png is not None:
+    media_io.save_png(image, out_png)
+  return image

@@ -1,0 +1,146 @@
+"""Loading a pretrained model for evaluation, without the trainer.
+
+`load_model(checkpoint)` -> (pretraining config, model, params) from a
+checkpoint directory, a training workdir or a released `.npz` (+ its `.json`
+config): params are restored into an abstract target built from the model
+alone (no optimiser state, no `train.trainer` import). Stored configs are
+read in today's fields (`read_stored_config`). Imports no TensorFlow.
+"""
+import inspect
+import json
+import os
+from typing import Any, Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from vgmae_jax import config_files
+from vgmae_jax import models
+from vgmae_jax.data import photo_scenes
+from vgmae_jax.train import checkpointing
+from vgmae_jax.train import sharding
+
+
+def load_pretrain_config(spec: str) -> ml_collections.ConfigDict:
+  """'configs/pretrain.py:tiny' -> that file's get_config('tiny').
+
+  Raises:
+    FileNotFoundError: no such file (`config_files.resolve`).
+  """
+  return config_files.load_config(spec)
+
+
+def read_stored_config(stored: Mapping[str, Any]
+                       ) -> ml_collections.ConfigDict:
+  """A checkpoint's stored pretraining config, in today's fields.
+
+  Configs written before the photo videos had one route chose them with
+  data.synthetic_scene = 'photos' (sizes in data.synthetic_*, the
+  generator's default ranges); they are read as the same videos under
+  data.dataset = 'photos' (data.photo_*). data.synthetic_scene = 'shapes'
+  was the synthetic set: the field is dropped.
+
+  Raises:
+    ValueError: a data.synthetic_scene other than 'shapes' / 'photos'.
+  """
+  config = ml_collections.ConfigDict(stored)
+  data = config.get('data')
+  if data is None or 'synthetic_scene' not in data:
+    return config
+  scene = data.synthetic_scene
+  if scene not in ('shapes', 'photos'):
+    raise ValueError(f'stored config: data.synthetic_scene={scene!r} is not '
+                     "a generator this code has ('shapes' | 'photos')")
+  fields = data.to_dict()
+  del fields['synthetic_scene']
+  if scene == 'photos' and fields['dataset'] == 'synthetic':
+    defaults = inspect.signature(photo_scenes.generate_video).parameters
+    fields.update({f'photo_{name}': defaults[name].default
+                   for name in photo_scenes.GENERATOR_FIELDS})
+    fields.update(
+        dataset='photos', photo_resolution=fields['synthetic_resolution'],
+        photo_num_frames=fields['synthetic_num_frames'],
+        photo_num_points=fields.get('synthetic_num_points', 256),
+        photo_num_train=fields['synthetic_num_train'],
+        photo_num_eval=fields['synthetic_num_eval'])
+  config.data = ml_collections.ConfigDict(fields)
+  return config
+
+
+def load_model(checkpoint: str, *, step: int = -1,
+               pretrain_config: str = '') -> tuple[Any, Any, Any]:
+  """Restores (pretrain config, model, params) from a checkpoint.
+
+  Args:
+    checkpoint: a checkpoint directory (`checkpointing.Checkpointer`), a
+      training workdir holding `checkpoints/`, or a flat `.npz` of params
+      (`checkpointing.export_npz`).
+    step: checkpoint step, -1 = newest (directories only).
+    pretrain_config: 'path.py[:arg]' building the pretraining config; needed
+      for `.npz` files (unless `<file>.json` holds the config), otherwise it
+      overrides the config stored in the checkpoint.
+
+  Returns:
+    (config, model, params): the pretraining ConfigDict, the flax module and
+    its 'params' collection (host-placed jax arrays).
+
+  Raises:
+    FileNotFoundError / ValueError: missing checkpoint or config.
+  """
+  config = load_pretrain_config(pretrain_config) if pretrain_config else None
+  if checkpoint.endswith('.npz'):
+    if not os.path.isfile(checkpoint):
+      raise FileNotFoundError(f'checkpoint .npz not found: {checkpoint!r}')
+    sidecar = checkpoint[:-4] + '.json'
+    if config is None and os.path.isfile(sidecar):
+      with open(sidecar) as f:
+        config = read_stored_config(json.load(f))
+    if config is None:
+      raise ValueError(f'checkpoint {checkpoint!r} is an .npz without a '
+                       f'config: pass pretrain_config (e.g. '
+                       f"'configs/pretrain.py:tiny') or write {sidecar!r}")
+    params = jax.tree.map(jnp.asarray, checkpointing.load_npz(checkpoint))
+  else:
+    with checkpointing.Checkpointer(
+        checkpointing.checkpoint_directory(checkpoint), read_only=True) as ckpt:
+      wanted = None if step < 0 else step
+      if config is None:
+        config = read_stored_config(ckpt.restore_meta(wanted)['config'])
+      model = models.create_model(config.model_name, config.model)
+      params = ckpt.restore_params(_abstract_params(model, config.model),
+                                   wanted)
+    return config, model, params
+  model = models.create_model(config.model_name, config.model)
+  return config, model, params
+
+
+def abstract_params(init: Callable[[jax.Array], Any]) -> Any:
+  """`init(rng)`'s params as ShapeDtypeStructs, replicated on one device.
+
+  The restore target of `Checkpointer.restore_params`: built from the model
+  alone (no optimiser state), so loading needs no trainer.
+
+  Args:
+    init: rng uint32 [2] -> the model's 'params' (traced, never run).
+  """
+  abstract = jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
+  replicated = sharding.replicated_sharding(
+      sharding.make_mesh(jax.devices()[:1]))
+  return checkpointing.abstract_with_shardings(
+      abstract, jax.tree.map(lambda _: replicated, abstract))
+
+
+def _abstract_params(model: Any, model_config: ml_collections.ConfigDict
+                     ) -> Any:
+  """The pretraining model's `abstract_params`."""
+  m = model_config
+  video = jnp.zeros((1, m.num_frames, m.image_size, m.image_size, 3),
+                    jnp.float32)
+
+  def init(rng):
+    keys = jax.random.split(rng, 3)  # the 'params' and the model's streams
+    rngs = {'params': keys[0], 'masking': keys[1], 'dropout': keys[2]}
+    return model.init(rngs, video, train=False)['params']
+
+  return abstract_params(init)

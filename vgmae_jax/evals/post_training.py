@@ -1,0 +1,168 @@
+"""The tracking evaluation after pretraining, and its eval-only rerun.
+
+`evaluate_after_training(config, workdir, params)` is the `after_training`
+callback `vgmae_jax.main` hands the trainer (which never imports this
+package): zero-shot (and baseline) trackers on held-out videos like the
+training data (`config.track_eval`), written under <workdir>/track_eval/.
+`evaluate_only(config, workdir)` reruns it on the newest checkpoint of a
+finished workdir (`--eval_only`) and merges its metrics into
+final_metrics.json.
+"""
+import os
+import types
+from typing import Any
+
+from absl import logging
+import flax
+import jax
+import ml_collections
+
+from vgmae_jax import config_files
+from vgmae_jax import models
+from vgmae_jax.data import photo_sets
+from vgmae_jax.evals import loading
+from vgmae_jax.evals import protocols
+from vgmae_jax.evals import result_files
+from vgmae_jax.evals import tapvid_datasets
+from vgmae_jax.train import checkpointing
+from vgmae_jax.train import metric_writers
+from vgmae_jax.train import run_status
+
+
+def resolve_pretrained(path: str) -> str | None:
+  """A `track_eval.pretrained_checkpoint` path, or None if there is none.
+
+  Relative paths are tried from the working directory, then from the
+  repository root (where the shipped `pretrained/` files live), so the demo
+  finds its checkpoint from any directory.
+  """
+  if not path:
+    return None
+  candidates = [path]
+  if not os.path.isabs(path):
+    candidates.append(os.path.join(config_files.REPO_ROOT, path))
+  for candidate in candidates:
+    if os.path.exists(candidate):
+      return candidate
+  logging.warning('track_eval.pretrained_checkpoint %r not found (tried %s); '
+                  'its zero-shot column is skipped.', path, candidates)
+  return None
+
+
+def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
+                            params: Any) -> dict[str, float] | None:
+  """The trainer's post-pretraining zero-shot eval on held-out synthetic data.
+
+  Uses `config.track_eval` (num_videos, query_mode, top_k, tau_vis, beta)
+  and the eval split of the synthetic generator (dataset 'photos': the
+  photo validation split, `photo_sets`), scored under the 'tapvid'
+  protocol at 256 x 256. Trackers, side by side on the same videos: those
+  of `track_eval.trackers` ('zero_shot' = the model just trained,
+  'zero_motion', 'lucas_kanade') and, when
+  `track_eval.pretrained_checkpoint` names a checkpoint (`loading.load_model`:
+  workdir, checkpoint dir or .npz with its .json config),
+  'zero_shot_pretrained' (that model, with its own window). Writes
+  `<workdir>/track_eval/<tag>/`.
+
+  Returns:
+    {'track_eval/<tracker>/<metric>': value} (fractions), or None for
+    models without Gaussians.
+  """
+  if config.model_name != 'vgmae':
+    logging.info('Zero-shot tracking needs Gaussians; skipped for %s.',
+                 config.model_name)
+    return None
+  track = config.track_eval
+  resolution = 256
+  source = 'synthetic'
+  if config.data.dataset == 'photos':  # validation photos: model selection
+    source = 'photos'
+    examples = photo_sets.photo_eval_videos(
+        config.data, 'validation', num_videos=track.num_videos,
+        resolution=resolution)
+  else:
+    examples = tapvid_datasets.synthetic_eval_videos(
+        track.num_videos, num_frames=config.data.synthetic_num_frames,
+        resolution=resolution, camera_pan=config.data.synthetic_camera_pan,
+        texture_scale=config.data.get('synthetic_texture_scale', 1.0))
+  settings = dict(top_k=track.top_k, tau_vis=track.tau_vis, beta=track.beta)
+  model = models.create_model(config.model_name, config.model)
+  header = {'dataset': f'{source}_eval', 'model_window':
+            int(config.model.num_frames), **settings}
+  extra = {}
+  pretrained = resolve_pretrained(track.get('pretrained_checkpoint', ''))
+  if pretrained:
+    p_config, p_model, p_params = loading.load_model(pretrained)
+    extra['zero_shot_pretrained'] = protocols.make_trackers(
+        ('zero_shot',), predictor=protocols.make_gaussian_predictor(
+            p_model, p_params), model_config=p_config.model,
+        **settings)['zero_shot']
+    header.update(pretrained_checkpoint=pretrained,
+                  pretrained_window=int(p_config.model.num_frames))
+  first_video = []
+
+  def on_video(index, example, results):
+    if not first_video:  # keep one video for the overlay
+      first_video.append((index, example, results))
+
+  evaluation = protocols.run_zero_shot_eval(
+      model, flax.core.unfreeze(params), config.model, examples,
+      protocol='tapvid', query_mode=track.query_mode, resolution=resolution,
+      trackers=[n.strip() for n in track.trackers.split(',') if n.strip()],
+      extra_trackers=extra, on_video=on_video, **settings)
+  outdir = os.path.join(workdir, 'track_eval',
+                        result_files.output_tag(source, evaluation['header']))
+  result_files.write_metrics(outdir, evaluation, header)
+  for index, example, results in first_video:
+    for name in results:
+      if name != 'zero_motion':
+        result_files.save_overlay(
+            os.path.join(outdir, 'overlays'), f'{index:03d}_{name}', example,
+            results[name], video_file=False)
+  logging.info('Zero-shot tracking (%s eval, %s):\n%s', source,
+               result_files.output_tag(source, evaluation['header']),
+               result_files.format_side_by_side(evaluation['means']))
+  return {f'track_eval/{name}/{metric}': value
+          for name, means in evaluation['means'].items()
+          for metric, value in means.items()}
+
+
+def evaluate_only(config: ml_collections.ConfigDict, workdir: str, *,
+                  after_training: run_status.AfterTrainingFn | None = None
+                  ) -> dict[str, Any] | None:
+  """Reruns the post-training tracking eval on the newest checkpoint.
+
+  Args:
+    config: the run's pretraining config.
+    workdir: the training workdir (with checkpoints/).
+    after_training: the evaluation (`evaluate_after_training`, as
+      `run_status.run_post_training_eval` takes it).
+
+  Returns:
+    The tracking metrics (also merged into final_metrics.json), or None.
+
+  Raises:
+    ValueError: no checkpoint in `workdir`.
+    run_status.TrackEvalError: the evaluation failed.
+  """
+  directory = os.path.join(workdir, 'checkpoints')
+  if not os.path.isdir(directory):
+    raise ValueError(f'--workdir: no checkpoints/ in {workdir!r} to '
+                     'evaluate (train first)')
+  with checkpointing.Checkpointer(directory, read_only=True) as ckpt:
+    step = ckpt.latest_step()
+    if step is None:
+      raise ValueError(f'--workdir: no checkpoint in {directory!r} to '
+                       'evaluate (train first)')
+  _, _, params = loading.load_model(workdir, step=step)
+  state = types.SimpleNamespace(params=params, step=step)
+  tracking = run_status.run_post_training_eval(config, workdir, state,
+                                              after_training)
+  if tracking and jax.process_index() == 0:
+    final = run_status.read_final(workdir) or {'step': step}
+    final = {k: v for k, v in final.items()
+             if not k.startswith('track_eval/')}
+    final.update(tracking)
+    metric_writers.write_json(os.path.join(workdir, run_status.FINAL),
+                              final)
+  return tracking

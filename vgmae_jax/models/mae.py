@@ -1,0 +1,56 @@
+"""What the two masked video autoencoders share (Video-GMAE, pixel MAE).
+
+`MaskedAutoencoder` is the base of `vgmae.Model` and `pixel_mae.Model`: the
+encoder (`vit.make_encoder` on frame-level patches), the decoder embedding
+of the visible tokens (Dense, encoder width -> decoder width), the learnable
+mask token [dec], the decoder Transformer (the variant's decoder depth,
+heads and MLP width; `vit.decode_variant`) and `encode` (unmasked tokens).
+A subclass calls `super().setup()` first and then adds its own decoder
+inputs and heads; the parameter names ('encoder', 'decoder_embed',
+'mask_token', 'decoder') and their initialisation are the models' own.
+"""
+from typing import Any
+
+import flax.linen as nn
+import jax
+
+from vgmae_jax.models import vit
+
+
+class MaskedAutoencoder(nn.Module):
+  """Encoder + decoder trunk; `config` is `config.model`.
+
+  Config fields used here: variant, image_size, patch_size, num_frames,
+  time_embedding, dropout and the block options (`vit.block_options`).
+  """
+  config: Any
+
+  def setup(self):
+    cfg = self.config
+    sizes = vit.decode_variant(cfg.variant)
+    dec = sizes['decoder_width']
+    self.encoder = vit.make_encoder(cfg)
+    self.decoder_embed = nn.Dense(
+        dec, kernel_init=nn.initializers.xavier_uniform())
+    self.mask_token = self.param(
+        'mask_token', nn.initializers.normal(0.02), (dec,))
+    self.decoder = vit.Transformer(
+        sizes['decoder_depth'], sizes['decoder_num_heads'],
+        sizes['decoder_mlp_dim'], cfg.get('dropout', 0.),
+        **vit.block_options(cfg))
+
+  @property
+  def tokens_per_frame(self) -> int:
+    """L, the patches of one frame."""
+    return (self.config.image_size // self.config.patch_size)**2
+
+  def encode(self, video: jax.Array, *, train: bool = False) -> jax.Array:
+    """Unmasked encoder tokens [B, T, L, D] (after the final LayerNorm).
+
+    Args:
+      video: float32 [B, T, S, S, 3] in [0, 1].
+      train: enables dropout.
+    """
+    tokens = self.encoder(video, train=train)
+    return tokens.reshape(tokens.shape[0], self.config.num_frames,
+                          self.tokens_per_frame, -1)

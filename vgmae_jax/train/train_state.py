@@ -1,0 +1,227 @@
+"""The train state shared by pretraining and the readout: optimiser, init.
+
+* `TrainState`: {step, params, opt_state, rng} (+ the static optax `tx`),
+  one pytree.
+* `create_optimizer`: AdamW + clipping with the warm-up / cosine schedule
+  (`create_learning_rate_fn`, no decay on 1-D params, the delta head's own
+  rate via `delta_head`).
+* `create_train_state` / `abstract_train_state`: the state initialised in
+  (or described with) its replicated sharding, never on one device first.
+* `step_rngs`: the named per-step keys (`fold_in(rng, step)`).
+* `load_init_params`: `config.init_from` params (an `.npz` or a checkpoint)
+  placed like the state's params.
+"""
+import functools
+from typing import Any, Callable
+
+import flax
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+from vgmae_jax import models
+from vgmae_jax.train import checkpointing
+from vgmae_jax.train import delta_head
+from vgmae_jax.train import sharding
+
+RNG_STREAMS = ('masking', 'dropout')
+
+
+@flax.struct.dataclass
+class TrainState:
+  """Everything that changes during training (one pytree; `tx` is static).
+
+  Attributes:
+    step: int32 scalar, number of batches consumed (= completed optimiser
+      updates, unless the finite guard skipped some; `finite_guard`).
+    params: the model's 'params' collection.
+    opt_state: the optax state of `tx`.
+    rng: uint32 [2] root key of the training randomness (per-step keys are
+      `fold_in(rng, step)`), constant over training.
+    tx: the optax transformation (not a pytree node, not checkpointed).
+  """
+  step: jax.Array
+  params: Any
+  opt_state: Any
+  rng: jax.Array
+  tx: optax.GradientTransformation = flax.struct.field(pytree_node=False)
+
+
+def create_learning_rate_fn(config: ml_collections.ConfigDict
+                            ) -> Callable[[jax.Array], jax.Array]:
+  """Linear warm-up to `config.lr`, then cosine decay to lr * end_lr_ratio.
+
+  lr(s) = lr * (s + 1) / warmup_steps for s < warmup_steps (the first update
+  is not wasted with lr 0), then
+  lr(s) = end + (lr - end) * (1 + cos(pi * p)) / 2, p = (s - warmup) /
+  (total_steps - warmup) clipped to [0, 1], end = lr * end_lr_ratio.
+  `s` is the index of the update (0-based). Built from optax's linear and
+  cosine schedules (`optax.warmup_cosine_decay_schedule` starts at lr 0 and
+  ends its warm-up one update later).
+  """
+  base, warmup = float(config.lr), int(config.warmup_steps)
+  total = int(config.total_steps)
+  warm = optax.linear_schedule(base / max(1, warmup), base, max(0, warmup - 1))
+  cosine = optax.cosine_decay_schedule(base, max(1, total - warmup),
+                                       alpha=float(config.end_lr_ratio))
+  return optax.join_schedules([warm, cosine], [warmup])
+
+
+def weight_decay_mask(params: Any) -> Any:
+  """True for params that get weight decay: kernels/embeddings (ndim > 1).
+
+  Biases, LayerNorm scales and other 1-D (or scalar) params are excluded.
+  """
+  return jax.tree.map(lambda p: jnp.ndim(p) > 1, params)
+
+
+def create_optimizer(config: ml_collections.ConfigDict
+                     ) -> tuple[optax.GradientTransformation, Callable]:
+  """AdamW + global-norm clipping with the warm-up/cosine schedule.
+
+  Returns:
+    (tx, lr_fn): `tx` = clip_by_global_norm(grad_clip) (skipped if <= 0) then
+    AdamW(lr_fn, b1, b2, weight_decay, mask=weight_decay_mask).
+  """
+  lr_fn = create_learning_rate_fn(config)
+  parts = []
+  if config.grad_clip > 0:
+    parts.append(optax.clip_by_global_norm(config.grad_clip))
+  adamw = optax.adamw(lr_fn, b1=config.b1, b2=config.b2,
+                      weight_decay=config.weight_decay,
+                      mask=weight_decay_mask)
+  adamw = delta_head.with_delta_head_rate(adamw, config, lr_fn)
+  parts.append(adamw)
+  return optax.chain(*parts), lr_fn
+
+
+def _init_fn(rng: jax.Array, *, model: Any, tx: Any,
+             video_shape: tuple[int, ...]) -> TrainState:
+  init_rng, state_rng = jax.random.split(rng)
+  keys = jax.random.split(init_rng, 1 + len(RNG_STREAMS))
+  rngs = {'params': keys[0], **dict(zip(RNG_STREAMS, keys[1:]))}
+  variables = model.init(rngs, jnp.zeros(video_shape, jnp.float32),
+                         train=False)
+  extra = set(variables) - {'params'}
+  if extra:
+    raise ValueError(f'model has non-param collections {sorted(extra)}; the '
+                     'trainer only handles params')
+  params = variables['params']
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                    opt_state=tx.init(params), rng=state_rng, tx=tx)
+
+
+def _video_shape(config) -> tuple[int, ...]:
+  m = config.model
+  return (1, m.num_frames, m.image_size, m.image_size, 3)
+
+
+def _state_init(config, model, tx) -> tuple[Callable, TrainState]:
+  """(init(rng) -> TrainState, its abstract value); None model / tx mean
+  `models.create_model` / `create_optimizer`."""
+  if model is None:
+    model = models.create_model(config.model_name, config.model)
+  if tx is None:
+    tx = create_optimizer(config)[0]
+  init = functools.partial(_init_fn, model=model, tx=tx,
+                           video_shape=_video_shape(config))
+  return init, jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
+
+
+def abstract_train_state(config: ml_collections.ConfigDict,
+                         mesh: jax.sharding.Mesh, *, model: Any = None,
+                         tx: Any = None) -> TrainState:
+  """The train state as `jax.ShapeDtypeStruct`s with the mesh's shardings.
+
+  Nothing is allocated (`jax.eval_shape`); used as the restore target and
+  for compiled cost analysis.
+  """
+  _, abstract = _state_init(config, model, tx)
+  return checkpointing.abstract_with_shardings(
+      abstract, sharding.state_shardings(abstract, mesh))
+
+
+def create_train_state(config: ml_collections.ConfigDict, rng: jax.Array,
+                       mesh: jax.sharding.Mesh, *, model: Any = None,
+                       tx: Any = None) -> TrainState:
+  """Initialises the train state directly in its (replicated) sharding.
+
+  `jax.eval_shape` gives the structure, `jax.jit(init, out_shardings=...)`
+  materialises it on every device of `mesh` at once, so parameters never sit
+  on one device first.
+
+  Args:
+    config: the pretraining config (uses model_name, model, optimiser fields).
+    rng: uint32 [2] key (`jax.random.PRNGKey(seed)`); split into the init key
+      and the state's training key.
+    mesh: the device mesh.
+    model: optional prebuilt module (default: `models.create_model`).
+    tx: optional optax transformation (default: `create_optimizer`).
+
+  Returns:
+    TrainState with step 0.
+  """
+  init, abstract = _state_init(config, model, tx)
+  shardings = sharding.state_shardings(abstract, mesh)
+  rng = sharding.replicate(np.asarray(jax.device_get(rng), np.uint32), mesh)
+  return jax.jit(init, in_shardings=sharding.replicated_sharding(mesh),
+                 out_shardings=shardings)(rng)
+
+
+def step_rngs(rng: jax.Array, step: jax.Array) -> dict[str, jax.Array]:
+  """Named per-step keys: split(fold_in(rng, step)) into RNG_STREAMS."""
+  keys = jax.random.split(jax.random.fold_in(rng, step), len(RNG_STREAMS))
+  return dict(zip(RNG_STREAMS, keys))
+
+
+def _check_same_structure(loaded: Any, abstract: Any, source: str) -> None:
+  flat_loaded = flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
+                                                sep='/')
+  flat_abstract = flax.traverse_util.flatten_dict(
+      flax.core.unfreeze(abstract), sep='/')
+  missing = sorted(set(flat_abstract) - set(flat_loaded))
+  unexpected = sorted(set(flat_loaded) - set(flat_abstract))
+  wrong = sorted(k for k in set(flat_abstract) & set(flat_loaded)
+                 if tuple(np.shape(flat_loaded[k]))
+                 != tuple(flat_abstract[k].shape))
+  if missing or unexpected or wrong:
+    shapes = [(k, np.shape(flat_loaded[k]), flat_abstract[k].shape)
+              for k in wrong[:5]]
+    raise ValueError(
+        f'config.init_from={source!r} does not match the model: missing '
+        f'{missing[:5]}, unexpected {unexpected[:5]}, wrong shapes {shapes}')
+
+
+def load_init_params(path: str, abstract_state: Any) -> Any:
+  """Params for `config.init_from`, placed like `abstract_state.params`.
+
+  Args:
+    path: an `.npz` from `checkpointing.export_npz`, a checkpoint directory,
+      or a workdir containing `checkpoints/` (the newest step is used; its
+      state must have the structure of `abstract_state`).
+    abstract_state: TrainState of ShapeDtypeStructs with shardings.
+
+  Returns:
+    The params pytree (jax.Arrays in the abstract shardings).
+  """
+  target = abstract_state.params
+  if path.endswith('.npz'):
+    loaded = checkpointing.load_npz(path)
+    _check_same_structure(loaded, target, path)
+    flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
+                                           sep='/')
+    flat_target = flax.traverse_util.flatten_dict(
+        flax.core.unfreeze(target), sep='/')
+    def place(value, target):  # every process has the whole file
+      value = np.asarray(value, target.dtype)
+      return jax.make_array_from_callback(value.shape, target.sharding,
+                                          lambda index: value[index])
+    arrays = [place(flat[k], flat_target[k]) for k in flat_target]
+    return flax.traverse_util.unflatten_dict(dict(zip(flat_target, arrays)),
+                                             sep='/')
+  with checkpointing.Checkpointer(checkpointing.checkpoint_directory(path),
+                                  read_only=True) as ckpt:
+    state, _ = ckpt.restore(abstract_state)
+  return state.params
