@@ -78,14 +78,14 @@ def _step_fn(config, mesh, state_shardings=None):
   abstract = train_state.abstract_train_state(config, mesh, model=model, tx=tx)
   shardings = state_shardings or jax.tree.map(lambda x: x.sharding, abstract)
   step_fn, _ = trainer.jit_steps(model, losses.LOSSES[config.model_name],
-                               lr_fn, shardings, mesh)
+                                 lr_fn, shardings, mesh)
   return model, tx, abstract, step_fn
 
 
 def _time_steps(config, mesh, batch, steps):
   model, tx, _, step_fn = _step_fn(config, mesh)
   state = train_state.create_train_state(config, jax.random.PRNGKey(0), mesh,
-                                   model=model, tx=tx)
+                                         model=model, tx=tx)
   gbatch = sharding.shard_batch(batch, mesh)
   t0 = time.perf_counter()
   state, metrics = step_fn(state, gbatch)

@@ -1,4 +1,5 @@
-"""Tests for `evals.checkpoint_info` and `track_video`'s model line and progress."""
+"""Tests for `evals.checkpoint_info` and `track_video`'s model line and
+progress."""
 import json
 import os
 

@@ -57,7 +57,8 @@ def test_stepped_state_restores_leaf_for_leaf(tmp_path):
     ckpt.save(3, state, config=config, data_position=3)
   with checkpointing.Checkpointer(str(tmp_path / 'ckpt'),
                                   read_only=True) as ckpt:
-    restored, meta = ckpt.restore(train_state.abstract_train_state(config, mesh))
+    restored, meta = ckpt.restore(
+        train_state.abstract_train_state(config, mesh))
   assert meta['data']['start_step'] == 3 and meta['step'] == 3
   _assert_same(state, restored)   # params, mu, nu, counts, step, rng
   assert int(restored.step) == 3

@@ -64,7 +64,8 @@ def test_keep_last_n_and_restore_step(tmp_path, states):
     ckpt.wait_until_finished()
     assert ckpt.all_steps() == [2, 3]
     assert not ckpt.save(3, state)  # already saved
-    restored, meta = ckpt.restore(train_state.abstract_train_state(config, mesh), 2)
+    restored, meta = ckpt.restore(
+        train_state.abstract_train_state(config, mesh), 2)
   assert int(restored.step) == 2 and meta['step'] == 2
   # No temporary (non-atomic) leftovers.
   assert sorted(os.listdir(tmp_path)) == ['2', '3']
@@ -87,7 +88,7 @@ def test_npz_roundtrip_and_init_from(tmp_path, states):
     other.model.num_gaussians = 4
   with pytest.raises(ValueError, match='init_from'):
     train_state.load_init_params(path, train_state.abstract_train_state(other,
-                                                                    mesh))
+                                                                        mesh))
 
 
 def test_preemption_watcher_sigterm():

@@ -1,4 +1,4 @@
-"""Tests for vgmae_jax.tools.comparisons (the Tables 1-3 script) and its config."""
+"""Tests for vgmae_jax.tools.comparisons (the Tables 1-3 script), its config."""
 import json
 import os
 import types

@@ -26,6 +26,7 @@ from vgmae_jax.evals import result_files
 from vgmae_jax import models
 from vgmae_jax.tools import track_video
 from vgmae_jax.train import checkpointing
+from vgmae_jax.viz import media_io
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -91,7 +92,7 @@ def test_paper_protocol_windows_and_scoring():
   def zero_motion(video, queries):
     calls.append((video.shape[0], queries.copy()))
     return protocols.make_trackers(['zero_motion'])['zero_motion'](video,
-                                                                  queries)
+                                                                   queries)
 
   evaluation = protocols.evaluate_examples(
       [example], {'zero_motion': zero_motion}, protocol='paper', window=4,
@@ -238,7 +239,6 @@ def test_grid_and_points_csv(tmp_path):
 
 @pytest.mark.slow
 def test_track_video_end_to_end(tmp_path):
-  from vgmae_jax.viz import media_io  # pylint: disable=g-import-not-at-top
   config, model, params = tiny_model()
   frames = synthetic.generate_video(3, num_frames=9, resolution=(48, 64),
                                     num_points=0)['video']
@@ -335,7 +335,8 @@ def test_evaluate_after_training_scores_a_pretrained_checkpoint_beside(
     config.data.synthetic_num_frames = 5
     config.track_eval.num_videos = 1
     config.track_eval.pretrained_checkpoint = npz
-  out = post_training.evaluate_after_training(config, str(tmp_path / 'w'), params)
+  out = post_training.evaluate_after_training(config, str(tmp_path / 'w'),
+                                              params)
   assert {k.split('/')[1] for k in out} == {'zero_shot', 'zero_motion',
                                             'zero_shot_pretrained'}
   outdir = tmp_path / 'w' / 'track_eval' / 'synthetic_tapvid_strided_256x256'
@@ -356,8 +357,8 @@ def test_evaluate_after_training_scores_a_pretrained_checkpoint_beside(
       config.track_eval.pretrained_checkpoint) is None
   # Relative paths resolve from the repository root, from any directory.
   monkeypatch.chdir(tmp_path)
-  assert post_training.resolve_pretrained('setup.py') == os.path.join(REPO,
-                                                                 'setup.py')
+  assert (post_training.resolve_pretrained('setup.py')
+          == os.path.join(REPO, 'setup.py'))
 
 
 def test_trainer_and_evaluator_do_not_import_each_other():

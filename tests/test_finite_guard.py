@@ -67,7 +67,7 @@ def test_train_step_never_applies_a_nonfinite_update(tmp_path):
   tx, lr_fn = train_state.create_optimizer(config)
   mesh = sharding.make_mesh(jax.devices()[:1])
   state = train_state.create_train_state(config, jax.random.PRNGKey(0), mesh,
-                                   model=model, tx=tx)
+                                         model=model, tx=tx)
   step = jax.jit(lambda s, b: trainer.train_step(
       s, b, model=model, loss_fn=losses.LOSSES['vgmae'], lr_fn=lr_fn))
   good = {'video': fake_video(config, 0)}

@@ -58,10 +58,10 @@ def test_train_step_accumulated_equals_full_batch():
   results = []
   for steps in (1, 4):
     state = train_state.create_train_state(config, jax.random.PRNGKey(0), mesh,
-                                     model=model, tx=tx)
+                                           model=model, tx=tx)
     step_fn, _ = trainer.jit_steps(model, losses.LOSSES['vgmae'], lr_fn,
-                                 jax.tree.map(lambda x: x.sharding, state),
-                                 mesh, grad_accum_steps=steps)
+                                   jax.tree.map(lambda x: x.sharding, state),
+                                   mesh, grad_accum_steps=steps)
     new_state, metrics = step_fn(state, sharding.shard_batch(batch, mesh))
     results.append(jax.device_get((new_state.params, metrics)))
   (p1, m1), (p4, m4) = results

@@ -112,7 +112,7 @@ def test_evaluator_scores_lk_beside_zero_motion():
              'points': points.astype(np.float32),
              'occluded': np.zeros(points.shape[:2], bool)}
   trackers = protocols.make_trackers(['zero_motion', 'lucas_kanade'],
-                                    lk_settings={'win_size': 15})
+                                     lk_settings={'win_size': 15})
   evaluation = protocols.evaluate_examples(
       [example], trackers, protocol='tapvid', query_mode='first',
       resolution=64)
@@ -128,7 +128,8 @@ def test_trainer_hook_runs_the_configured_tracker_list(tmp_path):
     config.data.synthetic_num_frames = 4
     config.track_eval.num_videos = 1
     config.track_eval.trackers = 'zero_motion,lucas_kanade'
-  out = post_training.evaluate_after_training(config, str(tmp_path), params=None)
+  out = post_training.evaluate_after_training(config, str(tmp_path),
+                                              params=None)
   assert {k.split('/')[1] for k in out} == {'zero_motion', 'lucas_kanade'}
   summary = (tmp_path / 'track_eval' / 'synthetic_tapvid_strided_256x256' /
              'summary.txt').read_text()

@@ -1,4 +1,4 @@
-"""Tests for vgmae_jax.tools.motion_probe (Gaussian motion vs ground-truth tracks)."""
+"""Tests for vgmae_jax.tools.motion_probe (Gaussian motion vs true tracks)."""
 import os
 
 import jax

@@ -68,10 +68,9 @@ def npz_checkpoint(tmp_path_factory):
   from vgmae_jax.train import checkpointing  # pylint: disable=g-import-not-at-top
   from vgmae_jax.train import sharding  # pylint: disable=g-import-not-at-top
   from vgmae_jax.train import train_state  # pylint: disable=g-import-not-at-top
-  from vgmae_jax.train import trainer  # pylint: disable=g-import-not-at-top
   config = pretrain.get_config('tiny')
   state = train_state.create_train_state(config, jax.random.PRNGKey(0),
-                                   sharding.make_mesh())
+                                         sharding.make_mesh())
   path = str(tmp_path_factory.mktemp('ckpt') / 'tiny_init.npz')
   checkpointing.export_npz(state.params, path)
   with open(path[:-len('.npz')] + '.json', 'w') as f:

@@ -59,7 +59,7 @@ def test_paper_protocol_on_moving_scene():
   example, tracks = moving_example()
   calls = []
   result = protocols.run_paper_protocol(example, oracle(tracks, calls),
-                                       WINDOW, SCORE)
+                                        WINDOW, SCORE)
   # Three complete windows, each clip starting at its own window start.
   assert [(c[0], c[1]) for c in calls] == [(0, 4), (4, 4), (8, 4)]
   np.testing.assert_array_equal(
@@ -99,6 +99,6 @@ def test_incomplete_last_window_is_dropped():
          for k, v in example.items()}
   calls = []
   result = protocols.run_paper_protocol(cut, oracle(tracks, calls), WINDOW,
-                                       SCORE)
+                                        SCORE)
   assert [c[0] for c in calls] == [0, 4]    # [8, 10) is incomplete
   assert len(result['query_points']) == 9

@@ -232,7 +232,8 @@ def test_trainer_hook_scores_photo_validation_videos(tmp_path):
   with config.unlocked():
     config.track_eval.num_videos = 1
     config.track_eval.trackers = 'zero_motion'
-  out = post_training.evaluate_after_training(config, str(tmp_path), params=None)
+  out = post_training.evaluate_after_training(config, str(tmp_path),
+                                              params=None)
   assert set(out) >= {'track_eval/zero_motion/average_jaccard'}
   assert (tmp_path / 'track_eval' / 'photos_tapvid_strided_256x256' /
           'metrics.json').is_file()

@@ -137,7 +137,7 @@ def test_eval_step_masked_and_unmasked_psnr():
                       train=False)['params']
   rng = jax.random.PRNGKey(5)
   got = trainer.eval_step(params, {'video': video}, rng, model=model,
-                        loss_fn=losses.LOSSES['vgmae'])
+                          loss_fn=losses.LOSSES['vgmae'])
   masked, _ = model.apply({'params': params}, video, train=False,
                           rngs={'masking': rng})
   full, _ = model.apply({'params': params}, video, train=False,
@@ -173,11 +173,11 @@ def test_same_update_on_1_and_4_devices():
   for n in (1, 4):
     mesh = sharding.make_mesh(jax.devices()[:n])
     state = train_state.create_train_state(config, jax.random.PRNGKey(0), mesh,
-                                     model=model, tx=tx)
+                                           model=model, tx=tx)
     params0 = jax.device_get(state.params)
     step_fn, _ = trainer.jit_steps(model, losses.LOSSES['vgmae'], lr_fn,
-                                 jax.tree.map(lambda x: x.sharding, state),
-                                 mesh)
+                                   jax.tree.map(lambda x: x.sharding, state),
+                                   mesh)
     gbatch = sharding.shard_batch(batch, mesh)
     assert gbatch['video'].sharding.spec == jax.sharding.PartitionSpec('data')
     new_state, metrics = step_fn(state, gbatch)

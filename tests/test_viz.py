@@ -33,7 +33,7 @@ def _centroid(channel):
 def test_filled_marker_on_the_right_pixel():
   # Pixel (row 3, col 5) has its centre at (x, y) = (5.5, 3.5).
   out = draw.draw_tracks(_black(), _one_point(5.5, 3.5), trail=0,
-                        colors=[WHITE], radius=2.0)
+                         colors=[WHITE], radius=2.0)
   assert out.dtype == np.uint8 and out.shape == (1, 16, 16, 3)
   frame = out[0, ..., 0]
   assert frame[3, 5] == 255
@@ -44,7 +44,7 @@ def test_filled_marker_on_the_right_pixel():
 
 def test_marker_on_pixel_corner_is_symmetric():
   out = draw.draw_tracks(_black(), _one_point(5.0, 3.0), trail=0,
-                        colors=[WHITE], radius=2.0)[0, ..., 0]
+                         colors=[WHITE], radius=2.0)[0, ..., 0]
   np.testing.assert_allclose(_centroid(out), (5.0, 3.0), atol=1e-6)
   assert out[2, 4] == out[2, 5] == out[3, 4] == out[3, 5] > 0
 
@@ -52,9 +52,9 @@ def test_marker_on_pixel_corner_is_symmetric():
 def test_hollow_marker_when_occluded():
   tracks = _one_point(8.5, 8.5)
   vis = draw.draw_tracks(_black(), tracks, np.array([[False]]), trail=0,
-                        colors=[WHITE], radius=3.0, line_width=1.0)[0, ..., 0]
+                         colors=[WHITE], radius=3.0, line_width=1.0)[0, ..., 0]
   occ = draw.draw_tracks(_black(), tracks, np.array([[True]]), trail=0,
-                        colors=[WHITE], radius=3.0, line_width=1.0)[0, ..., 0]
+                         colors=[WHITE], radius=3.0, line_width=1.0)[0, ..., 0]
   assert vis[8, 8] == 255
   assert occ[8, 8] == 0 and occ[8, 7] == 0 and occ[7, 8] == 0  # Centre empty.
   assert occ[8, 11] == 255 and occ[5, 8] == 255  # Ring at distance 3.
@@ -73,13 +73,13 @@ def test_trail_joins_past_positions_and_fades():
   # Moves right along row 8: x = 2.5, 6.5, 10.5.
   tracks = np.array([[[2.5, 8.5], [6.5, 8.5], [10.5, 8.5]]])
   out = draw.draw_tracks(_black(3), tracks, trail=2, colors=[WHITE],
-                        radius=1.0, line_width=1.0)
+                         radius=1.0, line_width=1.0)
   last = out[2, ..., 0]
   assert last[8, 4] > 0 and last[8, 8] > 0  # Both segments drawn.
   assert last[8, 8] > last[8, 4]  # Newer segment is more opaque.
   assert last[4, 4] == 0
   no_trail = draw.draw_tracks(_black(3), tracks, trail=0, colors=[WHITE],
-                             radius=1.0)[2, ..., 0]
+                              radius=1.0)[2, ..., 0]
   assert no_trail[8, 4] == 0 and no_trail[8, 8] == 0
   assert out[0, 8, 8, 0] == 0  # Frame 0 shows no future positions.
 
@@ -87,7 +87,7 @@ def test_trail_joins_past_positions_and_fades():
 def test_points_outside_frame_and_nan():
   tracks = np.array([[[-1.0, 8.5]], [[1e6, -1e6]], [[np.nan, 3.0]]])
   out = draw.draw_tracks(_black(), tracks, colors=np.ones((3, 3)),
-                        radius=2.0)[0, ..., 0]
+                         radius=2.0)[0, ..., 0]
   assert out[8, 0] > 0  # Marker partly inside the left edge.
   assert out[:, 3:].sum() == 0  # Nothing else drawn.
 
@@ -107,7 +107,7 @@ def test_float_video_kept_and_shape_errors():
 def test_draw_points_hollow_and_alpha():
   image = np.zeros((16, 16, 3), np.uint8)
   out = draw.draw_points(image, [[4.5, 4.5], [11.5, 11.5]], colors=WHITE,
-                        radius=3.0, hollow=[False, True], alpha=[0.5, 1.0])
+                         radius=3.0, hollow=[False, True], alpha=[0.5, 1.0])
   assert out[4, 4, 0] == 128 and out[11, 11, 0] == 0
 
 
@@ -125,7 +125,7 @@ def test_save_video_reads_back(tmp_path, suffix):
 
 def test_save_mp4_pads_odd_size(tmp_path):
   back = media_io.read_video(media_io.save_video(np.zeros((2, 7, 9, 3)),
-                                       tmp_path / 'odd.mp4'))
+                                                 tmp_path / 'odd.mp4'))
   assert back.shape == (2, 8, 10, 3)
   with pytest.raises(ValueError, match='.mp4 or .gif'):
     media_io.save_video(np.zeros((2, 8, 8, 3)), tmp_path / 'x.avi')
@@ -156,7 +156,7 @@ def test_renders_vs_inputs_rows():
   assert np.all(err == err[0, 0])  # Zero error is one colour.
   masked = model_pictures.mask_video(inputs, np.ones((3, 2, 2), bool))
   grid = model_pictures.renders_vs_inputs(inputs, 1 - inputs, masked=masked,
-                               num_frames=3, gap=1)
+                                          num_frames=3, gap=1)
   assert grid.shape == (4 * 8 + 3, 3 * 10 + 2, 3)
   assert np.all(grid[9:17, :10] == 128)
 
@@ -165,7 +165,8 @@ def test_mask_video_flat_grid():
   video = np.zeros((4, 8, 8, 3), np.uint8)
   mask = np.zeros((2, 2, 2), bool)
   mask[1, 0, 1] = True  # Frames 2-3, rows 0-3, cols 4-7.
-  out = model_pictures.mask_video(video, mask.reshape(-1), grid=(2, 2, 2), fill=WHITE)
+  out = model_pictures.mask_video(video, mask.reshape(-1), grid=(2, 2, 2),
+                                  fill=WHITE)
   assert np.all(out[2:, :4, 4:] == 255)
   assert out.sum() == 2 * 4 * 4 * 3 * 255
   with pytest.raises(ValueError, match='divide'):
@@ -176,18 +177,17 @@ def test_ellipse_axes_follow_x_y_convention():
   frame = np.zeros((33, 33, 3), np.uint8)
   # Centre of pixel (16, 16); sigma_x = 4, sigma_y = 2 -> 2-sigma semi-axes
   # 8 along x (columns) and 4 along y (rows).
-  out = model_pictures.draw_gaussian_ellipses(frame, [[16.5, 16.5]],
-                                   [[[16.0, 0.0], [0.0, 4.0]]],
-                                   colors=[WHITE], n_sigma=2.0)[..., 0]
+  cov = [[[16.0, 0.0], [0.0, 4.0]]]
+  out = model_pictures.draw_gaussian_ellipses(
+      frame, [[16.5, 16.5]], cov, colors=[WHITE], n_sigma=2.0)[..., 0]
   assert out[16, 24] > 200 and out[16, 8] > 200
   assert out[20, 16] > 200 and out[12, 16] > 200
   assert out[16, 16] == 0 and out[24, 16] == 0 and out[16, 20] == 0
-  half = model_pictures.draw_gaussian_ellipses(frame, [[16.5, 16.5]],
-                                    [[[16.0, 0.0], [0.0, 4.0]]],
-                                    colors=[WHITE], opacities=[0.5])[..., 0]
+  half = model_pictures.draw_gaussian_ellipses(
+      frame, [[16.5, 16.5]], cov, colors=[WHITE], opacities=[0.5])[..., 0]
   assert 100 < half[16, 24] < 150
-  flat = model_pictures.draw_gaussian_ellipses(frame, [[16.5, 16.5]], [[16.0, 0.0, 4.0]],
-                                    colors=[WHITE])[..., 0]
+  flat = model_pictures.draw_gaussian_ellipses(
+      frame, [[16.5, 16.5]], [[16.0, 0.0, 4.0]], colors=[WHITE])[..., 0]
   np.testing.assert_array_equal(flat, out)
 
 
@@ -196,7 +196,7 @@ def test_rotated_ellipse():
   rot = np.array([[1.0, -1.0], [1.0, 1.0]]) / np.sqrt(2.0)  # 45 degrees.
   cov = rot @ np.diag([16.0, 1.0]) @ rot.T  # Major axis along +x +y.
   out = model_pictures.draw_gaussian_ellipses(frame, [[16.5, 16.5]], cov[None],
-                                   colors=[WHITE])[..., 0]
+                                              colors=[WHITE])[..., 0]
   off = int(round(8 / np.sqrt(2.0)))  # 2-sigma = 8 px along the diagonal.
   assert out[16 + off, 16 + off] > 100 and out[16 - off, 16 - off] > 100
   assert out[16 - off, 16 + off] == 0
@@ -207,7 +207,7 @@ def test_gaussian_trajectories():
   centres = np.stack([np.stack([np.linspace(2.5, 20.5, 4),
                                 np.full(4, 4.5)], -1)], 1)  # [T=4, N=1, 2]
   out = model_pictures.gaussian_trajectories(frame, centres, colors=[WHITE],
-                                  radius=0)[..., 0]
+                                             radius=0)[..., 0]
   assert out[4, 3] > 0 and out[4, 19] > 0 and out[4, 19] > out[4, 3]
   assert out[10].sum() == 0
 
@@ -251,13 +251,13 @@ def test_upscale_keeps_raster_coordinates():
   image = np.zeros((4, 4, 3), np.uint8)
   point = np.array([[1.5, 2.5]])  # Pixel (row 2, col 1).
   small = draw.draw_points(image, point, colors=WHITE, radius=0.5,
-                          antialias=False)
-  big = draw.draw_points(model_pictures.upscale(image, 4), point * 4, colors=WHITE,
-                        radius=2.0, antialias=False)
+                           antialias=False)
+  big = draw.draw_points(model_pictures.upscale(image, 4), point * 4,
+                         colors=WHITE, radius=2.0, antialias=False)
   assert small[2, 1, 0] == 255 and big[10, 6, 0] == 255
   np.testing.assert_allclose(_centroid(big[..., 0]), (6.0, 10.0))
-  assert model_pictures.video_grid([[_black(3, 4, 5), _black(3, 4, 5)]], gap=1).shape == (
-      3, 4, 11, 3)
+  grid = model_pictures.video_grid([[_black(3, 4, 5), _black(3, 4, 5)]], gap=1)
+  assert grid.shape == (3, 4, 11, 3)
 
 
 def _clip(t=4, h=16):
@@ -289,7 +289,7 @@ def test_labelled_grid_checks_its_labels():
     plots.labelled_grid([list(frames)], row_labels=['a', 'b'])
   with pytest.raises(ValueError, match='col_labels'):
     plots.labelled_grid([list(frames)], row_labels=['a'],
-                              col_labels=['only one'])
+                        col_labels=['only one'])
   image = plots.track_overlay_figure(frames, frames, [0, 1],
-                                           title='AJ 8.3')
+                                     title='AJ 8.3')
   assert image.dtype == np.uint8 and image.ndim == 3

@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 import tensorflow_datasets as tfds
-from tensorflow_datasets.core import utils as tfds_utils
 
 from vgmae_jax.data import photo_scenes
 from vgmae_jax.data import tfds_builds
@@ -84,20 +83,10 @@ def make_config(*, resolution: int = 64, num_frames: int = 24,
       description=f'Real-photo videos with exact tracks ({ranges_json}).')
 
 
-class PhotoVideos(tfds.core.GeneratorBasedBuilder, skip_registration=True):
+class PhotoVideos(tfds_builds.TrackVideosBuilder, skip_registration=True):
   """Real-photo videos with TAP-Vid-layout ground-truth tracks."""
 
-  VERSION = tfds.core.Version('1.0.0')
-  RELEASE_NOTES = {'1.0.0': 'Initial release.'}
   BUILDER_CONFIGS = [make_config()]
-
-  @tfds_utils.classproperty
-  @classmethod
-  def code_path(cls):  # nothing downloaded: no checksum files
-    return None
-
-  def _info(self) -> tfds.core.DatasetInfo:
-    return tfds_builds.track_info(self, __doc__)
 
   def _split_generators(self, dl_manager):
     del dl_manager  # nothing to download

@@ -29,7 +29,6 @@ from typing import Any, Iterator
 
 import numpy as np
 import tensorflow_datasets as tfds
-from tensorflow_datasets.core import utils as tfds_utils
 
 from vgmae_jax.data import synthetic
 from vgmae_jax.data import tfds_builds
@@ -73,24 +72,11 @@ def make_config(*, resolution: int = 64, num_frames: int = 24,
       '(vgmae_jax.data.synthetic).')
 
 
-class SyntheticVideos(tfds.core.GeneratorBasedBuilder,
+class SyntheticVideos(tfds_builds.TrackVideosBuilder,
                       skip_registration=True):
   """Procedural synthetic videos with TAP-Vid-layout ground-truth tracks."""
 
-  VERSION = tfds.core.Version('1.0.0')
-  RELEASE_NOTES = {'1.0.0': 'Initial release.'}
   BUILDER_CONFIGS = [make_config()]
-
-  # Nothing is downloaded, so there are no checksum files next to the code.
-  # (tfds' default lookup also needs the `importlib_resources` package, which
-  # the pinned environment lacks.)
-  @tfds_utils.classproperty
-  @classmethod
-  def code_path(cls):
-    return None
-
-  def _info(self) -> tfds.core.DatasetInfo:
-    return tfds_builds.track_info(self, __doc__)
 
   def _split_generators(self, dl_manager):
     del dl_manager  # nothing to download

@@ -7,7 +7,7 @@ example as
   {'video': uint8 [T, R, R, 3], 'points': float32 [N, T, 2] (x, y) in [0, 1],
    'occluded': bool [N, T], 'seed': int64}
 
-(`track_info`) and are built by `prepare`: process 0 generates, the
+(`TrackVideosBuilder`) and are built by `prepare`: process 0 generates, the
 other processes poll until the finished dataset appears (tfds writes into a
 temporary directory and renames it when complete), which needs a data_dir
 that all hosts share; with host-local disks pass `process_index=0` on every
@@ -16,34 +16,50 @@ host (generation is deterministic, so the copies are identical).
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from typing import Any
 
 import numpy as np
 import tensorflow_datasets as tfds
+from tensorflow_datasets.core import utils as tfds_utils
 
 _ZLIB = tfds.features.Encoding.ZLIB
 
 
-def track_info(builder: tfds.core.GeneratorBasedBuilder,
-               description: str) -> tfds.core.DatasetInfo:
-  """`builder._info()`: the example features (module docstring), zlib-encoded
-  and in seed order, sized by its config's num_frames, resolution and
-  num_points."""
-  c = builder.builder_config
-  t, r, n = int(c.num_frames), int(c.resolution), int(c.num_points)
-  return builder.dataset_info_from_configs(
-      description=description,
-      disable_shuffling=True,  # keep examples in seed order
-      features=tfds.features.FeaturesDict({
-          'video': tfds.features.Tensor(shape=(t, r, r, 3), dtype=np.uint8,
-                                        encoding=_ZLIB),
-          'points': tfds.features.Tensor(shape=(n, t, 2), dtype=np.float32,
-                                         encoding=_ZLIB),
-          'occluded': tfds.features.Tensor(shape=(n, t), dtype=np.bool_,
+class TrackVideosBuilder(tfds.core.GeneratorBasedBuilder,
+                         skip_registration=True):
+  """Base of the generated-video builders: version 1.0.0, nothing to
+  download, the example features of the module docstring sized by the
+  config's num_frames, resolution and num_points, in seed order. Subclasses
+  set BUILDER_CONFIGS and generate their splits."""
+
+  VERSION = tfds.core.Version('1.0.0')
+  RELEASE_NOTES = {'1.0.0': 'Initial release.'}
+
+  # Nothing is downloaded, so there are no checksum files next to the code.
+  # (tfds' default lookup also needs the `importlib_resources` package, which
+  # the pinned environment lacks.)
+  @tfds_utils.classproperty
+  @classmethod
+  def code_path(cls):
+    return None
+
+  def _info(self) -> tfds.core.DatasetInfo:
+    c = self.builder_config
+    t, r, n = int(c.num_frames), int(c.resolution), int(c.num_points)
+    return self.dataset_info_from_configs(
+        description=sys.modules[type(self).__module__].__doc__,
+        disable_shuffling=True,  # keep examples in seed order
+        features=tfds.features.FeaturesDict({
+            'video': tfds.features.Tensor(shape=(t, r, r, 3), dtype=np.uint8,
+                                          encoding=_ZLIB),
+            'points': tfds.features.Tensor(shape=(n, t, 2), dtype=np.float32,
                                            encoding=_ZLIB),
-          'seed': tfds.features.Scalar(dtype=np.int64),
-      }))
+            'occluded': tfds.features.Tensor(shape=(n, t), dtype=np.bool_,
+                                             encoding=_ZLIB),
+            'seed': tfds.features.Scalar(dtype=np.int64),
+        }))
 
 
 def make_builder(builder_class: type, data_dir: str,

@@ -157,7 +157,7 @@ def evaluate_only(config: ml_collections.ConfigDict, workdir: str, *,
   _, _, params = loading.load_model(workdir, step=step)
   state = types.SimpleNamespace(params=params, step=step)
   tracking = run_status.run_post_training_eval(config, workdir, state,
-                                              after_training)
+                                               after_training)
   if tracking and jax.process_index() == 0:
     final = run_status.read_final(workdir) or {'step': step}
     final = {k: v for k, v in final.items()

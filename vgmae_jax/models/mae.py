@@ -4,12 +4,13 @@
 encoder (`vit.make_encoder` on frame-level patches), the decoder embedding
 of the visible tokens (Dense, encoder width -> decoder width), the learnable
 mask token [dec], the decoder Transformer (the variant's decoder depth,
-heads and MLP width; `vit.decode_variant`) and `encode` (unmasked tokens).
+heads and MLP width; `vit.decode_variant`), `encode` (unmasked tokens) and
+`encode_visible` (check the video, pick the visible tokens, encode them).
 A subclass calls `super().setup()` first and then adds its own decoder
 inputs and heads; the parameter names ('encoder', 'decoder_embed',
 'mask_token', 'decoder') and their initialisation are the models' own.
 """
-from typing import Any
+from typing import Any, Optional
 
 import flax.linen as nn
 import jax
@@ -54,3 +55,29 @@ class MaskedAutoencoder(nn.Module):
     tokens = self.encoder(video, train=train)
     return tokens.reshape(tokens.shape[0], self.config.num_frames,
                           self.tokens_per_frame, -1)
+
+  def encode_visible(self, video: jax.Array, *, train: bool,
+                     mask_ratio: Optional[float] = None,
+                     mask: Optional[Any] = None
+                     ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """The masked encoder pass both models start their `__call__` with.
+
+    Args:
+      video: float32 [B, T, S, S, 3] in [0, 1].
+      train: enables dropout.
+      mask_ratio: overrides config.mask_ratio (random masking uses the
+        'masking' rng stream when some tokens are hidden).
+      mask: optional concrete bool [B, T*L] (True = hidden).
+
+    Returns:
+      (visible [B, K, D] encoder outputs, keep_idx int32 [B, K],
+       mask bool [B, T*L], ids_restore int32 [B, T*L]).
+    """
+    cfg = self.config
+    vit.check_video(video, cfg.num_frames, cfg.image_size)
+    keep_idx, mask, ids_restore = vit.select_tokens(
+        self, video.shape[0], cfg.num_frames * self.tokens_per_frame,
+        mask=mask,
+        mask_ratio=cfg.mask_ratio if mask_ratio is None else mask_ratio)
+    visible = self.encoder(video, keep_idx, train=train)
+    return visible, keep_idx, mask, ids_restore

@@ -83,13 +83,10 @@ class Model(mae.MaskedAutoencoder):
       'target': [B, T*L, p*p*3]}.
     """
     cfg = self.config
-    vit.check_video(video, cfg.num_frames, cfg.image_size)
     b = video.shape[0]
     num_tokens = cfg.num_frames * self.tokens_per_frame
-    keep_idx, mask, ids_restore = vit.select_tokens(
-        self, b, num_tokens, mask=mask,
-        mask_ratio=cfg.mask_ratio if mask_ratio is None else mask_ratio)
-    visible = self.encoder(video, keep_idx, train=train)
+    visible, _, mask, ids_restore = self.encode_visible(
+        video, train=train, mask_ratio=mask_ratio, mask=mask)
     x = self.decoder_embed(visible)                        # [B, K, dec]
     k, dec = x.shape[1:]
     fill = jnp.broadcast_to(self.mask_token, (b, num_tokens - k, dec))

@@ -353,13 +353,8 @@ class Model(mae.MaskedAutoencoder):
       'delta_means': [B, T-1, N, 3]}.
     """
     cfg = self.config
-    vit.check_video(video, cfg.num_frames, cfg.image_size)
-    b = video.shape[0]
-    num_tokens = cfg.num_frames * self.tokens_per_frame
-    keep_idx, mask, _ = vit.select_tokens(
-        self, b, num_tokens, mask=mask,
-        mask_ratio=cfg.mask_ratio if mask_ratio is None else mask_ratio)
-    visible = self.encoder(video, keep_idx, train=train)
+    visible, keep_idx, mask, _ = self.encode_visible(
+        video, train=train, mask_ratio=mask_ratio, mask=mask)
     patch_colors = None
     if cfg.color_init != 'none':
       patch_colors = jnp.take_along_axis(

@@ -118,7 +118,7 @@ def _init_fn(rng, *, model, tx, shapes):
                          jnp.zeros(query_shape, jnp.float32))
   params = flax.core.unfreeze(variables)['params']
   return train_state.TrainState(step=jnp.zeros((), jnp.int32), params=params,
-                          opt_state=tx.init(params), rng=state_rng, tx=tx)
+                                opt_state=tx.init(params), rng=state_rng, tx=tx)
 
 
 def _shapes(config):
@@ -339,7 +339,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
           'means': evaluation['means'], 'per_video': evaluation['rows']})
   if is_main:
     metric_writers.write_json(os.path.join(workdir, 'final_metrics.json'),
-                             final)
+                              final)
   writer.close()
   return state, final
 

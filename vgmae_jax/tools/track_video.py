@@ -292,8 +292,8 @@ def write_overlay(path: str, frames: VideoFrames, tracks: np.ndarray,
     stop = min(start + chunk, num_frames)
     context = max(0, start - trail)
     drawn = draw.draw_tracks(frames[context:stop], tracks[:, context:stop],
-                            occluded[:, context:stop], trail=trail,
-                            colors=colors)[start - context:]
+                             occluded[:, context:stop], trail=trail,
+                             colors=colors)[start - context:]
     if (pad_h, pad_w) != (height, width):
       drawn = np.pad(drawn, ((0, 0), (0, pad_h - height),
                              (0, pad_w - width), (0, 0)), mode='edge')

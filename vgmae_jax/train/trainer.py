@@ -330,7 +330,7 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
   ckpt.close()
   if is_main:
     metric_writers.write_json(os.path.join(workdir, 'final_metrics.json'),
-                             final)
+                              final)
   try:
     tracking, tracking_error = run_status.run_post_training_eval(
         config, workdir, state, after_training), None
@@ -343,9 +343,9 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
       final.update({k if '/' in k else f'track/{k}': v
                     for k, v in dict(tracking).items()})
       metric_writers.write_json(os.path.join(workdir, 'final_metrics.json'),
-                               final)
+                                final)
     plots.plot_training_curves(metric_writers.read_jsonl(writer.jsonl_path),
-                             os.path.join(workdir, 'training_curve.png'))
+                               os.path.join(workdir, 'training_curve.png'))
     try:
       save_reconstruction_png(
           model, jax.device_get(state.params), eval_clips,

@@ -64,7 +64,7 @@ def video_grid(rows: Sequence[Sequence[ArrayLike]], *, gap: int = 2,
     raise ValueError(f'rows: all videos need the same length, got {lengths}')
   return np.stack([
       draw.image_grid([[v[t] for v in row] for row in rows], gap=gap,
-                           background=background)
+                      background=background)
       for t in range(lengths.pop())])
 
 
@@ -243,7 +243,7 @@ def draw_gaussian_ellipses(frame: ArrayLike, means2d: ArrayLike,
     ext = n_sigma * np.sqrt(np.maximum(np.diag(c), 0.0)) + half + 1.0
     mx, my = means[i]
     box = draw.pixel_box(canvas, mx - ext[0], mx + ext[0],
-                              my - ext[1], my + ext[1])
+                         my - ext[1], my + ext[1])
     if box is None:
       continue
     try:
@@ -316,12 +316,12 @@ def gaussian_trajectories(frame: ArrayLike, centres: ArrayLike, *,
     for i in range(n):
       if vis[s, i] and vis[s + 1, i] and alpha[i] > 0:
         draw.paint_segment(canvas, c[s, i], c[s + 1, i], cols[i],
-                                f * alpha[i], line_width, antialias)
+                           f * alpha[i], line_width, antialias)
   if radius > 0:
     for i in range(n):
       if vis[-1, i] and alpha[i] > 0:
         draw.paint_disc(canvas, c[-1, i, 0], c[-1, i, 1], radius,
-                             cols[i], alpha[i], antialias=antialias)
+                        cols[i], alpha[i], antialias=antialias)
   return media_io.to_uint8(canvas)
 
 
