@@ -8,16 +8,16 @@ Config argument (big_vision style, all optional):
 
 Examples:
   # CPU: frozen readout on a tiny pretraining run (synthetic tracks):
-  python -m vgmae_jax.readout_train --config=configs/readout.py:tiny \
+  python -m vgmae_jax.readout.train --config=configs/readout.py:tiny \
       --config.init_from=/tmp/tiny --workdir=/tmp/tiny_readout
   # GPU: the paper's finetune setting on Kubric MOVi-E (one A100, 50k steps):
-  python -m vgmae_jax.readout_train \
+  python -m vgmae_jax.readout.train \
       --config=configs/readout.py:base,mode=finetune,dataset=kubric \
       --config.init_from=/ckpt/vgmae_base \
       --config.data.kubric_data_dir=/data/tfds \
       --config.lr=1e-4 --workdir=/runs/base_finetune
   # The paper's learning-rate sweep {5e-5, 1e-4, 3e-4}, best by held-out AJ:
-  python -m vgmae_jax.readout_train --config=configs/readout.py:base --sweep \
+  python -m vgmae_jax.readout.train --config=configs/readout.py:base --sweep \
       --config.init_from=/ckpt/vgmae_base --workdir=/runs/base_frozen_sweep
 
 `model` is a copy of the pretraining config's `model` of the same variant
@@ -130,6 +130,8 @@ def get_config(arg=None):
   evaluation.synthetic_num_points = 256
   evaluation.synthetic_camera_pan = False
   evaluation.synthetic_texture_scale = 1.0
+  evaluation.photo_split = 'validation'  # 'photos': 'validation' | 'test'
+  common.add_photo_fields(evaluation, split_sizes=False, resolution=256)
   evaluation.davis_path = ''           # tapvid_davis.pkl
   evaluation.kinetics_path = ''        # dir of TAP-Vid-Kinetics *_of_*.pkl
   evaluation.kubric_data_dir = ''      # tfds data_dir with movi_e/256x256
@@ -152,12 +154,14 @@ def get_config(arg=None):
     config.checkpoint_every = 200
     evaluation.num_videos = 8
     evaluation.synthetic_resolution = 64
-    data.photo_resolution = 64         # as configs/pretrain.py:tiny
+    data.photo_resolution = evaluation.photo_resolution = 64  # as pretrain.py:tiny
   if arg.runlocal:
     config.total_steps = 4
     config.log_every = 2
     evaluation.num_videos = 1
     evaluation.synthetic_num_frames = 12
     evaluation.synthetic_num_points = 32
+    evaluation.photo_num_frames = 12
+    evaluation.photo_num_points = 32
   config.lock()
   return config

@@ -19,13 +19,12 @@ import os
 from typing import Any
 
 from configs import common
-
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from vgmae_jax import config_files
 
 
 def shipped_checkpoint() -> str:
   """Absolute path of the shipped checkpoint, or '' if it is absent."""
-  path = os.path.join(REPO_ROOT, common.SHIPPED_CHECKPOINT)
+  path = os.path.join(config_files.REPO_ROOT, common.SHIPPED_CHECKPOINT)
   return path if os.path.isfile(path) else ''
 
 
@@ -85,9 +84,8 @@ def held_out_video(config: Any, index: int = 0, *, num_frames: int = 24,
                num_points=int(num_points))
   if data['dataset'] == 'photos':
     from vgmae_jax.data import photo_sets  # pylint: disable=g-import-not-at-top
-    kwargs = {**photo_sets.generator_kwargs(data), **sizes}
-    return next(photo_sets.photo_eval_videos(1, split='validation',
-                                             first_video=index, **kwargs))
+    return next(photo_sets.photo_eval_videos(
+        data, 'validation', num_videos=1, first_video=index, **sizes))
   from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
   pan, scale = False, 1.0
   if data['dataset'] == 'synthetic':
@@ -96,3 +94,4 @@ def held_out_video(config: Any, index: int = 0, *, num_frames: int = 24,
   return synthetic.generate_video(
       synthetic.split_seed('eval', index), camera_pan=pan,
       texture_scale=scale, **sizes)
+

@@ -1,0 +1,453 @@
+r"""Zero-shot tracking of points in a user's video file.
+
+  python -m vgmae_jax.track_video --video=in.mp4 --grid=10 --out=/tmp/tracks
+  python -m vgmae_jax.track_video --checkpoint=/tmp/tiny --video=in.mp4 \
+      --grid=10 --out=/tmp/tracks
+  python -m vgmae_jax.track_video --checkpoint=weights.npz \
+      --pretrain_config=configs/pretrain.py:tiny --video=in.mp4 \
+      --points=points.csv --out=/tmp/tracks
+
+Bad input (a missing, corrupt or non-video file, queries outside the video,
+an empty points file) is one line naming the flag, before the model loads;
+`--clip_queries` clips outside queries with a warning instead.
+
+Without --checkpoint the shipped checkpoint (`configs.common.
+SHIPPED_CHECKPOINT`) is used. Queries: `--grid=N` puts N x N points on cell centres of frame `--grid_frame`;
+`--points=file.csv` has a header naming the columns `t,x,y` (any order;
+t a frame index, x, y raster pixels of the input video, pixel centres at
++0.5).
+
+Writes to `--out`:
+  tracks.npz   TAP-Vid layout: 'query_points' [Q, 3] (t, y, x) pixels,
+               'tracks' [Q, T, 2] (x, y) pixels, 'occluded' [Q, T] bool,
+               'points' [Q, T, 2] = tracks / (W, H) in [0, 1] (the TAP-Vid
+               pickle layout), 'video_size' (H, W), 'fps'.
+  tracks.csv   query, frame, x, y, occluded (one row per query and frame).
+  overlay.mp4 (or .gif)  tracks drawn on the input frames.
+
+Streaming: frames are decoded lazily by ffmpeg (imageio-ffmpeg), resized to
+the model's input size as they are read, and only one window of frames is
+held (plus the Gaussians of earlier windows when some query lies on a later
+frame, see `tracking.windows`); the overlay pass decodes the video again and
+encodes it chunk by chunk. Query counts are padded to powers of two, so a
+new number of points does not recompile. Non-square videos are squeezed to
+the model's square input; tracks are mapped back exactly by (W / S, H / S).
+Before tracking it prints what the model was trained on and at what
+resolution (`checkpoint_info.describe_training`, from the checkpoint's
+config or `.json`), and on videos of more than a few windows it prints
+progress (windows done, frames covered, elapsed time).
+This path imports no TensorFlow.
+"""
+import collections
+import csv
+import os
+import sys
+import time
+from typing import Any, Callable
+import warnings
+
+from absl import flags
+from absl import logging
+import numpy as np
+
+from vgmae_jax import cli
+from vgmae_jax.evals import checkpoint_info
+from vgmae_jax.evals import loading
+from vgmae_jax.evals import protocols
+from vgmae_jax.models import vgmae
+from vgmae_jax.tracking import windows
+from vgmae_jax.tracking import zero_shot
+from vgmae_jax.viz import draw
+
+_CHECKPOINT = flags.DEFINE_string('checkpoint', '', 'Checkpoint dir, '
+                                  'workdir or params .npz (default: the '
+                                  'shipped checkpoint).')
+_PRETRAIN_CONFIG = flags.DEFINE_string(
+    'pretrain_config', '', "Model config for .npz, e.g. "
+    "'configs/pretrain.py:tiny'.")
+_VIDEO = flags.DEFINE_string('video', None, 'Input video file (mp4, ...).')
+_GRID = flags.DEFINE_integer('grid', 10, 'N x N query grid (if no --points).')
+_GRID_FRAME = flags.DEFINE_integer('grid_frame', 0, 'Frame of the grid.')
+_POINTS = flags.DEFINE_string('points', '', 'CSV of queries with columns '
+                              't,x,y (pixels).')
+_OUT = flags.DEFINE_string('out', None, 'Output directory.')
+_MAX_FRAMES = flags.DEFINE_integer('max_frames', -1, 'Track only the first '
+                                   'frames (-1 = all).')
+_OVERLAY = flags.DEFINE_enum('overlay', 'mp4', ['mp4', 'gif', 'none'],
+                             'Overlay video format.')
+_TOP_K = flags.DEFINE_integer('top_k', zero_shot.TOP_K, 'Anchors per query.')
+_TAU_VIS = flags.DEFINE_float('tau_vis', zero_shot.TAU_VIS,
+                              'Visibility threshold.')
+_BETA = flags.DEFINE_float('beta', zero_shot.BETA, 'Anchor blend.')
+_CLIP_QUERIES = flags.DEFINE_bool(
+    'clip_queries', False, 'Clip query points outside the video into it '
+    '(with a warning) instead of stopping with an error.')
+_FLOW_SOURCE = flags.DEFINE_enum('flow_source', 'render',
+                                 ['render', 'weights'], 'Flow evaluation.')
+
+
+class VideoFrames:
+  """Lazily decoded frames of a video file, resized by ffmpeg.
+
+  Behaves like a read-only uint8 array [T, height, width, 3] for `.shape`
+  and contiguous slices `frames[a:b]`. Frames are decoded sequentially; a
+  slice starting before the decoder position restarts the decoder (the
+  last `keep` frames are buffered, so overlapping windows do not).
+  """
+
+  def __init__(self, path: str, height: int | None = None,
+               width: int | None = None, max_frames: int = -1,
+               keep: int = 32):
+    import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
+    if not os.path.isfile(path):
+      raise FileNotFoundError(f'video file not found: {path!r}')
+    self._ffmpeg = imageio_ffmpeg
+    self.path = path
+    reader = imageio_ffmpeg.read_frames(path)
+    meta = next(reader)
+    reader.close()
+    self.source_width, self.source_height = meta['source_size']
+    self.fps = float(meta.get('fps') or 25.0)
+    count, _ = imageio_ffmpeg.count_frames_and_secs(path)
+    if max_frames >= 0:
+      count = min(count, max_frames)
+    if count < 1:
+      raise ValueError(f'video {path!r} has no frames')
+    self.height = int(height or self.source_height)
+    self.width = int(width or self.source_width)
+    self.shape = (int(count), self.height, self.width, 3)
+    self._keep = keep
+    self._buffer = collections.OrderedDict()
+    self._reader = None
+    self._position = 0
+
+  def __len__(self) -> int:
+    return self.shape[0]
+
+  def _restart(self):
+    if self._reader is not None:
+      self._reader.close()
+    params = None
+    if (self.height, self.width) != (self.source_height, self.source_width):
+      params = ['-vf', f'scale={self.width}:{self.height}:flags=area']
+    self._reader = self._ffmpeg.read_frames(self.path, output_params=params)
+    next(self._reader)  # meta
+    self._position = 0
+
+  def _frame(self, index: int) -> np.ndarray:
+    if index in self._buffer:
+      return self._buffer[index]
+    if self._reader is None or index < self._position:
+      self._restart()
+    while True:
+      raw = next(self._reader)
+      frame = np.frombuffer(raw, np.uint8).reshape(self.height, self.width, 3)
+      self._buffer[self._position] = frame
+      while len(self._buffer) > self._keep:
+        self._buffer.popitem(last=False)
+      self._position += 1
+      if self._position - 1 == index:
+        return frame
+
+  def __getitem__(self, item) -> np.ndarray:
+    if not isinstance(item, slice) or item.step not in (None, 1):
+      raise ValueError('VideoFrames supports contiguous slices only')
+    start, stop, _ = item.indices(len(self))
+    return np.stack([self._frame(i) for i in range(start, stop)], axis=0)
+
+  def close(self):
+    if self._reader is not None:
+      self._reader.close()
+      self._reader = None
+
+
+def grid_queries(num: int, height: int, width: int,
+                 frame: int = 0) -> np.ndarray:
+  """num x num queries (t, y, x) on cell centres of an H x W frame."""
+  if num < 1:
+    raise ValueError(f'grid must be >= 1, got {num}')
+  xs = (np.arange(num) + 0.5) * width / num
+  ys = (np.arange(num) + 0.5) * height / num
+  yy, xx = np.meshgrid(ys, xs, indexing='ij')
+  return np.stack([np.full(xx.size, frame), yy.ravel(), xx.ravel()],
+                  -1).astype(np.float32)
+
+
+def probe_video(path: str, max_frames: int = -1,
+                flag: str = 'video') -> tuple[int, int, int]:
+  """(num_frames, height, width) of a video file, or a one-line UsageError.
+
+  Runs before anything else in the CLI (no model, no JAX backend), so a
+  missing, corrupt or non-video file costs nothing and prints no ffmpeg
+  output.
+  """
+  import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
+  cli.require_file(flag, path, 'video file')
+  try:
+    reader = imageio_ffmpeg.read_frames(path)
+    meta = next(reader)
+    reader.close()
+    width, height = meta['source_size']
+    count, _ = imageio_ffmpeg.count_frames_and_secs(path)
+  except (RuntimeError, OSError, StopIteration, KeyError, ValueError,
+          TypeError):
+    raise cli.UsageError(
+        f'--{flag}: {path!r} is not a video ffmpeg can decode') from None
+  if max_frames >= 0:
+    count = min(count, max_frames)
+  if count < 1:
+    raise cli.UsageError(f'--{flag}: {path!r} has no frames')
+  return int(count), int(height), int(width)
+
+
+def check_queries(query_points: np.ndarray, num_frames: int, height: int,
+                  width: int, *, clip: bool = False,
+                  name: str = 'query_points') -> np.ndarray:
+  """Queries [Q, 3] (t, y, x) that lie in the video, or a ValueError.
+
+  Inside means round(t) in [0, num_frames - 1], x in [0, width] and y in
+  [0, height] (raster pixels of the input video, pixel edges included).
+
+  Args:
+    query_points: [Q, 3] (t, y, x); Q must be >= 1.
+    num_frames, height, width: the video's size.
+    clip: clip outside queries into the video (with a warning) instead.
+    name: the argument (or flag) named in errors.
+
+  Returns:
+    float32 [Q, 3], clipped if `clip`.
+  """
+  query_points = np.asarray(query_points, np.float32).reshape(-1, 3)
+  if not len(query_points):
+    raise ValueError(f'{name}: no query points (expected [Q, 3] (t, y, x) '
+                     'with Q >= 1)')
+  low = np.asarray([0, 0, 0], np.float32)
+  high = np.asarray([num_frames - 1, height, width], np.float32)
+  t = np.round(query_points[:, 0])
+  bad = ((t < 0) | (t > num_frames - 1)
+         | np.any(query_points[:, 1:] < 0, -1)
+         | (query_points[:, 1] > height) | (query_points[:, 2] > width)
+         | ~np.all(np.isfinite(query_points), -1))
+  if bad.any():
+    first = int(np.flatnonzero(bad)[0])
+    q = query_points[first]
+    what = (f'{int(bad.sum())} of {len(query_points)} queries lie outside '
+            f'the {width}x{height} video with {num_frames} frames (first: '
+            f'#{first} t={q[0]:g}, x={q[2]:g}, y={q[1]:g}; valid: t in '
+            f'[0, {num_frames - 1}], x in [0, {width}], y in [0, {height}])')
+    if not clip:
+      raise ValueError(f'{name}: {what}; pass --clip_queries (clip=True) to '
+                       'clip them into the video')
+    logging.warning('%s: %s; clipped into the video (--clip_queries).',
+                    name, what)
+    query_points = np.clip(np.nan_to_num(query_points), low, high)
+  return query_points
+
+
+def read_points_csv(path: str) -> np.ndarray:
+  """Queries [Q, 3] (t, y, x) from a CSV with a 't,x,y' header."""
+  with open(path, newline='') as f:
+    reader = csv.DictReader(f)
+    fields = [c.strip().lower() for c in reader.fieldnames or []]
+    if not {'t', 'x', 'y'} <= set(fields):
+      raise ValueError(f'points CSV {path!r} needs a header with columns '
+                       f't, x, y; got {reader.fieldnames}')
+    rows = [{k.strip().lower(): v for k, v in row.items()} for row in reader]
+  return np.asarray([[float(r['t']), float(r['y']), float(r['x'])]
+                     for r in rows], np.float32).reshape(-1, 3)
+
+
+def write_tracks(out: str, query_points: np.ndarray, tracks: np.ndarray,
+                 occluded: np.ndarray, height: int, width: int,
+                 fps: float) -> None:
+  """Writes tracks.npz (TAP-Vid layout) and tracks.csv."""
+  os.makedirs(out, exist_ok=True)
+  scale = np.asarray([width, height], np.float32)
+  np.savez(os.path.join(out, 'tracks.npz'), query_points=query_points,
+           tracks=tracks, occluded=occluded, points=tracks / scale,
+           video_size=np.asarray([height, width]), fps=np.asarray(fps))
+  with open(os.path.join(out, 'tracks.csv'), 'w', newline='') as f:
+    writer = csv.writer(f)
+    writer.writerow(['query', 'frame', 'x', 'y', 'occluded'])
+    for q in range(tracks.shape[0]):
+      for t in range(tracks.shape[1]):
+        writer.writerow([q, t, f'{tracks[q, t, 0]:.3f}',
+                         f'{tracks[q, t, 1]:.3f}', int(occluded[q, t])])
+
+
+def write_overlay(path: str, frames: VideoFrames, tracks: np.ndarray,
+                  occluded: np.ndarray, *, chunk: int = 32,
+                  trail: int = 8) -> None:
+  """Streams the overlay: decode, draw, encode `chunk` frames at a time."""
+  height, width = frames.shape[1:3]
+  pad_h, pad_w = height + height % 2, width + width % 2
+  writer = frames._ffmpeg.write_frames(  # pylint: disable=protected-access
+      path, (pad_w, pad_h), fps=frames.fps, macro_block_size=1,
+      codec='gif' if path.endswith('.gif') else None,
+      pix_fmt_out='rgb8' if path.endswith('.gif') else 'yuv420p')
+  writer.send(None)
+  colors = draw.track_colors(tracks.shape[0])
+  num_frames = frames.shape[0]
+  for start in range(0, num_frames, chunk):
+    stop = min(start + chunk, num_frames)
+    context = max(0, start - trail)
+    drawn = draw.draw_tracks(frames[context:stop], tracks[:, context:stop],
+                             occluded[:, context:stop], trail=trail,
+                             colors=colors)[start - context:]
+    if (pad_h, pad_w) != (height, width):
+      drawn = np.pad(drawn, ((0, 0), (0, pad_h - height),
+                             (0, pad_w - width), (0, 0)), mode='edge')
+    for frame in drawn:
+      writer.send(np.ascontiguousarray(frame))
+  writer.close()
+
+
+def with_progress(predictor: Any, num_frames: int, window: int, *,
+                  min_windows: int = 5, every: int = 0,
+                  write: Callable[[str], None] | None = None) -> Any:
+  """Wraps a Gaussian predictor so that it reports tracking progress.
+
+  Args:
+    predictor: window [k, S, S, 3] -> Gaussians (`make_gaussian_predictor`).
+    num_frames: T, the video length.
+    window: k, the model's window.
+    min_windows: report only when the video needs at least this many
+      windows (short videos stay quiet).
+    every: report every this many windows (0 = about every 10 %).
+    write: sink for the lines (default: stderr).
+
+  Returns:
+    The predictor (unchanged when the video is short).
+  """
+  total = len(windows.window_starts(int(num_frames), int(window)))
+  if total < min_windows:
+    return predictor
+  every = every or max(1, -(-total // 10))  # ceil: <= 10 lines + the last
+  write = write or (lambda line: print(line, file=sys.stderr, flush=True))
+  state = {'calls': 0, 'start': time.time()}
+
+  def predict(clip):
+    out = predictor(clip)
+    state['calls'] += 1
+    calls = state['calls']
+    if calls % every == 0 or calls == total:
+      write(f'tracking: window {min(calls, total)}/{total} '
+            f'({num_frames} frames, {time.time() - state["start"]:.0f} s)')
+    return out
+
+  return predict
+
+
+def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
+               model_config: Any, out: str, *, grid: int = 10,
+               grid_frame: int = 0, max_frames: int = -1,
+               overlay: str = 'mp4', clip_queries: bool = False,
+               **tracker_kwargs) -> dict[str, Any]:
+  """Tracks queries (or a grid) through a video file and writes the outputs.
+
+  Args:
+    video: path of the input video.
+    query_points: [Q, 3] (t, y, x) pixels of the input video, or None for a
+      `grid` x `grid` grid on frame `grid_frame`.
+    predictor: `protocols.make_gaussian_predictor(...)` output.
+    model_config: the model's `config.model`.
+    out: output directory.
+    grid, grid_frame: grid queries when `query_points` is None.
+    max_frames: track only the first frames (-1 = all).
+    overlay: 'mp4', 'gif' or 'none'.
+    clip_queries: clip queries outside the video (with a warning) instead
+      of raising ValueError (`check_queries`).
+    **tracker_kwargs: top_k, tau_vis, beta, flow_source.
+
+  Returns:
+    {'tracks': [Q, T, 2], 'occluded': [Q, T], 'query_points': [Q, 3]}.
+  """
+  camera = vgmae.make_camera(model_config)
+  frames = VideoFrames(video, camera.height, camera.width, max_frames)
+  height, width = frames.source_height, frames.source_width
+  if query_points is None:
+    query_points = grid_queries(grid, height, width, grid_frame)
+  query_points = check_queries(query_points, len(frames), height, width,
+                               clip=clip_queries)
+  to_model = np.asarray([1.0, camera.height / height, camera.width / width],
+                        np.float32)
+  predictor = with_progress(predictor, frames.shape[0],
+                            int(model_config.num_frames))
+  tracks, occluded = windows.track_long_video(
+      frames, query_points * to_model, predictor, camera,
+      window=int(model_config.num_frames), **tracker_kwargs)
+  tracks = tracks * np.asarray([width / camera.width,
+                                height / camera.height], np.float32)
+  write_tracks(out, query_points, tracks, occluded, height, width, frames.fps)
+  frames.close()
+  if overlay != 'none':
+    full = VideoFrames(video, max_frames=max_frames)
+    write_overlay(os.path.join(out, f'overlay.{overlay}'), full, tracks,
+                  occluded)
+    full.close()
+  return {'tracks': tracks, 'occluded': occluded,
+          'query_points': query_points}
+
+
+def main(argv):
+  del argv  # cli.run rejects extra arguments
+  # ffmpeg runs as a subprocess (fork + exec at once), which JAX's at-fork
+  # warning cannot tell from a bare fork.
+  warnings.filterwarnings('ignore', message=r'os\.fork\(\) was called',
+                          category=RuntimeWarning)
+  # Every input is checked before the model is loaded (or JAX started).
+  checkpoint = _CHECKPOINT.value or checkpoint_info.shipped_checkpoint()
+  if not checkpoint:
+    raise cli.UsageError('--checkpoint: empty and the shipped checkpoint is '
+                         'not in this install; pass --checkpoint=...')
+  cli.require_path('checkpoint', checkpoint,
+                   'checkpoint (workdir, checkpoint dir or .npz)')
+  if _PRETRAIN_CONFIG.value:
+    cli.require_file('pretrain_config', _PRETRAIN_CONFIG.value.split(':')[0],
+                     'config file')
+  num_frames, height, width = probe_video(_VIDEO.value, _MAX_FRAMES.value)
+  if _POINTS.value:
+    cli.require_file('points', _POINTS.value, 'CSV file')
+    queries, flag = read_points_csv(_POINTS.value), 'points'
+    if not len(queries):
+      raise cli.UsageError(f'--points: {_POINTS.value!r} has a header but '
+                           'no query rows (expected lines t,x,y)')
+  else:
+    queries, flag = None, 'grid_frame'
+    if _GRID.value < 1:
+      raise cli.UsageError(f'--grid: expected >= 1, got {_GRID.value}')
+  try:
+    queries = check_queries(
+        grid_queries(_GRID.value, height, width, _GRID_FRAME.value)
+        if queries is None else queries, num_frames, height, width,
+        clip=_CLIP_QUERIES.value, name=f'--{flag}')
+  except ValueError as e:
+    raise cli.UsageError(str(e)) from None
+  pretrain, model, params = loading.load_model(
+      checkpoint, pretrain_config=_PRETRAIN_CONFIG.value)
+  print(f'model {checkpoint}: {pretrain.model_name}, trained on '
+        f'{checkpoint_info.describe_training(pretrain)}', file=sys.stderr,
+        flush=True)
+  predictor = protocols.make_gaussian_predictor(model, params)
+  result = track_file(
+      _VIDEO.value, queries, predictor, pretrain.model, _OUT.value,
+      max_frames=_MAX_FRAMES.value, overlay=_OVERLAY.value,
+      clip_queries=_CLIP_QUERIES.value, top_k=_TOP_K.value,
+      tau_vis=_TAU_VIS.value, beta=_BETA.value,
+      flow_source=_FLOW_SOURCE.value)
+  print(f"tracked {result['tracks'].shape[0]} points over "
+        f"{result['tracks'].shape[1]} frames; outputs in "
+        f'{os.path.abspath(_OUT.value)}: tracks.npz, tracks.csv'
+        + ('' if _OVERLAY.value == 'none' else f', overlay.{_OVERLAY.value}'),
+        flush=True)
+
+
+def run() -> None:
+  """`python -m vgmae_jax.track_video`: requires --video / --out, runs
+  `main`."""
+  flags.mark_flags_as_required(['video', 'out'])
+  cli.run(main)
+
+
+if __name__ == '__main__':
+  run()
