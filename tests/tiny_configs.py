@@ -1,6 +1,12 @@
-"""The smallest real pretraining config, shared by the trainer tests."""
+"""The smallest real pretraining configs, shared by the trainer tests."""
 
 from configs import pretrain
+
+# Per-compile XLA options that roughly halve a CPU compile of a train step
+# (LLVM at -O0); the program computes the same function. For tests whose
+# time is compile-bound: `jit_fn.lower(...).compile(FAST_CPU_COMPILE)`.
+FAST_CPU_COMPILE = {'xla_backend_optimization_level': 0,
+                    'xla_llvm_disable_expensive_passes': True}
 
 
 def tiny_config(**overrides):
@@ -22,4 +28,12 @@ def tiny_config(**overrides):
     config.track_eval.pretrained_checkpoint = ''
     for key, value in overrides.items():
       config[key] = value
+  return config
+
+
+def micro_config(**overrides):
+  """`tiny_config` with the 'micro' widths (one 32-wide block per side)."""
+  config = tiny_config(**overrides)
+  with config.unlocked():
+    config.model.variant = 'micro'
   return config

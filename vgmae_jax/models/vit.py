@@ -1,7 +1,8 @@
 """ViT blocks shared by Video-GMAE, the pixel-MAE baseline and the readout.
 
 Contents:
-  * `decode_variant(name)`: the one size table (tiny / base / large).
+  * `decode_variant(name)`: the one size table (tiny / base / large, plus
+    'micro', a one-block size for compile-bound CPU tests).
   * Fixed sin-cos embeddings (`sincos_2d`, `sincos_1d`) and `TimeEmbedding`
     (learnable or fixed sin-cos, frame 0 always exactly zero).
   * `random_masking`: the MAE shuffle, uniform over all T x L tokens.
@@ -28,7 +29,11 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 # The size table (and the only one). mlp_dim = 4 * width everywhere.
+# 'micro' is for tests only (one block each side: a CPU compile ~2x cheaper
+# than 'tiny'); no config variant selects it, set model.variant directly.
 _VARIANTS = {
+    'micro': dict(width=32, depth=1, num_heads=2,
+                  decoder_width=32, decoder_depth=1, decoder_num_heads=2),
     'tiny': dict(width=128, depth=4, num_heads=4,
                  decoder_width=128, decoder_depth=3, decoder_num_heads=4),
     'base': dict(width=768, depth=12, num_heads=12,
@@ -41,7 +46,7 @@ LN_EPS = 1e-6
 
 
 def decode_variant(name: str) -> dict[str, int]:
-  """Returns the sizes of variant `name` ('tiny' | 'base' | 'large').
+  """Returns the sizes of variant `name` ('micro' | 'tiny' | 'base' | 'large').
 
   Returns:
     dict with `width`, `depth`, `num_heads`, `mlp_dim` (encoder) and
