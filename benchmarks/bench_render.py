@@ -48,20 +48,48 @@ from vgmae_jax.render import tiles
 # pylint: enable=g-import-not-at-top,wrong-import-position
 
 
+def draw(rng, field, shape):
+  """One field of a random scene (the distributions of the module doc)."""
+  if field == 'means':
+    return 5.0 * np.tanh(rng.normal(size=shape))
+  if field == 'scales':
+    return rng.uniform(0.05, 1.0, shape)
+  if field == 'quats':
+    return rng.normal(size=shape)
+  if field == 'opacities':
+    return rng.uniform(0.1, 1.0, shape)
+  return rng.uniform(0.0, 1.0, shape)  # features / colours
+
+
 def make_clip(frames, n, channels, seed):
   """Per-frame tuples (means, scales, quats, opacities, features, bg)."""
   rng = np.random.default_rng(seed)
   clip = []
   for _ in range(frames):
-    means = 5.0 * np.tanh(rng.normal(size=(n, 3)))
-    scales = rng.uniform(0.05, 1.0, (n, 3))
-    quats = rng.normal(size=(n, 4))
-    opacities = rng.uniform(0.1, 1.0, n)
-    features = rng.uniform(0.0, 1.0, (n, channels))
+    means = draw(rng, 'means', (n, 3))
+    scales = draw(rng, 'scales', (n, 3))
+    quats = draw(rng, 'quats', (n, 4))
+    opacities = draw(rng, 'opacities', n)
+    features = draw(rng, 'features', (n, channels))
     background = np.ones(channels)
     clip.append(tuple(jnp.asarray(a, jnp.float32) for a in (
         means, scales, quats, opacities, features, background)))
   return clip
+
+
+def make_video_gaussians(batch, frames, n, seed):
+  """Random Gaussians in the model's layout (`vgmae.render_video`).
+
+  Returns float32 numpy {'means' [B, T, N, 3], 'scales' [B, N, 3],
+  'quats' [B, N, 4], 'opacities' [B, N], 'colors' [B, T, N, 3]}: per-clip
+  shapes, per-frame positions and colours, drawn as in `make_clip`.
+  """
+  rng = np.random.default_rng(seed)
+  shapes = {'means': (batch, frames, n, 3), 'scales': (batch, n, 3),
+            'quats': (batch, n, 4), 'opacities': (batch, n),
+            'colors': (batch, frames, n, 3)}
+  return {k: draw(rng, k, shape).astype(np.float32)
+          for k, shape in shapes.items()}
 
 
 def make_fns(method, camera, opts):

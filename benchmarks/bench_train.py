@@ -46,6 +46,14 @@ from vgmae_jax import train
 from vgmae_jax.models import vgmae
 
 
+# Per-compile XLA options that roughly halve a CPU compile of a train step
+# (LLVM at -O0; the program computes the same function, more slowly). For
+# tests and tiny checks whose time is compile-bound:
+# `jitted.lower(...).compile(FAST_CPU_COMPILE)`. Never for timings on GPU.
+FAST_CPU_COMPILE = {'xla_backend_optimization_level': 0,
+                    'xla_llvm_disable_expensive_passes': True}
+
+
 def _stub_render_video(gaussians, camera, background, **unused):
   """Trivial stand-in: each frame = opacity-weighted mean colour, flat."""
   del unused

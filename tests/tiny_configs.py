@@ -1,12 +1,7 @@
 """The smallest real pretraining configs, shared by the trainer tests."""
 
+from benchmarks.bench_train import FAST_CPU_COMPILE  # noqa: F401  (re-export)
 from configs import pretrain
-
-# Per-compile XLA options that roughly halve a CPU compile of a train step
-# (LLVM at -O0); the program computes the same function. For tests whose
-# time is compile-bound: `jit_fn.lower(...).compile(FAST_CPU_COMPILE)`.
-FAST_CPU_COMPILE = {'xla_backend_optimization_level': 0,
-                    'xla_llvm_disable_expensive_passes': True}
 
 
 def tiny_config(**overrides):
