@@ -93,6 +93,7 @@ def get_config(arg=None):
   data.random_flip = False
   data.frame_stride = 1                # clip = every frame_stride-th frame
   data.eval_video_glob = ''            # 'video_files' held-out clips ('' = video_glob)
+  data.num_workers = 0                 # 'video_files' decode threads (0 = min(16, cores); 1 = serial)
   common.add_photo_fields(data)        # 'photos': data.photo_* (photo_sets)
   config.data = data
 

@@ -124,3 +124,28 @@ def test_video_files_pipeline_full_batches_and_exact_resume(video_dir):
   # start in it (levels 10 t, every second frame).
   levels = np.diff(_level(clips[0] * 255))
   np.testing.assert_allclose(levels, 20, atol=3)
+
+
+def test_parallel_decode_equals_serial(video_dir):
+  """3 decode threads give the batches of the serial path, bit for bit,
+  including the fallback draws for the corrupt and the too-short file."""
+  batches = {}
+  for workers in (1, 3):
+    config = _config(video_dir)
+    config.batch_size = 8        # 4 clips per host for the 3 threads
+    config.data.num_workers = workers
+    assert input_pipeline.decode_workers(config) == workers
+    stream = input_pipeline.create_pretrain_iterator(
+        config, seed=3, process_index=1, process_count=2, prefetch=0)
+    batches[workers] = [next(stream)['video'] for _ in range(3)]
+  for serial, parallel in zip(batches[1], batches[3]):
+    np.testing.assert_array_equal(serial, parallel)
+  # Different clips within a batch (a mix-up of positions would repeat one).
+  assert not np.array_equal(batches[1][0][0], batches[1][0][1])
+  config = _config(video_dir)
+  config.data.num_workers = 0
+  assert input_pipeline.decode_workers(config) == min(16, os.cpu_count())
+  config.data.num_workers = -1
+  with pytest.raises(ValueError, match='num_workers must be >= 0'):
+    input_pipeline.create_pretrain_iterator(config, seed=0, process_index=0,
+                                            process_count=1)

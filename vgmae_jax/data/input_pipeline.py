@@ -249,6 +249,18 @@ def _video_files(config, split: str) -> list[str]:
   return video_files.list_video_files(spec)
 
 
+def decode_workers(config) -> int:
+  """Threads decoding the clips of one batch ('video_files').
+
+  config.data.num_workers: 0 (or absent) = min(16, os.cpu_count()), 1 = in
+  the calling thread (serial), k > 1 = a pool of k threads.
+  """
+  workers = int(config.data.get('num_workers', 0))
+  if workers < 0:
+    raise ValueError(f'config.data.num_workers must be >= 0, got {workers}')
+  return workers or min(16, os.cpu_count() or 1)
+
+
 def _video_files_batch_fn(config, *, split, seed, process_index,
                           process_count):
   files = _video_files(config, split)
@@ -278,12 +290,17 @@ def _video_files_batch_fn(config, *, split, seed, process_index,
     raise RuntimeError(f'{_MAX_FALLBACKS + 1} unreadable videos in a row for '
                        f'position {position}; {len(bad)} of {num} files bad')
 
-  workers = min(16, os.cpu_count() or 1)
-  pool = concurrent.futures.ThreadPoolExecutor(workers)
+  workers = decode_workers(config)
+  # Each clip is a pure function of its position, so the threads change the
+  # speed only: the batches equal the serial ones (tests/test_data_video_files).
+  # FFmpeg decodes in its own process; the resize is numpy (GIL released).
+  pool = (concurrent.futures.ThreadPoolExecutor(workers) if workers > 1
+          else None)
+  mapper = pool.map if pool is not None else map
 
   def batch_fn(step):
     first = step * config.batch_size + process_index * b_local
-    clips = list(pool.map(clip, range(first, first + b_local)))
+    clips = list(mapper(clip, range(first, first + b_local)))
     return {'video': transforms.to_float(np.stack(clips))}
 
   return batch_fn

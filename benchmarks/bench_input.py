@@ -1,0 +1,257 @@
+r"""Input-pipeline benchmark: the 'video_files' reader (the Kinetics path).
+
+  python -m benchmarks.bench_input                        # 6 mp4s, 64 x 320x240
+  python -m benchmarks.bench_input --workers=1,2 --steps=4 --json=input.json
+  python -m benchmarks.bench_input --gpu_clips_per_s=40   # a measured GPU rate
+
+Writes `--files` H.264 mp4s (`--frames` frames at `--width` x `--height`, a
+textured pattern panning across the frame plus noise, so that the encoder
+cannot collapse it) to a temporary directory, then reads them through
+`input_pipeline.create_pretrain_iterator` with dataset 'video_files' exactly
+as training does: each clip a random 16-frame window (random start), short
+side resized to 224 (antialiased), centre-cropped to 224x224, random
+horizontal flip (`data.random_flip=True`), to float32; as host 0 of
+`--hosts` hosts (each host decodes only its slice of every global batch),
+decoding the clips of a batch on `data.num_workers` threads (FFmpeg runs in
+its own process per clip). For each worker count: clips/s (wall), CPU
+seconds per clip (this process and its FFmpeg children, from getrusage: the
+figure that holds on a shared machine) and clips per CPU-second, i.e. per
+fully used core. Files are in the page cache after the warm-up batch: disk
+or network reads are not measured.
+
+Cores to feed one GPU = the GPU's clips/s x CPU-s per clip. The GPU rate is
+`--gpu_clips_per_s`, default ESTIMATED_GPU_CLIPS_PER_S: no GPU step time has
+been measured (docs/training.md), so it is estimated from FLOPs.
+"""
+import json
+import os
+import resource
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from benchmarks import cli_args
+from configs import pretrain
+from vgmae_jax.data import input_pipeline
+
+# The assumed GPU rate (no measurement exists yet; benchmarks/gpu_check.py
+# measures it): the base train step is 1.66 TFLOP per clip by XLA's count
+# (docs/training.md, Performance; the renderer is not in it), on an H100 SXM
+# at 40 % of its 495 TFLOP/s dense TF32 peak (JAX's default float32 matmul
+# precision on GPU) = 198 TFLOP/s -> 119 clips/s, 7.5 steps/s at batch 16.
+# The renderer and any slower attention only lower this rate, so the
+# cores-per-GPU figure it gives is an upper bound.
+BASE_TRAIN_FLOPS_PER_CLIP = 1.66e12
+H100_TF32_DENSE_FLOPS = 495e12
+ASSUMED_MFU = 0.4
+ESTIMATED_GPU_CLIPS_PER_S = (H100_TF32_DENSE_FLOPS * ASSUMED_MFU /
+                             BASE_TRAIN_FLOPS_PER_CLIP)
+
+
+def write_videos(directory: str, num_files: int, num_frames: int, height: int,
+                 width: int, seed: int = 0) -> list[str]:
+  """Writes `num_files` mp4s (uint8 [num_frames, height, width, 3] each).
+
+  Frame t of file k: a smooth random texture of file k shifted by 2 t pixels
+  right and t down, plus uniform noise of +-8 levels. Returns the paths.
+  """
+  import imageio  # pylint: disable=g-import-not-at-top
+  rng = np.random.default_rng(seed)
+  paths = []
+  pad = 2 * num_frames
+  for k in range(num_files):
+    coarse = rng.random(((height + pad) // 8 + 1, (width + pad) // 8 + 1, 3))
+    texture = np.kron(coarse, np.ones((8, 8, 1)))   # 8x8 blocks
+    frames = np.empty((num_frames, height, width, 3), np.uint8)
+    for t in range(num_frames):
+      window = texture[t:t + height, 2 * t:2 * t + width]
+      noise = rng.uniform(-8, 8, window.shape)
+      frames[t] = np.clip(window * 239 + 8 + noise, 0, 255)
+    path = os.path.join(directory, f'video_{k:03d}.mp4')
+    imageio.mimwrite(path, frames, fps=25, codec='libx264',
+                     macro_block_size=1, quality=7)
+    paths.append(path)
+  return paths
+
+
+def _cpu_seconds() -> float:
+  """User + system CPU time of this process and its reaped children."""
+  own = resource.getrusage(resource.RUSAGE_SELF)
+  kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+  return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def measure(video_glob: str, *, workers: int, num_frames: int = 16,
+            image_size: int = 224, local_batch: int = 8, hosts: int = 2,
+            steps: int = 3, seed: int = 0) -> dict:
+  """Times the training reader on `video_glob` with `workers` threads.
+
+  Args:
+    video_glob: files for config.data.video_glob.
+    workers: config.data.num_workers (1 = serial).
+    num_frames, image_size: the clip, [num_frames, S, S, 3].
+    local_batch: clips per batch of this host (global batch = local_batch *
+      hosts).
+    hosts: process count; this is host 0.
+    steps: batches timed after one warm-up batch.
+    seed: data seed.
+
+  Returns:
+    A record: clips, wall_s, clips_per_s, cpu_s_per_clip, clips_per_cpu_s
+    and the settings.
+  """
+  config = pretrain.get_config('base,dataset=video_files')
+  with config.unlocked():
+    config.data.video_glob = video_glob
+    config.data.num_workers = workers
+    config.data.random_flip = True
+    config.model.num_frames = num_frames
+    config.model.image_size = image_size
+    config.batch_size = local_batch * hosts
+  stream = input_pipeline.create_pretrain_iterator(
+      config, seed=seed, process_index=0, process_count=hosts, prefetch=0)
+  first = next(stream)['video']   # warm-up: page cache, thread start
+  assert first.shape == (local_batch, num_frames, image_size, image_size, 3)
+  wall0, cpu0 = time.perf_counter(), _cpu_seconds()
+  for _ in range(steps):
+    batch = next(stream)['video']
+  wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
+  stream.close()
+  clips = steps * local_batch
+  return {'workers': workers, 'clips': clips, 'wall_s': wall,
+          'clips_per_s': clips / wall, 'cpu_s': cpu,
+          'cpu_s_per_clip': cpu / clips, 'clips_per_cpu_s': clips / cpu,
+          'batch_dtype': str(batch.dtype), 'local_batch': local_batch,
+          'hosts': hosts, 'num_frames': num_frames, 'image_size': image_size,
+          'load_average_1min': os.getloadavg()[0],
+          'cpu_count': os.cpu_count()}
+
+
+def stage_seconds(path: str, *, num_frames: int, image_size: int,
+                  repeats: int = 3) -> dict:
+  """CPU-s per clip of each stage of `video_files.load_clip` on one file.
+
+  'frame count': the FFmpeg packet count that `read_frames` runs first (a
+  process of its own); 'decode': the rest of `read_frames` (FFmpeg decode
+  to the end of the clip + the pipe); 'resize + crop': the numpy resize of
+  the short side and the centre crop; 'flip + to float'. Central clips.
+  """
+  # pylint: disable-next=g-import-not-at-top
+  from vgmae_jax.data import transforms, video_files
+  out = {}
+
+  def timed(name, fn):
+    cpu0 = _cpu_seconds()
+    for _ in range(repeats):
+      result = fn()
+    out[name] = (_cpu_seconds() - cpu0) / repeats
+    return result
+
+  timed('frame count', lambda: video_files.count_frames(path))
+  clip = timed('decode', lambda: video_files.read_frames(path, num_frames))
+  out['decode'] -= out['frame count']
+  clip = timed('resize + crop', lambda: transforms.center_crop(
+      transforms.resize_short_side(clip, image_size), image_size))
+  timed('flip + to float', lambda: transforms.to_float(
+      transforms.flip_left_right(clip)))
+  return out
+
+
+def cores_to_feed(cpu_s_per_clip: float, gpu_clips_per_s: float) -> float:
+  """CPU cores that decode `gpu_clips_per_s` clips per second."""
+  return cpu_s_per_clip * gpu_clips_per_s
+
+
+def run(*, files: int = 6, frames: int = 64, width: int = 320,
+        height: int = 240, workers=(1, 2), steps: int = 3,
+        local_batch: int = 8, hosts: int = 2, num_frames: int = 16,
+        image_size: int = 224,
+        gpu_clips_per_s: float = ESTIMATED_GPU_CLIPS_PER_S) -> dict:
+  """Writes the videos, measures each worker count; returns the results."""
+  with tempfile.TemporaryDirectory() as directory:
+    t0 = time.perf_counter()
+    paths = write_videos(directory, files, frames, height, width)
+    write_s = time.perf_counter() - t0
+    records = [measure(os.path.join(directory, '*.mp4'), workers=w,
+                       num_frames=num_frames, image_size=image_size,
+                       local_batch=local_batch, hosts=hosts, steps=steps)
+               for w in workers]
+    stages = stage_seconds(paths[0], num_frames=num_frames,
+                           image_size=image_size)
+  for r in records:
+    r['cores_per_gpu'] = cores_to_feed(r['cpu_s_per_clip'], gpu_clips_per_s)
+  return {'videos': {'files': files, 'frames': frames, 'width': width,
+                     'height': height, 'write_s': write_s},
+          'gpu_clips_per_s': gpu_clips_per_s,
+          'gpu_rate_source': ('--gpu_clips_per_s' if gpu_clips_per_s !=
+                              ESTIMATED_GPU_CLIPS_PER_S else
+                              'estimate: 1.66 TFLOP/clip at 40 % of an H100 '
+                              "TF32 peak (bench_input's module doc)"),
+          'stage_cpu_s_per_clip': stages, 'records': records}
+
+
+def format_report(result: dict) -> str:
+  """The table and the cores-per-GPU line."""
+  v, rate = result['videos'], result['gpu_clips_per_s']
+  r0 = result['records'][0]
+  lines = [f"{v['files']} mp4s of {v['frames']} frames at {v['width']}x"
+           f"{v['height']} -> clips {r0['num_frames']}x{r0['image_size']}x"
+           f"{r0['image_size']}, host 0 of {r0['hosts']}, "
+           f"{r0['local_batch']} clips per batch; {r0['cpu_count']} cores, "
+           f"1-min load {r0['load_average_1min']:.1f}",
+           '| decode threads | clips/s (wall) | CPU-s per clip | clips per '
+           f'CPU-s (one core) | cores for {rate:.0f} clips/s |',
+           '|---|---|---|---|---|']
+  for r in result['records']:
+    lines.append(f"| {r['workers']} | {r['clips_per_s']:.2f} | "
+                 f"{r['cpu_s_per_clip']:.3f} | {r['clips_per_cpu_s']:.2f} | "
+                 f"{r['cores_per_gpu']:.1f} |")
+  stages = ', '.join(f'{k} {v:.3f}' for k, v in
+                     result['stage_cpu_s_per_clip'].items())
+  lines.append(f'CPU-s per clip by stage (serial, central clip): {stages}')
+  worst = max(r['cores_per_gpu'] for r in result['records'])
+  lines.append(f"GPU rate {rate:.1f} clips/s ({result['gpu_rate_source']}) "
+               f'needs about {worst:.1f} cores of decoding per GPU.')
+  return '\n'.join(lines)
+
+
+def main(argv=None) -> dict:
+  parser = cli_args.Parser(prog='python -m benchmarks.bench_input',
+                           description=__doc__.split('\n')[0])
+  parser.add_argument('--files', type=cli_args.positive_int, default=6)
+  parser.add_argument('--frames', type=cli_args.positive_int, default=64)
+  parser.add_argument('--width', type=cli_args.positive_int, default=320)
+  parser.add_argument('--height', type=cli_args.positive_int, default=240)
+  parser.add_argument('--workers', type=cli_args.int_list(1), default=[1, 2],
+                      help='decode threads to compare (data.num_workers)')
+  parser.add_argument('--steps', type=cli_args.positive_int, default=3)
+  parser.add_argument('--local_batch', type=cli_args.positive_int, default=8)
+  parser.add_argument('--hosts', type=cli_args.positive_int, default=2)
+  parser.add_argument('--num_frames', type=cli_args.positive_int, default=16)
+  parser.add_argument('--image_size', type=cli_args.positive_int, default=224)
+  parser.add_argument('--gpu_clips_per_s', type=cli_args.positive_float,
+                      default=ESTIMATED_GPU_CLIPS_PER_S)
+  parser.add_argument('--json', default='')
+  args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+  if args.frames < args.num_frames:
+    parser.error(f'argument --frames: {args.frames} frames are fewer than '
+                 f'the clip (--num_frames={args.num_frames})')
+  if args.json and not os.path.isdir(os.path.dirname(args.json) or '.'):
+    parser.error(f'argument --json: no such directory: '
+                 f'{os.path.dirname(args.json)!r}')
+  result = run(files=args.files, frames=args.frames, width=args.width,
+               height=args.height, workers=args.workers, steps=args.steps,
+               local_batch=args.local_batch, hosts=args.hosts,
+               num_frames=args.num_frames, image_size=args.image_size,
+               gpu_clips_per_s=args.gpu_clips_per_s)
+  print(format_report(result))
+  if args.json:
+    with open(args.json, 'w') as f:
+      json.dump(result, f, indent=1)
+  return result
+
+
+if __name__ == '__main__':
+  main()
