@@ -2,7 +2,7 @@ r"""GPU check: renderer, base train step per attention, tiny steps/s; one table.
 
   bash benchmarks/gpu_check.sh                 # one H100: < 8 min, the table
                                                # + benchmarks/results_gpu_check.json
-  python -m benchmarks.gpu_check --json=out.json --budget_s=450
+  python -m benchmarks.gpu_check --json=out.json --budget_s=400
   python -m benchmarks.gpu_check --tiny        # the same code at tiny sizes (CPU)
   python -m benchmarks.gpu_check --parts=train --attention=blockwise \
       --batch_sizes=8 --remat=full
@@ -18,8 +18,8 @@ Rows (a check the backend cannot run, or that does not fit, is 'n/a (why)'):
   base train step   the trainer's own jitted step (`bench_train._step_fn`) of
                     configs/pretrain.py:base (ViT-B/16, 512x8 decoder, 16 x
                     224 x 224, 256 Gaussians, float32) on one device, for
-                    each model.attention in xla | cudnn | blockwise and batch
-                    8 | 16; median of 5 steps after a warm-up step.
+                    each model.attention in blockwise | cudnn | xla and batch
+                    8 | 16; median of 3 steps after a warm-up step.
   tiny pretraining  the same for configs/pretrain.py:tiny at its batch (8).
 Peak memory: `device.memory_stats()['peak_bytes_in_use']` where the backend
 has it (GPU), each part in a fresh process (`--isolate`, default unless
@@ -63,7 +63,7 @@ _MICRO = {'variant': 'micro', 'image_size': 16, 'patch_size': 8,
 SIZES = {
     'full': {'render': {'batch': 128, 'frames': 16, 'size': 224,
                         'gaussians': 256, 'repeats': 3},
-             'model': {'config': 'base', 'overrides': {}, 'repeats': 5,
+             'model': {'config': 'base', 'overrides': {}, 'repeats': 3,
                        'batch_sizes': [8, 16]},
              'tiny': {'config': 'tiny', 'overrides': {}, 'repeats': 20,
                       'batch': None},
@@ -152,7 +152,8 @@ def rows(spec: dict) -> list[dict]:
     config = _model_config(size['tiny'])
     m = config.model
     b = size['tiny']['batch'] or config.batch_size
-    return [row('tiny pretraining', f'configs/pretrain.py:tiny, batch {b}, '
+    micro = ' (micro sizes)' if spec['size'] == 'tiny' else ''
+    return [row('tiny pretraining', f'configs/pretrain.py:tiny{micro}, batch {b}, '
                 f'{m.num_frames}x{m.image_size}x{m.image_size}, '
                 f'{m.num_gaussians} Gaussians', batch_size=b)]
   name = size['model']['config'] if spec['size'] == 'full' else 'micro'
