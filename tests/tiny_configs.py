@@ -1,5 +1,6 @@
-"""The smallest real pretraining config, shared by the trainer tests."""
+"""The smallest real pretraining configs, shared by the trainer tests."""
 
+from benchmarks.bench_train import FAST_CPU_COMPILE  # noqa: F401  (re-export)
 from configs import pretrain
 
 
@@ -22,4 +23,12 @@ def tiny_config(**overrides):
     config.track_eval.pretrained_checkpoint = ''
     for key, value in overrides.items():
       config[key] = value
+  return config
+
+
+def micro_config(**overrides):
+  """`tiny_config` with the 'micro' widths (one 32-wide block per side)."""
+  config = tiny_config(**overrides)
+  with config.unlocked():
+    config.model.variant = 'micro'
   return config
