@@ -78,7 +78,10 @@ _OVERLAY = flags.DEFINE_enum('overlay', 'mp4', ['mp4', 'gif', 'none'],
 _TOP_K = flags.DEFINE_integer('top_k', zero_shot.TOP_K, 'Anchors per query.')
 _TAU_VIS = flags.DEFINE_float('tau_vis', zero_shot.TAU_VIS,
                               'Visibility threshold.')
-_BETA = flags.DEFINE_float('beta', zero_shot.BETA, 'Anchor blend.')
+_BETA = flags.DEFINE_float(
+    'beta', zero_shot.BETA, 'Anchor blend (the paper: 0.3; 0 = flow '
+    'advection only, which tracks better with the shipped 64x64 checkpoint: '
+    'docs/real_imagery.md, "Where the tracking error comes from").')
 _CLIP_QUERIES = flags.DEFINE_bool(
     'clip_queries', False, 'Clip query points outside the video into it '
     '(with a warning) instead of stopping with an error.')
