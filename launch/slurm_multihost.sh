@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Multi-host GPU training under SLURM: one JAX process per node (it drives all
 # the node's GPUs); `srun` starts them, `jax.distributed.initialize()` (called
-# by vgmae_jax.main because SLURM_NTASKS > 1) reads the coordinator address,
-# process count and process id from the SLURM environment. Each process reads
+# by vgmae_jax.main, --multihost=true) reads the coordinator address,
+# process count and process id from the SLURM environment, and the node's
+# GPU list from JAX_LOCAL_DEVICE_IDS (set below: JAX's SLURM detection alone
+# would give each process only GPU number SLURM_LOCALID). Each process reads
 # its own slice of every global batch (create_pretrain_iterator with
 # process_index/process_count); parameters are replicated; XLA all-reduces the
 # gradients over the 'data' mesh axis spanning every GPU of every node.
@@ -37,6 +39,9 @@ cd "$REPO"
 PYTHON="${PYTHON:-$REPO/.venv/bin/python}"
 export TF_CPP_MIN_LOG_LEVEL="${TF_CPP_MIN_LOG_LEVEL:-3}"
 export XLA_PYTHON_CLIENT_MEM_FRACTION="${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.92}"
+# One process per node must see every GPU of its node ('0,1,...,7').
+GPUS_PER_NODE="${SLURM_GPUS_ON_NODE:-8}"
+export JAX_LOCAL_DEVICE_IDS="${JAX_LOCAL_DEVICE_IDS:-$(seq -s, 0 $((GPUS_PER_NODE - 1)))}"
 mkdir -p "$WORKDIR"
 srun --kill-on-bad-exit=1 --ntasks-per-node=1 \
   "$PYTHON" -m vgmae_jax.main \
