@@ -55,7 +55,7 @@ import numpy as np
 import pytest
 
 from configs import pretrain
-from vgmae_jax import metric_writers
+from vgmae_jax.train import metric_writers
 
 import tiny_configs
 
