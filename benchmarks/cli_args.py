@@ -32,26 +32,25 @@ def int_list(minimum: int = 1) -> Callable[[str], list[int]]:
   return parse
 
 
-def positive_int(text: str) -> int:
-  """Type for an int >= 1."""
-  try:
-    value = int(text)
-  except ValueError:
-    value = 0
-  if value < 1:
-    raise argparse.ArgumentTypeError(f'expected an integer >= 1, got {text!r}')
-  return value
+def _number(convert: Callable[[str], float], is_valid: Callable[[float], bool],
+            expected: str) -> Callable[[str], float]:
+  """Type for one number: `convert`ed, and `is_valid` or an error naming
+  `expected`."""
+  def parse(text: str):
+    try:
+      value = convert(text)
+    except ValueError:
+      value = None
+    if value is None or not is_valid(value):
+      raise argparse.ArgumentTypeError(f'expected {expected}, got {text!r}')
+    return value
+  return parse
 
 
-def positive_float(text: str) -> float:
-  """Type for a float > 0."""
-  try:
-    value = float(text)
-  except ValueError:
-    value = 0.
-  if not value > 0:
-    raise argparse.ArgumentTypeError(f'expected a number > 0, got {text!r}')
-  return value
+positive_int = _number(int, lambda v: v >= 1, 'an integer >= 1')
+positive_int.__doc__ = 'Type for an int >= 1.'
+positive_float = _number(float, lambda v: v > 0, 'a number > 0')
+positive_float.__doc__ = 'Type for a float > 0.'
 
 
 def choice_list(choices: Sequence[str]) -> Callable[[str], list[str]]:
