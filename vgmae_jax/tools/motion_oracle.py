@@ -151,9 +151,16 @@ def evaluate_video(index: int, predictor: Callable[[Array], Any],
       video, f'photos_{split}/{index}', query_mode, (RESOLUTION, RESOLUTION))
   frames = protocols.unbatch(example)[0]
   start_of = window_index(frames, window, camera)
+  predicted = {}  # window start -> the model's Gaussians, shared by trackers
+
+  def predict(clip):
+    start = start_of(clip)
+    if start not in predicted:
+      predicted[start] = predictor(clip)
+    return predicted[start]
 
   def oracle(mode):
-    return lambda clip: oracle_gaussians(predictor(clip), scene, layer,
+    return lambda clip: oracle_gaussians(predict(clip), scene, layer,
                                          start_of(clip), camera, mode)
 
   def chained(predict, beta):
@@ -163,7 +170,7 @@ def evaluate_video(index: int, predictor: Callable[[Array], Any],
   trackers = {'zero_motion': lambda v, q: baselines.track_zero_motion(
       q, v.shape[0])}
   for beta in betas:
-    trackers[f'model, beta={beta:g}'] = chained(predictor, beta)
+    trackers[f'model, beta={beta:g}'] = chained(predict, beta)
     for mode in ORACLE_MODES:
       name = 'oracle' if mode == 'local' else 'oracle_global'
       trackers[f'{name}, beta={beta:g}'] = chained(oracle(mode), beta)
