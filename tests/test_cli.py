@@ -17,13 +17,15 @@ from vgmae_jax import cli
 from vgmae_jax.evals import tapvid_metrics
 from vgmae_jax.tools import track_video
 
+import tiny_configs
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NPZ = os.path.join(ROOT, 'pretrained', 'tiny_2frame.npz')
 
 
 def run_cli(*args):
   env = {**os.environ, 'TF_CPP_MIN_LOG_LEVEL': '3', 'JAX_PLATFORMS': 'cpu'}
-  env.pop('XLA_FLAGS', None)
+  env['XLA_FLAGS'] = tiny_configs.one_device_xla_flags()
   return subprocess.run([sys.executable, '-m', *args], cwd=ROOT, env=env,
                         capture_output=True, text=True, timeout=300)
 

@@ -16,6 +16,8 @@ import re
 import nbformat
 import pytest
 
+import tiny_configs
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NOTEBOOK_DIR = ROOT / 'notebooks'
 NOTEBOOKS = sorted(p.stem for p in NOTEBOOK_DIR.glob('*.ipynb'))
@@ -80,7 +82,8 @@ def npz_checkpoint(tmp_path_factory):
 
 def _execute(name, monkeypatch, env):
   from nbclient import NotebookClient  # pylint: disable=g-import-not-at-top
-  monkeypatch.delenv('XLA_FLAGS', raising=False)  # One device, as in Colab.
+  # One device, as in Colab.
+  monkeypatch.setenv('XLA_FLAGS', tiny_configs.one_device_xla_flags())
   monkeypatch.setenv('JAX_PLATFORMS', 'cpu')
   monkeypatch.setenv('VGMAE_NOTEBOOK_FAST', '1')
   monkeypatch.setenv('TF_CPP_MIN_LOG_LEVEL', '3')

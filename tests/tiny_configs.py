@@ -1,5 +1,7 @@
 """The smallest real pretraining configs, shared by the trainer tests."""
 
+import os
+
 from benchmarks.bench_train import FAST_CPU_COMPILE  # noqa: F401  (re-export)
 from configs import pretrain
 
@@ -32,3 +34,13 @@ def micro_config(**overrides):
   with config.unlocked():
     config.model.variant = 'micro'
   return config
+
+
+def one_device_xla_flags():
+  """This run's XLA_FLAGS without the forced device count (one CPU device).
+
+  For the subprocesses and notebook kernels that run as a user would (one
+  device); keeps the suite's fast-compile flags (conftest.py).
+  """
+  return ' '.join(f for f in os.environ.get('XLA_FLAGS', '').split()
+                  if not f.startswith('--xla_force_host_platform_device_count'))
