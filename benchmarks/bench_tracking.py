@@ -121,10 +121,9 @@ def main():
           f'{100 * rest / t_total:3.0f}%')
     print(f'[{name}] weights flow:        {t_wflow:7.3f} s = '
           f'{num_frames / t_wflow:6.1f} frames/s')
-  compiled = zero_shot._track_zero_shot.lower(  # pylint: disable=protected-access
+  compiled = zero_shot.lower_track_zero_shot(
       means, scales, quats, opac, camera, queries,
-      jnp.float32(zero_shot.TAU_VIS), jnp.float32(zero_shot.BETA),
-      top_k=zero_shot.TOP_K, flow_source='render').compile()
+      flow_source='render').compile()
   memory = compiled.memory_analysis()
   temp_mib = (memory.temp_size_in_bytes / 2**20) if memory else float('nan')
   print(f'tracker XLA temporaries (render flow): {temp_mib:.1f} MiB '

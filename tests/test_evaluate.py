@@ -383,3 +383,12 @@ def test_readout_tracker_needs_its_checkpoint(tmp_path):
   config.trackers = 'zero_motion,readout'
   with pytest.raises(ValueError, match='readout_checkpoint'):
     evaluator.evaluate(config, str(tmp_path))
+
+
+def test_tracker_names_one_parser_for_check_and_evaluate():
+  config = eval_tapvid.get_config('dataset=synthetic')
+  config.trackers = ' zero_motion, ,readout '
+  assert evaluator.tracker_names(config) == ['zero_motion', 'readout']
+  config.trackers = ' , '
+  with pytest.raises(ValueError, match='--config.trackers: empty'):
+    evaluator.check_config(config)

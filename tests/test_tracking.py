@@ -396,3 +396,21 @@ def test_long_video_short_clip_and_bad_inputs():
   with pytest.raises(ValueError, match=r'query_points\[:, 0\]'):
     windows.track_long_video(video, [[3, 1, 1]], predict_gaussians, CAMERA,
                              window=6)
+
+
+def test_lowered_tracker_is_the_one_track_zero_shot_runs():
+  centres0, g = translating_scene()
+  queries = np.asarray([[0, 12.5, 8.5], [3, 17.5, 13.0], [6, 14.5, 29.0],
+                        [1, 20.0, 20.0]], np.float32)
+  args = (g['means'], g['scales'], g['quats'], g['opacities'], CAMERA,
+          queries)
+  compiled = zero_shot.lower_track_zero_shot(*args).compile()
+  assert compiled.memory_analysis() is not None
+  want = tracking.track_zero_shot(*args)
+  got = compiled(*[np.asarray(a, np.float32) if isinstance(a, np.ndarray)
+                   else a for a in args],
+                 np.float32(zero_shot.TAU_VIS), np.float32(zero_shot.BETA))
+  np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(want[0]))
+  np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(want[1]))
+  del centres0
+

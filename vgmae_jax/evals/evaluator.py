@@ -47,6 +47,19 @@ def define_flags() -> None:
       'Evaluation config (configs/eval_tapvid.py).', 'Output directory.')
 
 
+def tracker_names(config: ml_collections.ConfigDict) -> list[str]:
+  """The tracker names of the comma-separated `config.trackers`.
+
+  Raises:
+    cli.UsageError: when it names none.
+  """
+  names = [n.strip() for n in config.trackers.split(',') if n.strip()]
+  if not names:
+    raise cli.UsageError('--config.trackers: empty (e.g. zero_shot,'
+                         'zero_motion)')
+  return names
+
+
 def check_config(config: ml_collections.ConfigDict) -> None:
   """Usage errors found before any model is loaded or compiled.
 
@@ -62,10 +75,7 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   if config.dataset in _DATASET_PATHS:
     field, what = _DATASET_PATHS[config.dataset]
     cli.require_path(f'config.{field}', config[field], what)
-  names = [n.strip() for n in config.trackers.split(',') if n.strip()]
-  if not names:
-    raise cli.UsageError('--config.trackers: empty (e.g. zero_shot,'
-                         'zero_motion)')
+  names = tracker_names(config)
   if 'zero_shot' in names:
     cli.require_path('config.checkpoint', config.checkpoint,
                      'checkpoint (workdir, checkpoint dir or .npz)')
@@ -110,7 +120,7 @@ def create_examples(config):
 
 def evaluate(config, workdir: str) -> dict:
   """Runs the configured evaluation and writes its outputs (module doc)."""
-  names = [n.strip() for n in config.trackers.split(',') if n.strip()]
+  names = tracker_names(config)
   model_config = predictor = None
   extra = {'dataset': config.dataset, 'checkpoint': config.checkpoint,
            'trackers': names, 'top_k': config.top_k,

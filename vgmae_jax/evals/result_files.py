@@ -16,6 +16,7 @@ import numpy as np
 
 from vgmae_jax.evals import protocols
 from vgmae_jax.evals import tapvid_metrics
+from vgmae_jax.train import metric_writers
 from vgmae_jax.viz import draw
 from vgmae_jax.viz import media_io
 from vgmae_jax.viz import plots
@@ -25,18 +26,6 @@ def output_tag(dataset: str, header: Mapping[str, Any]) -> str:
   """E.g. 'synthetic_tapvid_strided_256x256'."""
   return (f"{dataset}_{header['protocol']}_{header['query_mode']}_"
           f"{header['resolution']}")
-
-
-def _clean(value):
-  if isinstance(value, dict):
-    return {k: _clean(v) for k, v in value.items()}
-  if isinstance(value, (list, tuple)):
-    return [_clean(v) for v in value]
-  if isinstance(value, (float, np.floating)) and not np.isfinite(value):
-    return str(float(value))
-  if isinstance(value, np.generic):
-    return value.item()
-  return value
 
 
 def write_metrics(outdir: str, evaluation: Mapping[str, Any],
@@ -57,8 +46,9 @@ def write_metrics(outdir: str, evaluation: Mapping[str, Any],
                          'resolution': header['resolution'], 'tracker': name,
                          **row})
   with open(os.path.join(outdir, 'metrics.json'), 'w') as f:
-    json.dump(_clean({'header': header, 'means': evaluation['means'],
-                      'per_video': evaluation['rows']}), f, indent=1)
+    json.dump(metric_writers.json_safe({
+        'header': header, 'means': evaluation['means'],
+        'per_video': evaluation['rows']}), f, indent=1)
   title = ' '.join(f'{k}={v}' for k, v in header.items() if v is not None)
   lines = [title, format_side_by_side(evaluation['means'])]
   with open(os.path.join(outdir, 'summary.txt'), 'w') as f:

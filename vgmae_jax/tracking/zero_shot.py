@@ -341,9 +341,33 @@ def track_zero_shot(means: Array,
   if num_queries == 0:
     return (jnp.zeros((0, num_frames, 2), jnp.float32),
             jnp.zeros((0, num_frames), bool))
-  return _track_zero_shot(
-      jnp.asarray(means, jnp.float32), jnp.asarray(scales, jnp.float32),
-      jnp.asarray(quats, jnp.float32), jnp.asarray(opacities, jnp.float32),
-      camera, jnp.asarray(query_points, jnp.float32),
-      jnp.asarray(tau_vis, jnp.float32), jnp.asarray(beta, jnp.float32),
-      top_k=int(top_k), flow_source=flow_source)
+  args = _core_args(means, scales, quats, opacities, camera, query_points,
+                    tau_vis, beta)
+  return _track_zero_shot(*args, top_k=int(top_k), flow_source=flow_source)
+
+
+def _core_args(means, scales, quats, opacities, camera, query_points,
+               tau_vis, beta):
+  """The positional arguments of `_track_zero_shot`, as float32 arrays."""
+  return (jnp.asarray(means, jnp.float32), jnp.asarray(scales, jnp.float32),
+          jnp.asarray(quats, jnp.float32),
+          jnp.asarray(opacities, jnp.float32), camera,
+          jnp.asarray(query_points, jnp.float32),
+          jnp.asarray(tau_vis, jnp.float32), jnp.asarray(beta, jnp.float32))
+
+
+def lower_track_zero_shot(means: Array, scales: Array, quats: Array,
+                          opacities: Array, camera: render.Camera,
+                          query_points: Array, *, top_k: int = TOP_K,
+                          tau_vis: float = TAU_VIS, beta: float = BETA,
+                          flow_source: str = 'render') -> jax.stages.Lowered:
+  """The jitted computation `track_zero_shot` runs, lowered, not run.
+
+  For inspecting it (`.compile().memory_analysis()`, `.as_text()`), e.g.
+  in `benchmarks/bench_tracking.py`. Arguments as `track_zero_shot`
+  (not validated here: check them with a `track_zero_shot` call).
+  """
+  args = _core_args(means, scales, quats, opacities, camera, query_points,
+                    tau_vis, beta)
+  return _track_zero_shot.lower(*args, top_k=int(top_k),
+                                flow_source=flow_source)

@@ -19,12 +19,24 @@ from absl import logging
 import numpy as np
 
 
-def _jsonable(value: Any) -> Any:
-  value = np.asarray(value).item() if np.ndim(value) == 0 else value
+def json_safe(value: Any) -> Any:
+  """`value` with numpy / JAX arrays and scalars as Python values, for JSON.
+
+  Dicts, lists and tuples are cleaned recursively (tuples become lists);
+  arrays become nested lists, numpy scalars Python scalars; non-finite
+  floats become the strings 'nan', 'inf', '-inf' (JSON has no NaN/Inf; the
+  string keeps it readable). Everything else is returned as is.
+  """
+  if isinstance(value, Mapping):
+    return {k: json_safe(v) for k, v in value.items()}
+  if isinstance(value, (list, tuple)):
+    return [json_safe(v) for v in value]
+  if isinstance(value, np.generic) or hasattr(value, '__array__'):
+    value = np.asarray(value).tolist()
+    if isinstance(value, list):
+      return json_safe(value)
   if isinstance(value, float) and not math.isfinite(value):
-    return str(value)  # JSON has no NaN/Inf; keep it readable.
-  if isinstance(value, (np.floating, np.integer)):
-    return value.item()
+    return str(value)
   return value
 
 
@@ -124,7 +136,7 @@ class MetricWriter:
     if not self.enabled:
       return
     row = {'step': int(step)}
-    row.update({k: _jsonable(v) for k, v in scalars.items()})
+    row.update({k: json_safe(v) for k, v in scalars.items()})
     with open(self.jsonl_path, 'a') as f:
       f.write(json.dumps(row) + '\n')
     if self._tb is not None:
@@ -162,18 +174,8 @@ def read_jsonl(path: str) -> list[dict[str, Any]]:
 
 
 def write_json(path: str, obj: Mapping[str, Any]) -> None:
-  """Atomically writes a JSON file (non-finite floats become strings)."""
-  def clean(v):
-    if isinstance(v, dict):
-      return {k: clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-      return [clean(x) for x in v]
-    if isinstance(v, (np.floating, np.integer, np.ndarray)):
-      v = np.asarray(v).tolist()
-    if isinstance(v, float) and not math.isfinite(v):
-      return str(v)
-    return v
+  """Atomically writes a JSON file (cleaned by `json_safe`)."""
   tmp = path + '.tmp'
   with open(tmp, 'w') as f:
-    json.dump(clean(dict(obj)), f, indent=2, sort_keys=True)
+    json.dump(json_safe(dict(obj)), f, indent=2, sort_keys=True)
   os.replace(tmp, path)
