@@ -3,6 +3,7 @@
 big_vision's pp tests run every op both eagerly and in a tf.data graph,
 "because you'd be surprised how much these two differ".
 """
+import jax
 import numpy as np
 import pytest
 import tensorflow as tf
@@ -78,6 +79,20 @@ def test_op_values():
   np.testing.assert_allclose(transforms.resize(ramp, (4, 10))[0, 0, 1:-1, 0],
                              np.arange(1, 9) * 4 + 1.5, atol=1e-4)
   assert transforms.resize(VIDEO, (20, 28)) is VIDEO
+
+
+@pytest.mark.parametrize('size', [(10, 9), (37, 7), (5, 40), (1, 1),
+                                  (36, 24), (80, 51), (74, 46)])
+def test_numpy_resize_equals_jax_image_resize(size):
+  """The host-side numpy resize is `jax.image.resize(antialias=True)`.
+
+  Tolerance: 1e-5 absolute on float frames in [0, 1] (float32 sums), for
+  downscales, upscales and mixed ones.
+  """
+  video = np.random.default_rng(1).random((2, 37, 23, 3)).astype(np.float32)
+  want = jax.image.resize(video, (2, *size, 3), 'linear', antialias=True)
+  np.testing.assert_allclose(transforms.resize(video, size), np.asarray(want),
+                             atol=1e-5, rtol=0)
 
 
 RANDOM = {

@@ -115,7 +115,11 @@ def _is_tensor(x: Any) -> bool:
 
 # ---------------------------------------------------------------- resizing
 def _resize_weights(in_size: int, out_size: int) -> np.ndarray:
-  """[out, in] weights of TF's antialiased bilinear (triangle) resize."""
+  """[out, in] weights of TF's antialiased bilinear (triangle) resize.
+
+  The same weights as `jax.image.resize(..., 'linear', antialias=True)`;
+  kept in numpy for the host input pipeline (see `resize`).
+  """
   inv_scale = in_size / out_size
   kernel_scale = max(inv_scale, 1.0)  # widen the kernel when downsampling
   sample = (np.arange(out_size) + 0.5) * inv_scale
@@ -157,9 +161,18 @@ def _restore_dtype(resized: Video, like: Video) -> Video:
 def resize(video: Video, size: int | Sequence[int]) -> Video:
   """Antialiased bilinear resize of every frame to `size` = (h, w).
 
-  Matches `tf.image.resize(..., 'bilinear', antialias=True)` (half-pixel
-  centres, triangle kernel widened by the scale when downsampling). uint8 in
-  gives uint8 out (rounded), anything else float32.
+  Matches `tf.image.resize(..., 'bilinear', antialias=True)` and
+  `jax.image.resize(..., 'linear', antialias=True)` (half-pixel centres,
+  triangle kernel widened by the scale when downsampling). uint8 in gives
+  uint8 out (rounded), anything else float32.
+
+  Numpy input is resized in numpy (`_resize_axis`), not by `jax.image.resize`:
+  this runs in the input pipeline's host threads (`video_files.load_clip`,
+  `input_pipeline`, `track_pipeline`, `photo_sets`), where a JAX call would
+  put work on the accelerator and synchronise with the training step, and it
+  mirrors the TF path used inside tf.data. tests/test_data_transforms.py
+  checks it against `jax.image.resize(antialias=True)` to 1e-5 (float
+  [0, 1] frames, downscales and upscales).
   """
   _check_video(video)
   h, w = _pair(size)
