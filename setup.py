@@ -15,6 +15,7 @@ INSTALL_REQUIRES = [
     'mediapy>=1.2,<2',
     'imageio>=2.34,<3',
     'imageio-ffmpeg>=0.5,<0.9',
+    'Pillow>=13.0,<14',  # viz.draw (ImageDraw), PNG and GIF files
     'matplotlib>=3.8,<4',
     'importlib_resources>=6,<8',  # needed by tfds to build local datasets
 ]

@@ -62,6 +62,65 @@ def test_hollow_marker_when_occluded():
   assert (occ > 0).sum() < (vis > 0).sum()
 
 
+def _exact_coverage(h, w, inside, samples=32):
+  """[h, w] area fraction of each pixel where `inside(x, y)` (32 x 32 grid)."""
+  o = (np.arange(samples) + 0.5) / samples
+  xs = (np.arange(w)[:, None] + o).ravel()[None, :]
+  ys = (np.arange(h)[:, None] + o).ravel()[:, None]
+  return inside(xs, ys).reshape(h, samples, w, samples).mean((1, 3))
+
+
+def _segment_distance(x, y, p0, p1):
+  d = np.subtract(p1, p0)
+  s = np.clip(((x - p0[0]) * d[0] + (y - p0[1]) * d[1]) / (d @ d), 0, 1)
+  return np.hypot(x - (p0[0] + s * d[0]), y - (p0[1] + s * d[1]))
+
+
+@pytest.mark.parametrize('shape', ['disc', 'ring', 'segment'])
+def test_pil_shapes_match_exact_area_coverage(shape):
+  """PIL-drawn coverage vs the exact area of each pixel inside the shape.
+
+  Tolerance (SUPERSAMPLE = 8; PIL snaps outlines to 1/8 pixel): per pixel
+  at most 0.15 for discs and rings, 0.3 for segments (PIL's wide lines are
+  coarser); on average over the pixels touched at most 0.08; the whole
+  shape's area within 3 pixels^2. The signed-distance drawing PIL replaced
+  was within 0.12 / 0.04 / 0.6 of the same references.
+  """
+  rng = np.random.default_rng({'disc': 0, 'ring': 1, 'segment': 2}[shape])
+  for _ in range(12):
+    canvas = np.zeros((24, 24, 3), np.float32)
+    cx, cy = rng.uniform(10, 14, 2)
+    radius = rng.uniform(1.5, 6)
+    thickness = max(1.0, radius / 2)
+    p0, p1 = rng.uniform(4, 20, (2, 2))
+    width = rng.uniform(1, 3)
+    if shape == 'segment':
+      draw.paint_segment(canvas, p0, p1, np.ones(3), width=width)
+      want = _exact_coverage(24, 24, lambda x, y: _segment_distance(
+          x, y, p0, p1) <= width / 2)
+    else:
+      hollow = shape == 'ring'
+      draw.paint_disc(canvas, cx, cy, radius, np.ones(3), hollow=hollow,
+                      thickness=thickness)
+      dist = lambda x, y: np.hypot(x - cx, y - cy) - radius
+      want = _exact_coverage(24, 24, (lambda x, y: np.abs(dist(x, y)) <=
+                                      thickness / 2) if hollow else
+                             (lambda x, y: dist(x, y) <= 0))
+    got = canvas[..., 0]
+    error = np.abs(got - want)
+    assert error.max() <= (0.3 if shape == 'segment' else 0.15)
+    assert error[(got > 0) | (want > 0)].mean() <= 0.08
+    assert abs(got.sum() - want.sum()) <= 3.0
+
+
+def test_hard_edges_without_antialias():
+  canvas = np.zeros((16, 16, 3), np.float32)
+  draw.paint_disc(canvas, 8.0, 8.0, 3.0, np.ones(3), antialias=False)
+  assert set(np.unique(canvas)) == {0.0, 1.0}
+  want = _exact_coverage(16, 16, lambda x, y: np.hypot(x - 8, y - 8) <= 3)
+  np.testing.assert_array_equal(canvas[..., 0], want >= 0.5)
+
+
 def test_default_colors_differ_per_track():
   tracks = np.concatenate([_one_point(4.5, 8.5), _one_point(12.5, 8.5)])
   out = draw.draw_tracks(_black(), tracks, trail=0, radius=2.0)[0]

@@ -1,14 +1,16 @@
 """Raster drawing: antialiased primitives, points, tracks, grids (numpy).
 
-Numpy only, plus matplotlib for colormaps. JAX arrays are accepted and
+Shapes are drawn by Pillow (`PIL.ImageDraw`), colours come from matplotlib
+colormaps, compositing is numpy. JAX arrays are accepted and
 converted with `np.asarray`. Images are [H, W, 3] (or [H, W], [H, W, 4]) and
 videos [T, H, W, 3], either uint8 in [0, 255] or float in [0, 1]; outputs
 are uint8. Points are (x, y) raster pixels, pixel (row i, col j) having its
 centre at (j + 0.5, i + 0.5) (docs/DESIGN.md).
 
 `paint_disc` / `paint_segment` blend antialiased shapes into a float
-[H, W, 3] canvas in place (coverage from the signed distance of each pixel
-centre to the shape); they clip to the frame and skip non-finite points.
+[H, W, 3] canvas in place: a `Pen` draws them with PIL on a greyscale mask
+`SUPERSAMPLE` times finer than the pixels, box-filtered back to a coverage per
+pixel; they clip to the frame and skip non-finite points.
 `draw_points`, `draw_tracks`, `track_strip` and `image_grid` build on them.
 Conversion and files: `viz.media_io`.
 """
@@ -16,17 +18,15 @@ from typing import Any, Sequence
 
 import matplotlib
 import numpy as np
+from PIL import Image
+from PIL import ImageDraw
 
 from vgmae_jax.viz import media_io
 
 ArrayLike = Any
 
 
-def coverage(signed_dist: np.ndarray, antialias: bool) -> np.ndarray:
-  """Pixel coverage from a signed distance (> 0 inside), in pixels."""
-  if antialias:
-    return np.clip(signed_dist + 0.5, 0.0, 1.0)
-  return (signed_dist >= 0).astype(np.float32)
+SUPERSAMPLE = 8  # PIL draws antialiased shapes at 8 x 8 samples a pixel.
 
 
 def pixel_box(canvas, xmin, xmax, ymin, ymax):
@@ -50,47 +50,91 @@ def blend(canvas, box, cover, color, alpha):
   region += a * color
 
 
-def pixel_centres(box):
-  """(x [1, w], y [h, 1]) pixel-centre coordinates of a `pixel_box`."""
-  y0, y1, x0, x1 = box
-  return (np.arange(x0, x1, dtype=np.float64)[None, :] + 0.5,
-          np.arange(y0, y1, dtype=np.float64)[:, None] + 0.5)
+class Pen:
+  """PIL's `ImageDraw` over one `pixel_box`, taking raster coordinates.
+
+  Shapes are drawn in white on a greyscale ('L') mask `SUPERSAMPLE` times
+  finer than the box's pixels; `coverage()` box-filters it back to the
+  fraction of each pixel covered (`Image.reduce`), or, without antialias,
+  to 0 / 1 by whether half the pixel is covered.
+  """
+
+  def __init__(self, box, antialias: bool = True):
+    self.box = box
+    self.antialias = antialias
+    y0, y1, x0, x1 = box
+    self._image = Image.new('L', ((x1 - x0) * SUPERSAMPLE,
+                                  (y1 - y0) * SUPERSAMPLE), 0)
+    self.draw = ImageDraw.Draw(self._image)
+
+  def xy(self, x, y) -> tuple[float, float]:
+    """PIL coordinates (integers at mask pixel centres) of raster (x, y)."""
+    return ((float(x) - self.box[2]) * SUPERSAMPLE - 0.5,
+            (float(y) - self.box[0]) * SUPERSAMPLE - 0.5)
+
+  def circle(self, x, y, radius, fill: int = 255):
+    """A disc of grey level `fill` (255 draws, 0 erases)."""
+    cx, cy = self.xy(x, y)
+    r = float(radius) * SUPERSAMPLE
+    # PIL's ellipse box is inclusive: the first and last pixels covered.
+    left, top = round(cx - r + 0.5), round(cy - r + 0.5)
+    right, bottom = round(cx + r - 0.5), round(cy + r - 0.5)
+    if right >= left and bottom >= top:
+      self.draw.ellipse((left, top, right, bottom), fill=fill)
+
+  def polyline(self, points, width: float, closed: bool = False):
+    """Joined segments `width` pixels wide with round joins and ends."""
+    points = [tuple(p) for p in points] + ([tuple(points[0])] if closed
+                                           else [])
+    self.draw.line([self.xy(x, y) for x, y in points], fill=255,
+                   width=max(1, round(width * SUPERSAMPLE)))
+    for x, y in points:
+      self.circle(x, y, 0.5 * width)
+
+  def coverage(self) -> np.ndarray:
+    """[h, w] float32 coverage of each box pixel, in [0, 1]."""
+    cover = np.asarray(self._image.reduce(SUPERSAMPLE), np.float32) / 255.0
+    if not self.antialias:
+      cover = (cover >= 0.5).astype(np.float32)
+    return cover
 
 
 def paint_disc(canvas, x, y, radius, color, alpha=1.0, hollow=False,
                thickness=1.0, antialias=True):
-  """Filled disc, or ring of width `thickness` when hollow, at (x, y)."""
+  """Filled disc, or ring of width `thickness` when hollow, at (x, y).
+
+  Drawn by PIL (`Pen.circle`); antialiased coverage is within 0.12 of the
+  disc's exact area in each pixel (tests/test_viz.py).
+  """
   pad = radius + thickness + 1.0
   box = pixel_box(canvas, x - pad, x + pad, y - pad, y + pad)
   if box is None:
     return
-  xs, ys = pixel_centres(box)
-  d = np.hypot(xs - x, ys - y)
-  if hollow:
-    cov = coverage(0.5 * thickness - np.abs(d - radius), antialias)
+  pen = Pen(box, antialias)
+  if hollow:  # the disc out to radius + thickness / 2 less the inner one
+    pen.circle(x, y, radius + 0.5 * thickness)
+    pen.circle(x, y, radius - 0.5 * thickness, fill=0)
   else:
-    cov = coverage(radius - d, antialias)
-  blend(canvas, box, cov, color, alpha)
+    pen.circle(x, y, radius)
+  blend(canvas, box, pen.coverage(), color, alpha)
 
 
 def paint_segment(canvas, p0, p1, color, alpha=1.0, width=1.0,
                   antialias=True):
-  """Line segment from p0 to p1 ((x, y) pixels) of the given width."""
+  """Line segment from p0 to p1 ((x, y) pixels) of the given width.
+
+  Drawn by PIL (`Pen.polyline`: a line with round ends); antialiased
+  coverage is within 0.3 of the exact area in each pixel (tests/test_viz.py).
+  """
   half = 0.5 * width
   pad = half + 1.0
   box = pixel_box(canvas, min(p0[0], p1[0]) - pad, max(p0[0], p1[0]) + pad,
                   min(p0[1], p1[1]) - pad, max(p0[1], p1[1]) + pad)
   if box is None:
     return
-  xs, ys = pixel_centres(box)
-  dx, dy = p1[0] - p0[0], p1[1] - p0[1]
-  length2 = dx * dx + dy * dy
-  if length2 > 0:
-    s = np.clip(((xs - p0[0]) * dx + (ys - p0[1]) * dy) / length2, 0.0, 1.0)
-  else:
-    s = 0.0
-  d = np.hypot(xs - (p0[0] + s * dx), ys - (p0[1] + s * dy))
-  blend(canvas, box, coverage(half - d, antialias), color, alpha)
+  pen = Pen(box, antialias)
+  pen.polyline([p0, p1], width)
+  blend(canvas, box, pen.coverage(), color, alpha)
 
 
 def track_colors(num: int, cmap: str = 'gist_rainbow') -> np.ndarray:

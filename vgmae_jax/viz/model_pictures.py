@@ -4,8 +4,8 @@ Reconstructions next to their inputs (`reconstruction_rows`,
 `renders_vs_inputs`, `error_map`, `mask_video`, `video_grid`, `upscale`),
 Gaussian ellipses and centre trajectories over frames, and flow fields as
 colours (`flow_to_rgb`, `flow_legend`). Used by the notebooks, the trainer
-(reconstruction.png) and the evaluator. Pure numpy drawing (no cv2, no
-JAX); matplotlib only for colormaps.
+(reconstruction.png) and the evaluator. Shapes are drawn by Pillow through
+`viz.draw` (no cv2, no JAX); matplotlib for colormaps.
 
 Conventions (docs/DESIGN.md):
   * Images [H, W, 3] / videos [T, H, W, 3]: uint8 in [0, 255] or float in
@@ -195,6 +195,23 @@ def mask_video(video: ArrayLike, mask: ArrayLike, *,
 # ----------------------------------------------------------- Gaussians
 
 
+def ellipse_points(mean: np.ndarray, cov: np.ndarray,
+                   n_sigma: float) -> np.ndarray:
+  """[K, 2] points around {x: (x - m)^T cov^-1 (x - m) = n_sigma^2}.
+
+  About two points per pixel of perimeter (at least 16), for PIL to join.
+
+  Raises:
+    np.linalg.LinAlgError: when `cov` is not positive definite.
+  """
+  chol = np.linalg.cholesky(cov)
+  perimeter = 2 * np.pi * n_sigma * np.sqrt(np.linalg.eigvalsh(cov)[-1])
+  k = int(np.clip(np.ceil(2 * perimeter), 16, 4096))
+  angle = np.arange(k) * (2 * np.pi / k)
+  circle = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+  return mean + n_sigma * circle @ chol.T
+
+
 def draw_gaussian_ellipses(frame: ArrayLike, means2d: ArrayLike,
                            cov2d: ArrayLike, *,
                            colors: ArrayLike | None = None,
@@ -204,8 +221,9 @@ def draw_gaussian_ellipses(frame: ArrayLike, means2d: ArrayLike,
                            cmap: str = 'gist_rainbow') -> np.ndarray:
   """Outlines each 2-D Gaussian's n-sigma ellipse over a frame.
 
-  The outline is the set x with (x - m)^T cov^-1 (x - m) = n_sigma^2, drawn
-  `line_width` pixels wide (distance estimated to first order).
+  The outline is the set x with (x - m)^T cov^-1 (x - m) = n_sigma^2 as a
+  closed polyline (`ellipse_points`) PIL draws `line_width` pixels wide
+  (`draw.Pen`), the fill its polygon.
 
   Args:
     frame: [H, W, 3] uint8 or float in [0, 1].
@@ -247,23 +265,16 @@ def draw_gaussian_ellipses(frame: ArrayLike, means2d: ArrayLike,
     if box is None:
       continue
     try:
-      prec = np.linalg.inv(c)
+      outline = ellipse_points(means[i], c, n_sigma)
     except np.linalg.LinAlgError:
       continue
-    xs, ys = draw.pixel_centres(box)
-    dx, dy = xs - mx, ys - my
-    pdx = prec[0, 0] * dx + prec[0, 1] * dy
-    pdy = prec[1, 0] * dx + prec[1, 1] * dy
-    maha = np.sqrt(np.maximum(dx * pdx + dy * pdy, 0.0))
-    # |grad maha| = |P d| / maha, so pixel distance ~ |maha - n| maha / |P d|.
-    grad = np.hypot(pdx, pdy) / np.maximum(maha, 1e-12)
-    dist = np.abs(maha - n_sigma) / np.maximum(grad, 1e-12)
-    cov_px = draw.coverage(half - dist, antialias)
     if fill_alpha > 0:
-      inside = draw.coverage(
-          (n_sigma - maha) / np.maximum(grad, 1e-12), antialias)
-      draw.blend(canvas, box, inside, cols[i], fill_alpha * alpha[i])
-    draw.blend(canvas, box, cov_px, cols[i], alpha[i])
+      pen = draw.Pen(box, antialias)
+      pen.draw.polygon([pen.xy(x, y) for x, y in outline], fill=255)
+      draw.blend(canvas, box, pen.coverage(), cols[i], fill_alpha * alpha[i])
+    pen = draw.Pen(box, antialias)
+    pen.polyline(outline, line_width, closed=True)
+    draw.blend(canvas, box, pen.coverage(), cols[i], alpha[i])
   return media_io.to_uint8(canvas)
 
 
