@@ -182,6 +182,35 @@ def test_save_video_reads_back(tmp_path, suffix):
   assert back[2].min() > 230
 
 
+@pytest.mark.parametrize('suffix, tolerance', [('.mp4', 2.5), ('.gif', 12.0)])
+def test_video_round_trip_within_codec_tolerance(tmp_path, capfd, suffix,
+                                                 tolerance):
+  """mediapy-written files read back close to what was written.
+
+  Tolerance (lossy codecs, uint8 levels) on a full-colour gradient video:
+  mean |read - written| below 2.5 for H.264 at crf 18 (yuv420p chroma),
+  below 12 for the GIF's one dithered 256-colour palette (the imageio-ffmpeg
+  writer before: 2.26 and 9.7); a few flat colours come back exactly from
+  GIF. Frame count and size exact; ffmpeg prints nothing on stderr.
+  """
+  t, h, w = 6, 32, 48
+  yy, xx = np.mgrid[:h, :w]
+  frames = np.stack([np.stack([xx * 5, yy * 7, np.full_like(xx, 40 * i)], -1)
+                     for i in range(t)]).astype(np.uint8)
+  path = media_io.save_video(frames, tmp_path / f'v{suffix}', fps=8)
+  back = media_io.read_video(path)
+  assert back.shape == frames.shape and back.dtype == np.uint8
+  assert np.abs(back.astype(float) - frames).mean() < tolerance
+  flat = np.zeros_like(frames)
+  flat[:, :, :24] = (200, 30, 30)
+  flat[:, 8:20, 30:40] = (20, 180, 90)
+  back = media_io.read_video(media_io.save_video(flat, tmp_path /
+                                                 f'flat{suffix}'))
+  if suffix == '.gif':
+    np.testing.assert_array_equal(back, flat)
+  assert capfd.readouterr().err == ''
+
+
 def test_save_mp4_pads_odd_size(tmp_path):
   back = media_io.read_video(media_io.save_video(np.zeros((2, 7, 9, 3)),
                                                  tmp_path / 'odd.mp4'))

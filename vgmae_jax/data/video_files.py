@@ -2,7 +2,10 @@
 
 Decoding uses FFmpeg through `imageio-ffmpeg` (frames are streamed, only the
 frames up to the end of the chosen clip are decoded, and memory holds at most
-one clip span). A clip is `num_frames` frames taken every `frame_stride`
+one clip span; frames are counted from packets, without decoding). Not
+through mediapy, whose `VideoReader` decodes the whole file once to count
+frames before reading, and whose 1.2.7 release passes ffmpeg's `-vsync`,
+which the ffmpeg 9 that imageio-ffmpeg 0.8 bundles rejects. A clip is `num_frames` frames taken every `frame_stride`
 frames, its short side resized to `image_size` (antialiased bilinear) and
 centre-cropped to `image_size` x `image_size`, as the authors did at 224.
 
@@ -25,6 +28,7 @@ import logging
 import os
 from typing import Iterator, Sequence
 
+import imageio_ffmpeg
 import numpy as np
 
 from vgmae_jax.data import transforms
@@ -71,7 +75,6 @@ def list_video_files(spec: str | Sequence[str]) -> list[str]:
 
 def count_frames(path: str) -> int:
   """Number of video frames (FFmpeg packet count, without decoding)."""
-  import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
   return int(imageio_ffmpeg.count_frames_and_secs(path)[0])
 
 
@@ -93,7 +96,6 @@ def read_frames(path: str, num_frames: int, *, stride: int = 1,
     Exception: anything FFmpeg or the container raises (corrupt file), or
       ValueError for a video shorter than the clip span.
   """
-  import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
   span = (num_frames - 1) * stride + 1
   total = count_frames(path)
   if total < span:

@@ -29,7 +29,9 @@ Streaming: frames are decoded lazily by ffmpeg (imageio-ffmpeg), resized to
 the model's input size as they are read, and only one window of frames is
 held (plus the Gaussians of earlier windows when some query lies on a later
 frame, see `tracking.windows`); the overlay pass decodes the video again and
-encodes it chunk by chunk. Query counts are padded to powers of two, so a
+encodes it chunk by chunk (`media_io.open_video_writer`, mediapy). Reading
+stays on imageio-ffmpeg: it resizes in ffmpeg and counts frames without
+decoding (see `data.video_files` for why not mediapy's reader). Query counts are padded to powers of two, so a
 new number of points does not recompile. Non-square videos are squeezed to
 the model's square input; tracks are mapped back exactly by (W / S, H / S).
 Before tracking it prints what the model was trained on and at what
@@ -48,6 +50,7 @@ import warnings
 
 from absl import flags
 from absl import logging
+import imageio_ffmpeg
 import numpy as np
 
 from vgmae_jax import cli
@@ -58,6 +61,7 @@ from vgmae_jax.models import vgmae
 from vgmae_jax.tracking import windows
 from vgmae_jax.tracking import zero_shot
 from vgmae_jax.viz import draw
+from vgmae_jax.viz import media_io
 
 _CHECKPOINT = flags.DEFINE_string('checkpoint', '', 'Checkpoint dir, '
                                   'workdir or params .npz (default: the '
@@ -101,10 +105,8 @@ class VideoFrames:
   def __init__(self, path: str, height: int | None = None,
                width: int | None = None, max_frames: int = -1,
                keep: int = 32):
-    import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
     if not os.path.isfile(path):
       raise FileNotFoundError(f'video file not found: {path!r}')
-    self._ffmpeg = imageio_ffmpeg
     self.path = path
     reader = imageio_ffmpeg.read_frames(path)
     meta = next(reader)
@@ -133,7 +135,7 @@ class VideoFrames:
     params = None
     if (self.height, self.width) != (self.source_height, self.source_width):
       params = ['-vf', f'scale={self.width}:{self.height}:flags=area']
-    self._reader = self._ffmpeg.read_frames(self.path, output_params=params)
+    self._reader = imageio_ffmpeg.read_frames(self.path, output_params=params)
     next(self._reader)  # meta
     self._position = 0
 
@@ -184,7 +186,6 @@ def probe_video(path: str, max_frames: int = -1,
   missing, corrupt or non-video file costs nothing and prints no ffmpeg
   output.
   """
-  import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
   cli.require_file(flag, path, 'video file')
   try:
     reader = imageio_ffmpeg.read_frames(path)
@@ -281,28 +282,28 @@ def write_tracks(out: str, query_points: np.ndarray, tracks: np.ndarray,
 def write_overlay(path: str, frames: VideoFrames, tracks: np.ndarray,
                   occluded: np.ndarray, *, chunk: int = 32,
                   trail: int = 8) -> None:
-  """Streams the overlay: decode, draw, encode `chunk` frames at a time."""
+  """Streams the overlay: decode, draw, encode `chunk` frames at a time.
+
+  mp4 is H.264 at crf 18; a GIF gets one palette for the whole clip, which
+  ffmpeg computes at the end (it holds the frames until then).
+  """
   height, width = frames.shape[1:3]
   pad_h, pad_w = height + height % 2, width + width % 2
-  writer = frames._ffmpeg.write_frames(  # pylint: disable=protected-access
-      path, (pad_w, pad_h), fps=frames.fps, macro_block_size=1,
-      codec='gif' if path.endswith('.gif') else None,
-      pix_fmt_out='rgb8' if path.endswith('.gif') else 'yuv420p')
-  writer.send(None)
   colors = draw.track_colors(tracks.shape[0])
   num_frames = frames.shape[0]
-  for start in range(0, num_frames, chunk):
-    stop = min(start + chunk, num_frames)
-    context = max(0, start - trail)
-    drawn = draw.draw_tracks(frames[context:stop], tracks[:, context:stop],
-                             occluded[:, context:stop], trail=trail,
-                             colors=colors)[start - context:]
-    if (pad_h, pad_w) != (height, width):
-      drawn = np.pad(drawn, ((0, 0), (0, pad_h - height),
-                             (0, pad_w - width), (0, 0)), mode='edge')
-    for frame in drawn:
-      writer.send(np.ascontiguousarray(frame))
-  writer.close()
+  with media_io.open_video_writer(path, pad_h, pad_w,
+                                  fps=frames.fps) as writer:
+    for start in range(0, num_frames, chunk):
+      stop = min(start + chunk, num_frames)
+      context = max(0, start - trail)
+      drawn = draw.draw_tracks(frames[context:stop], tracks[:, context:stop],
+                               occluded[:, context:stop], trail=trail,
+                               colors=colors)[start - context:]
+      if (pad_h, pad_w) != (height, width):
+        drawn = np.pad(drawn, ((0, 0), (0, pad_h - height),
+                               (0, pad_w - width), (0, 0)), mode='edge')
+      for frame in drawn:
+        writer.add_image(np.ascontiguousarray(frame))
 
 
 def with_progress(predictor: Any, num_frames: int, window: int, *,
@@ -394,8 +395,9 @@ def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
 
 def main(argv):
   del argv  # cli.run rejects extra arguments
-  # ffmpeg runs as a subprocess (fork + exec at once), which JAX's at-fork
-  # warning cannot tell from a bare fork.
+  # imageio-ffmpeg starts ffmpeg with a preexec_fn (fork, then exec), which
+  # runs Python's at-fork hooks: JAX's os.fork() warning cannot tell it from
+  # a bare fork.
   warnings.filterwarnings('ignore', message=r'os\.fork\(\) was called',
                           category=RuntimeWarning)
   # Every input is checked before the model is loaded (or JAX started).

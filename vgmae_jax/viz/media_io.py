@@ -3,22 +3,33 @@
 `to_uint8` / `to_float01` / `check_video` convert and check images [H, W, 3]
 (or [H, W], [H, W, 4]) and videos [T, H, W, 3], uint8 in [0, 255] or float
 in [0, 1] (JAX arrays are accepted). Files:
-  * `.mp4`: H.264 (yuv420p) through the ffmpeg binary bundled with
-    `imageio-ffmpeg`, so no system ffmpeg is needed. yuv420p needs even frame
+  * `.mp4`: H.264 (yuv420p) written by `mediapy.VideoWriter`, through the
+    ffmpeg binary bundled with `imageio-ffmpeg` (set once, on import, for
+    all of mediapy: no system ffmpeg is needed). yuv420p needs even frame
     sizes, so odd heights/widths are padded by one replicated edge pixel.
-  * `.gif`: same ffmpeg, one palette per clip, looping forever.
+  * `.gif`: the same writer, one palette per clip, looping forever.
   * `.png`: Pillow.
+`read_video` reads mp4 with `imageio_ffmpeg.read_frames`, not mediapy:
+mediapy 1.2.7's reader passes ffmpeg's `-vsync`, which the ffmpeg 9 that
+imageio-ffmpeg 0.8 bundles no longer accepts (open upstream: google/mediapy
+pull request 88). GIFs are read by Pillow.
 `show_video` / `show_images` display in a notebook (mediapy).
 """
 import os
 import pathlib
-import shutil
 from typing import Any, Sequence
 
+import imageio_ffmpeg
+import mediapy
 import numpy as np
+from PIL import Image
+from PIL import ImageSequence
 
 ArrayLike = Any
 PathLike = str | os.PathLike
+
+# One ffmpeg everywhere (it has libx264 and the GIF palette filters).
+mediapy.set_ffmpeg(imageio_ffmpeg.get_ffmpeg_exe())
 
 
 def to_uint8(images: ArrayLike, *, name: str = 'images') -> np.ndarray:
@@ -97,7 +108,6 @@ def save_png(image: ArrayLike, path: PathLike) -> pathlib.Path:
   Returns:
     The path written.
   """
-  from PIL import Image  # pylint: disable=g-import-not-at-top
   img = _as_rgb(to_uint8(image, name='image'), 'image')
   path = pathlib.Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
@@ -108,6 +118,43 @@ def save_png(image: ArrayLike, path: PathLike) -> pathlib.Path:
 def _pad_even(frames: np.ndarray) -> np.ndarray:
   _, h, w, _ = frames.shape
   return np.pad(frames, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)), mode='edge')
+
+
+def open_video_writer(path: PathLike, height: int, width: int, *,
+                      fps: float = 10.0, crf: int = 18) -> mediapy.VideoWriter:
+  """A `mediapy.VideoWriter` for `.mp4` (H.264) or `.gif`, by the suffix.
+
+  Use it as a context manager and `add_image` uint8 [height, width, 3]
+  frames; `save_video` writes a whole video through it.
+
+  Args:
+    path: output file name ending in `.mp4` or `.gif`; parents are created.
+    height, width: frame size; both even for mp4 (yuv420p).
+    fps: frames per second (> 0).
+    crf: H.264 constant rate factor for mp4 (lower = better, 18 ~ lossless
+      to the eye).
+
+  Raises:
+    ValueError: for a bad suffix, fps or odd mp4 frame size.
+  """
+  if not fps > 0:
+    raise ValueError(f'fps must be > 0, got {fps}')
+  path = pathlib.Path(path)
+  suffix = path.suffix.lower()
+  if suffix not in ('.mp4', '.gif'):
+    raise ValueError(f'path must end in .mp4 or .gif, got {str(path)!r}')
+  path.parent.mkdir(parents=True, exist_ok=True)
+  if suffix == '.mp4':
+    options = dict(codec='h264', crf=int(crf), encoded_format='yuv420p')
+  else:
+    # One palette for the whole clip (mediapy's palettegen / paletteuse);
+    # ffmpeg keeps every frame (Pillow would merge identical ones).
+    options = dict(codec='gif')
+    if path.suffix != '.gif':
+      raise ValueError(f'a GIF path must end in lower-case .gif (mediapy), '
+                       f'got {str(path)!r}')
+  return mediapy.VideoWriter(path, (int(height), int(width)), fps=float(fps),
+                             **options)
 
 
 def save_video(frames: ArrayLike, path: PathLike, *, fps: float = 10.0,
@@ -128,36 +175,15 @@ def save_video(frames: ArrayLike, path: PathLike, *, fps: float = 10.0,
     ValueError: for a bad shape, fps or suffix.
   """
   frames = check_video(frames, 'frames')
-  if not fps > 0:
-    raise ValueError(f'fps must be > 0, got {fps}')
   if frames.shape[0] == 0:
     raise ValueError('frames: need at least one frame, got T = 0')
-  path = pathlib.Path(path)
-  suffix = path.suffix.lower()
-  if suffix not in ('.mp4', '.gif'):
-    raise ValueError(f'path must end in .mp4 or .gif, got {str(path)!r}')
-  path.parent.mkdir(parents=True, exist_ok=True)
-  import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
-  if suffix == '.mp4':
+  if pathlib.Path(path).suffix.lower() == '.mp4':
     frames = _pad_even(frames)
-    options = dict(codec='libx264', pix_fmt_out='yuv420p',
-                   output_params=['-crf', str(int(crf))])
-  else:
-    # One palette for the whole clip; every frame is kept (Pillow would
-    # merge identical consecutive frames).
-    options = dict(codec='gif', pix_fmt_out='pal8', output_params=[
-        '-filter_complex',
-        'split[a][b];[a]palettegen=stats_mode=full[p];'
-        '[b][p]paletteuse=dither=none', '-loop', '0'])
   _, h, w, _ = frames.shape
-  writer = imageio_ffmpeg.write_frames(
-      str(path), (w, h), fps=fps, quality=None, pix_fmt_in='rgb24',
-      macro_block_size=1, ffmpeg_log_level='error', **options)
-  writer.send(None)
-  for frame in frames:
-    writer.send(np.ascontiguousarray(frame))
-  writer.close()
-  return path
+  with open_video_writer(path, h, w, fps=fps, crf=crf) as writer:
+    for frame in frames:
+      writer.add_image(np.ascontiguousarray(frame))
+  return writer.path
 
 
 def read_video(path: PathLike) -> np.ndarray:
@@ -165,26 +191,16 @@ def read_video(path: PathLike) -> np.ndarray:
   path = pathlib.Path(path)
   suffix = path.suffix.lower()
   if suffix == '.gif':
-    from PIL import Image, ImageSequence  # pylint: disable=g-import-not-at-top
     with Image.open(path) as im:
       return np.stack([np.asarray(f.convert('RGB'))
                        for f in ImageSequence.Iterator(im)])
   if suffix == '.mp4':
-    import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
     reader = imageio_ffmpeg.read_frames(str(path))
     meta = next(reader)
     w, h = meta['size']
     frames = [np.frombuffer(b, np.uint8).reshape(h, w, 3) for b in reader]
     return np.stack(frames)
   raise ValueError(f'path must end in .mp4 or .gif, got {str(path)!r}')
-
-
-def configure_mediapy() -> None:
-  """Points mediapy at imageio-ffmpeg's bundled binary if PATH has none."""
-  import mediapy  # pylint: disable=g-import-not-at-top
-  if shutil.which('ffmpeg') is None:
-    import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
-    mediapy.set_ffmpeg(imageio_ffmpeg.get_ffmpeg_exe())
 
 
 def show_video(frames: ArrayLike, *, fps: float = 10.0, **kwargs) -> Any:
@@ -199,12 +215,9 @@ def show_video(frames: ArrayLike, *, fps: float = 10.0, **kwargs) -> Any:
   Returns:
     Whatever `mediapy.show_video` returns (None, or HTML with return_html).
   """
-  import mediapy  # pylint: disable=g-import-not-at-top
-  configure_mediapy()
   return mediapy.show_video(check_video(frames, 'frames'), fps=fps, **kwargs)
 
 
 def show_images(images: Sequence[ArrayLike], **kwargs) -> Any:
   """`mediapy.show_images` for uint8/float images (one row)."""
-  import mediapy  # pylint: disable=g-import-not-at-top
   return mediapy.show_images([to_uint8(i) for i in images], **kwargs)
