@@ -321,6 +321,43 @@ def test_flow_to_rgb_directions():
   assert legend[16, 32, 0] > 240 and legend[32, 16, 2] < 60  # Down: yellow.
 
 
+def _middlebury_flow_to_rgb(u, v, max_flow):
+  """Baker et al.'s colorcode.cpp (the Middlebury flow colours), transcribed.
+
+  The integer wheel of makecolorwheel() (RY=15, YG=6, GC=4, CB=11, BM=13,
+  MR=6 entries, floor(255 * i / n) ramps) and computeColor()'s blend and
+  saturation, with its final floor to uint8.
+  """
+  wheel = []
+  for n, ramp in ((15, lambda i: (255, 255 * i // 15, 0)),
+                  (6, lambda i: (255 - 255 * i // 6, 255, 0)),
+                  (4, lambda i: (0, 255, 255 * i // 4)),
+                  (11, lambda i: (0, 255 - 255 * i // 11, 255)),
+                  (13, lambda i: (255 * i // 13, 0, 255)),
+                  (6, lambda i: (255, 0, 255 - 255 * i // 6))):
+    wheel += [ramp(i) for i in range(n)]
+  wheel = np.asarray(wheel, np.float64) / 255
+  rad = np.hypot(u, v) / max_flow
+  fk = (np.arctan2(-v, -u) / np.pi + 1) / 2 * (len(wheel) - 1)
+  k0 = np.floor(fk).astype(int)
+  k1 = (k0 + 1) % len(wheel)
+  f = (fk - k0)[..., None]
+  col = (1 - f) * wheel[k0] + f * wheel[k1]
+  r = rad[..., None]
+  col = np.where(r <= 1, 1 - r * (1 - col), col * 0.75)
+  return np.floor(255 * col).astype(int)
+
+
+def test_flow_to_rgb_is_the_middlebury_colour_code():
+  """Within 2 uint8 levels of colorcode.cpp (its table and final floor vs
+  our exact ramps and rounding), inside and beyond max_flow."""
+  rng = np.random.default_rng(0)
+  flow = rng.normal(0, 3, (40, 50, 2))
+  got = model_pictures.flow_to_rgb(flow, max_flow=4.0).astype(int)
+  want = _middlebury_flow_to_rgb(flow[..., 0], flow[..., 1], 4.0)
+  assert np.abs(got - want).max() <= 2
+
+
 def test_plot_training_curves(tmp_path):
   rows = [{'step': s, 'train/loss': 1.0 / (s + 1), 'train/psnr': 10.0 + s}
           for s in range(0, 50, 5)]

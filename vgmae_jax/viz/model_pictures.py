@@ -340,7 +340,14 @@ def gaussian_trajectories(frame: ArrayLike, centres: ArrayLike, *,
 
 
 def _color_wheel() -> np.ndarray:
-  """[55, 3] hue wheel of Baker et al. (Middlebury flow), values 0..1."""
+  """[55, 3] hue wheel of Baker et al. (Middlebury flow), values 0..1.
+
+  Not HSV (the segments are uneven, so `matplotlib.colors.hsv_to_rgb` would
+  give other colours) and not in matplotlib; the one package with it,
+  flow_vis, has had a single release (2020). tests/test_viz.py checks
+  `flow_to_rgb` against a transcription of Baker et al.'s colorcode.cpp to
+  2 uint8 levels.
+  """
   # Segment lengths: red-yellow, yellow-green, green-cyan, cyan-blue,
   # blue-magenta, magenta-red (more entries where hue perception changes).
   # (length, channel that ramps up if it is 0, else down).
