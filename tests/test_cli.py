@@ -16,6 +16,7 @@ import pytest
 from vgmae_jax import cli
 from vgmae_jax.evals import tapvid_metrics
 from vgmae_jax.tools import track_video
+from vgmae_jax.viz import media_io
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NPZ = os.path.join(ROOT, 'pretrained', 'tiny_2frame.npz')
@@ -41,15 +42,10 @@ def assert_one_line(proc, code, pattern):
 @pytest.fixture(scope='module')
 def files(tmp_path_factory):
   """A 64x64 6-frame video, a corrupt one, and points CSVs."""
-  import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
   d = tmp_path_factory.mktemp('cli')
   good = str(d / 'good.mp4')
-  writer = imageio_ffmpeg.write_frames(good, (64, 64), fps=8,
-                                       macro_block_size=1)
-  writer.send(None)
-  for i in range(6):
-    writer.send(np.full((64, 64, 3), 40 * i, np.uint8))
-  writer.close()
+  media_io.save_video(np.stack([np.full((64, 64, 3), 40 * i, np.uint8)
+                                for i in range(6)]), good, fps=8)
   (d / 'corrupt.mp4').write_bytes(np.random.RandomState(0).bytes(3000))
   (d / 'empty.csv').write_text('t,x,y\n')
   (d / 'outside.csv').write_text('t,x,y\n0,500,500\n')

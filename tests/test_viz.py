@@ -4,6 +4,7 @@ import json
 
 import matplotlib
 import numpy as np
+from PIL import Image
 import pytest
 
 from vgmae_jax.train import metric_writers
@@ -220,7 +221,6 @@ def test_save_mp4_pads_odd_size(tmp_path):
 
 
 def test_save_png_exact(tmp_path):
-  from PIL import Image  # pylint: disable=g-import-not-at-top
   image = np.random.default_rng(0).integers(0, 256, (5, 7, 3), np.uint8)
   path = media_io.save_png(image, tmp_path / 'a/b.png')
   np.testing.assert_array_equal(np.asarray(Image.open(path)), image)

@@ -40,7 +40,9 @@ import os
 import pickle
 from typing import Any, Dict, Iterable, Iterator, Mapping, Optional, Tuple
 
+import mediapy
 import numpy as np
+from PIL import Image
 
 from vgmae_jax.data import synthetic
 
@@ -122,13 +124,11 @@ def resize_video(video: np.ndarray, resolution: Tuple[int, int]) -> np.ndarray:
   """
   if tuple(video.shape[1:3]) == tuple(resolution):
     return video
-  import mediapy  # pylint: disable=g-import-not-at-top
   return np.asarray(mediapy.resize_video(video, tuple(resolution)))
 
 
 def decode_jpeg_frames(frames, name: str = 'video') -> np.ndarray:
   """Decodes a list of JPEG-encoded frames (bytes) to uint8 [T, H, W, 3]."""
-  from PIL import Image  # pylint: disable=g-import-not-at-top
   decoded = []
   for i, frame in enumerate(frames):
     if not isinstance(frame, (bytes, bytearray, np.bytes_)):
