@@ -1,4 +1,4 @@
-"""Raster drawing: antialiased primitives, points, tracks, grids (numpy).
+"""Raster drawing: antialiased primitives, points, tracks, grids (Pillow).
 
 Shapes are drawn by Pillow (`PIL.ImageDraw`), colours come from matplotlib
 colormaps, compositing is numpy. JAX arrays are accepted and
