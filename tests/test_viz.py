@@ -4,6 +4,7 @@ import json
 
 import matplotlib
 import numpy as np
+from PIL import Image
 import pytest
 
 from vgmae_jax.train import metric_writers
@@ -60,6 +61,65 @@ def test_hollow_marker_when_occluded():
   assert occ[8, 11] == 255 and occ[5, 8] == 255  # Ring at distance 3.
   assert not np.array_equal(vis, occ)
   assert (occ > 0).sum() < (vis > 0).sum()
+
+
+def _exact_coverage(h, w, inside, samples=32):
+  """[h, w] area fraction of each pixel where `inside(x, y)` (32 x 32 grid)."""
+  o = (np.arange(samples) + 0.5) / samples
+  xs = (np.arange(w)[:, None] + o).ravel()[None, :]
+  ys = (np.arange(h)[:, None] + o).ravel()[:, None]
+  return inside(xs, ys).reshape(h, samples, w, samples).mean((1, 3))
+
+
+def _segment_distance(x, y, p0, p1):
+  d = np.subtract(p1, p0)
+  s = np.clip(((x - p0[0]) * d[0] + (y - p0[1]) * d[1]) / (d @ d), 0, 1)
+  return np.hypot(x - (p0[0] + s * d[0]), y - (p0[1] + s * d[1]))
+
+
+@pytest.mark.parametrize('shape', ['disc', 'ring', 'segment'])
+def test_pil_shapes_match_exact_area_coverage(shape):
+  """PIL-drawn coverage vs the exact area of each pixel inside the shape.
+
+  Tolerance (SUPERSAMPLE = 8; PIL snaps outlines to 1/8 pixel): per pixel
+  at most 0.15 for discs and rings, 0.3 for segments (PIL's wide lines are
+  coarser); on average over the pixels touched at most 0.08; the whole
+  shape's area within 3 pixels^2. The signed-distance drawing PIL replaced
+  was within 0.12 / 0.04 / 0.6 of the same references.
+  """
+  rng = np.random.default_rng({'disc': 0, 'ring': 1, 'segment': 2}[shape])
+  for _ in range(12):
+    canvas = np.zeros((24, 24, 3), np.float32)
+    cx, cy = rng.uniform(10, 14, 2)
+    radius = rng.uniform(1.5, 6)
+    thickness = max(1.0, radius / 2)
+    p0, p1 = rng.uniform(4, 20, (2, 2))
+    width = rng.uniform(1, 3)
+    if shape == 'segment':
+      draw.paint_segment(canvas, p0, p1, np.ones(3), width=width)
+      want = _exact_coverage(24, 24, lambda x, y: _segment_distance(
+          x, y, p0, p1) <= width / 2)
+    else:
+      hollow = shape == 'ring'
+      draw.paint_disc(canvas, cx, cy, radius, np.ones(3), hollow=hollow,
+                      thickness=thickness)
+      dist = lambda x, y: np.hypot(x - cx, y - cy) - radius
+      want = _exact_coverage(24, 24, (lambda x, y: np.abs(dist(x, y)) <=
+                                      thickness / 2) if hollow else
+                             (lambda x, y: dist(x, y) <= 0))
+    got = canvas[..., 0]
+    error = np.abs(got - want)
+    assert error.max() <= (0.3 if shape == 'segment' else 0.15)
+    assert error[(got > 0) | (want > 0)].mean() <= 0.08
+    assert abs(got.sum() - want.sum()) <= 3.0
+
+
+def test_hard_edges_without_antialias():
+  canvas = np.zeros((16, 16, 3), np.float32)
+  draw.paint_disc(canvas, 8.0, 8.0, 3.0, np.ones(3), antialias=False)
+  assert set(np.unique(canvas)) == {0.0, 1.0}
+  want = _exact_coverage(16, 16, lambda x, y: np.hypot(x - 8, y - 8) <= 3)
+  np.testing.assert_array_equal(canvas[..., 0], want >= 0.5)
 
 
 def test_default_colors_differ_per_track():
@@ -123,6 +183,35 @@ def test_save_video_reads_back(tmp_path, suffix):
   assert back[2].min() > 230
 
 
+@pytest.mark.parametrize('suffix, tolerance', [('.mp4', 2.5), ('.gif', 12.0)])
+def test_video_round_trip_within_codec_tolerance(tmp_path, capfd, suffix,
+                                                 tolerance):
+  """mediapy-written files read back close to what was written.
+
+  Tolerance (lossy codecs, uint8 levels) on a full-colour gradient video:
+  mean |read - written| below 2.5 for H.264 at crf 18 (yuv420p chroma),
+  below 12 for the GIF's one dithered 256-colour palette (the imageio-ffmpeg
+  writer before: 2.26 and 9.7); a few flat colours come back exactly from
+  GIF. Frame count and size exact; ffmpeg prints nothing on stderr.
+  """
+  t, h, w = 6, 32, 48
+  yy, xx = np.mgrid[:h, :w]
+  frames = np.stack([np.stack([xx * 5, yy * 7, np.full_like(xx, 40 * i)], -1)
+                     for i in range(t)]).astype(np.uint8)
+  path = media_io.save_video(frames, tmp_path / f'v{suffix}', fps=8)
+  back = media_io.read_video(path)
+  assert back.shape == frames.shape and back.dtype == np.uint8
+  assert np.abs(back.astype(float) - frames).mean() < tolerance
+  flat = np.zeros_like(frames)
+  flat[:, :, :24] = (200, 30, 30)
+  flat[:, 8:20, 30:40] = (20, 180, 90)
+  back = media_io.read_video(media_io.save_video(flat, tmp_path /
+                                                 f'flat{suffix}'))
+  if suffix == '.gif':
+    np.testing.assert_array_equal(back, flat)
+  assert capfd.readouterr().err == ''
+
+
 def test_save_mp4_pads_odd_size(tmp_path):
   back = media_io.read_video(media_io.save_video(np.zeros((2, 7, 9, 3)),
                                                  tmp_path / 'odd.mp4'))
@@ -132,7 +221,6 @@ def test_save_mp4_pads_odd_size(tmp_path):
 
 
 def test_save_png_exact(tmp_path):
-  from PIL import Image  # pylint: disable=g-import-not-at-top
   image = np.random.default_rng(0).integers(0, 256, (5, 7, 3), np.uint8)
   path = media_io.save_png(image, tmp_path / 'a/b.png')
   np.testing.assert_array_equal(np.asarray(Image.open(path)), image)
@@ -231,6 +319,43 @@ def test_flow_to_rgb_directions():
   np.testing.assert_array_equal(legend[16, 32], model_pictures.flow_to_rgb(
       np.array([[[16.0, 0.0]]]), max_flow=16.5)[0, 0])  # Right edge ~ red.
   assert legend[16, 32, 0] > 240 and legend[32, 16, 2] < 60  # Down: yellow.
+
+
+def _middlebury_flow_to_rgb(u, v, max_flow):
+  """Baker et al.'s colorcode.cpp (the Middlebury flow colours), transcribed.
+
+  The integer wheel of makecolorwheel() (RY=15, YG=6, GC=4, CB=11, BM=13,
+  MR=6 entries, floor(255 * i / n) ramps) and computeColor()'s blend and
+  saturation, with its final floor to uint8.
+  """
+  wheel = []
+  for n, ramp in ((15, lambda i: (255, 255 * i // 15, 0)),
+                  (6, lambda i: (255 - 255 * i // 6, 255, 0)),
+                  (4, lambda i: (0, 255, 255 * i // 4)),
+                  (11, lambda i: (0, 255 - 255 * i // 11, 255)),
+                  (13, lambda i: (255 * i // 13, 0, 255)),
+                  (6, lambda i: (255, 0, 255 - 255 * i // 6))):
+    wheel += [ramp(i) for i in range(n)]
+  wheel = np.asarray(wheel, np.float64) / 255
+  rad = np.hypot(u, v) / max_flow
+  fk = (np.arctan2(-v, -u) / np.pi + 1) / 2 * (len(wheel) - 1)
+  k0 = np.floor(fk).astype(int)
+  k1 = (k0 + 1) % len(wheel)
+  f = (fk - k0)[..., None]
+  col = (1 - f) * wheel[k0] + f * wheel[k1]
+  r = rad[..., None]
+  col = np.where(r <= 1, 1 - r * (1 - col), col * 0.75)
+  return np.floor(255 * col).astype(int)
+
+
+def test_flow_to_rgb_is_the_middlebury_colour_code():
+  """Within 2 uint8 levels of colorcode.cpp (its table and final floor vs
+  our exact ramps and rounding), inside and beyond max_flow."""
+  rng = np.random.default_rng(0)
+  flow = rng.normal(0, 3, (40, 50, 2))
+  got = model_pictures.flow_to_rgb(flow, max_flow=4.0).astype(int)
+  want = _middlebury_flow_to_rgb(flow[..., 0], flow[..., 1], 4.0)
+  assert np.abs(got - want).max() <= 2
 
 
 def test_plot_training_curves(tmp_path):
