@@ -5,6 +5,8 @@ r"""Training-step benchmark: tiny speed on this machine, base/large sizing.
   .venv/bin/python -m benchmarks.bench_train --parts=base,large --json=out.json
   .venv/bin/python -m benchmarks.bench_train --parts=base --no_stub \
       --attention=xla,blockwise --remat=none,full,save_dots --batch_sizes=1,2
+  .venv/bin/python -m benchmarks.bench_train --parts=base,large --no_stub \
+      --attention=blockwise --remat=full --scan_layers=decoder --fast_compile
   .venv/bin/python -m benchmarks.bench_train --parts=tiny_choices \
       --tiny_choices=xla:none,auto:none
 
@@ -21,7 +23,10 @@ Parts:
                compiled train-step FLOPs from XLA's cost analysis, with and
                without the renderer, and the memory the compiled step needs on
                the device (memory_analysis: arguments + outputs + temporaries,
-               minus donated aliases).
+               minus donated aliases). --scan_layers picks model.scan_layers;
+               --fast_compile compiles with FAST_CPU_COMPILE (LLVM options
+               only: the same HLO and buffer assignment, so the same memory
+               figures, in about a fifth of the time; FLOPs likewise).
 Caveat: XLA's cost analysis counts the body of a while loop once, so the
 tiled renderer's FLOPs are a lower bound; the network FLOPs (renderer
 stubbed) are exact. Memory figures come from the backend that compiles (CPU
@@ -189,21 +194,25 @@ def _flops(compiled) -> float:
 
 
 def bench_size(variant: str, attention: str = 'xla', remat: str = 'none',
-               batch_size: int = 1, stub: bool = True) -> dict:
+               batch_size: int = 1, stub: bool = True,
+               scan_layers: str = 'none', fast_compile: bool = False) -> dict:
   """Compiled FLOPs and memory of one train step of `variant` at
-  `batch_size` clips on one device, with the given model.attention and
-  model.remat (no allocation). `stub` adds the renderer-stubbed compile."""
+  `batch_size` clips on one device, with the given model.attention,
+  model.remat and model.scan_layers (no allocation). `stub` adds the
+  renderer-stubbed compile; `fast_compile` uses FAST_CPU_COMPILE."""
   config = pretrain.get_config(variant)
   with config.unlocked():
     config.batch_size = batch_size
     config.model.attention = attention
     config.model.remat = remat
+    config.model.scan_layers = scan_layers
   mesh = sharding.make_mesh(jax.local_devices()[:1])
   m = config.model
   batch = {'video': jax.ShapeDtypeStruct(
       (batch_size, m.num_frames, m.image_size, m.image_size, 3), jnp.float32,
       sharding=sharding.data_sharding(mesh))}
   result = {'config': variant, 'attention': attention, 'remat': remat,
+            'scan_layers': scan_layers, 'fast_compile': fast_compile,
             'batch_size': batch_size,
             'video': [m.num_frames, m.image_size, m.image_size],
             'num_gaussians': m.num_gaussians, 'mask_ratio': m.mask_ratio}
@@ -214,7 +223,8 @@ def bench_size(variant: str, attention: str = 'xla', remat: str = 'none',
     with ctx:
       _, _, abstract, step_fn = _step_fn(config, mesh)
       t0 = time.perf_counter()
-      compiled = step_fn.lower(abstract, batch).compile()
+      compiled = step_fn.lower(abstract, batch).compile(
+          FAST_CPU_COMPILE if fast_compile else None)
       result[f'compile_s{label}'] = time.perf_counter() - t0
       result[f'train_flops{label}'] = _flops(compiled)
       result[f'train_flops_per_clip{label}'] = _flops(compiled) / batch_size
@@ -250,14 +260,15 @@ def bench_tiny_choices(steps: int, choices) -> list[dict]:
 
 def format_table(records: list[dict]) -> str:
   """A markdown table of bench_size records."""
-  lines = ['| config | attention | remat | batch | temporaries / clip (GB) '
-           '| whole step (GB) | train state (GB) | TFLOP / clip |',
-           '|---|---|---|---|---|---|---|---|']
+  lines = ['| config | attention | remat | scan_layers | batch '
+           '| temporaries / clip (GB) | whole step (GB) | train state (GB) '
+           '| TFLOP / clip |',
+           '|---|---|---|---|---|---|---|---|---|']
   for r in records:
     mem = r['memory']
     lines.append(
         f"| {r['config']} | {r['attention']} | {r['remat']} | "
-        f"{r['batch_size']} | {r['temp_bytes_per_clip'] / 1e9:.2f} | "
+        f"{r.get('scan_layers', 'none')} | {r['batch_size']} | {r['temp_bytes_per_clip'] / 1e9:.2f} | "
         f"{mem.get('peak_estimate_bytes', 0) / 1e9:.2f} | "
         f"{r['state_bytes'] / 1e9:.2f} | "
         f"{r['train_flops_per_clip'] / 1e12:.3f} |")
@@ -274,6 +285,12 @@ def main():
                       help='comma list for base/large (none,full,save_dots)')
   parser.add_argument('--batch_sizes', default='1',
                       help='comma list of clips per step for base/large')
+  parser.add_argument('--scan_layers', default='none',
+                      help='model.scan_layers for base/large (none, '
+                           'decoder, all)')
+  parser.add_argument('--fast_compile', action='store_true',
+                      help='base/large: compile with FAST_CPU_COMPILE '
+                           '(same memory figures, ~5x faster compile)')
   parser.add_argument('--no_stub', action='store_true',
                       help='skip the renderer-stubbed compile of base/large')
   parser.add_argument('--tiny_choices', default='',
@@ -304,7 +321,9 @@ def main():
           for remat in args.remat.split(','):
             t0 = time.perf_counter()
             res = bench_size(part, attention, remat, batch_size,
-                             stub=not args.no_stub)
+                             stub=not args.no_stub,
+                             scan_layers=args.scan_layers,
+                             fast_compile=args.fast_compile)
             res['bench_wall_s'] = time.perf_counter() - t0
             emit(res)
   sized = [r for r in results if 'memory' in r]

@@ -76,6 +76,7 @@ def get_config(arg=None):
   model.dropout = 0.0
   model.attention = 'auto'             # 'xla' | 'cudnn' | 'blockwise' | 'auto' (models/attention.py)
   model.remat = 'none'                 # per block: 'none' | 'full' | 'save_dots' (docs/training.md)
+  model.scan_layers = 'none'           # 'none' | 'decoder' | 'all' (models/layer_scan.py)
   model.dtype = 'float32'              # compute dtype; params/optimiser/renderer/loss stay float32
   model.norm_pix_loss = False          # pixel_mae: per-patch normalised targets
   model.loss_pyramid_levels = 1        # >1: coarse-to-fine MSE (losses.pyramid_mse)

@@ -8,6 +8,7 @@ import os
 
 import jax
 import numpy as np
+import optax
 import pytest
 
 from vgmae_jax import models
@@ -141,3 +142,61 @@ def test_nan_batches_skipped_not_logged_not_saved(tmp_path, fake_pipeline):
   for a, b in zip(jax.tree.leaves(restored.params),
                   jax.tree.leaves(state.params)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _one_pass(tx, loss, grads, params, opt_state):
+  """The update computed once, then `keep_if_nonfinite` (the reference)."""
+  updates, new_opt_state = tx.update(grads, opt_state, params)
+  new_params = optax.apply_updates(params, updates)
+  code = finite_guard.nonfinite_code(loss, grads, new_params)
+  params, opt_state = finite_guard.keep_if_nonfinite(
+      code, (params, opt_state), (new_params, new_opt_state))
+  return params, opt_state, updates, code
+
+
+@pytest.mark.parametrize('bad', ['none', 'grads', 'params', 'loss'])
+def test_guarded_update_equals_one_pass(bad):
+  config = tiny_configs.tiny_config()
+  tx, _ = train_state.create_optimizer(config)
+  rng = np.random.default_rng(0)
+  params = {'w': rng.standard_normal((5, 4)).astype(np.float32),
+            'b': rng.standard_normal(4).astype(np.float32)}
+  grads = jax.tree.map(lambda p: np.float32(0.3) * p, params)
+  opt_state = tx.init(params)
+  opt_state = tx.update(grads, opt_state, params)[1]   # non-zero moments
+  loss = np.float32(np.nan if bad == 'loss' else 1.0)
+  if bad == 'grads':
+    grads['w'][1, 2] = np.nan
+  if bad == 'params':
+    params['b'][0] = np.inf
+  got = jax.jit(finite_guard.guarded_update, static_argnums=0)(
+      tx, loss, grads, params, opt_state)
+  want = jax.jit(_one_pass, static_argnums=0)(tx, loss, grads, params,
+                                              opt_state)
+  assert (float(got[3]) == 0) == (bad == 'none')
+  # Equal up to XLA's fusion choices (measured: 1 float32 ulp).
+  for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6)
+
+
+def test_guarded_update_does_not_hold_two_states():
+  """Compiled temporaries with the state donated (as the train step does):
+  the one-pass select keeps the new params and moments beside the old."""
+  config = tiny_configs.tiny_config()
+  tx, _ = train_state.create_optimizer(config)
+  params = {f'w{i}': jax.ShapeDtypeStruct((256, 1024), np.float32)
+            for i in range(4)}
+  opt_state = jax.eval_shape(tx.init, params)
+
+  def temp_bytes(fn):
+    def step(params, opt_state, grads):
+      loss = sum(jax.numpy.sum(g) for g in jax.tree.leaves(grads))
+      return fn(tx, loss, grads, params, opt_state)
+    compiled = jax.jit(step, donate_argnums=(0, 1)).lower(
+        params, opt_state, params).compile()
+    return compiled.memory_analysis().temp_size_in_bytes
+
+  one_pass = temp_bytes(_one_pass)
+  guarded = temp_bytes(finite_guard.guarded_update)
+  param_bytes = 4 * 256 * 1024 * 4
+  assert guarded < one_pass - param_bytes, (guarded, one_pass)

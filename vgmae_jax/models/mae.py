@@ -38,7 +38,7 @@ class MaskedAutoencoder(nn.Module):
     self.decoder = vit.Transformer(
         sizes['decoder_depth'], sizes['decoder_num_heads'],
         sizes['decoder_mlp_dim'], cfg.get('dropout', 0.),
-        **vit.block_options(cfg))
+        **vit.block_options(cfg, 'decoder'))
 
   @property
   def tokens_per_frame(self) -> int:

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vgmae_jax.models import attention as attention_lib
+from vgmae_jax.models import layer_scan
 
 # ImageNet statistics; models normalise their [0, 1] input with these.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -314,7 +315,9 @@ class Transformer(nn.Module):
   """`depth` blocks then a final LayerNorm ('norm'). x: [B, S, D].
 
   attention, remat ('none' | 'full' | 'save_dots') and dtype apply to every
-  block; the output is float32.
+  block; the output is float32. scan_layers runs the blocks as one
+  `lax.scan` over layers (models/layer_scan.py; same parameters and values,
+  one layer's rematerialised activations live at a time).
   """
   depth: int
   num_heads: int
@@ -323,15 +326,28 @@ class Transformer(nn.Module):
   attention: str = 'xla'
   remat: str = 'none'
   dtype: Any = jnp.float32
+  scan_layers: bool = False
 
   @nn.compact
   def __call__(self, x: jax.Array, mask: Any = None, *,
                train: bool, bias: Any = None) -> jax.Array:
-    block = block_class(self.remat)
     x = x.astype(self.dtype)
-    for i in range(self.depth):
-      x = block(self.num_heads, self.mlp_dim, self.dropout, self.attention,
-                self.dtype, name=f'block{i:02d}')(x, mask, bias, train)
+    names = [f'block{i:02d}' for i in range(self.depth)]
+    if self.scan_layers and self.depth and not self.is_initializing():
+      block = Encoder1DBlock(self.num_heads, self.mlp_dim, self.dropout,
+                             self.attention, self.dtype, parent=None)
+      params = self.variables['params']
+      key = (self.make_rng('dropout') if train and self.dropout > 0
+             else None)
+      x = layer_scan.scan_blocks(
+          block, [params[n] for n in names], x, (mask, bias, train),
+          policy=REMAT_POLICIES[self.remat], remat=self.remat != 'none',
+          dropout_key=key)
+    else:   # init always unrolls: it creates the per-layer parameters
+      block = block_class(self.remat)
+      for name in names:
+        x = block(self.num_heads, self.mlp_dim, self.dropout, self.attention,
+                  self.dtype, name=name)(x, mask, bias, train)
     return nn.LayerNorm(epsilon=LN_EPS, name='norm')(x.astype(jnp.float32))
 
 
@@ -358,6 +374,7 @@ class VideoEncoder(nn.Module):
   attention: str = 'xla'
   remat: str = 'none'
   dtype: Any = jnp.float32
+  scan_layers: bool = False
 
   @property
   def grid(self) -> int:
@@ -403,7 +420,7 @@ class VideoEncoder(nn.Module):
       x = jnp.take_along_axis(x, keep_idx[..., None], axis=1)
     return Transformer(self.depth, self.num_heads, self.mlp_dim, self.dropout,
                        self.attention, self.remat, self.dtype,
-                       name='transformer')(x, train=train)
+                       self.scan_layers, name='transformer')(x, train=train)
 
 
 def make_encoder(config: Any, name: str = 'encoder') -> VideoEncoder:
@@ -418,12 +435,18 @@ def make_encoder(config: Any, name: str = 'encoder') -> VideoEncoder:
 
 
 COMPUTE_DTYPES = ('float32', 'bfloat16', 'float16')
+# model.scan_layers: which transformers run their blocks as one lax.scan
+# (models/layer_scan.py). The decoder's [K + T*n, dec] activations are what
+# remat'd unrolled blocks keep live all at once; the encoder's few visible
+# tokens are not, and its scan would stack (copy) its parameters.
+SCAN_LAYERS = ('none', 'decoder', 'all')
 
 
-def block_options(config: Any) -> dict[str, Any]:
-  """attention, remat and dtype of the transformer blocks from a model
-  config (`model.attention`, `model.remat`, `model.dtype`; defaults 'xla',
-  'none', 'float32' for configs that predate them)."""
+def block_options(config: Any, part: str = 'encoder') -> dict[str, Any]:
+  """attention, remat, dtype and scan_layers of the `part` ('encoder' |
+  'decoder') transformer's blocks from a model config (`model.attention`,
+  `model.remat`, `model.dtype`, `model.scan_layers` in SCAN_LAYERS; defaults
+  'xla', 'none', 'float32', 'none' for configs that predate them)."""
   dtype = config.get('dtype', 'float32')
   if dtype not in COMPUTE_DTYPES:
     raise ValueError(
@@ -433,5 +456,9 @@ def block_options(config: Any) -> dict[str, Any]:
     raise ValueError(f'model.attention: expected one of '
                      f'{attention_lib.ATTENTIONS}, got {name!r}')
   block_class(config.get('remat', 'none'))   # validates
+  scan = config.get('scan_layers', 'none')
+  if scan not in SCAN_LAYERS:
+    raise ValueError(
+        f'model.scan_layers: expected one of {SCAN_LAYERS}, got {scan!r}')
   return dict(attention=name, remat=config.get('remat', 'none'),
-              dtype=jnp.dtype(dtype))
+              dtype=jnp.dtype(dtype), scan_layers=scan in ('all', part))

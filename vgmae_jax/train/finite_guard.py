@@ -7,6 +7,9 @@ Device side (inside the jitted train step):
   `keep_if_nonfinite(code, old, new)` selects `old` wherever the code is not
   0, so the state after a bad step is the state before it (the step counter,
   i.e. the data position, still advances: the bad batch is consumed).
+  `guarded_update(tx, loss, grads, params, opt_state)` is the optimiser
+  update with both: the same values, computed so that the updated state is
+  never held beside the old one (see its docstring).
 Host side (the training loop, `train.loop.run_steps`):
   `Monitor` reads the per-step codes at logging/checkpoint steps (no extra
   device sync) and, by `config.on_nonfinite`:
@@ -26,6 +29,7 @@ from typing import Any, Callable, Mapping, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 LOSS, GRADS, PARAMS = 1, 2, 4
 CODE_KEY = 'nonfinite'
@@ -56,6 +60,32 @@ def keep_if_nonfinite(code: jax.Array, old: Any, new: Any) -> Any:
   """`new` if `code` is 0, else `old` (same pytree structure), on device."""
   ok = code == 0
   return jax.tree.map(lambda a, b: jnp.where(ok, b, a), old, new)
+
+
+def guarded_update(tx: optax.GradientTransformation, loss: jax.Array,
+                   grads: Any, params: Any, opt_state: Any
+                   ) -> tuple[Any, Any, Any, jax.Array]:
+  """The update of `tx`, applied only when `nonfinite_code` is 0.
+
+  Returns (params, opt_state, updates, code): the values of computing the
+  update once and `keep_if_nonfinite(code, old, new)`. It is computed in
+  two passes: the first only feeds the finiteness check (a reduction XLA
+  fuses with the update, so the updated tree is not stored); the second
+  recomputes it inside a `lax.cond` taken when the code is 0, writing over
+  the (donated) old state. Selecting after one pass instead keeps the new
+  parameters and both Adam moments (3 x the parameters) live beside the old
+  state until the whole-tree check is known (docs/training.md, "Measured
+  memory"). `updates` (for metrics) are the first pass's.
+  """
+  def update():
+    updates, new_opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), new_opt_state, updates
+
+  new_params, _, updates = update()
+  code = nonfinite_code(loss, grads, new_params)
+  params, opt_state = jax.lax.cond(
+      code == 0, lambda: update()[:2], lambda: (params, opt_state))
+  return params, opt_state, updates, code
 
 
 def describe(code: float) -> str:

@@ -78,12 +78,9 @@ def train_step(state: train_state.TrainState, batch: Mapping[str, jax.Array], *,
 
   (loss, metrics), grads = grad_accum.value_and_grad(
       compute_loss, state.params, batch, grad_accum_steps)
-  updates, opt_state = state.tx.update(grads, state.opt_state, state.params)
-  params = optax.apply_updates(state.params, updates)
   # One fused finiteness check; a non-finite update is not applied.
-  code = finite_guard.nonfinite_code(loss, grads, params)
-  params, opt_state = finite_guard.keep_if_nonfinite(
-      code, (state.params, state.opt_state), (params, opt_state))
+  params, opt_state, updates, code = finite_guard.guarded_update(
+      state.tx, loss, grads, state.params, state.opt_state)
   metrics = {
       'loss': loss,
       **metrics,
