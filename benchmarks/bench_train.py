@@ -24,9 +24,10 @@ Parts:
                without the renderer, and the memory the compiled step needs on
                the device (memory_analysis: arguments + outputs + temporaries,
                minus donated aliases). --scan_layers picks model.scan_layers;
-               --fast_compile compiles with FAST_CPU_COMPILE (LLVM options
-               only: the same HLO and buffer assignment, so the same memory
-               figures, in about a fifth of the time; FLOPs likewise).
+               --fast_compile compiles with FAST_CPU_COMPILE (LLVM options;
+               measured on base blockwise/full before scan_layers: 3.198 GB
+               of temporaries against 3.207 GB at the default options, in
+               166 s instead of 762 s).
 Caveat: XLA's cost analysis counts the body of a while loop once, so the
 tiled renderer's FLOPs are a lower bound; the network FLOPs (renderer
 stubbed) are exact. Memory figures come from the backend that compiles (CPU
@@ -290,7 +291,7 @@ def main():
                            'decoder, all)')
   parser.add_argument('--fast_compile', action='store_true',
                       help='base/large: compile with FAST_CPU_COMPILE '
-                           '(same memory figures, ~5x faster compile)')
+                           '(memory within 0.3%%, ~4x faster compile)')
   parser.add_argument('--no_stub', action='store_true',
                       help='skip the renderer-stubbed compile of base/large')
   parser.add_argument('--tiny_choices', default='',

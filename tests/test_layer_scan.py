@@ -127,3 +127,19 @@ def test_scan_keeps_one_layer_of_recomputed_activations():
   unrolled, scanned = temp_bytes(False), temp_bytes(True)
   # One block's MLP activations are [512, 256] floats = 0.5 MB.
   assert scanned < 0.75 * unrolled, (scanned, unrolled)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('scan', ['decoder', 'all'])
+def test_model_scan_equals_unrolled(monkeypatch, scan):
+  """The tiny Video-GMAE (causal, locality-biased decoder, blockwise
+  attention, remat 'full'): the loss and parameter gradients of xla/none."""
+  ref_loss, ref_grads = test_attention.model_loss_and_grads(
+      monkeypatch, attention='xla', remat='none')
+  loss, grads = test_attention.model_loss_and_grads(
+      monkeypatch, attention='blockwise', remat='full', scan_layers=scan)
+  assert jax.tree.structure(grads) == jax.tree.structure(ref_grads)
+  np.testing.assert_allclose(float(loss), float(ref_loss),
+                             rtol=test_attention.TOL)
+  largest = max(float(jnp.abs(g).max()) for g in jax.tree.leaves(ref_grads))
+  test_attention.assert_close(ref_grads, grads, scale=max(largest, 1.))
