@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import test_decoder_priors
+import tiny_configs
 from vgmae_jax.models import attention
 from vgmae_jax.models import readout
 from vgmae_jax.models import vgmae
@@ -149,7 +150,8 @@ def model_loss_and_grads(monkeypatch, **overrides):
       return sum(jnp.mean(jnp.sin(3. * g[k])) for k in
                  ('means', 'scales', 'quats', 'opacities', 'colors'))
     return jax.value_and_grad(loss)(params)
-  return loss_and_grads(params)
+  return loss_and_grads.lower(params).compile(
+      tiny_configs.OPTIMIZED_CPU_COMPILE)(params)
 
 
 _REFERENCE = {}

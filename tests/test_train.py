@@ -147,8 +147,9 @@ def test_eval_step_masked_and_unmasked_psnr():
         got[key], losses.psnr_per_clip(np.clip(out['render'], 0, 1), video),
         rtol=1e-5, err_msg=key)
   assert not np.allclose(got['psnr'], got['psnr_full'])
+  # The jitted step against eager numpy: float32 reductions in another order.
   np.testing.assert_allclose(got['psnr_floor'], [
-      losses.mean_color_psnr(v[None]) for v in video], rtol=1e-6)
+      losses.mean_color_psnr(v[None]) for v in video], rtol=1e-5)
 
 
 @pytest.mark.slow

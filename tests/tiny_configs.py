@@ -5,6 +5,13 @@ import os
 from benchmarks.bench_train import FAST_CPU_COMPILE  # noqa: F401  (re-export)
 from configs import pretrain
 
+# XLA's default CPU compile (optimisation level 3, every LLVM pass), for the
+# tests that compare two programs to float32 rounding: the suite otherwise
+# compiles with conftest.FAST_COMPILE_FLAGS, whose unoptimised arithmetic
+# rounds differently (e.g. 5e-5 vs 3e-5 on decoder gradients of up to 3).
+OPTIMIZED_CPU_COMPILE = {'xla_backend_optimization_level': 3,
+                         'xla_llvm_disable_expensive_passes': False}
+
 
 def tiny_config(**overrides):
   """The smallest real model: 16x16, 8-px patches, 2 frames, 8 Gaussians."""
