@@ -269,7 +269,8 @@ def _video_files_batch_fn(config, *, split, seed, process_index,
   load = functools.partial(
       video_files.load_clip, num_frames=config.model.num_frames,
       image_size=config.model.image_size,
-      frame_stride=config.data.frame_stride)
+      frame_stride=config.data.frame_stride,
+      frame_counts=video_files.FrameCounts())  # each file counted once
 
   def clip(position):
     rng = _position_rng(seed, position)
@@ -434,12 +435,14 @@ def create_eval_clips(config, num_clips: int, *,
   if dataset == 'video_files':
     files = _video_files(config, 'eval')
     clips, rng = [], np.random.default_rng([0, 4])
+    counts = video_files.FrameCounts()
     for pass_index in range(1 + num_clips):
       found = 0
       for path in files:
         u = None if pass_index == 0 else float(rng.random())
         clip = video_files.load_clip(path, num_frames=t, image_size=size,
-                                     frame_stride=stride, start_fraction=u)
+                                     frame_stride=stride, start_fraction=u,
+                                     frame_counts=counts)
         if clip is not None:
           found += 1
           clips.append(clip)

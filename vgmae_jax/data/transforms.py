@@ -128,23 +128,56 @@ def _resize_weights(in_size: int, out_size: int) -> np.ndarray:
   return weights / weights.sum(axis=1, keepdims=True)
 
 
-def _resize_axis(x: np.ndarray, axis: int, out_size: int) -> np.ndarray:
-  """Resizes float32 `x` along `axis` with the sparse form of the weights."""
-  if x.shape[axis] == out_size:
-    return x
-  weights = _resize_weights(x.shape[axis], out_size)  # [out, in], banded
+def _taps(weights: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+  """The banded [out, in] `weights` as (input index, float32 weight) per tap."""
+  out_size, in_size = weights.shape
   taps = int((weights > 0).sum(axis=1).max())
   first = np.argmax(weights > 0, axis=1)  # first nonzero input per output
-  out = None
+  result = []
   for k in range(taps):
-    index = np.minimum(first + k, x.shape[axis] - 1)
-    w = np.where(first + k < x.shape[axis],
-                 weights[np.arange(out_size), index], 0.0).astype(np.float32)
-    shape = [1] * x.ndim
-    shape[axis] = out_size
-    term = np.take(x, index, axis=axis) * w.reshape(shape)
-    out = term if out is None else out + term
-  return out
+    index = np.minimum(first + k, in_size - 1)
+    w = np.where(first + k < in_size, weights[np.arange(out_size), index],
+                 0.0).astype(np.float32)
+    result.append((index, w))
+  return result
+
+
+def _resize_axis(x: np.ndarray, axis: int, out_size: int,
+                 weights: np.ndarray | None = None) -> np.ndarray:
+  """Resizes float32 `x` along `axis` with the sparse form of the weights.
+
+  `weights` ([out, x.shape[axis]]) defaults to `_resize_weights`; a row
+  subset of them gives the matching window of the full resize, bit for bit
+  (the same float32 products summed in the same order).
+  """
+  if weights is None:
+    if x.shape[axis] == out_size:
+      return x
+    weights = _resize_weights(x.shape[axis], out_size)
+  pre = int(np.prod(x.shape[:axis]))
+  post = int(np.prod(x.shape[axis + 1:]))
+  flat = post <= 8  # a narrow inner axis (channels): gather whole rows
+  x3 = x.reshape(pre, x.shape[axis] * post) if flat else x
+  out = buf = None
+  for index, w in _taps(weights):
+    if flat:
+      index = (index[:, None] * post + np.arange(post)).ravel()
+      w = np.repeat(w, post)
+      term = np.take(x3, index, axis=1, out=buf)
+    else:
+      shape = [1] * x.ndim
+      shape[axis] = weights.shape[0]
+      w = w.reshape(shape)
+      term = np.take(x3, index, axis=axis, out=buf)
+    term *= w
+    if out is None:
+      out = term
+    else:
+      out += term
+      buf = term
+  shape = list(x.shape)
+  shape[axis] = weights.shape[0]
+  return out.reshape(shape)
 
 
 def _restore_dtype(resized: Video, like: Video) -> Video:
@@ -214,6 +247,41 @@ def resize_short_side(video: Video, size: int) -> Video:
   new_h, new_w = _short_side_shape(shape[1], shape[2], size)
   x = tf.image.resize(tf.cast(video, tf.float32), tf.stack([new_h, new_w]),
                       method='bilinear', antialias=True)
+  return _restore_dtype(x, video)
+
+
+def _crop_window(in_size: int, resized: int, size: int):
+  """(input slice, weights or None) of the central `size` of a resize."""
+  offset = (resized - size) // 2
+  if in_size == resized:  # no resize on this axis: a plain crop
+    return slice(offset, offset + size), None
+  weights = _resize_weights(in_size, resized)[offset:offset + size]
+  used = np.flatnonzero(weights.max(axis=0) > 0)
+  lo, hi = int(used[0]), int(used[-1]) + 1
+  return slice(lo, hi), weights[:, lo:hi]
+
+
+def resize_short_side_center_crop(video: np.ndarray, size: int) -> np.ndarray:
+  """`center_crop(resize_short_side(video, size), size)`, bit for bit, numpy.
+
+  Resizes only the central size x size square that the crop keeps (and
+  reads only the input pixels it needs): the same weights as the full
+  resize, summed in the same order (tests/test_data_transforms.py).
+  """
+  _check_video(video)
+  if size < 1:
+    raise ValueError(f'size must be >= 1, got {size}')
+  new_h, new_w = _short_side_shape(video.shape[1], video.shape[2], size)
+  rows, weights_h = _crop_window(video.shape[1], new_h, size)
+  cols, weights_w = _crop_window(video.shape[2], new_w, size)
+  x = video[:, rows, cols]
+  if weights_h is None and weights_w is None:
+    return np.ascontiguousarray(x)
+  x = x.astype(np.float32)
+  if weights_h is not None:
+    x = _resize_axis(x, 1, size, weights_h)
+  if weights_w is not None:
+    x = _resize_axis(x, 2, size, weights_w)
   return _restore_dtype(x, video)
 
 

@@ -1,13 +1,16 @@
 """Clips from video files (Kinetics / DAVIS mp4s and the like).
 
-Decoding uses FFmpeg through `imageio-ffmpeg` (frames are streamed, only the
-frames up to the end of the chosen clip are decoded, and memory holds at most
-one clip span; frames are counted from packets, without decoding). Not
-through mediapy, whose `VideoReader` decodes the whole file once to count
-frames before reading, and whose 1.2.7 release passes ffmpeg's `-vsync`,
-which the ffmpeg 9 that imageio-ffmpeg 0.8 bundles rejects. A clip is `num_frames` frames taken every `frame_stride`
-frames, its short side resized to `image_size` (antialiased bilinear) and
-centre-cropped to `image_size` x `image_size`, as the authors did at 224.
+Decoding uses FFmpeg through `imageio-ffmpeg`: one decoder thread per clip,
+FFmpeg's `select` filter keeps only the clip's frames (those before the clip
+are decoded but neither converted to RGB nor piped) and FFmpeg stops after the
+clip. Frames are counted by one decode of the whole file, cached per reader by
+`FrameCounts`. Not through mediapy, whose `VideoReader` decodes the whole file
+to count frames before every read, and whose 1.2.7 release passes ffmpeg's
+`-vsync`, which the ffmpeg 9 that imageio-ffmpeg 0.8 bundles rejects.
+A clip is `num_frames` frames taken every `frame_stride` frames, its short
+side resized to `image_size` (antialiased bilinear) and centre-cropped to
+`image_size` x `image_size`, as the authors did at 224 (only the central
+square is resized: `transforms.resize_short_side_center_crop`).
 
 Corrupt, unreadable or too-short videos never raise: `load_clip` logs a
 warning and returns None, and the generators skip them.
@@ -74,13 +77,69 @@ def list_video_files(spec: str | Sequence[str]) -> list[str]:
 
 
 def count_frames(path: str) -> int:
-  """Number of video frames (FFmpeg packet count, without decoding)."""
+  """Number of video frames (FFmpeg decodes the whole file once to count)."""
   return int(imageio_ffmpeg.count_frames_and_secs(path)[0])
 
 
+class FrameCounts:
+  """A reader's cache of `count_frames`, keyed by (path, size, mtime).
+
+  Each file is counted once per reader, not once per clip; a file that
+  changes on disk is counted again. Failures are not cached (they raise
+  every time, so the caller's fallback path sees them). Thread-safe: a race
+  only counts a file twice.
+  """
+
+  def __init__(self):
+    self._counts = {}
+
+  def __call__(self, path: str) -> int:
+    stat = os.stat(path)  # raises for a missing file
+    key = (path, stat.st_size, stat.st_mtime_ns)
+    count = self._counts.get(key)
+    if count is None:
+      count = self._counts[key] = count_frames(path)
+    return count
+
+  def __len__(self) -> int:
+    return len(self._counts)
+
+
+def _decode(path: str, *, vf: str | None = None, limit: int | None = None,
+            keep: int | None = None):
+  """(frames as bytes, width, height) from FFmpeg: the first `limit` frames
+  (all by default), of which the last `keep` are kept."""
+  output = ['-fps_mode', 'passthrough']  # every selected frame, once
+  if vf:
+    output += ['-vf', vf]
+  if limit is not None:
+    output += ['-frames:v', str(limit)]
+  # One decoder thread: clips decode in parallel already (input_pipeline's
+  # pool), and frame threads cost CPU time; H.264 decodes bit-exactly either
+  # way.
+  gen = imageio_ffmpeg.read_frames(path, input_params=['-threads', '1'],
+                                   output_params=output)
+  try:
+    width, height = next(gen)['size']
+    frames = collections.deque(maxlen=keep)
+    for frame in gen:
+      frames.append(frame)
+      if limit is not None and len(frames) >= limit:
+        break
+  finally:
+    gen.close()  # stops FFmpeg when the clip ends early in the file
+  return frames, width, height
+
+
 def read_frames(path: str, num_frames: int, *, stride: int = 1,
-                start_fraction: float | None = None) -> np.ndarray:
+                start_fraction: float | None = None,
+                frame_counts=None) -> np.ndarray:
   """Decodes one clip at the file's resolution.
+
+  FFmpeg's `select` filter keeps frames start, start + stride, ... (by
+  decoded frame index), so only those are converted to RGB and piped, and
+  FFmpeg stops after the last. A file that decodes fewer frames than it
+  counted is decoded whole and its last span frames taken (as before).
 
   Args:
     path: video file.
@@ -88,6 +147,8 @@ def read_frames(path: str, num_frames: int, *, stride: int = 1,
     stride: frame step >= 1; the clip spans (k - 1) * stride + 1 frames.
     start_fraction: u in [0, 1): start = floor(u * (n - span + 1)) for a video
       of n frames; None takes the central clip, start = (n - span) // 2.
+    frame_counts: callable path -> n, e.g. a `FrameCounts` cache (default
+      `count_frames`).
 
   Returns:
     uint8 [k, H, W, 3].
@@ -97,35 +158,29 @@ def read_frames(path: str, num_frames: int, *, stride: int = 1,
       ValueError for a video shorter than the clip span.
   """
   span = (num_frames - 1) * stride + 1
-  total = count_frames(path)
+  total = (frame_counts or count_frames)(path)
   if total < span:
     raise ValueError(f'has {total} frames, fewer than the clip span {span}')
   if start_fraction is None:
     start = (total - span) // 2
   else:
     start = min(int(start_fraction * (total - span + 1)), total - span)
-  gen = imageio_ffmpeg.read_frames(path)
-  try:
-    meta = next(gen)
-    width, height = meta['size']
-    window = collections.deque(maxlen=span)  # the last `span` frames read
-    for index, frame in enumerate(gen):
-      window.append(frame)
-      if index + 1 >= start + span:
-        break
-  finally:
-    gen.close()  # stops FFmpeg when the clip ends early in the file
-  if len(window) < span:  # fewer decodable frames than packets
-    raise ValueError(f'decoded {len(window)} frames, fewer than the clip span '
-                     f'{span}')
-  # If fewer frames decoded than counted, `window` is the last span frames.
-  frames = [np.frombuffer(window[i], np.uint8) for i in range(0, span, stride)]
+  select = (f'select=between(n\\,{start}\\,{start + span - 1})*'
+            f'not(mod(n-{start}\\,{stride}))')
+  frames, width, height = _decode(path, vf=select, limit=num_frames)
+  if len(frames) < num_frames:  # fewer decodable frames than counted
+    frames, width, height = _decode(path, keep=span)
+    if len(frames) < span:
+      raise ValueError(f'decoded {len(frames)} frames, fewer than the clip '
+                       f'span {span}')
+    frames = list(frames)[::stride]  # of the last span frames
+  frames = [np.frombuffer(f, np.uint8) for f in frames]
   return np.stack(frames).reshape(num_frames, height, width, 3)
 
 
 def load_clip(path: str, *, num_frames: int, image_size: int,
-              frame_stride: int = 1,
-              start_fraction: float | None = None) -> np.ndarray | None:
+              frame_stride: int = 1, start_fraction: float | None = None,
+              frame_counts=None) -> np.ndarray | None:
   """Decodes, resizes (short side) and centre-crops one clip; None on failure.
 
   Args:
@@ -134,6 +189,7 @@ def load_clip(path: str, *, num_frames: int, image_size: int,
     image_size: S, output side.
     frame_stride: frame step.
     start_fraction: see `read_frames` (None = central clip).
+    frame_counts: see `read_frames` (a `FrameCounts` to count once per file).
 
   Returns:
     uint8 [k, S, S, 3], or None (with a logged warning) when the file is
@@ -141,14 +197,16 @@ def load_clip(path: str, *, num_frames: int, image_size: int,
   """
   try:
     clip = read_frames(path, num_frames, stride=frame_stride,
-                       start_fraction=start_fraction)
+                       start_fraction=start_fraction,
+                       frame_counts=frame_counts)
   except Exception as e:  # pylint: disable=broad-except
     message = (str(e).strip().splitlines() or [''])[-1]
     logger.warning('Skipping video %s: %s: %s', path, type(e).__name__,
                    message)
     return None
-  clip = transforms.resize_short_side(clip, image_size)
-  return np.ascontiguousarray(transforms.center_crop(clip, image_size))
+  # Resizes only the square the crop keeps: the same pixels as
+  # center_crop(resize_short_side(clip)), bit for bit.
+  return transforms.resize_short_side_center_crop(clip, image_size)
 
 
 def shard_files(files: Sequence[str], process_index: int,
@@ -184,6 +242,7 @@ def video_clip_generator(files: str | Sequence[str], *, num_frames: int,
   if isinstance(files, str):
     files = list_video_files(files)
   files = shard_files(files, process_index, process_count)
+  counts = FrameCounts()
   epoch = 0
   while True:
     order = np.arange(len(files))
@@ -194,7 +253,8 @@ def video_clip_generator(files: str | Sequence[str], *, num_frames: int,
     for i in order:
       u = float(rng.random()) if random_start else None
       clip = load_clip(files[i], num_frames=num_frames, image_size=image_size,
-                       frame_stride=frame_stride, start_fraction=u)
+                       frame_stride=frame_stride, start_fraction=u,
+                       frame_counts=counts)
       if clip is not None:
         yielded += 1
         yield {'video': clip, 'path': files[i]}
