@@ -133,10 +133,12 @@ def stage_seconds(path: str, *, num_frames: int, image_size: int,
                   repeats: int = 3) -> dict:
   """CPU-s per clip of each stage of `video_files.load_clip` on one file.
 
-  'frame count': the FFmpeg packet count that `read_frames` runs first (a
-  process of its own); 'decode': the rest of `read_frames` (FFmpeg decode
-  to the end of the clip + the pipe); 'resize + crop': the numpy resize of
-  the short side and the centre crop; 'flip + to float'. Central clips.
+  'frame count': the FFmpeg run that counts the frames (a process of its
+  own; the reader's `FrameCounts` pays it once per file, not per clip);
+  'decode': `read_frames` with the count cached (FFmpeg decode to the end of
+  the clip + the pipe); 'resize + crop': the numpy resize of the central
+  square (`resize_short_side_center_crop`); 'flip + to float'. Central
+  clips.
   """
   # pylint: disable-next=g-import-not-at-top
   from vgmae_jax.data import transforms, video_files
@@ -149,11 +151,13 @@ def stage_seconds(path: str, *, num_frames: int, image_size: int,
     out[name] = (_cpu_seconds() - cpu0) / repeats
     return result
 
+  counts = video_files.FrameCounts()
   timed('frame count', lambda: video_files.count_frames(path))
-  clip = timed('decode', lambda: video_files.read_frames(path, num_frames))
-  out['decode'] -= out['frame count']
-  clip = timed('resize + crop', lambda: transforms.center_crop(
-      transforms.resize_short_side(clip, image_size), image_size))
+  counts(path)
+  clip = timed('decode', lambda: video_files.read_frames(
+      path, num_frames, frame_counts=counts))
+  clip = timed('resize + crop', lambda: (
+      transforms.resize_short_side_center_crop(clip, image_size)))
   timed('flip + to float', lambda: transforms.to_float(
       transforms.flip_left_right(clip)))
   return out

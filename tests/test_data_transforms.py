@@ -127,3 +127,40 @@ def test_bad_arguments_raise():
     transforms.flip_left_right(VIDEO[0])
   with pytest.raises(ValueError, match='size'):
     transforms.resize(VIDEO, (0, 3))
+
+
+def _triangle(in_size, out_size):
+  """Dense [out, in] antialiased bilinear weights (float64 reference)."""
+  scale = in_size / out_size
+  centre = (np.arange(out_size) + 0.5) * scale
+  w = np.maximum(0, 1 - np.abs(np.arange(in_size)[None] + 0.5 -
+                               centre[:, None]) / max(scale, 1))
+  return w / w.sum(axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize('shape, size', [
+    ((3, 24, 32, 3), 22),    # landscape, both axes resized (320x240 -> 224)
+    ((2, 30, 17, 3), 9),     # portrait
+    ((2, 16, 40, 3), 16),    # short side already the size: a plain crop
+    ((2, 10, 12, 3), 30),    # upscale
+    ((2, 20, 20, 3), 20),    # nothing to do
+])
+def test_resize_short_side_center_crop_is_the_composition(shape, size):
+  """The fused op resizes only the kept square: bit for bit the composition
+  for uint8, and within 1e-5 of a dense float64 reference for float."""
+  rng = np.random.default_rng(1)
+  video = rng.integers(0, 256, shape, dtype=np.uint8)
+  fused = transforms.resize_short_side_center_crop(video, size)
+  np.testing.assert_array_equal(fused, transforms.center_crop(
+      transforms.resize_short_side(video, size), size))
+  assert fused.dtype == np.uint8 and fused.flags.c_contiguous
+  frames = rng.random(shape, dtype=np.float32)
+  fused = transforms.resize_short_side_center_crop(frames, size)
+  np.testing.assert_array_equal(fused, transforms.center_crop(
+      transforms.resize_short_side(frames, size), size))
+  new_h, new_w = transforms.resize_short_side(frames[:1], size).shape[1:3]
+  dense = np.einsum('ih,jw,thwc->tijc', _triangle(shape[1], new_h),
+                    _triangle(shape[2], new_w), frames.astype(np.float64))
+  top, left = (new_h - size) // 2, (new_w - size) // 2
+  np.testing.assert_allclose(fused, dense[:, top:top + size,
+                                          left:left + size], atol=1e-5)

@@ -149,3 +149,54 @@ def test_parallel_decode_equals_serial(video_dir):
   with pytest.raises(ValueError, match='num_workers must be >= 0'):
     input_pipeline.create_pretrain_iterator(config, seed=0, process_index=0,
                                             process_count=1)
+
+
+def test_frame_counts_count_each_file_once(video_dir, monkeypatch, tmp_path):
+  calls = []
+  count = video_files.count_frames
+  monkeypatch.setattr(video_files, 'count_frames',
+                      lambda p: calls.append(p) or count(p))
+  counts = video_files.FrameCounts()
+  path = str(video_dir / 'b.mp4')
+  clips = [video_files.load_clip(path, num_frames=4, image_size=8,
+                                 start_fraction=u, frame_counts=counts)
+           for u in (0.1, 0.6)]  # the first call fills the empty cache
+  assert calls == [path] and not np.array_equal(*clips)
+  assert counts(path) == counts(path) == 16 and calls == [path]
+  for name in ('corrupt.mp4', 'missing.mp4'):  # failures are not cached
+    for _ in range(2):
+      with pytest.raises(Exception):
+        counts(str(video_dir / name))
+  assert calls.count(str(video_dir / 'corrupt.mp4')) == 2 and len(counts) == 1
+  # A file rewritten in place is counted again.
+  copy = tmp_path / 'x.mp4'
+  copy.write_bytes((video_dir / 'a.mp4').read_bytes())
+  assert counts(str(copy)) == 12
+  copy.write_bytes((video_dir / 'b.mp4').read_bytes())
+  os.utime(copy, ns=(1, 1))
+  assert counts(str(copy)) == 16
+
+
+def test_pipeline_counts_each_file_once(video_dir, monkeypatch):
+  calls = []
+  count = video_files.count_frames
+  monkeypatch.setattr(video_files, 'count_frames',
+                      lambda p: calls.append(p) or count(p))
+  config = _config(video_dir)
+  config.data.num_workers = 1
+  stream = input_pipeline.create_pretrain_iterator(
+      config, seed=0, process_index=0, process_count=1, prefetch=0)
+  for _ in range(3):
+    next(stream)
+  assert len(calls) == len(set(calls)) and len(set(calls)) >= 4
+
+
+def test_miscounted_file_takes_the_last_span(video_dir):
+  """A count above the decodable frames (select finds too few): the clip is
+  the last span frames decoded, as before the select filter."""
+  path = str(video_dir / 'b.mp4')  # 16 frames, levels 10 t + 3
+  clip = video_files.read_frames(path, 3, stride=2, start_fraction=0.99,
+                                 frame_counts=lambda p: 30)
+  np.testing.assert_allclose(_level(clip), [113, 133, 153], atol=2.5)
+  with pytest.raises(ValueError, match='decoded 16 frames, fewer than'):
+    video_files.read_frames(path, 9, stride=2, frame_counts=lambda p: 30)

@@ -158,7 +158,7 @@ def read_frames(path: str, num_frames: int, *, stride: int = 1,
       ValueError for a video shorter than the clip span.
   """
   span = (num_frames - 1) * stride + 1
-  total = (frame_counts or count_frames)(path)
+  total = (count_frames if frame_counts is None else frame_counts)(path)
   if total < span:
     raise ValueError(f'has {total} frames, fewer than the clip span {span}')
   if start_fraction is None:
