@@ -25,7 +25,7 @@ def test_tiny_run_reports_every_worker_count(tmp_path, capsys):
   assert set(stages) == {'frame count', 'decode', 'resize + crop',
                          'flip + to float'}
   # FFmpeg's CPU time is counted (it runs in child processes).
-  assert stages['frame count'] > 0
+  assert stages['frame count'] > 0 and stages['decode'] > 0
   assert result['gpu_rate_source'] == '--gpu_clips_per_s'
   assert out.count('\n| ') == 3 and 'cores of decoding per GPU' in out
   assert json.loads(path.read_text()) == json.loads(json.dumps(result))

@@ -200,3 +200,23 @@ def test_miscounted_file_takes_the_last_span(video_dir):
   np.testing.assert_allclose(_level(clip), [113, 133, 153], atol=2.5)
   with pytest.raises(ValueError, match='decoded 16 frames, fewer than'):
     video_files.read_frames(path, 9, stride=2, frame_counts=lambda p: 30)
+
+
+def test_selected_frames_equal_a_full_decode(tmp_path):
+  """FFmpeg's select filter gives the frames of a full decode, bit for bit
+  (textured B-frame H.264, every start and several strides)."""
+  import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
+  from benchmarks import bench_input  # pylint: disable=g-import-not-at-top
+  path = bench_input.write_videos(str(tmp_path), 1, 20, 48, 64)[0]
+  gen = imageio_ffmpeg.read_frames(path)
+  next(gen)
+  full = np.stack([np.frombuffer(f, np.uint8) for f in gen]).reshape(
+      20, 48, 64, 3)
+  counts = video_files.FrameCounts()
+  for num_frames, stride in ((4, 1), (3, 4), (1, 1)):
+    span = (num_frames - 1) * stride + 1
+    for start in range(20 - span + 1):
+      u = (start + 0.5) / (20 - span + 1)
+      clip = video_files.read_frames(path, num_frames, stride=stride,
+                                     start_fraction=u, frame_counts=counts)
+      np.testing.assert_array_equal(clip, full[start:start + span:stride])
