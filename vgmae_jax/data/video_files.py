@@ -115,8 +115,8 @@ def _decode(path: str, *, vf: str | None = None, limit: int | None = None,
   if limit is not None:
     output += ['-frames:v', str(limit)]
   # One decoder thread: clips decode in parallel already (input_pipeline's
-  # pool), and frame threads cost CPU time; H.264 decodes bit-exactly either
-  # way.
+  # pool), and frame threads cost CPU time; FFmpeg's decoders give the same
+  # frames with any thread count.
   gen = imageio_ffmpeg.read_frames(path, input_params=['-threads', '1'],
                                    output_params=output)
   try:
