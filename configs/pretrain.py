@@ -143,6 +143,13 @@ def get_config(arg=None):
   track.pretrained_checkpoint = ''
   config.track_eval = track
 
+  if arg.variant in ('base', 'large'):
+    # The paper's sizes on the paper's hardware: blocks recomputed in the
+    # backward and the decoder run as one scan, so one layer's activations
+    # are live at a time (base: 1.13 GB of temporaries per clip instead of
+    # 31.3; docs/training.md, "Measured memory"). Same values as 'none'.
+    model.remat = 'full'
+    model.scan_layers = 'decoder'
   if arg.variant == 'tiny':
     # CPU-sized choices, each measured (README "What the demo shows"):
     # Mask ratio 0.5: +3.3 dB at 300 steps where 0.75 gives +2.5 dB (README).
@@ -217,8 +224,8 @@ def get_config(arg=None):
 def _photos_recipe(config: ml_collections.ConfigDict) -> None:
   """`scene=photos`: pretraining on the real-photo videos (data.photo_sets).
 
-  For `tiny`, the shipped `pretrained/tiny_photos.npz` recipe (docs/
-  checkpoints.md): continue the shipped synthetic checkpoint
+  For `tiny`, the photo fine-tune measured in docs/real_imagery.md (a
+  negative result, not shipped): continue the shipped synthetic checkpoint
   (`pretrained/tiny_2frame.npz`, same architecture: 2-frame windows, no
   colour deltas, 64 Gaussians) on real-photo clips at frame stride 1 (the
   evaluator's adjacent frames), with a 4x larger delta bound (the synthetic
