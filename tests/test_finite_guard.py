@@ -151,7 +151,7 @@ def _one_pass(tx, loss, grads, params, opt_state):
   code = finite_guard.nonfinite_code(loss, grads, new_params)
   params, opt_state = finite_guard.keep_if_nonfinite(
       code, (params, opt_state), (new_params, new_opt_state))
-  return params, opt_state, updates, code
+  return params, opt_state, optax.global_norm(updates), code
 
 
 @pytest.mark.parametrize('bad', ['none', 'grads', 'params', 'loss'])
@@ -200,3 +200,42 @@ def test_guarded_update_does_not_hold_two_states():
   guarded = temp_bytes(finite_guard.guarded_update)
   param_bytes = 4 * 256 * 1024 * 4
   assert guarded < one_pass - param_bytes, (guarded, one_pass)
+
+
+def test_clip_by_global_norm_matches_optax():
+  """The multiply form of the clip: same state, values within 2 ulp."""
+  rng = np.random.default_rng(1)
+  grads = {'w': rng.standard_normal((64, 32)).astype(np.float32),
+           'b': rng.standard_normal(32).astype(np.float32)}
+  norm = float(optax.global_norm(grads))
+  for max_norm in (0.1 * norm, 10 * norm):     # clipped, unchanged
+    ours = train_state.clip_by_global_norm(max_norm)
+    ref = optax.clip_by_global_norm(max_norm)
+    assert ours.init(grads) == ref.init(grads)
+    got = jax.jit(lambda g: ours.update(g, None)[0])(grads)
+    want = jax.jit(lambda g: ref.update(g, None)[0])(grads)
+    for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+      np.testing.assert_allclose(x, y, rtol=2.5e-7)
+
+
+def test_guarded_update_stores_no_update_tree():
+  """Compiled temporaries of the clipped AdamW update with the state donated
+  and the gradients an argument (as in the train step): under half the
+  gradients (measured: one leaf, 1.05 MB of 4.19). optax's clip (a divide
+  that XLA does not duplicate into the two moments) and two reductions over
+  the update (norm, finiteness) stored full trees (6.29 MB before both
+  changes, 4.20 with optax's clip alone; large: docs/training.md)."""
+  config = tiny_configs.tiny_config()
+  assert config.grad_clip > 0
+  tx, _ = train_state.create_optimizer(config)
+  params = {f'w{i}': jax.ShapeDtypeStruct((256, 1024), np.float32)
+            for i in range(4)}
+  opt_state = jax.eval_shape(tx.init, params)
+
+  def step(params, opt_state, grads):
+    loss = sum(jax.numpy.sum(g) for g in jax.tree.leaves(grads))
+    return finite_guard.guarded_update(tx, loss, grads, params, opt_state)
+  compiled = jax.jit(step, donate_argnums=(0, 1)).lower(
+      params, opt_state, params).compile()
+  temp = compiled.memory_analysis().temp_size_in_bytes
+  assert temp < 4 * 256 * 1024 * 4 / 2, temp

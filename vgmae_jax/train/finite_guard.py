@@ -8,8 +8,9 @@ Device side (inside the jitted train step):
   0, so the state after a bad step is the state before it (the step counter,
   i.e. the data position, still advances: the bad batch is consumed).
   `guarded_update(tx, loss, grads, params, opt_state)` is the optimiser
-  update with both: the same values, computed so that the updated state is
-  never held beside the old one (see its docstring).
+  update with both (and the update's global norm): the same values, computed
+  so that neither the update nor the updated state is stored beside the old
+  state (see its docstring).
 Host side (the training loop, `train.loop.run_steps`):
   `Monitor` reads the per-step codes at logging/checkpoint steps (no extra
   device sync) and, by `config.on_nonfinite`:
@@ -62,30 +63,54 @@ def keep_if_nonfinite(code: jax.Array, old: Any, new: Any) -> Any:
   return jax.tree.map(lambda a, b: jnp.where(ok, b, a), old, new)
 
 
+def _square_sum_and_finite(update: jax.Array, param: jax.Array
+                           ) -> tuple[jax.Array, jax.Array]:
+  """(sum(update**2), all(isfinite(param + update))) as one variadic reduce.
+
+  One reduction is the only consumer of `update`, so XLA fuses the whole
+  update computation into it and stores nothing of the leaf's size; two
+  reductions each made CPU XLA store the update (and the is-finite mask).
+  """
+  new = (param + update).astype(param.dtype)       # optax.apply_updates
+  sq = jnp.square(update).astype(jnp.float32)
+  return jax.lax.reduce(
+      (sq, jnp.isfinite(new)), (np.float32(0), np.bool_(True)),
+      lambda a, b: (a[0] + b[0], jnp.logical_and(a[1], b[1])),
+      tuple(range(update.ndim)))
+
+
 def guarded_update(tx: optax.GradientTransformation, loss: jax.Array,
                    grads: Any, params: Any, opt_state: Any
-                   ) -> tuple[Any, Any, Any, jax.Array]:
+                   ) -> tuple[Any, Any, jax.Array, jax.Array]:
   """The update of `tx`, applied only when `nonfinite_code` is 0.
 
-  Returns (params, opt_state, updates, code): the values of computing the
-  update once and `keep_if_nonfinite(code, old, new)`. It is computed in
-  two passes: the first only feeds the finiteness check (a reduction XLA
-  fuses with the update, so the updated tree is not stored); the second
+  Returns (params, opt_state, l2_updates, code): the values of computing the
+  update once, `keep_if_nonfinite(code, old, new)`, and the global norm of
+  the update (`optax.global_norm(updates)`, for metrics). It is computed in
+  two passes: the first only feeds the finiteness check and the norm (one
+  fused reduction per leaf, so the updated tree is not stored); the second
   recomputes it inside a `lax.cond` taken when the code is 0, writing over
   the (donated) old state. Selecting after one pass instead keeps the new
   parameters and both Adam moments (3 x the parameters) live beside the old
   state until the whole-tree check is known (docs/training.md, "Measured
-  memory"). `updates` (for metrics) are the first pass's.
+  memory").
   """
+  updates, _ = tx.update(grads, opt_state, params)
+  parts = [_square_sum_and_finite(u, p) for u, p in
+           zip(jax.tree.leaves(updates), jax.tree.leaves(params))]
+  l2_updates = jnp.sqrt(sum(sq for sq, _ in parts))
+  params_ok = jnp.all(jnp.stack([ok for _, ok in parts]))
+  bad = [~_all_finite(loss), ~_all_finite(grads), ~params_ok]
+  weights = jnp.asarray([LOSS, GRADS, PARAMS], jnp.float32)
+  code = jnp.sum(jnp.stack(bad).astype(jnp.float32) * weights)
+
   def update():
     updates, new_opt_state = tx.update(grads, opt_state, params)
-    return optax.apply_updates(params, updates), new_opt_state, updates
+    return optax.apply_updates(params, updates), new_opt_state
 
-  new_params, _, updates = update()
-  code = nonfinite_code(loss, grads, new_params)
   params, opt_state = jax.lax.cond(
-      code == 0, lambda: update()[:2], lambda: (params, opt_state))
-  return params, opt_state, updates, code
+      code == 0, update, lambda: (params, opt_state))
+  return params, opt_state, l2_updates, code
 
 
 def describe(code: float) -> str:

@@ -77,6 +77,26 @@ def weight_decay_mask(params: Any) -> Any:
   return jax.tree.map(lambda p: jnp.ndim(p) > 1, params)
 
 
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+  """`optax.clip_by_global_norm` with the scale applied as one multiply.
+
+  Same trigger (global norm < max_norm: unchanged) and state (EmptyState);
+  a clipped leaf is `t * (max_norm / norm)` instead of optax's
+  `(t / norm) * max_norm` (within 2 float32 ulp of it). XLA fuses a
+  multiply by a scalar into every consumer, but not a divide: optax's
+  clipped gradient of every leaf was stored (330 M floats for 'large'),
+  beside the raw gradients, inside the optimiser update
+  (docs/training.md, "Measured memory").
+  """
+  def update_fn(updates, state, params=None):
+    del params
+    g_norm = jnp.sqrt(optax.tree.norm(updates, squared=True))
+    trigger = jnp.squeeze(g_norm < max_norm)
+    scale = jnp.where(trigger, 1.0, max_norm / g_norm)
+    return jax.tree.map(lambda t: t * scale.astype(t.dtype), updates), state
+  return optax.GradientTransformation(optax.init_empty_state, update_fn)
+
+
 def create_optimizer(config: ml_collections.ConfigDict
                      ) -> tuple[optax.GradientTransformation, Callable]:
   """AdamW + global-norm clipping with the warm-up/cosine schedule.
@@ -88,7 +108,7 @@ def create_optimizer(config: ml_collections.ConfigDict
   lr_fn = create_learning_rate_fn(config)
   parts = []
   if config.grad_clip > 0:
-    parts.append(optax.clip_by_global_norm(config.grad_clip))
+    parts.append(clip_by_global_norm(config.grad_clip))
   adamw = optax.adamw(lr_fn, b1=config.b1, b2=config.b2,
                       weight_decay=config.weight_decay,
                       mask=weight_decay_mask)

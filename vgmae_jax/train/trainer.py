@@ -79,7 +79,7 @@ def train_step(state: train_state.TrainState, batch: Mapping[str, jax.Array], *,
   (loss, metrics), grads = grad_accum.value_and_grad(
       compute_loss, state.params, batch, grad_accum_steps)
   # One fused finiteness check; a non-finite update is not applied.
-  params, opt_state, updates, code = finite_guard.guarded_update(
+  params, opt_state, l2_updates, code = finite_guard.guarded_update(
       state.tx, loss, grads, state.params, state.opt_state)
   metrics = {
       'loss': loss,
@@ -88,7 +88,7 @@ def train_step(state: train_state.TrainState, batch: Mapping[str, jax.Array], *,
       'lr': lr_fn(state.step),
       'l2_grads': optax.global_norm(grads),
       'l2_params': optax.global_norm(params),
-      'l2_updates': optax.global_norm(updates),
+      'l2_updates': l2_updates,
       finite_guard.CODE_KEY: code,
   }
   new_state = state.replace(step=state.step + 1, params=params,
