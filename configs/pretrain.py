@@ -146,8 +146,8 @@ def get_config(arg=None):
   if arg.variant in ('base', 'large'):
     # The paper's sizes on the paper's hardware: blocks recomputed in the
     # backward and the decoder run as one scan, so one layer's activations
-    # are live at a time (base: 1.13 GB of temporaries per clip instead of
-    # 31.3; docs/training.md, "Measured memory"). Same values as 'none'.
+    # are live at a time (temporaries per clip: base 1.04 GB instead of 31.3,
+    # large 1.90; docs/training.md, "Measured memory"). Same values as 'none'.
     model.remat = 'full'
     model.scan_layers = 'decoder'
   if arg.variant == 'tiny':
