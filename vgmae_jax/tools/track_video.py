@@ -30,9 +30,10 @@ the model's input size as they are read, and only one window of frames is
 held (plus the Gaussians of earlier windows when some query lies on a later
 frame, see `tracking.windows`); the overlay pass decodes the video again and
 encodes it chunk by chunk (`media_io.open_video_writer`, mediapy). Reading
-stays on imageio-ffmpeg: it resizes in ffmpeg and counts frames without
-decoding (see `data.video_files` for why not mediapy's reader). Query counts are padded to powers of two, so a
-new number of points does not recompile. Non-square videos are squeezed to
+stays on imageio-ffmpeg, which resizes in ffmpeg (see `data.video_files` for
+why not mediapy's reader); the frame count is one decode of the whole file
+(`imageio_ffmpeg.count_frames_and_secs`). Query counts are padded to powers
+of two, so a new number of points does not recompile. Non-square videos are squeezed to
 the model's square input; tracks are mapped back exactly by (W / S, H / S).
 Before tracking it prints what the model was trained on and at what
 resolution (`checkpoint_info.describe_training`, from the checkpoint's

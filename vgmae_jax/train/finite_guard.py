@@ -52,9 +52,14 @@ def nonfinite_code(loss: jax.Array, grads: Any, params: Any) -> jax.Array:
     grads: the gradient pytree.
     params: the parameters after the update.
   """
-  bad = [~_all_finite(loss), ~_all_finite(grads), ~_all_finite(params)]
-  weights = jnp.asarray([LOSS, GRADS, PARAMS], jnp.float32)
-  return jnp.sum(jnp.stack(bad).astype(jnp.float32) * weights)
+  return _code(_all_finite(loss), _all_finite(grads), _all_finite(params))
+
+
+def _code(loss_ok: jax.Array, grads_ok: jax.Array,
+          params_ok: jax.Array) -> jax.Array:
+  """The float32 bit mask of `nonfinite_code` from the three flags."""
+  bad = jnp.stack([~loss_ok, ~grads_ok, ~params_ok]).astype(jnp.float32)
+  return jnp.sum(bad * jnp.asarray([LOSS, GRADS, PARAMS], jnp.float32))
 
 
 def keep_if_nonfinite(code: jax.Array, old: Any, new: Any) -> Any:
@@ -100,9 +105,7 @@ def guarded_update(tx: optax.GradientTransformation, loss: jax.Array,
            zip(jax.tree.leaves(updates), jax.tree.leaves(params))]
   l2_updates = jnp.sqrt(sum(sq for sq, _ in parts))
   params_ok = jnp.all(jnp.stack([ok for _, ok in parts]))
-  bad = [~_all_finite(loss), ~_all_finite(grads), ~params_ok]
-  weights = jnp.asarray([LOSS, GRADS, PARAMS], jnp.float32)
-  code = jnp.sum(jnp.stack(bad).astype(jnp.float32) * weights)
+  code = _code(_all_finite(loss), _all_finite(grads), params_ok)
 
   def update():
     updates, new_opt_state = tx.update(grads, opt_state, params)
