@@ -164,3 +164,9 @@ def test_resize_short_side_center_crop_is_the_composition(shape, size):
   top, left = (new_h - size) // 2, (new_w - size) // 2
   np.testing.assert_allclose(fused, dense[:, top:top + size,
                                           left:left + size], atol=1e-5)
+
+
+def test_resize_short_side_center_crop_bad_size():
+  with pytest.raises(ValueError, match=r'^size must be >= 1, got 0$'):
+    transforms.resize_short_side_center_crop(
+        np.zeros((1, 4, 6, 3), np.uint8), 0)

@@ -143,3 +143,12 @@ def test_model_scan_equals_unrolled(monkeypatch, scan):
                              rtol=test_attention.TOL)
   largest = max(float(jnp.abs(g).max()) for g in jax.tree.leaves(ref_grads))
   test_attention.assert_close(ref_grads, grads, scale=max(largest, 1.))
+
+
+def test_bad_scan_layers_names_the_field():
+  config = pretrain.get_config('tiny').model
+  with config.unlocked():
+    config.scan_layers = 'encoder'
+  with pytest.raises(ValueError, match=r"^model.scan_layers: expected one of "
+                     r"\('none', 'decoder', 'all'\), got 'encoder'$"):
+    vit.block_options(config)

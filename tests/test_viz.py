@@ -220,6 +220,20 @@ def test_save_mp4_pads_odd_size(tmp_path):
     media_io.save_video(np.zeros((2, 8, 8, 3)), tmp_path / 'x.avi')
 
 
+def test_open_video_writer_bad_input(tmp_path):
+  with pytest.raises(ValueError, match=r'^fps must be > 0, got 0$'):
+    media_io.open_video_writer(tmp_path / 'a.mp4', 8, 8, fps=0)
+  with pytest.raises(ValueError, match=r"^path must end in .mp4 or .gif, got "
+                     r"'.*x\.avi'$"):
+    media_io.open_video_writer(tmp_path / 'x.avi', 8, 8)
+  with pytest.raises(ValueError, match=r'^a GIF path must end in lower-case '
+                     r"\.gif \(mediapy\), got '.*x\.GIF'$"):
+    media_io.open_video_writer(tmp_path / 'x.GIF', 8, 8)
+  with pytest.raises(ValueError, match=r'^height, width: an mp4 \(yuv420p\) '
+                     r'needs even frame sizes, got 7x8'):
+    media_io.open_video_writer(tmp_path / 'odd.mp4', 7, 8)
+
+
 def test_save_png_exact(tmp_path):
   image = np.random.default_rng(0).integers(0, 256, (5, 7, 3), np.uint8)
   path = media_io.save_png(image, tmp_path / 'a/b.png')

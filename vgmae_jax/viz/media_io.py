@@ -145,6 +145,10 @@ def open_video_writer(path: PathLike, height: int, width: int, *,
     raise ValueError(f'path must end in .mp4 or .gif, got {str(path)!r}')
   path.parent.mkdir(parents=True, exist_ok=True)
   if suffix == '.mp4':
+    if height % 2 or width % 2:
+      raise ValueError(f'height, width: an mp4 (yuv420p) needs even frame '
+                       f'sizes, got {height}x{width} (pad by one edge pixel, '
+                       f'as save_video does)')
     options = dict(codec='h264', crf=int(crf), encoded_format='yuv420p')
   else:
     # One palette for the whole clip (mediapy's palettegen / paletteuse);
