@@ -1,4 +1,4 @@
-r"""Training-step benchmark: tiny speed on this machine, base/large sizing.
+r"""Training-step benchmark: tiny speed on the local devices, base/large sizing.
 
   .venv/bin/python -m benchmarks.bench_train                  # all parts
   .venv/bin/python -m benchmarks.bench_train --parts=tiny --steps=10
@@ -196,11 +196,16 @@ def _flops(compiled) -> float:
 
 def bench_size(variant: str, attention: str = 'xla', remat: str = 'none',
                batch_size: int = 1, stub: bool = True,
-               scan_layers: str = 'none', fast_compile: bool = False) -> dict:
+               scan_layers: str = 'none', fast_compile: bool = False,
+               full: bool = True) -> dict:
   """Compiled FLOPs and memory of one train step of `variant` at
   `batch_size` clips on one device, with the given model.attention,
   model.remat and model.scan_layers (no allocation). `stub` adds the
-  renderer-stubbed compile; `fast_compile` uses FAST_CPU_COMPILE."""
+  renderer-stubbed compile, `full=False` drops the one with the renderer
+  (at least one of the two); `fast_compile` uses FAST_CPU_COMPILE."""
+  if not (stub or full):
+    raise ValueError('bench_size: stub and full are both False: nothing to '
+                     'compile')
   config = pretrain.get_config(variant)
   with config.unlocked():
     config.batch_size = batch_size
@@ -217,7 +222,7 @@ def bench_size(variant: str, attention: str = 'xla', remat: str = 'none',
             'batch_size': batch_size,
             'video': [m.num_frames, m.image_size, m.image_size],
             'num_gaussians': m.num_gaussians, 'mask_ratio': m.mask_ratio}
-  variants = [('', contextlib.nullcontext())]
+  variants = [('', contextlib.nullcontext())] if full else []
   if stub:
     variants.append(('_renderer_stubbed', stub_renderer()))
   for label, ctx in variants:
@@ -266,13 +271,16 @@ def format_table(records: list[dict]) -> str:
            '| TFLOP / clip |',
            '|---|---|---|---|---|---|---|---|---|']
   for r in records:
-    mem = r['memory']
+    sfx = '' if 'memory' in r else '_renderer_stubbed'   # --stub_only
+    mem = r['memory' + sfx]
+    name = r['config'] + (' (renderer stubbed)' if sfx else '')
     lines.append(
-        f"| {r['config']} | {r['attention']} | {r['remat']} | "
-        f"{r.get('scan_layers', 'none')} | {r['batch_size']} | {r['temp_bytes_per_clip'] / 1e9:.2f} | "
+        f"| {name} | {r['attention']} | {r['remat']} | "
+        f"{r.get('scan_layers', 'none')} | {r['batch_size']} | "
+        f"{r['temp_bytes_per_clip' + sfx] / 1e9:.2f} | "
         f"{mem.get('peak_estimate_bytes', 0) / 1e9:.2f} | "
         f"{r['state_bytes'] / 1e9:.2f} | "
-        f"{r['train_flops_per_clip'] / 1e12:.3f} |")
+        f"{r['train_flops_per_clip' + sfx] / 1e12:.3f} |")
   return '\n'.join(lines)
 
 
@@ -294,6 +302,9 @@ def main():
                            '(memory within 0.3%%, ~4x faster compile)')
   parser.add_argument('--no_stub', action='store_true',
                       help='skip the renderer-stubbed compile of base/large')
+  parser.add_argument('--stub_only', action='store_true',
+                      help='base/large: only the renderer-stubbed compile '
+                           '(the exact network FLOPs, e.g. per remat policy)')
   parser.add_argument('--tiny_choices', default='',
                       help="e.g. 'xla:none,auto:none': tiny step time per "
                            'choice, side by side (part tiny_choices)')
@@ -324,10 +335,12 @@ def main():
             res = bench_size(part, attention, remat, batch_size,
                              stub=not args.no_stub,
                              scan_layers=args.scan_layers,
-                             fast_compile=args.fast_compile)
+                             fast_compile=args.fast_compile,
+                             full=not args.stub_only)
             res['bench_wall_s'] = time.perf_counter() - t0
             emit(res)
-  sized = [r for r in results if 'memory' in r]
+  sized = [r for r in results
+           if 'memory' in r or 'memory_renderer_stubbed' in r]
   if sized:
     print(format_table(sized))
 

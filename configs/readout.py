@@ -24,7 +24,7 @@ Examples:
 (configs/pretrain.py); when `init_from` is a checkpoint carrying its config,
 the encoder fields (variant, image_size, patch_size, num_frames,
 time_embedding) must agree with it (a ValueError names the ones that do
-not). Speed at tiny scale (64x64, 8 frames, frozen) on the shared 2-core CPU:
+not). Speed at tiny scale (64x64, 8 frames, frozen) on 2 CPU cores:
 ~1.5 steps/s, so the tiny default (400 steps) takes ~5 min; docs/readout.md.
 """
 import ml_collections

@@ -1,4 +1,11 @@
-"""Test setup (runs before JAX is imported): CPU only, 8 forced CPU devices.
+"""Test setup (runs before JAX is imported): CPU only, forced CPU devices.
+
+Devices: `$VGMAE_TEST_DEVICES` forced host CPU devices (default 8). Tests
+that need more than one device are marked `multidevice` and fail (never
+skip) with fewer than 8. run_tests.sh runs them on 8 devices and the rest on
+one, since XLA compiles every program for all the devices a mesh spans and
+most tests do not need more than one (a tiny train step compiles ~1.5x
+faster for one device than for 8 on 2 CPU cores).
 
 The suite is bound by XLA's CPU compiles, so it compiles
   * without XLA's expensive backend optimisations (`FAST_COMPILE_FLAGS`: the
@@ -15,12 +22,18 @@ import getpass
 import os
 import tempfile
 
+import pytest
+
 FAST_COMPILE_FLAGS = ('--xla_backend_optimization_level=0 '
                       '--xla_llvm_disable_expensive_passes=true')
 
+MULTI_DEVICES = 8
+NUM_DEVICES = int(os.environ.get('VGMAE_TEST_DEVICES', str(MULTI_DEVICES)))
+
 os.environ.setdefault(
     'XLA_FLAGS',
-    f'--xla_force_host_platform_device_count=8 {FAST_COMPILE_FLAGS}')
+    f'--xla_force_host_platform_device_count={NUM_DEVICES} '
+    f'{FAST_COMPILE_FLAGS}')
 os.environ.setdefault('TF_CPP_MIN_LOG_LEVEL', '3')
 os.environ.setdefault('JAX_PLATFORMS', 'cpu')
 os.environ.setdefault('JAX_COMPILATION_CACHE_DIR', os.environ.get(
@@ -38,3 +51,13 @@ jax.config.update('jax_platforms', 'cpu')
 
 def pytest_configure(config):
   config.addinivalue_line('markers', 'slow: tests slower than ~10 s')
+  config.addinivalue_line(
+      'markers', f'multidevice: needs {MULTI_DEVICES} (forced CPU) devices')
+
+
+def pytest_runtest_setup(item):
+  if (item.get_closest_marker('multidevice')
+      and jax.device_count() < MULTI_DEVICES):
+    pytest.fail(f'{item.nodeid} needs {MULTI_DEVICES} devices, this run has '
+                f'{jax.device_count()}: run it with VGMAE_TEST_DEVICES='
+                f'{MULTI_DEVICES} (the default)', pytrace=False)
