@@ -1,4 +1,4 @@
-r"""Input-pipeline benchmark: the 'video_files' reader (the Kinetics path).
+r"""Input-pipeline benchmark: 'video_files' (mp4s) vs 'clip_shards' (JPEGs).
 
   python -m benchmarks.bench_input                        # 6 mp4s, 64 x 320x240
   python -m benchmarks.bench_input --workers=1,2 --steps=4 --json=input.json
@@ -6,18 +6,22 @@ r"""Input-pipeline benchmark: the 'video_files' reader (the Kinetics path).
 
 Writes `--files` H.264 mp4s (`--frames` frames at `--width` x `--height`, a
 textured pattern panning across the frame plus noise, so that the encoder
-cannot collapse it) to a temporary directory, then reads them through
-`input_pipeline.create_pretrain_iterator` with dataset 'video_files' exactly
-as training does: each clip a random 16-frame window (random start), short
-side resized to 224 (antialiased), centre-cropped to 224x224, random
-horizontal flip (`data.random_flip=True`), to float32; as host 0 of
-`--hosts` hosts (each host decodes only its slice of every global batch),
-decoding the clips of a batch on `data.num_workers` threads (FFmpeg runs in
-its own process per clip). For each worker count: clips/s (wall), CPU
-seconds per clip (this process and its FFmpeg children, from getrusage: the
-figure that holds on a shared machine) and clips per CPU-second, i.e. per
-fully used core. Files are in the page cache after the warm-up batch: disk
-or network reads are not measured.
+cannot collapse it) to a temporary directory and converts them once to
+clip shards at short side `--image_size` (`tools.encode_clip_shards`,
+JPEG quality 90). Then reads both through
+`input_pipeline.create_pretrain_iterator` exactly as training does, with the
+same seed, so both readers take the same videos, starts and flips: dataset
+'video_files' (FFmpeg decodes from the file start to the clip's end, one
+process per clip) and dataset 'clip_shards' (the clip's JPEGs only). Each
+clip a random 16-frame window (random start), short side at 224
+(antialiased), centre-cropped to 224x224, random horizontal flip
+(`data.random_flip=True`), to float32; as host 0 of `--hosts` hosts (each
+host decodes only its slice of every global batch), decoding the clips of a
+batch on `data.num_workers` threads. For each reader and worker count:
+clips/s (wall), CPU seconds per clip (this process and its FFmpeg children,
+from getrusage: the figure that holds on a shared machine) and clips per
+CPU-second, i.e. per fully used core. Files are in the page cache after the
+warm-up batch: disk or network reads are not measured.
 
 Cores to feed one GPU = the GPU's clips/s x CPU-s per clip. The GPU rate is
 `--gpu_clips_per_s`, default ESTIMATED_GPU_CLIPS_PER_S: no GPU step time has
@@ -35,6 +39,9 @@ import numpy as np
 from benchmarks import cli_args
 from configs import pretrain
 from vgmae_jax.data import input_pipeline
+from vgmae_jax.tools import encode_clip_shards
+
+READERS = ('video_files', 'clip_shards')
 
 # The assumed GPU rate (no measurement exists yet; benchmarks/gpu_check.py
 # measures it): the base train step is 1.66 TFLOP per clip by XLA's count
@@ -83,14 +90,16 @@ def _cpu_seconds() -> float:
   return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def measure(video_glob: str, *, workers: int, num_frames: int = 16,
-            image_size: int = 224, local_batch: int = 8, hosts: int = 2,
-            steps: int = 3, seed: int = 0) -> dict:
-  """Times the training reader on `video_glob` with `workers` threads.
+def measure(source: str, *, workers: int, dataset: str = 'video_files',
+            num_frames: int = 16, image_size: int = 224, local_batch: int = 8,
+            hosts: int = 2, steps: int = 3, seed: int = 0) -> dict:
+  """Times the training reader of `dataset` on `source` with `workers`.
 
   Args:
-    video_glob: files for config.data.video_glob.
+    source: config.data.video_glob ('video_files') or
+      config.data.clip_shards_dir ('clip_shards').
     workers: config.data.num_workers (1 = serial).
+    dataset: one of READERS.
     num_frames, image_size: the clip, [num_frames, S, S, 3].
     local_batch: clips per batch of this host (global batch = local_batch *
       hosts).
@@ -99,12 +108,15 @@ def measure(video_glob: str, *, workers: int, num_frames: int = 16,
     seed: data seed.
 
   Returns:
-    A record: clips, wall_s, clips_per_s, cpu_s_per_clip, clips_per_cpu_s
-    and the settings.
+    A record: reader, clips, wall_s, clips_per_s, cpu_s_per_clip,
+    clips_per_cpu_s and the settings.
   """
-  config = pretrain.get_config('base,dataset=video_files')
+  config = pretrain.get_config(f'base,dataset={dataset}')
   with config.unlocked():
-    config.data.video_glob = video_glob
+    if dataset == 'video_files':
+      config.data.video_glob = source
+    else:
+      config.data.clip_shards_dir = source
     config.data.num_workers = workers
     config.data.random_flip = True
     config.model.num_frames = num_frames
@@ -120,13 +132,26 @@ def measure(video_glob: str, *, workers: int, num_frames: int = 16,
   wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
   stream.close()
   clips = steps * local_batch
-  return {'workers': workers, 'clips': clips, 'wall_s': wall,
-          'clips_per_s': clips / wall, 'cpu_s': cpu,
+  return {'reader': dataset, 'workers': workers, 'clips': clips,
+          'wall_s': wall, 'clips_per_s': clips / wall, 'cpu_s': cpu,
           'cpu_s_per_clip': cpu / clips, 'clips_per_cpu_s': clips / cpu,
           'batch_dtype': str(batch.dtype), 'local_batch': local_batch,
           'hosts': hosts, 'num_frames': num_frames, 'image_size': image_size,
           'load_average_1min': os.getloadavg()[0],
           'cpu_count': os.cpu_count()}
+
+
+def convert(paths: list[str], out_dir: str, *, short_side: int) -> dict:
+  """Converts `paths` to clip shards once; the converter's cost."""
+  wall0, cpu0 = time.perf_counter(), _cpu_seconds()
+  index = encode_clip_shards.encode_videos(paths, out_dir,
+                                           short_side=short_side,
+                                           jpeg_quality=90, num_workers=1)
+  wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
+  return {'videos': index['num_videos'], 'frames': index['num_frames'],
+          'short_side': short_side, 'jpeg_quality': 90,
+          'bytes_per_frame': index['bytes'] / index['num_frames'],
+          'wall_s': wall, 'cpu_s_per_video': cpu / len(paths)}
 
 
 def stage_seconds(path: str, *, num_frames: int, image_size: int,
@@ -163,6 +188,38 @@ def stage_seconds(path: str, *, num_frames: int, image_size: int,
   return out
 
 
+def shard_stage_seconds(shards_dir: str, *, num_frames: int,
+                        image_size: int, repeats: int = 3) -> dict:
+  """CPU-s per clip of each stage of `clip_shards.load_clip` (record 0).
+
+  'record read': the ArrayRecord read and header parse (all of the video's
+  JPEGs are read, only the clip's decoded); 'JPEG decode': the clip's
+  frames (PIL); 'crop': `resize_short_side_center_crop` (a crop when the
+  stored short side is the image size); 'flip + to float'. Central clips.
+  """
+  # pylint: disable-next=g-import-not-at-top
+  from vgmae_jax.data import clip_shards, transforms
+  shards = clip_shards.ClipShards(shards_dir)
+  out = {}
+
+  def timed(name, fn):
+    cpu0 = _cpu_seconds()
+    for _ in range(repeats):
+      result = fn()
+    out[name] = (_cpu_seconds() - cpu0) / repeats
+    return result
+
+  record = timed('record read', lambda: shards.record(0))
+  clip = timed('JPEG decode', lambda: clip_shards.read_frames(
+      record, num_frames, image_size=image_size))
+  clip = timed('crop', lambda: (
+      transforms.resize_short_side_center_crop(clip, image_size)))
+  timed('flip + to float', lambda: transforms.to_float(
+      transforms.flip_left_right(clip)))
+  shards.close()
+  return out
+
+
 def cores_to_feed(cpu_s_per_clip: float, gpu_clips_per_s: float) -> float:
   """CPU cores that decode `gpu_clips_per_s` clips per second."""
   return cpu_s_per_clip * gpu_clips_per_s
@@ -173,51 +230,69 @@ def run(*, files: int = 6, frames: int = 64, width: int = 320,
         local_batch: int = 8, hosts: int = 2, num_frames: int = 16,
         image_size: int = 224,
         gpu_clips_per_s: float = ESTIMATED_GPU_CLIPS_PER_S) -> dict:
-  """Writes the videos, measures each worker count; returns the results."""
+  """Writes the videos and their shards, measures each reader and worker
+  count on the same positions; returns the results."""
   with tempfile.TemporaryDirectory() as directory:
     t0 = time.perf_counter()
     paths = write_videos(directory, files, frames, height, width)
     write_s = time.perf_counter() - t0
-    records = [measure(os.path.join(directory, '*.mp4'), workers=w,
+    shards_dir = os.path.join(directory, 'shards')
+    conversion = convert(paths, shards_dir, short_side=image_size)
+    sources = {'video_files': os.path.join(directory, '*.mp4'),
+               'clip_shards': shards_dir}
+    records = [measure(sources[reader], workers=w, dataset=reader,
                        num_frames=num_frames, image_size=image_size,
                        local_batch=local_batch, hosts=hosts, steps=steps)
-               for w in workers]
+               for reader in READERS for w in workers]
     stages = stage_seconds(paths[0], num_frames=num_frames,
                            image_size=image_size)
+    shard_stages = shard_stage_seconds(shards_dir, num_frames=num_frames,
+                                       image_size=image_size)
   for r in records:
     r['cores_per_gpu'] = cores_to_feed(r['cpu_s_per_clip'], gpu_clips_per_s)
   return {'videos': {'files': files, 'frames': frames, 'width': width,
                      'height': height, 'write_s': write_s},
+          'conversion': conversion,
           'gpu_clips_per_s': gpu_clips_per_s,
           'gpu_rate_source': ('--gpu_clips_per_s' if gpu_clips_per_s !=
                               ESTIMATED_GPU_CLIPS_PER_S else
                               'estimate: 1.66 TFLOP/clip at 40 % of an H100 '
                               "TF32 peak (bench_input's module doc)"),
-          'stage_cpu_s_per_clip': stages, 'records': records}
+          'stage_cpu_s_per_clip': stages,
+          'shard_stage_cpu_s_per_clip': shard_stages, 'records': records}
 
 
 def format_report(result: dict) -> str:
   """The table and the cores-per-GPU line."""
   v, rate = result['videos'], result['gpu_clips_per_s']
-  r0 = result['records'][0]
+  r0, c = result['records'][0], result['conversion']
   lines = [f"{v['files']} mp4s of {v['frames']} frames at {v['width']}x"
            f"{v['height']} -> clips {r0['num_frames']}x{r0['image_size']}x"
            f"{r0['image_size']}, host 0 of {r0['hosts']}, "
            f"{r0['local_batch']} clips per batch; {r0['cpu_count']} cores, "
            f"1-min load {r0['load_average_1min']:.1f}",
-           '| decode threads | clips/s (wall) | CPU-s per clip | clips per '
-           f'CPU-s (one core) | cores for {rate:.0f} clips/s |',
-           '|---|---|---|---|---|']
+           f"Conversion to clip shards (once): short side {c['short_side']}, "
+           f"JPEG quality {c['jpeg_quality']}, "
+           f"{c['bytes_per_frame'] / 1024:.1f} KiB per frame, "
+           f"{c['cpu_s_per_video']:.2f} CPU-s per video",
+           '| reader | decode threads | clips/s (wall) | CPU-s per clip | '
+           f'clips per CPU-s (one core) | cores for {rate:.0f} clips/s |',
+           '|---|---|---|---|---|---|']
   for r in result['records']:
-    lines.append(f"| {r['workers']} | {r['clips_per_s']:.2f} | "
-                 f"{r['cpu_s_per_clip']:.3f} | {r['clips_per_cpu_s']:.2f} | "
-                 f"{r['cores_per_gpu']:.1f} |")
-  stages = ', '.join(f'{k} {v:.3f}' for k, v in
-                     result['stage_cpu_s_per_clip'].items())
-  lines.append(f'CPU-s per clip by stage (serial, central clip): {stages}')
-  worst = max(r['cores_per_gpu'] for r in result['records'])
-  lines.append(f"GPU rate {rate:.1f} clips/s ({result['gpu_rate_source']}) "
-               f'needs about {worst:.1f} cores of decoding per GPU.')
+    lines.append(f"| {r['reader']} | {r['workers']} | "
+                 f"{r['clips_per_s']:.2f} | {r['cpu_s_per_clip']:.3f} | "
+                 f"{r['clips_per_cpu_s']:.2f} | {r['cores_per_gpu']:.1f} |")
+  for name, key in (('video_files', 'stage_cpu_s_per_clip'),
+                    ('clip_shards', 'shard_stage_cpu_s_per_clip')):
+    stages = ', '.join(f'{k} {x:.4f}' for k, x in result[key].items())
+    lines.append(f'{name} CPU-s per clip by stage (serial, central clip): '
+                 f'{stages}')
+  for reader in READERS:
+    worst = max(r['cores_per_gpu'] for r in result['records']
+                if r['reader'] == reader)
+    lines.append(f"GPU rate {rate:.1f} clips/s ({result['gpu_rate_source']})"
+                 f' needs about {worst:.1f} cores of decoding per GPU with '
+                 f'{reader}.')
   return '\n'.join(lines)
 
 

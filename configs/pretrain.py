@@ -8,6 +8,8 @@ Variants (config argument, big_vision style):
          (paper: 64 V100s, batch 128, 90 epochs).
          python -m vgmae_jax.main --config=configs/pretrain.py:base,dataset=video_files \
              --config.data.video_glob='/data/kinetics/train/*.mp4' --workdir=gs://...
+         dataset=clip_shards with --config.data.clip_shards_dir=DIR reads the same
+         videos pre-decoded to JPEG shards (docs/input_pipeline.md), ~10x less CPU.
   large  ViT-L/16 encoder, same decoder.
 
   scene=photos  (with any variant) the real-photo fine-tuning recipe:
@@ -84,7 +86,7 @@ def get_config(arg=None):
 
   # ----------------------------------------------------------------- data
   data = ml_collections.ConfigDict()
-  data.dataset = arg.dataset           # 'synthetic' | 'photos' | 'video_files' | 'kubric'
+  data.dataset = arg.dataset           # 'synthetic' | 'photos' | 'video_files' | 'clip_shards' | 'kubric'
   data.data_dir = ''                   # tfds data_dir ('' = <workdir>/tfds for synthetic)
   data.video_glob = ''                 # for 'video_files': glob or comma-separated list
   data.synthetic_resolution = 256      # synthetic videos are generated at this size
@@ -97,7 +99,9 @@ def get_config(arg=None):
   data.random_flip = False
   data.frame_stride = 1                # clip = every frame_stride-th frame
   data.eval_video_glob = ''            # 'video_files' held-out clips ('' = video_glob)
-  data.num_workers = 0                 # 'video_files' decode threads (0 = min(16, cores); 1 = serial)
+  data.clip_shards_dir = ''            # for 'clip_shards': tools.encode_clip_shards output (docs/input_pipeline.md)
+  data.eval_clip_shards_dir = ''       # 'clip_shards' held-out clips ('' = clip_shards_dir)
+  data.num_workers = 0                 # 'video_files'/'clip_shards' decode threads (0 = min(16, cores); 1 = serial)
   common.add_photo_fields(data)        # 'photos': data.photo_* (photo_sets)
   config.data = data
 

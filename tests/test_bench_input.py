@@ -9,12 +9,14 @@ TINY = ['--files=2', '--frames=20', '--width=64', '--height=48',
         '--num_frames=4', '--image_size=32', '--local_batch=2', '--steps=2']
 
 
-def test_tiny_run_reports_every_worker_count(tmp_path, capsys):
+def test_tiny_run_reports_every_reader_and_worker_count(tmp_path, capsys):
   path = tmp_path / 'input.json'
   result = bench_input.main(TINY + ['--workers=1,2', '--gpu_clips_per_s=50',
                                     f'--json={path}'])
   out = capsys.readouterr().out
-  assert [r['workers'] for r in result['records']] == [1, 2]
+  assert [(r['reader'], r['workers']) for r in result['records']] == [
+      ('video_files', 1), ('video_files', 2), ('clip_shards', 1),
+      ('clip_shards', 2)]
   for r in result['records']:
     assert r['clips'] == 4 and r['hosts'] == 2 and r['local_batch'] == 2
     assert r['batch_dtype'] == 'float32'
@@ -26,8 +28,13 @@ def test_tiny_run_reports_every_worker_count(tmp_path, capsys):
                          'flip + to float'}
   # FFmpeg's CPU time is counted (it runs in child processes).
   assert stages['frame count'] > 0 and stages['decode'] > 0
+  assert set(result['shard_stage_cpu_s_per_clip']) == {
+      'record read', 'JPEG decode', 'crop', 'flip + to float'}
+  conversion = result['conversion']
+  assert conversion['videos'] == 2 and conversion['frames'] == 40
+  assert conversion['short_side'] == 32 and conversion['cpu_s_per_video'] > 0
   assert result['gpu_rate_source'] == '--gpu_clips_per_s'
-  assert out.count('\n| ') == 3 and 'cores of decoding per GPU' in out
+  assert out.count('\n| ') == 5 and out.count('cores of decoding per GPU') == 2
   assert json.loads(path.read_text()) == json.loads(json.dumps(result))
 
 

@@ -98,6 +98,9 @@ def test_main_usage_errors(args, pattern):
      "--checkpoint: no such training workdir"),
     (('vgmae_jax.tools.export', '--checkpoint=/nope', '--out=W/x.npz', 'extra'),
      "unexpected arguments ['extra']"),
+    (('vgmae_jax.tools.encode_clip_shards', '--video_glob=/nope/*.mp4',
+      '--out_dir=W/shards'),
+     "--video_glob: video spec '/nope/*.mp4' matches no video files"),
 ])
 def test_every_entry_usage_errors(args, pattern):
   assert_one_line(run_cli(*args), 2, pattern)

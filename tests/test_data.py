@@ -8,6 +8,7 @@ import pytest
 
 from configs import pretrain
 from vgmae_jax.data import input_pipeline
+from vgmae_jax.data import positions
 from vgmae_jax.data import synthetic
 from vgmae_jax.data import synthetic_builder
 
@@ -233,7 +234,7 @@ def test_pretrain_host_shards_are_disjoint_slices_of_the_global_batch():
         np.concatenate([hosts[0][step], hosts[1][step]]), single[step])
   # Within a step the two hosts see different videos; over an epoch every
   # training video is used exactly once.
-  idx = [input_pipeline._example_index(0, g, 8) for g in range(8)]
+  idx = [positions.example_index(0, g, 8) for g in range(8)]
   assert sorted(idx) == list(range(8))
   with pytest.raises(ValueError, match='divisible'):
     input_pipeline.create_pretrain_iterator(config, seed=0, process_index=0,

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from configs import pretrain
+from vgmae_jax.data import file_batches
 from vgmae_jax.data import input_pipeline
 from vgmae_jax.data import video_files
 
@@ -134,7 +135,7 @@ def test_parallel_decode_equals_serial(video_dir):
     config = _config(video_dir)
     config.batch_size = 8        # 4 clips per host for the 3 threads
     config.data.num_workers = workers
-    assert input_pipeline.decode_workers(config) == workers
+    assert file_batches.decode_workers(config) == workers
     stream = input_pipeline.create_pretrain_iterator(
         config, seed=3, process_index=1, process_count=2, prefetch=0)
     batches[workers] = [next(stream)['video'] for _ in range(3)]
@@ -144,7 +145,7 @@ def test_parallel_decode_equals_serial(video_dir):
   assert not np.array_equal(batches[1][0][0], batches[1][0][1])
   config = _config(video_dir)
   config.data.num_workers = 0
-  assert input_pipeline.decode_workers(config) == min(16, os.cpu_count())
+  assert file_batches.decode_workers(config) == min(16, os.cpu_count())
   config.data.num_workers = -1
   with pytest.raises(ValueError, match='num_workers must be >= 0'):
     input_pipeline.create_pretrain_iterator(config, seed=0, process_index=0,

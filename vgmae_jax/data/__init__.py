@@ -15,8 +15,12 @@ Modules (imported explicitly; importing this package imports nothing heavy):
   tfds_builds        what the two tfds builders share (features, prepare)
   video_files        mp4/... readers: list_video_files, load_clip,
                      video_clip_generator, create_video_files_dataset
+  clip_shards        pre-decoded videos (JPEG frames in ArrayRecord shards):
+                     ClipShards, load_clip, the record format
   kubric             MOVi-E pretraining clips and point tracks (tfds)
   transforms         numpy / tf video ops (temporal sample, resize, crops, ...)
+  positions          the position rule of the random-access datasets
+  file_batches       batches decoded from files ('video_files', 'clip_shards')
   input_pipeline     create_pretrain_iterator, create_eval_clips,
                      create_eval_tracks (numpy batches out)
 """

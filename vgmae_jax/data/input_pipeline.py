@@ -5,24 +5,24 @@
 config.batch_size // process_count, T = config.model.num_frames and
 H = W = config.model.image_size. TensorFlow never reaches the caller.
 
-Sampling ('synthetic', 'photos' and 'video_files': random access by
-position; 'photos' are the real-photo videos of `photo_sets`, held-out clips
-from their validation split). The
-global example stream is a sequence of positions g = 0, 1, 2, ...; step s
-consumes positions [s * B, (s + 1) * B) of it (B = config.batch_size) and host
-p takes the slice [s * B + p * B_local, s * B + (p + 1) * B_local). Position g
-maps to example perm_e[g mod N] of epoch e = g // N, where
-perm_e = default_rng([seed, 1, e]).permutation(N), and its clip start and flip
-come from default_rng([seed, 2, g]). So the batch of step s is a pure function
-of (seed, s, process index, process count): `start_step=k` yields exactly the
-batches the uninterrupted iterator yields from step k on (the checkpoint only
-needs the step), hosts of one step never share an example (while B <= N), and
-every example is seen once per epoch. This is big_vision's "cache raw,
-shuffle, repeat, map, batch" with the shuffle and the repeat done by the epoch
-permutations: raw uint8 videos are cached in memory (synthetic) or decoded per
-clip (video files), then mapped (clip, resize, flip, to float) and batched.
-A video file that cannot be read is replaced by a deterministic fallback draw
-(default_rng([seed, 3, g, attempt])), so batches stay full.
+Sampling ('synthetic', 'photos', 'video_files' and 'clip_shards': random
+access by position; 'photos' are the real-photo videos of `photo_sets`,
+held-out clips from their validation split). The global example stream is a
+sequence of positions g = 0, 1, 2, ...; step s consumes positions
+[s * B, (s + 1) * B) of it (B = config.batch_size) and host p takes its slice
+of B_local; position g maps to an example of a seeded per-epoch permutation
+and draws its clip start and flip from its own generator (the rule is
+`positions`). So the batch of step s is a pure function of (seed, s, process
+index, process count): `start_step=k` yields exactly the batches the
+uninterrupted iterator yields from step k on (the checkpoint only needs the
+step), hosts of one step never share an example (while B <= N), and every
+example is seen once per epoch. This is big_vision's "cache raw, shuffle,
+repeat, map, batch" with the shuffle and the repeat done by the epoch
+permutations: raw uint8 videos are cached in memory (synthetic, photos) or
+decoded per clip from files (`file_batches`: mp4s through FFmpeg, or the
+clip's JPEGs from pre-decoded ArrayRecord shards), then mapped (clip, resize,
+flip, to float) and batched. A video that cannot be read is replaced by a
+deterministic fallback draw, so batches stay full.
 
 'kubric' streams tfds MOVi-E through tf.data (per-host split by
 `tfds.split_for_jax_process`, seeded shuffle, repeat, map, batch); it resumes
@@ -31,23 +31,21 @@ re-reads (but does not map) the skipped examples.
 """
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 import logging
-import os
 import queue
 import threading
 from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from vgmae_jax.data import file_batches
 from vgmae_jax.data import photo_sets
+from vgmae_jax.data import positions
 from vgmae_jax.data import synthetic_builder
 from vgmae_jax.data import transforms
-from vgmae_jax.data import video_files
 
-DATASETS = ('synthetic', 'photos', 'video_files', 'kubric')
-_MAX_FALLBACKS = 64  # unreadable files tried per position before giving up
+DATASETS = ('synthetic', 'photos', 'video_files', 'clip_shards', 'kubric')
 logger = logging.getLogger(__name__)
 
 
@@ -65,14 +63,6 @@ def _process(process_index, process_count) -> tuple[int, int]:
   return int(process_index), int(process_count)
 
 
-def _local_batch_size(config, process_count: int) -> int:
-  if config.batch_size % process_count:
-    raise ValueError(
-        f'config.batch_size={config.batch_size} must be divisible by the '
-        f'process count {process_count}')
-  return config.batch_size // process_count
-
-
 def _check_dataset(config):
   if config.data.dataset not in DATASETS:
     raise ValueError(f'config.data.dataset must be one of {DATASETS}, got '
@@ -87,24 +77,6 @@ def _hide_gpus_from_tf():
   except RuntimeError:  # already initialised
     pass
   return tf
-
-
-@functools.lru_cache(maxsize=8)
-def _permutation(seed: int, epoch: int, num: int) -> np.ndarray:
-  return np.random.default_rng([seed, 1, epoch]).permutation(num)
-
-
-def _example_index(seed: int, position: int, num: int) -> int:
-  epoch, offset = divmod(position, num)
-  return int(_permutation(seed, epoch, num)[offset])
-
-
-def _position_rng(seed: int, position: int) -> np.random.Generator:
-  return np.random.default_rng([seed, 2, position])
-
-
-def _clip_span(num_frames: int, stride: int) -> int:
-  return (num_frames - 1) * stride + 1
 
 
 def _produce(batch_fn, step, out: queue.Queue, stop: threading.Event):
@@ -210,97 +182,26 @@ def _synthetic_batch_fn(config, *, split, seed, process_index, process_count,
                           process_index)
   num, total = videos.shape[0], videos.shape[1]
   t, stride = config.model.num_frames, config.data.frame_stride
-  if _clip_span(t, stride) > total:
+  if positions.clip_span(t, stride) > total:
     raise ValueError(
         f'config.model.num_frames={t} with frame_stride={stride} needs '
-        f'{_clip_span(t, stride)} frames; {config.data.dataset} videos have '
+        f'{positions.clip_span(t, stride)} frames; {config.data.dataset} videos have '
         f'{total}')
-  b_local = _local_batch_size(config, process_count)
+  b_local = positions.local_batch_size(config, process_count)
 
   def clip(position):
-    rng = _position_rng(seed, position)
-    video = videos[_example_index(seed, position, num)]
-    start = int(rng.integers(total - _clip_span(t, stride) + 1))
+    rng = positions.position_rng(seed, position)
+    video = videos[positions.example_index(seed, position, num)]
+    start = int(rng.integers(total - positions.clip_span(t, stride) + 1))
     out = transforms.temporal_sample(video, t, start, stride)
     if config.data.random_flip and rng.random() < 0.5:
       out = transforms.flip_left_right(out)
     return out
 
   def batch_fn(step):
-    first = step * config.batch_size + process_index * b_local
+    first = positions.first_position(config, step, process_index,
+                                     process_count)
     clips = [clip(g) for g in range(first, first + b_local)]
-    return {'video': transforms.to_float(np.stack(clips))}
-
-  return batch_fn
-
-
-# -------------------------------------------------------------- video files
-def _video_files(config, split: str) -> list[str]:
-  spec = config.data.video_glob
-  if split != 'train' and config.data.eval_video_glob:
-    spec = config.data.eval_video_glob
-  elif split != 'train':
-    logger.warning('config.data.eval_video_glob is empty: evaluation clips '
-                   'come from the training videos (not held out)')
-  if not spec:
-    raise ValueError("config.data.video_glob must name video files for "
-                     "dataset 'video_files'")
-  return video_files.list_video_files(spec)
-
-
-def decode_workers(config) -> int:
-  """Threads decoding the clips of one batch ('video_files').
-
-  config.data.num_workers: 0 (or absent) = min(16, os.cpu_count()), 1 = in
-  the calling thread (serial), k > 1 = a pool of k threads.
-  """
-  workers = int(config.data.get('num_workers', 0))
-  if workers < 0:
-    raise ValueError(f'config.data.num_workers must be >= 0, got {workers}')
-  return workers or min(16, os.cpu_count() or 1)
-
-
-def _video_files_batch_fn(config, *, split, seed, process_index,
-                          process_count):
-  files = _video_files(config, split)
-  num = len(files)
-  b_local = _local_batch_size(config, process_count)
-  bad = set()  # cache of known failures; never changes what is returned
-  load = functools.partial(
-      video_files.load_clip, num_frames=config.model.num_frames,
-      image_size=config.model.image_size,
-      frame_stride=config.data.frame_stride,
-      frame_counts=video_files.FrameCounts())  # each file counted once
-
-  def clip(position):
-    rng = _position_rng(seed, position)
-    u, flip = rng.random(), rng.random() < 0.5
-    index = _example_index(seed, position, num)
-    for attempt in range(_MAX_FALLBACKS + 1):
-      if attempt:
-        index = int(np.random.default_rng([seed, 3, position, attempt])
-                    .integers(num))
-      out = None if files[index] in bad else load(files[index],
-                                                  start_fraction=u)
-      if out is not None:
-        if config.data.random_flip and flip:
-          out = transforms.flip_left_right(out)
-        return out
-      bad.add(files[index])
-    raise RuntimeError(f'{_MAX_FALLBACKS + 1} unreadable videos in a row for '
-                       f'position {position}; {len(bad)} of {num} files bad')
-
-  workers = decode_workers(config)
-  # Each clip is a pure function of its position, so the threads change the
-  # speed only: the batches equal the serial ones (tests/test_data_video_files).
-  # FFmpeg decodes in its own process; the resize is numpy (GIL released).
-  pool = (concurrent.futures.ThreadPoolExecutor(workers) if workers > 1
-          else None)
-  mapper = pool.map if pool is not None else map
-
-  def batch_fn(step):
-    first = step * config.batch_size + process_index * b_local
-    clips = list(mapper(clip, range(first, first + b_local)))
     return {'video': transforms.to_float(np.stack(clips))}
 
   return batch_fn
@@ -325,7 +226,7 @@ def _kubric_dataset(config, *, split, seed, process_index, process_count,
 def _kubric_iterator(config, *, split, seed, process_index, process_count,
                      start_step):
   tf = _hide_gpus_from_tf()
-  b_local = _local_batch_size(config, process_count)
+  b_local = positions.local_batch_size(config, process_count)
   ds = _kubric_dataset(config, split=split, seed=seed,
                        process_index=process_index,
                        process_count=process_count, train=True)
@@ -383,7 +284,7 @@ def create_pretrain_iterator(config, *, split: str = 'train', seed: int,
                      f'{start_step}')
   seed, start_step = int(seed), int(start_step)
   process_index, process_count = _process(process_index, process_count)
-  _local_batch_size(config, process_count)
+  positions.local_batch_size(config, process_count)
   kwargs = dict(split=split, seed=seed, process_index=process_index,
                 process_count=process_count)
   dataset = config.data.dataset
@@ -392,8 +293,8 @@ def create_pretrain_iterator(config, *, split: str = 'train', seed: int,
   if dataset in ('synthetic', 'photos'):
     data_dir = config.data.data_dir if data_dir is None else data_dir
     batch_fn = _synthetic_batch_fn(config, data_dir=data_dir, **kwargs)
-  else:
-    batch_fn = _video_files_batch_fn(config, **kwargs)
+  else:  # file_batches.DATASETS
+    batch_fn = file_batches.batch_fn(config, **kwargs)
   return PretrainIterator(batch_fn, start_step, prefetch=prefetch)
 
 
@@ -403,8 +304,9 @@ def create_eval_clips(config, num_clips: int, *,
 
   The same on every host and every call. 'synthetic': eval-split video i mod
   V (disjoint seeds from training), frames 0..T-1 on the first pass over the
-  V videos, a fixed random start on later passes. 'video_files': the central
-  clip of each file of config.data.eval_video_glob (unreadable files skipped).
+  V videos, a fixed random start on later passes. 'video_files' /
+  'clip_shards': the central clip of each video of config.data.eval_video_glob
+  / eval_clip_shards_dir (unreadable ones skipped; `file_batches.eval_clips`).
   'kubric': the first clips of split 'validation'. No flips.
 
   Args:
@@ -421,7 +323,7 @@ def create_eval_clips(config, num_clips: int, *,
   if dataset in ('synthetic', 'photos'):
     data_dir = config.data.data_dir if data_dir is None else data_dir
     videos = _memory_videos(config, 'eval', data_dir or '', size, None)
-    total, span = videos.shape[1], _clip_span(t, stride)
+    total, span = videos.shape[1], positions.clip_span(t, stride)
     if span > total:
       raise ValueError(f'config.model.num_frames={t} (stride {stride}) '
                        f'exceeds the {total} {dataset} frames')
@@ -432,26 +334,8 @@ def create_eval_clips(config, num_clips: int, *,
       clips.append(transforms.temporal_sample(videos[i % len(videos)], t,
                                               start, stride))
     return transforms.to_float(np.stack(clips))
-  if dataset == 'video_files':
-    files = _video_files(config, 'eval')
-    clips, rng = [], np.random.default_rng([0, 4])
-    counts = video_files.FrameCounts()
-    for pass_index in range(1 + num_clips):
-      found = 0
-      for path in files:
-        u = None if pass_index == 0 else float(rng.random())
-        clip = video_files.load_clip(path, num_frames=t, image_size=size,
-                                     frame_stride=stride, start_fraction=u,
-                                     frame_counts=counts)
-        if clip is not None:
-          found += 1
-          clips.append(clip)
-          if len(clips) == num_clips:
-            return transforms.to_float(np.stack(clips))
-      if not found:
-        break
-    raise ValueError(f'only {len(clips)} readable evaluation clips in '
-                     f'{len(files)} files, {num_clips} requested')
+  if dataset in file_batches.DATASETS:
+    return file_batches.eval_clips(config, num_clips)
   _hide_gpus_from_tf()
   ds = _kubric_dataset(config, split='validation', seed=0, process_index=0,
                        process_count=1, train=False)

@@ -17,6 +17,8 @@ warning and returns None, and the generators skip them.
 
 Entry points:
   list_video_files(spec)          directory / glob / comma-separated list
+  iter_frames(path)               every decoded frame, uint8 [H, W, 3]
+  clip_start(n, span, u)          the clip-start rule of every stored reader
   load_clip(path, ...)            one uint8 clip [k, S, S, 3] or None
   video_clip_generator(files,...) python generator of {'video': uint8 clip}
   create_video_files_dataset(...) the same as a tf.data.Dataset
@@ -105,10 +107,19 @@ class FrameCounts:
     return len(self._counts)
 
 
-def _decode(path: str, *, vf: str | None = None, limit: int | None = None,
-            keep: int | None = None):
-  """(frames as bytes, width, height) from FFmpeg: the first `limit` frames
-  (all by default), of which the last `keep` are kept."""
+def iter_frames(path: str, *, vf: str | None = None, limit: int | None = None
+                ) -> Iterator[np.ndarray]:
+  """Yields the decoded frames of `path` one at a time, uint8 [H, W, 3].
+
+  Args:
+    path: video file.
+    vf: an FFmpeg filter graph applied before the frames are piped (e.g. a
+      `select`); None = every frame.
+    limit: stop after this many frames (None = to the end of the file).
+
+  Raises:
+    Exception: anything FFmpeg or the container raises (corrupt file).
+  """
   output = ['-fps_mode', 'passthrough']  # every selected frame, once
   if vf:
     output += ['-vf', vf]
@@ -121,14 +132,38 @@ def _decode(path: str, *, vf: str | None = None, limit: int | None = None,
                                    output_params=output)
   try:
     width, height = next(gen)['size']
-    frames = collections.deque(maxlen=keep)
-    for frame in gen:
-      frames.append(frame)
-      if limit is not None and len(frames) >= limit:
+    for count, frame in enumerate(gen, 1):
+      yield np.frombuffer(frame, np.uint8).reshape(height, width, 3)
+      if limit is not None and count >= limit:
         break
   finally:
     gen.close()  # stops FFmpeg when the clip ends early in the file
-  return frames, width, height
+
+
+def _decode(path: str, *, vf: str | None = None, limit: int | None = None,
+            keep: int | None = None) -> list[np.ndarray]:
+  """Frames uint8 [H, W, 3] from FFmpeg: the first `limit` frames (all by
+  default), of which the last `keep` are kept."""
+  return list(collections.deque(iter_frames(path, vf=vf, limit=limit),
+                                maxlen=keep))
+
+
+def clip_start(total: int, span: int, start_fraction: float | None) -> int:
+  """First frame of a clip of `span` frames in a video of `total` frames.
+
+  start = floor(u * (total - span + 1)) for u = start_fraction in [0, 1)
+  (clamped to total - span), so every start is equally likely for uniform u;
+  None takes the central clip, start = (total - span) // 2. Shared by every
+  reader of stored videos (`video_files`, `clip_shards`).
+
+  Raises:
+    ValueError: total < span.
+  """
+  if total < span:
+    raise ValueError(f'has {total} frames, fewer than the clip span {span}')
+  if start_fraction is None:
+    return (total - span) // 2
+  return min(int(start_fraction * (total - span + 1)), total - span)
 
 
 def read_frames(path: str, num_frames: int, *, stride: int = 1,
@@ -146,7 +181,8 @@ def read_frames(path: str, num_frames: int, *, stride: int = 1,
     num_frames: k >= 1.
     stride: frame step >= 1; the clip spans (k - 1) * stride + 1 frames.
     start_fraction: u in [0, 1): start = floor(u * (n - span + 1)) for a video
-      of n frames; None takes the central clip, start = (n - span) // 2.
+      of n frames; None takes the central clip, start = (n - span) // 2
+      (`clip_start`).
     frame_counts: callable path -> n, e.g. a `FrameCounts` cache (default
       `count_frames`).
 
@@ -159,23 +195,17 @@ def read_frames(path: str, num_frames: int, *, stride: int = 1,
   """
   span = (num_frames - 1) * stride + 1
   total = (count_frames if frame_counts is None else frame_counts)(path)
-  if total < span:
-    raise ValueError(f'has {total} frames, fewer than the clip span {span}')
-  if start_fraction is None:
-    start = (total - span) // 2
-  else:
-    start = min(int(start_fraction * (total - span + 1)), total - span)
+  start = clip_start(total, span, start_fraction)
   select = (f'select=between(n\\,{start}\\,{start + span - 1})*'
             f'not(mod(n-{start}\\,{stride}))')
-  frames, width, height = _decode(path, vf=select, limit=num_frames)
+  frames = _decode(path, vf=select, limit=num_frames)
   if len(frames) < num_frames:  # fewer decodable frames than counted
-    frames, width, height = _decode(path, keep=span)
+    frames = _decode(path, keep=span)
     if len(frames) < span:
       raise ValueError(f'decoded {len(frames)} frames, fewer than the clip '
                        f'span {span}')
-    frames = list(frames)[::stride]  # of the last span frames
-  frames = [np.frombuffer(f, np.uint8) for f in frames]
-  return np.stack(frames).reshape(num_frames, height, width, 3)
+    frames = frames[::stride]  # of the last span frames
+  return np.stack(frames)
 
 
 def load_clip(path: str, *, num_frames: int, image_size: int,

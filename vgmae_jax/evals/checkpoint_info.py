@@ -45,6 +45,8 @@ def _data_phrase(data: Any) -> str:
             f"{data['photo_resolution']})")
   if dataset == 'video_files':
     return f"video files ({data['video_glob']})"
+  if dataset == 'clip_shards':
+    return f"pre-decoded video shards ({data['clip_shards_dir']})"
   return f'{dataset} videos'
 
 
