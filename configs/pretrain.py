@@ -9,7 +9,7 @@ Variants (config argument, big_vision style):
          python -m vgmae_jax.main --config=configs/pretrain.py:base,dataset=video_files \
              --config.data.video_glob='/data/kinetics/train/*.mp4' --workdir=gs://...
          dataset=clip_shards with --config.data.clip_shards_dir=DIR reads the same
-         videos pre-decoded to JPEG shards (docs/input_pipeline.md), ~10x less CPU.
+         videos pre-decoded to JPEG shards (docs/input_pipeline.md), ~6x less CPU.
   large  ViT-L/16 encoder, same decoder.
 
   scene=photos  (with any variant) the real-photo fine-tuning recipe:
