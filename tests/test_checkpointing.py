@@ -34,6 +34,7 @@ def _assert_trees_equal(a, b):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.multidevice
 @pytest.mark.parametrize('write_devices,read_devices', [(4, 1), (1, 4)])
 def test_restore_on_other_device_count(tmp_path, states, write_devices,
                                       read_devices):

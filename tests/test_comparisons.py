@@ -12,6 +12,8 @@ from vgmae_jax import models
 from vgmae_jax.tools import comparison_tables
 from vgmae_jax.tools import comparisons
 
+import tiny_configs
+
 
 def test_configs_build_and_lock():
   for arg in (None, 'quick'):
@@ -44,9 +46,10 @@ def test_row_configs_apply_the_switches():
   assert mean_only.model.color_init == 'visible'
   model = models.create_model(mean_only.model_name, mean_only.model)
   m = mean_only.model
-  model.init({'params': jax.random.PRNGKey(0), 'masking': jax.random.PRNGKey(1)},
-             jnp.zeros((1, m.num_frames, m.image_size, m.image_size, 3)),
-             train=False)
+  jax.eval_shape(lambda: model.init(
+      {'params': jax.random.PRNGKey(0), 'masking': jax.random.PRNGKey(1)},
+      jnp.zeros((1, m.num_frames, m.image_size, m.image_size, 3)),
+      train=False))
   ro = comparisons.readout_config(config, pre, mode='finetune',
                                   init_from='/x')
   assert ro.mode == 'finetune' and ro.init_from == '/x'
@@ -188,8 +191,8 @@ def _write_checkpoint(tmp_path, config):
   pre = comparisons.pretrain_config(config, frames=2)
   m = pre.model
   model = models.create_model('vgmae', m)
-  params = model.init(
-      {'params': jax.random.PRNGKey(3), 'masking': jax.random.PRNGKey(4)},
+  params = tiny_configs.init_params(
+      model, {'params': jax.random.PRNGKey(3), 'masking': jax.random.PRNGKey(4)},
       jnp.zeros((1, 2, m.image_size, m.image_size, 3)), train=False)['params']
   path = str(tmp_path / 'ckpt.npz')
   checkpointing.export_npz(params, path)

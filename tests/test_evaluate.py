@@ -28,6 +28,8 @@ from vgmae_jax.tools import track_video
 from vgmae_jax.train import checkpointing
 from vgmae_jax.viz import media_io
 
+import tiny_configs
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -324,7 +326,8 @@ def test_evaluate_after_training_scores_a_pretrained_checkpoint_beside(
   with other.unlocked():
     other.model.num_frames = 2
   other_model = models.create_model(other.model_name, other.model)
-  other_params = other_model.init(
+  other_params = tiny_configs.init_params(
+      other_model,
       {'params': jax.random.PRNGKey(5), 'masking': jax.random.PRNGKey(5)},
       np.zeros((1, 2, 32, 32, 3), np.float32), train=False)['params']
   npz = str(tmp_path / 'rel' / 'other.npz')

@@ -19,6 +19,8 @@ from vgmae_jax.models import layer_scan
 from vgmae_jax.models import vgmae
 from vgmae_jax.models import vit
 
+import tiny_configs
+
 
 def transformer(scan, remat='none', depth=3, width=16, dropout=0.,
                 name='xla'):
@@ -48,10 +50,10 @@ def test_scan_equals_unrolled(remat):
   x = jnp.asarray(np.random.default_rng(0).standard_normal((2, 9, 16)),
                   jnp.float32)
   ref = transformer(False)
-  params = ref.init(jax.random.key(0), x, train=False)
+  params = tiny_configs.init_params(ref, jax.random.key(0), x, train=False)
   # init always unrolls, so both build the same parameters.
-  scanned_params = transformer(True, remat).init(jax.random.key(0), x,
-                                                 train=False)
+  scanned_params = tiny_configs.init_params(transformer(True, remat),
+                                            jax.random.key(0), x, train=False)
   assert jax.tree.structure(params) == jax.tree.structure(scanned_params)
   test_attention.assert_close(params, scanned_params)
   want = loss_and_grads(ref, params, x)
@@ -71,7 +73,8 @@ def test_scan_with_structured_mask_and_bias(monkeypatch):
   bias = attention.QueryOnTokenBias(table, jnp.asarray(keep, jnp.int32))
   x = jnp.asarray(rng.standard_normal((2, k + t * n, 16)), jnp.float32)
   ref = transformer(False, name='blockwise')
-  params = ref.init(jax.random.key(0), x, mask, train=False, bias=bias)
+  params = tiny_configs.init_params(ref, jax.random.key(0), x, mask,
+                                    train=False, bias=bias)
   want = loss_and_grads(ref, params, x, mask, bias)
   got = loss_and_grads(transformer(True, 'full', name='blockwise'), params,
                        x, mask, bias)
@@ -82,7 +85,7 @@ def test_scan_dropout_draws_per_layer():
   x = jnp.asarray(np.random.default_rng(2).standard_normal((2, 9, 16)),
                   jnp.float32)
   module = transformer(True, 'full', dropout=0.5)
-  params = module.init(jax.random.key(0), x, train=False)
+  params = tiny_configs.init_params(module, jax.random.key(0), x, train=False)
   y = [module.apply(params, x, train=True,
                     rngs={'dropout': jax.random.key(s)}) for s in (0, 1)]
   assert np.all(np.isfinite(np.asarray(y[0])))

@@ -23,6 +23,8 @@ from vgmae_jax.models import vit
 from vgmae_jax import render
 from vgmae_jax.train import losses
 
+import tiny_configs
+
 B, T, S, P, N = 2, 4, 32, 8, 16
 L = (S // P)**2
 
@@ -401,10 +403,11 @@ def test_grid_init_tiles_the_view_and_pos_embed_matches_patches():
                     num_gaussians=L)
   model = models.create_model('vgmae', cfg)
   video = random_video()
-  params = model.init({'params': jax.random.key(0),
-                       'masking': jax.random.key(1)}, video, train=False)
-  _, aux = model.apply(params, video, train=False,
-                       rngs={'masking': jax.random.key(2)})
+  params = tiny_configs.init_params(
+      model, {'params': jax.random.key(0), 'masking': jax.random.key(1)},
+      video, train=False)
+  _, aux = jax.jit(functools.partial(model.apply, train=False))(
+      params, video, rngs={'masking': jax.random.key(2)})
   cam = vgmae.make_camera(cfg)
   uv, depth = render.project_points(aux['gaussians']['means'][0, 0], cam)
   uv = np.asarray(uv)

@@ -69,9 +69,9 @@ def test_probe_runs_on_a_model():
     config.model.num_frames = 4
   model = models.create_model(config.model_name, config.model)
   video = jnp.zeros((1, 4, 16, 16, 3))
-  params = model.init({'params': jax.random.PRNGKey(0),
-                       'masking': jax.random.PRNGKey(1)}, video,
-                      train=False)['params']
+  params = tiny_configs.init_params(
+      model, {'params': jax.random.PRNGKey(0), 'masking': jax.random.PRNGKey(1)},
+      video, train=False)['params']
   result = motion_probe.probe(model, params, config, num_clips=2,
                               mask_ratios=(0.0, 0.5))
   assert set(result) == {0.0, 0.5}
@@ -96,9 +96,9 @@ def test_probe_uses_the_training_clips_frame_stride(monkeypatch):
     config.model.num_frames = 2
     config.data.frame_stride = 3
   model = models.create_model(config.model_name, config.model)
-  params = model.init({'params': jax.random.PRNGKey(0),
-                       'masking': jax.random.PRNGKey(1)},
-                      jnp.zeros((1, 2, 16, 16, 3)), train=False)['params']
+  params = tiny_configs.init_params(
+      model, {'params': jax.random.PRNGKey(0), 'masking': jax.random.PRNGKey(1)},
+      jnp.zeros((1, 2, 16, 16, 3)), train=False)['params']
   seen = []
   real = motion_probe.clip_motion
   monkeypatch.setattr(motion_probe, 'clip_motion',

@@ -24,6 +24,8 @@ from vgmae_jax.tracking import windows
 from vgmae_jax.train import checkpointing
 from vgmae_jax.train import sharding
 
+import tiny_configs
+
 
 def tiny_config(mode='frozen', **overrides):
   config = readout_config.get_config(f'tiny,mode={mode}')
@@ -318,9 +320,10 @@ def test_train_and_evaluate_from_npz_and_resume(tmp_path):
     pre.model.image_size, pre.model.num_frames = 16, 2
   video = jnp.zeros((1, 2, 16, 16, 3))
   pre_model = models.create_model('vgmae', pre.model)
-  pre_params = pre_model.init({'params': jax.random.PRNGKey(3),
-                               'masking': jax.random.PRNGKey(4)}, video,
-                              train=False)['params']
+  pre_params = tiny_configs.init_params(
+      pre_model, {'params': jax.random.PRNGKey(3),
+                  'masking': jax.random.PRNGKey(4)}, video,
+      train=False)['params']
   npz = str(tmp_path / 'pre.npz')
   checkpointing.export_npz(pre_params, npz)
   with open(npz[:-4] + '.json', 'w') as f:

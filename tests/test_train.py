@@ -5,6 +5,7 @@ start_step) patched into `vgmae_jax.data.input_pipeline`, and the real
 Video-GMAE model at its smallest (16x16, 2 frames, 8 Gaussians);
 `test_train_and_evaluate_synthetic` runs the real synthetic pipeline.
 """
+import functools
 import importlib
 import json
 import os
@@ -132,16 +133,16 @@ def test_eval_step_masked_and_unmasked_psnr():
   config = tiny_config()
   model = models.create_model(config.model_name, config.model)
   video = fake_video(config, 3)
-  params = model.init({'params': jax.random.PRNGKey(0),
-                       'masking': jax.random.PRNGKey(1)}, video,
-                      train=False)['params']
+  params = tiny_configs.init_params(
+      model, {'params': jax.random.PRNGKey(0), 'masking': jax.random.PRNGKey(1)},
+      video, train=False)['params']
   rng = jax.random.PRNGKey(5)
   got = trainer.eval_step(params, {'video': video}, rng, model=model,
                           loss_fn=losses.LOSSES['vgmae'])
-  masked, _ = model.apply({'params': params}, video, train=False,
-                          rngs={'masking': rng})
-  full, _ = model.apply({'params': params}, video, train=False,
-                        mask_ratio=0.0)
+  masked, _ = jax.jit(functools.partial(model.apply, train=False))(
+      {'params': params}, video, rngs={'masking': rng})
+  full, _ = jax.jit(functools.partial(model.apply, train=False,
+                                      mask_ratio=0.0))({'params': params}, video)
   for key, out in (('psnr', masked), ('psnr_full', full)):
     np.testing.assert_allclose(
         got[key], losses.psnr_per_clip(np.clip(out['render'], 0, 1), video),
@@ -153,6 +154,7 @@ def test_eval_step_masked_and_unmasked_psnr():
 
 
 @pytest.mark.slow
+@pytest.mark.multidevice
 def test_same_update_on_1_and_4_devices():
   """One global batch on 1 and on 4 devices: same loss, gradient and update.
 

@@ -1,6 +1,9 @@
 """The smallest real pretraining configs, shared by the trainer tests."""
 
+import functools
 import os
+
+import jax
 
 from benchmarks.bench_train import FAST_CPU_COMPILE  # noqa: F401  (re-export)
 from configs import pretrain
@@ -51,3 +54,13 @@ def one_device_xla_flags():
   """
   return ' '.join(f for f in os.environ.get('XLA_FLAGS', '').split()
                   if not f.startswith('--xla_force_host_platform_device_count'))
+
+
+def init_params(module, rngs, *args, **kwargs):
+  """`module.init(rngs, *args, **kwargs)` as one compiled program.
+
+  Flax's eager `init` runs (and compiles) op by op: about 3x slower than one
+  jitted program on CPU (32 s vs 10 s for the comparisons' tiny model).
+  Keyword arguments (train=, method=, ...) are bound statically.
+  """
+  return jax.jit(functools.partial(module.init, **kwargs))(rngs, *args)
