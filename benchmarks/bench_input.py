@@ -154,6 +154,20 @@ def convert(paths: list[str], out_dir: str, *, short_side: int) -> dict:
           'wall_s': wall, 'cpu_s_per_video': cpu / len(paths)}
 
 
+def _stage_timer(out: dict, repeats: int):
+  """`timed(name, fn)`: runs fn `repeats` times, stores its CPU-s per run in
+  out[name] and returns its last result."""
+
+  def timed(name, fn):
+    cpu0 = _cpu_seconds()
+    for _ in range(repeats):
+      result = fn()
+    out[name] = (_cpu_seconds() - cpu0) / repeats
+    return result
+
+  return timed
+
+
 def stage_seconds(path: str, *, num_frames: int, image_size: int,
                   repeats: int = 3) -> dict:
   """CPU-s per clip of each stage of `video_files.load_clip` on one file.
@@ -168,13 +182,7 @@ def stage_seconds(path: str, *, num_frames: int, image_size: int,
   # pylint: disable-next=g-import-not-at-top
   from vgmae_jax.data import transforms, video_files
   out = {}
-
-  def timed(name, fn):
-    cpu0 = _cpu_seconds()
-    for _ in range(repeats):
-      result = fn()
-    out[name] = (_cpu_seconds() - cpu0) / repeats
-    return result
+  timed = _stage_timer(out, repeats)
 
   counts = video_files.FrameCounts()
   timed('frame count', lambda: video_files.count_frames(path))
@@ -201,13 +209,7 @@ def shard_stage_seconds(shards_dir: str, *, num_frames: int,
   from vgmae_jax.data import clip_shards, transforms
   shards = clip_shards.ClipShards(shards_dir)
   out = {}
-
-  def timed(name, fn):
-    cpu0 = _cpu_seconds()
-    for _ in range(repeats):
-      result = fn()
-    out[name] = (_cpu_seconds() - cpu0) / repeats
-    return result
+  timed = _stage_timer(out, repeats)
 
   record = timed('record read', lambda: shards.record(0))
   clip = timed('JPEG decode', lambda: clip_shards.read_frames(

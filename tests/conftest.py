@@ -4,8 +4,8 @@ Devices: `$VGMAE_TEST_DEVICES` forced host CPU devices (default 8). Tests
 that need more than one device are marked `multidevice` and fail (never
 skip) with fewer than 8. run_tests.sh runs them on 8 devices and the rest on
 one, since XLA compiles every program for all the devices a mesh spans and
-most tests do not need more than one (a tiny train step compiles ~1.5x
-faster for one device than for 8 on 2 CPU cores).
+most tests do not need more than one (the lr=1e30 finite-guard test, two
+tiny trainings: 96 s on one device, 143 s on 8, on 2 shared CPU cores).
 
 The suite is bound by XLA's CPU compiles, so it compiles
   * without XLA's expensive backend optimisations (`FAST_COMPILE_FLAGS`: the

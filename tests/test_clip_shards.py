@@ -24,6 +24,8 @@ from vgmae_jax.data import transforms
 from vgmae_jax.data import video_files
 from vgmae_jax.tools import encode_clip_shards
 
+import test_data_video_files
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 N = 24  # frames per test video
 
@@ -164,22 +166,12 @@ def _config(shards_dir, **data):
 
 def test_pipeline_deterministic_resumable_and_parallel(shards):
   config = _config(shards)
-  stream = input_pipeline.create_pretrain_iterator(
-      config, seed=0, process_index=0, process_count=1, prefetch=0)
-  full = [next(stream)['video'] for _ in range(3)]
-  for b in full:
-    assert b.shape == (4, 3, 16, 16, 3) and b.dtype == np.float32
-    assert 0 <= b.min() and b.max() <= 1
+  full = test_data_video_files.assert_full_resumable_stream(config)
+  assert full[0].shape == (4, 3, 16, 16, 3)
   again = input_pipeline.create_pretrain_iterator(
-      config, seed=0, process_index=0, process_count=1)
+      config, seed=0, process_index=0, process_count=1, prefetch=0)
   for b in full:
     np.testing.assert_array_equal(next(again)['video'], b)
-  resumed = input_pipeline.create_pretrain_iterator(
-      config, seed=0, process_index=0, process_count=1, start_step=2)
-  np.testing.assert_array_equal(next(resumed)['video'], full[2])
-  host1 = input_pipeline.create_pretrain_iterator(
-      config, seed=0, process_index=1, process_count=2)
-  np.testing.assert_array_equal(next(host1)['video'], full[0][2:])
   config.data.num_workers = 3
   assert file_batches.decode_workers(config) == 3
   parallel = input_pipeline.create_pretrain_iterator(

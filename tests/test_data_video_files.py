@@ -105,20 +105,31 @@ def _config(video_dir):
   return config
 
 
-def test_video_files_pipeline_full_batches_and_exact_resume(video_dir):
-  config = _config(video_dir)
+def assert_full_resumable_stream(config, steps=3):
+  """The first `steps` batches of `config`'s pretraining stream: float32
+  [B, T, S, S, 3] in [0, 1]; `start_step=2` resumes them exactly; host 1 of
+  2 gets the second half of batch 0. Returns them."""
   stream = input_pipeline.create_pretrain_iterator(
       config, seed=0, process_index=0, process_count=1)
-  full = [next(stream)['video'] for _ in range(3)]
+  full = [next(stream)['video'] for _ in range(steps)]
+  m = config.model
   for b in full:
-    assert b.shape == (4, 3, 8, 8, 3) and b.dtype == np.float32
+    assert b.shape == (config.batch_size, m.num_frames, m.image_size,
+                       m.image_size, 3) and b.dtype == np.float32
     assert 0 <= b.min() and b.max() <= 1
   resumed = input_pipeline.create_pretrain_iterator(
       config, seed=0, process_index=0, process_count=1, start_step=2)
   np.testing.assert_array_equal(next(resumed)['video'], full[2])
   host1 = input_pipeline.create_pretrain_iterator(
       config, seed=0, process_index=1, process_count=2)
-  np.testing.assert_array_equal(next(host1)['video'], full[0][2:])
+  np.testing.assert_array_equal(next(host1)['video'],
+                                full[0][config.batch_size // 2:])
+  return full
+
+
+def test_video_files_pipeline_full_batches_and_exact_resume(video_dir):
+  config = _config(video_dir)
+  assert_full_resumable_stream(config)
   clips = input_pipeline.create_eval_clips(config, 2)
   assert clips.shape == (2, 3, 8, 8, 3)
   # Only a.mp4 is readable in the eval list: the second clip is another
