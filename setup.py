@@ -23,6 +23,7 @@ EXTRAS = {
     'train': [
         'tensorflow-cpu>=2.22,<2.23',
         'tensorflow-datasets>=4.9.10,<4.10',
+        'tensorboard>=2.22,<2.23',  # flax.metrics.tensorboard (metric_writers)
     ],
     # Real-photo videos (vgmae_jax.data.photo_scenes): the photographs that
     # ship inside these two packages.

@@ -4,8 +4,9 @@ Only process 0 writes (other processes get no-op writers). Files in `workdir`:
   `metrics.jsonl`: one JSON object per logging step (train rows: `step`,
     `loss`, `psnr`, `psnr_floor`, `lr`, `l2_grads`, ..., `steps_per_s`;
     eval rows: `step`, `eval/psnr`, `eval/psnr_floor`, ...);
-  `tensorboard/`: TensorBoard event files (tag `train/<key>` or `eval/<key>`;
-    written with core TensorFlow, the `tensorboard` package is not needed);
+  `tensorboard/`: TensorBoard scalars (tag `train/<key>` or `eval/<key>`),
+    written by `flax.metrics.tensorboard.SummaryWriter` (needs tensorflow and
+    tensorboard, the `train` extra; without them a warning, no events);
   `final_metrics.json` and other result files: `write_json` (atomic);
   (`training_curve.png` is drawn from `read_jsonl(metrics.jsonl)` by
   `viz.plots.plot_training_curves`.)
@@ -80,7 +81,7 @@ class MetricWriter:
     Args:
       workdir: the run directory.
       enabled: False makes every method a no-op (non-zero processes).
-      tensorboard: also write TensorBoard event files (needs tensorflow).
+      tensorboard: also write TensorBoard event files (the `train` extra).
     """
     self.enabled = enabled
     self.workdir = workdir
@@ -92,18 +93,11 @@ class MetricWriter:
     if tensorboard:
       try:
         import tensorflow as tf  # pylint: disable=g-import-not-at-top
-        tf.config.set_visible_devices([], 'GPU')
+        tf.config.set_visible_devices([], 'GPU')   # TF must not take GPU memory
         # pylint: disable-next=g-import-not-at-top
-        from tensorflow.core.framework import summary_pb2
-        self._tf = tf
-        # tf.summary.scalar needs the `tensorboard` package; this is the same
-        # event-file record (a float32 scalar tagged for the 'scalars' plugin)
-        # written with core TF only.
-        self._scalar_metadata = summary_pb2.SummaryMetadata(
-            plugin_data=summary_pb2.SummaryMetadata.PluginData(
-                plugin_name='scalars'))
-        self._tb = tf.summary.create_file_writer(
-            os.path.join(workdir, 'tensorboard'))
+        from flax.metrics import tensorboard as flax_tensorboard
+        self._tb = flax_tensorboard.SummaryWriter(
+            os.path.join(workdir, 'tensorboard'), auto_flush=False)
       except Exception as e:  # pylint: disable=broad-except
         logging.warning('TensorBoard writer disabled (%s).', e)
 
@@ -140,14 +134,10 @@ class MetricWriter:
     with open(self.jsonl_path, 'a') as f:
       f.write(json.dumps(row) + '\n')
     if self._tb is not None:
-      with self._tb.as_default():
-        for key, value in scalars.items():
-          if np.ndim(value) != 0:
-            continue
+      for key, value in scalars.items():
+        if np.ndim(value) == 0:
           tag = key if '/' in key else f'{prefix}/{key}'
-          self._tf.summary.write(
-              tag, self._tf.constant(float(value), self._tf.float32),
-              step=int(step), metadata=self._scalar_metadata)
+          self._tb.scalar(tag, np.float32(value), int(step))
       self._tb.flush()
 
   def close(self) -> None:
