@@ -6,7 +6,7 @@
 # Without arguments the suite runs in two parts: the tests marked `multidevice` on 8
 # forced CPU devices, then the rest on one device (XLA compiles each program for every
 # device of its mesh, so one device compiles faster; tests/conftest.py). With arguments,
-# one run on 8 devices.
+# one run on 8 devices. On 2 CPU cores: 2.7 + 24.6 min after the first install.
 set -euo pipefail
 cd "$(dirname "$0")"
 source launch/setup_venv.sh train,test,photos,lk
@@ -15,5 +15,8 @@ pytest_args=(-q -n "${PYTEST_WORKERS:-auto}" --durations=25)
 if [ "$#" -gt 0 ]; then
   exec python -m pytest "${pytest_args[@]}" tests "$@"
 fi
-VGMAE_TEST_DEVICES=8 python -m pytest "${pytest_args[@]}" -m multidevice tests
-VGMAE_TEST_DEVICES=1 python -m pytest "${pytest_args[@]}" -m "not multidevice" tests
+status=0   # both parts run; the script fails if either does
+VGMAE_TEST_DEVICES=8 python -m pytest "${pytest_args[@]}" -m multidevice tests || status=$?
+VGMAE_TEST_DEVICES=1 python -m pytest "${pytest_args[@]}" -m "not multidevice" tests \
+  || status=$?
+exit "$status"
