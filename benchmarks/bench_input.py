@@ -38,7 +38,10 @@ import numpy as np
 
 from benchmarks import cli_args
 from configs import pretrain
+from vgmae_jax.data import clip_shards
 from vgmae_jax.data import input_pipeline
+from vgmae_jax.data import transforms
+from vgmae_jax.data import video_files
 from vgmae_jax.tools import encode_clip_shards
 
 READERS = ('video_files', 'clip_shards')
@@ -168,6 +171,15 @@ def _stage_timer(out: dict, repeats: int):
   return timed
 
 
+def _resize_and_flip_stages(timed, resize_name: str, clip, image_size: int):
+  """The stages both readers share after decoding: the short-side resize and
+  centre crop (timed as `resize_name`), then flip + to float."""
+  clip = timed(resize_name, lambda: (
+      transforms.resize_short_side_center_crop(clip, image_size)))
+  timed('flip + to float', lambda: transforms.to_float(
+      transforms.flip_left_right(clip)))
+
+
 def stage_seconds(path: str, *, num_frames: int, image_size: int,
                   repeats: int = 3) -> dict:
   """CPU-s per clip of each stage of `video_files.load_clip` on one file.
@@ -179,8 +191,6 @@ def stage_seconds(path: str, *, num_frames: int, image_size: int,
   square (`resize_short_side_center_crop`); 'flip + to float'. Central
   clips.
   """
-  # pylint: disable-next=g-import-not-at-top
-  from vgmae_jax.data import transforms, video_files
   out = {}
   timed = _stage_timer(out, repeats)
 
@@ -189,10 +199,7 @@ def stage_seconds(path: str, *, num_frames: int, image_size: int,
   counts(path)
   clip = timed('decode', lambda: video_files.read_frames(
       path, num_frames, frame_counts=counts))
-  clip = timed('resize + crop', lambda: (
-      transforms.resize_short_side_center_crop(clip, image_size)))
-  timed('flip + to float', lambda: transforms.to_float(
-      transforms.flip_left_right(clip)))
+  _resize_and_flip_stages(timed, 'resize + crop', clip, image_size)
   return out
 
 
@@ -205,8 +212,6 @@ def shard_stage_seconds(shards_dir: str, *, num_frames: int,
   frames (PIL); 'crop': `resize_short_side_center_crop` (a crop when the
   stored short side is the image size); 'flip + to float'. Central clips.
   """
-  # pylint: disable-next=g-import-not-at-top
-  from vgmae_jax.data import clip_shards, transforms
   shards = clip_shards.ClipShards(shards_dir)
   out = {}
   timed = _stage_timer(out, repeats)
@@ -214,10 +219,7 @@ def shard_stage_seconds(shards_dir: str, *, num_frames: int,
   record = timed('record read', lambda: shards.record(0))
   clip = timed('JPEG decode', lambda: clip_shards.read_frames(
       record, num_frames, image_size=image_size))
-  clip = timed('crop', lambda: (
-      transforms.resize_short_side_center_crop(clip, image_size)))
-  timed('flip + to float', lambda: transforms.to_float(
-      transforms.flip_left_right(clip)))
+  _resize_and_flip_stages(timed, 'crop', clip, image_size)
   shards.close()
   return out
 
