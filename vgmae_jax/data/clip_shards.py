@@ -44,6 +44,7 @@ from typing import Sequence
 import numpy as np
 from PIL import Image
 
+from vgmae_jax.data import positions
 from vgmae_jax.data import transforms
 from vgmae_jax.data import video_files
 
@@ -246,7 +247,7 @@ def read_frames(record: Record, num_frames: int, *, stride: int = 1,
   Raises:
     ValueError: the record has fewer frames than the clip span.
   """
-  span = (num_frames - 1) * stride + 1
+  span = positions.clip_span(num_frames, stride)
   start = video_files.clip_start(record.num_frames, span, start_fraction)
   return decode_frames(record, range(start, start + span, stride),
                        image_size)

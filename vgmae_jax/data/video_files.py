@@ -36,6 +36,7 @@ from typing import Iterator, Sequence
 import imageio_ffmpeg
 import numpy as np
 
+from vgmae_jax.data import positions
 from vgmae_jax.data import transforms
 
 VIDEO_EXTENSIONS = ('.mp4', '.m4v', '.mov', '.avi', '.mkv', '.webm', '.mpg',
@@ -193,7 +194,7 @@ def read_frames(path: str, num_frames: int, *, stride: int = 1,
     Exception: anything FFmpeg or the container raises (corrupt file), or
       ValueError for a video shorter than the clip span.
   """
-  span = (num_frames - 1) * stride + 1
+  span = positions.clip_span(num_frames, stride)
   total = (count_frames if frame_counts is None else frame_counts)(path)
   start = clip_start(total, span, start_fraction)
   select = (f'select=between(n\\,{start}\\,{start + span - 1})*'
