@@ -37,6 +37,7 @@ model, 8 synthetic 24-frame videos, a few minutes (docs/tracking.md).
 import ml_collections
 
 from vgmae_jax import config_files
+from vgmae_jax.tracking import flow_fit
 from vgmae_jax.tracking import zero_shot
 
 common = config_files.sibling(__file__, 'common')
@@ -90,6 +91,10 @@ def get_config(arg=None):
   config.flow_source = 'render'        # 'render' (paper) | 'weights'
   config.mask_ratio = 0.0              # the model sees every token
   config.seed = 0                      # masking rng when mask_ratio > 0
+  # >0: refit each window's displacements to its frames at test time
+  # (tracking/flow_fit.py, not in the paper; docs/real_imagery.md).
+  config.fit_steps = 0
+  config.fit_lr = flow_fit.DEFAULT_LR  # its Adam rate, pixels per step
 
   config.num_overlays = 3              # videos with overlay strip + mp4
   config.overlay_max_points = 32

@@ -82,6 +82,7 @@ def get_config(arg=None):
   model.dtype = 'float32'              # compute dtype; params/optimiser/renderer/loss stay float32
   model.norm_pix_loss = False          # pixel_mae: per-patch normalised targets
   model.loss_pyramid_levels = 1        # >1: coarse-to-fine MSE (losses.pyramid_mse)
+  model.flow_loss_weight = 0.0         # >0: warping loss on the rendered flow (tracking/flow_loss.py)
   config.model = model
 
   # ----------------------------------------------------------------- data

@@ -96,6 +96,8 @@ def test_main_usage_errors(args, pattern):
      "--checkpoint: no such training workdir"),
     (('vgmae_jax.tools.motion_probe', '--checkpoint=/nope'),
      "--checkpoint: no such training workdir"),
+    (('vgmae_jax.tools.motion_oracle', f'--checkpoint={NPZ}',
+      '--fit_steps=-1'), '--fit_steps: expected >= 0, got -1'),
     (('vgmae_jax.tools.export', '--checkpoint=/nope', '--out=W/x.npz', 'extra'),
      "unexpected arguments ['extra']"),
     (('vgmae_jax.tools.encode_clip_shards', '--video_glob=/nope/*.mp4',
@@ -114,6 +116,7 @@ def test_every_entry_usage_errors(args, pattern):
                  marks=pytest.mark.slow),
     ('outside', '--points: 1 of 1 queries lie outside the 64x64 video with '
      '6 frames (first: #0 t=0, x=500, y=500'),
+    ('fit', '--fit_steps: expected >= 0, got -3'),
 ])
 def test_track_video_bad_input(files, which, pattern):
   video = {'nope': '/nope.mp4', 'corrupt': files['corrupt']}.get(
@@ -122,6 +125,8 @@ def test_track_video_bad_input(files, which, pattern):
           f"--out={files['dir']}/out"]
   if which in ('empty', 'outside'):
     args.append(f'--points={files[which]}')
+  if which == 'fit':
+    args.append('--fit_steps=-3')
   proc = run_cli(*args)
   assert_one_line(proc, 2, pattern)
   assert 'os.fork()' not in proc.stderr

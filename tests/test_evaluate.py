@@ -395,3 +395,19 @@ def test_tracker_names_one_parser_for_check_and_evaluate():
   config.trackers = ' , '
   with pytest.raises(ValueError, match='--config.trackers: empty'):
     evaluator.check_config(config)
+
+
+def test_predictor_flow_fit_moves_only_the_later_frames():
+  _, model, params = tiny_model()
+  clip = np.random.default_rng(0).random((4, 32, 32, 3)).astype(np.float32)
+  plain = protocols.make_gaussian_predictor(model, params)(clip)
+  fitted = protocols.make_gaussian_predictor(model, params, fit_steps=3)(clip)
+  assert plain['colors'].shape == (4, 16, 3)
+  np.testing.assert_array_equal(np.asarray(fitted['means'][0]),
+                                np.asarray(plain['means'][0]))
+  assert np.abs(np.asarray(fitted['means'][1:] - plain['means'][1:])).max() > 0
+  for key in ('scales', 'quats', 'opacities'):
+    np.testing.assert_array_equal(np.asarray(fitted[key]),
+                                  np.asarray(plain[key]))
+  with pytest.raises(ValueError, match='fit_steps: expected >= 0, got -2'):
+    protocols.make_gaussian_predictor(model, params, fit_steps=-2)

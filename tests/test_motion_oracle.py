@@ -6,6 +6,7 @@ import pytest
 from vgmae_jax import render
 from vgmae_jax.data import photo_scenes
 from vgmae_jax.tools import motion_oracle
+from vgmae_jax.tracking import flow_fit
 from vgmae_jax.tracking import windows
 
 pytest.importorskip('skimage')
@@ -97,3 +98,39 @@ def test_bad_betas_give_one_clear_error():
                      r"numbers in \[0, 1\], got '0.3,2'"):
     motion_oracle.parse_betas('0.3,2')
   assert motion_oracle.parse_betas('0.3, 0') == [0.3, 0.0]
+
+
+def test_window_mse_rows_are_the_renders_errors(video):
+  camera = render.default_camera(16, 16)
+  rng = np.random.default_rng(2)
+  n = 32
+  means0 = np.concatenate([rng.uniform(-7, 7, (n, 2)), np.zeros((n, 1))], -1)
+  g = {'means': jnp.asarray(np.stack([means0, means0 + 0.3]), jnp.float32),
+       'scales': jnp.full((n, 3), 1.5), 'opacities': jnp.full((n,), 0.9),
+       'quats': jnp.tile(jnp.asarray([1., 0, 0, 0]), (n, 1)),
+       'colors': jnp.asarray(rng.uniform(0, 1, (2, n, 3)), jnp.float32)}
+  fit = dict(g, means=g['means'].at[1].add(0.5))
+  frames = video['video'].astype(np.float32) / 255.
+  white = jnp.ones(3)
+  rows = motion_oracle.window_mse(frames, {0: g, 2: g}, {('flow', 2): fit},
+                                  video['aux']['scene'], video['aux']['layer'],
+                                  camera, 2, white)
+  clips = {s: np.asarray(windows.resize_video(jnp.asarray(frames[s:s + 2]),
+                                              height=16, width=16))
+           for s in (0, 2)}
+  img = np.asarray(flow_fit.render_frames(g, camera, white))
+  still = np.asarray(flow_fit.render_frames(
+      dict(g, means=jnp.broadcast_to(g['means'][:1], (2, n, 3))), camera,
+      white))
+  moved = np.asarray(flow_fit.render_frames(fit, camera, white))
+  mse = lambda a, b: np.mean((a - b)**2)
+  np.testing.assert_allclose(rows['frame 0'], np.mean(
+      [mse(img[0], clips[s][0]) for s in (0, 2)]), rtol=1e-5)
+  np.testing.assert_allclose(rows['model'], np.mean(
+      [mse(img[1], clips[s][1]) for s in (0, 2)]), rtol=1e-5)
+  np.testing.assert_allclose(rows['static (frame 0 everywhere)'], np.mean(
+      [mse(still[1], clips[s][1]) for s in (0, 2)]), rtol=1e-5)
+  np.testing.assert_allclose(rows['model + flow fit'],
+                             mse(moved[1], clips[2][1]), rtol=1e-5)
+  assert set(rows) == {'frame 0', 'model', 'static (frame 0 everywhere)',
+                       'oracle', 'model + flow fit'}

@@ -263,3 +263,19 @@ def test_stored_synthetic_scene_photos_reads_as_dataset_photos():
   stored['data']['synthetic_scene'] = 'clouds'
   with pytest.raises(ValueError, match='synthetic_scene'):
     loading.read_stored_config(stored)
+
+
+@pytest.mark.slow
+def test_tfds_builder_without_test_videos(tmp_path):
+  # The trainer builds (train, validation, 0): tfds cannot write an empty
+  # split, so the build leaves it out and reading it says it holds none.
+  config = photo_pretrain_config()
+  kwargs = photo_sets.generator_kwargs(config.data)
+  built = photo_sets.load_photo_arrays(
+      'validation', 1, data_dir=str(tmp_path), process_index=0,
+      counts=(1, 1, 0), **kwargs)
+  direct = photo_sets.load_photo_arrays('validation', 1, **kwargs)
+  np.testing.assert_array_equal(built['video'], direct['video'])
+  with pytest.raises(ValueError, match="split 'test' of .* holds 0 videos"):
+    photo_sets.load_photo_arrays('test', 1, data_dir=str(tmp_path),
+                                 process_index=0, counts=(1, 1, 0), **kwargs)

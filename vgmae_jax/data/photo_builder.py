@@ -91,10 +91,12 @@ class PhotoVideos(tfds_builds.TrackVideosBuilder, skip_registration=True):
   def _split_generators(self, dl_manager):
     del dl_manager  # nothing to download
     c = self.builder_config
-    return {'train': self._generate_examples('train', c.num_train),
-            'validation': self._generate_examples('validation',
-                                                  c.num_validation),
-            'test': self._generate_examples('test', c.num_test)}
+    # tfds cannot write a split without examples: a split of 0 videos is
+    # left out of the build (`read_split` reports it as holding 0 videos).
+    sizes = {'train': c.num_train, 'validation': c.num_validation,
+             'test': c.num_test}
+    return {split: self._generate_examples(split, n)
+            for split, n in sizes.items() if n > 0}
 
   def _generate_examples(self, split: str, num_videos: int):
     c = self.builder_config
@@ -147,7 +149,8 @@ def read_split(data_dir: str, split: str, num_videos: int, *,
       data_dir, process_index=process_index, num_train=int(counts[0]),
       num_validation=int(counts[1]), num_test=int(counts[2]), **sizes,
       **kwargs)
-  available = builder.info.splits[split].num_examples
+  splits = builder.info.splits
+  available = splits[split].num_examples if split in splits else 0
   if int(num_videos) > available:
     raise ValueError(f'num_videos: split {split!r} of {data_dir} holds '
                      f'{available} videos, {num_videos} requested')

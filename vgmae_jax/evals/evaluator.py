@@ -34,6 +34,7 @@ from vgmae_jax.evals import protocols
 from vgmae_jax.evals import result_files
 from vgmae_jax.evals import tapvid_datasets
 from vgmae_jax.readout import predict as readout_predict
+from vgmae_jax.tracking import flow_fit
 
 _DATASET_PATHS = {'davis': ('davis_path', 'TAP-Vid DAVIS pickle'),
                   'kinetics': ('kinetics_path', 'TAP-Vid Kinetics shards'),
@@ -125,7 +126,9 @@ def evaluate(config, workdir: str) -> dict:
   extra = {'dataset': config.dataset, 'checkpoint': config.checkpoint,
            'trackers': names, 'top_k': config.top_k,
            'tau_vis': config.tau_vis, 'beta': config.beta,
-           'flow_source': config.flow_source, 'mask_ratio': config.mask_ratio}
+           'flow_source': config.flow_source, 'mask_ratio': config.mask_ratio,
+           'fit_steps': config.get('fit_steps', 0),
+           'fit_lr': config.get('fit_lr', flow_fit.DEFAULT_LR)}
   window = 16
   if 'zero_shot' in names:
     if not config.checkpoint:
@@ -137,7 +140,8 @@ def evaluate(config, workdir: str) -> dict:
     model_config = pretrain.model
     window = int(model_config.num_frames)
     predictor = protocols.make_gaussian_predictor(
-        model, params, mask_ratio=config.mask_ratio, seed=config.seed)
+        model, params, mask_ratio=config.mask_ratio, seed=config.seed,
+        fit_steps=extra['fit_steps'], fit_lr=extra['fit_lr'])
     extra.update(model_name=pretrain.model_name,
                  model_resolution=int(model_config.image_size),
                  model_window=window)

@@ -36,6 +36,7 @@ from vgmae_jax.evals import tapvid_datasets
 from vgmae_jax.evals import tapvid_metrics
 from vgmae_jax.models import vgmae
 from vgmae_jax.tracking import baselines
+from vgmae_jax.tracking import flow_fit
 from vgmae_jax.tracking import lucas_kanade
 from vgmae_jax.tracking import windows
 from vgmae_jax.tracking import zero_shot
@@ -49,7 +50,9 @@ QUERY_MODES = ('first', 'strided', 'random')
 
 def make_gaussian_predictor(model: Any, params: Any, *,
                             mask_ratio: float = 0.0,
-                            seed: int = 0) -> windows.PredictFn:
+                            seed: int = 0, fit_steps: int = 0,
+                            fit_lr: float = flow_fit.DEFAULT_LR
+                            ) -> windows.PredictFn:
   """Wraps a Video-GMAE model as `predict_gaussians(clip) -> gaussians`.
 
   Args:
@@ -58,10 +61,14 @@ def make_gaussian_predictor(model: Any, params: Any, *,
     mask_ratio: token mask ratio at inference (0 = the encoder sees every
       token; the paper does not say what it used).
     seed: masking rng seed (used only when mask_ratio > 0).
+    fit_steps: > 0: refit each window's displacements to its frames with
+      this many Adam steps (`tracking.flow_fit`; not in the paper).
+    fit_lr: that fit's Adam rate (pixels per step).
 
   Returns:
     Callable float32 [k, S, S, 3] in [0, 1] -> {'means' [k, N, 3], 'scales'
-    [N, 3], 'quats' [N, 4], 'opacities' [N]} (jitted; render is dropped).
+    [N, 3], 'quats' [N, 4], 'opacities' [N], 'colors' [k, N, 3]} (jitted;
+    render is dropped).
   """
   key = jax.random.PRNGKey(seed)
 
@@ -71,9 +78,23 @@ def make_gaussian_predictor(model: Any, params: Any, *,
                          mask_ratio=mask_ratio, rngs={'masking': key})
     g = aux['gaussians']
     return {'means': g['means'][0], 'scales': g['scales'][0],
-            'quats': g['quats'][0], 'opacities': g['opacities'][0]}
+            'quats': g['quats'][0], 'opacities': g['opacities'][0],
+            'colors': g['colors'][0]}
 
-  return lambda clip: predict(params, jnp.asarray(clip, jnp.float32))
+  if int(fit_steps) < 0:
+    raise ValueError(f'fit_steps: expected >= 0, got {fit_steps}')
+  if not int(fit_steps):
+    return lambda clip: predict(params, jnp.asarray(clip, jnp.float32))
+  camera = vgmae.make_camera(model.config)
+  tile_size = int(model.config.get('render_tile_size', 16))
+
+  def predict_and_fit(clip):
+    clip = jnp.asarray(clip, jnp.float32)
+    return flow_fit.fit_window_motion(clip, predict(params, clip), camera,
+                                      steps=int(fit_steps), lr=fit_lr,
+                                      tile_size=tile_size)
+
+  return predict_and_fit
 
 
 def make_trackers(names: Sequence[str], *, predictor: Any = None,

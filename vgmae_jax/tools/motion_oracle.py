@@ -15,11 +15,17 @@ tracker setting, under the standard TAP-Vid protocol at 256x256:
 * oracle: the model's Gaussians (positions, sizes, opacities) with true
   per-Gaussian motion: the ceiling of this representation and tracker;
 * oracle_global: every Gaussian moved by the median true motion of the
-  background: how far global camera motion alone would go.
+  background: how far global camera motion alone would go;
+* with --fit_steps=N also 'model + flow fit' and 'model + render fit': the
+  model's Gaussians with their displacements refitted to each window's
+  frames (`tracking.flow_fit`) under the warping loss of the rendered flow
+  or under the reconstruction MSE (the paper's training loss). A second
+  table gives the later frames' reconstruction MSE of every set of
+  Gaussians beside frame 0's own: what the training loss prefers.
 
   python -m vgmae_jax.tools.motion_oracle --checkpoint=pretrained/tiny_2frame.npz \
       [--split=validation] [--num_videos=8] [--query_mode=first] \
-      [--betas=0.3,0.0]
+      [--betas=0.3,0.0] [--fit_steps=40]
 
 Conventions: query points (t, y, x) and tracks (x, y) in raster pixels of
 the 256x256 frames (pixel centres at +0.5, docs/DESIGN.md); the photo
@@ -40,6 +46,7 @@ from vgmae_jax.evals import protocols
 from vgmae_jax.evals import tapvid_datasets
 from vgmae_jax.models import vgmae
 from vgmae_jax.tracking import baselines
+from vgmae_jax.tracking import flow_fit
 from vgmae_jax.tracking import windows
 
 Array = Any
@@ -140,9 +147,15 @@ def window_index(video: np.ndarray, window: int,
 
 def evaluate_video(index: int, predictor: Callable[[Array], Any],
                    camera: render.Camera, window: int, *, split: str,
-                   query_mode: str, betas: Sequence[float]
+                   query_mode: str, betas: Sequence[float],
+                   fit_steps: int = 0, background: Array = None
                    ) -> dict[str, dict[str, float]]:
-  """Per-tracker TAP-Vid metrics (percent) of one photo video."""
+  """Per-tracker TAP-Vid metrics (percent) of one photo video.
+
+  With fit_steps > 0 (and the model's background colour) the fitted
+  trackers are added, and the row 'mse' holds the mean reconstruction MSE
+  over windows: 'frame 0' and, per set of Gaussians, the later frames'.
+  """
   seed = photo_scenes.split_seed(split, index)
   video = photo_scenes.generate_video(seed, split=split,
                                       resolution=RESOLUTION, return_aux=True)
@@ -163,6 +176,18 @@ def evaluate_video(index: int, predictor: Callable[[Array], Any],
     return lambda clip: oracle_gaussians(predict(clip), scene, layer,
                                          start_of(clip), camera, mode)
 
+  fits = {}  # (objective, window start) -> fitted Gaussians
+
+  def fitted(objective):
+    def predict_fitted(clip):
+      key = (objective, start_of(clip))
+      if key not in fits:
+        fits[key] = flow_fit.fit_window_motion(
+            clip, predict(clip), camera, steps=fit_steps,
+            objective=objective, background=background)
+      return fits[key]
+    return predict_fitted
+
   def chained(predict, beta):
     return lambda v, q: windows.track_long_video(v, q, predict, camera,
                                                  window=window, beta=beta)
@@ -174,6 +199,10 @@ def evaluate_video(index: int, predictor: Callable[[Array], Any],
     for mode in ORACLE_MODES:
       name = 'oracle' if mode == 'local' else 'oracle_global'
       trackers[f'{name}, beta={beta:g}'] = chained(oracle(mode), beta)
+    if fit_steps:
+      for objective in flow_fit.OBJECTIVES:
+        trackers[f'model + {objective} fit, beta={beta:g}'] = chained(
+            fitted(objective), beta)
   out = {}
   for name, track in trackers.items():
     m = protocols.score(protocols.run_tapvid_protocol(example, track,
@@ -181,14 +210,43 @@ def evaluate_video(index: int, predictor: Callable[[Array], Any],
     out[name] = {k: 100. * m[k] for k in ('average_jaccard',
                                           'average_pts_within_thresh',
                                           'occlusion_accuracy')}
+  if fit_steps:
+    out['mse'] = window_mse(frames, predicted, fits, scene, layer, camera,
+                            window, background)
   return out
+
+
+def window_mse(frames: np.ndarray, predicted: Mapping[int, Any],
+               fits: Mapping[tuple[str, int], Any], scene: Mapping[str, Any],
+               layer: np.ndarray, camera: render.Camera, window: int,
+               background: Array) -> dict[str, float]:
+  """Mean over windows of the reconstruction MSE at the model's size:
+  frame 0 (shared by all sets), then frames 1 .. k - 1 of each set."""
+  rows = {}
+  for start, g in sorted(predicted.items()):
+    clip = np.asarray(windows.resize_video(
+        jnp.asarray(frames[start:start + window], jnp.float32),
+        height=camera.height, width=camera.width))
+    sets = {'static (frame 0 everywhere)': dict(
+        g, means=jnp.broadcast_to(g['means'][:1], g['means'].shape)),
+            'model': g,
+            'oracle': oracle_gaussians(g, scene, layer, start, camera)}
+    for objective in flow_fit.OBJECTIVES:
+      if (objective, start) in fits:
+        sets[f'model + {objective} fit'] = fits[(objective, start)]
+    for name, gs in sets.items():
+      img = np.asarray(flow_fit.render_frames(gs, camera, background))
+      if name == 'model':
+        rows.setdefault('frame 0', []).append(np.mean((img[0] - clip[0])**2))
+      rows.setdefault(name, []).append(np.mean((img[1:] - clip[1:])**2))
+  return {k: float(np.mean(v)) for k, v in rows.items()}
 
 
 def summarise(per_video: Sequence[Mapping[str, Mapping[str, float]]]
               ) -> list[str]:
   """Table lines: tracker, AJ / delta_avg / OA mean +- s.e. over videos."""
   lines = ['| tracker | AJ | delta_avg | OA |', '|---|---|---|---|']
-  for name in per_video[0]:
+  for name in (n for n in per_video[0] if n != 'mse'):
     cells = []
     for key in ('average_jaccard', 'average_pts_within_thresh',
                 'occlusion_accuracy'):
@@ -196,6 +254,13 @@ def summarise(per_video: Sequence[Mapping[str, Mapping[str, float]]]
       se = v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float('nan')
       cells.append(f'{v.mean():.2f} +- {se:.2f}')
     lines.append(f'| {name} | ' + ' | '.join(cells) + ' |')
+  if 'mse' in per_video[0]:
+    lines += ['', '| Gaussians | reconstruction MSE (x 1e-3), mean +- s.e. '
+              'over videos |', '|---|---|']
+    for name in per_video[0]['mse']:
+      v = 1e3 * np.array([r['mse'][name] for r in per_video])
+      se = v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float('nan')
+      lines.append(f'| {name} | {v.mean():.3f} +- {se:.3f} |')
   return lines
 
 
@@ -221,19 +286,23 @@ def main(argv):
     raise cli.UsageError(f'--num_videos: expected >= 1, got '
                          f'{FLAGS.num_videos}')
   betas = parse_betas(FLAGS.betas)
+  if FLAGS.fit_steps < 0:
+    raise cli.UsageError(f'--fit_steps: expected >= 0, got {FLAGS.fit_steps}')
   config, model, params = loading.load_model(FLAGS.checkpoint)
   camera = vgmae.make_camera(config.model)
   if camera.height != camera.width:
     raise cli.UsageError('--checkpoint: the oracle needs a square model '
                          f'image, got {camera.height}x{camera.width}')
   predictor = protocols.make_gaussian_predictor(model, params)
+  background = vgmae.background_color(config.model.background)
   per_video = []
   for i in range(FLAGS.num_videos):
     per_video.append(evaluate_video(
         i, predictor, camera, int(config.model.num_frames), split=FLAGS.split,
-        query_mode=FLAGS.query_mode, betas=betas))
+        query_mode=FLAGS.query_mode, betas=betas,
+        fit_steps=FLAGS.fit_steps, background=background))
     aj = ', '.join(f'{k} {v["average_jaccard"]:.1f}'
-                   for k, v in per_video[-1].items())
+                   for k, v in per_video[-1].items() if k != 'mse')
     print(f'video {i}: AJ {aj}', flush=True)
   print(f'{FLAGS.num_videos} photo {FLAGS.split} videos, query mode '
         f'{FLAGS.query_mode!r}, {RESOLUTION}x{RESOLUTION}, mean +- s.e.:')
@@ -250,5 +319,8 @@ if __name__ == '__main__':
                     'TAP-Vid query mode')
   flags.DEFINE_string('betas', '0.3,0.0', 'comma list of tracker betas '
                       '(0.3 = the paper)')
+  flags.DEFINE_integer('fit_steps', 0, '>0: add the model with its motion '
+                       'refitted per window (flow and render objectives, '
+                       'this many Adam steps) and the MSE table')
   flags.mark_flag_as_required('checkpoint')
   cli.run(main)

@@ -90,6 +90,10 @@ _BETA = flags.DEFINE_float(
 _CLIP_QUERIES = flags.DEFINE_bool(
     'clip_queries', False, 'Clip query points outside the video into it '
     '(with a warning) instead of stopping with an error.')
+_FIT_STEPS = flags.DEFINE_integer(
+    'fit_steps', 0, '>0: refit each window\'s motion to its frames with this '
+    'many Adam steps (tracking/flow_fit.py, not in the paper; 20 with '
+    '--beta=0 tracks real photos far better: docs/real_imagery.md).')
 _FLOW_SOURCE = flags.DEFINE_enum('flow_source', 'render',
                                  ['render', 'weights'], 'Flow evaluation.')
 
@@ -429,12 +433,15 @@ def main(argv):
         clip=_CLIP_QUERIES.value, name=f'--{flag}')
   except ValueError as e:
     raise cli.UsageError(str(e)) from None
+  if _FIT_STEPS.value < 0:
+    raise cli.UsageError(f'--fit_steps: expected >= 0, got {_FIT_STEPS.value}')
   pretrain, model, params = loading.load_model(
       checkpoint, pretrain_config=_PRETRAIN_CONFIG.value)
   print(f'model {checkpoint}: {pretrain.model_name}, trained on '
         f'{checkpoint_info.describe_training(pretrain)}', file=sys.stderr,
         flush=True)
-  predictor = protocols.make_gaussian_predictor(model, params)
+  predictor = protocols.make_gaussian_predictor(model, params,
+                                                fit_steps=_FIT_STEPS.value)
   result = track_file(
       _VIDEO.value, queries, predictor, pretrain.model, _OUT.value,
       max_frames=_MAX_FRAMES.value, overlay=_OVERLAY.value,

@@ -4,6 +4,9 @@
     mean over every pixel, channel, frame and clip (no SSIM / LPIPS).
     Metrics: 'loss_rgb' (= the loss) and 'psnr', the mean over clips of each
     clip's PSNR (peak 1, from that clip's MSE over all its frames).
+    Optional (not in the paper): `loss_pyramid_levels` > 1 (coarse-to-fine
+    MSE) and `flow_loss_weight` > 0 (photometric warping loss on the
+    rendered flow, `tracking/flow_loss.py`; metric 'loss_flow').
   * 'pixel_mae': MSE in target space (ImageNet-normalised, optionally
     per-patch normalised patches), mean over the hidden tokens only.
     Metrics: 'loss_pix'.
@@ -17,6 +20,9 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+
+from vgmae_jax.models import vgmae
+from vgmae_jax.tracking import flow_loss
 
 Metrics = dict[str, jax.Array]
 
@@ -77,13 +83,16 @@ def pyramid_mse(render: jax.Array, video: jax.Array, levels: int) -> jax.Array:
 
 def vgmae_loss(out: dict[str, jax.Array], aux: dict[str, Any],
                batch: dict[str, Any], *,
-               pyramid_levels: int = 1) -> tuple[jax.Array, Metrics]:
+               pyramid_levels: int = 1, flow_weight: float = 0.,
+               camera: Any = None,
+               tile_size: int = 16) -> tuple[jax.Array, Metrics]:
   """MSE(render, video) over all pixels and frames; see module docstring.
 
   With pyramid_levels > 1 the loss is `pyramid_mse` (the 'loss_rgb' metric
-  stays the full-resolution MSE).
+  stays the full-resolution MSE). With flow_weight > 0 (and the model's
+  `camera`), `flow_weight * flow_loss.flow_loss(video, aux['gaussians'])`
+  is added (metric 'loss_flow'; not in the paper, see `tracking/flow_loss.py`).
   """
-  del aux
   render = out['render']
   video = jnp.asarray(batch['video'], render.dtype)
   if render.shape != video.shape:
@@ -95,6 +104,11 @@ def vgmae_loss(out: dict[str, jax.Array], aux: dict[str, Any],
           else pyramid_mse(render, video, pyramid_levels))
   metrics = {'loss_rgb': mse,
              'psnr': jnp.mean(psnr_per_clip(render, video))}
+  if flow_weight:
+    flow = flow_loss.flow_loss(video, aux['gaussians'], camera,
+                               tile_size=tile_size)
+    loss = loss + flow_weight * flow
+    metrics['loss_flow'] = flow
   return loss, metrics
 
 
@@ -117,7 +131,8 @@ LOSSES = {
 
 def make_loss_fn(model_name: str, model_config: Any) -> Callable:
   """LOSSES[model_name] with its config options bound (vgmae:
-  `model_config.loss_pyramid_levels`, default 1)."""
+  `model_config.loss_pyramid_levels`, default 1, and
+  `model_config.flow_loss_weight`, default 0)."""
   if model_name not in LOSSES:
     raise ValueError(f'model_name: expected one of {sorted(LOSSES)}, got '
                      f'{model_name!r}')
@@ -126,5 +141,16 @@ def make_loss_fn(model_name: str, model_config: Any) -> Callable:
     if levels < 1:
       raise ValueError('config.model.loss_pyramid_levels: expected >= 1, got '
                        f'{levels}')
-    return functools.partial(vgmae_loss, pyramid_levels=levels)
+    weight = float(model_config.get('flow_loss_weight', 0.))
+    if not weight >= 0.:
+      raise ValueError('config.model.flow_loss_weight: expected >= 0, got '
+                       f'{weight}')
+    if weight and int(model_config.num_frames) < 2:
+      raise ValueError('config.model.flow_loss_weight > 0 needs '
+                       'model.num_frames >= 2, got '
+                       f'{model_config.num_frames}')
+    camera = vgmae.make_camera(model_config) if weight else None
+    return functools.partial(
+        vgmae_loss, pyramid_levels=levels, flow_weight=weight, camera=camera,
+        tile_size=int(model_config.get('render_tile_size', 16)))
   return LOSSES[model_name]
