@@ -242,6 +242,13 @@ def window_mse(frames: np.ndarray, predicted: Mapping[int, Any],
   return {k: float(np.mean(v)) for k, v in rows.items()}
 
 
+def mean_se(values: Sequence[float], digits: int) -> str:
+  """'mean +- s.e.' over videos (s.e. nan for a single video)."""
+  v = np.asarray(values, np.float64)
+  se = v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float('nan')
+  return f'{v.mean():.{digits}f} +- {se:.{digits}f}'
+
+
 def summarise(per_video: Sequence[Mapping[str, Mapping[str, float]]]
               ) -> list[str]:
   """Table lines: tracker, AJ / delta_avg / OA mean +- s.e. over videos."""
@@ -250,17 +257,14 @@ def summarise(per_video: Sequence[Mapping[str, Mapping[str, float]]]
     cells = []
     for key in ('average_jaccard', 'average_pts_within_thresh',
                 'occlusion_accuracy'):
-      v = np.array([r[name][key] for r in per_video])
-      se = v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float('nan')
-      cells.append(f'{v.mean():.2f} +- {se:.2f}')
+      cells.append(mean_se([r[name][key] for r in per_video], 2))
     lines.append(f'| {name} | ' + ' | '.join(cells) + ' |')
   if 'mse' in per_video[0]:
     lines += ['', '| Gaussians | reconstruction MSE (x 1e-3), mean +- s.e. '
               'over videos |', '|---|---|']
     for name in per_video[0]['mse']:
-      v = 1e3 * np.array([r['mse'][name] for r in per_video])
-      se = v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float('nan')
-      lines.append(f'| {name} | {v.mean():.3f} +- {se:.3f} |')
+      cells = mean_se([1e3 * r['mse'][name] for r in per_video], 3)
+      lines.append(f'| {name} | {cells} |')
   return lines
 
 

@@ -52,13 +52,6 @@ def pixel_centres(height: int, width: int) -> jax.Array:
   return jnp.stack([xs.ravel(), ys.ravel()], axis=-1)
 
 
-def _render_flow(means, scales, quats, opacities, disp, camera, tile_size):
-  """[N, 2] displacements rendered with fixed geometry -> [H, W, 2]."""
-  geometry = jax.lax.stop_gradient((means, scales, quats, opacities))
-  return render.render(*geometry, disp, camera, jnp.zeros((2,), disp.dtype),
-                       tile_size=tile_size)['image']
-
-
 def _warp_error(source: jax.Array, target_frame: jax.Array, flow: jax.Array,
                 pixels: jax.Array) -> tuple[jax.Array, jax.Array]:
   """Summed Charbonnier error of target_frame(p + flow(p)) vs source(p).
@@ -97,20 +90,21 @@ def clip_flow_loss(video: jax.Array, gaussians: dict[str, jax.Array],
                      f'{means.shape[0]} >= 2 frames (the Gaussians), got '
                      f'{video.shape}')
   uv, _ = render.project_points(means, camera)  # [T, N, 2]
+  d_fwd, d_bwd = zero_shot.displacements(uv)
+  geometry = jax.lax.stop_gradient(
+      (means, gaussians['scales'], gaussians['quats'], gaussians['opacities']))
+  flows = zero_shot.render_displacements(*geometry, d_fwd, d_bwd, camera,
+                                         tile_size=tile_size)  # [T, H, W, 4]
   pixels = pixel_centres(camera.height, camera.width)
-  scales, quats, opac = (gaussians['scales'], gaussians['quats'],
-                         gaussians['opacities'])
 
   def pair(args):
-    m0, m1, uv0, uv1, i0, i1 = args
-    fwd = _render_flow(m0, scales, quats, opac, uv1 - uv0, camera, tile_size)
-    bwd = _render_flow(m1, scales, quats, opac, uv0 - uv1, camera, tile_size)
+    i0, i1, fwd, bwd = args  # frames t, t + 1; F_fwd^t, F_bwd^{t+1}
     e_f, n_f = _warp_error(i0, i1, fwd, pixels)
     e_b, n_b = _warp_error(i1, i0, bwd, pixels)
     return e_f + e_b, n_f + n_b
 
   errors, counts = jax.lax.map(
-      pair, (means[:-1], means[1:], uv[:-1], uv[1:], video[:-1], video[1:]))
+      pair, (video[:-1], video[1:], flows[:-1, ..., :2], flows[1:, ..., 2:]))
   channels = video.shape[-1]
   return jnp.sum(errors) / jnp.maximum(jnp.sum(counts) * channels, 1.)
 

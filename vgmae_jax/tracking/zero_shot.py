@@ -124,21 +124,41 @@ def flow_fields(means: Array, scales: Array, quats: Array, opacities: Array,
     at t = 0), each rendered with frame t's Gaussians over black, in pixels.
   """
   uv, _ = render.project_points(means, camera)
-  d_fwd, d_bwd = _displacements(uv)
+  d_fwd, d_bwd = displacements(uv)
+  return render_displacements(means, scales, quats, opacities, d_fwd, d_bwd,
+                              camera)
+
+
+def render_displacements(means: Array, scales: Array, quats: Array,
+                         opacities: Array, d_fwd: Array, d_bwd: Array,
+                         camera: render.Camera, *,
+                         tile_size: int = 16) -> Array:
+  """`flow_fields` for given per-Gaussian displacements.
+
+  Args:
+    means, scales, quats, opacities, camera: as `flow_fields` (frame t's
+      Gaussians render frame t's flow).
+    d_fwd, d_bwd: [T, N, 2] pixel displacements (`displacements`).
+    tile_size: renderer tile edge (performance only).
+
+  Returns:
+    [T, H, W, 4] float32: channels 0-1 from d_fwd, 2-3 from d_bwd.
+  """
   features = jnp.concatenate([d_fwd, d_bwd], axis=-1)  # [T, N, 4]
   background = jnp.zeros((4,), means.dtype)
 
   def render_frame(args):
     means_t, features_t = args
     out = render.render(means_t, scales, quats, opacities, features_t, camera,
-                        background)
+                        background, tile_size=tile_size)
     return out['image']
 
   return jax.lax.map(render_frame, (means, features))
 
 
-def _displacements(uv):
-  """[T, N, 2] means -> (x^{t+1} - x^t, x^{t-1} - x^t), zero-padded."""
+def displacements(uv: Array) -> tuple[Array, Array]:
+  """[T, N, 2] projected means -> (x^{t+1} - x^t, x^{t-1} - x^t), each
+  [T, N, 2], zero at the last and the first frame respectively."""
   zero = jnp.zeros_like(uv[:1])
   d_fwd = jnp.concatenate([uv[1:] - uv[:-1], zero], axis=0)
   d_bwd = jnp.concatenate([zero, uv[:-1] - uv[1:]], axis=0)
@@ -211,7 +231,7 @@ def _track_zero_shot(means, scales, quats, opacities, camera, query_points,
   num_frames = means.shape[0]
   height, width = camera.height, camera.width
   uv, depth = render.project_points(means, camera)  # [T, N, 2], [T, N]
-  d_fwd, d_bwd = _displacements(uv)
+  d_fwd, d_bwd = displacements(uv)
   valid = depth >= render.camera.NEAR_PLANE
   next_valid_fwd = jnp.concatenate([valid[1:], valid[-1:]], axis=0)
   next_valid_bwd = jnp.concatenate([valid[:1], valid[:-1]], axis=0)
