@@ -92,7 +92,7 @@ def get_config(arg=None):
   config.mask_ratio = 0.0              # the model sees every token
   config.seed = 0                      # masking rng when mask_ratio > 0
   # >0: refit each window's displacements to its frames at test time
-  # (tracking/flow_fit.py, not in the paper; docs/real_imagery.md).
+  # (tracking/flow_fit.py, not in the paper; docs/motion_fit.md).
   config.fit_steps = 0
   config.fit_lr = flow_fit.DEFAULT_LR  # its Adam rate, pixels per step
 

@@ -92,8 +92,8 @@ _CLIP_QUERIES = flags.DEFINE_bool(
     '(with a warning) instead of stopping with an error.')
 _FIT_STEPS = flags.DEFINE_integer(
     'fit_steps', 0, '>0: refit each window\'s motion to its frames with this '
-    'many Adam steps (tracking/flow_fit.py, not in the paper; 20 with '
-    '--beta=0 tracks real photos far better: docs/real_imagery.md).')
+    'many Adam steps (tracking/flow_fit.py, not in the paper; 80 with '
+    '--beta=0 tracks real photos far better: docs/motion_fit.md).')
 _FLOW_SOURCE = flags.DEFINE_enum('flow_source', 'render',
                                  ['render', 'weights'], 'Flow evaluation.')
 

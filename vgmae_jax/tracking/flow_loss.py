@@ -8,7 +8,7 @@ small Gaussian budget (the tiny model's 64 Gaussians at 64x64) that MSE does
 not prefer the true motion: per-window test-time fits of the displacements
 lower frame t + 1's MSE below frame t's own reconstruction error while
 tracking worse, and the true motion scores no lower MSE than the model's
-(docs/real_imagery.md, "Why motion is learned slowly"). The input frames
+(docs/motion_fit.md, "Why motion is learned slowly"). The input frames
 themselves say where content moves (brightness constancy, as unsupervised
 optical flow is trained), so this loss scores the rendered flow directly:
 
