@@ -9,9 +9,15 @@ import ast
 import ml_collections
 
 # The shipped checkpoint (+ its .json config), relative to the repository
-# root: the one place that names it (track_eval.pretrained_checkpoint,
-# configs/comparisons.py:shipped, the notebooks and track_video read it).
-SHIPPED_CHECKPOINT = 'pretrained/tiny_2frame.npz'
+# root: the one place that names it (the notebooks and track_video read it).
+# The model that tracks real imagery best (docs/motion_fit.md): the synthetic
+# checkpoint below fine-tuned on real-photo videos with the warping loss.
+SHIPPED_CHECKPOINT = 'pretrained/tiny_photos_flow.npz'
+# The model of the demo's synthetic scenes (configs/pretrain.py:tiny): 2-frame
+# windows, 25k steps. The demo scores it beside every run
+# (track_eval.pretrained_checkpoint) and configs/comparisons.py:shipped reads
+# out its encoder (the Tables 1-2 figures of docs/readout.md).
+SYNTHETIC_CHECKPOINT = 'pretrained/tiny_2frame.npz'
 
 
 def parse_arg(arg, lazy=False, **spec):

@@ -3,7 +3,7 @@ r"""The paper's Tables 1-3 at a 2-core-CPU scale (vgmae_jax.tools.comparisons).
   python -m vgmae_jax.tools.comparisons --workdir=/tmp/comparisons        # ~65 min on 2 CPU cores
   python -m vgmae_jax.tools.comparisons --workdir=/tmp/cmp_quick --quick  # smoke test
   python -m vgmae_jax.tools.comparisons --workdir=/tmp/cmp_shipped \
-      --config=configs/comparisons.py:shipped  # Tables 1-2, shipped encoder, ~2 h
+      --config=configs/comparisons.py:shipped  # Tables 1-2, tiny_2frame encoder, ~2 h
   python -m vgmae_jax.tools.comparisons --config=configs/comparisons.py \
       --config.pretrain.total_steps=400 --workdir=/tmp/cmp_long     # longer
 
@@ -88,7 +88,7 @@ def get_config(arg=None):
   config.base_checkpoint = ''
 
   if arg.shipped:
-    # Tables 1-2 on pretrained/tiny_2frame.npz (README "Shipped checkpoint":
+    # Tables 1-2 on pretrained/tiny_2frame.npz (docs/checkpoints.md:
     # 2-frame windows, 25k steps, motion emerged). The pixel-MAE baseline
     # gets the same 25k steps on the same 1024 videos. Readouts: 5000 steps
     # on random 2-frame windows of the 24-frame videos. Measured with
@@ -99,7 +99,7 @@ def get_config(arg=None):
     # by more than the encoders differ (random encoder, 256 videos: 7.74;
     # Video-GMAE frozen on the checkpoint's 1024 videos: 7.37), so every
     # row is read out with 2 seeds (a third adds ~30 min on 2 cores).
-    config.base_checkpoint = common.SHIPPED_CHECKPOINT
+    config.base_checkpoint = common.SYNTHETIC_CHECKPOINT
     config.readout_repeats = 2
     ro.total_steps = 5000
     ro.warmup_steps = 100

@@ -14,7 +14,7 @@ Variants (config argument, big_vision style):
 
   scene=photos  (with any variant) the real-photo fine-tuning recipe:
          data.dataset='photos' (data.photo_*; tiny: 768 train videos,
-         continuing the shipped checkpoint; docs/real_imagery.md).
+         continuing pretrained/tiny_2frame.npz; docs/real_imagery.md).
 
 Any field can be overridden: `--config.total_steps=200 --config.model.mask_ratio=0.9`.
 Derived quantities (mask counts, per-device batch) are computed in code, never
@@ -207,9 +207,9 @@ def get_config(arg=None):
     config.checkpoint_every = 200
     config.eval_num_clips = 16
     track.num_videos = 16
-    # The shipped longer run (README "Shipped checkpoint"): 2-frame windows,
-    # 25k steps; its zero-shot column sits beside this run's.
-    track.pretrained_checkpoint = common.SHIPPED_CHECKPOINT
+    # The longer run on these scenes (2-frame windows, 25k steps,
+    # docs/checkpoints.md); its zero-shot column sits beside this run's.
+    track.pretrained_checkpoint = common.SYNTHETIC_CHECKPOINT
   if arg.scene == 'photos':
     _photos_recipe(config)
   elif arg.scene != 'shapes':
@@ -229,8 +229,9 @@ def get_config(arg=None):
 def _photos_recipe(config: ml_collections.ConfigDict) -> None:
   """`scene=photos`: pretraining on the real-photo videos (data.photo_sets).
 
-  For `tiny`, the photo fine-tune measured in docs/real_imagery.md (a
-  negative result, not shipped): continue the shipped synthetic checkpoint
+  For `tiny`, the photo fine-tune measured in docs/real_imagery.md (alone a
+  negative result; with `model.flow_loss_weight=0.5` it made the shipped
+  `pretrained/tiny_photos_flow.npz`): continue the synthetic checkpoint
   (`pretrained/tiny_2frame.npz`, same architecture: 2-frame windows, no
   colour deltas, 64 Gaussians) on real-photo clips at frame stride 1 (the
   evaluator's adjacent frames), with a 4x larger delta bound (the synthetic

@@ -79,7 +79,7 @@ def get_config(arg=None):
   # Which T frames of a source video: 'first' (frames 0..T-1, the paper's
   # Kubric setting) or 'random' (a random T-frame window; Kubric tracks are
   # computed on the first T frames, so there it is 'first' either way).
-  # Measured on the shipped 2-frame encoder (5000 steps, docs/readout.md):
+  # Measured on the 2-frame tiny_2frame encoder (5000 steps, docs/readout.md):
   # frozen 8.08 / 8.10 AJ (first / random), finetune 7.56 / 8.14: the
   # finetuned encoder overfits the first frame pairs. 'random' is the
   # default: evaluation chains windows over every frame of a video.

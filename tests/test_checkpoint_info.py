@@ -10,33 +10,62 @@ from configs import pretrain
 from vgmae_jax.data import synthetic
 from vgmae_jax.evals import checkpoint_info
 from vgmae_jax.tools import track_video
+from vgmae_jax.tracking import zero_shot
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def test_shipped_checkpoint_is_read_from_one_place():
   path = checkpoint_info.shipped_checkpoint()
   assert path.endswith(common.SHIPPED_CHECKPOINT) and os.path.isfile(path)
+  # The demo scores the model of its own synthetic scenes beside each run.
   assert (pretrain.get_config('tiny').track_eval.pretrained_checkpoint
-          == common.SHIPPED_CHECKPOINT)
+          == common.SYNTHETIC_CHECKPOINT)
+  assert os.path.isfile(os.path.join(REPO, common.SYNTHETIC_CHECKPOINT))
 
 
-def test_describe_training_of_the_shipped_json_and_a_photo_config():
-  with open(checkpoint_info.shipped_checkpoint()[:-4] + '.json') as f:
-    shipped = json.load(f)
-  line = checkpoint_info.describe_training(shipped)
-  model, data = shipped['model'], shipped['data']
+def _sidecar(relative_npz):
+  with open(os.path.join(REPO, relative_npz[:-4] + '.json')) as f:
+    return json.load(f)
+
+
+def test_describe_training_of_both_checkpoints_and_a_photo_config():
+  synthetic_json = _sidecar(common.SYNTHETIC_CHECKPOINT)
+  line = checkpoint_info.describe_training(synthetic_json)
+  model, data = synthetic_json['model'], synthetic_json['data']
   size = model['image_size']
   assert line.startswith('synthetic videos')
   assert f'at {size}x{size}' in line
   assert f"{model['num_frames']}-frame windows" in line
-  assert f"{shipped['total_steps']} steps" in line
+  assert f"{synthetic_json['total_steps']} steps" in line
   if data['frame_stride'] != 1:
     assert f"frame stride {data['frame_stride']}" in line
+  assert 'continued from' not in line and 'warping loss' not in line
+  # The release: a photo fine-tune of the synthetic model with the warping
+  # loss; the line says both.
+  shipped = _sidecar(common.SHIPPED_CHECKPOINT)
+  line = checkpoint_info.describe_training(shipped)
+  assert line.startswith('real-photo videos'), line
+  assert f"{shipped['data']['photo_num_train']} train videos" in line
+  assert ('continued from '
+          + os.path.basename(common.SYNTHETIC_CHECKPOINT)) in line
+  assert f"warping loss x {shipped['model']['flow_loss_weight']:g}" in line
   config = pretrain.get_config('tiny')
   with config.unlocked():
     config.data.dataset = 'photos'
     config.model.image_size = 128
   line = checkpoint_info.describe_training(config)
   assert line.startswith('real-photo videos') and 'at 128x128' in line
+
+
+def test_default_beta_follows_the_training_data():
+  assert checkpoint_info.default_beta(
+      _sidecar(common.SHIPPED_CHECKPOINT)) == 0.0
+  assert checkpoint_info.default_beta(
+      _sidecar(common.SYNTHETIC_CHECKPOINT)) == zero_shot.BETA == 0.3
+  assert checkpoint_info.default_beta(
+      pretrain.get_config('tiny,scene=photos')) == 0.0
+  assert checkpoint_info.default_beta(pretrain.get_config('tiny')) == 0.3
 
 
 def test_held_out_video_matches_the_training_data():

@@ -117,6 +117,7 @@ def test_every_entry_usage_errors(args, pattern):
     ('outside', '--points: 1 of 1 queries lie outside the 64x64 video with '
      '6 frames (first: #0 t=0, x=500, y=500'),
     ('fit', '--fit_steps: expected >= 0, got -3'),
+    ('beta', '--beta: expected a blend in [0, 1], got 1.5'),
 ])
 def test_track_video_bad_input(files, which, pattern):
   video = {'nope': '/nope.mp4', 'corrupt': files['corrupt']}.get(
@@ -127,6 +128,8 @@ def test_track_video_bad_input(files, which, pattern):
     args.append(f'--points={files[which]}')
   if which == 'fit':
     args.append('--fit_steps=-3')
+  if which == 'beta':
+    args.append('--beta=1.5')
   proc = run_cli(*args)
   assert_one_line(proc, 2, pattern)
   assert 'os.fork()' not in proc.stderr

@@ -297,6 +297,8 @@ def test_track_video_cli_in_subprocess_without_tensorflow(tmp_path):
                           env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
   assert result.returncode == 0, result.stderr[-3000:]
   assert result.stdout.strip().endswith('ok')
+  # A synthetic-scene model tracks with the paper's blend unless told.
+  assert "tracking with beta=0.3 (the checkpoint's default)" in result.stderr
   with np.load(os.path.join(out, 'tracks.npz')) as data:
     assert data['tracks'].shape == (9, 6, 2)
   assert os.path.getsize(os.path.join(out, 'overlay.mp4')) > 0

@@ -24,7 +24,7 @@ NOTEBOOKS = sorted(p.stem for p in NOTEBOOK_DIR.glob('*.ipynb'))
 EXPECTED = ('reconstruction', 'tapvid_eval', 'zero_shot_tracking')
 COLAB = ('https://colab.research.google.com/github/vgmae-jax/vgmae_jax/blob/'
          'main/notebooks/{}.ipynb')
-INSTALL = 'vgmae_jax[colab,train] @ git+https://github.com/vgmae-jax/vgmae_jax'
+INSTALL = 'vgmae_jax[colab,train,photos] @ git+https://github.com/vgmae-jax/vgmae_jax'
 
 
 def _read(name):
@@ -119,7 +119,10 @@ def test_zero_shot_tracking_runs(monkeypatch, npz_checkpoint, tmp_path):
 def test_tapvid_eval_runs(monkeypatch):
   nb = _execute('tapvid_eval', monkeypatch, {})
   text = ''.join(o.get('text', '') for o in _outputs(nb, 'stream'))
-  assert 'Trained on synthetic videos' in text  # the shipped checkpoint
+  # The shipped checkpoint, scored on held-out photo videos with its own
+  # blend (checkpoint_info.default_beta).
+  assert 'Trained on real-photo videos' in text
+  assert 'held-out photos videos' in text and 'beta=0' in text
   assert 'average_jaccard' in text and 'zero_motion' in text
   assert len(_outputs(nb, 'display_data')) >= 2  # Best and worst videos.
 

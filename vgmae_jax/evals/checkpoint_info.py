@@ -8,9 +8,12 @@ training data:
   (`configs.common.SHIPPED_CHECKPOINT`, the one place that names it),
   resolved from the repository root, or '' when it is not there (e.g. a
   pip install without the repository).
-* `describe_training(config)`: one line, e.g. "synthetic videos (procedural
-  shapes, camera pan, texture scale 0.35) at 64x64, 2-frame windows, frame
-  stride 3, 25000 steps".
+* `describe_training(config)`: one line, e.g. "real-photo videos
+  (photo_scenes; 768 train videos of 64x64) at 64x64, 2-frame windows, 3000
+  steps, continued from tiny_2frame.npz, warping loss x 0.5".
+* `default_beta(config)`: the zero-shot tracker's anchor blend that matches
+  the checkpoint's training data (0 for real-photo models, chosen on
+  validation photos in docs/real_imagery.md; the paper's 0.3 otherwise).
 * `held_out_video(config, index, ...)`: video `index` of the held-out split
   of the data the config trained on (synthetic eval seeds, or the photo
   validation split), in the TAP-Vid pickle layout.
@@ -20,6 +23,7 @@ from typing import Any
 
 from configs import common
 from vgmae_jax import config_files
+from vgmae_jax.tracking import zero_shot
 
 
 def shipped_checkpoint() -> str:
@@ -65,7 +69,27 @@ def describe_training(config: Any) -> str:
   if stride != 1:
     parts.append(f'frame stride {stride}')
   parts.append(f"{int(config['total_steps'])} steps")
+  if config.get('init_from', ''):
+    parts.append(f"continued from {os.path.basename(config['init_from'])}")
+  flow_weight = float(model.get('flow_loss_weight', 0.0))
+  if flow_weight:
+    parts.append(f'warping loss x {flow_weight:g}')
   return ', '.join(parts)
+
+
+def default_beta(config: Any) -> float:
+  """The anchor blend for tracking with a model trained on `config`'s data.
+
+  On real-photo videos the paper's beta = 0.3 pulls every point towards its
+  anchors' surface and costs accuracy at this model size; beta = 0 (flow
+  advection only) was chosen on the photo validation split
+  (docs/real_imagery.md, "Where the tracking error comes from"). Other
+  training data keep the paper's value (`zero_shot.BETA`).
+
+  Args:
+    config: a pretraining config (ConfigDict or a `.json` sidecar's dict).
+  """
+  return 0.0 if config['data']['dataset'] == 'photos' else zero_shot.BETA
 
 
 def held_out_video(config: Any, index: int = 0, *, num_frames: int = 24,

@@ -84,9 +84,10 @@ _TOP_K = flags.DEFINE_integer('top_k', zero_shot.TOP_K, 'Anchors per query.')
 _TAU_VIS = flags.DEFINE_float('tau_vis', zero_shot.TAU_VIS,
                               'Visibility threshold.')
 _BETA = flags.DEFINE_float(
-    'beta', zero_shot.BETA, 'Anchor blend (the paper: 0.3; 0 = flow '
-    'advection only, which tracks better with the shipped 64x64 checkpoint: '
-    'docs/real_imagery.md, "Where the tracking error comes from").')
+    'beta', None, 'Anchor blend (the paper: 0.3; 0 = flow advection only). '
+    'Default: the checkpoint\'s own (checkpoint_info.default_beta: 0 for '
+    'models trained on real photos, which tracks them better at 64x64, '
+    'docs/real_imagery.md; 0.3 otherwise).')
 _CLIP_QUERIES = flags.DEFINE_bool(
     'clip_queries', False, 'Clip query points outside the video into it '
     '(with a warning) instead of stopping with an error.')
@@ -435,18 +436,25 @@ def main(argv):
     raise cli.UsageError(str(e)) from None
   if _FIT_STEPS.value < 0:
     raise cli.UsageError(f'--fit_steps: expected >= 0, got {_FIT_STEPS.value}')
+  if _BETA.value is not None and not 0.0 <= _BETA.value <= 1.0:
+    raise cli.UsageError(f'--beta: expected a blend in [0, 1], got '
+                         f'{_BETA.value}')
   pretrain, model, params = loading.load_model(
       checkpoint, pretrain_config=_PRETRAIN_CONFIG.value)
+  beta = (checkpoint_info.default_beta(pretrain) if _BETA.value is None
+          else _BETA.value)
   print(f'model {checkpoint}: {pretrain.model_name}, trained on '
-        f'{checkpoint_info.describe_training(pretrain)}', file=sys.stderr,
-        flush=True)
+        f'{checkpoint_info.describe_training(pretrain)}; tracking with '
+        f'beta={beta:g}' + ('' if _BETA.value is not None
+                            else " (the checkpoint's default)"),
+        file=sys.stderr, flush=True)
   predictor = protocols.make_gaussian_predictor(model, params,
                                                 fit_steps=_FIT_STEPS.value)
   result = track_file(
       _VIDEO.value, queries, predictor, pretrain.model, _OUT.value,
       max_frames=_MAX_FRAMES.value, overlay=_OVERLAY.value,
       clip_queries=_CLIP_QUERIES.value, top_k=_TOP_K.value,
-      tau_vis=_TAU_VIS.value, beta=_BETA.value,
+      tau_vis=_TAU_VIS.value, beta=beta,
       flow_source=_FLOW_SOURCE.value)
   print(f"tracked {result['tracks'].shape[0]} points over "
         f"{result['tracks'].shape[1]} frames; outputs in "
