@@ -146,6 +146,11 @@ def get_config(arg=None):
   # model just trained, as the column 'zero_shot_pretrained'; relative paths
   # also resolve from the repository root ('' = none).
   track.pretrained_checkpoint = ''
+  # A checkpoint tracked on held-out videos of ITS OWN training data (with
+  # its own beta) after training, for the pictures ('' = none; the demo:
+  # the shipped checkpoint on photo validation videos).
+  track.showcase_checkpoint = ''
+  track.showcase_videos = 2
   config.track_eval = track
 
   if arg.variant in ('base', 'large'):
@@ -210,6 +215,7 @@ def get_config(arg=None):
     # The longer run on these scenes (2-frame windows, 25k steps,
     # docs/checkpoints.md); its zero-shot column sits beside this run's.
     track.pretrained_checkpoint = common.SYNTHETIC_CHECKPOINT
+    track.showcase_checkpoint = common.SHIPPED_CHECKPOINT
   if arg.scene == 'photos':
     _photos_recipe(config)
   elif arg.scene != 'shapes':
@@ -269,3 +275,4 @@ def _photos_recipe(config: ml_collections.ConfigDict) -> None:
   config.eval_every = 1000
   config.track_eval.num_videos = 16
   config.track_eval.pretrained_checkpoint = ''
+  config.track_eval.showcase_checkpoint = ''  # the hook scores photos already

@@ -22,6 +22,9 @@ def test_shipped_checkpoint_is_read_from_one_place():
   assert (pretrain.get_config('tiny').track_eval.pretrained_checkpoint
           == common.SYNTHETIC_CHECKPOINT)
   assert os.path.isfile(os.path.join(REPO, common.SYNTHETIC_CHECKPOINT))
+  # ... and pictures the shipped one on held-out videos of its own data.
+  assert (pretrain.get_config('tiny').track_eval.showcase_checkpoint
+          == common.SHIPPED_CHECKPOINT)
 
 
 def _sidecar(relative_npz):

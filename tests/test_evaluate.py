@@ -41,6 +41,7 @@ def tiny_model():
   config.model.patch_size = 8
   config.model.num_frames = 4
   config.model.num_gaussians = 16
+  config.track_eval.showcase_checkpoint = ''  # tested on its own below
   config.lock()
   model = models.create_model(config.model_name, config.model)
   video = np.zeros((1, 4, 32, 32, 3), np.float32)
@@ -316,6 +317,43 @@ def test_evaluate_after_training_hook(tmp_path):
   assert {k.split('/')[1] for k in out} == {'zero_shot', 'zero_motion'}
   assert (tmp_path / 'track_eval' / 'synthetic_tapvid_strided_256x256' /
           'metrics.json').is_file()
+
+
+@pytest.mark.slow
+def test_showcase_tracks_a_checkpoint_on_its_own_training_data(tmp_path):
+  # The demo pictures the shipped checkpoint: a checkpoint named by
+  # track_eval.showcase_checkpoint is tracked on held-out videos like ITS
+  # training data (here photo validation videos), with its own beta.
+  config, _, params = tiny_model()
+  photo = config.copy_and_resolve_references()
+  with photo.unlocked():
+    photo.data.dataset = 'photos'
+  npz = str(tmp_path / 'photo_model.npz')
+  checkpointing.export_npz(params, npz)
+  with open(npz[:-4] + '.json', 'w') as f:
+    json.dump(photo.to_dict(), f)
+  with config.unlocked():
+    config.track_eval.showcase_checkpoint = npz
+    config.track_eval.showcase_videos = 1
+  out = post_training.evaluate_showcase(config, str(tmp_path / 'w'))
+  assert set(out) >= {'track_eval/showcase_zero_shot/average_jaccard',
+                      'track_eval/showcase_zero_motion/average_jaccard'}
+  outdir = (tmp_path / 'w' / 'track_eval' /
+            'showcase_photos_tapvid_strided_256x256')
+  with open(outdir / 'metrics.json') as f:
+    header = json.load(f)['header']
+  assert header['beta'] == 0.0 and header['checkpoint'] == npz
+  assert header['trained_on'].startswith('real-photo videos')
+  assert (outdir / 'overlays' / '000_zero_shot.png').is_file()
+  with open(outdir / 'metrics.json') as f:
+    per_video = json.load(f)['per_video']
+  assert [r['video_name'] for r in per_video['zero_shot']] == [
+      'photos_held_out/0']
+  # Nothing named (the default outside the demo) or 0 videos: skipped.
+  with config.unlocked():
+    config.track_eval.showcase_checkpoint = ''
+  assert post_training.evaluate_showcase(config, str(tmp_path / 'x')) is None
+  assert not (tmp_path / 'x').exists()
 
 
 @pytest.mark.slow

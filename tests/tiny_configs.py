@@ -33,6 +33,7 @@ def tiny_config(**overrides):
     config.eval_num_clips = 8
     config.track_eval.enabled = False
     config.track_eval.pretrained_checkpoint = ''
+    config.track_eval.showcase_checkpoint = ''
     for key, value in overrides.items():
       config[key] = value
   return config

@@ -6,7 +6,10 @@ package): zero-shot (and baseline) trackers on held-out videos like the
 training data (`config.track_eval`), written under <workdir>/track_eval/.
 `evaluate_only(config, workdir)` reruns it on the newest checkpoint of a
 finished workdir (`--eval_only`) and merges its metrics into
-final_metrics.json.
+final_metrics.json. `evaluate_showcase(config, workdir)` (called by
+`evaluate_after_training`) tracks with `track_eval.showcase_checkpoint` (the
+demo: the shipped checkpoint) on held-out videos like that checkpoint's own
+training data, so every demo run also pictures the model that tracks best.
 """
 import os
 import types
@@ -20,6 +23,7 @@ import ml_collections
 from vgmae_jax import config_files
 from vgmae_jax import models
 from vgmae_jax.data import photo_sets
+from vgmae_jax.evals import checkpoint_info
 from vgmae_jax.evals import loading
 from vgmae_jax.evals import protocols
 from vgmae_jax.evals import result_files
@@ -122,9 +126,69 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
   logging.info('Zero-shot tracking (%s eval, %s):\n%s', source,
                result_files.output_tag(source, evaluation['header']),
                result_files.format_side_by_side(evaluation['means']))
-  return {f'track_eval/{name}/{metric}': value
-          for name, means in evaluation['means'].items()
-          for metric, value in means.items()}
+  metrics = {f'track_eval/{name}/{metric}': value
+             for name, means in evaluation['means'].items()
+             for metric, value in means.items()}
+  metrics.update(evaluate_showcase(config, workdir) or {})
+  return metrics
+
+
+def evaluate_showcase(config: ml_collections.ConfigDict,
+                      workdir: str) -> dict[str, float] | None:
+  """`track_eval.showcase_checkpoint` on held-out videos of its own data.
+
+  The checkpoint (e.g. the shipped one; '' = skipped) tracks
+  `track_eval.showcase_videos` held-out videos like its training data
+  (`checkpoint_info.held_out_video`: photo validation videos for a
+  photo-trained model, synthetic eval videos otherwise; 24 frames at
+  256x256) with its own anchor blend (`checkpoint_info.default_beta`),
+  beside zero motion, under the 'tapvid' protocol with
+  `track_eval.query_mode`. Writes `<workdir>/track_eval/showcase_<tag>/`
+  (metrics and the first video's overlay).
+
+  Returns:
+    {'track_eval/showcase_<tracker>/<metric>': value} (fractions), or None
+    when no checkpoint is named or found.
+  """
+  track = config.track_eval
+  path = resolve_pretrained(track.get('showcase_checkpoint', ''))
+  num_videos = int(track.get('showcase_videos', 0))
+  if not path or num_videos <= 0:
+    return None
+  s_config, s_model, s_params = loading.load_model(path)
+  source = str(s_config.data.dataset)
+  examples = [dict(checkpoint_info.held_out_video(
+      s_config, i, num_frames=24, resolution=256),
+                   video_name=f'{source}_held_out/{i}')
+              for i in range(num_videos)]
+  settings = dict(top_k=track.top_k, tau_vis=track.tau_vis,
+                  beta=checkpoint_info.default_beta(s_config))
+  first_video = []
+  evaluation = protocols.run_zero_shot_eval(
+      s_model, flax.core.unfreeze(s_params), s_config.model,
+      examples,
+      protocol='tapvid', query_mode=track.query_mode, resolution=256,
+      trackers=['zero_shot', 'zero_motion'],
+      on_video=lambda i, e, r: first_video or first_video.append((i, e, r)),
+      **settings)
+  header = {'dataset': f'{source}_held_out', 'checkpoint': path,
+            'trained_on': checkpoint_info.describe_training(s_config),
+            **settings}
+  outdir = os.path.join(workdir, 'track_eval', 'showcase_' +
+                        result_files.output_tag(source, evaluation['header']))
+  result_files.write_metrics(outdir, evaluation, header)
+  for index, example, results in first_video:
+    result_files.save_overlay(os.path.join(outdir, 'overlays'),
+                              f'{index:03d}_zero_shot', example,
+                              results['zero_shot'], video_file=False)
+  means = evaluation['means']
+  logging.info('Showcase: %s on %d held-out %s videos (beta %g): AJ %.2f vs '
+               'zero motion %.2f; %s', path, num_videos, source,
+               settings['beta'], 100 * means['zero_shot']['average_jaccard'],
+               100 * means['zero_motion']['average_jaccard'], outdir)
+  return {f'track_eval/showcase_{name}/{metric}': value
+          for name, means_of in means.items()
+          for metric, value in means_of.items()}
 
 
 def evaluate_only(config: ml_collections.ConfigDict, workdir: str, *,
