@@ -61,6 +61,8 @@ def get_config(arg=None):
   readout.fourier_dim = 64             # paper
   readout.fourier_scale = 1.0          # measured (docs/readout.md); module: 10
   readout.position_head = 'absolute'   # | 'offset': query + displacement (models/readout.py)
+  readout.num_blocks = 1               # cross-attention + MLP blocks (paper: 1)
+  readout.query_token = False          # + the token under the query (models/readout.py)
   config.readout = readout
 
   loss = ml_collections.ConfigDict()   # as in the authors' code

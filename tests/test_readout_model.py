@@ -133,3 +133,77 @@ def test_readout_config_selects_the_position_head():
   with config.unlocked():
     config.readout.position_head = 'offset'
   assert readout_predict.create_model(config).position_head == 'offset'
+
+
+def test_sample_query_tokens_reads_the_token_grid_bilinearly():
+  g = S // P
+  rng = np.random.default_rng(0)
+  tokens = rng.normal(size=(B, T, L, D)).astype(np.float32)
+  grid = tokens.reshape(B, T, g, g, D)
+  # On a patch centre: exactly that token, of the query's own frame.
+  t, i, j = 2, 1, 2
+  centre = np.asarray([[[t / (T - 1), (i + 0.5) / g, (j + 0.5) / g]]] * B,
+                      np.float32)
+  got = np.asarray(readout.sample_query_tokens(jnp.asarray(tokens),
+                                               jnp.asarray(centre)))
+  np.testing.assert_allclose(got[:, 0], grid[:, t, i, j], rtol=1e-6)
+  # A quarter of the way to the next patch in x and half-way in y.
+  q = np.asarray([[[t / (T - 1), (i + 1.0) / g, (j + 0.75) / g]]] * B,
+                 np.float32)
+  want = 0.5 * (0.75 * grid[:, t, i, j] + 0.25 * grid[:, t, i, j + 1]) + 0.5 * (
+      0.75 * grid[:, t, i + 1, j] + 0.25 * grid[:, t, i + 1, j + 1])
+  got = np.asarray(readout.sample_query_tokens(jnp.asarray(tokens),
+                                               jnp.asarray(q)))
+  np.testing.assert_allclose(got[:, 0], want, rtol=1e-5, atol=1e-6)
+  # Outside the centres (image corner): the edge patch.
+  corner = np.zeros((B, 1, 3), np.float32)
+  got = np.asarray(readout.sample_query_tokens(jnp.asarray(tokens),
+                                               jnp.asarray(corner)))
+  np.testing.assert_allclose(got[:, 0], grid[:, 0, 0, 0], rtol=1e-6)
+
+
+def test_more_blocks_and_query_tokens_keep_the_one_block_names():
+  tokens = jax.random.normal(jax.random.key(0), (B, T, L, D))
+  queries = jax.random.uniform(jax.random.key(1), (B, Q, 3))
+  base = readout.Readout(num_frames=T).init(jax.random.key(2), tokens, queries)
+  wide = readout.Readout(num_frames=T, num_blocks=3, query_token=True).init(
+      jax.random.key(2), tokens, queries)
+  names = set(base['params'])
+  assert names < set(wide['params'])  # one-block checkpoints load unchanged
+  assert set(wide['params']) - names == {
+      'query_token_proj', 'query_norm_1', 'cross_attention_1', 'mlp_1',
+      'mlp_norm_1', 'query_norm_2', 'cross_attention_2', 'mlp_2',
+      'mlp_norm_2'}
+  out = readout.Readout(num_frames=T, num_blocks=3, query_token=True).apply(
+      wide, tokens, queries)
+  assert out['tracks'].shape == (B, Q, T, 2)
+  # With query_token the output depends on the tokens under the query: a
+  # change of only that frame's token at the query moves the prediction.
+  q = jnp.asarray([[[0.0, 0.5 / (S // P), 0.5 / (S // P)]]] * B)
+  head = readout.Readout(num_frames=T, query_token=True)
+  params = head.init(jax.random.key(3), tokens, q)
+  bumped = tokens.at[:, 0, 0].add(1.0)
+  plain = readout.Readout(num_frames=T)
+  p_plain = {'params': {k: v for k, v in params['params'].items()
+                        if k != 'query_token_proj'}}
+  d_token = np.abs(np.asarray(head.apply(params, bumped, q)['tracks'])
+                   - np.asarray(head.apply(params, tokens, q)['tracks'])).max()
+  d_plain = np.abs(np.asarray(plain.apply(p_plain, bumped, q)['tracks'])
+                   - np.asarray(plain.apply(p_plain, tokens, q)['tracks'])).max()
+  assert d_token > 2 * d_plain > 0
+  with pytest.raises(ValueError, match='num_blocks: expected >= 1, got 0'):
+    readout.Readout(num_frames=T, num_blocks=0).init(
+        jax.random.key(2), tokens, queries)
+
+
+def test_readout_config_passes_blocks_and_query_token():
+  from configs import readout as readout_configs  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.readout import predict as readout_predict  # pylint: disable=g-import-not-at-top
+  config = readout_configs.get_config('tiny,runlocal')
+  model = readout_predict.create_model(config)
+  assert model.num_blocks == 1 and not model.query_token  # the paper's
+  with config.unlocked():
+    config.readout.num_blocks = 2
+    config.readout.query_token = True
+  model = readout_predict.create_model(config)
+  assert model.num_blocks == 2 and model.query_token

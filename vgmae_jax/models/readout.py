@@ -21,6 +21,16 @@ the two outputs, a position in [0, 1]; 'offset' = the query's own (x, y)
 plus the two outputs, a displacement from the query (unbounded), so an
 untrained head predicts zero motion instead of pulling every track toward
 the image centre (issue 13 measured +1 AJ held-out with it).
+
+Two more options (defaults = the paper's single block, Fourier-only queries):
+  * `num_blocks` > 1: that many (cross-attention, residual MLP) blocks, each
+    with its own weights (block 0 keeps the names of the single block, so
+    one-block checkpoints load unchanged).
+  * `query_token=True`: the query also carries the content under it: the
+    normalised tokens of its frame, bilinearly sampled at its (x, y) on the
+    token grid (patch centres, edge-clamped), projected by Dense(D) and
+    added to the Fourier embedding, so cross-attention can match the
+    query's appearance in the other frames.
 """
 from typing import Any
 
@@ -58,6 +68,39 @@ def fourier_matrix(fourier_dim: int, scale: float) -> np.ndarray:
       np.float32)
 
 
+def sample_query_tokens(tokens: jax.Array, queries: jax.Array) -> jax.Array:
+  """Tokens under each query: [B, T, L, D] x [B, Q, 3] -> [B, Q, D].
+
+  The L = g * g tokens of a frame sit at patch centres ((j + 0.5) / g in
+  normalised x, likewise y). A query (t, y, x) in [0, 1] reads its frame
+  round(t * (T - 1)) bilinearly at (x * g - 0.5, y * g - 0.5) on that grid,
+  clamped to the edge patches.
+  """
+  b, t, l, d = tokens.shape
+  g = int(round(l ** 0.5))
+  if g * g != l:
+    raise ValueError(f'tokens: expected a square token grid, got L = {l}')
+  frame = jnp.clip(jnp.round(queries[..., 0] * (t - 1)), 0, t - 1).astype(
+      jnp.int32)                                              # [B, Q]
+  grid = tokens.reshape(b, t, g, g, d)
+  per_query = jnp.take_along_axis(
+      grid, frame[:, :, None, None, None], axis=1)            # [B, Q, g, g, D]
+  fy = jnp.clip(queries[..., 1] * g - 0.5, 0.0, g - 1.0)
+  fx = jnp.clip(queries[..., 2] * g - 0.5, 0.0, g - 1.0)
+  y0 = jnp.clip(jnp.floor(fy).astype(jnp.int32), 0, g - 2 if g > 1 else 0)
+  x0 = jnp.clip(jnp.floor(fx).astype(jnp.int32), 0, g - 2 if g > 1 else 0)
+  y1, x1 = jnp.minimum(y0 + 1, g - 1), jnp.minimum(x0 + 1, g - 1)
+  wy, wx = (fy - y0)[..., None], (fx - x0)[..., None]
+
+  def at(yi, xi):
+    idx = (yi * g + xi)[:, :, None, None]                     # [B, Q, 1, 1]
+    flat = per_query.reshape(b, -1, g * g, d)
+    return jnp.take_along_axis(flat, idx, axis=2)[:, :, 0]    # [B, Q, D]
+
+  return ((1 - wy) * ((1 - wx) * at(y0, x0) + wx * at(y0, x1))
+          + wy * ((1 - wx) * at(y1, x0) + wx * at(y1, x1)))
+
+
 class Readout(nn.Module):
   """The tracking readout head.
 
@@ -69,6 +112,8 @@ class Readout(nn.Module):
     mlp_ratio: MLP hidden = mlp_ratio * D.
     attention: the cross-attention implementation (models/attention.py).
     position_head: 'absolute' or 'offset' (module docstring).
+    num_blocks: cross-attention + MLP blocks (1, the paper).
+    query_token: add the sampled token under the query (module docstring).
   """
   num_frames: int
   num_heads: int = 16
@@ -77,6 +122,8 @@ class Readout(nn.Module):
   mlp_ratio: int = 4
   attention: str = 'xla'
   position_head: str = 'absolute'
+  num_blocks: int = 1
+  query_token: bool = False
 
   @nn.compact
   def __call__(self, tokens: jax.Array, queries: jax.Array, *,
@@ -107,26 +154,38 @@ class Readout(nn.Module):
     if d % self.num_heads:
       raise ValueError(
           f'tokens: width {d} must be divisible by num_heads {self.num_heads}')
+    if int(self.num_blocks) < 1:
+      raise ValueError(f'num_blocks: expected >= 1, got {self.num_blocks}')
     init = nn.initializers.normal(0.02)
-    kv = nn.LayerNorm(epsilon=vit.LN_EPS, name='token_norm')(tokens)
-    kv = kv + self.param('token_time_embed', init, (t, d))[None, :, None]
+    normed = nn.LayerNorm(epsilon=vit.LN_EPS, name='token_norm')(tokens)
+    kv = normed + self.param('token_time_embed', init, (t, d))[None, :, None]
     kv = kv.reshape(b, t * l, d)
 
     proj = jnp.asarray(fourier_matrix(self.fourier_dim, self.fourier_scale))
     angles = 2 * jnp.pi * queries.astype(jnp.float32) @ proj  # [B, Q, F/2]
     feats = jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], -1)
     q = nn.Dense(d, name='query_proj')(feats)               # [B, Q, D]
+    if self.query_token:
+      q = q + nn.Dense(d, name='query_token_proj')(
+          sample_query_tokens(normed, queries))
     q = q[:, :, None] + self.param('query_time_embed', init, (t, d))
     q = nn.LayerNorm(epsilon=vit.LN_EPS, name='query_norm')(q)
     num_q = q.shape[1]
     q = q.reshape(b, num_q * t, d)
 
-    x = q + nn.MultiHeadDotProductAttention(
-        num_heads=self.num_heads, kernel_init=nn.initializers.xavier_uniform(),
-        attention_fn=attention_lib.attention_fn(self.attention),
-        name='cross_attention')(q, kv)
-    x = x + vit.MlpBlock(self.mlp_ratio * d, name='mlp')(
-        nn.LayerNorm(epsilon=vit.LN_EPS, name='mlp_norm')(x), train=False)
+    x = q
+    for i in range(int(self.num_blocks)):
+      suffix = f'_{i}' if i else ''
+      y = x if i == 0 else nn.LayerNorm(epsilon=vit.LN_EPS,
+                                        name=f'query_norm{suffix}')(x)
+      x = x + nn.MultiHeadDotProductAttention(
+          num_heads=self.num_heads,
+          kernel_init=nn.initializers.xavier_uniform(),
+          attention_fn=attention_lib.attention_fn(self.attention),
+          name=f'cross_attention{suffix}')(y, kv)
+      x = x + vit.MlpBlock(self.mlp_ratio * d, name=f'mlp{suffix}')(
+          nn.LayerNorm(epsilon=vit.LN_EPS, name=f'mlp_norm{suffix}')(x),
+          train=False)
     logits = nn.Dense(3, name='head')(x).reshape(b, num_q, t, 3)
     if self.position_head == 'offset':  # query (x, y) + displacement
       tracks = queries[:, :, None, 2:0:-1].astype(jnp.float32) + logits[
@@ -153,7 +212,8 @@ class TrackingModel(nn.Module):
     frozen: stop gradients at the encoder tokens (`jax.lax.stop_gradient`;
       the trainer should also mask the optimiser so weight decay does not
       move the encoder).
-    num_heads, fourier_dim, fourier_scale, position_head: Readout settings.
+    num_heads, fourier_dim, fourier_scale, position_head, num_blocks,
+      query_token: Readout settings.
   """
   config: Any
   frozen: bool = True
@@ -161,6 +221,8 @@ class TrackingModel(nn.Module):
   fourier_dim: int = 64
   fourier_scale: float = 10.
   position_head: str = 'absolute'
+  num_blocks: int = 1
+  query_token: bool = False
 
   def setup(self):
     self.encoder = vit.make_encoder(self.config)
@@ -168,7 +230,8 @@ class TrackingModel(nn.Module):
         self.config.num_frames, self.num_heads, self.fourier_dim,
         self.fourier_scale,
         attention=vit.block_options(self.config)['attention'],
-        position_head=self.position_head)
+        position_head=self.position_head, num_blocks=self.num_blocks,
+        query_token=self.query_token)
 
   def encode(self, video: jax.Array, *, train: bool = False) -> jax.Array:
     """Encoder tokens [B, T, L, D] for video [B, T, S, S, 3] in [0, 1]."""

@@ -212,7 +212,9 @@ def create_model(config: ml_collections.ConfigDict) -> readout.TrackingModel:
       num_heads=r.num_heads, fourier_dim=r.fourier_dim,
       fourier_scale=r.fourier_scale,
       # Configs saved before the option existed used the absolute head.
-      position_head=r.get('position_head', 'absolute'))
+      position_head=r.get('position_head', 'absolute'),
+      num_blocks=int(r.get('num_blocks', 1)),
+      query_token=bool(r.get('query_token', False)))
 
 
 def load_readout(checkpoint: str, *, step: int = -1
