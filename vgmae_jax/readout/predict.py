@@ -108,6 +108,36 @@ def predict_readout(model: readout.TrackingModel, params: Any, video: Any,
   return (tracks / to_model).astype(np.float32), occluded
 
 
+def predict_window(model: readout.TrackingModel, params: Any, clip: Any,
+                   query_points: Any) -> tuple[np.ndarray, np.ndarray]:
+  """The readout on one window at the model's own size (no chaining).
+
+  Args:
+    model: a `readout.TrackingModel` (window k, size S).
+    params: its 'params' collection.
+    clip: float [k, S, S, 3] in [0, 1].
+    query_points: [Q, 3] (t, y, x): t a frame of the window, (x, y) raster
+      pixels of the S x S frames.
+
+  Returns:
+    tracks float32 [Q, k, 2] (x, y) pixels, occluded bool [Q, k].
+  """
+  k, size = int(model.config.num_frames), int(model.config.image_size)
+  clip = jnp.asarray(clip, jnp.float32)
+  if clip.shape != (k, size, size, 3):
+    raise ValueError(f'clip: expected [{k}, {size}, {size}, 3] in [0, 1], got '
+                     f'{tuple(clip.shape)}')
+  query_points = np.asarray(query_points, np.float32)
+  if query_points.ndim != 2 or query_points.shape[1] != 3:
+    raise ValueError(f'query_points: expected [Q, 3] (t, y, x), got '
+                     f'{query_points.shape}')
+  encode, decode = _jitted(model)
+  q = readout.normalize_queries(query_points, k, size, size)
+  out = jax.device_get(decode(params, encode(params, clip[None]), q[None]))
+  return (np.asarray(out['tracks'][0]) * size,
+          np.asarray(out['occlusion_logit'][0]) > 0.0)
+
+
 def make_readout_tracker(model: readout.TrackingModel,
                          params: Any) -> TrackFn:
   """`predict_readout` bound to a model: track_fn(video, query_points)."""
