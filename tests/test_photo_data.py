@@ -211,6 +211,41 @@ def test_readout_track_batches_on_photos():
                              validation['video'] / 255. * 2 - 1, atol=1e-6)
 
 
+def test_readout_batches_tracks_follow_the_frames_content():
+  # What the readout is trained on: random 2-frame windows of the photo
+  # videos, cropped and resized. Its targets must follow the content: the
+  # colour at a query equals the colour at its target in the other frame
+  # (up to interpolation), not the colour at the query's own position.
+  config = readout_configs.get_config('tiny,dataset=photos')
+  with config.unlocked():
+    config.model.num_frames = 2
+    config.data.photo_num_train = 8
+    config.data.prefetch = 0
+  along, still = [], []
+  for step in range(6):
+    batch = track_pipeline.batch_at(config, step)
+    size = batch['video'].shape[2]
+    for video, queries, tracks, occluded in zip(
+        batch['video'], batch['queries'], batch['target_tracks'] * size,
+        batch['target_occluded']):
+      frame = np.round(queries[:, 0]).astype(int)   # t_norm: 0 or 1
+      np.testing.assert_allclose(queries[:, [2, 1]] * size,
+                                 tracks[np.arange(len(frame)), frame],
+                                 atol=1e-3)
+      for q, t in enumerate(frame):
+        if occluded[q].any():
+          continue
+        ref = bilinear(video[t], tracks[q:q + 1, t, 0], tracks[q:q + 1, t, 1])
+        o = 1 - t
+        along.append(np.abs(bilinear(video[o], tracks[q:q + 1, o, 0],
+                                     tracks[q:q + 1, o, 1]) - ref).mean())
+        still.append(np.abs(bilinear(video[o], tracks[q:q + 1, t, 0],
+                                     tracks[q:q + 1, t, 1]) - ref).mean())
+  along, still = np.asarray(along), np.asarray(still)
+  assert len(along) > 300
+  assert along.mean() < 0.02 and still.mean() > 3 * along.mean()
+
+
 def test_evaluator_on_photo_test_videos_with_lk(tmp_path):
   pytest.importorskip('cv2')
   config = eval_tapvid.get_config('dataset=photos,query_mode=first,runlocal')
