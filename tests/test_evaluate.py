@@ -320,7 +320,8 @@ def test_evaluate_after_training_hook(tmp_path):
 
 
 @pytest.mark.slow
-def test_showcase_tracks_a_checkpoint_on_its_own_training_data(tmp_path):
+def test_showcase_tracks_a_checkpoint_on_its_own_training_data(tmp_path,
+                                                             capsys):
   # The demo pictures the shipped checkpoint: a checkpoint named by
   # track_eval.showcase_checkpoint is tracked on held-out videos like ITS
   # training data (here photo validation videos), with its own beta.
@@ -336,6 +337,9 @@ def test_showcase_tracks_a_checkpoint_on_its_own_training_data(tmp_path):
     config.track_eval.showcase_checkpoint = npz
     config.track_eval.showcase_videos = 1
   out = post_training.evaluate_showcase(config, str(tmp_path / 'w'))
+  printed = capsys.readouterr().out
+  assert f'showcase: {npz} on 1 held-out photos videos (beta 0, strided)' in (
+      printed) and 'zero-shot AJ' in printed
   assert set(out) >= {'track_eval/showcase_zero_shot/average_jaccard',
                       'track_eval/showcase_zero_motion/average_jaccard'}
   outdir = (tmp_path / 'w' / 'track_eval' /

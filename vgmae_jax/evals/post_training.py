@@ -182,10 +182,12 @@ def evaluate_showcase(config: ml_collections.ConfigDict,
                               f'{index:03d}_zero_shot', example,
                               results['zero_shot'], video_file=False)
   means = evaluation['means']
-  logging.info('Showcase: %s on %d held-out %s videos (beta %g): AJ %.2f vs '
-               'zero motion %.2f; %s', path, num_videos, source,
-               settings['beta'], 100 * means['zero_shot']['average_jaccard'],
-               100 * means['zero_motion']['average_jaccard'], outdir)
+  if jax.process_index() == 0:
+    print(f'showcase: {path} on {num_videos} held-out {source} videos '
+          f"(beta {settings['beta']:g}, {track.query_mode}): zero-shot AJ "
+          f"{100 * means['zero_shot']['average_jaccard']:.2f} vs zero motion "
+          f"{100 * means['zero_motion']['average_jaccard']:.2f}; overlay in "
+          f'{outdir}', flush=True)
   return {f'track_eval/showcase_{name}/{metric}': value
           for name, means_of in means.items()
           for metric, value in means_of.items()}
