@@ -148,7 +148,7 @@ def evaluate_showcase(config: ml_collections.ConfigDict,
 
   Returns:
     {'track_eval/showcase_<tracker>/<metric>': value} (fractions), or None
-    when no checkpoint is named or found.
+    when no checkpoint is named or found or `showcase_videos` <= 0.
   """
   track = config.track_eval
   path = resolve_pretrained(track.get('showcase_checkpoint', ''))
@@ -157,20 +157,23 @@ def evaluate_showcase(config: ml_collections.ConfigDict,
     return None
   s_config, s_model, s_params = loading.load_model(path)
   source = str(s_config.data.dataset)
-  examples = [dict(checkpoint_info.held_out_video(
-      s_config, i, num_frames=24, resolution=256),
-                   video_name=f'{source}_held_out/{i}')
-              for i in range(num_videos)]
+  examples = []
+  for i in range(num_videos):
+    video = checkpoint_info.held_out_video(s_config, i, num_frames=24,
+                                           resolution=256)
+    examples.append({**video, 'video_name': f'{source}_held_out/{i}'})
   settings = dict(top_k=track.top_k, tau_vis=track.tau_vis,
                   beta=checkpoint_info.default_beta(s_config))
   first_video = []
+
+  def on_video(index, example, results):
+    if not first_video:  # keep one video for the overlay
+      first_video.append((index, example, results))
+
   evaluation = protocols.run_zero_shot_eval(
-      s_model, flax.core.unfreeze(s_params), s_config.model,
-      examples,
+      s_model, flax.core.unfreeze(s_params), s_config.model, examples,
       protocol='tapvid', query_mode=track.query_mode, resolution=256,
-      trackers=['zero_shot', 'zero_motion'],
-      on_video=lambda i, e, r: first_video or first_video.append((i, e, r)),
-      **settings)
+      trackers=['zero_shot', 'zero_motion'], on_video=on_video, **settings)
   header = {'dataset': f'{source}_held_out', 'checkpoint': path,
             'trained_on': checkpoint_info.describe_training(s_config),
             **settings}

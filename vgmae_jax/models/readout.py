@@ -82,20 +82,17 @@ def sample_query_tokens(tokens: jax.Array, queries: jax.Array) -> jax.Array:
     raise ValueError(f'tokens: expected a square token grid, got L = {l}')
   frame = jnp.clip(jnp.round(queries[..., 0] * (t - 1)), 0, t - 1).astype(
       jnp.int32)                                              # [B, Q]
-  grid = tokens.reshape(b, t, g, g, d)
-  per_query = jnp.take_along_axis(
-      grid, frame[:, :, None, None, None], axis=1)            # [B, Q, g, g, D]
+  flat = tokens.reshape(b, t * l, d)
   fy = jnp.clip(queries[..., 1] * g - 0.5, 0.0, g - 1.0)
   fx = jnp.clip(queries[..., 2] * g - 0.5, 0.0, g - 1.0)
-  y0 = jnp.clip(jnp.floor(fy).astype(jnp.int32), 0, g - 2 if g > 1 else 0)
-  x0 = jnp.clip(jnp.floor(fx).astype(jnp.int32), 0, g - 2 if g > 1 else 0)
+  y0 = jnp.clip(jnp.floor(fy).astype(jnp.int32), 0, max(g - 2, 0))
+  x0 = jnp.clip(jnp.floor(fx).astype(jnp.int32), 0, max(g - 2, 0))
   y1, x1 = jnp.minimum(y0 + 1, g - 1), jnp.minimum(x0 + 1, g - 1)
   wy, wx = (fy - y0)[..., None], (fx - x0)[..., None]
 
-  def at(yi, xi):
-    idx = (yi * g + xi)[:, :, None, None]                     # [B, Q, 1, 1]
-    flat = per_query.reshape(b, -1, g * g, d)
-    return jnp.take_along_axis(flat, idx, axis=2)[:, :, 0]    # [B, Q, D]
+  def at(yi, xi):  # one token per query, gathered from [B, T * L, D]
+    index = frame * l + yi * g + xi                           # [B, Q]
+    return jnp.take_along_axis(flat, index[..., None], axis=1)  # [B, Q, D]
 
   return ((1 - wy) * ((1 - wx) * at(y0, x0) + wx * at(y0, x1))
           + wy * ((1 - wx) * at(y1, x0) + wx * at(y1, x1)))
