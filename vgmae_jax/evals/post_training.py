@@ -32,6 +32,9 @@ from vgmae_jax.train import checkpointing
 from vgmae_jax.train import metric_writers
 from vgmae_jax.train import run_status
 
+# Every tracking eval here scores at the benchmark's 256 x 256.
+RESOLUTION = 256
+
 
 def resolve_pretrained(path: str) -> str | None:
   """A `track_eval.pretrained_checkpoint` path, or None if there is none.
@@ -77,17 +80,16 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
                  config.model_name)
     return None
   track = config.track_eval
-  resolution = 256
   source = 'synthetic'
   if config.data.dataset == 'photos':  # validation photos: model selection
     source = 'photos'
     examples = photo_sets.photo_eval_videos(
         config.data, 'validation', num_videos=track.num_videos,
-        resolution=resolution)
+        resolution=RESOLUTION)
   else:
     examples = tapvid_datasets.synthetic_eval_videos(
         track.num_videos, num_frames=config.data.synthetic_num_frames,
-        resolution=resolution, camera_pan=config.data.synthetic_camera_pan,
+        resolution=RESOLUTION, camera_pan=config.data.synthetic_camera_pan,
         texture_scale=config.data.get('synthetic_texture_scale', 1.0))
   settings = dict(top_k=track.top_k, tau_vis=track.tau_vis, beta=track.beta)
   model = models.create_model(config.model_name, config.model)
@@ -103,6 +105,28 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
         **settings)['zero_shot']
     header.update(pretrained_checkpoint=pretrained,
                   pretrained_window=int(p_config.model.num_frames))
+  evaluation, _ = _track_and_write(
+      model, params, config.model, examples, workdir=workdir, source=source,
+      header=header, query_mode=track.query_mode,
+      trackers=[n.strip() for n in track.trackers.split(',') if n.strip()],
+      extra_trackers=extra, **settings)
+  logging.info('Zero-shot tracking (%s eval, %s):\n%s', source,
+               result_files.output_tag(source, evaluation['header']),
+               result_files.format_side_by_side(evaluation['means']))
+  metrics = _metric_dict(evaluation['means'])
+  metrics.update(evaluate_showcase(config, workdir) or {})
+  return metrics
+
+
+def _track_and_write(model: Any, params: Any, model_config: Any,
+                     examples: Any, *, workdir: str, source: str,
+                     header: dict[str, Any], query_mode: str,
+                     trackers: Any, tag_prefix: str = '',
+                     extra_trackers: Any = None, **settings
+                     ) -> tuple[dict[str, Any], str]:
+  """Scores `examples` ('tapvid' protocol, RESOLUTION^2) and writes
+  `<workdir>/track_eval/<tag_prefix><tag>/`: metrics and, for every tracker
+  but zero motion, the first video's overlay. Returns (evaluation, outdir)."""
   first_video = []
 
   def on_video(index, example, results):
@@ -110,11 +134,11 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
       first_video.append((index, example, results))
 
   evaluation = protocols.run_zero_shot_eval(
-      model, flax.core.unfreeze(params), config.model, examples,
-      protocol='tapvid', query_mode=track.query_mode, resolution=resolution,
-      trackers=[n.strip() for n in track.trackers.split(',') if n.strip()],
-      extra_trackers=extra, on_video=on_video, **settings)
-  outdir = os.path.join(workdir, 'track_eval',
+      model, flax.core.unfreeze(params), model_config, examples,
+      protocol='tapvid', query_mode=query_mode, resolution=RESOLUTION,
+      trackers=trackers, extra_trackers=extra_trackers, on_video=on_video,
+      **settings)
+  outdir = os.path.join(workdir, 'track_eval', tag_prefix +
                         result_files.output_tag(source, evaluation['header']))
   result_files.write_metrics(outdir, evaluation, header)
   for index, example, results in first_video:
@@ -123,14 +147,14 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
         result_files.save_overlay(
             os.path.join(outdir, 'overlays'), f'{index:03d}_{name}', example,
             results[name], video_file=False)
-  logging.info('Zero-shot tracking (%s eval, %s):\n%s', source,
-               result_files.output_tag(source, evaluation['header']),
-               result_files.format_side_by_side(evaluation['means']))
-  metrics = {f'track_eval/{name}/{metric}': value
-             for name, means in evaluation['means'].items()
-             for metric, value in means.items()}
-  metrics.update(evaluate_showcase(config, workdir) or {})
-  return metrics
+  return evaluation, outdir
+
+
+def _metric_dict(means: dict[str, Any], prefix: str = '') -> dict[str, float]:
+  """{'track_eval/<prefix><tracker>/<metric>': value} of evaluation means."""
+  return {f'track_eval/{prefix}{name}/{metric}': value
+          for name, tracker_means in means.items()
+          for metric, value in tracker_means.items()}
 
 
 def evaluate_showcase(config: ml_collections.ConfigDict,
@@ -160,30 +184,18 @@ def evaluate_showcase(config: ml_collections.ConfigDict,
   examples = []
   for i in range(num_videos):
     video = checkpoint_info.held_out_video(s_config, i, num_frames=24,
-                                           resolution=256)
+                                           resolution=RESOLUTION)
     examples.append({**video, 'video_name': f'{source}_held_out/{i}'})
   settings = dict(top_k=track.top_k, tau_vis=track.tau_vis,
                   beta=checkpoint_info.default_beta(s_config))
-  first_video = []
-
-  def on_video(index, example, results):
-    if not first_video:  # keep one video for the overlay
-      first_video.append((index, example, results))
-
-  evaluation = protocols.run_zero_shot_eval(
-      s_model, flax.core.unfreeze(s_params), s_config.model, examples,
-      protocol='tapvid', query_mode=track.query_mode, resolution=256,
-      trackers=['zero_shot', 'zero_motion'], on_video=on_video, **settings)
   header = {'dataset': f'{source}_held_out', 'checkpoint': path,
             'trained_on': checkpoint_info.describe_training(s_config),
             **settings}
-  outdir = os.path.join(workdir, 'track_eval', 'showcase_' +
-                        result_files.output_tag(source, evaluation['header']))
-  result_files.write_metrics(outdir, evaluation, header)
-  for index, example, results in first_video:
-    result_files.save_overlay(os.path.join(outdir, 'overlays'),
-                              f'{index:03d}_zero_shot', example,
-                              results['zero_shot'], video_file=False)
+  evaluation, outdir = _track_and_write(
+      s_model, s_params, s_config.model, examples, workdir=workdir,
+      source=source, header=header, query_mode=track.query_mode,
+      trackers=['zero_shot', 'zero_motion'], tag_prefix='showcase_',
+      **settings)
   means = evaluation['means']
   if jax.process_index() == 0:
     print(f'showcase: {path} on {num_videos} held-out {source} videos '
@@ -191,9 +203,7 @@ def evaluate_showcase(config: ml_collections.ConfigDict,
           f"{100 * means['zero_shot']['average_jaccard']:.2f} vs zero motion "
           f"{100 * means['zero_motion']['average_jaccard']:.2f}; overlay in "
           f'{outdir}', flush=True)
-  return {f'track_eval/showcase_{name}/{metric}': value
-          for name, means_of in means.items()
-          for metric, value in means_of.items()}
+  return _metric_dict(means, 'showcase_')
 
 
 def evaluate_only(config: ml_collections.ConfigDict, workdir: str, *,

@@ -53,6 +53,22 @@ def _jitted(model: readout.TrackingModel):
   return encode, decode
 
 
+def _decode_window(model: readout.TrackingModel, params: Any, tokens: Any,
+                   query_points: np.ndarray, bucket: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+  """Readout of one window's tokens for [Q, 3] (t, y, x) pixel queries,
+  padded to `bucket` queries (no recompile per Q): tracks [Q, k, 2] pixels,
+  occluded [Q, k]."""
+  k, size = int(model.config.num_frames), int(model.config.image_size)
+  _, decode = _jitted(model)
+  q = windows.pad_queries(query_points, bucket, (0.0, size / 2.0, size / 2.0))
+  q = readout.normalize_queries(q, k, size, size)
+  out = jax.device_get(decode(params, tokens, q[None]))
+  n = len(query_points)
+  return (np.asarray(out['tracks'][0, :n]) * size,
+          np.asarray(out['occlusion_logit'][0, :n]) > 0.0)
+
+
 def predict_readout(model: readout.TrackingModel, params: Any, video: Any,
                     query_points: Any, *, min_bucket: int = 16
                     ) -> tuple[np.ndarray, np.ndarray]:
@@ -78,7 +94,7 @@ def predict_readout(model: readout.TrackingModel, params: Any, video: Any,
       windows.check_video_and_queries(video, query_points))
   k, size = int(model.config.num_frames), int(model.config.image_size)
   to_model = np.asarray([size / width, size / height], np.float32)
-  encode, decode = _jitted(model)
+  encode, _ = _jitted(model)
   bucket = windows.bucket_size(len(query_points), min_bucket)
   starts = windows.window_starts(num_frames, k)
   cache = {}
@@ -96,12 +112,7 @@ def predict_readout(model: readout.TrackingModel, params: Any, video: Any,
 
   def run(w, local_t, xy):
     q = np.stack([local_t.astype(np.float32), xy[:, 1], xy[:, 0]], -1)
-    q = windows.pad_queries(q, bucket, (0.0, size / 2.0, size / 2.0))
-    q = readout.normalize_queries(q, k, size, size)
-    out = jax.device_get(decode(params, tokens_of(w), q[None]))
-    n = len(local_t)
-    return (np.asarray(out['tracks'][0, :n]) * size,
-            np.asarray(out['occlusion_logit'][0, :n]) > 0.0)
+    return _decode_window(model, params, tokens_of(w), q, bucket)
 
   tracks, occluded = windows.chain_windows(num_frames, k, query_t,
                                    query_points[:, [2, 1]] * to_model, run)
@@ -109,7 +120,8 @@ def predict_readout(model: readout.TrackingModel, params: Any, video: Any,
 
 
 def predict_window(model: readout.TrackingModel, params: Any, clip: Any,
-                   query_points: Any) -> tuple[np.ndarray, np.ndarray]:
+                   query_points: Any, *, min_bucket: int = 16
+                   ) -> tuple[np.ndarray, np.ndarray]:
   """The readout on one window at the model's own size (no chaining).
 
   Args:
@@ -118,6 +130,7 @@ def predict_window(model: readout.TrackingModel, params: Any, clip: Any,
     clip: float [k, S, S, 3] in [0, 1].
     query_points: [Q, 3] (t, y, x): t a frame of the window, (x, y) raster
       pixels of the S x S frames.
+    min_bucket: smallest padded query count (as in `predict_readout`).
 
   Returns:
     tracks float32 [Q, k, 2] (x, y) pixels, occluded bool [Q, k].
@@ -131,11 +144,10 @@ def predict_window(model: readout.TrackingModel, params: Any, clip: Any,
   if query_points.ndim != 2 or query_points.shape[1] != 3:
     raise ValueError(f'query_points: expected [Q, 3] (t, y, x), got '
                      f'{query_points.shape}')
-  encode, decode = _jitted(model)
-  q = readout.normalize_queries(query_points, k, size, size)
-  out = jax.device_get(decode(params, encode(params, clip[None]), q[None]))
-  return (np.asarray(out['tracks'][0]) * size,
-          np.asarray(out['occlusion_logit'][0]) > 0.0)
+  encode, _ = _jitted(model)
+  return _decode_window(model, params, encode(params, clip[None]),
+                        query_points,
+                        windows.bucket_size(len(query_points), min_bucket))
 
 
 def make_readout_tracker(model: readout.TrackingModel,
