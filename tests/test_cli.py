@@ -98,6 +98,8 @@ def test_main_usage_errors(args, pattern):
      "--checkpoint: no such training workdir"),
     (('vgmae_jax.tools.readout_probe', '--readout=/nope'),
      "--readout: no such readout workdir"),
+    (('vgmae_jax.tools.compare_evals', '--a=/nope.csv', '--b=/nope.csv'),
+     "--a: no such metrics_<tracker>.csv: '/nope.csv'"),
     (('vgmae_jax.tools.motion_oracle', f'--checkpoint={NPZ}',
       '--fit_steps=-1'), '--fit_steps: expected >= 0, got -1'),
     (('vgmae_jax.tools.export', '--checkpoint=/nope', '--out=W/x.npz', 'extra'),

@@ -1,0 +1,88 @@
+"""compare_evals: two evaluator tables paired by video."""
+import numpy as np
+import pytest
+
+from vgmae_jax import cli
+from vgmae_jax.evals import result_files
+from vgmae_jax.evals import tapvid_metrics
+from vgmae_jax.tools import compare_evals
+
+
+def _write(outdir, tracker, values, names=None, query_mode='strided'):
+  """A metrics_<tracker>.csv through the evaluator's writer; AJ = values."""
+  names = names or [f'photos_test/{i}' for i in range(len(values))]
+  rows = []
+  for name, v in zip(names, values):
+    row = {'video_name': name, 'num_queries': 4, 'num_frames': 24}
+    row.update({m: 0.5 for m in tapvid_metrics.METRIC_NAMES})
+    row['average_jaccard'] = v
+    row['occlusion_accuracy'] = 0.9
+    rows.append(row)
+  means = {tracker: {m: float(np.mean([r[m] for r in rows]))
+                     for m in tapvid_metrics.METRIC_NAMES}}
+  header = {'protocol': 'tapvid', 'query_mode': query_mode,
+            'resolution': '256x256'}
+  result_files.write_metrics(str(outdir), {'header': header, 'means': means,
+                                           'rows': {tracker: rows}})
+  return str(outdir / f'metrics_{tracker}.csv')
+
+
+def test_paired_difference_matches_numpy(tmp_path):
+  a = np.array([0.10, 0.30, 0.25, 0.05, 0.40])
+  b = np.array([0.08, 0.20, 0.26, 0.01, 0.30])
+  path_a = _write(tmp_path / 'a', 'readout', a)
+  # b's rows in another order: pairing is by video name, not by row.
+  order = [3, 0, 4, 1, 2]
+  path_b = _write(tmp_path / 'b', 'readout', b[order],
+                  names=[f'photos_test/{i}' for i in order])
+  result = compare_evals.compare(compare_evals.read_table(path_a, '--a'),
+                                 compare_evals.read_table(path_b, '--b'))
+  d = a - b
+  se = lambda v: v.std(ddof=1) / np.sqrt(len(v))
+  np.testing.assert_allclose(result['diff'], d.mean())
+  np.testing.assert_allclose(result['diff_se'], se(d))
+  np.testing.assert_allclose(result['se_a'], se(a))
+  np.testing.assert_allclose(result['combined_se'],
+                             np.sqrt(se(a)**2 + se(b)**2))
+  assert result['wins_a'] == 4 and result['num_videos'] == 5
+  text = compare_evals.format_comparison(result, 'A', 'B', 'average_jaccard')
+  assert f"a - b: {100 * d.mean():+.2f} +- {100 * se(d):.2f}" in text
+  assert 'a higher on 4/5' in text
+  assert 'does not exceed' in text  # 4.8 < 2 x combined s.e. (~9.9)
+
+
+def test_a_clear_gap_exceeds_twice_the_combined_se(tmp_path):
+  base = np.linspace(0.1, 0.2, 8)
+  path_a = _write(tmp_path / 'a', 'readout', base + 0.3)
+  path_b = _write(tmp_path / 'b', 'zero_motion', base)
+  result = compare_evals.compare(compare_evals.read_table(path_a, '--a'),
+                                 compare_evals.read_table(path_b, '--b'))
+  np.testing.assert_allclose(result['diff'], 0.3)
+  assert result['wins_a'] == 8
+  assert 'a - b: +30.00' in compare_evals.format_comparison(
+      result, 'A', 'B', 'average_jaccard')
+  assert ': exceeds it' in compare_evals.format_comparison(
+      result, 'A', 'B', 'average_jaccard')
+
+
+def test_mismatched_tables_are_refused(tmp_path):
+  path_a = _write(tmp_path / 'a', 'readout', [0.1, 0.2, 0.3])
+  fewer = _write(tmp_path / 'b', 'readout', [0.1, 0.2])
+  other_mode = _write(tmp_path / 'c', 'readout', [0.1, 0.2, 0.3],
+                      query_mode='first')
+  rows_a = compare_evals.read_table(path_a, '--a')
+  with pytest.raises(ValueError, match=r"only in a: \['photos_test/2'\]"):
+    compare_evals.compare(rows_a, compare_evals.read_table(fewer, '--b'))
+  with pytest.raises(ValueError, match="differ in query_mode: a has "
+                     r"\['strided'\], b has \['first'\]"):
+    compare_evals.compare(rows_a, compare_evals.read_table(other_mode, '--b'))
+  with pytest.raises(ValueError, match='metric: expected one of'):
+    compare_evals.compare(rows_a, rows_a, metric='aj')
+
+
+def test_a_file_that_is_not_an_evaluator_table_is_refused(tmp_path):
+  path = tmp_path / 'x.csv'
+  path.write_text('foo,bar\n1,2\n')
+  with pytest.raises(cli.UsageError,
+                     match=r"--a='.*x.csv': expected a metrics_<tracker>.csv"):
+    compare_evals.read_table(str(path), '--a')
