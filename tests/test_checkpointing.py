@@ -119,3 +119,25 @@ def test_export_writes_a_release_pair_that_loads_alone(tmp_path, states):
   loaded_config, _, params = loading.load_model(out)  # no other argument
   assert loaded_config.to_dict() == config.to_dict()
   _assert_trees_equal(jax.tree.map(lambda x: x + 3, state.params), params)
+
+
+def test_init_from_a_workdir_reads_params_only(tmp_path, states):
+  """A run with another optimiser (the delta head's own rate) starts from a
+  workdir's params; another model's workdir is refused naming init_from."""
+  config, mesh, state = states[1]
+  with checkpointing.Checkpointer(str(tmp_path / 'run' / 'checkpoints'),
+                                  keep=1) as ckpt:
+    ckpt.save(7, state, config=config)
+  other_opt = tiny_config(delta_lr_mult=3.0)
+  abstract = train_state.abstract_train_state(other_opt, mesh)
+  assert (jax.tree.structure(abstract.opt_state)
+          != jax.tree.structure(state.opt_state))
+  params = train_state.load_init_params(str(tmp_path / 'run'), abstract)
+  _assert_trees_equal(state.params, params)
+  other_model = tiny_config()
+  with other_model.unlocked():
+    other_model.model.num_gaussians = 4
+  with pytest.raises(ValueError, match='init_from'):
+    train_state.load_init_params(
+        str(tmp_path / 'run'),
+        train_state.abstract_train_state(other_model, mesh))

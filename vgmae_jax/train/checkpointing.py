@@ -34,6 +34,7 @@ import time
 from typing import Any, Mapping
 
 from absl import logging
+from etils import epath
 import flax
 import jax
 from jax.experimental import multihost_utils
@@ -210,6 +211,20 @@ class Checkpointer:
                 partial_restore=True),
         }))
     return restored[_STATE]['params']
+
+  def saved_params_shapes(self, step: int | None = None) -> dict[str, Any]:
+    """Shapes of the saved `params` (nested dict of tuples), read from the
+    checkpoint's metadata without loading any array.
+
+    `restore_params` places the saved arrays into the caller's shapes and
+    does not check them, so callers that bring their own model compare
+    these first (`train_state.load_init_params`).
+    """
+    step = self._step_or_latest(step)
+    path = epath.Path(self.directory) / str(step) / _STATE
+    tree = ocp.StandardCheckpointer().metadata(path).item_metadata
+    tree = getattr(tree, 'tree', tree)
+    return jax.tree.map(lambda m: tuple(m.shape), dict(tree)['params'])
 
   def restore_meta(self, step: int | None = None) -> dict[str, Any]:
     """Reads only the JSON metadata of `step` (default: latest)."""

@@ -196,22 +196,24 @@ def step_rngs(rng: jax.Array, step: jax.Array) -> dict[str, jax.Array]:
   return dict(zip(RNG_STREAMS, keys))
 
 
-def _check_same_structure(loaded: Any, abstract: Any, source: str) -> None:
-  flat_loaded = flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
+def _check_same_structure(shapes: Any, abstract: Any, source: str) -> None:
+  """ValueError naming config.init_from unless the nested dict `shapes`
+  (shape tuples) has the names and shapes of the params `abstract`."""
+  flat_loaded = flax.traverse_util.flatten_dict(flax.core.unfreeze(shapes),
                                                 sep='/')
   flat_abstract = flax.traverse_util.flatten_dict(
       flax.core.unfreeze(abstract), sep='/')
   missing = sorted(set(flat_abstract) - set(flat_loaded))
   unexpected = sorted(set(flat_loaded) - set(flat_abstract))
   wrong = sorted(k for k in set(flat_abstract) & set(flat_loaded)
-                 if tuple(np.shape(flat_loaded[k]))
-                 != tuple(flat_abstract[k].shape))
+                 if tuple(flat_loaded[k]) != tuple(flat_abstract[k].shape))
   if missing or unexpected or wrong:
-    shapes = [(k, np.shape(flat_loaded[k]), flat_abstract[k].shape)
+    shapes = [(k, tuple(flat_loaded[k]), tuple(flat_abstract[k].shape))
               for k in wrong[:5]]
     raise ValueError(
         f'config.init_from={source!r} does not match the model: missing '
-        f'{missing[:5]}, unexpected {unexpected[:5]}, wrong shapes {shapes}')
+        f'{missing[:5]}, unexpected {unexpected[:5]}, wrong shapes (saved, '
+        f'model) {shapes}')
 
 
 def load_init_params(path: str, abstract_state: Any) -> Any:
@@ -219,8 +221,9 @@ def load_init_params(path: str, abstract_state: Any) -> Any:
 
   Args:
     path: an `.npz` from `checkpointing.export_npz`, a checkpoint directory,
-      or a workdir containing `checkpoints/` (the newest step is used; its
-      state must have the structure of `abstract_state`).
+      or a workdir containing `checkpoints/` (the newest step is used; only
+      its params are read, so the run that wrote it may have had another
+      optimiser, e.g. `config.delta_lr_mult`).
     abstract_state: TrainState of ShapeDtypeStructs with shardings.
 
   Returns:
@@ -229,7 +232,7 @@ def load_init_params(path: str, abstract_state: Any) -> Any:
   target = abstract_state.params
   if path.endswith('.npz'):
     loaded = checkpointing.load_npz(path)
-    _check_same_structure(loaded, target, path)
+    _check_same_structure(jax.tree.map(np.shape, loaded), target, path)
     flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
                                            sep='/')
     flat_target = flax.traverse_util.flatten_dict(
@@ -243,5 +246,11 @@ def load_init_params(path: str, abstract_state: Any) -> Any:
                                              sep='/')
   with checkpointing.Checkpointer(checkpointing.checkpoint_directory(path),
                                   read_only=True) as ckpt:
-    state, _ = ckpt.restore(abstract_state)
-  return state.params
+    step = ckpt.latest_step()
+    if step is None:
+      raise ValueError(f'config.init_from={path!r}: no checkpoint in it')
+    # Params only (the run that wrote them may have had another optimiser),
+    # checked first: the restore would fit another model's arrays into
+    # these shapes without a word.
+    _check_same_structure(ckpt.saved_params_shapes(step), target, path)
+    return ckpt.restore_params(target, step)
