@@ -34,7 +34,6 @@ import time
 from typing import Any, Mapping
 
 from absl import logging
-from etils import epath
 import flax
 import jax
 from jax.experimental import multihost_utils
@@ -221,7 +220,9 @@ class Checkpointer:
     these first (`train_state.load_init_params`).
     """
     step = self._step_or_latest(step)
-    path = epath.Path(self.directory) / str(step) / _STATE
+    path = ocp.path.step.find_step_path(      # the manager's step naming
+        self.directory, ocp.path.step.standard_name_format(),
+        step=int(step)) / _STATE
     tree = ocp.StandardCheckpointer().metadata(path).item_metadata
     tree = getattr(tree, 'tree', tree)
     return jax.tree.map(lambda m: tuple(m.shape), dict(tree)['params'])
