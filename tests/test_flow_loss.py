@@ -155,7 +155,8 @@ def test_fit_clip_of_the_wrong_size(camera):
 def test_loss_fn_adds_the_weighted_flow_loss(camera):
   cfg = ml_collections.ConfigDict(dict(
       loss_pyramid_levels=1, flow_loss_weight=0.5, num_frames=2,
-      image_size=SIZE, camera_fov_deg=90., camera_tz=8., render_tile_size=16))
+      image_size=SIZE, camera_fov_deg=90., camera_tz=8., render_tile_size=16,
+      gaussian_motion_weight=0.))
   fn = losses.make_loss_fn('vgmae', cfg)
   video = moving_clip()[None]
   g = jax.tree.map(lambda a: a[None], grid_gaussians(camera, 0.5 * SHIFT))
@@ -168,7 +169,7 @@ def test_loss_fn_adds_the_weighted_flow_loss(camera):
   np.testing.assert_allclose(float(loss), float(metrics['loss_rgb']) +
                              0.5 * flow, rtol=1e-6)
   plain = losses.make_loss_fn('vgmae', ml_collections.ConfigDict(
-      {'loss_pyramid_levels': 1}))
+      {'loss_pyramid_levels': 1, 'gaussian_motion_weight': 0.}))
   assert 'loss_flow' not in plain({'render': render_out}, {},
                                   {'video': video})[1]
   with pytest.raises(ValueError, match='config.model.flow_loss_weight: '

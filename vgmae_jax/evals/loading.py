@@ -45,6 +45,7 @@ def read_stored_config(stored: Mapping[str, Any]
     ValueError: a data.synthetic_scene other than 'shapes' / 'photos'.
   """
   config = ml_collections.ConfigDict(stored)
+  _add_new_model_fields(config)
   data = config.get('data')
   if data is None or 'synthetic_scene' not in data:
     return config
@@ -66,6 +67,21 @@ def read_stored_config(stored: Mapping[str, Any]
         photo_num_eval=fields['synthetic_num_eval'])
   config.data = ml_collections.ConfigDict(fields)
   return config
+
+
+# Model fields added after checkpoints were released, with the value that
+# reproduces what those checkpoints were trained with (the paper's choice).
+NEW_MODEL_FIELDS = {'camera_motion': 'none', 'gaussian_motion_weight': 0.0}
+
+
+def _add_new_model_fields(config: ml_collections.ConfigDict) -> None:
+  """Fills `NEW_MODEL_FIELDS` a stored config predates (in place)."""
+  model = config.get('model')
+  if model is None:
+    return
+  for name, value in NEW_MODEL_FIELDS.items():
+    if name not in model:
+      model[name] = value
 
 
 def load_model(checkpoint: str, *, step: int = -1,

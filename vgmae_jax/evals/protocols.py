@@ -68,7 +68,8 @@ def make_gaussian_predictor(model: Any, params: Any, *,
   Returns:
     Callable float32 [k, S, S, 3] in [0, 1] -> {'means' [k, N, 3], 'scales'
     [N, 3], 'quats' [N, 4], 'opacities' [N], 'colors' [k, N, 3]} (jitted;
-    render is dropped).
+    render is dropped), plus 'camera' (per-frame cameras, fields [k]) for a
+    model with `camera_motion = 'pose'`.
   """
   key = jax.random.PRNGKey(seed)
 
@@ -77,9 +78,12 @@ def make_gaussian_predictor(model: Any, params: Any, *,
     _, aux = model.apply({'params': params}, clip[None], train=False,
                          mask_ratio=mask_ratio, rngs={'masking': key})
     g = aux['gaussians']
-    return {'means': g['means'][0], 'scales': g['scales'][0],
-            'quats': g['quats'][0], 'opacities': g['opacities'][0],
-            'colors': g['colors'][0]}
+    out = {'means': g['means'][0], 'scales': g['scales'][0],
+           'quats': g['quats'][0], 'opacities': g['opacities'][0],
+           'colors': g['colors'][0]}
+    if 'camera' in aux:  # per-frame cameras of the window (fields [k])
+      out['camera'] = jax.tree.map(lambda x: x[0], aux['camera'])
+    return out
 
   if int(fit_steps) < 0:
     raise ValueError(f'fit_steps: expected >= 0, got {fit_steps}')

@@ -34,6 +34,7 @@ import numpy as np
 
 from vgmae_jax import render
 from vgmae_jax.models import attention
+from vgmae_jax.models import camera_motion
 from vgmae_jax.models import gaussians as gaussians_lib
 from vgmae_jax.models import mae
 from vgmae_jax.models import vit
@@ -67,23 +68,34 @@ def render_video(gaussians: dict[str, jax.Array], camera: 'render.Camera',
   Args:
     gaussians: {'means' [B,T,N,3], 'scales' [B,N,3], 'quats' [B,N,4],
       'opacities' [B,N], 'colors' [B,T,N,3]} in world space.
-    camera: render.Camera shared by all clips and frames.
+    camera: render.Camera shared by all clips and frames, or per-frame
+      cameras whose fields carry [B, T] leading axes (`model_camera`).
     background: [3] colour behind the Gaussians.
     **perf_opts: passed to render.render (e.g. tile size).
 
   Returns:
     {'image': [B,T,H,W,3], 'alpha': [B,T,H,W]}.
   """
-  def one_frame(means, colors, scales, quats, opacities):
-    out = render.render(means, scales, quats, opacities, colors, camera,
+  def one_frame(means, colors, scales, quats, opacities, cam):
+    out = render.render(means, scales, quats, opacities, colors, cam,
                         background, **perf_opts)
     return {'image': out['image'], 'alpha': out['alpha']}
 
-  per_frame = jax.vmap(one_frame, in_axes=(0, 0, None, None, None))
-  per_clip = jax.vmap(per_frame)
+  cam_axis = 0 if render.is_per_frame(camera) else None
+  per_frame = jax.vmap(one_frame, in_axes=(0, 0, None, None, None, cam_axis))
+  per_clip = jax.vmap(per_frame, in_axes=(0, 0, 0, 0, 0, cam_axis))
   return per_clip(gaussians['means'], gaussians['colors'],
                   gaussians['scales'], gaussians['quats'],
-                  gaussians['opacities'])
+                  gaussians['opacities'], camera)
+
+
+def model_camera(model_config: Any, aux: dict[str, Any]) -> 'render.Camera':
+  """The camera a model output renders with: aux['camera'] (per-frame
+  cameras [B, T], `model.camera_motion = 'pose'`) or the shared paper
+  camera (`make_camera`)."""
+  if 'camera' in aux:
+    return aux['camera']
+  return make_camera(model_config)
 
 
 def causal_mask(num_visible: int, num_frames: int,
@@ -162,6 +174,13 @@ class Model(mae.MaskedAutoencoder):
     self.delta_head = nn.Dense(
         gaussians_lib.NUM_DELTA_CHANNELS, use_bias=False,
         kernel_init=delta_init)
+    camera_motion.check_option(cfg.camera_motion)
+    if cfg.camera_motion == 'pose':
+      self.camera_embed = self.param(
+          'camera_embed', query_init, (cfg.num_frames - 1, dec))
+      self.camera_head = nn.Dense(
+          camera_motion.NUM_POSE_CHANNELS, use_bias=False,
+          kernel_init=nn.initializers.zeros)
     if cfg.head_centering:
       self.gaussian_mean_head = nn.Dense(
           gaussians_lib.NUM_CHANNELS, use_bias=False,
@@ -191,13 +210,25 @@ class Model(mae.MaskedAutoencoder):
     heads = vit.decode_variant(self.config.variant)['decoder_num_heads']
     # [H, T*n, T*L]
     table = jnp.asarray(decoder_priors.locality_bias(self.config, heads))
+    extra = self._num_camera_tokens()
+    if extra:  # camera tokens attend without a locality bias
+      table = jnp.pad(table, ((0, 0), (0, extra), (0, 0)))
     return attention.QueryOnTokenBias(table, keep_idx)
+
+  def _num_camera_tokens(self) -> int:
+    """T - 1 camera query tokens for camera_motion 'pose', else 0."""
+    cfg = self.config
+    return cfg.num_frames - 1 if cfg.camera_motion == 'pose' else 0
 
   def decode(self, visible: jax.Array, *, train: bool = False,
              keep_idx: Optional[jax.Array] = None,
              patch_colors: Optional[jax.Array] = None) -> tuple[
-                 dict[str, jax.Array], jax.Array]:
-    """Encoder tokens [B, K, D] -> (gaussians G, delta_means [B,T-1,N,3]).
+                 dict[str, jax.Array], jax.Array, Optional[jax.Array]]:
+    """Encoder tokens [B, K, D] -> (G, delta_means [B,T-1,N,3], pose).
+
+    pose: [B, T, 7] per-frame camera poses relative to frame 0
+    (`camera_motion.py`; frame 0's are zero) for camera_motion 'pose', else
+    None.
 
     The paper's decoder (section 2.2): embed the visible tokens, append T*n
     learnable queries, run the transformer, read frame 0's queries with the
@@ -223,12 +254,21 @@ class Model(mae.MaskedAutoencoder):
       keep_idx = decoder_priors.all_if_none(
           None, b, k, cfg.num_frames * self.tokens_per_frame)
     tokens, queries = self._embed(visible, keep_idx)
+    if cfg.camera_motion == 'pose':
+      cams = jnp.broadcast_to(self.mask_token + self.camera_embed,
+                              (b,) + self.camera_embed.shape)
+      queries = jnp.concatenate([queries, cams.astype(queries.dtype)], 1)
     x = self._transformer(tokens, queries, keep_idx, train=train)
+    pose = None
+    if cfg.camera_motion == 'pose':
+      x, x_cam = x
+      pose = camera_motion.pose_with_frame0(self.camera_head(x_cam))
     raw0, raw_delta = self._heads(x)
     if cfg.color_init != 'none':
       raw0, raw_delta = self._add_color_prior(raw0, raw_delta, keep_idx,
                                               patch_colors)
-    return self._activate(raw0, raw_delta)
+    gaussians, delta_means = self._activate(raw0, raw_delta)
+    return gaussians, delta_means, pose
 
   def _uses_token_positions(self) -> bool:
     """Whether an option needs each visible token's index (keep_idx)."""
@@ -261,7 +301,9 @@ class Model(mae.MaskedAutoencoder):
   def _transformer(self, tokens: jax.Array, queries: jax.Array,
                    keep_idx: Optional[jax.Array], *, train: bool
                    ) -> jax.Array:
-    """The decoder transformer; returns the query outputs [B, T, n, dec].
+    """The decoder transformer; returns the query outputs [B, T, n, dec]
+    (and, with camera tokens after the Gaussian queries, their outputs
+    [B, T-1, dec] as a second value).
 
     `causal_decoder` masks frame t's queries from later frames' queries;
     `decoder_locality` > 0 biases query->token attention to nearby patches.
@@ -273,7 +315,10 @@ class Model(mae.MaskedAutoencoder):
     mask = causal_block_mask(k, t, n) if cfg.causal_decoder else None
     bias = self._locality_bias(keep_idx) if cfg.decoder_locality else None
     x = self.decoder(x, mask, train=train, bias=bias)[:, k:]
-    return x.reshape(b, t, n, -1)
+    gaussian_out = x[:, :t * n].reshape(b, t, n, -1)
+    if self._num_camera_tokens():
+      return gaussian_out, x[:, t * n:]
+    return gaussian_out
 
   def _heads(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Raw head outputs: frame 0 [B, n, 14], deltas [B, T-1, n, 6].
@@ -350,7 +395,9 @@ class Model(mae.MaskedAutoencoder):
     Returns:
       (out, aux): out = {'render': [B,T,S,S,3], 'alpha': [B,T,S,S]};
       aux = {'gaussians': G (DESIGN.md layout), 'mask': bool [B, T*L],
-      'delta_means': [B, T-1, N, 3]}.
+      'delta_means': [B, T-1, N, 3]}; with camera_motion 'pose' also
+      'camera_pose' [B, T, 7] and 'camera' (per-frame render.Camera whose
+      fields carry [B, T]).
     """
     cfg = self.config
     visible, keep_idx, mask, _ = self.encode_visible(
@@ -360,14 +407,17 @@ class Model(mae.MaskedAutoencoder):
       patch_colors = jnp.take_along_axis(
           decoder_priors.patch_mean_colors(video, cfg.patch_size),
           keep_idx[..., None], 1)
-    gaussians, delta_means = self.decode(visible, train=train,
-                                         keep_idx=keep_idx,
-                                         patch_colors=patch_colors)
+    gaussians, delta_means, pose = self.decode(visible, train=train,
+                                               keep_idx=keep_idx,
+                                               patch_colors=patch_colors)
+    aux = {'gaussians': gaussians, 'mask': mask, 'delta_means': delta_means}
+    if pose is not None:
+      aux['camera_pose'] = pose
+      aux['camera'] = camera_motion.cameras_from_pose(make_camera(cfg), pose)
     rendered = render_video(
-        gaussians, make_camera(cfg), background_color(cfg.background),
+        gaussians, model_camera(cfg, aux), background_color(cfg.background),
         **render_options(cfg))
     out = {'render': rendered['image'], 'alpha': rendered['alpha']}
-    aux = {'gaussians': gaussians, 'mask': mask, 'delta_means': delta_means}
     return out, aux
 
   def reconstruct(self, video: jax.Array, mask_ratio: float = 0.,

@@ -18,6 +18,10 @@ Public API (conventions in `splat.py`, `camera.py` and `docs/renderer.md`):
 
 * `Camera`, `default_camera(height, width, fov_deg, tz)`,
   `project_points(points, camera) -> (uv, depth)`.
+* Per-frame cameras (a `Camera` whose fields carry a leading frame axis):
+  `posed_camera(base, rotvec, translation, log_focal)`, `is_per_frame`,
+  `frame_camera(camera, t)`, `frame_slice`, `project_frames(points [T, ...,
+  3], camera)`. `render` takes one frame's camera; vmap it over frames.
 * `render(means, scales, quats, opacities, features, camera, background,
   **perf_opts) -> {'image', 'alpha', 'depth'}`.
 * `contribution_weights(means, scales, quats, opacities, camera, points)
@@ -26,6 +30,11 @@ Public API (conventions in `splat.py`, `camera.py` and `docs/renderer.md`):
 
 from vgmae_jax.render.camera import Camera
 from vgmae_jax.render.camera import default_camera
+from vgmae_jax.render.camera import frame_camera
+from vgmae_jax.render.camera import frame_slice
+from vgmae_jax.render.camera import is_per_frame
+from vgmae_jax.render.camera import posed_camera
+from vgmae_jax.render.camera import project_frames
 from vgmae_jax.render.camera import project_gaussians
 from vgmae_jax.render.camera import project_points
 from vgmae_jax.render.splat import contribution_weights
@@ -33,5 +42,6 @@ from vgmae_jax.render.splat import render
 
 __all__ = [
     'Camera', 'default_camera', 'project_points', 'project_gaussians',
-    'render', 'contribution_weights'
+    'render', 'contribution_weights', 'is_per_frame', 'frame_camera',
+    'frame_slice', 'posed_camera', 'project_frames'
 ]

@@ -110,6 +110,107 @@ def default_camera(height: int = 224,
       width=int(width))
 
 
+def is_per_frame(camera: Camera) -> bool:
+  """Whether `camera` holds one pose per frame (fx [T], rotation [T, 3, 3],
+  ...) rather than one shared pose (scalar fx, rotation [3, 3])."""
+  return jnp.ndim(camera.fx) >= 1
+
+
+def num_camera_frames(camera: Camera) -> int:
+  """T of a per-frame camera (`is_per_frame`); raises on a shared one."""
+  if not is_per_frame(camera):
+    raise ValueError('camera: expected a per-frame camera (fx [T]), got a '
+                     'shared one (scalar fx)')
+  return int(jnp.shape(camera.fx)[0])
+
+
+def frame_camera(camera: Camera, t: Any) -> Camera:
+  """The camera of frame `t` (an int or a traced index): a per-frame
+  camera's fields at t; a shared camera itself."""
+  if not is_per_frame(camera):
+    return camera
+  return jax.tree.map(lambda x: x[t], camera)
+
+
+def frame_slice(camera: Camera, start: int, stop: int) -> Camera:
+  """Frames [start, stop) of a per-frame camera; a shared camera itself."""
+  if not is_per_frame(camera):
+    return camera
+  return jax.tree.map(lambda x: x[start:stop], camera)
+
+
+def axis_angle_to_rotation(rotvec: Array) -> Array:
+  """Rotation matrices [..., 3, 3] from axis-angle vectors [..., 3] (radians).
+
+  Rodrigues' formula R = I + a K + b K^2 with K the cross-product matrix of
+  r, a = sin(theta) / theta, b = (1 - cos(theta)) / theta^2, theta = |r|;
+  Taylor series below theta^2 = 1e-6, so R and its gradient are exact and
+  finite at r = 0 (the identity).
+  """
+  rotvec = jnp.asarray(rotvec)
+  theta2 = jnp.sum(rotvec * rotvec, axis=-1)
+  small = theta2 < 1e-6
+  theta = jnp.sqrt(jnp.where(small, 1.0, theta2))
+  a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
+  b = jnp.where(small, 0.5 - theta2 / 24.0,
+                (1.0 - jnp.cos(theta)) / jnp.where(small, 1.0, theta2))
+  x, y, z = jnp.moveaxis(rotvec, -1, 0)
+  zeros = jnp.zeros_like(x)
+  k = jnp.stack([jnp.stack([zeros, -z, y], -1),
+                 jnp.stack([z, zeros, -x], -1),
+                 jnp.stack([-y, x, zeros], -1)], -2)
+  eye = jnp.eye(3, dtype=rotvec.dtype)
+  return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def posed_camera(base: Camera, rotvec: Array, translation: Array,
+                 log_focal: Array) -> Camera:
+  """Per-frame cameras moved from a shared `base` camera.
+
+  Frame t's world-to-camera map is base's, followed by a rotation R_t about
+  base's optical centre and a shift: x_cam_t = R_t (R0 x + t0) + tau_t, and
+  its focal lengths are base's times exp(log_focal_t) (a zoom about the
+  principal point, which stays at base's). Zero pose = base exactly.
+
+  Args:
+    base: a shared camera (scalar fields).
+    rotvec: [..., 3] axis-angle of R_t, radians (camera axes: x right, y
+      down, z forward; a rotation about z rolls the image about its centre).
+    translation: [..., 3] tau_t, camera-space world units (x, y pan; z moves
+      along the optical axis).
+    log_focal: [...] log focal-length scale.
+
+  Returns:
+    Camera whose data fields carry the leading axes [...] (e.g. [B, T]).
+  """
+  rel = axis_angle_to_rotation(rotvec)
+  dtype = rel.dtype
+  rotation = rel @ jnp.asarray(base.rotation, dtype)
+  trans = jnp.einsum('...ij,j->...i', rel,
+                     jnp.asarray(base.translation, dtype)) + translation
+  scale = jnp.exp(log_focal)
+  shape = jnp.shape(log_focal)
+  return Camera(
+      fx=jnp.asarray(base.fx, dtype) * scale,
+      fy=jnp.asarray(base.fy, dtype) * scale,
+      cx=jnp.broadcast_to(jnp.asarray(base.cx, dtype), shape),
+      cy=jnp.broadcast_to(jnp.asarray(base.cy, dtype), shape),
+      rotation=rotation, translation=trans,
+      height=base.height, width=base.width)
+
+
+def project_frames(points: Array, camera: Camera) -> tuple[Array, Array]:
+  """`project_points` of per-frame points [T, ..., 3]: frame t under
+  frame t's camera (per-frame camera) or all under one (shared camera).
+
+  Returns:
+    uv [T, ..., 2] pixels and depth [T, ...] camera z.
+  """
+  if not is_per_frame(camera):
+    return project_points(points, camera)
+  return jax.vmap(project_points)(points, camera)
+
+
 def world_to_camera(points: Array, camera: Camera) -> Array:
   """Maps world points [..., 3] to camera space [..., 3]."""
   rotation = jnp.asarray(camera.rotation, points.dtype)

@@ -77,7 +77,8 @@ def clip_flow_loss(video: jax.Array, gaussians: dict[str, jax.Array],
       (H, W = the camera's size), T >= 2.
     gaussians: {'means' [T, N, 3], 'scales' [N, 3], 'quats' [N, 4],
       'opacities' [N]} (DESIGN.md layout without the batch axis).
-    camera: the model's camera.
+    camera: the model's camera: shared, or per-frame (fields [T]; frame t's
+      Gaussians are projected and rendered with frame t's camera).
     tile_size: renderer tile edge (performance only).
 
   Returns:
@@ -89,7 +90,7 @@ def clip_flow_loss(video: jax.Array, gaussians: dict[str, jax.Array],
     raise ValueError(f'video: expected [T, H, W, 3] with T = '
                      f'{means.shape[0]} >= 2 frames (the Gaussians), got '
                      f'{video.shape}')
-  uv, _ = render.project_points(means, camera)  # [T, N, 2]
+  uv, _ = render.project_frames(means, camera)  # [T, N, 2]
   d_fwd, d_bwd = zero_shot.displacements(uv)
   geometry = jax.lax.stop_gradient(
       (means, gaussians['scales'], gaussians['quats'], gaussians['opacities']))
@@ -112,8 +113,11 @@ def clip_flow_loss(video: jax.Array, gaussians: dict[str, jax.Array],
 def flow_loss(video: jax.Array, gaussians: dict[str, Any],
               camera: render.Camera, *, tile_size: int = 16) -> jax.Array:
   """Mean `clip_flow_loss` over a batch: video [B, T, H, W, 3], gaussians
-  in the DESIGN.md layout ('means' [B, T, N, 3], 'scales' [B, N, 3], ...)."""
+  in the DESIGN.md layout ('means' [B, T, N, 3], 'scales' [B, N, 3], ...),
+  camera shared or per-frame per clip (fields [B, T])."""
   keys = ('means', 'scales', 'quats', 'opacities')
-  per_clip = jax.vmap(lambda v, g: clip_flow_loss(v, g, camera,
-                                                  tile_size=tile_size))
-  return jnp.mean(per_clip(video, {k: gaussians[k] for k in keys}))
+  cam_axis = 0 if render.is_per_frame(camera) else None
+  per_clip = jax.vmap(
+      lambda v, g, c: clip_flow_loss(v, g, c, tile_size=tile_size),
+      in_axes=(0, 0, cam_axis))
+  return jnp.mean(per_clip(video, {k: gaussians[k] for k in keys}, camera))

@@ -124,6 +124,15 @@ def _squeeze_gaussians(gaussians: Mapping[str, Array],
     raise ValueError(f"predict_gaussians()['means'] must have shape "
                      f"[k={window}, N, 3] (or [1, k, N, 3]), got "
                      f"{tuple(jnp.shape(gaussians['means']))}")
+  if 'camera' in gaussians:  # the window's per-frame cameras
+    camera = gaussians['camera']
+    if jnp.ndim(camera.fx) == 2 and jnp.shape(camera.fx)[0] == 1:
+      camera = jax.tree.map(lambda x: x[0], camera)
+    if jnp.shape(camera.fx) != (window,):
+      raise ValueError(f"predict_gaussians()['camera'] must be per-frame "
+                       f'cameras with fields [k={window}] (or [1, k]), got '
+                       f'fx of shape {jnp.shape(camera.fx)}')
+    out['camera'] = camera
   return out
 
 
@@ -240,7 +249,9 @@ def track_long_video(frames: Any,
       pixels of the H x W frames.
     predict_gaussians: maps a window float32 [k, S_h, S_w, 3] in [0, 1] to
       {'means': [k, N, 3], 'scales': [N, 3], 'quats': [N, 4],
-      'opacities': [N]} (a leading batch axis of 1 is accepted).
+      'opacities': [N]} (a leading batch axis of 1 is accepted), and for a
+      model with a per-frame camera 'camera': the window's cameras (fields
+      [k]), which then replace `camera` for that window.
     camera: the model's camera; its size is (S_h, S_w).
     window: k, the model's number of frames (>= 2).
     top_k, tau_vis, beta, flow_source: see `zero_shot.track_zero_shot`.
@@ -289,7 +300,8 @@ def track_long_video(frames: Any,
     queries = np.stack([local_t.astype(np.float32), xy[:, 1], xy[:, 0]], -1)
     queries = pad_queries(queries, bucket, fill)
     tr, oc = zero_shot.track_zero_shot(
-        g['means'], g['scales'], g['quats'], g['opacities'], camera,
+        g['means'], g['scales'], g['quats'], g['opacities'],
+        g.get('camera', camera),
         queries, top_k=top_k, tau_vis=tau_vis, beta=beta,
         flow_source=flow_source)
     return np.asarray(tr)[:num_queries], np.asarray(oc)[:num_queries]

@@ -4,7 +4,8 @@ Implements section 4 of the paper ("Zero-shot Point Tracking"). Given the
 integrated per-frame means of one window of Gaussians, and the camera the
 model renders with:
 
-1. Project the means: x_i^t = Pi(K [R|t], mu_i^t), pixels.
+1. Project the means: x_i^t = Pi(K [R|t], mu_i^t), pixels (with per-frame
+   cameras, frame t's K [R|t]: `models/camera_motion.py`).
 2. Per-Gaussian one-step displacement d_i^t = x_i^{t+1} - x_i^t.
 3. Render d^t as a 2-channel colour with frame t's Gaussians over a BLACK
    background: F^t(u) = sum_i w_i^t(u) d_i^t, where w_i = alpha_i T_i are the
@@ -123,7 +124,7 @@ def flow_fields(means: Array, scales: Array, quats: Array, opacities: Array,
     t + 1, zero at t = T - 1), channels 2-3 are F_bwd^t (to frame t - 1, zero
     at t = 0), each rendered with frame t's Gaussians over black, in pixels.
   """
-  uv, _ = render.project_points(means, camera)
+  uv, _ = render.project_frames(means, camera)
   d_fwd, d_bwd = displacements(uv)
   return render_displacements(means, scales, quats, opacities, d_fwd, d_bwd,
                               camera)
@@ -146,6 +147,14 @@ def render_displacements(means: Array, scales: Array, quats: Array,
   """
   features = jnp.concatenate([d_fwd, d_bwd], axis=-1)  # [T, N, 4]
   background = jnp.zeros((4,), means.dtype)
+
+  if render.is_per_frame(camera):  # frame t rendered by frame t's camera
+    def render_posed(args):
+      means_t, features_t, camera_t = args
+      return render.render(means_t, scales, quats, opacities, features_t,
+                           camera_t, background, tile_size=tile_size)['image']
+
+    return jax.lax.map(render_posed, (means, features, camera))
 
   def render_frame(args):
     means_t, features_t = args
@@ -230,7 +239,7 @@ def _track_zero_shot(means, scales, quats, opacities, camera, query_points,
   """Jitted core of `track_zero_shot` (inputs already validated)."""
   num_frames = means.shape[0]
   height, width = camera.height, camera.width
-  uv, depth = render.project_points(means, camera)  # [T, N, 2], [T, N]
+  uv, depth = render.project_frames(means, camera)  # [T, N, 2], [T, N]
   d_fwd, d_bwd = displacements(uv)
   valid = depth >= render.camera.NEAR_PLANE
   next_valid_fwd = jnp.concatenate([valid[1:], valid[-1:]], axis=0)
@@ -240,7 +249,7 @@ def _track_zero_shot(means, scales, quats, opacities, camera, query_points,
 
   def weights_fn(t, pos):
     return render.contribution_weights(means[t], scales, quats, opacities,
-                                       camera, pos)
+                                       render.frame_camera(camera, t), pos)
 
   if flow_source == 'render':
     flows = flow_fields(means, scales, quats, opacities, camera)
@@ -291,8 +300,11 @@ def track_zero_shot(means: Array,
     scales: [N, 3] float, frame-0 scales (world units; they stay fixed).
     quats: [N, 4] float, frame-0 rotations (w, x, y, z).
     opacities: [N] float in [0, 1].
-    camera: the camera the model renders with (`models.vgmae.make_camera`);
-      its height and width define the image the tracks live in.
+    camera: the camera the model renders with (`models.vgmae.make_camera`),
+      or per-frame cameras (fields with a leading axis of T; a Gaussian's
+      image motion is then its projection under frame t + 1's camera minus
+      its projection under frame t's); its height and width define the
+      image the tracks live in.
     query_points: [Q, 3] float (t, y, x); t is a frame index in [0, T)
       (rounded half to even, as TAP-Vid does), (x, y) raster pixels of the
       camera image.
@@ -330,6 +342,10 @@ def track_zero_shot(means: Array,
   _check_shape('query_points', query_points, (None, 3), '[Q, 3] (t, y, x)')
   if not isinstance(camera, render.Camera):
     raise ValueError(f'camera must be a render.Camera, got {type(camera)}')
+  if render.is_per_frame(camera) and np.shape(camera.fx) != (num_frames,):
+    raise ValueError(f'camera: a per-frame camera needs fields with a leading '
+                     f'axis of T = {num_frames} (means), got fx of shape '
+                     f'{np.shape(camera.fx)}')
   if not 1 <= int(top_k) <= num_gaussians:
     raise ValueError(f'top_k must be in [1, N] = [1, {num_gaussians}], got '
                      f'{top_k}')

@@ -84,14 +84,18 @@ def pyramid_mse(render: jax.Array, video: jax.Array, levels: int) -> jax.Array:
 def vgmae_loss(out: dict[str, jax.Array], aux: dict[str, Any],
                batch: dict[str, Any], *,
                pyramid_levels: int = 1, flow_weight: float = 0.,
-               camera: Any = None,
+               camera: Any = None, motion_weight: float = 0.,
                tile_size: int = 16) -> tuple[jax.Array, Metrics]:
   """MSE(render, video) over all pixels and frames; see module docstring.
 
   With pyramid_levels > 1 the loss is `pyramid_mse` (the 'loss_rgb' metric
   stays the full-resolution MSE). With flow_weight > 0 (and the model's
   `camera`), `flow_weight * flow_loss.flow_loss(video, aux['gaussians'])`
-  is added (metric 'loss_flow'; not in the paper, see `tracking/flow_loss.py`).
+  is added (metric 'loss_flow'; not in the paper, see `tracking/flow_loss.py`);
+  a model with per-frame cameras (aux['camera']) uses those. With
+  motion_weight > 0, `motion_weight * mean |delta-mean|` (world units per
+  frame, Charbonnier) is added (metric 'loss_motion'): a prior that lets the
+  per-frame camera, not every Gaussian, take the global motion.
   """
   render = out['render']
   video = jnp.asarray(batch['video'], render.dtype)
@@ -105,10 +109,14 @@ def vgmae_loss(out: dict[str, jax.Array], aux: dict[str, Any],
   metrics = {'loss_rgb': mse,
              'psnr': jnp.mean(psnr_per_clip(render, video))}
   if flow_weight:
-    flow = flow_loss.flow_loss(video, aux['gaussians'], camera,
-                               tile_size=tile_size)
+    flow = flow_loss.flow_loss(video, aux['gaussians'],
+                               aux.get('camera', camera), tile_size=tile_size)
     loss = loss + flow_weight * flow
     metrics['loss_flow'] = flow
+  if motion_weight:
+    motion = jnp.mean(flow_loss.charbonnier(aux['delta_means']))
+    loss = loss + motion_weight * motion
+    metrics['loss_motion'] = motion
   return loss, metrics
 
 
@@ -150,7 +158,12 @@ def make_loss_fn(model_name: str, model_config: Any) -> Callable:
                        'model.num_frames >= 2, got '
                        f'{model_config.num_frames}')
     camera = vgmae.make_camera(model_config) if weight else None
+    motion_weight = float(model_config.gaussian_motion_weight)
+    if not motion_weight >= 0.:
+      raise ValueError('config.model.gaussian_motion_weight: expected >= 0, '
+                       f'got {motion_weight}')
     return functools.partial(
         vgmae_loss, pyramid_levels=levels, flow_weight=weight, camera=camera,
+        motion_weight=motion_weight,
         tile_size=int(model_config.get('render_tile_size', 16)))
   return LOSSES[model_name]

@@ -14,6 +14,7 @@
 import functools
 from typing import Any, Callable
 
+from absl import logging
 import flax
 import jax
 import jax.numpy as jnp
@@ -196,14 +197,34 @@ def step_rngs(rng: jax.Array, step: jax.Array) -> dict[str, jax.Array]:
   return dict(zip(RNG_STREAMS, keys))
 
 
-def _check_same_structure(shapes: Any, abstract: Any, source: str) -> None:
-  """ValueError naming config.init_from unless the nested dict `shapes`
-  (shape tuples) has the names and shapes of the params `abstract`."""
+# Params of options a checkpoint can be grown with (`config.init_from` of a
+# model without them): they keep their fresh initialisation (the per-frame
+# camera's tokens and zero-initialised head: the grown model starts with the
+# static camera, i.e. exactly the checkpoint's renders' camera).
+GROWABLE_PARAMS = ('camera_embed', 'camera_head')
+
+
+def growable_missing(shapes: Any, abstract: Any) -> list[str]:
+  """Param names in `abstract` but not in `shapes` that `GROWABLE_PARAMS`
+  allows to start fresh ('/'-joined paths, sorted)."""
   flat_loaded = flax.traverse_util.flatten_dict(flax.core.unfreeze(shapes),
                                                 sep='/')
   flat_abstract = flax.traverse_util.flatten_dict(
       flax.core.unfreeze(abstract), sep='/')
-  missing = sorted(set(flat_abstract) - set(flat_loaded))
+  return sorted(k for k in set(flat_abstract) - set(flat_loaded)
+                if k.split('/')[0] in GROWABLE_PARAMS)
+
+
+def _check_same_structure(shapes: Any, abstract: Any, source: str,
+                          allow_missing: Any = ()) -> None:
+  """ValueError naming config.init_from unless the nested dict `shapes`
+  (shape tuples) has the names and shapes of the params `abstract` (but
+  the '/'-joined names in `allow_missing`)."""
+  flat_loaded = flax.traverse_util.flatten_dict(flax.core.unfreeze(shapes),
+                                                sep='/')
+  flat_abstract = flax.traverse_util.flatten_dict(
+      flax.core.unfreeze(abstract), sep='/')
+  missing = sorted(set(flat_abstract) - set(flat_loaded) - set(allow_missing))
   unexpected = sorted(set(flat_loaded) - set(flat_abstract))
   wrong = sorted(k for k in set(flat_abstract) & set(flat_loaded)
                  if tuple(flat_loaded[k]) != tuple(flat_abstract[k].shape))
@@ -216,7 +237,8 @@ def _check_same_structure(shapes: Any, abstract: Any, source: str) -> None:
         f'model) {shapes}')
 
 
-def load_init_params(path: str, abstract_state: Any) -> Any:
+def load_init_params(path: str, abstract_state: Any, *,
+                     fresh: Any = None) -> Any:
   """Params for `config.init_from`, placed like `abstract_state.params`.
 
   Args:
@@ -225,32 +247,52 @@ def load_init_params(path: str, abstract_state: Any) -> Any:
       its params are read, so the run that wrote it may have had another
       optimiser, e.g. `config.delta_lr_mult`).
     abstract_state: TrainState of ShapeDtypeStructs with shardings.
+    fresh: the freshly initialised params; with it, params of
+      `GROWABLE_PARAMS` the checkpoint lacks keep these values.
 
   Returns:
-    The params pytree (jax.Arrays in the abstract shardings).
+    The params pytree (jax.Arrays in the abstract shardings); the names
+    kept fresh are logged in one line.
   """
   target = abstract_state.params
   if path.endswith('.npz'):
     loaded = checkpointing.load_npz(path)
-    _check_same_structure(jax.tree.map(np.shape, loaded), target, path)
+    shapes = jax.tree.map(np.shape, loaded)
+  else:
+    with checkpointing.Checkpointer(checkpointing.checkpoint_directory(path),
+                                    read_only=True) as ckpt:
+      step = ckpt.latest_step()
+      if step is None:
+        raise ValueError(f'config.init_from={path!r}: no checkpoint in it')
+      shapes = ckpt.saved_params_shapes(step)
+  grown = growable_missing(shapes, target) if fresh is not None else []
+  # Checked first: a restore would fit another model's arrays into these
+  # shapes without a word.
+  _check_same_structure(shapes, target, path, allow_missing=grown)
+  flat_target = flax.traverse_util.flatten_dict(flax.core.unfreeze(target),
+                                                sep='/')
+  if path.endswith('.npz'):
     flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
                                            sep='/')
-    flat_target = flax.traverse_util.flatten_dict(
-        flax.core.unfreeze(target), sep='/')
     def place(value, target):  # every process has the whole file
       value = np.asarray(value, target.dtype)
       return jax.make_array_from_callback(value.shape, target.sharding,
                                           lambda index: value[index])
-    arrays = [place(flat[k], flat_target[k]) for k in flat_target]
-    return flax.traverse_util.unflatten_dict(dict(zip(flat_target, arrays)),
-                                             sep='/')
-  with checkpointing.Checkpointer(checkpointing.checkpoint_directory(path),
-                                  read_only=True) as ckpt:
-    step = ckpt.latest_step()
-    if step is None:
-      raise ValueError(f'config.init_from={path!r}: no checkpoint in it')
-    # Params only (the run that wrote them may have had another optimiser),
-    # checked first: the restore would fit another model's arrays into
-    # these shapes without a word.
-    _check_same_structure(ckpt.saved_params_shapes(step), target, path)
-    return ckpt.restore_params(target, step)
+    restored = {k: place(flat[k], flat_target[k]) for k in flat_target
+                if k not in grown}
+  else:
+    # Params only (the run that wrote them may have had another optimiser).
+    partial_target = flax.traverse_util.unflatten_dict(
+        {k: v for k, v in flat_target.items() if k not in grown}, sep='/')
+    with checkpointing.Checkpointer(checkpointing.checkpoint_directory(path),
+                                    read_only=True) as ckpt:
+      restored = flax.traverse_util.flatten_dict(
+          flax.core.unfreeze(ckpt.restore_params(partial_target, step)),
+          sep='/')
+  if grown:
+    flat_fresh = flax.traverse_util.flatten_dict(flax.core.unfreeze(fresh),
+                                                 sep='/')
+    restored.update({k: flat_fresh[k] for k in grown})
+    logging.info('config.init_from=%s has no %s: freshly initialised', path,
+                 ', '.join(grown))
+  return flax.traverse_util.unflatten_dict(restored, sep='/')

@@ -204,7 +204,8 @@ def _restore_or_initialize(config, mesh, model, tx, ckpt):
   state = train_state.create_train_state(
       config, jax.random.PRNGKey(config.seed), mesh, model=model, tx=tx)
   if config.init_from:
-    params = train_state.load_init_params(config.init_from, abstract)
+    params = train_state.load_init_params(config.init_from, abstract,
+                                          fresh=state.params)
     params = delta_head.scale_delta_head(params, float(config.get('init_delta_scale',
                                                        1.0)))
     return (state.replace(params=params), 0,
