@@ -62,9 +62,14 @@ def parse_arg(arg, lazy=False, **spec):
 def add_photo_fields(data, *, split_sizes=True, **overrides):
   """Adds the real-photo video fields (`vgmae_jax.data.photo_sets`) to `data`.
 
-  One definition for every config that can read dataset 'photos'; the
-  motion and photometric ranges are `photo_scenes.generate_video`'s defaults
-  (brightness, blur and noise off). Pass overrides as `resolution=128`.
+  One definition for every config that can read dataset 'photos'. The
+  videos are those of family `photo_family` (`photo_sets.FAMILIES`:
+  'rigid' (default: the original generator, unchanged), 'fast',
+  'occluders', 'lighting', 'nonrigid', 'blur_noise', 'hard' = fast +
+  occluders + lighting + nonrigid; docs/real_imagery.md); every generator
+  field below defaults to None, the family's value (for 'rigid' the
+  generator's default, given in brackets), and a value replaces it. Pass
+  overrides as `resolution=128`.
 
   Args:
     data: the config section to extend (a ConfigDict, unlocked).
@@ -80,13 +85,27 @@ def add_photo_fields(data, *, split_sizes=True, **overrides):
       num_frames=24,          # frames per video
       num_points=256,         # tracks per video
       **(sizes if split_sizes else {}),
-      max_pan=0.03,           # camera speed, view widths / frame
-      max_zoom=0.01,          # |d log zoom / d frame|
-      max_rotation=0.01,      # camera rad / frame (sprites 3x)
-      max_sprite_speed=0.04,  # width units / frame (10 px at 256^2)
-      brightness=0.0,         # smooth global log-gain amplitude
-      blur=0.0,               # Gaussian blur sigma, width units
-      noise=0.0)              # pixel noise std
+      family='rigid')         # photo_sets.FAMILIES key
+  unset = ml_collections.config_dict.placeholder
+  generator = dict(
+      max_pan=unset(float),      # camera, view widths / frame (0.03)
+      min_pan=unset(float),      # its minimum (0)
+      max_zoom=unset(float),     # |d log zoom / d frame| (0.01)
+      max_rotation=unset(float),  # camera rad / frame, sprites 3x (0.01)
+      max_sprite_speed=unset(float),  # width units / frame (0.04)
+      min_sprite_speed=unset(float),  # its minimum (0)
+      num_sprites=unset(tuple),  # (min, max) sprites ((1, 3))
+      enter_leave=unset(float),  # P(a sprite crosses a frame edge) (0)
+      lighting=unset(float),     # log gain amplitude over time (0)
+      local_light=unset(float),  # moving light / shadow amplitude (0)
+      nonrigid=unset(float),     # sprite deformation, sprite radii (0)
+      brightness=unset(float),   # smooth global log-gain amplitude (0)
+      blur=unset(float),         # Gaussian blur sigma, width units (0)
+      noise=unset(float),        # pixel noise std (0)
+      pool=unset(str),           # photos 'original' | 'all' ('original')
+      min_view=unset(float),     # view / photo size, uniform: the photo's
+      max_view=unset(float))     # per-video scale ((0.3, 0.6))
+  fields.update(generator)
   unknown = set(overrides) - set(fields)
   if unknown:
     raise ValueError(f'add_photo_fields: unknown fields {sorted(unknown)}; '

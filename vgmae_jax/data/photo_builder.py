@@ -11,9 +11,11 @@ num_test; photo pools and seeds of the splits are disjoint. One example:
   {'video': uint8 [T, R, R, 3], 'points': float32 [N, T, 2] (x, y) in [0, 1],
    'occluded': bool [N, T], 'seed': int64}
 
-Each variant (sizes and generator ranges) is its own BuilderConfig, named
-e.g. 'r64_f24_n256_v16_t16_p256' plus a short hash of any non-default motion
-or photometric range, so several coexist in one data_dir. The class is not
+Each variant (sizes and generator arguments) is its own BuilderConfig, named
+e.g. 'r64_f24_n256_v16_t16_p256' plus a short hash of the generator
+arguments given (`make_config`: every argument that changes the videos, the
+family's included, as `photo_sets.generator_kwargs` resolves them), so
+several coexist in one data_dir. The class is not
 added to the global tfds registry. Multi-host: `tfds_builds.prepare`
 (process 0 builds, the others wait).
 """
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import inspect
 import json
 from typing import Any
 
@@ -30,7 +33,29 @@ import tensorflow_datasets as tfds
 from vgmae_jax.data import photo_scenes
 from vgmae_jax.data import tfds_builds
 
-_SIZE_FIELDS = ('resolution', 'num_frames', 'num_points')
+
+
+def _ranges_json(ranges: dict[str, Any]) -> str:
+  """The key of the generator arguments (floats, int lists, strings).
+
+  The first ranges (`photo_scenes.FIRST_RANGE_FIELDS`) are in it whenever
+  given; the arguments added later only when they differ from the
+  generator's default, so a build of the original videos keeps its name.
+  """
+  defaults = inspect.signature(photo_scenes.generate_video).parameters
+  out = {}
+  for name, value in sorted(ranges.items()):
+    default = defaults[name].default
+    if isinstance(default, tuple):
+      value = [int(v) for v in value]
+      default = list(default)
+    elif isinstance(default, str):
+      value = str(value)
+    else:
+      value = float(value)
+    if name in photo_scenes.FIRST_RANGE_FIELDS or value != default:
+      out[name] = value
+  return json.dumps(out)
 
 
 @dataclasses.dataclass(eq=False)
@@ -42,7 +67,7 @@ class PhotoVideosConfig(tfds.core.BuilderConfig):
   num_train: int = 256
   num_validation: int = 16
   num_test: int = 16
-  ranges_json: str = '{}'  # motion / photometric generator kwargs
+  ranges_json: str = '{}'  # generator kwargs (`_ranges_json`)
 
 
 def make_config(*, resolution: int = 64, num_frames: int = 24,
@@ -54,7 +79,8 @@ def make_config(*, resolution: int = 64, num_frames: int = 24,
   Args:
     resolution, num_frames, num_points: video sizes.
     num_train, num_validation, num_test: videos per split (>= 1, >= 0, >= 0).
-    **ranges: other `generate_video` kwargs (max_pan, ..., noise).
+    **ranges: the other `generate_video` kwargs of
+      `photo_scenes.GENERATOR_FIELDS` (max_pan, ..., max_view).
 
   Raises:
     ValueError: on non-positive sizes or unknown range names.
@@ -66,14 +92,16 @@ def make_config(*, resolution: int = 64, num_frames: int = 24,
   if int(num_validation) < 0 or int(num_test) < 0:
     raise ValueError(f'num_validation and num_test: expected >= 0, got '
                      f'{num_validation} and {num_test}')
-  unknown = set(ranges) - set(photo_scenes.GENERATOR_FIELDS)
+  names = [n for n in photo_scenes.GENERATOR_FIELDS
+           if n not in photo_scenes.SIZE_FIELDS]
+  unknown = set(ranges) - set(names)
   if unknown:
-    raise ValueError(f'ranges: expected names in {photo_scenes.GENERATOR_FIELDS}'
-                     f', got {sorted(unknown)}')
-  ranges_json = json.dumps({k: float(v) for k, v in sorted(ranges.items())})
+    raise ValueError(f'ranges: expected names in {names}, got '
+                     f'{sorted(unknown)}')
+  ranges_json = _ranges_json(ranges)
   name = (f'r{resolution}_f{num_frames}_n{num_train}_v{num_validation}'
           f'_t{num_test}_p{num_points}')
-  if ranges:
+  if ranges_json != '{}':
     name += '_' + hashlib.sha1(ranges_json.encode()).hexdigest()[:8]
   return PhotoVideosConfig(
       name=name, resolution=int(resolution), num_frames=int(num_frames),
@@ -144,7 +172,7 @@ def read_split(data_dir: str, split: str, num_videos: int, *,
     A list of {'video', 'points', 'occluded'} numpy dicts.
   """
   split = photo_scenes.canonical_split(split)
-  sizes = {k: kwargs.pop(k) for k in _SIZE_FIELDS if k in kwargs}
+  sizes = {k: kwargs.pop(k) for k in photo_scenes.SIZE_FIELDS if k in kwargs}
   builder = prepare_photos(
       data_dir, process_index=process_index, num_train=int(counts[0]),
       num_validation=int(counts[1]), num_test=int(counts[2]), **sizes,

@@ -38,13 +38,17 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from vgmae_jax.data import photo_lighting
+from vgmae_jax.data import photo_motion
+from vgmae_jax.data import photo_sampling
 from vgmae_jax.data import photo_warps
 from vgmae_jax.data import synthetic
 
-# Disjoint photo splits. Names are `skimage.data` functions, except
-# 'motorcycle' (the left image of skimage.data.stereo_motorcycle) and
-# 'china' / 'flower' (scikit-learn's sample images). skimage's 'cat' is the
-# same photo as 'chelsea' and is not used.
+# Disjoint photo splits: the photo pool 'original'. Names are
+# `skimage.data` functions, except 'motorcycle' (the left image of
+# skimage.data.stereo_motorcycle) and 'china' / 'flower' (scikit-learn's
+# sample images). skimage's 'cat' is the same photo as 'chelsea' and is not
+# used; its 'clock' is the file clock_motion.png (a motion-blurred clock).
 PHOTO_SPLITS: dict[str, tuple[str, ...]] = {
     'train': ('astronaut', 'coffee', 'hubble_deep_field',
               'immunohistochemistry', 'rocket', 'motorcycle', 'camera',
@@ -52,17 +56,43 @@ PHOTO_SPLITS: dict[str, tuple[str, ...]] = {
     'validation': ('chelsea', 'china', 'text'),
     'test': ('flower', 'retina', 'gravel'),
 }
+# The 100 faces of skimage.data.lfw_subset (25 x 25 grey; its other 100
+# images are flat background patches and are not used): sprite textures only.
+LFW_FACES = tuple(f'lfw_face/{i}' for i in range(100))
+# The pool 'all' adds every other photograph the installed packages ship,
+# all to the train split, so the validation and test videos are the same in
+# both pools: 'motorcycle_right' (the right image of the stereo pair, with
+# its left one), 'cell' (skimage, phase-contrast microscopy), 'grace_hopper'
+# (matplotlib's sample portrait); and, as sprite textures only (too small
+# for a background), 'microaneurysms' (skimage, 102 x 102 retina detail)
+# and the faces. Left out as not photographs: skimage's logo, horse
+# (silhouette), phantom, color (colour wheel), chessboards, the 25 x 14
+# px GIF; matplotlib's logo2, Minduka (clip art), the MRI slice s1045 and
+# the elevation maps.
+EXTRA_PHOTOS: dict[str, tuple[str, ...]] = {
+    'train': ('motorcycle_right', 'cell', 'grace_hopper'),
+    'validation': (), 'test': ()}
+# Sprite-only sources per split; a tuple is one source (one name drawn).
+SPRITE_ONLY: dict[str, tuple[Any, ...]] = {
+    'train': ('microaneurysms', LFW_FACES), 'validation': (), 'test': ()}
+POOLS = ('original', 'all')
 SPLITS = ('train', 'validation', 'test')
 _SPLIT_ALIASES = {'eval': 'validation'}
 # Seeds of the splits are disjoint (as data.synthetic's): video i of a split
 # has seed SPLIT_SEED_OFFSET[split] + i.
 SPLIT_SEED_OFFSET = {'train': 0, 'validation': 1_000_000_000,
                      'test': 2_000_000_000}
-_PYRAMID_LEVELS = 7
-# Generator arguments that configs set as `photo_<name>` fields (data.photo_sets).
-GENERATOR_FIELDS = ('resolution', 'num_frames', 'num_points', 'max_pan',
-                    'max_zoom', 'max_rotation', 'max_sprite_speed',
-                    'brightness', 'blur', 'noise')
+# Generator arguments that configs set as `photo_<name>` fields
+# (data.photo_sets): the sizes, the first ranges, and those added with the
+# families (configs saved before them lack these).
+SIZE_FIELDS = ('resolution', 'num_frames', 'num_points')
+FIRST_RANGE_FIELDS = ('max_pan', 'max_zoom', 'max_rotation',
+                      'max_sprite_speed', 'brightness', 'blur', 'noise')
+ADDED_FIELDS = ('min_pan', 'min_sprite_speed', 'num_sprites', 'enter_leave',
+                'lighting', 'local_light', 'nonrigid', 'pool', 'min_view',
+                'max_view')
+GENERATOR_FIELDS = SIZE_FIELDS + FIRST_RANGE_FIELDS + ADDED_FIELDS
+
 _MISSING = ("the real-photo videos need scikit-image and scikit-learn: "
             "pip install 'vgmae_jax[photos]'")
 
@@ -83,31 +113,78 @@ def split_seed(split: str, index: int) -> int:
   return SPLIT_SEED_OFFSET[canonical_split(split)] + int(index)
 
 
-@functools.lru_cache(maxsize=32)
+def pool_photos(split: str, pool: str = 'original'
+                ) -> dict[str, tuple[str, ...]]:
+  """The photos of `split` in `pool`: {'backgrounds', 'sprites'} names.
+
+  Sprites are cut from the backgrounds (never the video's own background
+  when there is another) and from the sprite-only sources.
+  """
+  split = canonical_split(split)
+  if pool not in POOLS:
+    raise ValueError(f'pool: expected one of {POOLS}, got {pool!r}')
+  backgrounds = PHOTO_SPLITS[split]
+  extra = ()
+  if pool == 'all':
+    backgrounds = backgrounds + EXTRA_PHOTOS[split]
+    extra = tuple(n for source in SPRITE_ONLY[split] for n in (
+        source if isinstance(source, tuple) else (source,)))
+  return {'backgrounds': backgrounds, 'sprites': backgrounds + extra}
+
+
+def _known_photos() -> list[str]:
+  return sorted({n for split in SPLITS for pool in POOLS
+                 for n in pool_photos(split, pool)['sprites']})
+
+
+@functools.lru_cache(maxsize=None)
+def _lfw_subset() -> np.ndarray:
+  from skimage import data  # pylint: disable=g-import-not-at-top
+  return np.asarray(data.lfw_subset())
+
+
+def _read_photo(name: str) -> np.ndarray:
+  """The photo's array as shipped (uint8, or float in [0, 1] for faces)."""
+  if name in ('china', 'flower'):
+    from sklearn import datasets  # pylint: disable=g-import-not-at-top
+    bunch = datasets.load_sample_images()
+    index = [f.endswith(f'{name}.jpg') for f in bunch.filenames].index(True)
+    return bunch.images[index]
+  if name == 'grace_hopper':
+    from matplotlib import cbook  # pylint: disable=g-import-not-at-top
+    from matplotlib import image  # pylint: disable=g-import-not-at-top
+    with cbook.get_sample_data('grace_hopper.jpg') as f:
+      return image.imread(f, format='jpg')
+  if name.startswith('lfw_face/'):
+    return _lfw_subset()[int(name.split('/')[1])]
+  from skimage import data  # pylint: disable=g-import-not-at-top
+  if name in ('motorcycle', 'motorcycle_right'):
+    return data.stereo_motorcycle()[0 if name == 'motorcycle' else 1]
+  return getattr(data, name)()
+
+
+@functools.lru_cache(maxsize=None)
 def load_photo(name: str) -> np.ndarray:
   """Photo `name` as float32 [H, W, 3] in [0, 1] (grey replicated to RGB).
+
+  Read once from the installed packages (no download) and cached.
 
   Raises:
     ImportError: scikit-image / scikit-learn missing (one line naming the
       extra to install).
     ValueError: unknown name.
   """
-  known = sorted(n for names in PHOTO_SPLITS.values() for n in names)
+  known = _known_photos()
   if name not in known:
     raise ValueError(f'photo name: expected one of {known}, got {name!r}')
   try:
-    if name in ('china', 'flower'):
-      from sklearn import datasets  # pylint: disable=g-import-not-at-top
-      bunch = datasets.load_sample_images()
-      index = [f.endswith(f'{name}.jpg') for f in bunch.filenames].index(True)
-      image = bunch.images[index]
-    else:
-      from skimage import data  # pylint: disable=g-import-not-at-top
-      image = (data.stereo_motorcycle()[0] if name == 'motorcycle'
-               else getattr(data, name)())
+    image = _read_photo(name)
   except ImportError as e:
     raise ImportError(_MISSING) from e
-  image = np.asarray(image, np.float32) / 255.
+  if np.issubdtype(np.asarray(image).dtype, np.floating):
+    image = np.asarray(image, np.float32)
+  else:
+    image = np.asarray(image, np.float32) / 255.
   if image.ndim == 2:
     image = np.repeat(image[..., None], 3, -1)
   image = image[..., :3]
@@ -123,122 +200,14 @@ def is_grey(photo: np.ndarray) -> bool:
 @functools.lru_cache(maxsize=64)
 def _pyramid(name: str, tint: tuple[float, float, float] | None
              ) -> tuple[np.ndarray, ...]:
-  """Mip pyramid of a (tinted) photo: level k is 2^k x coarser (box filter)."""
+  """Mip pyramid of a (tinted) photo (`photo_sampling.build_pyramid`)."""
   level = load_photo(name)
   if tint is not None:
     level = level * np.asarray(tint, np.float32)
-  levels = [level]
-  for _ in range(_PYRAMID_LEVELS - 1):
-    h, w = level.shape[0] // 2 * 2, level.shape[1] // 2 * 2
-    if h < 2 or w < 2:
-      break
-    level = level[:h, :w].reshape(h // 2, 2, w // 2, 2, 3).mean((1, 3))
-    levels.append(level)
-  return tuple(levels)
-
-
-def _bilinear(image: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-  """Samples image [h, w, 3] at raster coords (px, py) (clamped to edges)."""
-  h, w = image.shape[:2]
-  x = np.clip(np.asarray(px, np.float32) - 0.5, 0., w - 1.)
-  y = np.clip(np.asarray(py, np.float32) - 0.5, 0., h - 1.)
-  x0 = np.minimum(np.floor(x).astype(np.int32), w - 2 if w > 1 else 0)
-  y0 = np.minimum(np.floor(y).astype(np.int32), h - 2 if h > 1 else 0)
-  fx = (x - x0)[..., None]
-  fy = (y - y0)[..., None]
-  x1 = np.minimum(x0 + 1, w - 1)
-  y1 = np.minimum(y0 + 1, h - 1)
-  top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
-  bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
-  return top * (1 - fy) + bottom * fy
-
-
-def _sample_photo(pyramid: Sequence[np.ndarray], px: np.ndarray,
-                  py: np.ndarray, footprint: float) -> np.ndarray:
-  """Trilinear mip sample at level-0 raster coords; footprint = photo pixels
-  per output pixel (one scalar for the whole warp)."""
-  lod = float(np.clip(np.log2(max(footprint, 1e-6)), 0.,
-                      len(pyramid) - 1.))
-  lo = int(np.floor(lod))
-  hi = min(lo + 1, len(pyramid) - 1)
-  frac = lod - lo
-
-  def at(k):
-    return _bilinear(pyramid[k], px / 2.**k, py / 2.**k)
-
-  out = at(lo)
-  if frac > 1e-6 and hi != lo:
-    out = out * (1. - frac) + at(hi) * frac
-  return out
+  return photo_sampling.build_pyramid(level)
 
 
 # ------------------------------------------------------------------ scene
-def _sample_camera(rng, num_frames, aspect, photo_shape, max_pan, max_zoom,
-                   max_rotation):
-  """Camera path keeping the whole view inside the photo in every frame."""
-  hp, wp = photo_shape
-  t = np.arange(num_frames, dtype=np.float64)
-  corners = np.array([[-0.5, -0.5 * aspect], [0.5, -0.5 * aspect],
-                      [-0.5, 0.5 * aspect], [0.5, 0.5 * aspect]])
-  for attempt in range(64):
-    damp = 0.9**attempt
-    view = rng.uniform(0.3, 0.6) * min(wp, hp / aspect)
-    speed = rng.uniform(0., max_pan) * damp
-    direction = rng.uniform(0., 2 * np.pi)
-    vel = speed * view * np.array([np.cos(direction), np.sin(direction)])
-    acc = rng.normal(0., 0.15 * max_pan * damp / max(num_frames, 1),
-                     2) * view
-    omega = rng.uniform(-max_rotation, max_rotation) * damp
-    theta0 = rng.uniform(-0.3, 0.3)
-    zoom_rate = rng.uniform(-max_zoom, max_zoom) * damp
-    zoom = np.exp(zoom_rate * (t - (num_frames - 1) / 2.))
-    offset = vel[None] * t[:, None] + 0.5 * acc[None] * t[:, None]**2
-    offset -= offset.mean(0, keepdims=True)
-    theta = theta0 + omega * (t - (num_frames - 1) / 2.)
-    # Extent of the view (in photo px) relative to its centre, every frame.
-    rel = np.einsum('tij,cj->tci', photo_warps.rot(theta), corners) * (
-        zoom * view)[:, None, None]
-    lo = -(rel.min(1) + offset).min(0)       # centre must be >= lo
-    hi = np.array([wp, hp]) - (rel.max(1) + offset).max(0)
-    if np.all(hi > lo):
-      centre0 = rng.uniform(lo, hi)
-      return {'centre': centre0[None] + offset, 'theta': theta,
-              'zoom': zoom, 'view': view}
-  raise RuntimeError('no camera path fits the photo')  # pragma: no cover
-
-
-def _sample_sprite(rng, num_frames, aspect, photo_shape, max_speed,
-                   max_rotation, max_zoom, edge):
-  hp, wp = photo_shape
-  t = np.arange(num_frames, dtype=np.float64)
-  radius = rng.uniform(0.08, 0.22)
-  mid = np.array([rng.uniform(0.15, 0.85), rng.uniform(0.15, 0.85) * aspect])
-  speed = rng.uniform(0., max_speed)
-  direction = rng.uniform(0., 2 * np.pi)
-  vel = speed * np.array([np.cos(direction), np.sin(direction)])
-  acc = rng.normal(0., 0.1 * max_speed / max(num_frames, 1), 2)
-  tc = t - (num_frames - 1) / 2.
-  pos = mid[None] + vel[None] * tc[:, None] + 0.5 * acc[None] * tc[:, None]**2
-  crop_r = rng.uniform(0.12, 0.3) * min(hp, wp)
-  margin = 1.6 * crop_r
-  crop_c = np.array([rng.uniform(min(margin, wp / 2), max(wp - margin, wp / 2)),
-                     rng.uniform(min(margin, hp / 2), max(hp - margin, hp / 2))])
-  if edge == 'mixed':
-    edge = 'soft' if rng.random() < 0.5 else 'hard'
-  return {
-      'pos': pos,                                                  # [T, 2]
-      'angle': rng.uniform(-np.pi, np.pi) + rng.uniform(
-          -max_rotation, max_rotation) * tc,                       # [T]
-      'scale': radius * np.exp(rng.uniform(-max_zoom, max_zoom) * tc),
-      'stretch': float(np.exp(rng.uniform(-0.3, 0.3))),
-      'harmonics': rng.uniform(-0.12, 0.12, 3),
-      'phases': rng.uniform(0., 2 * np.pi, 3),
-      'softness': float(rng.uniform(0.08, 0.3)) if edge == 'soft' else 0.,
-      'crop_centre': crop_c, 'crop_radius': crop_r,
-      'crop_angle': rng.uniform(-np.pi, np.pi),
-  }
-
-
 def _sample_tint(rng, name):
   if not is_grey(load_photo(name)):
     return None
@@ -248,24 +217,36 @@ def _sample_tint(rng, name):
   return tuple(float(c) for c in tint)
 
 
-def _sample_scene(rng, split, num_frames, aspect, *, num_sprites, max_pan,
-                  max_zoom, max_rotation, max_sprite_speed, edge):
-  photos = PHOTO_SPLITS[split]
+def _sample_scene(rng, deform_rng, split, num_frames, aspect, *, pool,
+                  num_sprites, min_pan, max_pan, max_zoom, max_rotation,
+                  min_view, max_view, min_sprite_speed, max_sprite_speed,
+                  edge, enter_leave, nonrigid):
+  photos = pool_photos(split, pool)['backgrounds']
   background = photos[rng.integers(len(photos))]
   others = [p for p in photos if p != background] or [background]
+  if pool == 'all':
+    others += list(SPRITE_ONLY[split])
   scene = {'background': background,
            'background_tint': _sample_tint(rng, background),
-           'camera': _sample_camera(rng, num_frames, aspect,
-                                    load_photo(background).shape[:2],
-                                    max_pan, max_zoom, max_rotation),
+           'camera': photo_motion.sample_camera(
+               rng, num_frames, aspect, load_photo(background).shape[:2],
+               min_pan=min_pan, max_pan=max_pan, max_zoom=max_zoom,
+               max_rotation=max_rotation, min_view=min_view,
+               max_view=max_view),
            'sprites': []}
   for _ in range(int(rng.integers(num_sprites[0], num_sprites[1] + 1))):
     name = others[rng.integers(len(others))]
-    sprite = _sample_sprite(rng, num_frames, aspect,
-                            load_photo(name).shape[:2], max_sprite_speed,
-                            3 * max_rotation, max_zoom, edge)
+    if isinstance(name, tuple):
+      name = name[rng.integers(len(name))]
+    sprite = photo_motion.sample_sprite(
+        rng, num_frames, aspect, load_photo(name).shape[:2],
+        min_speed=min_sprite_speed, max_speed=max_sprite_speed,
+        max_rotation=3 * max_rotation, max_zoom=max_zoom, edge=edge,
+        enter_leave=enter_leave)
     sprite['photo'] = name
     sprite['tint'] = _sample_tint(rng, name)
+    sprite['deform'] = photo_warps.sample_deformation(deform_rng, num_frames,
+                                                      nonrigid)
     scene['sprites'].append(sprite)
   return scene
 
@@ -281,8 +262,27 @@ def _sprite_colour(sprite, lx, ly, footprint):
   r = sprite['crop_radius']
   px = sprite['crop_centre'][0] + r * (rot[0, 0] * lx + rot[0, 1] * ly)
   py = sprite['crop_centre'][1] + r * (rot[1, 0] * lx + rot[1, 1] * ly)
-  return _sample_photo(_pyramid(sprite['photo'], sprite['tint']), px, py,
-                       footprint)
+  return photo_sampling.sample_trilinear(
+      _pyramid(sprite['photo'], sprite['tint']), px, py, footprint)
+
+
+def _sprite_alpha(sprite, t, xx, yy, pixel_local):
+  """(alpha [H, W], material x, material y) of a sprite at frame t; the
+  material coords are those of the pixels with alpha > 0 (row-major)."""
+  if sprite['deform'] is None:
+    lx, ly = photo_warps.to_local(sprite, t, xx, yy)
+    alpha = _alpha(sprite, lx, ly, pixel_local)
+    inside = alpha > 0.
+    return alpha, lx[inside], ly[inside]
+  # Deformed: invert D_t only where the sprite can reach (local_bound).
+  lx, ly = photo_warps.affine_to_local(sprite, t, xx, yy)
+  near = np.hypot(lx, ly) < photo_warps.local_bound(
+      sprite, max(sprite['softness'], pixel_local))
+  mx, my = photo_warps.undeform(sprite['deform'], t, lx[near], ly[near])
+  alpha = np.zeros(xx.shape, np.float32)
+  alpha[near] = _alpha(sprite, mx, my, pixel_local)
+  keep = alpha[near] > 0.
+  return alpha, mx[keep], my[keep]
 
 
 def _render(scene, height, width, num_frames):
@@ -298,49 +298,20 @@ def _render(scene, height, width, num_frames):
   for t in range(num_frames):
     px, py = photo_warps.camera_to_photo(cam, t, xx, yy, aspect)
     footprint = cam['zoom'][t] * cam['view'] / width
-    img = _sample_photo(bg_pyr, px, py, footprint)
+    img = photo_sampling.sample_trilinear(bg_pyr, px, py, footprint)
     for j, sprite in enumerate(scene['sprites']):
-      lx, ly = photo_warps.to_local(sprite, t, xx, yy)
       pixel_local = 1. / (width * sprite['scale'][t])
-      alpha = _alpha(sprite, lx, ly, pixel_local)
+      alpha, mx, my = _sprite_alpha(sprite, t, xx, yy, pixel_local)
       inside = alpha > 0.
       if not inside.any():
         continue
-      colour = _sprite_colour(
-          sprite, lx[inside], ly[inside],
-          sprite['crop_radius'] * pixel_local)
+      colour = _sprite_colour(sprite, mx, my,
+                              sprite['crop_radius'] * pixel_local)
       a = alpha[inside][:, None]
       img[inside] = img[inside] * (1. - a) + colour * a
       layer[t][alpha >= 0.5] = j
     frames[t] = img
   return frames, layer
-
-
-def _photometric(rng, frames, width, brightness, blur, noise):
-  """Smooth global gain, Gaussian blur (width units) and pixel noise."""
-  t = frames.shape[0]
-  if brightness > 0:
-    amp = rng.uniform(0., brightness)
-    phase = rng.uniform(0., 2 * np.pi)
-    gain = np.exp(amp * np.sin(2 * np.pi * np.arange(t) / max(t, 1) * 0.5
-                               + phase)).astype(np.float32)
-    frames = frames * gain[:, None, None, None]
-  if blur > 0:
-    sigma = rng.uniform(0., blur) * width
-    if sigma > 0.3:
-      radius = int(np.ceil(3 * sigma))
-      k = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma)**2)
-      k = (k / k.sum()).astype(np.float32)
-      for axis in (1, 2):
-        pad = [(0, 0)] * 4
-        pad[axis] = (radius, radius)
-        padded = np.pad(frames, pad, mode='edge')
-        frames = sum(k[i] * np.take(padded, np.arange(i, i + frames.shape[
-            axis]), axis=axis) for i in range(k.size))
-  if noise > 0:
-    frames = frames + rng.normal(0., rng.uniform(0., noise),
-                                 frames.shape).astype(np.float32)
-  return np.clip(frames, 0., 1.)
 
 
 # ----------------------------------------------------------------- tracks
@@ -366,6 +337,25 @@ def _sample_points(rng, scene, layer, num_points, foreground_fraction, width):
   return tq, x, y, owner
 
 
+def _check_ranges(**values):
+  """One line naming the first argument out of its range."""
+  limits = {'enter_leave': (0., 1.), 'lighting': (0., 1.),
+            'local_light': (0., 0.9),
+            'nonrigid': (0., photo_warps.MAX_NONRIGID),
+            'min_view': (0.05, 0.8), 'max_view': (0.05, 0.8)}
+  for name, value in values.items():
+    lo, hi = limits.get(name, (0., np.inf))
+    if not lo <= value <= hi:
+      raise ValueError(f'{name}: expected {lo} <= {name} <= {hi}, got '
+                       f'{value!r}')
+  for lo, hi in (('min_pan', 'max_pan'),
+                 ('min_sprite_speed', 'max_sprite_speed'),
+                 ('min_view', 'max_view')):
+    if values[lo] > values[hi]:
+      raise ValueError(f'{lo}: expected <= {hi} = {values[hi]!r}, got '
+                       f'{values[lo]!r}')
+
+
 def generate_video(seed: int, *, split: str = 'train', num_frames: int = 24,
                    resolution: int | Sequence[int] = 64,
                    num_points: int = 256,
@@ -376,16 +366,22 @@ def generate_video(seed: int, *, split: str = 'train', num_frames: int = 24,
                    edge: str = 'mixed', brightness: float = 0.,
                    blur: float = 0., noise: float = 0.,
                    foreground_fraction: float = 0.5,
+                   min_pan: float = 0., min_sprite_speed: float = 0.,
+                   enter_leave: float = 0., lighting: float = 0.,
+                   local_light: float = 0., nonrigid: float = 0.,
+                   pool: str = 'original', min_view: float = 0.3,
+                   max_view: float = 0.6,
                    return_aux: bool = False) -> dict[str, Any]:
   """One real-photo video with ground-truth tracks (TAP-Vid layout).
 
   Deterministic in (seed, split, all keyword arguments); the scene does not
-  depend on `resolution` or `num_points` (only its sampling does).
+  depend on `resolution` or `num_points` (only its sampling does). The
+  defaults are the family 'rigid' (`photo_sets.FAMILIES` holds the others).
 
   Args:
     seed: non-negative int (see `split_seed`).
     split: 'train' | 'validation' | 'test' ('eval' = 'validation'): the
-      photo pool (`PHOTO_SPLITS`).
+      photo pool (`pool_photos`).
     num_frames: T >= 1.
     resolution: H = W (int) or (H, W).
     num_points: N >= 0 tracks, each visible at its query frame (a random
@@ -402,9 +398,26 @@ def generate_video(seed: int, *, split: str = 'train', num_frames: int = 24,
     blur: maximum Gaussian blur sigma, width units (0 = none).
     noise: maximum pixel noise std (0 = none).
     foreground_fraction: target fraction of tracks starting on sprites.
+    min_pan: minimum camera speed, view widths per frame (<= max_pan).
+    min_sprite_speed: minimum sprite speed, width units per frame.
+    enter_leave: probability that a sprite's centre crosses a frame edge
+      (entering or leaving) during the video, in [0, 1].
+    lighting: amplitude of a smooth change of log gain (contrast 0.6x,
+      colour balance 0.3x) over time, in [0, 1] (`photo_lighting`).
+    local_light: maximum amplitude of a moving local light or shadow, in
+      [0, 0.9].
+    nonrigid: strength of each sprite's smooth deformation over time
+      (sprite radii), in [0, photo_warps.MAX_NONRIGID].
+    pool: photo pool 'original' (PHOTO_SPLITS) or 'all' (+ EXTRA_PHOTOS
+      and SPRITE_ONLY; the same validation and test photos).
+    min_view, max_view: the camera's view width is uniform in [min_view,
+      max_view] x the photo's extent (its shorter side at aspect 1): the
+      per-video scale of the photo; its position, the crop, is uniform
+      among those that keep the whole path inside the photo.
     return_aux: also return 'aux' ({'layer': int8 [T, H, W] visible layer
       (-1 background), 'owner': int [N], 'query_frame': int [N],
-      'material': float [N, 2], 'scene': the scene parameters}).
+      'material': float [N, 2], 'scene': the scene parameters,
+      'lighting': `photo_lighting.sample_lighting`'s dict or None}).
 
   Returns:
     {'video': uint8 [T, H, W, 3], 'points': float32 [N, T, 2] (x, y) =
@@ -419,36 +432,44 @@ def generate_video(seed: int, *, split: str = 'train', num_frames: int = 24,
       seed, resolution, num_frames, num_points, num_sprites=num_sprites)
   if edge not in ('hard', 'soft', 'mixed'):
     raise ValueError(f"edge: expected 'hard', 'soft' or 'mixed', got {edge!r}")
-  for name, value in (('max_pan', max_pan), ('max_zoom', max_zoom),
-                      ('max_rotation', max_rotation),
-                      ('max_sprite_speed', max_sprite_speed),
-                      ('brightness', brightness), ('blur', blur),
-                      ('noise', noise)):
-    if not value >= 0:
-      raise ValueError(f'{name}: expected >= 0, got {value!r}')
+  pool_photos(split, pool)  # checks the pool
+  _check_ranges(max_pan=max_pan, max_zoom=max_zoom, max_rotation=max_rotation,
+                max_sprite_speed=max_sprite_speed, brightness=brightness,
+                blur=blur, noise=noise, min_pan=min_pan,
+                min_sprite_speed=min_sprite_speed, enter_leave=enter_leave,
+                lighting=lighting, local_light=local_light,
+                nonrigid=nonrigid, min_view=min_view, max_view=max_view)
   aspect = height / width
   rng = np.random.default_rng([int(seed), 7])
-  scene = _sample_scene(rng, split, num_frames, aspect,
-                        num_sprites=tuple(num_sprites), max_pan=max_pan,
-                        max_zoom=max_zoom, max_rotation=max_rotation,
-                        max_sprite_speed=max_sprite_speed, edge=edge)
+  scene = _sample_scene(
+      rng, np.random.default_rng([int(seed), 11]), split, num_frames, aspect,
+      pool=pool, num_sprites=tuple(num_sprites), min_pan=min_pan,
+      max_pan=max_pan, max_zoom=max_zoom, max_rotation=max_rotation,
+      min_view=min_view, max_view=max_view,
+      min_sprite_speed=min_sprite_speed, max_sprite_speed=max_sprite_speed,
+      edge=edge, enter_leave=enter_leave, nonrigid=nonrigid)
   frames, layer = _render(scene, height, width, num_frames)
+  light = photo_lighting.sample_lighting(
+      np.random.default_rng([int(seed), 10]), num_frames, aspect, lighting,
+      local_light)
+  frames = photo_lighting.apply_lighting(frames, light)
   photo_rng = np.random.default_rng([int(seed), 8])
-  frames = _photometric(photo_rng, frames, width, brightness, blur, noise)
+  frames = photo_lighting.photometric(photo_rng, frames, width, brightness,
+                                      blur, noise)
   video = np.clip(np.round(frames * 255.), 0, 255).astype(np.uint8)
   point_rng = np.random.default_rng([int(seed), 9])
   tq, x, y, owner = _sample_points(point_rng, scene, layer, num_points,
                                    foreground_fraction, width)
   material = photo_warps.material_coords(scene, owner, tq, x, y, aspect)
-  xy, occluded = photo_warps.track_material_points(scene, owner, material, num_frames,
-                                       aspect)
+  xy, occluded = photo_warps.track_material_points(scene, owner, material,
+                                                   num_frames, aspect)
   points = np.stack([xy[..., 0], xy[..., 1] / aspect], -1)
   occluded[np.arange(num_points), tq] = False   # visible where sampled
   out = {'video': video, 'points': points.astype(np.float32),
          'occluded': occluded}
   if return_aux:
     out['aux'] = {'layer': layer, 'owner': owner, 'query_frame': tq,
-                  'material': material, 'scene': scene}
+                  'material': material, 'scene': scene, 'lighting': light}
   return out
 
 

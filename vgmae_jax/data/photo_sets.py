@@ -4,8 +4,13 @@ One place maps a config to `photo_scenes.generate_video` arguments, so the
 pretraining pipeline, its held-out clips, the readout's track batches, the
 trainer's tracking hook and the evaluator all see the same videos:
 
-* `generator_kwargs(data)`: a config's `photo_*` fields -> generator keyword
-  arguments (resolution, frames, points, motion and photometric ranges).
+* `FAMILIES`: named families of videos, each a small dict of generator
+  arguments ('rigid' = the generator's defaults); `family_kwargs(family,
+  **overrides)` resolves one into every generator argument.
+* `generator_kwargs(data)`: a config's `photo_family` and `photo_*` fields
+  -> generator keyword arguments (resolution, frames, points, and the
+  family's motion, occluder, lighting, deformation and photometric
+  arguments, each replaced by its `photo_*` field where that is not None).
 * `load_photo_arrays(split, num_videos, ...)`: a whole split in memory
   (cached, read-only), generated directly or read from the tfds builder
   (`photo_builder`, only when a data_dir is given).
@@ -23,13 +28,15 @@ Config fields (`configs/common.add_photo_fields`: under `data` in
 and the readout's `eval` without the split sizes):
   photo_resolution, photo_num_frames, photo_num_points   video sizes
   photo_num_train, photo_num_eval                          split sizes
-  photo_max_pan, photo_max_zoom, photo_max_rotation,
-  photo_max_sprite_speed, photo_brightness, photo_blur,
-  photo_noise                                              generator ranges
+  photo_family                                             FAMILIES key
+  photo_<name> for the other names of
+  `photo_scenes.GENERATOR_FIELDS` (max_pan, ..., max_view) generator
+                                  arguments; None = the family's value
 """
 from __future__ import annotations
 
 import functools
+import inspect
 from typing import Any, Iterator
 
 import numpy as np
@@ -40,24 +47,101 @@ SPLITS = ('train', 'validation', 'test')
 # How many photo eval videos a config's `num_videos = -1` ("all") means.
 PHOTO_EVAL_ALL = 16
 
+# Named families of videos: generator arguments that differ from the
+# defaults ('rigid' = the defaults). At 256 x 256 one width unit per frame
+# is 256 px per frame; camera speeds are view widths per frame.
+_FAST = dict(min_pan=0.02, max_pan=0.032, min_sprite_speed=0.02,
+             max_sprite_speed=0.035)
+_OCCLUDERS = dict(num_sprites=(3, 6), enter_leave=0.75,
+                  min_sprite_speed=0.015)
+_LIGHTING = dict(lighting=0.4, local_light=0.3)
+_NONRIGID = dict(nonrigid=0.12)
+FAMILIES: dict[str, dict[str, Any]] = {
+    'rigid': {},
+    'fast': _FAST,
+    'occluders': _OCCLUDERS,
+    'lighting': _LIGHTING,
+    'nonrigid': _NONRIGID,
+    'blur_noise': dict(blur=0.008, noise=0.03),
+    # fast's sprite speeds replace occluders' minimum.
+    'hard': {**_OCCLUDERS, **_FAST, **_LIGHTING, **_NONRIGID},
+}
+
+
+def family_kwargs(family: str, **overrides: Any) -> dict[str, Any]:
+  """Every `generate_video` argument in GENERATOR_FIELDS but the sizes.
+
+  Args:
+    family: a key of FAMILIES.
+    **overrides: values that replace the family's (None: the family's).
+
+  Returns:
+    {name: value}: the generator's defaults, then the family's values, then
+    the overrides, each cast to the default's type.
+
+  Raises:
+    ValueError: unknown family or argument name.
+  """
+  if family not in FAMILIES:
+    raise ValueError(f'photo family: expected one of {sorted(FAMILIES)}, '
+                     f'got {family!r}')
+  names = [n for n in photo_scenes.GENERATOR_FIELDS
+           if n not in photo_scenes.SIZE_FIELDS]
+  unknown = sorted(set(overrides) - set(names))
+  if unknown:
+    raise ValueError(f'photo generator arguments: expected names in {names}'
+                     f', got {unknown}')
+  defaults = inspect.signature(photo_scenes.generate_video).parameters
+  out = {}
+  for name in names:
+    value = overrides.get(name)
+    if value is None:
+      value = FAMILIES[family].get(name, defaults[name].default)
+    default = defaults[name].default
+    if isinstance(default, tuple):
+      out[name] = tuple(int(v) for v in value)
+    else:
+      out[name] = type(default)(value)
+  return out
+
+
+def photo_field(data: Any, name: str) -> Any:
+  """data[name] for a photo field; the one place configs saved before the
+  families are read: they lack 'photo_family' (read as 'rigid') and the
+  `photo_scenes.ADDED_FIELDS` (read as None, the family's value), and
+  show the original videos.
+
+  Raises:
+    KeyError: any other field missing.
+  """
+  if name in data:
+    return data[name]
+  if name == 'photo_family':
+    return 'rigid'
+  if name[len('photo_'):] in photo_scenes.ADDED_FIELDS:
+    return None
+  raise KeyError(name)
+
 
 def generator_kwargs(data: Any) -> dict[str, Any]:
   """A config section's `photo_*` fields -> `generate_video` kwargs.
 
   Args:
-    data: a ConfigDict (or mapping) holding photo_<name> for every name in
-      `photo_scenes.GENERATOR_FIELDS`.
+    data: a ConfigDict (or mapping) holding photo_family and photo_<name>
+      for every name in `photo_scenes.GENERATOR_FIELDS` (None: the
+      family's value; see `photo_field` for older configs).
 
   Returns:
     {'resolution': int, 'num_frames': int, 'num_points': int, 'max_pan':
-     float, ...}.
+     float, ..., 'pool': str, ...}: every name of GENERATOR_FIELDS.
   """
-  out = {}
-  for name in photo_scenes.GENERATOR_FIELDS:
-    value = data[f'photo_{name}']
-    out[name] = (int(value) if name in ('resolution', 'num_frames',
-                                        'num_points') else float(value))
-  return out
+  sizes = {name: int(photo_field(data, f'photo_{name}'))
+           for name in photo_scenes.SIZE_FIELDS}
+  overrides = {name: photo_field(data, f'photo_{name}')
+               for name in photo_scenes.GENERATOR_FIELDS
+               if name not in photo_scenes.SIZE_FIELDS}
+  return {**sizes,
+          **family_kwargs(photo_field(data, 'photo_family'), **overrides)}
 
 
 def split_size(data: Any, split: str) -> int:
@@ -157,8 +241,8 @@ def training_videos(data: Any, split: str, image_size: int, *,
   """
   fields = tuple(sorted((k, v) for k, v in dict(data).items()
                         if k.startswith('photo_')))
-  return _resized(photo_scenes.canonical_split(split), int(image_size), data_dir or '',
-                  process_index, fields)
+  return _resized(photo_scenes.canonical_split(split), int(image_size),
+                  data_dir or '', process_index, fields)
 
 
 def photo_eval_videos(data: Any, split: str = 'validation', *,
@@ -183,7 +267,8 @@ def photo_eval_videos(data: Any, split: str = 'validation', *,
 
   Yields:
     {'video': uint8 [T, R, R, 3], 'points': float32 [N, T, 2] (x, y) in
-     [0, 1], 'occluded': bool [N, T], 'video_name': 'photos_<split>/<i>'};
+     [0, 1], 'occluded': bool [N, T], 'video_name': 'photos_<split>/<i>'
+     (family 'rigid'), 'photos_<split>_<family>/<i>' otherwise};
     feed them to `tapvid_datasets.create_synthetic_dataset`.
   """
   split = photo_scenes.canonical_split(split)
@@ -191,6 +276,9 @@ def photo_eval_videos(data: Any, split: str = 'validation', *,
     raise ValueError(f'first_video: expected >= 0, got {first_video}')
   num = PHOTO_EVAL_ALL if num_videos < 0 else int(num_videos)
   kwargs = {**generator_kwargs(data), **overrides}
-  videos = photo_scenes.generate_split(split, num, start=int(first_video), **kwargs)
+  videos = photo_scenes.generate_split(split, num, start=int(first_video),
+                                       **kwargs)
+  family = photo_field(data, 'photo_family')
+  prefix = f'photos_{split}' + ('' if family == 'rigid' else f'_{family}')
   for i, video in enumerate(videos, start=int(first_video)):
-    yield dict(video, video_name=f'photos_{split}/{i}')
+    yield dict(video, video_name=f'{prefix}/{i}')
