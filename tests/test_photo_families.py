@@ -219,6 +219,41 @@ def test_nonrigid_inverse_is_exact():
                                 nonrigid=0.3)
 
 
+def test_nonrigid_tracks_follow_the_deformation():
+  """Sprite tracks of the strongest deformation keep their colour, and the
+  same material points moved rigidly (deformation dropped) do not: a track
+  map that ignored the deformation in either direction scores like the
+  rigid one (the generic colour test is too coarse for 1-3 px warps)."""
+  ex = photo_scenes.generate_video(
+      4, resolution=128, num_frames=8, num_points=256, edge='hard',
+      nonrigid=photo_warps.MAX_NONRIGID, num_sprites=(2, 3),
+      foreground_fraction=1.0, return_aux=True)
+  aux = ex['aux']
+  owner, material, tq = aux['owner'], aux['material'], aux['query_frame']
+  video = ex['video'].astype(np.float32) / 255.
+  num_frames, height, width = video.shape[:3]
+  true = ex['points'] * [width, height]
+  rigid = np.zeros_like(true)
+  t = np.arange(num_frames)[None]
+  for j, sprite in enumerate(aux['scene']['sprites']):
+    m = owner == j
+    x, y = photo_warps.from_local({**sprite, 'deform': None}, t,
+                                  material[m, :1], material[m, 1:])
+    rigid[m, :, 0], rigid[m, :, 1] = x * width, y * width
+  ref = np.stack([photo_sampling.bilinear(video[f], *true[i, f])
+                  for i, f in enumerate(tq)])
+  along, moved_rigidly = [], []
+  for f in range(num_frames):
+    sel = ((owner >= 0) & ~ex['occluded'][:, f]
+           & (np.linalg.norm(rigid[:, f] - true[:, f], axis=-1) > 0.75))
+    for xy, out in ((true, along), (rigid, moved_rigidly)):
+      out.append(np.abs(photo_sampling.bilinear(
+          video[f], xy[sel, f, 0], xy[sel, f, 1]) - ref[sel]).mean(-1))
+  along, moved_rigidly = np.concatenate(along), np.concatenate(moved_rigidly)
+  assert len(along) > 500
+  assert along.mean() < 0.02 and moved_rigidly.mean() > 3 * along.mean()
+
+
 def test_lighting_inverse_and_its_size():
   """`undo_lighting` inverts `apply_lighting` at every pixel, and the
   family's change is large (global gain varies > 1.25x over a video, a
