@@ -8,6 +8,17 @@ Config argument (big_vision style, all optional):
               lucas_kanade (classical OpenCV LK, extra 'lk')
   runlocal    2 videos, for smoke tests
 
+dataset=photos: held-out real-photo videos (data.photo_sets) of split
+--config.photo_split (validation | test) and family --config.photo_family:
+  rigid       the original videos (default)
+  fast        camera and sprites at 5-9 px per frame (256 x 256)
+  occluders   3-6 sprites, most entering or leaving the frame
+  lighting    smooth global contrast / gain / colour change, moving light
+  nonrigid    smoothly deforming sprites
+  blur_noise  Gaussian blur and pixel noise
+  hard        fast + occluders + lighting + nonrigid
+Any photo_* field replaces the family's value (e.g. --config.photo_lighting=0).
+
 Examples:
   # Standard TAP-Vid protocol on held-out synthetic videos:
   python -m vgmae_jax.evaluate --config=configs/eval_tapvid.py:\
@@ -75,7 +86,8 @@ def get_config(arg=None):
   config.synthetic_split = 'eval'
   # dataset=photos: the real-photo videos (data.photo_sets) of split
   # photo_split ('validation': for choosing, 'test': for reporting; none of
-  # their photos is in training), generated at photo_resolution.
+  # their photos is in training), family photo_family, generated at
+  # photo_resolution.
   config.photo_split = 'validation'
   common.add_photo_fields(config, split_sizes=False, resolution=256)
 

@@ -15,6 +15,11 @@ Variants (config argument, big_vision style):
   scene=photos  (with any variant) the real-photo fine-tuning recipe:
          data.dataset='photos' (data.photo_*; tiny: 768 train videos,
          continuing pretrained/tiny_2frame.npz; docs/real_imagery.md).
+         Video family: --config.data.photo_family=rigid (default, the
+         recipe's videos) | fast | occluders | lighting | nonrigid |
+         blur_noise | hard; photos: --config.data.photo_pool=all (every
+         photograph the packages ship), per-video photo scale
+         --config.data.photo_min_view / photo_max_view.
 
 Any field can be overridden: `--config.total_steps=200 --config.model.mask_ratio=0.9`.
 Derived quantities (mask counts, per-device batch) are computed in code, never

@@ -1,11 +1,10 @@
-"""Tests for the real-photo videos: exact tracks, disjoint splits, consumers.
+"""Tests for the real-photo videos: disjoint splits, consumers.
 
-Generator checks use `photo_scenes.generate_video` with brightness, blur and
-noise off (its defaults), so a material point keeps its colour on every
-frame where it is visible. Consumer checks run every place the synthetic set
-plugs in (pretraining batches and held-out clips, the tfds builder, the
-readout's track batches, the evaluator and the trainer's hook) on tiny
-photo videos.
+The generator's exact tracks (colour along visible tracks, depth-order
+occlusion) are checked for every family in tests/test_photo_families.py.
+Consumer checks run every place the synthetic set plugs in (pretraining
+batches and held-out clips, the tfds builder, the readout's track batches,
+the evaluator and the trainer's hook) on tiny photo videos.
 """
 import sys
 
@@ -42,13 +41,6 @@ def bilinear(image, x, y):
           + (1 - a) * b * image[i1, j0] + a * b * image[i1, j1])
 
 
-@pytest.fixture(scope='module')
-def video96():
-  return photo_scenes.generate_video(3, split='train', resolution=96,
-                                     num_frames=8, num_points=128,
-                                     edge='hard', return_aux=True)
-
-
 def test_splits_share_no_photo_and_videos_use_their_split():
   splits = photo_scenes.PHOTO_SPLITS
   assert set(splits) == {'train', 'validation', 'test'}
@@ -67,62 +59,6 @@ def test_splits_share_no_photo_and_videos_use_their_split():
            for s in splits}
   assert not seeds['train'] & seeds['validation'] & seeds['test']
   assert photo_scenes.canonical_split('eval') == 'validation'
-
-
-def test_colour_is_preserved_along_visible_tracks(video96):
-  ex = video96
-  size, num_frames = 96, 8
-  video = ex['video'].astype(np.float32) / 255.0
-  xy = ex['points'] * size
-  occluded, tq = ex['occluded'], ex['aux']['query_frame']
-  rows = np.arange(len(tq))
-  reference = np.concatenate([
-      bilinear(video[t], xy[i:i + 1, t, 0], xy[i:i + 1, t, 1])
-      for i, t in zip(rows, tq)])
-  errors, shifted = [], []
-  for t in range(num_frames):
-    vis = ~occluded[:, t]
-    other = t + 1 if t + 1 < num_frames else t - 1
-    errors.append(np.abs(bilinear(video[t], xy[vis, t, 0], xy[vis, t, 1])
-                         - reference[vis]).mean(-1))
-    shifted.append(np.abs(bilinear(video[t], xy[vis, other, 0],
-                                   xy[vis, other, 1])
-                          - reference[vis]).mean(-1))
-  errors, shifted = np.concatenate(errors), np.concatenate(shifted)
-  assert len(errors) > 500
-  # Up to interpolation (bilinear between pixel centres of a mip-sampled
-  # photo): ~0.01 mean, while the track of the next frame is ~0.08 off.
-  assert errors.mean() < 0.03 and np.median(errors) < 0.01
-  assert shifted.mean() > 3 * errors.mean()
-
-
-def test_occlusion_matches_depth_order(video96):
-  ex = video96
-  size = 96
-  layer, owner = ex['aux']['layer'], ex['aux']['owner']
-  xy = ex['points'] * size
-  inside = ((xy[..., 0] >= 0) & (xy[..., 0] < size) & (xy[..., 1] >= 0) &
-            (xy[..., 1] < size))
-  col = np.clip(np.floor(xy[..., 0]).astype(int), 0, size - 1)
-  row = np.clip(np.floor(xy[..., 1]).astype(int), 0, size - 1)
-  frames = np.arange(layer.shape[0])[None]
-  visible_layer = layer[frames, row, col]
-  expected = ~inside | (visible_layer != owner[:, None])
-  # Out-of-frame points are occluded; inside, a point is visible exactly
-  # where its own layer is the front one.
-  assert ex['occluded'][~inside].all()
-  # Away from layer boundaries (a constant 3x3 neighbourhood) the match is
-  # exact; on boundary pixels the sub-pixel position decides.
-  padded = np.pad(layer, ((0, 0), (1, 1), (1, 1)), mode='edge')
-  same = np.ones_like(visible_layer, bool)
-  for di in (0, 1, 2):
-    for dj in (0, 1, 2):
-      same &= padded[frames, row + di, col + dj] == visible_layer
-  interior = inside & same
-  assert interior.mean() > 0.6
-  np.testing.assert_array_equal(ex['occluded'][interior], expected[interior])
-  assert (ex['occluded'] == expected).mean() > 0.98
-  assert 0.02 < ex['occluded'].mean() < 0.5  # sprites do occlude
 
 
 def test_missing_photo_package_gives_one_line(monkeypatch):

@@ -135,7 +135,8 @@ def occlusion_check(ex):
 
 
 @pytest.mark.parametrize('shape', SHAPES)
-@pytest.mark.parametrize('family', ('occluders', 'nonrigid', 'hard'))
+@pytest.mark.parametrize('family', ('rigid', 'occluders', 'nonrigid',
+                                    'hard'))
 def test_occlusion_follows_depth_order(family, shape):
   """Occluded exactly where a nearer sprite covers the point (the rendered
   front layer) or it leaves the frame: a wrong depth order, a wrong shape
