@@ -1,35 +1,51 @@
 """Real-photo videos with exact ground-truth point tracks (numpy).
 
-A video is a virtual camera moving over a real photograph (smooth pan, zoom and
-rotation), with 1-3 sprites cut from other photographs of the same split
-moving over it with their own affine motion, painted back to front (sprite j
-occludes the background and sprites i < j). Sprites enter and leave the frame.
-Optional photometric changes (a smooth global brightness change, a blur and
-pixel noise) leave the tracks unchanged.
+A video is a virtual camera moving over a real photograph (smooth pan, zoom
+and rotation; the view's size, a fraction of the photo, is the photo's
+per-video scale and its position the crop; `photo_motion`), with sprites
+cut from other photographs of the same split moving over it with their own
+similarity motion and optionally a smooth deformation (`photo_warps`),
+painted back to front (sprite j occludes the background and sprites
+i < j). Sprites enter and leave the frame (optionally most of them,
+`enter_leave`). Photometric changes (a smooth change of contrast, gain and
+colour balance with a moving light or shadow, `photo_lighting`; a global
+brightness change, a blur and pixel noise) leave the tracks unchanged.
+The generator's defaults are the original videos (family 'rigid'); the
+named families are `photo_sets.FAMILIES`.
 
 Photos are the real photographs that ship inside scikit-image
-(`skimage.data`) and scikit-learn (`load_sample_images`); nothing is
-downloaded. They are divided into three disjoint splits (`PHOTO_SPLITS`):
-no photo is in two splits, so validation and test videos show photos never
-seen in training. Grey-scale photos are given a random colour tint per video.
+(`skimage.data`), scikit-learn (`load_sample_images`) and matplotlib
+(its sample data); nothing is downloaded, each is read once and cached.
+They are divided into three disjoint splits, in two pools (`pool_photos`):
+'original' (`PHOTO_SPLITS`) and 'all' (+ `EXTRA_PHOTOS` and the sprite-only
+`SPRITE_ONLY`, all in train): no photo is in two splits, so validation and
+test videos show photos never seen in training, and they are the same in
+both pools. Grey-scale photos are given a random colour tint per video.
 
 Coordinates (as `data.synthetic`): scene geometry lives in width units,
-X = u / W, Y = v / W, where (u, v) are raster coordinates (pixel (i, j) has its
-centre at (u, v) = (j + 0.5, i + 0.5)). The scene does not depend on the
-resolution: the same seed at 64x64 and at 256x256 gives the same video, sampled
-more or less finely (photos are sampled through a mip pyramid, trilinear, so a
-low resolution is antialiased). Output tracks follow TAP-Vid: x = u / W,
-y = v / H, in [0, 1] for in-frame points.
+X = u / W, Y = v / W, where (u, v) are raster coordinates (pixel (i, j) has
+its centre at (u, v) = (j + 0.5, i + 0.5)). At a given aspect H / W the
+scene does not depend on the resolution: the same seed at 64x64 and at
+256x256 gives the same video, sampled more or less finely (photos are
+sampled through a mip pyramid, trilinear, so a low resolution is
+antialiased). Output tracks follow TAP-Vid: x = u / W, y = v / H (= Y / the
+aspect), in [0, 1] for in-frame points.
 
 Exact tracks: every pixel of a frame is an inverse warp of a material point,
-a photo coordinate (background) or a sprite-local coordinate (sprite j), so a
-query point's material coordinate is found by the inverse warp at its query
-frame and moved to every other frame by the forward warps. A point is occluded
-where it leaves the frame or a nearer sprite covers it (sprite alpha >= 0.5,
-which is exactly the sprite's shape boundary).
+a photo coordinate (background) or a sprite-material coordinate (sprite j),
+so a query point's material coordinate is found by the inverse warp at its
+query frame (through the deformation's exact inverse) and moved to every
+other frame by the forward warps. A point is occluded where it leaves the
+frame or a nearer sprite covers it (sprite alpha >= 0.5, which is exactly
+the sprite's shape boundary in material coordinates).
 
-Public entry points: `PHOTO_SPLITS`, `load_photo`, `split_seed`,
-`generate_video`, `generate_split`.
+Random streams: the scene, the deformations, the lighting, the other
+photometric changes and the query points have their own generators seeded
+by (seed, k), so switching lighting, blur, noise or the deformation on
+leaves the other draws as they are.
+
+Public entry points: `PHOTO_SPLITS`, `pool_photos`, `load_photo`,
+`split_seed`, `generate_video`, `generate_split`.
 """
 from __future__ import annotations
 
