@@ -239,8 +239,9 @@ def training_videos(data: Any, split: str, image_size: int, *,
     image_size: S, the model's input size.
     data_dir, process_index: as `load_photo_arrays`.
   """
-  fields = tuple(sorted((k, v) for k, v in dict(data).items()
-                        if k.startswith('photo_')))
+  fields = tuple(sorted(  # hashable: a list (from a .json) as a tuple
+      (k, tuple(v) if isinstance(v, list) else v)
+      for k, v in dict(data).items() if k.startswith('photo_')))
   return _resized(photo_scenes.canonical_split(split), int(image_size),
                   data_dir or '', process_index, fields)
 
