@@ -88,6 +88,8 @@ def get_config(arg=None):
   model.norm_pix_loss = False          # pixel_mae: per-patch normalised targets
   model.loss_pyramid_levels = 1        # >1: coarse-to-fine MSE (losses.pyramid_mse)
   model.flow_loss_weight = 0.0         # >0: warping loss on the rendered flow (tracking/flow_loss.py)
+  model.flow_photometric = 'charbonnier'  # its error: 'charbonnier' | 'census' (UFlow's, lighting-robust)
+  model.flow_occlusion_mask = False     # leave out forward-backward-inconsistent pixels (UnFlow)
   # Not in the paper (its Limitations: the static camera): 'pose' = the
   # decoder predicts each frame's camera relative to frame 0, zero-initialised
   # to the paper's static camera (models/camera_motion.py).

@@ -71,7 +71,9 @@ def read_stored_config(stored: Mapping[str, Any]
 
 # Model fields added after checkpoints were released, with the value that
 # reproduces what those checkpoints were trained with (the paper's choice).
-NEW_MODEL_FIELDS = {'camera_motion': 'none', 'gaussian_motion_weight': 0.0}
+NEW_MODEL_FIELDS = {'camera_motion': 'none', 'gaussian_motion_weight': 0.0,
+                    'flow_photometric': 'charbonnier',
+                    'flow_occlusion_mask': False}
 
 
 def _add_new_model_fields(config: ml_collections.ConfigDict) -> None:

@@ -85,6 +85,8 @@ def vgmae_loss(out: dict[str, jax.Array], aux: dict[str, Any],
                batch: dict[str, Any], *,
                pyramid_levels: int = 1, flow_weight: float = 0.,
                camera: Any = None, motion_weight: float = 0.,
+               flow_options: flow_loss.FlowLossOptions = (
+                   flow_loss.FlowLossOptions()),
                tile_size: int = 16) -> tuple[jax.Array, Metrics]:
   """MSE(render, video) over all pixels and frames; see module docstring.
 
@@ -110,7 +112,8 @@ def vgmae_loss(out: dict[str, jax.Array], aux: dict[str, Any],
              'psnr': jnp.mean(psnr_per_clip(render, video))}
   if flow_weight:
     flow = flow_loss.flow_loss(video, aux['gaussians'],
-                               aux.get('camera', camera), tile_size=tile_size)
+                               aux.get('camera', camera), tile_size=tile_size,
+                               options=flow_options)
     loss = loss + flow_weight * flow
     metrics['loss_flow'] = flow
   if motion_weight:
@@ -165,5 +168,6 @@ def make_loss_fn(model_name: str, model_config: Any) -> Callable:
     return functools.partial(
         vgmae_loss, pyramid_levels=levels, flow_weight=weight, camera=camera,
         motion_weight=motion_weight,
+        flow_options=flow_loss.options_from_config(model_config),
         tile_size=int(model_config.get('render_tile_size', 16)))
   return LOSSES[model_name]
