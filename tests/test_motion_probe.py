@@ -51,6 +51,33 @@ def test_gaussian_motion_projects_world_shifts_to_pixels():
     motion_probe.gaussian_motion(means[0], opacities, camera)
 
 
+def test_camera_share_is_the_fraction_of_motion_the_camera_explains():
+  """Static Gaussians under a panning camera: share 1; Gaussians moving
+  under a static camera: share 0; the pan plus an equal own motion of the
+  Gaussians: 1 - |own|^2 / |pan + own|^2 = 0.75.
+
+  Catches the share taken against the wrong reference (e.g. d_cam from the
+  moved means) or with the camera ignored (every share would be 0)."""
+  from vgmae_jax import render  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.models import camera_motion  # pylint: disable=g-import-not-at-top
+  cfg = tiny_configs.tiny_config().model
+  base = vgmae.make_camera(cfg)
+  pose = jnp.zeros((2, 7)).at[1, 3].set(1.0)           # pan 1 world unit
+  panning = camera_motion.cameras_from_pose(base, pose)
+  rng = np.random.default_rng(0)
+  means0 = np.concatenate([rng.uniform(-1, 1, (6, 2)), np.zeros((6, 1))], -1)
+  opacities = jnp.ones(6)
+  static = jnp.asarray(np.stack([means0, means0]), jnp.float32)
+  np.testing.assert_allclose(
+      motion_probe.camera_share(static, opacities, panning), 1.0, atol=1e-6)
+  moving = jnp.asarray(np.stack([means0, means0 + [1., 0., 0.]]), jnp.float32)
+  np.testing.assert_allclose(
+      motion_probe.camera_share(moving, opacities, base), 0.0, atol=1e-6)
+  np.testing.assert_allclose(
+      motion_probe.camera_share(moving, opacities, panning), 0.75, atol=1e-5)
+  assert render.is_per_frame(panning)
+
+
 def test_motion_fit_slope_and_error():
   target = np.array([[4., 1.], [-3., 2.], [np.nan, np.nan], [0., -5.]])
   fit = motion_probe.motion_fit(0.5 * target, target)

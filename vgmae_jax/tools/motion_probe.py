@@ -24,6 +24,7 @@ from vgmae_jax import cli
 from vgmae_jax import render
 from vgmae_jax.data import transforms
 from vgmae_jax.evals import loading
+from vgmae_jax.models import camera_motion
 from vgmae_jax.models import vgmae
 from vgmae_jax.train import losses
 
@@ -56,13 +57,39 @@ def gaussian_motion(means: jax.Array, opacities: jax.Array,
   Args:
     means: float [T, N, 3] world-space means per frame.
     opacities: float [N].
-    camera: the model's `render.Camera`.
+    camera: the model's `render.Camera` (shared, or per-frame: fields [T]).
   """
   if means.ndim != 3 or means.shape[-1] != 3:
     raise ValueError(f'means: expected [T, N, 3], got {means.shape}')
-  uv, _ = render.project_points(means, camera)
+  uv, _ = render.project_frames(means, camera)
   w = opacities / jnp.sum(opacities)
   return np.asarray(jnp.sum(w[:, None] * (uv[-1] - uv[0]), 0))
+
+
+def camera_share(means: jax.Array, opacities: jax.Array,
+                 camera: Any) -> float:
+  """How much of the Gaussians' image motion the camera explains.
+
+  Over the Gaussians (opacity-weighted), first to last frame:
+  1 - sum w |d - d_cam|^2 / sum w |d|^2, where d is a Gaussian's projected
+  displacement and d_cam the one it would have if it stayed at its frame-0
+  mean (the camera's motion alone). 1 = all motion is the camera's, 0 = none
+  (a shared camera always gives 0); NaN if nothing moves.
+
+  Args:
+    means: float [T, N, 3] world-space means per frame.
+    opacities: float [N].
+    camera: shared or per-frame (fields [T]) `render.Camera`.
+  """
+  uv, _ = render.project_frames(means, camera)
+  static = jnp.broadcast_to(means[:1], means.shape)
+  uv_cam, _ = render.project_frames(static, camera)
+  d, d_cam = uv[-1] - uv[0], uv_cam[-1] - uv_cam[0]
+  w = opacities / jnp.sum(opacities)
+  total = float(jnp.sum(w * jnp.sum(d * d, -1)))
+  if total <= 0:
+    return float('nan')
+  return 1.0 - float(jnp.sum(w * jnp.sum((d - d_cam)**2, -1))) / total
 
 
 def motion_fit(predicted: np.ndarray, target: np.ndarray) -> dict[str, float]:
@@ -100,6 +127,7 @@ def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
 
   Returns:
     {mask_ratio: {'slope', 'rms_error_px', 'mean_gt_motion_px',
+    'camera_share' (`camera_share`, mean over clips),
     'psnr_minus_floor_per_frame' [T]}}.
   """
   # TensorFlow (the data pipeline) is only needed here.
@@ -136,11 +164,16 @@ def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
         {'params': p}, v, train=False, mask_ratio=r,
         rngs={'masking': jax.random.PRNGKey(seed)}))(params, clips)
     g = aux['gaussians']
+    cams = [camera_motion.clip_camera(aux['camera'], c) if 'camera' in aux
+            else camera for c in range(num_clips)]
     predicted = np.stack([gaussian_motion(g['means'][c], g['opacities'][c],
-                                          camera) for c in range(num_clips)])
+                                          cams[c]) for c in range(num_clips)])
+    shares = [camera_share(g['means'][c], g['opacities'][c], cams[c])
+              for c in range(num_clips)]
     err = jnp.mean((jnp.clip(out['render'], 0, 1) - clips)**2, axis=(2, 3, 4))
     per_frame = np.asarray(-10 * jnp.log10(err)) - floor[:, None]
     result[ratio] = {**motion_fit(predicted, np.stack(targets)),
+                     'camera_share': float(np.nanmean(shares)),
                      'psnr_minus_floor_per_frame': per_frame.mean(0)}
   return result
 
@@ -160,8 +193,8 @@ def main(argv):
     frames = ' '.join(f'{v:+.2f}' for v in r['psnr_minus_floor_per_frame'])
     print(f'mask {ratio}: motion slope {r["slope"]:.2f} (1 = follows the '
           f'content, 0 = static), rms error {r["rms_error_px"]:.2f} px of '
-          f'{r["mean_gt_motion_px"]:.2f} px; PSNR - floor per frame '
-          f'[{frames}] dB')
+          f'{r["mean_gt_motion_px"]:.2f} px; camera share of the motion '
+          f'{r["camera_share"]:.2f}; PSNR - floor per frame [{frames}] dB')
 
 
 if __name__ == '__main__':
