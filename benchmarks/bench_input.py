@@ -1,27 +1,39 @@
-r"""Input-pipeline benchmark: 'video_files' (mp4s) vs 'clip_shards' (JPEGs).
+r"""Input-pipeline benchmark: 'video_files' (mp4s) vs 'clip_shards' (JPEGs),
+and the 'clip_shards' loaders side by side (threads vs grain processes).
 
   python -m benchmarks.bench_input                        # 6 mp4s, 64 x 320x240
   python -m benchmarks.bench_input --workers=1,2 --steps=4 --json=input.json
+  python -m benchmarks.bench_input --readers=clip_shards --loaders=threads,grain \
+      --workers=1,2,8 --frames=64,300 --steps=16          # the loader table
   python -m benchmarks.bench_input --gpu_clips_per_s=40   # a measured GPU rate
 
-Writes `--files` H.264 mp4s (`--frames` frames at `--width` x `--height`, a
-textured pattern panning across the frame plus noise, so that the encoder
-cannot collapse it) to a temporary directory and converts them once to
-clip shards at short side `--image_size` (`tools.encode_clip_shards`,
-JPEG quality 90). Then reads both through
-`input_pipeline.create_pretrain_iterator` exactly as training does, with the
-same seed, so both readers take the same videos, starts and flips: dataset
-'video_files' (FFmpeg decodes from the file start to the clip's end, one
-process per clip) and dataset 'clip_shards' (the clip's JPEGs only). Each
-clip a random 16-frame window (random start), short side at 224
-(antialiased), centre-cropped to 224x224, random horizontal flip
-(`data.random_flip=True`), to float32; as host 0 of `--hosts` hosts (each
-host decodes only its slice of every global batch), decoding the clips of a
-batch on `data.num_workers` threads. For each reader and worker count:
-clips/s (wall), CPU seconds per clip (this process and its FFmpeg children,
-from getrusage: the figure that holds on a shared machine) and clips per
-CPU-second, i.e. per fully used core. Files are in the page cache after the
-warm-up batch: disk or network reads are not measured.
+For each video length in `--frames`, writes `--files` H.264 mp4s (that many
+frames at `--width` x `--height`, a textured pattern panning across the
+frame plus noise, so that the encoder cannot collapse it) to a temporary
+directory and converts them once to clip shards at short side
+`--image_size` (`tools.encode_clip_shards`, JPEG quality 90). Then reads
+them through `input_pipeline.create_pretrain_iterator` exactly as training
+does, with the same seed, so every reader and loader takes the same videos,
+starts and flips: dataset 'video_files' (FFmpeg decodes from the file start
+to the clip's end, one process per clip) and dataset 'clip_shards' (the
+clip's JPEGs only), the latter with `data.loader='threads'` (a thread pool
+of `data.num_workers` threads decodes each batch's clips) and
+`data.loader='grain'` (`data.num_workers` grain worker processes, each
+decoding whole batches ahead; `data/grain_batches.py`). Each clip a random
+16-frame window (random start), short side at 224 (antialiased),
+centre-cropped to 224x224, random horizontal flip (`data.random_flip=True`),
+to float32; as host 0 of `--hosts` hosts (each host decodes only its slice
+of every global batch).
+
+For each reader, loader and worker count: clips/s (wall), CPU seconds per
+clip and clips per CPU-second, i.e. per fully used core. CPU time is that of
+this process, its reaped children (FFmpeg) and its live descendants (grain's
+workers), from getrusage and psutil: the figure that holds on a shared
+machine. Timed after a warm-up (one batch; with grain one per worker, which
+also starts the workers, whose start-up is not timed) over `--steps`
+batches (with grain at least two per worker, so every worker delivers in
+the timed window). Files are in the page cache after the warm-up: disk or
+network reads are not measured.
 
 Cores to feed one GPU = the GPU's clips/s x CPU-s per clip. The GPU rate is
 `--gpu_clips_per_s`, default ESTIMATED_GPU_CLIPS_PER_S: no GPU step time has
@@ -45,6 +57,7 @@ from vgmae_jax.data import video_files
 from vgmae_jax.tools import encode_clip_shards
 
 READERS = ('video_files', 'clip_shards')
+LOADERS = ('threads', 'grain')  # grain: 'clip_shards' only
 
 # The assumed GPU rate (no measurement exists yet; benchmarks/gpu_check.py
 # measures it): the base train step is 1.66 TFLOP per clip by XLA's count
@@ -87,32 +100,45 @@ def write_videos(directory: str, num_files: int, num_frames: int, height: int,
 
 
 def _cpu_seconds() -> float:
-  """User + system CPU time of this process and its reaped children."""
+  """User + system CPU time of this process, its reaped children and its
+  live descendants (grain's worker processes)."""
+  import psutil  # pylint: disable=g-import-not-at-top
   own = resource.getrusage(resource.RUSAGE_SELF)
   kids = resource.getrusage(resource.RUSAGE_CHILDREN)
-  return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+  total = own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+  for child in psutil.Process().children(recursive=True):
+    try:
+      times = child.cpu_times()
+    except psutil.NoSuchProcess:  # exited in between: reaped, counted above
+      continue
+    total += (times.user + times.system + times.children_user +
+              times.children_system)
+  return total
 
 
 def measure(source: str, *, workers: int, dataset: str = 'video_files',
-            num_frames: int = 16, image_size: int = 224, local_batch: int = 8,
-            hosts: int = 2, steps: int = 3, seed: int = 0) -> dict:
+            loader: str = 'threads', num_frames: int = 16,
+            image_size: int = 224, local_batch: int = 8, hosts: int = 2,
+            steps: int = 3, seed: int = 0) -> dict:
   """Times the training reader of `dataset` on `source` with `workers`.
 
   Args:
     source: config.data.video_glob ('video_files') or
       config.data.clip_shards_dir ('clip_shards').
-    workers: config.data.num_workers (1 = serial).
+    workers: config.data.num_workers (threads: 1 = serial; grain: worker
+      processes).
     dataset: one of READERS.
+    loader: config.data.loader, one of LOADERS ('grain': 'clip_shards').
     num_frames, image_size: the clip, [num_frames, S, S, 3].
     local_batch: clips per batch of this host (global batch = local_batch *
       hosts).
     hosts: process count; this is host 0.
-    steps: batches timed after one warm-up batch.
+    steps: batches timed after the warm-up (grain: at least 2 * workers).
     seed: data seed.
 
   Returns:
-    A record: reader, clips, wall_s, clips_per_s, cpu_s_per_clip,
-    clips_per_cpu_s and the settings.
+    A record: reader, loader, workers, clips, wall_s, clips_per_s,
+    cpu_s_per_clip, clips_per_cpu_s and the settings.
   """
   config = pretrain.get_config(f'base,dataset={dataset}')
   with config.unlocked():
@@ -121,25 +147,33 @@ def measure(source: str, *, workers: int, dataset: str = 'video_files',
     else:
       config.data.clip_shards_dir = source
     config.data.num_workers = workers
+    config.data.loader = loader
     config.data.random_flip = True
     config.model.num_frames = num_frames
     config.model.image_size = image_size
     config.batch_size = local_batch * hosts
+  warmup = workers if loader == 'grain' else 1
+  if loader == 'grain':
+    steps = max(steps, 2 * workers)
   stream = input_pipeline.create_pretrain_iterator(
       config, seed=seed, process_index=0, process_count=hosts, prefetch=0)
-  first = next(stream)['video']   # warm-up: page cache, thread start
-  assert first.shape == (local_batch, num_frames, image_size, image_size, 3)
+  for _ in range(warmup):  # page cache, thread / worker start
+    batch = next(stream)['video']
+  assert batch.shape == (local_batch, num_frames, image_size, image_size, 3)
   wall0, cpu0 = time.perf_counter(), _cpu_seconds()
   for _ in range(steps):
     batch = next(stream)['video']
   wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
+  dtype = str(batch.dtype)
+  del batch  # grain's batches live in shared memory: free them before close
   stream.close()
   clips = steps * local_batch
-  return {'reader': dataset, 'workers': workers, 'clips': clips,
-          'wall_s': wall, 'clips_per_s': clips / wall, 'cpu_s': cpu,
-          'cpu_s_per_clip': cpu / clips, 'clips_per_cpu_s': clips / cpu,
-          'batch_dtype': str(batch.dtype), 'local_batch': local_batch,
-          'hosts': hosts, 'num_frames': num_frames, 'image_size': image_size,
+  return {'reader': dataset, 'loader': loader, 'workers': workers,
+          'clips': clips, 'wall_s': wall, 'clips_per_s': clips / wall,
+          'cpu_s': cpu, 'cpu_s_per_clip': cpu / clips,
+          'clips_per_cpu_s': clips / cpu, 'batch_dtype': dtype,
+          'local_batch': local_batch, 'hosts': hosts,
+          'num_frames': num_frames, 'image_size': image_size,
           'load_average_1min': os.getloadavg()[0],
           'cpu_count': os.cpu_count()}
 
@@ -229,32 +263,52 @@ def cores_to_feed(cpu_s_per_clip: float, gpu_clips_per_s: float) -> float:
   return cpu_s_per_clip * gpu_clips_per_s
 
 
-def run(*, files: int = 6, frames: int = 64, width: int = 320,
+def _combinations(readers, loaders, workers):
+  """(reader, loader, workers) to measure: grain only reads 'clip_shards'."""
+  return [(reader, loader, w) for reader in readers for loader in loaders
+          if loader == 'threads' or reader == 'clip_shards'
+          for w in workers]
+
+
+def run(*, files: int = 6, frames=(64,), width: int = 320,
         height: int = 240, workers=(1, 2), steps: int = 3,
         local_batch: int = 8, hosts: int = 2, num_frames: int = 16,
-        image_size: int = 224,
+        image_size: int = 224, readers=READERS, loaders=('threads',),
         gpu_clips_per_s: float = ESTIMATED_GPU_CLIPS_PER_S) -> dict:
-  """Writes the videos and their shards, measures each reader and worker
-  count on the same positions; returns the results."""
-  with tempfile.TemporaryDirectory() as directory:
-    t0 = time.perf_counter()
-    paths = write_videos(directory, files, frames, height, width)
-    write_s = time.perf_counter() - t0
-    shards_dir = os.path.join(directory, 'shards')
-    conversion = convert(paths, shards_dir, short_side=image_size)
-    sources = {'video_files': os.path.join(directory, '*.mp4'),
-               'clip_shards': shards_dir}
-    records = [measure(sources[reader], workers=w, dataset=reader,
-                       num_frames=num_frames, image_size=image_size,
-                       local_batch=local_batch, hosts=hosts, steps=steps)
-               for reader in READERS for w in workers]
-    stages = stage_seconds(paths[0], num_frames=num_frames,
-                           image_size=image_size)
-    shard_stages = shard_stage_seconds(shards_dir, num_frames=num_frames,
-                                       image_size=image_size)
+  """For each video length in `frames`: writes the videos and their shards,
+  measures each reader, loader and worker count on the same positions;
+  returns the results (records carry 'frames', the video length)."""
+  combinations = _combinations(readers, loaders, workers)
+  if not combinations:
+    raise ValueError(f'nothing to measure: loaders {list(loaders)} with '
+                     f'readers {list(readers)} (grain reads clip_shards)')
+  records, conversion, stages, shard_stages = [], {}, {}, {}
+  write_s = 0.0
+  for length in frames:
+    with tempfile.TemporaryDirectory() as directory:
+      t0 = time.perf_counter()
+      paths = write_videos(directory, files, length, height, width)
+      write_s += time.perf_counter() - t0
+      shards_dir = os.path.join(directory, 'shards')
+      conversion[str(length)] = convert(paths, shards_dir,
+                                        short_side=image_size)
+      sources = {'video_files': os.path.join(directory, '*.mp4'),
+                 'clip_shards': shards_dir}
+      for reader, loader, w in combinations:
+        record = measure(sources[reader], workers=w, dataset=reader,
+                         loader=loader, num_frames=num_frames,
+                         image_size=image_size, local_batch=local_batch,
+                         hosts=hosts, steps=steps)
+        records.append({'frames': length, **record})
+      if 'video_files' in readers:
+        stages[str(length)] = stage_seconds(
+            paths[0], num_frames=num_frames, image_size=image_size)
+      if 'clip_shards' in readers:
+        shard_stages[str(length)] = shard_stage_seconds(
+            shards_dir, num_frames=num_frames, image_size=image_size)
   for r in records:
     r['cores_per_gpu'] = cores_to_feed(r['cpu_s_per_clip'], gpu_clips_per_s)
-  return {'videos': {'files': files, 'frames': frames, 'width': width,
+  return {'videos': {'files': files, 'frames': list(frames), 'width': width,
                      'height': height, 'write_s': write_s},
           'conversion': conversion,
           'gpu_clips_per_s': gpu_clips_per_s,
@@ -267,36 +321,43 @@ def run(*, files: int = 6, frames: int = 64, width: int = 320,
 
 
 def format_report(result: dict) -> str:
-  """The table and the cores-per-GPU line."""
+  """The table, the stage lines and the cores-per-GPU lines."""
   v, rate = result['videos'], result['gpu_clips_per_s']
-  r0, c = result['records'][0], result['conversion']
-  lines = [f"{v['files']} mp4s of {v['frames']} frames at {v['width']}x"
-           f"{v['height']} -> clips {r0['num_frames']}x{r0['image_size']}x"
-           f"{r0['image_size']}, host 0 of {r0['hosts']}, "
-           f"{r0['local_batch']} clips per batch; {r0['cpu_count']} cores, "
-           f"1-min load {r0['load_average_1min']:.1f}",
-           f"Conversion to clip shards (once): short side {c['short_side']}, "
-           f"JPEG quality {c['jpeg_quality']}, "
-           f"{c['bytes_per_frame'] / 1024:.1f} KiB per frame, "
-           f"{c['cpu_s_per_video']:.2f} CPU-s per video",
-           '| reader | decode threads | clips/s (wall) | CPU-s per clip | '
-           f'clips per CPU-s (one core) | cores for {rate:.0f} clips/s |',
-           '|---|---|---|---|---|---|']
+  r0 = result['records'][0]
+  lines = [f"{v['files']} mp4s of {'/'.join(map(str, v['frames']))} frames "
+           f"at {v['width']}x{v['height']} -> clips {r0['num_frames']}x"
+           f"{r0['image_size']}x{r0['image_size']}, host 0 of "
+           f"{r0['hosts']}, {r0['local_batch']} clips per batch; "
+           f"{r0['cpu_count']} cores, 1-min load "
+           f"{max(r['load_average_1min'] for r in result['records']):.1f} "
+           '(highest)']
+  for length, c in result['conversion'].items():
+    lines.append(f'Conversion to clip shards (once), {length}-frame videos: '
+                 f"short side {c['short_side']}, JPEG quality "
+                 f"{c['jpeg_quality']}, {c['bytes_per_frame'] / 1024:.1f} KiB "
+                 f"per frame, {c['cpu_s_per_video']:.2f} CPU-s per video")
+  lines += ['| videos | reader | loader | workers | clips/s (wall) | '
+            'CPU-s per clip | clips per CPU-s (one core) | cores for '
+            f'{rate:.0f} clips/s |', '|---|---|---|---|---|---|---|---|']
   for r in result['records']:
-    lines.append(f"| {r['reader']} | {r['workers']} | "
-                 f"{r['clips_per_s']:.2f} | {r['cpu_s_per_clip']:.3f} | "
-                 f"{r['clips_per_cpu_s']:.2f} | {r['cores_per_gpu']:.1f} |")
+    lines.append(f"| {r['frames']} frames | {r['reader']} | {r['loader']} | "
+                 f"{r['workers']} | {r['clips_per_s']:.2f} | "
+                 f"{r['cpu_s_per_clip']:.3f} | {r['clips_per_cpu_s']:.2f} | "
+                 f"{r['cores_per_gpu']:.1f} |")
   for name, key in (('video_files', 'stage_cpu_s_per_clip'),
                     ('clip_shards', 'shard_stage_cpu_s_per_clip')):
-    stages = ', '.join(f'{k} {x:.4f}' for k, x in result[key].items())
-    lines.append(f'{name} CPU-s per clip by stage (serial, central clip): '
-                 f'{stages}')
+    for length, times in result[key].items():
+      stages = ', '.join(f'{k} {x:.4f}' for k, x in times.items())
+      lines.append(f'{name} CPU-s per clip by stage ({length}-frame videos, '
+                   f'serial, central clip): {stages}')
   for reader in READERS:
-    worst = max(r['cores_per_gpu'] for r in result['records']
-                if r['reader'] == reader)
-    lines.append(f"GPU rate {rate:.1f} clips/s ({result['gpu_rate_source']})"
-                 f' needs about {worst:.1f} cores of decoding per GPU with '
-                 f'{reader}.')
+    worst = [r['cores_per_gpu'] for r in result['records']
+             if r['reader'] == reader]
+    if worst:
+      lines.append(f"GPU rate {rate:.1f} clips/s "
+                   f"({result['gpu_rate_source']}) needs up to "
+                   f'{max(worst):.1f} cores of decoding per GPU with '
+                   f'{reader}.')
   return '\n'.join(lines)
 
 
@@ -304,11 +365,18 @@ def main(argv=None) -> dict:
   parser = cli_args.Parser(prog='python -m benchmarks.bench_input',
                            description=__doc__.split('\n')[0])
   parser.add_argument('--files', type=cli_args.positive_int, default=6)
-  parser.add_argument('--frames', type=cli_args.positive_int, default=64)
+  parser.add_argument('--frames', type=cli_args.int_list(1), default=[64],
+                      help='video lengths to measure (frames per video)')
   parser.add_argument('--width', type=cli_args.positive_int, default=320)
   parser.add_argument('--height', type=cli_args.positive_int, default=240)
   parser.add_argument('--workers', type=cli_args.int_list(1), default=[1, 2],
-                      help='decode threads to compare (data.num_workers)')
+                      help='decode threads / grain processes to compare '
+                      '(data.num_workers)')
+  parser.add_argument('--readers', type=cli_args.choice_list(READERS),
+                      default=list(READERS))
+  parser.add_argument('--loaders', type=cli_args.choice_list(LOADERS),
+                      default=['threads'],
+                      help="data.loader values ('grain' reads clip_shards)")
   parser.add_argument('--steps', type=cli_args.positive_int, default=3)
   parser.add_argument('--local_batch', type=cli_args.positive_int, default=8)
   parser.add_argument('--hosts', type=cli_args.positive_int, default=2)
@@ -318,9 +386,12 @@ def main(argv=None) -> dict:
                       default=ESTIMATED_GPU_CLIPS_PER_S)
   parser.add_argument('--json', default='')
   args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-  if args.frames < args.num_frames:
-    parser.error(f'argument --frames: {args.frames} frames are fewer than '
-                 f'the clip (--num_frames={args.num_frames})')
+  if min(args.frames) < args.num_frames:
+    parser.error(f'argument --frames: {min(args.frames)} frames are fewer '
+                 f'than the clip (--num_frames={args.num_frames})')
+  if not _combinations(args.readers, args.loaders, args.workers):
+    parser.error('argument --loaders: grain reads clip_shards only; add '
+                 'clip_shards to --readers or threads to --loaders')
   if args.json and not os.path.isdir(os.path.dirname(args.json) or '.'):
     parser.error(f'argument --json: no such directory: '
                  f'{os.path.dirname(args.json)!r}')
@@ -328,6 +399,7 @@ def main(argv=None) -> dict:
                height=args.height, workers=args.workers, steps=args.steps,
                local_batch=args.local_batch, hosts=args.hosts,
                num_frames=args.num_frames, image_size=args.image_size,
+               readers=args.readers, loaders=args.loaders,
                gpu_clips_per_s=args.gpu_clips_per_s)
   print(format_report(result))
   if args.json:

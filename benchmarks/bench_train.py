@@ -1,6 +1,7 @@
 r"""Training-step benchmark: tiny speed on the local devices, base/large sizing.
 
-  .venv/bin/python -m benchmarks.bench_train                  # all parts
+  .venv/bin/python -m benchmarks.bench_train                  # all parts, as
+                                                # the configs set them
   .venv/bin/python -m benchmarks.bench_train --parts=tiny --steps=10
   .venv/bin/python -m benchmarks.bench_train --parts=base,large --json=out.json
   .venv/bin/python -m benchmarks.bench_train --parts=base --no_stub \
@@ -23,7 +24,10 @@ Parts:
                compiled train-step FLOPs from XLA's cost analysis, with and
                without the renderer, and the memory the compiled step needs on
                the device (memory_analysis: arguments + outputs + temporaries,
-               minus donated aliases). --scan_layers picks model.scan_layers;
+               minus donated aliases). Without --attention, --remat and
+               --scan_layers each config's own model.attention, model.remat
+               and model.scan_layers are measured (base: full remat and a
+               scanned decoder); the flags name others to compare;
                --fast_compile compiles with FAST_CPU_COMPILE (LLVM options;
                measured on base blockwise/full before scan_layers: 3.198 GB
                of temporaries against 3.207 GB at the default options, in
@@ -194,24 +198,38 @@ def _flops(compiled) -> float:
   return float(cost.get('flops', float('nan')))
 
 
-def bench_size(variant: str, attention: str = 'xla', remat: str = 'none',
-               batch_size: int = 1, stub: bool = True,
-               scan_layers: str = 'none', fast_compile: bool = False,
-               full: bool = True) -> dict:
+def size_config(variant: str, *, attention: str | None = None,
+                remat: str | None = None, scan_layers: str | None = None,
+                batch_size: int = 1):
+  """`configs/pretrain.py:<variant>` at `batch_size` clips, with the given
+  model.attention / remat / scan_layers (None keeps the variant's own)."""
+  config = pretrain.get_config(variant)
+  with config.unlocked():
+    config.batch_size = batch_size
+    for field, value in (('attention', attention), ('remat', remat),
+                         ('scan_layers', scan_layers)):
+      if value is not None:
+        config.model[field] = value
+  return config
+
+
+def bench_size(variant: str, attention: str | None = None,
+               remat: str | None = None, batch_size: int = 1,
+               stub: bool = True, scan_layers: str | None = None,
+               fast_compile: bool = False, full: bool = True) -> dict:
   """Compiled FLOPs and memory of one train step of `variant` at
   `batch_size` clips on one device, with the given model.attention,
-  model.remat and model.scan_layers (no allocation). `stub` adds the
+  model.remat and model.scan_layers (None = the variant's own, as
+  `configs/pretrain.py` sets them; no allocation). `stub` adds the
   renderer-stubbed compile, `full=False` drops the one with the renderer
   (at least one of the two); `fast_compile` uses FAST_CPU_COMPILE."""
   if not (stub or full):
     raise ValueError('bench_size: stub and full are both False: nothing to '
                      'compile')
-  config = pretrain.get_config(variant)
-  with config.unlocked():
-    config.batch_size = batch_size
-    config.model.attention = attention
-    config.model.remat = remat
-    config.model.scan_layers = scan_layers
+  config = size_config(variant, attention=attention, remat=remat,
+                       scan_layers=scan_layers, batch_size=batch_size)
+  attention, remat = config.model.attention, config.model.remat
+  scan_layers = config.model.scan_layers
   mesh = sharding.make_mesh(jax.local_devices()[:1])
   m = config.model
   batch = {'video': jax.ShapeDtypeStruct(
@@ -284,19 +302,26 @@ def format_table(records: list[dict]) -> str:
   return '\n'.join(lines)
 
 
+def _choices(flag: str) -> list[str | None]:
+  """'a,b' -> ['a', 'b']; '' -> [None] (the config's own value)."""
+  return [v for v in flag.split(',') if v] or [None]
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
   parser.add_argument('--parts', default='tiny,base,large')
   parser.add_argument('--steps', type=int, default=5)
-  parser.add_argument('--attention', default='xla',
-                      help='comma list for base/large (xla,blockwise,...)')
-  parser.add_argument('--remat', default='none',
-                      help='comma list for base/large (none,full,save_dots)')
+  parser.add_argument('--attention', default='',
+                      help='comma list for base/large (xla,blockwise,...); '
+                           "'' = each config's own model.attention")
+  parser.add_argument('--remat', default='',
+                      help='comma list for base/large (none,full,save_dots); '
+                           "'' = each config's own model.remat")
   parser.add_argument('--batch_sizes', default='1',
                       help='comma list of clips per step for base/large')
-  parser.add_argument('--scan_layers', default='none',
+  parser.add_argument('--scan_layers', default='',
                       help='model.scan_layers for base/large (none, '
-                           'decoder, all)')
+                           "decoder, all); '' = each config's own")
   parser.add_argument('--fast_compile', action='store_true',
                       help='base/large: compile with FAST_CPU_COMPILE '
                            '(memory within 0.3%%, ~4x faster compile)')
@@ -329,12 +354,12 @@ def main():
         emit(res)
     else:
       for batch_size in (int(b) for b in args.batch_sizes.split(',')):
-        for attention in args.attention.split(','):
-          for remat in args.remat.split(','):
+        for attention in _choices(args.attention):
+          for remat in _choices(args.remat):
             t0 = time.perf_counter()
             res = bench_size(part, attention, remat, batch_size,
                              stub=not args.no_stub,
-                             scan_layers=args.scan_layers,
+                             scan_layers=_choices(args.scan_layers)[0],
                              fast_compile=args.fast_compile,
                              full=not args.stub_only)
             res['bench_wall_s'] = time.perf_counter() - t0

@@ -12,7 +12,8 @@ an empty points file) is one line naming the flag, before the model loads;
 `--clip_queries` clips outside queries with a warning instead.
 
 Without --checkpoint the shipped checkpoint (`configs.common.
-SHIPPED_CHECKPOINT`) is used. Queries: `--grid=N` puts N x N points on cell centres of frame `--grid_frame`;
+SHIPPED_CHECKPOINT`) is used. Queries: `--grid=N` puts N x N points on cell
+centres of frame `--grid_frame`;
 `--points=file.csv` has a header naming the columns `t,x,y` (any order;
 t a frame index, x, y raster pixels of the input video, pixel centres at
 +0.5).
@@ -25,24 +26,29 @@ Writes to `--out`:
   tracks.csv   query, frame, x, y, occluded (one row per query and frame).
   overlay.mp4 (or .gif)  tracks drawn on the input frames.
 
-Streaming: frames are decoded lazily by ffmpeg (imageio-ffmpeg), resized to
-the model's input size as they are read, and only one window of frames is
-held (plus the Gaussians of earlier windows when some query lies on a later
-frame, see `tracking.windows`); the overlay pass decodes the video again and
-encodes it chunk by chunk (`media_io.open_video_writer`, mediapy). Reading
-stays on imageio-ffmpeg, which resizes in ffmpeg (see `data.video_files` for
-why not mediapy's reader); the frame count is one decode of the whole file
-(`imageio_ffmpeg.count_frames_and_secs`). Query counts are padded to powers
-of two, so a new number of points does not recompile. Non-square videos are squeezed to
-the model's square input; tracks are mapped back exactly by (W / S, H / S).
-Before tracking it prints what the model was trained on and at what
-resolution (`checkpoint_info.describe_training`, from the checkpoint's
-config or `.json`), and on videos of more than a few windows it prints
-progress (windows done, frames covered, elapsed time).
+Tracking is `vgmae_jax.tracker` (`load_tracker`, the same tracker from
+Python): the tracks equal `load_tracker(...)(frames, query_points)` on the
+decoded frames with the same options. Streaming: frames are decoded lazily
+by ffmpeg (imageio-ffmpeg) at the video's size, and only about one window of
+frames is held (plus the Gaussians of earlier windows when some query lies
+on a later frame, see `tracking.windows`); each window is resized to the
+model's square input by the tracker (bilinear, antialiased; a non-square
+frame is squeezed) and tracks are mapped back exactly by (W / S, H / S).
+The overlay pass decodes the video again and encodes it chunk by chunk
+(`media_io.open_video_writer`, mediapy). Reading stays on imageio-ffmpeg
+(see `data.video_files` for why not mediapy's reader); the frame count is
+one decode of the whole file (`imageio_ffmpeg.count_frames_and_secs`). Query
+counts are padded to powers of two, so a new number of points does not
+recompile. Before tracking it prints what the model was trained on and at
+what resolution (`checkpoint_info.describe_training`, from the checkpoint's
+config or `.json`) and, in one line, how the frames map to the model's
+square input; on videos of more than a few windows it prints progress
+(windows done, frames covered, elapsed time).
 This path imports no TensorFlow.
 """
 import collections
 import csv
+import dataclasses
 import os
 import sys
 import time
@@ -55,10 +61,8 @@ import imageio_ffmpeg
 import numpy as np
 
 from vgmae_jax import cli
+from vgmae_jax import tracker
 from vgmae_jax.evals import checkpoint_info
-from vgmae_jax.evals import loading
-from vgmae_jax.evals import protocols
-from vgmae_jax.models import vgmae
 from vgmae_jax.tracking import windows
 from vgmae_jax.tracking import zero_shot
 from vgmae_jax.viz import draw
@@ -172,18 +176,6 @@ class VideoFrames:
       self._reader = None
 
 
-def grid_queries(num: int, height: int, width: int,
-                 frame: int = 0) -> np.ndarray:
-  """num x num queries (t, y, x) on cell centres of an H x W frame."""
-  if num < 1:
-    raise ValueError(f'grid must be >= 1, got {num}')
-  xs = (np.arange(num) + 0.5) * width / num
-  ys = (np.arange(num) + 0.5) * height / num
-  yy, xx = np.meshgrid(ys, xs, indexing='ij')
-  return np.stack([np.full(xx.size, frame), yy.ravel(), xx.ravel()],
-                  -1).astype(np.float32)
-
-
 def probe_video(path: str, max_frames: int = -1,
                 flag: str = 'video') -> tuple[int, int, int]:
   """(num_frames, height, width) of a video file, or a one-line UsageError.
@@ -208,50 +200,6 @@ def probe_video(path: str, max_frames: int = -1,
   if count < 1:
     raise cli.UsageError(f'--{flag}: {path!r} has no frames')
   return int(count), int(height), int(width)
-
-
-def check_queries(query_points: np.ndarray, num_frames: int, height: int,
-                  width: int, *, clip: bool = False,
-                  name: str = 'query_points') -> np.ndarray:
-  """Queries [Q, 3] (t, y, x) that lie in the video, or a ValueError.
-
-  Inside means round(t) in [0, num_frames - 1], x in [0, width] and y in
-  [0, height] (raster pixels of the input video, pixel edges included).
-
-  Args:
-    query_points: [Q, 3] (t, y, x); Q must be >= 1.
-    num_frames, height, width: the video's size.
-    clip: clip outside queries into the video (with a warning) instead.
-    name: the argument (or flag) named in errors.
-
-  Returns:
-    float32 [Q, 3], clipped if `clip`.
-  """
-  query_points = np.asarray(query_points, np.float32).reshape(-1, 3)
-  if not len(query_points):
-    raise ValueError(f'{name}: no query points (expected [Q, 3] (t, y, x) '
-                     'with Q >= 1)')
-  low = np.asarray([0, 0, 0], np.float32)
-  high = np.asarray([num_frames - 1, height, width], np.float32)
-  t = np.round(query_points[:, 0])
-  bad = ((t < 0) | (t > num_frames - 1)
-         | np.any(query_points[:, 1:] < 0, -1)
-         | (query_points[:, 1] > height) | (query_points[:, 2] > width)
-         | ~np.all(np.isfinite(query_points), -1))
-  if bad.any():
-    first = int(np.flatnonzero(bad)[0])
-    q = query_points[first]
-    what = (f'{int(bad.sum())} of {len(query_points)} queries lie outside '
-            f'the {width}x{height} video with {num_frames} frames (first: '
-            f'#{first} t={q[0]:g}, x={q[2]:g}, y={q[1]:g}; valid: t in '
-            f'[0, {num_frames - 1}], x in [0, {width}], y in [0, {height}])')
-    if not clip:
-      raise ValueError(f'{name}: {what}; pass --clip_queries (clip=True) to '
-                       'clip them into the video')
-    logging.warning('%s: %s; clipped into the video (--clip_queries).',
-                    name, what)
-    query_points = np.clip(np.nan_to_num(query_points), low, high)
-  return query_points
 
 
 def read_points_csv(path: str) -> np.ndarray:
@@ -348,46 +296,43 @@ def with_progress(predictor: Any, num_frames: int, window: int, *,
   return predict
 
 
-def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
-               model_config: Any, out: str, *, grid: int = 10,
+def track_file(video: str, query_points: np.ndarray | None,
+               point_tracker: tracker.Tracker, out: str, *, grid: int = 10,
                grid_frame: int = 0, max_frames: int = -1,
-               overlay: str = 'mp4', clip_queries: bool = False,
-               **tracker_kwargs) -> dict[str, Any]:
+               overlay: str = 'mp4',
+               clip_queries: bool = False) -> dict[str, Any]:
   """Tracks queries (or a grid) through a video file and writes the outputs.
+
+  The frames are decoded at the video's size and tracked by `point_tracker`
+  (which resizes each window to the model's input), so the tracks equal
+  `point_tracker(frames, query_points)` on the decoded frames.
 
   Args:
     video: path of the input video.
     query_points: [Q, 3] (t, y, x) pixels of the input video, or None for a
       `grid` x `grid` grid on frame `grid_frame`.
-    predictor: `protocols.make_gaussian_predictor(...)` output.
-    model_config: the model's `config.model`.
+    point_tracker: a `vgmae_jax.tracker.Tracker` (`load_tracker`).
     out: output directory.
     grid, grid_frame: grid queries when `query_points` is None.
     max_frames: track only the first frames (-1 = all).
     overlay: 'mp4', 'gif' or 'none'.
     clip_queries: clip queries outside the video (with a warning) instead
-      of raising ValueError (`check_queries`).
-    **tracker_kwargs: top_k, tau_vis, beta, flow_source.
+      of raising ValueError (`tracker.check_queries`).
 
   Returns:
     {'tracks': [Q, T, 2], 'occluded': [Q, T], 'query_points': [Q, 3]}.
   """
-  camera = vgmae.make_camera(model_config)
-  frames = VideoFrames(video, camera.height, camera.width, max_frames)
+  window = point_tracker.window
+  frames = VideoFrames(video, max_frames=max_frames, keep=2 * window)
   height, width = frames.source_height, frames.source_width
   if query_points is None:
-    query_points = grid_queries(grid, height, width, grid_frame)
-  query_points = check_queries(query_points, len(frames), height, width,
-                               clip=clip_queries)
-  to_model = np.asarray([1.0, camera.height / height, camera.width / width],
-                        np.float32)
-  predictor = with_progress(predictor, frames.shape[0],
-                            int(model_config.num_frames))
-  tracks, occluded = windows.track_long_video(
-      frames, query_points * to_model, predictor, camera,
-      window=int(model_config.num_frames), **tracker_kwargs)
-  tracks = tracks * np.asarray([width / camera.width,
-                                height / camera.height], np.float32)
+    query_points = tracker.grid_queries(grid, height, width, grid_frame)
+  query_points = tracker.check_queries(query_points, len(frames), height,
+                                       width, clip=clip_queries)
+  reporting = dataclasses.replace(
+      point_tracker, predictor=with_progress(point_tracker.predictor,
+                                             len(frames), window))
+  tracks, occluded = reporting(frames, query_points)
   write_tracks(out, query_points, tracks, occluded, height, width, frames.fps)
   frames.close()
   if overlay != 'none':
@@ -428,8 +373,8 @@ def main(argv):
     if _GRID.value < 1:
       raise cli.UsageError(f'--grid: expected >= 1, got {_GRID.value}')
   try:
-    queries = check_queries(
-        grid_queries(_GRID.value, height, width, _GRID_FRAME.value)
+    queries = tracker.check_queries(
+        tracker.grid_queries(_GRID.value, height, width, _GRID_FRAME.value)
         if queries is None else queries, num_frames, height, width,
         clip=_CLIP_QUERIES.value, name=f'--{flag}')
   except ValueError as e:
@@ -439,23 +384,17 @@ def main(argv):
   if _BETA.value is not None and not 0.0 <= _BETA.value <= 1.0:
     raise cli.UsageError(f'--beta: expected a blend in [0, 1], got '
                          f'{_BETA.value}')
-  pretrain, model, params = loading.load_model(
-      checkpoint, pretrain_config=_PRETRAIN_CONFIG.value)
-  beta = (checkpoint_info.default_beta(pretrain) if _BETA.value is None
-          else _BETA.value)
-  print(f'model {checkpoint}: {pretrain.model_name}, trained on '
-        f'{checkpoint_info.describe_training(pretrain)}; tracking with '
-        f'beta={beta:g}' + ('' if _BETA.value is not None
-                            else " (the checkpoint's default)"),
-        file=sys.stderr, flush=True)
-  predictor = protocols.make_gaussian_predictor(model, params,
-                                                fit_steps=_FIT_STEPS.value)
-  result = track_file(
-      _VIDEO.value, queries, predictor, pretrain.model, _OUT.value,
-      max_frames=_MAX_FRAMES.value, overlay=_OVERLAY.value,
-      clip_queries=_CLIP_QUERIES.value, top_k=_TOP_K.value,
-      tau_vis=_TAU_VIS.value, beta=beta,
+  point_tracker = tracker.load_tracker(
+      checkpoint, pretrain_config=_PRETRAIN_CONFIG.value, beta=_BETA.value,
+      fit_steps=_FIT_STEPS.value, top_k=_TOP_K.value, tau_vis=_TAU_VIS.value,
       flow_source=_FLOW_SOURCE.value)
+  print(point_tracker.describe(), file=sys.stderr, flush=True)
+  print(point_tracker.describe_input(height, width), file=sys.stderr,
+        flush=True)
+  result = track_file(
+      _VIDEO.value, queries, point_tracker, _OUT.value,
+      max_frames=_MAX_FRAMES.value, overlay=_OVERLAY.value,
+      clip_queries=_CLIP_QUERIES.value)
   print(f"tracked {result['tracks'].shape[0]} points over "
         f"{result['tracks'].shape[1]} frames; outputs in "
         f'{os.path.abspath(_OUT.value)}: tracks.npz, tracks.csv'
