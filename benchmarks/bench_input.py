@@ -4,7 +4,7 @@ and the 'clip_shards' loaders side by side (threads vs grain processes).
   python -m benchmarks.bench_input                        # 6 mp4s, 64 x 320x240
   python -m benchmarks.bench_input --workers=1,2 --steps=4 --json=input.json
   python -m benchmarks.bench_input --readers=clip_shards --loaders=threads,grain \
-      --workers=1,2,8 --frames=64,300 --steps=16          # the loader table
+      --workers=1,2,8 --frames=64,300 --steps=12 --repeats=2  # the loaders
   python -m benchmarks.bench_input --gpu_clips_per_s=40   # a measured GPU rate
 
 For each video length in `--frames`, writes `--files` H.264 mp4s (that many
@@ -32,8 +32,10 @@ workers), from getrusage and psutil: the figure that holds on a shared
 machine. Timed after a warm-up (one batch; with grain one per worker, which
 also starts the workers, whose start-up is not timed) over `--steps`
 batches (with grain at least two per worker, so every worker delivers in
-the timed window). Files are in the page cache after the warm-up: disk or
-network reads are not measured.
+the timed window). `--repeats` runs every setting that many times, in turn
+(so that a change of machine load hits all settings), and reports the
+median and the range. Files are in the page cache after the warm-up: disk
+or network reads are not measured.
 
 Cores to feed one GPU = the GPU's clips/s x CPU-s per clip. The GPU rate is
 `--gpu_clips_per_s`, default ESTIMATED_GPU_CLIPS_PER_S: no GPU step time has
@@ -263,6 +265,26 @@ def cores_to_feed(cpu_s_per_clip: float, gpu_clips_per_s: float) -> float:
   return cpu_s_per_clip * gpu_clips_per_s
 
 
+def summarize(records: list[dict]) -> list[dict]:
+  """Per (frames, reader, loader, workers), in first-seen order: the median
+  clips/s and CPU-s per clip over its repeats, and their (min, max)."""
+  groups = {}
+  for r in records:
+    key = (r['frames'], r['reader'], r['loader'], r['workers'])
+    groups.setdefault(key, []).append(r)
+  out = []
+  for (frames, reader, loader, workers), runs in groups.items():
+    row = {'frames': frames, 'reader': reader, 'loader': loader,
+           'workers': workers, 'repeats': len(runs)}
+    for name in ('clips_per_s', 'cpu_s_per_clip'):
+      values = [r[name] for r in runs]
+      row[name] = float(np.median(values))
+      row[name + '_range'] = (min(values), max(values))
+    row['clips_per_cpu_s'] = 1 / row['cpu_s_per_clip']
+    out.append(row)
+  return out
+
+
 def _combinations(readers, loaders, workers):
   """(reader, loader, workers) to measure: grain only reads 'clip_shards'."""
   return [(reader, loader, w) for reader in readers for loader in loaders
@@ -274,10 +296,13 @@ def run(*, files: int = 6, frames=(64,), width: int = 320,
         height: int = 240, workers=(1, 2), steps: int = 3,
         local_batch: int = 8, hosts: int = 2, num_frames: int = 16,
         image_size: int = 224, readers=READERS, loaders=('threads',),
+        repeats: int = 1,
         gpu_clips_per_s: float = ESTIMATED_GPU_CLIPS_PER_S) -> dict:
   """For each video length in `frames`: writes the videos and their shards,
-  measures each reader, loader and worker count on the same positions;
-  returns the results (records carry 'frames', the video length)."""
+  measures each reader, loader and worker count on the same positions,
+  `repeats` times in turn; returns the results ('records': every run, with
+  'frames' and 'repeat'; 'summary': per setting, the median and range over
+  the repeats)."""
   combinations = _combinations(readers, loaders, workers)
   if not combinations:
     raise ValueError(f'nothing to measure: loaders {list(loaders)} with '
@@ -294,12 +319,13 @@ def run(*, files: int = 6, frames=(64,), width: int = 320,
                                         short_side=image_size)
       sources = {'video_files': os.path.join(directory, '*.mp4'),
                  'clip_shards': shards_dir}
-      for reader, loader, w in combinations:
-        record = measure(sources[reader], workers=w, dataset=reader,
-                         loader=loader, num_frames=num_frames,
-                         image_size=image_size, local_batch=local_batch,
-                         hosts=hosts, steps=steps)
-        records.append({'frames': length, **record})
+      for repeat in range(repeats):  # interleaved: load changes hit all
+        for reader, loader, w in combinations:
+          record = measure(sources[reader], workers=w, dataset=reader,
+                           loader=loader, num_frames=num_frames,
+                           image_size=image_size, local_batch=local_batch,
+                           hosts=hosts, steps=steps)
+          records.append({'frames': length, 'repeat': repeat, **record})
       if 'video_files' in readers:
         stages[str(length)] = stage_seconds(
             paths[0], num_frames=num_frames, image_size=image_size)
@@ -307,6 +333,9 @@ def run(*, files: int = 6, frames=(64,), width: int = 320,
         shard_stages[str(length)] = shard_stage_seconds(
             shards_dir, num_frames=num_frames, image_size=image_size)
   for r in records:
+    r['cores_per_gpu'] = cores_to_feed(r['cpu_s_per_clip'], gpu_clips_per_s)
+  summary = summarize(records)
+  for r in summary:
     r['cores_per_gpu'] = cores_to_feed(r['cpu_s_per_clip'], gpu_clips_per_s)
   return {'videos': {'files': files, 'frames': list(frames), 'width': width,
                      'height': height, 'write_s': write_s},
@@ -317,7 +346,8 @@ def run(*, files: int = 6, frames=(64,), width: int = 320,
                               'estimate: 1.66 TFLOP/clip at 40 % of an H100 '
                               "TF32 peak (bench_input's module doc)"),
           'stage_cpu_s_per_clip': stages,
-          'shard_stage_cpu_s_per_clip': shard_stages, 'records': records}
+          'shard_stage_cpu_s_per_clip': shard_stages, 'records': records,
+          'summary': summary}
 
 
 def format_report(result: dict) -> str:
@@ -336,14 +366,25 @@ def format_report(result: dict) -> str:
                  f"short side {c['short_side']}, JPEG quality "
                  f"{c['jpeg_quality']}, {c['bytes_per_frame'] / 1024:.1f} KiB "
                  f"per frame, {c['cpu_s_per_video']:.2f} CPU-s per video")
-  lines += ['| videos | reader | loader | workers | clips/s (wall) | '
-            'CPU-s per clip | clips per CPU-s (one core) | cores for '
-            f'{rate:.0f} clips/s |', '|---|---|---|---|---|---|---|---|']
-  for r in result['records']:
+  repeats = result['summary'][0]['repeats']
+  spread = ' (median, min-max of ' + str(repeats) + ' runs)' if (
+      repeats > 1) else ''
+  lines += [f'| videos | reader | loader | workers | clips/s (wall){spread} '
+            f'| CPU-s per clip{spread} | clips per CPU-s (one core) | '
+            f'cores for {rate:.0f} clips/s |',
+            '|---|---|---|---|---|---|---|---|']
+
+  def cell(row, name, digits):
+    low, high = row[name + '_range']
+    text = f'{row[name]:.{digits}f}'
+    return text + (f' ({low:.{digits}f}-{high:.{digits}f})'
+                   if repeats > 1 else '')
+
+  for r in result['summary']:
     lines.append(f"| {r['frames']} frames | {r['reader']} | {r['loader']} | "
-                 f"{r['workers']} | {r['clips_per_s']:.2f} | "
-                 f"{r['cpu_s_per_clip']:.3f} | {r['clips_per_cpu_s']:.2f} | "
-                 f"{r['cores_per_gpu']:.1f} |")
+                 f"{r['workers']} | {cell(r, 'clips_per_s', 2)} | "
+                 f"{cell(r, 'cpu_s_per_clip', 3)} | "
+                 f"{r['clips_per_cpu_s']:.2f} | {r['cores_per_gpu']:.1f} |")
   for name, key in (('video_files', 'stage_cpu_s_per_clip'),
                     ('clip_shards', 'shard_stage_cpu_s_per_clip')):
     for length, times in result[key].items():
@@ -351,7 +392,7 @@ def format_report(result: dict) -> str:
       lines.append(f'{name} CPU-s per clip by stage ({length}-frame videos, '
                    f'serial, central clip): {stages}')
   for reader in READERS:
-    worst = [r['cores_per_gpu'] for r in result['records']
+    worst = [r['cores_per_gpu'] for r in result['summary']
              if r['reader'] == reader]
     if worst:
       lines.append(f"GPU rate {rate:.1f} clips/s "
@@ -378,6 +419,8 @@ def main(argv=None) -> dict:
                       default=['threads'],
                       help="data.loader values ('grain' reads clip_shards)")
   parser.add_argument('--steps', type=cli_args.positive_int, default=3)
+  parser.add_argument('--repeats', type=cli_args.positive_int, default=1,
+                      help='runs of every setting, in turn (median shown)')
   parser.add_argument('--local_batch', type=cli_args.positive_int, default=8)
   parser.add_argument('--hosts', type=cli_args.positive_int, default=2)
   parser.add_argument('--num_frames', type=cli_args.positive_int, default=16)
@@ -400,7 +443,7 @@ def main(argv=None) -> dict:
                local_batch=args.local_batch, hosts=args.hosts,
                num_frames=args.num_frames, image_size=args.image_size,
                readers=args.readers, loaders=args.loaders,
-               gpu_clips_per_s=args.gpu_clips_per_s)
+               repeats=args.repeats, gpu_clips_per_s=args.gpu_clips_per_s)
   print(format_report(result))
   if args.json:
     with open(args.json, 'w') as f:

@@ -15,7 +15,7 @@ import pytest
 
 from vgmae_jax import cli
 from vgmae_jax.evals import tapvid_metrics
-from vgmae_jax.tools import track_video
+from vgmae_jax import tracker
 from vgmae_jax.viz import media_io
 
 import tiny_configs
@@ -160,16 +160,16 @@ def test_nearest_field_and_one_line():
 def test_queries_outside_the_video_error_or_clip():
   inside = np.asarray([[0, 0, 0], [5, 64, 64], [2.4, 10, 20]], np.float32)
   np.testing.assert_array_equal(
-      track_video.check_queries(inside, 6, 64, 64), inside)
+      tracker.check_queries(inside, 6, 64, 64), inside)
   for bad in ([0, 0, 64.5], [0, -1, 3], [6, 3, 3], [-0.6, 3, 3],
               [0, np.nan, 3]):
     with pytest.raises(ValueError, match='lie outside the 64x64 video'):
-      track_video.check_queries(np.asarray([bad]), 6, 64, 64)
-  clipped = track_video.check_queries(np.asarray([[9, 500, -3]]), 6, 64, 64,
+      tracker.check_queries(np.asarray([bad]), 6, 64, 64)
+  clipped = tracker.check_queries(np.asarray([[9, 500, -3]]), 6, 64, 64,
                                       clip=True)
   np.testing.assert_array_equal(clipped, [[5, 64, 0]])
   with pytest.raises(ValueError, match='no query points'):
-    track_video.check_queries(np.zeros((0, 3)), 6, 64, 64)
+    tracker.check_queries(np.zeros((0, 3)), 6, 64, 64)
 
 
 def test_empty_query_list_is_nan_in_the_library():

@@ -24,6 +24,7 @@ from vgmae_jax.evals import post_training
 from vgmae_jax.evals import protocols
 from vgmae_jax.evals import result_files
 from vgmae_jax import models
+from vgmae_jax import tracker
 from vgmae_jax.tools import track_video
 from vgmae_jax.train import checkpointing
 from vgmae_jax.viz import media_io
@@ -228,7 +229,7 @@ def test_bad_protocol_and_tracker():
 
 
 def test_grid_and_points_csv(tmp_path):
-  q = track_video.grid_queries(2, 40, 80, frame=3)
+  q = tracker.grid_queries(2, 40, 80, frame=3)
   np.testing.assert_allclose(q, [[3, 10, 20], [3, 10, 60], [3, 30, 20],
                                  [3, 30, 60]])
   path = tmp_path / 'p.csv'
@@ -247,14 +248,14 @@ def test_track_video_end_to_end(tmp_path):
                                     num_points=0)['video']
   video = str(tmp_path / 'in.mp4')
   media_io.save_video(frames, video, fps=5)
-  predictor = protocols.make_gaussian_predictor(model, params)
   lazy = track_video.VideoFrames(video, 32, 32, keep=4)
   assert lazy.shape == (9, 32, 32, 3)
   np.testing.assert_array_equal(lazy[2:5][1], lazy[3:4][0])  # restart path
+  point_tracker = tracker.make_tracker(config, model, params,
+                                       flow_source='weights')
   result = track_video.track_file(
-      video, np.array([[4, 20.0, 30.0], [0, 5.5, 7.5]]), predictor,
-      config.model, str(tmp_path / 'out'), overlay='gif',
-      flow_source='weights')
+      video, np.array([[4, 20.0, 30.0], [0, 5.5, 7.5]]), point_tracker,
+      str(tmp_path / 'out'), overlay='gif')
   assert result['tracks'].shape == (2, 9, 2)
   np.testing.assert_allclose(result['tracks'][0, 4], [30.0, 20.0], atol=1e-3)
   with np.load(tmp_path / 'out' / 'tracks.npz') as data:

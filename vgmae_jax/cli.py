@@ -12,7 +12,8 @@
     unreadable files, bad values: `UsageError`, `ValueError`, `OSError`
     about files), 1 for failures while running (e.g. a diverged run,
     `FloatingPointError`, or a `ReportedError` such as a failed tracking
-    evaluation), 130 for Ctrl-C.
+    evaluation), 130 for Ctrl-C;
+  * JAX's backend-probe INFO lines are hidden (`quiet_backend_probes`).
 Checks that name a flag (`require_file`, `require_path`) run before any
 model is built or compiled, so a mistyped path costs no compile time.
 `define_config_and_workdir` defines the `--config`/`--workdir` pair the
@@ -20,6 +21,7 @@ config-driven CLIs share (evaluate, readout.train, tools.comparisons).
 """
 import difflib
 import importlib.util
+import logging
 import os
 import sys
 import traceback
@@ -212,9 +214,23 @@ def _wrap(main: Callable[[list[str]], Any]) -> Callable[[list[str]], Any]:
   return wrapped
 
 
+# JAX's backend discovery logs every platform it fails to start at INFO
+# ("Unable to initialize backend 'tpu': ... libtpu.so ..." on a machine
+# without TPUs), which absl prints on every run. Its warnings (e.g. a GPU
+# seen without a CUDA jaxlib) and errors still show.
+BACKEND_PROBE_LOGGER = 'jax._src.xla_bridge'
+
+
+def quiet_backend_probes() -> None:
+  """Hides the INFO lines of JAX's platform probing (warnings stay)."""
+  logging.getLogger(BACKEND_PROBE_LOGGER).setLevel(logging.WARNING)
+
+
 def run(main: Callable[[list[str]], Any],
         argv: Sequence[str] | None = None) -> None:
-  """`absl.app.run(main)` with the one-line error handling (module doc)."""
+  """`absl.app.run(main)` with the one-line error handling (module doc) and
+  without JAX's backend-probe INFO lines (`quiet_backend_probes`)."""
+  quiet_backend_probes()
   if 'verbose' not in flags.FLAGS:
     flags.DEFINE_bool('verbose', False,
                       'Show the traceback of an error (default: one line).')

@@ -253,6 +253,47 @@ class Tracker:
     return track(video, query_points)
 
 
+def _split_options(options: dict[str, Any], beta: float | None
+                   ) -> tuple[dict[str, Any], dict[str, Any]]:
+  """(predictor options, tracker options), or the error naming the bad."""
+  predictor_names, tracker_names = option_names()
+  unknown = sorted(set(options) - set(predictor_names) - set(tracker_names))
+  if unknown:
+    raise TypeError(f'unknown tracker option(s) {unknown}; valid: '
+                    f'{sorted(set(predictor_names + tracker_names))}')
+  if beta is not None and not 0.0 <= float(beta) <= 1.0:
+    raise ValueError(f'beta: expected a blend in [0, 1], got {beta}')
+  return ({k: v for k, v in options.items() if k in predictor_names},
+          {k: v for k, v in options.items()
+           if k in tracker_names and k not in predictor_names})
+
+
+def make_tracker(config: Any, model: Any, params: Any, *,
+                 checkpoint: str = '', beta: float | None = None,
+                 **options) -> Tracker:
+  """A `Tracker` of a model already in memory (e.g. just trained).
+
+  Args:
+    config: the model's pretraining config (`config.model`, `config.data`).
+    model, params: the flax module and its 'params' collection.
+    checkpoint: where they came from (for `Tracker.describe`).
+    beta, **options: as `load_tracker`.
+
+  Raises:
+    TypeError: an option neither function takes (naming the valid ones).
+    ValueError: beta outside [0, 1].
+  """
+  predictor_options, tracker_options = _split_options(options, beta)
+  predictor = protocols.make_gaussian_predictor(model, params,
+                                                **predictor_options)
+  return Tracker(
+      checkpoint=checkpoint or 'in memory', config=config, model=model,
+      params=params, predictor=predictor,
+      beta=(checkpoint_info.default_beta(config) if beta is None
+            else float(beta)),
+      beta_is_default=beta is None, tracker_options=tracker_options)
+
+
 def load_tracker(checkpoint: str | None = None, *, pretrain_config: str = '',
                  step: int = -1, beta: float | None = None,
                  **options) -> Tracker:
@@ -275,17 +316,12 @@ def load_tracker(checkpoint: str | None = None, *, pretrain_config: str = '',
     A `Tracker`: `tracker(video, query_points)` or `tracker(video, grid=N)`.
 
   Raises:
-    TypeError: an option neither function takes (naming the valid ones).
+    TypeError: an option neither function takes (naming the valid ones),
+      before anything is loaded.
     ValueError / FileNotFoundError: no shipped checkpoint, a missing
       checkpoint or config, beta outside [0, 1].
   """
-  predictor_names, tracker_names = option_names()
-  unknown = sorted(set(options) - set(predictor_names) - set(tracker_names))
-  if unknown:
-    raise TypeError(f'load_tracker: unknown option(s) {unknown}; valid: '
-                    f'{sorted(set(predictor_names + tracker_names))}')
-  if beta is not None and not 0.0 <= float(beta) <= 1.0:
-    raise ValueError(f'beta: expected a blend in [0, 1], got {beta}')
+  _split_options(options, beta)  # bad options fail before the (slow) load
   if checkpoint is None:
     checkpoint = checkpoint_info.shipped_checkpoint()
     if not checkpoint:
@@ -293,14 +329,5 @@ def load_tracker(checkpoint: str | None = None, *, pretrain_config: str = '',
                        'is not in this install; pass checkpoint=...')
   config, model, params = loading.load_model(
       checkpoint, step=step, pretrain_config=pretrain_config)
-  predictor = protocols.make_gaussian_predictor(
-      model, params,
-      **{k: v for k, v in options.items() if k in predictor_names})
-  tracker_options = {k: v for k, v in options.items()
-                     if k in tracker_names and k not in predictor_names}
-  return Tracker(
-      checkpoint=checkpoint, config=config, model=model, params=params,
-      predictor=predictor,
-      beta=(checkpoint_info.default_beta(config) if beta is None
-            else float(beta)),
-      beta_is_default=beta is None, tracker_options=tracker_options)
+  return make_tracker(config, model, params, checkpoint=checkpoint,
+                      beta=beta, **options)
