@@ -3,8 +3,9 @@ and the 'clip_shards' loaders side by side (threads vs grain processes).
 
   python -m benchmarks.bench_input                        # 6 mp4s, 64 x 320x240
   python -m benchmarks.bench_input --workers=1,2 --steps=4 --json=input.json
-  python -m benchmarks.bench_input --readers=clip_shards --loaders=threads,grain \
-      --workers=1,2,8 --frames=64,300 --steps=12 --repeats=2  # the loaders
+  python -m benchmarks.bench_input --readers=clip_shards \
+      --loaders=threads,grain --workers=1,2,8 --frames=64,300 --steps=12 \
+      --repeats=2                                         # the loaders
   python -m benchmarks.bench_input --gpu_clips_per_s=40   # a measured GPU rate
 
 For each video length in `--frames`, writes `--files` H.264 mp4s (that many

@@ -114,8 +114,8 @@ def test_options_reach_the_predictor_and_the_tracker(monkeypatch):
   assert tracker.load_tracker('x.npz').beta == 0.0
   assert tracker.load_tracker('x.npz').beta_is_default
   assert tracker.load_tracker('x.npz', beta=0.3).beta == 0.3
-  with pytest.raises(TypeError, match=r"unknown tracker option\(s\) \['topk'\]; "
-                     r"valid: .*'fit_steps'.*'top_k'"):
+  with pytest.raises(TypeError, match=r"unknown tracker option\(s\) "
+                     r"\['topk'\]; valid: .*'fit_steps'.*'top_k'"):
     tracker.load_tracker('x.npz', topk=3)
   with pytest.raises(ValueError, match=r'beta: expected a blend in \[0, 1\]'):
     tracker.load_tracker('x.npz', beta=1.5)

@@ -29,7 +29,8 @@ of one global batch (`positions.host_position`).
 Workers are spawned processes (grain's choice): each imports the modules of
 the pipeline (and the main module of the program) once, and gets a pickled
 copy of it; ArrayRecord readers reopen lazily in each worker. Batches come
-back through shared memory (/dev/shm), written there once (`file_batches.FloatBatch`).
+back through shared memory (/dev/shm), written there once
+(`file_batches.FloatBatch`).
 
 Entry points (called by `input_pipeline`):
   create_iterator(config, ...)   a `GrainIterator` of float32 batches
@@ -48,7 +49,6 @@ import numpy as np
 from vgmae_jax.data import clip_shards
 from vgmae_jax.data import file_batches
 from vgmae_jax.data import positions
-from vgmae_jax.data import transforms
 
 # Batches each worker computes ahead of the consumer.
 PER_WORKER_BUFFER = 2
@@ -112,7 +112,8 @@ def batch_dataset(config, *, split: str, seed: int, process_index: int,
       local_batch=b_local, process_index=process_index)
   return (grain.MapDataset.range(start_step * b_local, sys.maxsize)
           .map(host_position).map(clips)
-          .batch(b_local, drop_remainder=True, batch_fn=file_batches.FloatBatch()))
+          .batch(b_local, drop_remainder=True,
+                 batch_fn=file_batches.FloatBatch()))
 
 
 class GrainIterator:
