@@ -24,13 +24,6 @@ EXTRAS = {
         'tensorflow-cpu>=2.22,<2.23',
         'tensorflow-datasets>=4.9.10,<4.10',
         'tensorboard>=2.22,<2.23',  # flax.metrics.tensorboard (metric_writers)
-        # data.loader='grain' (data/grain_batches.py; tested with 0.2.19 on
-        # 2026-12-23) and the ArrayRecord clip shards it and the thread
-        # loader read.
-        'grain>=0.2.19,<0.3',
-        'array-record>=0.8.1,<0.11',
-        # benchmarks/bench_input.py: CPU time of live worker processes.
-        'psutil>=5.9,<8',
     ],
     # Real-photo videos (vgmae_jax.data.photo_scenes): the photographs that
     # ship inside these two packages.

@@ -1,11 +1,9 @@
-r"""Input-pipeline benchmark: 'video_files' (mp4s) vs 'clip_shards' (JPEGs),
-and the 'clip_shards' loaders side by side (threads vs grain processes).
+r"""Input-pipeline benchmark: 'video_files' (mp4s) vs 'clip_shards' (JPEGs).
 
   python -m benchmarks.bench_input                        # 6 mp4s, 64 x 320x240
   python -m benchmarks.bench_input --workers=1,2 --steps=4 --json=input.json
-  python -m benchmarks.bench_input --readers=clip_shards \
-      --loaders=threads,grain --workers=1,2,8 --frames=64,300 --steps=12 \
-      --repeats=2                                         # the loaders
+  python -m benchmarks.bench_input --readers=clip_shards --workers=1,2,8 \
+      --frames=64,300 --steps=12 --repeats=2   # shards, 64- and 300-frame
   python -m benchmarks.bench_input --gpu_clips_per_s=40   # a measured GPU rate
 
 For each video length in `--frames`, writes `--files` H.264 mp4s (that many
@@ -14,29 +12,23 @@ frame plus noise, so that the encoder cannot collapse it) to a temporary
 directory and converts them once to clip shards at short side
 `--image_size` (`tools.encode_clip_shards`, JPEG quality 90). Then reads
 them through `input_pipeline.create_pretrain_iterator` exactly as training
-does, with the same seed, so every reader and loader takes the same videos,
-starts and flips: dataset 'video_files' (FFmpeg decodes from the file start
-to the clip's end, one process per clip) and dataset 'clip_shards' (the
-clip's JPEGs only), the latter with `data.loader='threads'` (a thread pool
-of `data.num_workers` threads decodes each batch's clips) and
-`data.loader='grain'` (`data.num_workers` grain worker processes, each
-decoding whole batches ahead; `data/grain_batches.py`). Each clip a random
-16-frame window (random start), short side at 224 (antialiased),
-centre-cropped to 224x224, random horizontal flip (`data.random_flip=True`),
-to float32; as host 0 of `--hosts` hosts (each host decodes only its slice
-of every global batch).
+does, with the same seed, so every reader takes the same videos, starts and
+flips: dataset 'video_files' (FFmpeg decodes from the file start to the
+clip's end, one process per clip) and dataset 'clip_shards' (the clip's
+JPEGs only), a pool of `data.num_workers` threads decoding each batch's
+clips. Each clip a random 16-frame window (random start), short side at 224
+(antialiased), centre-cropped to 224x224, random horizontal flip
+(`data.random_flip=True`), to float32; as host 0 of `--hosts` hosts (each
+host decodes only its slice of every global batch).
 
-For each reader, loader and worker count: clips/s (wall), CPU seconds per
-clip and clips per CPU-second, i.e. per fully used core. CPU time is that of
-this process, its reaped children (FFmpeg) and its live descendants (grain's
-workers), from getrusage and psutil: the figure that holds on a shared
-machine. Timed after a warm-up (one batch; with grain one per worker, which
-also starts the workers, whose start-up is not timed) over `--steps`
-batches (with grain at least two per worker, so every worker delivers in
-the timed window). `--repeats` runs every setting that many times, in turn
-(so that a change of machine load hits all settings), and reports the
-median and the range. Files are in the page cache after the warm-up: disk
-or network reads are not measured.
+For each reader and worker count: clips/s (wall), CPU seconds per clip and
+clips per CPU-second, i.e. per fully used core. CPU time is that of this
+process and its FFmpeg children (getrusage): the figure that holds on a
+shared machine. Timed over `--steps` batches after one warm-up batch.
+`--repeats` runs every setting that many times, in turn (so that a change
+of machine load hits all settings), and reports the median and the range.
+Files are in the page cache after the warm-up: disk or network reads are
+not measured.
 
 Cores to feed one GPU = the GPU's clips/s x CPU-s per clip. The GPU rate is
 `--gpu_clips_per_s`, default ESTIMATED_GPU_CLIPS_PER_S: no GPU step time has
@@ -60,7 +52,6 @@ from vgmae_jax.data import video_files
 from vgmae_jax.tools import encode_clip_shards
 
 READERS = ('video_files', 'clip_shards')
-LOADERS = ('threads', 'grain')  # grain: 'clip_shards' only
 
 # The assumed GPU rate (no measurement exists yet; benchmarks/gpu_check.py
 # measures it): the base train step is 1.66 TFLOP per clip by XLA's count
@@ -103,45 +94,32 @@ def write_videos(directory: str, num_files: int, num_frames: int, height: int,
 
 
 def _cpu_seconds() -> float:
-  """User + system CPU time of this process, its reaped children and its
-  live descendants (grain's worker processes)."""
-  import psutil  # pylint: disable=g-import-not-at-top
+  """User + system CPU time of this process and its reaped children."""
   own = resource.getrusage(resource.RUSAGE_SELF)
   kids = resource.getrusage(resource.RUSAGE_CHILDREN)
-  total = own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
-  for child in psutil.Process().children(recursive=True):
-    try:
-      times = child.cpu_times()
-    except psutil.NoSuchProcess:  # exited in between: reaped, counted above
-      continue
-    total += (times.user + times.system + times.children_user +
-              times.children_system)
-  return total
+  return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def measure(source: str, *, workers: int, dataset: str = 'video_files',
-            loader: str = 'threads', num_frames: int = 16,
-            image_size: int = 224, local_batch: int = 8, hosts: int = 2,
-            steps: int = 3, seed: int = 0) -> dict:
+            num_frames: int = 16, image_size: int = 224, local_batch: int = 8,
+            hosts: int = 2, steps: int = 3, seed: int = 0) -> dict:
   """Times the training reader of `dataset` on `source` with `workers`.
 
   Args:
     source: config.data.video_glob ('video_files') or
       config.data.clip_shards_dir ('clip_shards').
-    workers: config.data.num_workers (threads: 1 = serial; grain: worker
-      processes).
+    workers: config.data.num_workers (1 = serial).
     dataset: one of READERS.
-    loader: config.data.loader, one of LOADERS ('grain': 'clip_shards').
     num_frames, image_size: the clip, [num_frames, S, S, 3].
     local_batch: clips per batch of this host (global batch = local_batch *
       hosts).
     hosts: process count; this is host 0.
-    steps: batches timed after the warm-up (grain: at least 2 * workers).
+    steps: batches timed after one warm-up batch.
     seed: data seed.
 
   Returns:
-    A record: reader, loader, workers, clips, wall_s, clips_per_s,
-    cpu_s_per_clip, clips_per_cpu_s and the settings.
+    A record: reader, clips, wall_s, clips_per_s, cpu_s_per_clip,
+    clips_per_cpu_s and the settings.
   """
   config = pretrain.get_config(f'base,dataset={dataset}')
   with config.unlocked():
@@ -150,33 +128,25 @@ def measure(source: str, *, workers: int, dataset: str = 'video_files',
     else:
       config.data.clip_shards_dir = source
     config.data.num_workers = workers
-    config.data.loader = loader
     config.data.random_flip = True
     config.model.num_frames = num_frames
     config.model.image_size = image_size
     config.batch_size = local_batch * hosts
-  warmup = workers if loader == 'grain' else 1
-  if loader == 'grain':
-    steps = max(steps, 2 * workers)
   stream = input_pipeline.create_pretrain_iterator(
       config, seed=seed, process_index=0, process_count=hosts, prefetch=0)
-  for _ in range(warmup):  # page cache, thread / worker start
-    batch = next(stream)['video']
-  assert batch.shape == (local_batch, num_frames, image_size, image_size, 3)
+  first = next(stream)['video']   # warm-up: page cache, thread start
+  assert first.shape == (local_batch, num_frames, image_size, image_size, 3)
   wall0, cpu0 = time.perf_counter(), _cpu_seconds()
   for _ in range(steps):
     batch = next(stream)['video']
   wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
-  dtype = str(batch.dtype)
-  del batch  # grain's batches live in shared memory: free them before close
   stream.close()
   clips = steps * local_batch
-  return {'reader': dataset, 'loader': loader, 'workers': workers,
-          'clips': clips, 'wall_s': wall, 'clips_per_s': clips / wall,
-          'cpu_s': cpu, 'cpu_s_per_clip': cpu / clips,
-          'clips_per_cpu_s': clips / cpu, 'batch_dtype': dtype,
-          'local_batch': local_batch, 'hosts': hosts,
-          'num_frames': num_frames, 'image_size': image_size,
+  return {'reader': dataset, 'workers': workers, 'clips': clips,
+          'wall_s': wall, 'clips_per_s': clips / wall, 'cpu_s': cpu,
+          'cpu_s_per_clip': cpu / clips, 'clips_per_cpu_s': clips / cpu,
+          'batch_dtype': str(batch.dtype), 'local_batch': local_batch,
+          'hosts': hosts, 'num_frames': num_frames, 'image_size': image_size,
           'load_average_1min': os.getloadavg()[0],
           'cpu_count': os.cpu_count()}
 
@@ -267,16 +237,16 @@ def cores_to_feed(cpu_s_per_clip: float, gpu_clips_per_s: float) -> float:
 
 
 def summarize(records: list[dict]) -> list[dict]:
-  """Per (frames, reader, loader, workers), in first-seen order: the median
+  """Per (frames, reader, workers), in first-seen order: the median
   clips/s and CPU-s per clip over its repeats, and their (min, max)."""
   groups = {}
   for r in records:
-    key = (r['frames'], r['reader'], r['loader'], r['workers'])
+    key = (r['frames'], r['reader'], r['workers'])
     groups.setdefault(key, []).append(r)
   out = []
-  for (frames, reader, loader, workers), runs in groups.items():
-    row = {'frames': frames, 'reader': reader, 'loader': loader,
-           'workers': workers, 'repeats': len(runs)}
+  for (frames, reader, workers), runs in groups.items():
+    row = {'frames': frames, 'reader': reader, 'workers': workers,
+           'repeats': len(runs)}
     for name in ('clips_per_s', 'cpu_s_per_clip'):
       values = [r[name] for r in runs]
       row[name] = float(np.median(values))
@@ -286,28 +256,16 @@ def summarize(records: list[dict]) -> list[dict]:
   return out
 
 
-def _combinations(readers, loaders, workers):
-  """(reader, loader, workers) to measure: grain only reads 'clip_shards'."""
-  return [(reader, loader, w) for reader in readers for loader in loaders
-          if loader == 'threads' or reader == 'clip_shards'
-          for w in workers]
-
-
 def run(*, files: int = 6, frames=(64,), width: int = 320,
         height: int = 240, workers=(1, 2), steps: int = 3,
         local_batch: int = 8, hosts: int = 2, num_frames: int = 16,
-        image_size: int = 224, readers=READERS, loaders=('threads',),
-        repeats: int = 1,
+        image_size: int = 224, readers=READERS, repeats: int = 1,
         gpu_clips_per_s: float = ESTIMATED_GPU_CLIPS_PER_S) -> dict:
   """For each video length in `frames`: writes the videos and their shards,
-  measures each reader, loader and worker count on the same positions,
+  measures each reader and worker count on the same positions,
   `repeats` times in turn; returns the results ('records': every run, with
   'frames' and 'repeat'; 'summary': per setting, the median and range over
   the repeats)."""
-  combinations = _combinations(readers, loaders, workers)
-  if not combinations:
-    raise ValueError(f'nothing to measure: loaders {list(loaders)} with '
-                     f'readers {list(readers)} (grain reads clip_shards)')
   records, conversion, stages, shard_stages = [], {}, {}, {}
   write_s = 0.0
   for length in frames:
@@ -321,9 +279,9 @@ def run(*, files: int = 6, frames=(64,), width: int = 320,
       sources = {'video_files': os.path.join(directory, '*.mp4'),
                  'clip_shards': shards_dir}
       for repeat in range(repeats):  # interleaved: load changes hit all
-        for reader, loader, w in combinations:
+        for reader, w in ((r, w) for r in readers for w in workers):
           record = measure(sources[reader], workers=w, dataset=reader,
-                           loader=loader, num_frames=num_frames,
+                           num_frames=num_frames,
                            image_size=image_size, local_batch=local_batch,
                            hosts=hosts, steps=steps)
           records.append({'frames': length, 'repeat': repeat, **record})
@@ -370,10 +328,10 @@ def format_report(result: dict) -> str:
   repeats = result['summary'][0]['repeats']
   spread = ' (median, min-max of ' + str(repeats) + ' runs)' if (
       repeats > 1) else ''
-  lines += [f'| videos | reader | loader | workers | clips/s (wall){spread} '
+  lines += [f'| videos | reader | workers | clips/s (wall){spread} '
             f'| CPU-s per clip{spread} | clips per CPU-s (one core) | '
             f'cores for {rate:.0f} clips/s |',
-            '|---|---|---|---|---|---|---|---|']
+            '|---|---|---|---|---|---|---|']
 
   def cell(row, name, digits):
     low, high = row[name + '_range']
@@ -382,7 +340,7 @@ def format_report(result: dict) -> str:
                    if repeats > 1 else '')
 
   for r in result['summary']:
-    lines.append(f"| {r['frames']} frames | {r['reader']} | {r['loader']} | "
+    lines.append(f"| {r['frames']} frames | {r['reader']} | "
                  f"{r['workers']} | {cell(r, 'clips_per_s', 2)} | "
                  f"{cell(r, 'cpu_s_per_clip', 3)} | "
                  f"{r['clips_per_cpu_s']:.2f} | {r['cores_per_gpu']:.1f} |")
@@ -412,13 +370,9 @@ def main(argv=None) -> dict:
   parser.add_argument('--width', type=cli_args.positive_int, default=320)
   parser.add_argument('--height', type=cli_args.positive_int, default=240)
   parser.add_argument('--workers', type=cli_args.int_list(1), default=[1, 2],
-                      help='decode threads / grain processes to compare '
-                      '(data.num_workers)')
+                      help='decode threads to compare (data.num_workers)')
   parser.add_argument('--readers', type=cli_args.choice_list(READERS),
                       default=list(READERS))
-  parser.add_argument('--loaders', type=cli_args.choice_list(LOADERS),
-                      default=['threads'],
-                      help="data.loader values ('grain' reads clip_shards)")
   parser.add_argument('--steps', type=cli_args.positive_int, default=3)
   parser.add_argument('--repeats', type=cli_args.positive_int, default=1,
                       help='runs of every setting, in turn (median shown)')
@@ -433,9 +387,6 @@ def main(argv=None) -> dict:
   if min(args.frames) < args.num_frames:
     parser.error(f'argument --frames: {min(args.frames)} frames are fewer '
                  f'than the clip (--num_frames={args.num_frames})')
-  if not _combinations(args.readers, args.loaders, args.workers):
-    parser.error('argument --loaders: grain reads clip_shards only; add '
-                 'clip_shards to --readers or threads to --loaders')
   if args.json and not os.path.isdir(os.path.dirname(args.json) or '.'):
     parser.error(f'argument --json: no such directory: '
                  f'{os.path.dirname(args.json)!r}')
@@ -443,7 +394,7 @@ def main(argv=None) -> dict:
                height=args.height, workers=args.workers, steps=args.steps,
                local_batch=args.local_batch, hosts=args.hosts,
                num_frames=args.num_frames, image_size=args.image_size,
-               readers=args.readers, loaders=args.loaders,
+               readers=args.readers,
                repeats=args.repeats, gpu_clips_per_s=args.gpu_clips_per_s)
   print(format_report(result))
   if args.json:

@@ -102,8 +102,7 @@ def get_config(arg=None):
   data.eval_video_glob = ''            # 'video_files' held-out clips ('' = video_glob)
   data.clip_shards_dir = ''            # for 'clip_shards': tools.encode_clip_shards output (docs/input_pipeline.md)
   data.eval_clip_shards_dir = ''       # 'clip_shards' held-out clips ('' = clip_shards_dir)
-  data.num_workers = 0                 # 'video_files'/'clip_shards' decode threads or grain processes (0 = min(16, cores); 1 = serial thread / one process)
-  data.loader = 'threads'              # 'clip_shards' decoding: 'threads' (file_batches) | 'grain' (grain worker processes, grain_batches); the same batches
+  data.num_workers = 0                 # 'video_files'/'clip_shards' decode threads (0 = min(16, cores); 1 = serial)
   common.add_photo_fields(data)        # 'photos': data.photo_* (photo_sets)
   config.data = data
 

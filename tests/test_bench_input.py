@@ -14,12 +14,10 @@ def test_tiny_run_reports_every_reader_and_worker_count(tmp_path, capsys):
   result = bench_input.main(TINY + ['--workers=1,2', '--gpu_clips_per_s=50',
                                     f'--json={path}'])
   out = capsys.readouterr().out
-  assert [(r['reader'], r['loader'], r['workers'], r['frames'])
+  assert [(r['reader'], r['workers'], r['frames'])
           for r in result['records']] == [
-              ('video_files', 'threads', 1, 20),
-              ('video_files', 'threads', 2, 20),
-              ('clip_shards', 'threads', 1, 20),
-              ('clip_shards', 'threads', 2, 20)]
+              ('video_files', 1, 20), ('video_files', 2, 20),
+              ('clip_shards', 1, 20), ('clip_shards', 2, 20)]
   for r in result['records']:
     assert r['clips'] == 4 and r['hosts'] == 2 and r['local_batch'] == 2
     assert r['batch_dtype'] == 'float32'
@@ -41,23 +39,23 @@ def test_tiny_run_reports_every_reader_and_worker_count(tmp_path, capsys):
   assert json.loads(path.read_text()) == json.loads(json.dumps(result))
 
 
-@pytest.mark.slow
-def test_grain_workers_cpu_is_counted(capsys):
-  """Catches CPU time of grain's live worker processes left out (getrusage
-  counts only reaped children): the grain loader decodes the same clips as
-  the thread loader, so its CPU-s per clip cannot be a fraction of it."""
+def test_repeats_and_video_lengths_are_summarised(capsys):
+  """Catches a summary that drops runs, mixes settings of two video
+  lengths, or reports a median outside its runs' range."""
   result = bench_input.main(TINY + ['--readers=clip_shards', '--workers=1',
-                                    '--loaders=threads,grain',
-                                    '--frames=20,24'])
-  capsys.readouterr()
-  records = {(r['loader'], r['frames']): r for r in result['records']}
-  assert sorted(records) == [('grain', 20), ('grain', 24), ('threads', 20),
-                             ('threads', 24)]
-  for frames in (20, 24):
-    threads, grain = records['threads', frames], records['grain', frames]
-    assert grain['clips'] == threads['clips'] == 4
-    assert grain['cpu_s_per_clip'] > 0.5 * threads['cpu_s_per_clip']
+                                    '--frames=20,24', '--repeats=2'])
+  out = capsys.readouterr().out
+  assert [(r['frames'], r['repeat']) for r in result['records']] == [
+      (20, 0), (20, 1), (24, 0), (24, 1)]
+  assert [(r['frames'], r['repeats']) for r in result['summary']] == [
+      (20, 2), (24, 2)]
+  for row in result['summary']:
+    runs = [r['cpu_s_per_clip'] for r in result['records']
+            if r['frames'] == row['frames']]
+    assert row['cpu_s_per_clip_range'] == (min(runs), max(runs))
+    assert min(runs) <= row['cpu_s_per_clip'] <= max(runs)
   assert set(result['conversion']) == {'20', '24'}
+  assert 'median, min-max of 2 runs' in out and out.count('\n| ') == 3
 
 
 def test_written_videos_have_the_asked_shape(tmp_path):
@@ -82,10 +80,8 @@ def test_estimate_is_stated():
                                'number > 0'),
     ('--frames=3', 'argument --frames: 3 frames are fewer than the clip'),
     ('--json=/no/such/dir/x.json', 'argument --json: no such directory'),
-    ('--loaders=grain --readers=video_files',
-     'argument --loaders: grain reads clip_shards only'),
-    ('--loaders=tf', 'argument --loaders: expected a comma-separated subset '
-                     'of threads,grain'),
+    ('--readers=mp4', 'argument --readers: expected a comma-separated subset '
+                      'of video_files,clip_shards'),
     ('--steps=two', 'argument --steps: expected an integer >= 1'),
 ])
 def test_bad_flags_are_one_line(flag, message, capsys):

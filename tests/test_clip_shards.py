@@ -9,7 +9,6 @@ same H.264 frames, so they differ only by the JPEG encoding.
 """
 import json
 import os
-import pickle
 import subprocess
 import sys
 
@@ -20,7 +19,6 @@ import pytest
 from configs import pretrain
 from vgmae_jax.data import clip_shards
 from vgmae_jax.data import file_batches
-from vgmae_jax.data import grain_batches
 from vgmae_jax.data import input_pipeline
 from vgmae_jax.data import transforms
 from vgmae_jax.data import video_files
@@ -199,82 +197,6 @@ def test_pipeline_matches_video_files_positions(shards, videos):
   theirs = next(input_pipeline.create_pretrain_iterator(
       config, seed=5, process_index=0, process_count=1, prefetch=0))['video']
   assert np.abs(ours - theirs).mean() < 3 / 255
-
-
-@pytest.mark.slow
-def test_grain_loader_gives_the_thread_batches(shards):
-  """Catches a grain pipeline whose batches differ from the position rule's
-  (another example order, batches that depend on the worker count, a lost
-  flip or fallback draw for short.mp4, host slices mixed up): 2 grain
-  worker processes give the serial thread loader's batches as host 1 of 2;
-  the iterator's grain state, restored in fresh workers, goes on exactly."""
-  config = _config(shards)
-  kwargs = dict(seed=1, process_index=1, process_count=2)
-  serial = input_pipeline.create_pretrain_iterator(config, prefetch=0,
-                                                   **kwargs)
-  want = [next(serial)['video'] for _ in range(5)]
-  config.data.loader, config.data.num_workers = 'grain', 2
-  stream = input_pipeline.create_pretrain_iterator(config, **kwargs)
-  assert isinstance(stream, grain_batches.GrainIterator)
-  got = [np.array(next(stream)['video']) for _ in range(3)]
-  state = json.loads(json.dumps(stream.get_state()))  # JSON checkpointable
-  got += [np.array(next(stream)['video']) for _ in range(2)]
-  stream.close()
-  for a, b in zip(got, want):
-    np.testing.assert_array_equal(a, b)
-  assert state['step'] == 3 and stream.step == 5
-  restored = input_pipeline.create_pretrain_iterator(config, **kwargs)
-  restored.set_state(state)
-  assert restored.step == 3
-  np.testing.assert_array_equal(next(restored)['video'], want[3])
-  restored.close()
-  with pytest.raises(ValueError, match="start_step'\\]=0 is not this"):
-    grain_batches.GrainIterator(grain_batches.batch_dataset(
-        config, split='train', start_step=2, **kwargs), 2, 0).set_state(state)
-
-
-def test_grain_start_step_resumes_exactly(shards):
-  """Catches an off-by-one or host mix-up in the resume offset: the grain
-  dataset started at step 3 (in-process) yields batches 3 and 4."""
-  config = _config(shards)
-  kwargs = dict(seed=1, process_index=0, process_count=2)
-  serial = input_pipeline.create_pretrain_iterator(config, prefetch=0,
-                                                   **kwargs)
-  want = [next(serial)['video'] for _ in range(5)]
-  config.data.loader = 'grain'
-  resumed = grain_batches.GrainIterator(grain_batches.batch_dataset(
-      config, split='train', start_step=3, **kwargs), 3, 0)
-  for b in want[3:]:
-    np.testing.assert_array_equal(next(resumed)['video'], b)
-  assert resumed.step == 5
-
-
-def test_grain_source_reads_the_shards_and_pickles(shards):
-  """grain's ArrayRecordDataSource gives ClipShards' records, also after a
-  pickle round trip (how grain ships it to its workers)."""
-  ours = pickle.loads(pickle.dumps(grain_batches.ArrayRecordShards(shards)))
-  theirs = clip_shards.ClipShards(shards)
-  assert len(ours) == len(theirs) == 3
-  for i in range(3):
-    a, b = ours.record(i), theirs.record(i)
-    assert (a.source, a.num_frames) == (b.source, b.num_frames)
-    assert bytes(a.jpeg(a.num_frames - 1)) == bytes(b.jpeg(b.num_frames - 1))
-  with pytest.raises(IndexError, match=r'record index 3 not in \[0, 3\)'):
-    ours.record(3)
-
-
-def test_loader_names_are_checked(shards):
-  config = _config(shards, loader='bogus')
-  with pytest.raises(ValueError, match="config.data.loader must be one of "
-                     r"\('threads', 'grain'\), got 'bogus'"):
-    input_pipeline.create_pretrain_iterator(config, seed=0, process_index=0,
-                                            process_count=1)
-  config = pretrain.get_config('tiny')
-  config.data.loader = 'grain'
-  with pytest.raises(ValueError, match="loader='grain' reads dataset "
-                     "'clip_shards' only, got config.data.dataset='synthetic'"):
-    input_pipeline.create_pretrain_iterator(config, seed=0, process_index=0,
-                                            process_count=1)
 
 
 def test_eval_clips_held_out_and_fallback(shards, caplog):

@@ -170,18 +170,3 @@ def test_resize_short_side_center_crop_bad_size():
   with pytest.raises(ValueError, match=r'^size must be >= 1, got 0$'):
     transforms.resize_short_side_center_crop(
         np.zeros((1, 4, 6, 3), np.uint8), 0)
-
-
-def test_to_float_into_out_is_the_same_values():
-  """Catches batch slots written with other arithmetic than to_float's
-  (file_batches.FloatBatch writes each clip into its slot with `out`)."""
-  clip = np.arange(256, dtype=np.uint8).reshape(1, 16, 16, 1).repeat(3, -1)
-  out = np.full(clip.shape, -1.0, np.float32)
-  result = transforms.to_float(clip, out=out)
-  assert result is out
-  np.testing.assert_array_equal(out, transforms.to_float(clip))
-  assert out[0, 15, 15, 0] == 1.0 and out[0, 0, 1, 0] == np.float32(1 / 255)
-  as_float = transforms.to_float(clip)
-  again = np.zeros_like(as_float)
-  transforms.to_float(as_float, out=again)
-  np.testing.assert_array_equal(again, as_float)

@@ -27,7 +27,6 @@ Entry points:
   list_shards(directory)       the shard paths (all of them, or ValueError)
   ClipShards(directory)        random access to the records of every shard
   load_clip(shards, index,...) one uint8 clip [k, S, S, 3] or None
-  ClipReader(shards, ...)      (index, start_fraction) -> load_clip(...)
 Clip starts follow `video_files.clip_start`, the rule of `video_files`.
 """
 from __future__ import annotations
@@ -260,8 +259,7 @@ def load_clip(shards: ClipShards, index: int, *, num_frames: int,
   """One clip of record `index`, resized and centre-cropped; None on failure.
 
   Args:
-    shards: a `ClipShards`, or any object with its `record(index)` and
-      `directory` (e.g. `grain_batches.ArrayRecordShards`).
+    shards: a `ClipShards`.
     index: record (video) index in [0, len(shards)).
     num_frames: k.
     image_size: S, output side.
@@ -284,23 +282,3 @@ def load_clip(shards: ClipShards, index: int, *, num_frames: int,
                    shards.directory, type(e).__name__, message)
     return None
   return transforms.resize_short_side_center_crop(clip, image_size)
-
-
-@dataclasses.dataclass(frozen=True)
-class ClipReader:
-  """`load(index, start_fraction)` -> `load_clip(shards, index, ...)`.
-
-  The loader of `file_batches.PositionClips`; picklable when `shards` is
-  (`grain_batches.ArrayRecordShards` is, `ClipShards` is not).
-  """
-  shards: object
-  num_frames: int
-  image_size: int
-  frame_stride: int = 1
-
-  def __call__(self, index: int,
-               start_fraction: float | None) -> np.ndarray | None:
-    return load_clip(self.shards, index, num_frames=self.num_frames,
-                     image_size=self.image_size,
-                     frame_stride=self.frame_stride,
-                     start_fraction=start_fraction)

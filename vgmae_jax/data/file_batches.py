@@ -14,9 +14,6 @@ Entry points (called by `input_pipeline`):
   batch_fn(config, ...)      step -> {'video': float32 [B_local, T, S, S, 3]}
   eval_clips(config, n)      fixed held-out clips, float32 [n, T, S, S, 3]
   decode_workers(config)     threads per batch (config.data.num_workers)
-  PositionClips, FloatBatch  the clip of a position, a batch of clips,
-  source                     the files of a split (shared with the grain
-                             loader, `grain_batches`)
 """
 from __future__ import annotations
 
@@ -52,11 +49,8 @@ def decode_workers(config) -> int:
   return workers or min(16, os.cpu_count() or 1)
 
 
-def source(config, split: str) -> tuple[str, str]:
-  """(config field, value) naming the train or held-out files.
-
-  An empty held-out field takes the training files, with a warning.
-  """
+def _source(config, split: str) -> tuple[str, str]:
+  """(config field, value) naming the train or held-out files."""
   train, held_out = {'video_files': ('video_glob', 'eval_video_glob'),
                      'clip_shards': ('clip_shards_dir',
                                      'eval_clip_shards_dir')}[
@@ -71,13 +65,17 @@ def source(config, split: str) -> tuple[str, str]:
 
 def _loader(config, split: str) -> tuple[Loader, int]:
   """(load, number of examples) of the config's dataset and split."""
-  field, value = source(config, split)
+  field, value = _source(config, split)
   kwargs = dict(num_frames=config.model.num_frames,
                 image_size=config.model.image_size,
                 frame_stride=config.data.frame_stride)
   if config.data.dataset == 'clip_shards':
     shards = clip_shards.ClipShards(value, f'config.data.{field}')
-    return clip_shards.ClipReader(shards, **kwargs), len(shards)
+
+    def load_record(index, start_fraction):
+      return clip_shards.load_clip(shards, index,
+                                   start_fraction=start_fraction, **kwargs)
+    return load_record, len(shards)
   if not value:
     raise ValueError(f'config.data.{field} must name video files for '
                      "dataset 'video_files'")
@@ -91,75 +89,13 @@ def _loader(config, split: str) -> tuple[Loader, int]:
   return load_file, len(files)
 
 
-class PositionClips:
-  """position -> uint8 clip [T, S, S, 3] of the position rule (`positions`).
-
-  The example of the position (an epoch permutation), its clip start u and
-  flip (its own generator); an unreadable example is replaced by the
-  position's fallback draws. A pure function of (seed, position): a cache
-  of known failures only skips re-reading them. Picklable when `load` is
-  (each grain worker gets its own copy, `grain_batches`).
-  """
-
-  def __init__(self, load: Loader, num: int, *, seed: int,
-               random_flip: bool):
-    self.load, self.num = load, num
-    self.seed, self.random_flip = seed, random_flip
-    self.bad = set()
-
-  def __call__(self, position: int) -> np.ndarray:
-    seed, num = self.seed, self.num
-    rng = positions.position_rng(seed, position)
-    u, flip = rng.random(), rng.random() < 0.5
-    index = positions.example_index(seed, position, num)
-    for attempt in range(positions.MAX_FALLBACKS + 1):
-      if attempt:
-        index = positions.fallback_index(seed, position, attempt, num)
-      out = None if index in self.bad else self.load(index, u)
-      if out is not None:
-        if self.random_flip and flip:
-          out = transforms.flip_left_right(out)
-        return out
-      self.bad.add(index)
-    raise RuntimeError(f'{positions.MAX_FALLBACKS + 1} unreadable videos in '
-                       f'a row for position {position}; {len(self.bad)} of '
-                       f'{num} bad')
-
-
-class FloatBatch:
-  """clips uint8 [T, S, S, 3] -> {'video': float32 [B, T, S, S, 3]}.
-
-  `transforms.to_float(np.stack(clips))`, written clip by clip into one
-  array (no uint8 stack). In grain's workers that array is in shared memory
-  (`enable_shared_memory_output`, called by `grain_batches.GrainIterator`),
-  so the batch is not copied again on its way to the training process.
-  """
-
-  def __init__(self):
-    self.shared_memory = False
-
-  def enable_shared_memory_output(self):
-    self.shared_memory = True
-
-  def __call__(self, clips) -> dict[str, np.ndarray]:
-    shape = (len(clips),) + clips[0].shape
-    if self.shared_memory:
-      import grain.python  # pylint: disable=g-import-not-at-top
-      out = grain.python.SharedMemoryArray(shape, np.float32)
-    else:
-      out = np.empty(shape, np.float32)
-    for i, clip in enumerate(clips):
-      transforms.to_float(clip, out=out[i])
-    return {'video': out}
-
-
 def batch_fn(config, *, split: str, seed: int, process_index: int,
              process_count: int) -> Callable[[int], dict[str, np.ndarray]]:
   """step -> {'video': float32 [B_local, T, S, S, 3] in [0, 1]}.
 
   Args:
     config: the pretraining config, config.data.dataset in DATASETS.
-    split: 'train' or another split name (held-out files; see `source`).
+    split: 'train' or another split name (held-out files; see `_source`).
     seed: non-negative int.
     process_index, process_count: this host.
 
@@ -169,10 +105,25 @@ def batch_fn(config, *, split: str, seed: int, process_index: int,
   """
   load, num = _loader(config, split)
   b_local = positions.local_batch_size(config, process_count)
-  clip = PositionClips(load, num, seed=seed,
-                       random_flip=config.data.random_flip)
+  bad = set()  # cache of known failures; never changes what is returned
 
-  to_batch = FloatBatch()
+  def clip(position):
+    rng = positions.position_rng(seed, position)
+    u, flip = rng.random(), rng.random() < 0.5
+    index = positions.example_index(seed, position, num)
+    for attempt in range(positions.MAX_FALLBACKS + 1):
+      if attempt:
+        index = positions.fallback_index(seed, position, attempt, num)
+      out = None if index in bad else load(index, u)
+      if out is not None:
+        if config.data.random_flip and flip:
+          out = transforms.flip_left_right(out)
+        return out
+      bad.add(index)
+    raise RuntimeError(f'{positions.MAX_FALLBACKS + 1} unreadable videos in '
+                       f'a row for position {position}; {len(bad)} of {num} '
+                       'bad')
+
   workers = decode_workers(config)
   # Threads: FFmpeg decodes in its own process, PIL's JPEG decoder and the
   # numpy resize release the GIL. The batches equal the serial ones
@@ -184,7 +135,8 @@ def batch_fn(config, *, split: str, seed: int, process_index: int,
   def fn(step):
     first = positions.first_position(config, step, process_index,
                                      process_count)
-    return to_batch(list(mapper(clip, range(first, first + b_local))))
+    clips = list(mapper(clip, range(first, first + b_local)))
+    return {'video': transforms.to_float(np.stack(clips))}
 
   return fn
 

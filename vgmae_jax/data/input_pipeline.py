@@ -40,14 +40,12 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from vgmae_jax.data import file_batches
-from vgmae_jax.data import grain_batches
 from vgmae_jax.data import photo_sets
 from vgmae_jax.data import positions
 from vgmae_jax.data import synthetic_builder
 from vgmae_jax.data import transforms
 
 DATASETS = ('synthetic', 'photos', 'video_files', 'clip_shards', 'kubric')
-LOADERS = ('threads', 'grain')  # config.data.loader ('grain': clip_shards)
 logger = logging.getLogger(__name__)
 
 
@@ -277,18 +275,10 @@ def create_pretrain_iterator(config, *, split: str = 'train', seed: int,
     [0, 1]}; its `.step` is the step of the next batch.
 
   Raises:
-    ValueError: bad dataset or loader name (loader 'grain' needs dataset
-      'clip_shards'), batch size not divisible by the process count,
-      negative seed / start_step, or clips longer than the videos.
+    ValueError: bad dataset name, batch size not divisible by the process
+      count, negative seed / start_step, or clips longer than the videos.
   """
   _check_dataset(config)
-  if config.data.loader not in LOADERS:
-    raise ValueError(f'config.data.loader must be one of {LOADERS}, got '
-                     f'{config.data.loader!r}')
-  if config.data.loader == 'grain' and config.data.dataset != 'clip_shards':
-    raise ValueError("config.data.loader='grain' reads dataset "
-                     "'clip_shards' only, got config.data.dataset="
-                     f"{config.data.dataset!r} (use loader='threads')")
   if int(seed) < 0 or int(start_step) < 0:
     raise ValueError(f'seed and start_step must be >= 0, got {seed} and '
                      f'{start_step}')
@@ -303,9 +293,6 @@ def create_pretrain_iterator(config, *, split: str = 'train', seed: int,
   if dataset in ('synthetic', 'photos'):
     data_dir = config.data.data_dir if data_dir is None else data_dir
     batch_fn = _synthetic_batch_fn(config, data_dir=data_dir, **kwargs)
-  elif config.data.loader == 'grain':
-    return grain_batches.create_iterator(config, start_step=start_step,
-                                         **kwargs)
   else:  # file_batches.DATASETS
     batch_fn = file_batches.batch_fn(config, **kwargs)
   return PretrainIterator(batch_fn, start_step, prefetch=prefetch)

@@ -7,8 +7,7 @@ example perm_e[g mod N] of epoch e = g // N, where
 perm_e = default_rng([seed, 1, e]).permutation(N), and its clip start and
 flip come from default_rng([seed, 2, g]). Unreadable examples are replaced by
 default_rng([seed, 3, g, attempt]) draws (`fallback_index`). Used by
-`input_pipeline` (in-memory videos), `file_batches` (videos in files, on
-threads) and `grain_batches` (clip shards, on grain workers).
+`input_pipeline` (in-memory videos) and `file_batches` (videos in files).
 """
 from __future__ import annotations
 
@@ -59,14 +58,3 @@ def first_position(config, step: int, process_index: int,
   """The first position of host `process_index`'s slice of step `step`."""
   return (step * config.batch_size +
           process_index * local_batch_size(config, process_count))
-
-
-def host_position(index: int, *, batch_size: int, local_batch: int,
-                  process_index: int) -> int:
-  """Global position of host `process_index`'s `index`-th example.
-
-  The host's examples in order: index = step * local_batch + j is example j
-  of its slice of step `step` (the same position as `first_position` + j).
-  """
-  step, j = divmod(int(index), local_batch)
-  return step * batch_size + process_index * local_batch + j

@@ -353,18 +353,9 @@ def random_flip_left_right(video: Video, seed: Sequence[int]) -> Video:
   return tf.cond(coin, lambda: flip_left_right(video), lambda: video)
 
 
-def to_float(video: Video, out: np.ndarray | None = None) -> Video:
-  """uint8 [0, 255] -> float32 [0, 1]; float input is cast to float32.
-
-  `out` (numpy only): a float32 array of the video's shape to write into
-  (e.g. one slot of a batch in shared memory); the same values.
-  """
+def to_float(video: Video) -> Video:
+  """uint8 [0, 255] -> float32 [0, 1]; float input is cast to float32."""
   if _is_numpy(video):
-    if out is not None:
-      if video.dtype == np.uint8:
-        return np.multiply(video, np.float32(1 / 255), out=out)
-      out[...] = video
-      return out
     if video.dtype == np.uint8:
       return video.astype(np.float32) * np.float32(1 / 255)
     return video.astype(np.float32)
