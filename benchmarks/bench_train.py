@@ -40,6 +40,7 @@ here); a GPU compile of the same program gives similar, not equal, numbers.
 import argparse
 import contextlib
 import functools
+import itertools
 import json
 import os
 import time
@@ -311,17 +312,14 @@ def main():
   parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
   parser.add_argument('--parts', default='tiny,base,large')
   parser.add_argument('--steps', type=int, default=5)
-  parser.add_argument('--attention', default='',
-                      help='comma list for base/large (xla,blockwise,...); '
-                           "'' = each config's own model.attention")
-  parser.add_argument('--remat', default='',
-                      help='comma list for base/large (none,full,save_dots); '
-                           "'' = each config's own model.remat")
+  for field, values in (('attention', 'xla,blockwise,...'),
+                        ('remat', 'none,full,save_dots'),
+                        ('scan_layers', 'none,decoder,all')):
+    parser.add_argument(f'--{field}', default='',
+                        help=f'comma list for base/large ({values}); '
+                             f"'' = each config's own model.{field}")
   parser.add_argument('--batch_sizes', default='1',
                       help='comma list of clips per step for base/large')
-  parser.add_argument('--scan_layers', default='',
-                      help='model.scan_layers for base/large (none, '
-                           "decoder, all); '' = each config's own")
   parser.add_argument('--fast_compile', action='store_true',
                       help='base/large: compile with FAST_CPU_COMPILE '
                            '(memory within 0.3%%, ~4x faster compile)')
@@ -354,16 +352,16 @@ def main():
         emit(res)
     else:
       for batch_size in (int(b) for b in args.batch_sizes.split(',')):
-        for attention in _choices(args.attention):
-          for remat in _choices(args.remat):
-            t0 = time.perf_counter()
-            res = bench_size(part, attention, remat, batch_size,
-                             stub=not args.no_stub,
-                             scan_layers=_choices(args.scan_layers)[0],
-                             fast_compile=args.fast_compile,
-                             full=not args.stub_only)
-            res['bench_wall_s'] = time.perf_counter() - t0
-            emit(res)
+        for attention, remat, scan_layers in itertools.product(
+            _choices(args.attention), _choices(args.remat),
+            _choices(args.scan_layers)):
+          t0 = time.perf_counter()
+          res = bench_size(part, attention, remat, batch_size,
+                           stub=not args.no_stub, scan_layers=scan_layers,
+                           fast_compile=args.fast_compile,
+                           full=not args.stub_only)
+          res['bench_wall_s'] = time.perf_counter() - t0
+          emit(res)
   sized = [r for r in results
            if 'memory' in r or 'memory_renderer_stubbed' in r]
   if sized:

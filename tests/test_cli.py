@@ -179,3 +179,23 @@ def test_empty_query_list_is_nan_in_the_library():
       np.zeros((1, 0, 4), bool), np.zeros((1, 0, 4, 2)), 'strided')
   assert set(metrics) == set(tapvid_metrics.METRIC_NAMES)
   assert all(np.isnan(v).all() for v in metrics.values())
+
+
+def test_backend_probe_info_is_hidden_and_warnings_kept():
+  """Catches the silencing aimed at the wrong logger (JAX moved the probe):
+  the 'Unable to initialize backend' INFO line of every platform JAX fails
+  to start comes from the logger cli.run raises to WARNING, whose warnings
+  (e.g. a GPU seen without a CUDA jaxlib) still show."""
+  import inspect  # pylint: disable=g-import-not-at-top
+  import logging  # pylint: disable=g-import-not-at-top
+  from jax._src import xla_bridge  # pylint: disable=g-import-not-at-top
+  assert xla_bridge.logger.name == cli.BACKEND_PROBE_LOGGER
+  assert 'Unable to initialize backend' in inspect.getsource(xla_bridge)
+  probe = logging.getLogger(cli.BACKEND_PROBE_LOGGER)
+  before = probe.level
+  try:
+    cli.quiet_backend_probes()
+    assert not probe.isEnabledFor(logging.INFO)
+    assert probe.isEnabledFor(logging.WARNING)
+  finally:
+    probe.setLevel(before)
