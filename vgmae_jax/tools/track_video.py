@@ -29,8 +29,8 @@ Writes to `--out`:
 Tracking is `vgmae_jax.tracker` (`load_tracker`, the same tracker from
 Python): the tracks equal `load_tracker(...)(frames, query_points)` on the
 decoded frames with the same options. Streaming: frames are decoded lazily
-by ffmpeg (imageio-ffmpeg) at the video's size, and only about one window of
-frames is held (plus the Gaussians of earlier windows when some query lies
+by ffmpeg (imageio-ffmpeg) at the video's size, and only about two windows of
+frames are held (plus the Gaussians of earlier windows when some query lies
 on a later frame, see `tracking.windows`); each window is resized to the
 model's square input by the tracker (bilinear, antialiased; a non-square
 frame is squeezed) and tracks are mapped back exactly by (W / S, H / S).
@@ -56,7 +56,6 @@ from typing import Any, Callable
 import warnings
 
 from absl import flags
-from absl import logging
 import imageio_ffmpeg
 import numpy as np
 
