@@ -233,3 +233,26 @@ def test_gaussian_motion_prior_adds_its_weighted_term():
   expected = float(np.sqrt(0.25 + 1e-6) - 1e-3)
   np.testing.assert_allclose(metrics['loss_motion'], expected, rtol=1e-5)
   np.testing.assert_allclose(with_prior - without, 2.0 * expected, rtol=1e-4)
+
+
+def test_camera_path_maps_each_view_into_frame_0():
+  """A pan by tau_x = +1 world unit at depth 8 shifts the scene right by
+  fx / 8 px, so frame 1's view centre lies 4 px LEFT of frame 0's (64 px,
+  fx = 32); a 2x zoom halves the view about its centre.
+
+  Catches rays cast with the wrong rotation (R instead of R^T) or the view
+  mapped with the wrong camera."""
+  base = render.default_camera(64, 64, 90.0, 8.0)
+  pose = jnp.zeros((3, 7)).at[1, 3].set(1.0).at[2, 6].set(np.log(2.0))
+  path = np.asarray(camera_motion.camera_path(
+      camera_motion.cameras_from_pose(base, pose), base))
+  np.testing.assert_allclose(path[0], [[32, 32], [0, 0], [64, 0], [64, 64],
+                                       [0, 64]], atol=1e-4)
+  np.testing.assert_allclose(path[1], path[0] - [4.0, 0.0], atol=1e-4)
+  np.testing.assert_allclose(path[2], 32 + 0.5 * (path[0] - 32), atol=1e-4)
+  roll = camera_motion.camera_path(camera_motion.cameras_from_pose(
+      base, jnp.zeros((1, 7)).at[0, 2].set(np.pi / 2)), base)
+  # A quarter roll (R = Rz(90 deg), world-to-camera) turns the view's corners
+  # a quarter turn: its top-left corner sees the world point R^T (-1, -1) =
+  # (-1, +1) directions, frame 0's bottom-left corner.
+  np.testing.assert_allclose(np.asarray(roll)[0, 1], [0, 64], atol=1e-3)

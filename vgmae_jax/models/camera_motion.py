@@ -11,8 +11,9 @@ to 7 pose channels:
   [0:3] axis-angle rotation of the camera about frame 0's optical centre
         (radians; camera axes x right, y down, z forward, so z rolls the
         image about its centre)
-  [3:6] translation in frame-0 camera space (world units: x, y pan, z along
-        the optical axis)
+  [3:6] translation added to the world-to-camera map in frame-0 camera
+        axes (world units; +x shifts the scene right in the image, i.e. the
+        camera pans left; z moves the scene along the optical axis)
   [6]   log focal-length scale (a zoom about the principal point)
 
 each relative to frame 0, whose camera is the paper's (`vgmae.make_camera`).
@@ -61,3 +62,34 @@ def cameras_from_pose(base: render.Camera, pose: jax.Array) -> render.Camera:
 def clip_camera(cameras: render.Camera, index: int) -> render.Camera:
   """Clip `index` of batched per-frame cameras [B, T] -> cameras [T]."""
   return jax.tree.map(lambda x: x[index], cameras)
+
+
+def camera_path(cameras: render.Camera, base: render.Camera,
+                plane_z: float = 0.0) -> jax.Array:
+  """Where each frame's view lies in frame 0's image: [T, 5, 2] pixels.
+
+  For frame t, the image centre and the four corners (in that order: centre,
+  top-left, top-right, bottom-right, bottom-left) are cast as rays from
+  frame t's camera onto the world plane z = plane_z (the paper camera's
+  plane at depth t_z for 0) and projected with `base` (frame 0's camera).
+  Drawn over frame 0, the centres trace the camera's path and the corners
+  its view (pan, roll and zoom at a glance).
+
+  Args:
+    cameras: per-frame cameras (fields [T]).
+    base: frame 0's camera (shared fields).
+    plane_z: world z of the plane the views are cast on.
+  """
+  w, h = float(base.width), float(base.height)
+  pixels = jnp.asarray([[w / 2, h / 2], [0., 0.], [w, 0.], [w, h], [0., h]])
+
+  def one(cam):
+    rays = jnp.stack([(pixels[:, 0] - cam.cx) / cam.fx,
+                      (pixels[:, 1] - cam.cy) / cam.fy,
+                      jnp.ones(5)], -1) @ cam.rotation     # R^T d, [5, 3]
+    origin = -cam.rotation.T @ cam.translation             # camera centre
+    s = (plane_z - origin[2]) / rays[:, 2]
+    world = origin + s[:, None] * rays
+    return render.project_points(world, base)[0]
+
+  return jax.vmap(one)(cameras)

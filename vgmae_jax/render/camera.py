@@ -176,8 +176,8 @@ def posed_camera(base: Camera, rotvec: Array, translation: Array,
     base: a shared camera (scalar fields).
     rotvec: [..., 3] axis-angle of R_t, radians (camera axes: x right, y
       down, z forward; a rotation about z rolls the image about its centre).
-    translation: [..., 3] tau_t, camera-space world units (x, y pan; z moves
-      along the optical axis).
+    translation: [..., 3] tau_t, camera-space world units (+x shifts the
+      scene right in the image; z moves it along the optical axis).
     log_focal: [...] log focal-length scale.
 
   Returns:
