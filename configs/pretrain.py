@@ -90,6 +90,10 @@ def get_config(arg=None):
   model.flow_loss_weight = 0.0         # >0: warping loss on the rendered flow (tracking/flow_loss.py)
   model.flow_photometric = 'charbonnier'  # its error: 'charbonnier' | 'census' (UFlow's, lighting-robust)
   model.flow_occlusion_mask = False     # leave out forward-backward-inconsistent pixels (UnFlow)
+  # The flow of the tracker and of the warping loss: the paper's
+  # sum_i w_i d_i (False) or that divided by alpha = sum_i w_i (True), so
+  # partial coverage does not shorten the motion (tracking/zero_shot.py).
+  model.flow_normalize = False
   # Not in the paper (its Limitations: the static camera): 'pose' = the
   # decoder predicts each frame's camera relative to frame 0, zero-initialised
   # to the paper's static camera (models/camera_motion.py).

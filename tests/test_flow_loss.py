@@ -157,7 +157,7 @@ def test_loss_fn_adds_the_weighted_flow_loss(camera):
       loss_pyramid_levels=1, flow_loss_weight=0.5, num_frames=2,
       image_size=SIZE, camera_fov_deg=90., camera_tz=8., render_tile_size=16,
       gaussian_motion_weight=0., flow_photometric='charbonnier',
-      flow_occlusion_mask=False))
+      flow_occlusion_mask=False, flow_normalize=False))
   fn = losses.make_loss_fn('vgmae', cfg)
   video = moving_clip()[None]
   g = jax.tree.map(lambda a: a[None], grid_gaussians(camera, 0.5 * SHIFT))
@@ -171,7 +171,8 @@ def test_loss_fn_adds_the_weighted_flow_loss(camera):
                              0.5 * flow, rtol=1e-6)
   plain = losses.make_loss_fn('vgmae', ml_collections.ConfigDict(
       {'loss_pyramid_levels': 1, 'gaussian_motion_weight': 0.,
-       'flow_photometric': 'charbonnier', 'flow_occlusion_mask': False}))
+       'flow_photometric': 'charbonnier', 'flow_occlusion_mask': False,
+       'flow_normalize': False}))
   assert 'loss_flow' not in plain({'render': render_out}, {},
                                   {'video': video})[1]
   with pytest.raises(ValueError, match='config.model.flow_loss_weight: '

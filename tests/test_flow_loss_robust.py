@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from tests import test_flow_loss as plain
+from vgmae_jax import render
 from vgmae_jax.tracking import flow_loss
+from vgmae_jax.tracking import zero_shot
 
 SIZE = plain.SIZE
 SHIFT = plain.SHIFT
@@ -146,3 +148,43 @@ def test_options_are_checked_and_read_from_the_config():
 @pytest.fixture(scope='module')
 def camera():
   return plain.camera.__wrapped__()
+
+
+def test_normalized_flow_is_the_visible_motion_under_partial_coverage():
+  """Half-transparent Gaussians moving by SHIFT: the paper's flow
+  sum_i w_i d_i is short of SHIFT by the coverage (alpha < 1); the
+  normalised flow (model.flow_normalize) is SHIFT wherever a Gaussian is
+  visible, and the warping loss with it is lowest at the true motion.
+
+  Catches a normalisation by the wrong quantity (e.g. the opacity, or T
+  instead of 1 - T) or one applied to the loss but not the tracker's flow."""
+  cam = plain.camera.__wrapped__()
+  g = plain.grid_gaussians(cam, SHIFT)
+  g['opacities'] = jnp.full_like(g['opacities'], 0.3)
+  uv, _ = render.project_frames(g['means'], cam)
+  flows = {}
+  for normalize in (False, True):
+    flows[normalize] = np.asarray(zero_shot.flow_fields(
+        g['means'], g['scales'], g['quats'], g['opacities'], cam,
+        normalize=normalize))[0, 8:24, 8:24, :2]
+  np.testing.assert_allclose(flows[True], np.broadcast_to(SHIFT, (16, 16, 2)),
+                             atol=1e-4)
+  assert np.all(np.abs(flows[False]) < 0.9 * np.abs(SHIFT))
+  norm_options = flow_loss.FlowLossOptions(normalize_flow=True)
+  clip = plain.moving_clip()
+
+  def loss(motion):
+    gm = plain.grid_gaussians(cam, motion)
+    gm['opacities'] = jnp.full_like(gm['opacities'], 0.3)
+    return float(flow_loss.clip_flow_loss(clip, gm, cam, options=norm_options))
+
+  at_truth = loss(SHIFT)
+  for other in (0.8 * SHIFT, 1.25 * SHIFT, SHIFT + [0.5, 0.]):
+    assert loss(other) > at_truth, other
+  queries = np.asarray([[0., 16., 16.], [0., 12., 20.]], np.float32)
+  for normalize, expect_exact in ((True, True), (False, False)):
+    tracks, _ = zero_shot.track_zero_shot(
+        g['means'], g['scales'], g['quats'], g['opacities'], cam, queries,
+        beta=0.0, tau_vis=0.0, top_k=4, flow_normalize=normalize)
+    err = np.abs(np.asarray(tracks)[:, 1] - (queries[:, [2, 1]] + SHIFT))
+    assert (err.max() < 1e-3) == expect_exact, (normalize, err)

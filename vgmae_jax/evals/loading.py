@@ -73,7 +73,7 @@ def read_stored_config(stored: Mapping[str, Any]
 # reproduces what those checkpoints were trained with (the paper's choice).
 NEW_MODEL_FIELDS = {'camera_motion': 'none', 'gaussian_motion_weight': 0.0,
                     'flow_photometric': 'charbonnier',
-                    'flow_occlusion_mask': False}
+                    'flow_occlusion_mask': False, 'flow_normalize': False}
 
 
 def _add_new_model_fields(config: ml_collections.ConfigDict) -> None:

@@ -134,7 +134,8 @@ def make_trackers(names: Sequence[str], *, predictor: Any = None,
       def zero_shot(video, q, camera=camera, window=window):
         return windows.track_long_video(
             video, q, predictor, camera, window=window, top_k=top_k,
-            tau_vis=tau_vis, beta=beta, flow_source=flow_source)
+            tau_vis=tau_vis, beta=beta, flow_source=flow_source,
+            flow_normalize=bool(model_config.flow_normalize))
 
       trackers[name] = zero_shot
     else:

@@ -73,6 +73,7 @@ class FlowLossOptions:
   are the plain loss."""
   photometric: str = 'charbonnier'
   occlusion_mask: bool = False
+  normalize_flow: bool = False  # F / alpha (zero_shot.render_displacements)
 
   def __post_init__(self):
     if self.photometric not in PHOTOMETRIC:
@@ -81,10 +82,12 @@ class FlowLossOptions:
 
 
 def options_from_config(model_config: Any) -> FlowLossOptions:
-  """`FlowLossOptions` from `model.flow_photometric` and
-  `model.flow_occlusion_mask` (configs/pretrain.py)."""
+  """`FlowLossOptions` from `model.flow_photometric`,
+  `model.flow_occlusion_mask` and `model.flow_normalize`
+  (configs/pretrain.py)."""
   return FlowLossOptions(photometric=str(model_config.flow_photometric),
-                         occlusion_mask=bool(model_config.flow_occlusion_mask))
+                         occlusion_mask=bool(model_config.flow_occlusion_mask),
+                         normalize_flow=bool(model_config.flow_normalize))
 
 
 def charbonnier(x: jax.Array, eps: float = CHARBONNIER_EPS) -> jax.Array:
@@ -216,8 +219,9 @@ def clip_flow_loss(video: jax.Array, gaussians: dict[str, jax.Array],
   d_fwd, d_bwd = zero_shot.displacements(uv)
   geometry = jax.lax.stop_gradient(
       (means, gaussians['scales'], gaussians['quats'], gaussians['opacities']))
-  flows = zero_shot.render_displacements(*geometry, d_fwd, d_bwd, camera,
-                                         tile_size=tile_size)  # [T, H, W, 4]
+  flows = zero_shot.render_displacements(
+      *geometry, d_fwd, d_bwd, camera, tile_size=tile_size,
+      normalize=options.normalize_flow)  # [T, H, W, 4]
   pixels = pixel_centres(camera.height, camera.width)
 
   def pair(args):

@@ -238,6 +238,7 @@ def track_long_video(frames: Any,
                      tau_vis: float = zero_shot.TAU_VIS,
                      beta: float = zero_shot.BETA,
                      flow_source: str = 'render',
+                     flow_normalize: bool = False,
                      min_bucket: int = 16) -> tuple[np.ndarray, np.ndarray]:
   """Tracks queries through a whole video by chaining model windows.
 
@@ -254,7 +255,8 @@ def track_long_video(frames: Any,
       [k]), which then replace `camera` for that window.
     camera: the model's camera; its size is (S_h, S_w).
     window: k, the model's number of frames (>= 2).
-    top_k, tau_vis, beta, flow_source: see `zero_shot.track_zero_shot`.
+    top_k, tau_vis, beta, flow_source, flow_normalize: see
+      `zero_shot.track_zero_shot`.
     min_bucket: smallest padded query count.
 
   Returns:
@@ -303,7 +305,7 @@ def track_long_video(frames: Any,
         g['means'], g['scales'], g['quats'], g['opacities'],
         g.get('camera', camera),
         queries, top_k=top_k, tau_vis=tau_vis, beta=beta,
-        flow_source=flow_source)
+        flow_source=flow_source, flow_normalize=flow_normalize)
     return np.asarray(tr)[:num_queries], np.asarray(oc)[:num_queries]
 
   tracks, occluded = chain_windows(num_frames, window, query_t, query_xy,

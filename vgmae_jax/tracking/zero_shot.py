@@ -72,6 +72,9 @@ EPS = 1e-12
 # real contribution is at least ~4e-7 times a bilinear factor).
 MIN_ANCHOR_MASS = 1e-6
 FLOW_SOURCES = ('render', 'weights')
+# `normalize`d flow divides by alpha = sum_i w_i; below this (a pixel no
+# Gaussian reaches) the division would only amplify rounding.
+NORMALIZE_MIN_ALPHA = 1e-4
 # The paper's tracker settings (section 4), the one home of these defaults:
 # anchors per query, visibility threshold, and the occlusion weight's beta.
 TOP_K = 8
@@ -111,13 +114,15 @@ def inside_image(points: Array, height: int, width: int) -> Array:
 
 
 def flow_fields(means: Array, scales: Array, quats: Array, opacities: Array,
-                camera: render.Camera) -> Array:
+                camera: render.Camera, *, normalize: bool = False) -> Array:
   """Renders forward and backward one-step flow for every frame.
 
   Args:
     means: [T, N, 3] integrated world-space means.
     scales: [N, 3]; quats: [N, 4] (w, x, y, z); opacities: [N] in [0, 1].
     camera: the model's render camera.
+
+    normalize: divide the render by its alpha (`render_displacements`).
 
   Returns:
     [T, H, W, 4] float32: channels 0-1 are F_fwd^t (displacement to frame
@@ -127,13 +132,14 @@ def flow_fields(means: Array, scales: Array, quats: Array, opacities: Array,
   uv, _ = render.project_frames(means, camera)
   d_fwd, d_bwd = displacements(uv)
   return render_displacements(means, scales, quats, opacities, d_fwd, d_bwd,
-                              camera)
+                              camera, normalize=normalize)
 
 
 def render_displacements(means: Array, scales: Array, quats: Array,
                          opacities: Array, d_fwd: Array, d_bwd: Array,
                          camera: render.Camera, *,
-                         tile_size: int = 16) -> Array:
+                         tile_size: int = 16,
+                         normalize: bool = False) -> Array:
   """`flow_fields` for given per-Gaussian displacements.
 
   Args:
@@ -141,6 +147,10 @@ def render_displacements(means: Array, scales: Array, quats: Array,
       Gaussians render frame t's flow).
     d_fwd, d_bwd: [T, N, 2] pixel displacements (`displacements`).
     tile_size: renderer tile edge (performance only).
+    normalize: False (the paper): F = sum_i w_i d_i; True: F / alpha with
+      alpha = sum_i w_i, the weighted mean displacement of what is visible
+      at the pixel (0 where nothing is), so partial coverage does not
+      shorten the motion (`model.flow_normalize`).
 
   Returns:
     [T, H, W, 4] float32: channels 0-1 from d_fwd, 2-3 from d_bwd.
@@ -148,11 +158,18 @@ def render_displacements(means: Array, scales: Array, quats: Array,
   features = jnp.concatenate([d_fwd, d_bwd], axis=-1)  # [T, N, 4]
   background = jnp.zeros((4,), means.dtype)
 
+  def finish(out):
+    if not normalize:
+      return out['image']
+    return out['image'] / jnp.maximum(out['alpha'], NORMALIZE_MIN_ALPHA)[
+        ..., None]
+
   if render.is_per_frame(camera):  # frame t rendered by frame t's camera
     def render_posed(args):
       means_t, features_t, camera_t = args
-      return render.render(means_t, scales, quats, opacities, features_t,
-                           camera_t, background, tile_size=tile_size)['image']
+      return finish(render.render(means_t, scales, quats, opacities,
+                                  features_t, camera_t, background,
+                                  tile_size=tile_size))
 
     return jax.lax.map(render_posed, (means, features, camera))
 
@@ -160,7 +177,7 @@ def render_displacements(means: Array, scales: Array, quats: Array,
     means_t, features_t = args
     out = render.render(means_t, scales, quats, opacities, features_t, camera,
                         background, tile_size=tile_size)
-    return out['image']
+    return finish(out)
 
   return jax.lax.map(render_frame, (means, features))
 
@@ -233,9 +250,11 @@ def _track_one_direction(weights_fn, flow_fn, next_uv, next_valid, query_t,
   return jnp.swapaxes(tracks, 0, 1), jnp.swapaxes(visible, 0, 1)
 
 
-@functools.partial(jax.jit, static_argnames=('top_k', 'flow_source'))
+@functools.partial(jax.jit, static_argnames=('top_k', 'flow_source',
+                                             'flow_normalize'))
 def _track_zero_shot(means, scales, quats, opacities, camera, query_points,
-                     tau_vis, beta, *, top_k, flow_source):
+                     tau_vis, beta, *, top_k, flow_source,
+                     flow_normalize=False):
   """Jitted core of `track_zero_shot` (inputs already validated)."""
   num_frames = means.shape[0]
   height, width = camera.height, camera.width
@@ -252,12 +271,18 @@ def _track_zero_shot(means, scales, quats, opacities, camera, query_points,
                                        render.frame_camera(camera, t), pos)
 
   if flow_source == 'render':
-    flows = flow_fields(means, scales, quats, opacities, camera)
+    flows = flow_fields(means, scales, quats, opacities, camera,
+                        normalize=flow_normalize)
     flow_fwd = lambda t, pos, w: bilinear_sample(flows[t, ..., :2], pos)
     flow_bwd = lambda t, pos, w: bilinear_sample(flows[t, ..., 2:], pos)
   else:  # 'weights': F^t(p) = sum_i w_i^t(p) d_i^t, no dense render.
-    flow_fwd = lambda t, pos, w: w @ d_fwd[t]
-    flow_bwd = lambda t, pos, w: w @ d_bwd[t]
+    def scale(w):
+      if not flow_normalize:
+        return w
+      return w / jnp.maximum(jnp.sum(w, -1, keepdims=True),
+                             NORMALIZE_MIN_ALPHA)
+    flow_fwd = lambda t, pos, w: scale(w) @ d_fwd[t]
+    flow_bwd = lambda t, pos, w: scale(w) @ d_bwd[t]
 
   common = dict(top_k=top_k, num_frames=num_frames, height=height,
                 width=width)
@@ -292,7 +317,8 @@ def track_zero_shot(means: Array,
                     top_k: int = TOP_K,
                     tau_vis: float = TAU_VIS,
                     beta: float = BETA,
-                    flow_source: str = 'render') -> tuple[Array, Array]:
+                    flow_source: str = 'render',
+                    flow_normalize: bool = False) -> tuple[Array, Array]:
   """Tracks query points through one window of predicted Gaussians.
 
   Args:
@@ -318,6 +344,9 @@ def track_zero_shot(means: Array,
       field) or 'weights' (F(p) = sum_i w_i(p) d_i from the compositing
       weights at p: the same quantity without the dense render, see
       `docs/tracking.md`).
+    flow_normalize: False (the paper): F(p) = sum_i w_i(p) d_i; True:
+      divided by sum_i w_i(p) (`render_displacements`), for models trained
+      with `model.flow_normalize`.
 
   Returns:
     tracks: [Q, T, 2] float32 (x, y) raster pixels; at the query frame the
@@ -379,7 +408,8 @@ def track_zero_shot(means: Array,
             jnp.zeros((0, num_frames), bool))
   args = _core_args(means, scales, quats, opacities, camera, query_points,
                     tau_vis, beta)
-  return _track_zero_shot(*args, top_k=int(top_k), flow_source=flow_source)
+  return _track_zero_shot(*args, top_k=int(top_k), flow_source=flow_source,
+                          flow_normalize=bool(flow_normalize))
 
 
 def _core_args(means, scales, quats, opacities, camera, query_points,
