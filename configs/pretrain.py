@@ -11,6 +11,11 @@ Variants (config argument, big_vision style):
          dataset=clip_shards with --config.data.clip_shards_dir=DIR reads the same
          videos pre-decoded to JPEG shards (docs/input_pipeline.md), ~6x less CPU.
   large  ViT-L/16 encoder, same decoder.
+  authors_base
+         the architecture of the authors' released zero-shot checkpoint
+         (`mae_vit_base_patch16`, 224x224, 16 frames, 256 Gaussians, mask
+         ratio 0, their code paths; docs/authors_weights.md). Convert their
+         file with `python -m vgmae_jax.tools.convert_authors`.
 
   scene=photos  (with any variant) the real-photo fine-tuning recipe:
          data.dataset='photos' (data.photo_*; tiny: 768 train videos,
@@ -50,10 +55,23 @@ def get_config(arg=None):
   model.num_gaussians = 256            # n (per frame)
   model.mask_ratio = 0.95              # over all T x L tokens
   model.time_embedding = 'learnable'   # or 'sincos'
+  # 'cls_tables': the authors' released layout (their training type
+  # 'interpolate'): stored spatial table with a cls row + temporal table and a
+  # cls token (models/position_tables.py); 'sincos': fixed 2-D sin-cos +
+  # time_embedding, no cls token (the paper's text).
+  model.encoder_positions = 'sincos'
+  # Token-level causal decoder attention over [visible ; queries] (the
+  # authors' CausalBlock, sdpa is_causal=True; models/attention.CausalMask).
   model.causal_decoder = False         # authors' code: True
+  # >= 0: visible tokens in a fixed permutation drawn from this seed (the
+  # authors shuffle at every call); -1: raster order (models/mae.py).
+  model.token_shuffle_seed = -1
+  # 'normalize': raw + (1,0,0,0) normalised; 'shoemake': the authors'
+  # sigmoid + Shoemake's uniform mapping (models/gaussians.py).
+  model.rotation_head = 'normalize'
   model.delta_mean = True              # Table 3 ablation switches
   model.delta_color = True
-  model.color_delta_form = 'authors'   # 'authors': logit_0 + d_t | 'paper': cumulative
+  model.color_delta_form = 'authors'   # 'authors': logit_0 + d_t | 'paper': cumulative | 'absolute': d_t (authors' release)
   model.mean_bound = 5.0               # mean = mean_bound * tanh (x, y)
   model.mean_bound_z = 5.0             # same for z (depth = camera_tz + z)
   model.mean_init = 'none'             # 'none' | 'grid' (start tiling the view)
@@ -153,7 +171,9 @@ def get_config(arg=None):
   track.showcase_videos = 2
   config.track_eval = track
 
-  if arg.variant in ('base', 'large'):
+  if arg.variant == 'authors_base':
+    _authors_base(config)
+  if arg.variant in ('base', 'large', 'authors_base'):
     # The paper's sizes on the paper's hardware: blocks recomputed in the
     # backward and the decoder run as one scan, so one layer's activations
     # are live at a time (temporaries per clip: base 1.04 GB instead of 31.3,
@@ -221,8 +241,9 @@ def get_config(arg=None):
   elif arg.scene != 'shapes':
     raise ValueError(f"config argument scene: expected 'shapes' or 'photos', "
                      f'got {arg.scene!r}')
-  if arg.variant not in ('tiny', 'base', 'large'):
-    raise ValueError(f'config variant must be tiny|base|large, got {arg.variant!r}')
+  if arg.variant not in ('tiny', 'base', 'large', 'authors_base'):
+    raise ValueError('config variant must be tiny|base|large|authors_base, '
+                     f'got {arg.variant!r}')
 
   if arg.runlocal:
     config.batch_size = 4
@@ -230,6 +251,43 @@ def get_config(arg=None):
     config.log_every = 2
   config.lock()
   return config
+
+
+def _authors_base(config: ml_collections.ConfigDict) -> None:
+  """`authors_base`: the model of the authors' `zeroshot_checkpoint.ckpt`.
+
+  What their zero-shot script builds (scripts/launch_zeroshot_davis_eval.sh
+  with configs/gmae_ema.yaml): `mae_vit_base_patch16` (ViT-B/16 encoder,
+  512-wide 8-block decoder with 16 heads, LayerNorm eps 1e-6, qkv biases)
+  at 224x224 with 16 frames and 256 Gaussians per frame, nothing masked;
+  'interpolate' in the training type (cls token + stored tables, no decoder
+  position embedding); random_frames off, so the decoder blocks are causal;
+  one shared 14-channel linear on every query (no linear_deltas,
+  scale_vocab 1) whose frame t >= 1 mean channels are 0.5 tanh deltas
+  (mean_deltas on) and colour channels the frame's own logits (rgb_deltas
+  off); scales 1.0 * sigmoid, Shoemake rotations, opacity sigmoid; camera
+  90-degree FOV at z = 8, white background. Each choice and the key
+  mapping: docs/authors_weights.md.
+  """
+  m = config.model
+  m.variant = 'base'
+  m.mask_ratio = 0.0
+  m.encoder_positions = 'cls_tables'
+  m.causal_decoder = True
+  m.rotation_head = 'shoemake'
+  m.color_delta_form = 'absolute'
+  m.delta_color = True
+  m.delta_mean = True
+  m.mean_bound = 5.0
+  m.mean_bound_z = 5.0
+  m.delta_mean_bound = 0.5
+  m.scale_min = 0.0
+  m.scale_max = 1.0
+  m.opacity_bias = 0.0
+  m.query_init = 'uniform'
+  m.background = 'white'
+  m.camera_fov_deg = 90.0
+  m.camera_tz = 8.0
 
 
 def _photos_recipe(config: ml_collections.ConfigDict) -> None:

@@ -1,7 +1,11 @@
 r"""Supervised tracking readout on a pretrained encoder (paper section 5).
 
 Config argument (big_vision style, all optional):
-  variant   tiny | base | large                         (tiny)
+  variant   tiny | base | large | authors_large         (tiny)
+            authors_large: the architecture of the authors' released
+            finetuned checkpoint (ViT-L/16 with their cls token and tables,
+            224x224, 16 frames, their readout head); convert it with
+            `python -m vgmae_jax.tools.convert_authors` (docs/authors_weights.md)
   mode      frozen | finetune                           (frozen)
   dataset   synthetic | photos | kubric                 (synthetic)
   runlocal  a few steps, for smoke tests
@@ -44,7 +48,8 @@ def get_config(arg=None):
   if arg.dataset not in ('synthetic', 'photos', 'kubric'):
     raise ValueError(
         f'config dataset must be synthetic|photos|kubric, got {arg.dataset!r}')
-  pre = pretrain.get_config(arg.variant)
+  authors = arg.variant == 'authors_large'
+  pre = pretrain.get_config('large' if authors else arg.variant)
   config = ml_collections.ConfigDict()
   config.variant = arg.variant
   config.mode = arg.mode               # 'frozen' | 'finetune'
@@ -63,6 +68,13 @@ def get_config(arg=None):
   readout.position_head = 'absolute'   # | 'offset': query + displacement (models/readout.py)
   readout.num_blocks = 1               # cross-attention + MLP blocks (paper: 1)
   readout.query_token = False          # + the token under the query (models/readout.py)
+  # The authors' CrossAttentionReadout layout (models/readout.py docstring):
+  readout.fourier_form = 'gaussian'    # | 'octaves': 2^k pi bands per coordinate
+  readout.query_time = 'normalized'    # | 'frames': t as the window's frame index
+  readout.query_hidden = 0             # >0: Fourier -> Dense(this) -> Dense(D)
+  readout.token_embed = 'frame'        # | 'token': one learnable row per token
+  readout.norm_eps = 1e-6              # LayerNorm epsilon (torch default 1e-5)
+  readout.mlp_residual = True          # False: x = MLP(x) (no residual, no norm)
   config.readout = readout
 
   loss = ml_collections.ConfigDict()   # as in the authors' code
@@ -142,6 +154,8 @@ def get_config(arg=None):
   evaluation.eval_every = 0            # 0 = only at the end
   config.eval = evaluation
 
+  if authors:
+    _authors_large(config)
   if arg.variant == 'tiny':
     data.synthetic_resolution = 64
     data.synthetic_num_train = 256
@@ -167,3 +181,33 @@ def get_config(arg=None):
     evaluation.photo_num_points = 32
   config.lock()
   return config
+
+
+def _authors_large(config: ml_collections.ConfigDict) -> None:
+  """`authors_large`: the model of the authors' `finetune_checkpoint.ckpt`.
+
+  Their finetune script (scripts/launch_finetune_davis_eval.sh with
+  configs/gmae_ema.yaml) builds `finetune_vit_large_patch16`: the ViT-L/16
+  encoder at 224x224 with 16 frames and the 'interpolate' cls token and
+  tables, and `CrossAttentionReadout` with 8 heads, 64 Fourier features per
+  coordinate (32 octaves), Fourier -> 512 -> 1024, a learnable embedding per
+  encoder token, torch's LayerNorm epsilon 1e-5, the MLP without residual,
+  queries (t in frames, y, x normalised), sigmoid (x, y) and an occlusion
+  logit. Each choice and the key mapping: docs/authors_weights.md.
+  """
+  config.model.variant = 'large'
+  config.model.encoder_positions = 'cls_tables'
+  config.model.mask_ratio = 0.0
+  r = config.readout
+  r.num_heads = 8
+  r.fourier_dim = 64
+  r.fourier_form = 'octaves'
+  r.query_time = 'frames'
+  r.query_hidden = 512
+  r.token_embed = 'token'
+  r.norm_eps = 1e-5
+  r.mlp_residual = False
+  r.position_head = 'absolute'
+  r.num_blocks = 1
+  r.query_token = False
+  config.pretrain_config = 'configs/pretrain.py:large'

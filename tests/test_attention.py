@@ -1,7 +1,7 @@
 """Tests for model.attention and model.remat (vgmae_jax.models.attention).
 
 Every implementation that runs on CPU equals 'xla' to 1e-5 in outputs and in
-gradients, with the decoder's block-causal mask and locality bias; remat
+gradients, with the decoder's token-level causal mask and locality bias; remat
 policies change neither values nor gradients nor the parameter tree.
 """
 import functools
@@ -15,7 +15,6 @@ import test_decoder_priors
 import tiny_configs
 from vgmae_jax.models import attention
 from vgmae_jax.models import readout
-from vgmae_jax.models import vgmae
 from vgmae_jax import models
 
 TOL = 1e-5
@@ -28,9 +27,9 @@ def qkv(b=2, sq=37, sk=37, h=3, d=8, seed=0):
 
 
 def structures(b=2, h=3, k=9, t=4, n=7, num_tokens=50, seed=0):
-  """(BlockCausalMask, QueryOnTokenBias) for S = k + t * n."""
+  """(CausalMask, QueryOnTokenBias) for S = k + t * n."""
   rng = np.random.default_rng(seed)
-  mask = vgmae.causal_block_mask(k, t, n)
+  mask = attention.CausalMask()
   table = jnp.asarray(rng.standard_normal((h, t * n, num_tokens)), jnp.float32)
   keep = np.stack([np.sort(rng.permutation(num_tokens)[:k]) for _ in range(b)])
   return mask, attention.QueryOnTokenBias(table, jnp.asarray(keep, jnp.int32))
@@ -76,11 +75,10 @@ def test_blockwise_dense_mask_bias_and_cross_attention():
 
 
 def test_structures_equal_the_dense_arrays():
-  """The per-block mask/bias equal the arrays the decoder built before."""
-  k, t, n = 3, 2, 2
-  np.testing.assert_array_equal(
-      attention.dense(vgmae.causal_block_mask(k, t, n), 7, 7),
-      vgmae.causal_mask(k, t, n))
+  """The per-block mask/bias equal their dense arrays (the causal mask:
+  torch's is_causal, lower-triangular with the diagonal)."""
+  np.testing.assert_array_equal(attention.dense(attention.CausalMask(), 7, 7),
+                                np.tril(np.ones((7, 7), bool))[None, None])
   _, bias = structures(b=2, h=3, k=9, t=4, n=7)
   table, keep = np.asarray(bias.table), np.asarray(bias.keep_idx)
   expected = np.zeros((2, 3, 37, 37), np.float32)
@@ -128,7 +126,7 @@ def test_cudnn_on_cpu_fails_clearly():
 
 def model_loss_and_grads(monkeypatch, **overrides):
   """Loss and parameter gradients of the tiny Video-GMAE training forward,
-  with the block-causal decoder and the locality bias on."""
+  with the causal decoder and the locality bias on."""
   monkeypatch.setattr(attention, 'Q_CHUNK', 16)
   monkeypatch.setattr(attention, 'K_CHUNK', 24)
   cfg = test_decoder_priors.grid_config(

@@ -16,7 +16,6 @@ import test_attention
 from configs import pretrain
 from vgmae_jax.models import attention
 from vgmae_jax.models import layer_scan
-from vgmae_jax.models import vgmae
 from vgmae_jax.models import vit
 
 import tiny_configs
@@ -62,11 +61,11 @@ def test_scan_equals_unrolled(remat):
 
 
 def test_scan_with_structured_mask_and_bias(monkeypatch):
-  """The decoder's BlockCausalMask / QueryOnTokenBias inside the scan."""
+  """The decoder's CausalMask / QueryOnTokenBias inside the scan."""
   monkeypatch.setattr(attention, 'Q_CHUNK', 8)
   monkeypatch.setattr(attention, 'K_CHUNK', 16)
   k, t, n, heads = 5, 3, 4, 2
-  mask = vgmae.causal_block_mask(k, t, n)
+  mask = attention.CausalMask()
   rng = np.random.default_rng(1)
   table = jnp.asarray(rng.standard_normal((heads, t * n, 20)), jnp.float32)
   keep = np.stack([np.sort(rng.permutation(20)[:k]) for _ in range(2)])

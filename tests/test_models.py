@@ -194,6 +194,8 @@ def _frame0_outputs(g):
 
 @pytest.mark.parametrize('causal', [True, False])
 def test_causal_decoder(causal):
+  """Frame 0's Gaussians ignore the queries of later frames only when the
+  decoder is causal (a mask that let queries see later ones would fail)."""
   model, params, visible = init_decoder(causal_decoder=causal)
   g, _ = decode(model, params, visible)
   # Perturb the query embeddings of frames >= 1 only.
@@ -212,13 +214,33 @@ def test_causal_decoder(causal):
     assert max(diffs) > 1e-4
 
 
-def test_causal_mask_structure():
-  m = vgmae.causal_mask(2, 3, 2)[0, 0]
-  assert m.shape == (8, 8)
-  assert m[:2, :2].all() and not m[:2, 2:].any()   # visible: visible only
-  assert m[2:, :2].all()                           # queries see visible
-  assert m[2, 3] and not m[2, 4]                   # frame 0 not frame 1
-  assert m[7, 2:].all()                            # last frame sees all
+def test_causal_decoder_is_token_level():
+  """The authors' is_causal mask: within frame 0, Gaussian i sees queries
+  <= i only, and a change to the last visible token reaches every query but
+  a change to a later query does not reach earlier ones (a frame-block mask
+  lets frame-0 queries see each other and fails the first check)."""
+  model, params, visible = init_decoder(causal_decoder=True)
+  g, _ = decode(model, params, visible)
+  p = jax.tree.map(lambda x: x, params)
+  q = p['params']['query_embed']
+  p['params']['query_embed'] = q.at[N // 2].add(1.0)     # frame 0, query n/2
+  g2, _ = decode(model, p, visible)
+  change = jnp.abs(g['means'][:, 0] - g2['means'][:, 0]).max(axis=(0, 2))
+  assert float(change[:N // 2].max()) == 0.
+  assert float(change[N // 2:].min()) > 1e-6
+  g3, _ = decode(model, params, visible.at[:, -1].add(1.0))
+  reach = jnp.abs(g['means'][:, 0] - g3['means'][:, 0]).max(axis=(0, 2))
+  assert float(reach.min()) > 1e-6
+
+
+def test_causal_mask_is_lower_triangular():
+  """attention.CausalMask equals torch's is_causal mask (tril, diagonal
+  kept, top-left aligned for Sq != Sk)."""
+  from vgmae_jax.models import attention
+  np.testing.assert_array_equal(attention.dense(attention.CausalMask(), 5, 5),
+                                np.tril(np.ones((5, 5), bool))[None, None])
+  np.testing.assert_array_equal(attention.dense(attention.CausalMask(), 3, 5),
+                                np.tril(np.ones((3, 5), bool))[None, None])
 
 
 def test_masking_count_and_uniform():

@@ -27,6 +27,7 @@ bool, None) need no global and always load.
 """
 import io
 import pickle
+import types
 from typing import Any, BinaryIO, Callable, Mapping, Optional
 
 import numpy as np
@@ -72,6 +73,18 @@ def _latin1_encode(text: str, encoding: str = 'latin1') -> bytes:
 NUMPY_GLOBALS: Mapping[tuple[str, str], Any] = _numpy_globals()
 
 
+class _Call:
+  """An allowed Python function as the pickle sees it: callable, with no
+  `__dict__`, `__defaults__` or `__code__` a BUILD could change."""
+  __slots__ = ('_fn',)
+
+  def __init__(self, fn: Callable):
+    self._fn = fn
+
+  def __call__(self, *args, **kwargs):
+    return self._fn(*args, **kwargs)
+
+
 class _Unpickler(pickle.Unpickler):
   """`pickle.Unpickler` whose `find_class` only returns allowed objects."""
 
@@ -80,12 +93,16 @@ class _Unpickler(pickle.Unpickler):
     super().__init__(file)
     self._allowed = allowed
     self._source = source
+    self._calls: dict[tuple[str, str], _Call] = {}
     if persistent_load is not None:
       self.persistent_load = persistent_load
 
   def find_class(self, module: str, name: str) -> Any:
     try:
-      return self._allowed[(module, name)]
+      found = self._allowed[(module, name)]
+      if isinstance(found, types.FunctionType):  # wrapped, per read
+        found = self._calls.setdefault((module, name), _Call(found))
+      return found
     except KeyError:
       raise RefusedPickle(
           f'{self._source}: refused to load: the pickle names '

@@ -4,7 +4,11 @@
 checkpoint directory, a training workdir or a released `.npz` (+ its `.json`
 config): params are restored into an abstract target built from the model
 alone (no optimiser state, no `train.trainer` import). Stored configs are
-read in today's fields (`read_stored_config`). Imports no TensorFlow.
+read in today's fields (`read_stored_config`, `read_stored_readout_config`):
+this is the one place where a config written before a field existed gets
+that field's default (`NEW_MODEL_FIELDS`, `NEW_READOUT_FIELDS`, with the
+defaults of configs/pretrain.py and configs/readout.py). Imports no
+TensorFlow.
 """
 import inspect
 import json
@@ -31,10 +35,54 @@ def load_pretrain_config(spec: str) -> ml_collections.ConfigDict:
   return config_files.load_config(spec)
 
 
+# Model fields added after release files were written; stored configs
+# without them get today's default (the paper's behaviour).
+NEW_MODEL_FIELDS = ('encoder_positions', 'token_shuffle_seed',
+                    'rotation_head')
+NEW_READOUT_FIELDS = ('fourier_form', 'query_time', 'query_hidden',
+                      'token_embed', 'norm_eps', 'mlp_residual')
+
+
+def _fill_missing(section: ml_collections.ConfigDict, defaults: Any,
+                  names: tuple[str, ...]) -> None:
+  """Adds each of `names` missing from `section` with its default."""
+  with section.unlocked():
+    for name in names:
+      if name not in section:
+        section[name] = defaults[name]
+
+
+def read_sidecar(npz_path: str) -> dict[str, Any]:
+  """The `.json` config next to a release `.npz` (as stored).
+
+  Raises:
+    FileNotFoundError: no such .npz or no sidecar.
+  """
+  if not os.path.isfile(npz_path):
+    raise FileNotFoundError(f'checkpoint .npz not found: {npz_path!r}')
+  sidecar = npz_path[:-4] + '.json'
+  if not os.path.isfile(sidecar):
+    raise FileNotFoundError(f'checkpoint {npz_path!r}: its config {sidecar!r} '
+                            'is missing')
+  with open(sidecar) as f:
+    return json.load(f)
+
+
+def read_stored_readout_config(stored: Mapping[str, Any]
+                               ) -> ml_collections.ConfigDict:
+  """A stored readout config (configs/readout.py), in today's fields."""
+  config = ml_collections.ConfigDict(stored)
+  defaults = config_files.load_config('configs/readout.py:tiny')
+  _fill_missing(config.model, defaults.model, NEW_MODEL_FIELDS)
+  _fill_missing(config.readout, defaults.readout, NEW_READOUT_FIELDS)
+  return config
+
+
 def read_stored_config(stored: Mapping[str, Any]
                        ) -> ml_collections.ConfigDict:
   """A checkpoint's stored pretraining config, in today's fields.
 
+  Model fields added since (`NEW_MODEL_FIELDS`) get today's defaults.
   Configs written before the photo videos had one route chose them with
   data.synthetic_scene = 'photos' (sizes in data.synthetic_*, the
   generator's default ranges); they are read as the same videos under
@@ -45,6 +93,10 @@ def read_stored_config(stored: Mapping[str, Any]
     ValueError: a data.synthetic_scene other than 'shapes' / 'photos'.
   """
   config = ml_collections.ConfigDict(stored)
+  if 'model' in config:
+    _fill_missing(config.model,
+                  load_pretrain_config('configs/pretrain.py:tiny').model,
+                  NEW_MODEL_FIELDS)
   data = config.get('data')
   if data is None or 'synthetic_scene' not in data:
     return config

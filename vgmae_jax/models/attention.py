@@ -14,7 +14,7 @@ dispatches on a name:
     keys in chunks, online softmax, and a `jax.custom_vjp` whose backward
     recomputes each block from the saved output and log-sum-exp. Memory is
     O(Sq + Sk) per head plus one [B, heads, q_chunk, k_chunk] block; masks and
-    biases given as `BlockCausalMask` / `QueryOnTokenBias` are built per block
+    biases given as `CausalMask` / `QueryOnTokenBias` are built per block
     and never as [B, heads, Sq, Sk] arrays.
   * 'auto': `resolve_attention` picks per backend and size: 'xla' when the
     score matrix is small (Sq * Sk <= AUTO_XLA_MAX_SCORES, where keeping it is
@@ -44,21 +44,19 @@ K_CHUNK = 512
 
 
 @flax.struct.dataclass
-class BlockCausalMask:
-  """The decoder's block-causal mask, built per block from group ids.
+class CausalMask:
+  """The token-level causal mask: position i attends to positions j <= i.
 
-  groups: int32 [S]; -1 for context (visible) tokens, t >= 0 for the query
-  tokens of frame t. allowed[i, j] = groups[j] < 0 or (groups[i] >= 0 and
-  groups[j] <= groups[i]).
+  allowed[i, j] = j <= i over the whole sequence (lower-triangular, the
+  diagonal included), aligned at the top-left when Sq != Sk: what
+  `torch.nn.functional.scaled_dot_product_attention(..., is_causal=True)`
+  applies, and `jax.nn.dot_product_attention(..., is_causal=True)`. Built per
+  block from row and column indices; it holds no arrays.
   """
-  groups: jax.Array
 
   def block(self, rows: jax.Array, cols: jax.Array) -> jax.Array:
-    """bool [1, 1, len(rows), len(cols)]; indices beyond S are clipped."""
-    s = self.groups.shape[0]
-    gi = self.groups[jnp.clip(rows, 0, s - 1)][:, None]
-    gj = self.groups[jnp.clip(cols, 0, s - 1)][None, :]
-    return ((gj < 0) | ((gi >= 0) & (gj <= gi)))[None, None]
+    """bool [1, 1, len(rows), len(cols)]."""
+    return (cols[None, :] <= rows[:, None])[None, None]
 
 
 @flax.struct.dataclass
@@ -85,7 +83,7 @@ class QueryOnTokenBias:
     return jnp.where(inside, vals, jnp.zeros((), vals.dtype))
 
 
-Structured = Union[BlockCausalMask, QueryOnTokenBias]
+Structured = Union[CausalMask, QueryOnTokenBias]
 
 
 def dense(spec: Any, sq: int, sk: int) -> Optional[jax.Array]:
@@ -137,7 +135,7 @@ def attend(name: str, query: jax.Array, key: jax.Array, value: jax.Array, *,
     name: one of ATTENTIONS.
     query: [B, Sq, H, D]; key, value: [B, Sk, H, D].
     mask: None, a bool array broadcastable to [B, H, Sq, Sk] (True = attend)
-      or a BlockCausalMask.
+      or a CausalMask.
     bias: None, a float array broadcastable to [B, H, Sq, Sk] or a
       QueryOnTokenBias.
     dtype: computation dtype for 'xla' (flax's argument).
@@ -158,10 +156,12 @@ def attend(name: str, query: jax.Array, key: jax.Array, value: jax.Array, *,
     half = (query.dtype if query.dtype in (jnp.bfloat16, jnp.float16)
             else jnp.bfloat16)
     b = dense(bias, sq, sk)
+    causal = isinstance(mask, CausalMask)   # cuDNN's own causal masking
     out = jax.nn.dot_product_attention(
         query.astype(half), key.astype(half), value.astype(half),
         bias=None if b is None else b.astype(half),
-        mask=dense(mask, sq, sk), implementation='cudnn')
+        mask=None if causal else dense(mask, sq, sk), is_causal=causal,
+        implementation='cudnn')
     return out.astype(query.dtype)
   return blockwise_attention(query, key, value, mask=mask, bias=bias,
                              q_chunk=q_chunk or Q_CHUNK,

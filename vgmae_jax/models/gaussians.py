@@ -12,6 +12,15 @@ The constant 1 added to w makes a zero (or small) raw output the identity
 rotation, keeps the 4-vector away from the origin where normalisation is
 ill-conditioned, and leaves every rotation reachable.
 
+`rotation='shoemake'` is the authors' released code instead: with
+(u1, u2, u3) = sigmoid(raw[6:9]) (raw[9] is unused), Shoemake's uniform
+mapping of the unit cube to unit quaternions,
+  (w, x, y, z) = (sqrt(1 - u1) sin(2 pi u2), sqrt(1 - u1) cos(2 pi u2),
+                  sqrt(u1) sin(2 pi u3),     sqrt(u1) cos(2 pi u3)),
+already unit length (uniform u gives rotations uniform on SO(3)). The two
+forms are different functions of the raw channels, so a checkpoint is only
+right with the form it was trained with.
+
 The delta head (frames t >= 1) predicts 6 raw channels:
 
   [0:3]   delta-mean   delta_mean_bound * tanh, integrated cumulatively:
@@ -21,6 +30,9 @@ The delta head (frames t >= 1) predicts 6 raw channels:
                        colour_t = sigmoid(logit_0 + delta_t) (colour_t =
                        colour_0 when delta_color is off). The paper writes the
                        cumulative form; this one cannot drift out of range.
+                       `color_delta_form='absolute'`: the channels are frame
+                       t's own logits, colour_t = sigmoid(delta_t) (the
+                       authors' released configuration, rgb_deltas off).
 
 Scale, rotation and opacity keep their frame-0 values in every frame.
 """
@@ -43,9 +55,24 @@ DELTA_MEAN = slice(0, 3)
 DELTA_COLOR = slice(3, 6)
 
 
+ROTATIONS = ('normalize', 'shoemake')
+
+
+def shoemake_quaternion(u: jax.Array) -> jax.Array:
+  """Unit quaternions (w, x, y, z) [..., 4] from u in [0, 1]^3 [..., 3]
+  (module docstring, Shoemake's uniform mapping)."""
+  u1, u2, u3 = u[..., 0:1], u[..., 1:2], u[..., 2:3]
+  a, b = jnp.sqrt(1.0 - u1), jnp.sqrt(u1)
+  return jnp.concatenate([a * jnp.sin(2 * jnp.pi * u2),
+                          a * jnp.cos(2 * jnp.pi * u2),
+                          b * jnp.sin(2 * jnp.pi * u3),
+                          b * jnp.cos(2 * jnp.pi * u3)], -1)
+
+
 def frame0(raw: jax.Array, *, mean_bound: Any, scale_min: float,
            scale_max: float, opacity_bias: float,
-           mean_offset: Any = None) -> dict[str, jax.Array]:
+           mean_offset: Any = None,
+           rotation: str = 'normalize') -> dict[str, jax.Array]:
   """Activates the frame-0 head output.
 
   Args:
@@ -55,6 +82,7 @@ def frame0(raw: jax.Array, *, mean_bound: Any, scale_min: float,
     mean_offset: optional [N, 3] pre-activation offset added to the mean
       channels (e.g. `grid_mean_offset`, which starts the Gaussians on a grid
       covering the image); None = no offset (the paper).
+    rotation: 'normalize' | 'shoemake' (module docstring).
 
   Returns:
     dict: 'means' [..., N, 3], 'scales' [..., N, 3], 'quats' [..., N, 4]
@@ -68,8 +96,14 @@ def frame0(raw: jax.Array, *, mean_bound: Any, scale_min: float,
     raise ValueError(
         f'scale_min/scale_max: expected 0 <= min < max, got {scale_min}, '
         f'{scale_max}')
-  quat = raw[..., ROTATION] + jnp.asarray([1., 0., 0., 0.], raw.dtype)
-  quat = quat * jax.lax.rsqrt(jnp.sum(quat**2, -1, keepdims=True) + 1e-12)
+  if rotation == 'shoemake':
+    quat = shoemake_quaternion(jax.nn.sigmoid(raw[..., ROTATION][..., :3]))
+  elif rotation == 'normalize':
+    quat = raw[..., ROTATION] + jnp.asarray([1., 0., 0., 0.], raw.dtype)
+    quat = quat * jax.lax.rsqrt(jnp.sum(quat**2, -1, keepdims=True) + 1e-12)
+  else:
+    raise ValueError(f'model.rotation_head: expected one of {ROTATIONS}, got '
+                     f'{rotation!r}')
   color_logits = raw[..., COLOR]
   mean_raw = raw[..., MEAN]
   if mean_offset is not None:
@@ -119,7 +153,7 @@ def grid_mean_offset(num_gaussians: int, *, mean_bound: Any,
   return offset.astype(np.float32)
 
 
-COLOR_DELTA_FORMS = ('authors', 'paper')
+COLOR_DELTA_FORMS = ('authors', 'paper', 'absolute')
 
 
 def integrate(first: dict[str, jax.Array], delta_raw: jax.Array, *,
@@ -138,7 +172,8 @@ def integrate(first: dict[str, jax.Array], delta_raw: jax.Array, *,
     color_delta_form: how colour deltas apply (the colour logits l_t, colour
       = sigmoid(l_t)): 'authors' (their code): l_t = l_0 + delta_t, each
       delta relative to frame 0; 'paper' (the paper's G_t = dG_t + G_{t-1}):
-      l_t = l_{t-1} + delta_t, cumulative like the means.
+      l_t = l_{t-1} + delta_t, cumulative like the means; 'absolute' (the
+      authors' released configuration): l_t = delta_t.
 
   Returns:
     (G, delta_means): G = {'means' [B,T,N,3], 'scales' [B,N,3],
@@ -166,7 +201,8 @@ def integrate(first: dict[str, jax.Array], delta_raw: jax.Array, *,
     delta_logits = delta_raw[..., DELTA_COLOR]
     if color_delta_form == 'paper':
       delta_logits = jnp.cumsum(delta_logits, axis=1)
-    logits = jnp.concatenate([logit0, logit0 + delta_logits], 1)
+    base = 0.0 if color_delta_form == 'absolute' else logit0
+    logits = jnp.concatenate([logit0, base + delta_logits], 1)
   else:
     logits = jnp.broadcast_to(
         logit0, (logit0.shape[0], delta_raw.shape[1] + 1) + logit0.shape[2:])

@@ -14,15 +14,46 @@ from typing import Any, Optional
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from vgmae_jax.models import vit
+
+
+def shuffle_visible(keep_idx: jax.Array, ids_restore: jax.Array,
+                    seed: int) -> tuple[jax.Array, jax.Array]:
+  """Reorders the visible tokens by a fixed permutation (`token_shuffle_seed`).
+
+  The K visible tokens of every clip are put in the order
+  `numpy.random.default_rng(seed).permutation(K)` of their raster order
+  (the same permutation for every clip and call); the hidden tokens keep
+  their places after them. The authors' `random_masking` shuffles the tokens
+  with fresh noise at every call, also at mask ratio 0; with a token-level
+  causal decoder (`causal_decoder`) the output depends on that order, so it
+  is made explicit here: raster order by default (seed < 0, nothing done).
+
+  Args:
+    keep_idx: int [B, K] visible token indices (raster order).
+    ids_restore: int [B, N] each token's position in [visible ; hidden].
+    seed: the permutation's seed (>= 0).
+
+  Returns:
+    (keep_idx [B, K], ids_restore [B, N]) in the new order.
+  """
+  k = keep_idx.shape[1]
+  perm = np.random.default_rng(seed).permutation(k)
+  # Position p of the old order moves to inverse[p]; hidden ones stay.
+  table = np.concatenate([np.argsort(perm), np.arange(k, ids_restore.shape[1])])
+  return (keep_idx[:, perm],
+          jnp.asarray(table, ids_restore.dtype)[ids_restore])
 
 
 class MaskedAutoencoder(nn.Module):
   """Encoder + decoder trunk; `config` is `config.model`.
 
   Config fields used here: variant, image_size, patch_size, num_frames,
-  time_embedding, dropout and the block options (`vit.block_options`).
+  time_embedding, encoder_positions, token_shuffle_seed, dropout and the
+  block options (`vit.block_options`).
   """
   config: Any
 
@@ -70,7 +101,8 @@ class MaskedAutoencoder(nn.Module):
       mask: optional concrete bool [B, T*L] (True = hidden).
 
     Returns:
-      (visible [B, K, D] encoder outputs, keep_idx int32 [B, K],
+      (visible [B, K, D] encoder outputs, keep_idx int32 [B, K] (raster
+       order, or `shuffle_visible`'s when token_shuffle_seed >= 0),
        mask bool [B, T*L], ids_restore int32 [B, T*L]).
     """
     cfg = self.config
@@ -79,5 +111,8 @@ class MaskedAutoencoder(nn.Module):
         self, video.shape[0], cfg.num_frames * self.tokens_per_frame,
         mask=mask,
         mask_ratio=cfg.mask_ratio if mask_ratio is None else mask_ratio)
+    if cfg.token_shuffle_seed >= 0:
+      keep_idx, ids_restore = shuffle_visible(keep_idx, ids_restore,
+                                              cfg.token_shuffle_seed)
     visible = self.encoder(video, keep_idx, train=train)
     return visible, keep_idx, mask, ids_restore

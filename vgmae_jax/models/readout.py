@@ -31,6 +31,24 @@ Two more options (defaults = the paper's single block, Fourier-only queries):
     token grid (patch centres, edge-clamped), projected by Dense(D) and
     added to the Fourier embedding, so cross-attention can match the
     query's appearance in the other frames.
+
+The authors' released finetuned readout (`CrossAttentionReadout`,
+docs/authors_weights.md) differs in six places, each a field (defaults =
+the layout above):
+  * `fourier_form='octaves'`: per query coordinate c (t, y, x) the
+    fourier_dim / 2 = K octave bands f_k = 2^k pi (float32), features
+    [sin(c f_0..f_{K-1}), cos(c f_0..f_{K-1})] per coordinate, coordinates
+    concatenated in (t, y, x) order: 3 * fourier_dim features.
+  * `query_time='frames'`: the t fed to the Fourier features is the frame
+    index in the window (round(t_norm * (T - 1))), not t / (T - 1).
+  * `query_hidden` > 0: Fourier features -> Dense(query_hidden, named
+    'query_hidden') -> Dense(D) ('query_proj'), no activation between.
+  * `token_embed='token'`: a learnable embedding per token
+    ('token_pos_embed' [T * L, D], token order t * L + l) instead of one per
+    frame ('token_time_embed' [T, D]).
+  * `norm_eps`: the LayerNorms' epsilon (torch's default 1e-5 there).
+  * `mlp_residual=False`: after the cross-attention residual the MLP output
+    replaces the query (x = MLP(x), no LayerNorm before it).
 """
 from typing import Any
 
@@ -43,6 +61,9 @@ from vgmae_jax.models import attention as attention_lib
 from vgmae_jax.models import vit
 
 POSITION_HEADS = ('absolute', 'offset')
+FOURIER_FORMS = ('gaussian', 'octaves')
+QUERY_TIMES = ('normalized', 'frames')
+TOKEN_EMBEDS = ('frame', 'token')
 
 
 def normalize_queries(query_points: jax.Array, num_frames: int, height: int,
@@ -66,6 +87,18 @@ def fourier_matrix(fourier_dim: int, scale: float) -> np.ndarray:
   rng = np.random.default_rng(0)
   return (rng.standard_normal((3, fourier_dim // 2)) * scale).astype(
       np.float32)
+
+
+def octave_features(coords: jax.Array, num_bands: int) -> jax.Array:
+  """`fourier_form='octaves'`: [..., C] -> [..., C * 2 * num_bands].
+
+  Feature c * 2K + k is sin(coords_c * f_k) and c * 2K + K + k is
+  cos(coords_c * f_k), f_k = 2^k * float32(pi), products in float32.
+  """
+  freqs = (2.0**np.arange(num_bands)).astype(np.float32) * np.float32(np.pi)
+  x = coords.astype(jnp.float32)[..., None] * jnp.asarray(freqs)
+  feats = jnp.concatenate([jnp.sin(x), jnp.cos(x)], -1)     # [..., C, 2K]
+  return feats.reshape(feats.shape[:-2] + (-1,))
 
 
 def sample_query_tokens(tokens: jax.Array, queries: jax.Array) -> jax.Array:
@@ -111,6 +144,8 @@ class Readout(nn.Module):
     position_head: 'absolute' or 'offset' (module docstring).
     num_blocks: cross-attention + MLP blocks (1, the paper).
     query_token: add the sampled token under the query (module docstring).
+    fourier_form, query_time, query_hidden, token_embed, norm_eps,
+      mlp_residual: the authors' layout switches (module docstring).
   """
   num_frames: int
   num_heads: int = 16
@@ -121,6 +156,35 @@ class Readout(nn.Module):
   position_head: str = 'absolute'
   num_blocks: int = 1
   query_token: bool = False
+  fourier_form: str = 'gaussian'
+  query_time: str = 'normalized'
+  query_hidden: int = 0
+  token_embed: str = 'frame'
+  norm_eps: float = vit.LN_EPS
+  mlp_residual: bool = True
+
+  def _check_options(self) -> None:
+    """ValueError naming the field for an unknown choice."""
+    for field, value, choices in (
+        ('position_head', self.position_head, POSITION_HEADS),
+        ('fourier_form', self.fourier_form, FOURIER_FORMS),
+        ('query_time', self.query_time, QUERY_TIMES),
+        ('token_embed', self.token_embed, TOKEN_EMBEDS)):
+      if value not in choices:
+        raise ValueError(f'readout.{field}: expected one of {choices}, got '
+                         f'{value!r}')
+
+  def _query_features(self, queries: jax.Array) -> jax.Array:
+    """Fourier features of the normalised (t, y, x) queries [B, Q, 3]."""
+    coords = queries.astype(jnp.float32)
+    if self.query_time == 'frames':
+      frames = jnp.round(coords[..., :1] * max(self.num_frames - 1, 1))
+      coords = jnp.concatenate([frames, coords[..., 1:]], -1)
+    if self.fourier_form == 'octaves':
+      return octave_features(coords, self.fourier_dim // 2)
+    proj = jnp.asarray(fourier_matrix(self.fourier_dim, self.fourier_scale))
+    angles = 2 * jnp.pi * coords @ proj                      # [B, Q, F/2]
+    return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], -1)
 
   @nn.compact
   def __call__(self, tokens: jax.Array, queries: jax.Array, *,
@@ -145,44 +209,51 @@ class Readout(nn.Module):
       raise ValueError(
           f'queries: expected [{b}, Q, 3] (t, y, x) in [0, 1], got '
           f'{queries.shape}')
-    if self.position_head not in POSITION_HEADS:
-      raise ValueError(f'position_head: expected one of {POSITION_HEADS}, '
-                       f'got {self.position_head!r}')
+    self._check_options()
     if d % self.num_heads:
       raise ValueError(
           f'tokens: width {d} must be divisible by num_heads {self.num_heads}')
     if int(self.num_blocks) < 1:
       raise ValueError(f'num_blocks: expected >= 1, got {self.num_blocks}')
     init = nn.initializers.normal(0.02)
-    normed = nn.LayerNorm(epsilon=vit.LN_EPS, name='token_norm')(tokens)
-    kv = normed + self.param('token_time_embed', init, (t, d))[None, :, None]
+    eps = self.norm_eps
+    normed = nn.LayerNorm(epsilon=eps, name='token_norm')(tokens)
+    if self.token_embed == 'token':
+      kv = normed.reshape(b, t * l, d) + self.param(
+          'token_pos_embed', init, (t * l, d))
+    else:
+      kv = normed + self.param('token_time_embed', init, (t, d))[None, :,
+                                                                 None]
     kv = kv.reshape(b, t * l, d)
 
-    proj = jnp.asarray(fourier_matrix(self.fourier_dim, self.fourier_scale))
-    angles = 2 * jnp.pi * queries.astype(jnp.float32) @ proj  # [B, Q, F/2]
-    feats = jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], -1)
+    feats = self._query_features(queries)
+    if self.query_hidden:
+      feats = nn.Dense(self.query_hidden, name='query_hidden')(feats)
     q = nn.Dense(d, name='query_proj')(feats)               # [B, Q, D]
     if self.query_token:
       q = q + nn.Dense(d, name='query_token_proj')(
           sample_query_tokens(normed, queries))
     q = q[:, :, None] + self.param('query_time_embed', init, (t, d))
-    q = nn.LayerNorm(epsilon=vit.LN_EPS, name='query_norm')(q)
+    q = nn.LayerNorm(epsilon=eps, name='query_norm')(q)
     num_q = q.shape[1]
     q = q.reshape(b, num_q * t, d)
 
     x = q
     for i in range(int(self.num_blocks)):
       suffix = f'_{i}' if i else ''
-      y = x if i == 0 else nn.LayerNorm(epsilon=vit.LN_EPS,
+      y = x if i == 0 else nn.LayerNorm(epsilon=eps,
                                         name=f'query_norm{suffix}')(x)
       x = x + nn.MultiHeadDotProductAttention(
           num_heads=self.num_heads,
           kernel_init=nn.initializers.xavier_uniform(),
           attention_fn=attention_lib.attention_fn(self.attention),
           name=f'cross_attention{suffix}')(y, kv)
-      x = x + vit.MlpBlock(self.mlp_ratio * d, name=f'mlp{suffix}')(
-          nn.LayerNorm(epsilon=vit.LN_EPS, name=f'mlp_norm{suffix}')(x),
-          train=False)
+      mlp = vit.MlpBlock(self.mlp_ratio * d, name=f'mlp{suffix}')
+      if self.mlp_residual:
+        x = x + mlp(nn.LayerNorm(epsilon=eps, name=f'mlp_norm{suffix}')(x),
+                    train=False)
+      else:
+        x = mlp(x, train=False)
     logits = nn.Dense(3, name='head')(x).reshape(b, num_q, t, 3)
     if self.position_head == 'offset':  # query (x, y) + displacement
       tracks = queries[:, :, None, 2:0:-1].astype(jnp.float32) + logits[
@@ -210,7 +281,8 @@ class TrackingModel(nn.Module):
       the trainer should also mask the optimiser so weight decay does not
       move the encoder).
     num_heads, fourier_dim, fourier_scale, position_head, num_blocks,
-      query_token: Readout settings.
+      query_token, fourier_form, query_time, query_hidden, token_embed,
+      norm_eps, mlp_residual: Readout settings.
   """
   config: Any
   frozen: bool = True
@@ -220,6 +292,12 @@ class TrackingModel(nn.Module):
   position_head: str = 'absolute'
   num_blocks: int = 1
   query_token: bool = False
+  fourier_form: str = 'gaussian'
+  query_time: str = 'normalized'
+  query_hidden: int = 0
+  token_embed: str = 'frame'
+  norm_eps: float = vit.LN_EPS
+  mlp_residual: bool = True
 
   def setup(self):
     self.encoder = vit.make_encoder(self.config)
@@ -228,7 +306,10 @@ class TrackingModel(nn.Module):
         self.fourier_scale,
         attention=vit.block_options(self.config)['attention'],
         position_head=self.position_head, num_blocks=self.num_blocks,
-        query_token=self.query_token)
+        query_token=self.query_token, fourier_form=self.fourier_form,
+        query_time=self.query_time, query_hidden=self.query_hidden,
+        token_embed=self.token_embed, norm_eps=self.norm_eps,
+        mlp_residual=self.mlp_residual)
 
   def encode(self, video: jax.Array, *, train: bool = False) -> jax.Array:
     """Encoder tokens [B, T, L, D] for video [B, T, S, S, 3] in [0, 1]."""

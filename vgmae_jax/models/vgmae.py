@@ -10,13 +10,18 @@ Pipeline (paper section 3, "Model"):
      the shared mask token + a learnable per-query embedding [T * n, dec]
      (init uniform [0, 1) or normal(0.02), `query_init`). Masked patch tokens
      are not re-inserted.
-  4. With `causal_decoder`, attention is block-causal in time: a visible
-     token attends to visible tokens only; a query token of frame t attends to
-     all visible tokens and to the query tokens of frames <= t. So frame t's
-     Gaussians never depend on the query tokens of later frames.
+  4. With `causal_decoder`, attention is token-level causal over the whole
+     decoder sequence [K visible tokens ; T*n queries] (the authors' decoder
+     blocks: `scaled_dot_product_attention(is_causal=True)`): position i
+     attends to positions j <= i, so a visible token sees the visible tokens
+     before it, and a query sees every visible token and the queries up to
+     itself (also those of its own frame). The output then depends on the
+     order of the visible tokens (raster order unless
+     `token_shuffle_seed` >= 0, `mae.MaskedAutoencoder.encode_visible`).
      Otherwise attention is full (bidirectional, the paper's text).
   5. Heads on the decoder's query outputs (after its final LayerNorm):
-     frame 0 -> Dense(dec -> 14, no bias) -> `gaussians.frame0`;
+     frame 0 -> Dense(dec -> 14, no bias) -> `gaussians.frame0` (rotation
+     as `rotation_head` says);
      frames >= 1 -> a separate Dense(dec -> 6, no bias) delta head (mean,
      colour), zero-initialised with `zero_init_delta` so Gaussians start
      static. (The authors apply one shared 14-channel linear to all query
@@ -30,7 +35,6 @@ from typing import Any, Optional
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from vgmae_jax import render
 from vgmae_jax.models import attention
@@ -86,35 +90,9 @@ def render_video(gaussians: dict[str, jax.Array], camera: 'render.Camera',
                   gaussians['opacities'])
 
 
-def causal_mask(num_visible: int, num_frames: int,
-                num_gaussians: int) -> np.ndarray:
-  """Block-causal attention mask bool [1, 1, S, S], S = K + T * n.
-
-  True = may attend. Visible tokens attend to visible tokens; the query
-  tokens of frame t attend to all visible tokens and the queries of frames
-  <= t.
-  """
-  group = np.concatenate([
-      np.full(num_visible, -1),
-      np.repeat(np.arange(num_frames), num_gaussians)])
-  allowed = (group[None, :] == -1) | (
-      (group[:, None] >= 0) & (group[None, :] <= group[:, None]))
-  return allowed[None, None]
-
-
-def causal_block_mask(num_visible: int, num_frames: int,
-                      num_gaussians: int) -> attention.BlockCausalMask:
-  """`causal_mask` as a per-block structure (never an S x S array for
-  'blockwise' attention; `attention.dense` gives the [1, 1, S, S] array)."""
-  groups = np.concatenate([
-      np.full(num_visible, -1),
-      np.repeat(np.arange(num_frames), num_gaussians)]).astype(np.int32)
-  return attention.BlockCausalMask(jnp.asarray(groups))
-
-
 def color_delta_form(model_config: Any) -> str:
-  """'authors' | 'paper' (release .json files that predate the field:
-  'authors')."""
+  """'authors' | 'paper' | 'absolute' (release .json files that predate
+  the field: 'authors')."""
   return model_config.get('color_delta_form', 'authors')
 
 
@@ -122,7 +100,8 @@ class Model(mae.MaskedAutoencoder):
   """Video-GMAE; `config` is `config.model` (configs/pretrain.py).
 
   Config fields used: variant, image_size, patch_size, num_frames,
-  num_gaussians, mask_ratio, time_embedding, causal_decoder, delta_mean,
+  num_gaussians, mask_ratio, time_embedding, encoder_positions,
+  token_shuffle_seed, causal_decoder, rotation_head, delta_mean,
   decoder_pos_embed and the small-budget priors (models/decoder_priors.py;
   configs/pretrain.py defines every field, off by default): decoder_locality
   (0 = off),
@@ -263,14 +242,15 @@ class Model(mae.MaskedAutoencoder):
                    ) -> jax.Array:
     """The decoder transformer; returns the query outputs [B, T, n, dec].
 
-    `causal_decoder` masks frame t's queries from later frames' queries;
-    `decoder_locality` > 0 biases query->token attention to nearby patches.
+    `causal_decoder`: token-level causal attention over [tokens ; queries]
+    (`attention.CausalMask`); `decoder_locality` > 0 biases query->token
+    attention to nearby patches.
     """
     cfg = self.config
     t, n = cfg.num_frames, cfg.num_gaussians
     b, k = tokens.shape[:2]
     x = jnp.concatenate([tokens, queries], 1)
-    mask = causal_block_mask(k, t, n) if cfg.causal_decoder else None
+    mask = attention.CausalMask() if cfg.causal_decoder else None
     bias = self._locality_bias(keep_idx) if cfg.decoder_locality else None
     x = self.decoder(x, mask, train=train, bias=bias)[:, k:]
     return x.reshape(b, t, n, -1)
@@ -311,8 +291,13 @@ class Model(mae.MaskedAutoencoder):
     prior = decoder_priors.visible_color_prior(
         cfg, patch_colors, keep_idx, all_frames=all_frames)
     if all_frames:  # [B, T, n, 3]; deltas as color_delta_form applies
-      step = (jnp.diff(prior, axis=1) if color_delta_form(cfg) == 'paper'
-              else prior[:, 1:] - prior[:, :1])
+      form = color_delta_form(cfg)
+      if form == 'paper':
+        step = jnp.diff(prior, axis=1)
+      elif form == 'absolute':
+        step = prior[:, 1:]
+      else:
+        step = prior[:, 1:] - prior[:, :1]
       raw_delta = raw_delta.at[..., gaussians_lib.DELTA_COLOR].add(step)
       prior = prior[:, 0]
     raw0 = raw0.at[..., gaussians_lib.COLOR].add(prior)
@@ -326,7 +311,8 @@ class Model(mae.MaskedAutoencoder):
         raw0, mean_bound=decoder_priors.mean_bounds(cfg),
         scale_min=cfg.scale_min, scale_max=cfg.scale_max,
         opacity_bias=cfg.opacity_bias,
-        mean_offset=decoder_priors.initial_mean_offset(cfg))
+        mean_offset=decoder_priors.initial_mean_offset(cfg),
+        rotation=cfg.rotation_head)
     return gaussians_lib.integrate(
         first, raw_delta,
         delta_mean_bound=cfg.delta_mean_bound, delta_mean=cfg.delta_mean,

@@ -10,7 +10,8 @@ Contents:
     `Transformer` (a stack of blocks + final LayerNorm).
   * `VideoEncoder`: per-frame 2-D patch embedding (no tubelets) + spatial
     position embedding + time embedding, then the transformer on the visible
-    tokens only (no cls token).
+    tokens only (no cls token; with `encoder_positions='cls_tables'` the
+    authors' stored tables and a cls token, models/position_tables.py).
 
 Token layout everywhere: frame-major, token index = t * L + l with
 l = row * (W / p) + col the raster index of the patch in frame t.
@@ -24,6 +25,7 @@ import numpy as np
 
 from vgmae_jax.models import attention as attention_lib
 from vgmae_jax.models import layer_scan
+from vgmae_jax.models import position_tables
 
 # ImageNet statistics; models normalise their [0, 1] input with these.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -273,7 +275,7 @@ class Encoder1DBlock(nn.Module):
   def __call__(self, x: jax.Array, mask: Any = None, bias: Any = None,
                train: bool = False) -> jax.Array:
     """x [B, S, D]; mask bool broadcastable to [B, heads, S, S] (True =
-    attend) or an attention.BlockCausalMask; bias float broadcastable to
+    attend) or an attention.CausalMask; bias float broadcastable to
     [B, heads, S, S] or an attention.QueryOnTokenBias, added to the
     attention logits."""
     y = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name='norm1')(x)
@@ -361,6 +363,9 @@ class VideoEncoder(nn.Module):
     width, depth, num_heads, mlp_dim: transformer sizes.
     time_embedding: 'learnable' | 'sincos' (see TimeEmbedding).
     dropout: dropout rate in the blocks.
+    positions: 'sincos' (fixed 2-D sin-cos + time_embedding, no cls token)
+      or 'cls_tables' (the authors' stored tables and cls token,
+      models/position_tables.py; time_embedding is then unused).
   """
   image_size: int
   patch_size: int
@@ -375,13 +380,28 @@ class VideoEncoder(nn.Module):
   remat: str = 'none'
   dtype: Any = jnp.float32
   scan_layers: bool = False
+  positions: str = 'sincos'
 
   @property
   def grid(self) -> int:
     return self.image_size // self.patch_size
 
-  def embed(self, video: jax.Array) -> jax.Array:
-    """[B,T,S,S,3] in [0,1] -> tokens + embeddings, [B, T*L, D]."""
+  def _tables(self) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(cls [D], spatial [L, D], time [T, D]) of 'cls_tables'."""
+    return position_tables.ClsPositionTables(
+        self.num_frames, self.grid, self.width, name='position_tables')()
+
+  def embed(self, video: jax.Array,
+            tables: Optional[tuple[jax.Array, ...]] = None) -> jax.Array:
+    """[B,T,S,S,3] in [0,1] -> tokens + embeddings, [B, T*L, D].
+
+    `tables`: the 'cls_tables' arrays when the caller has them (built here
+    otherwise).
+    """
+    if self.positions not in position_tables.ENCODER_POSITIONS:
+      raise ValueError(
+          f'model.encoder_positions: expected one of '
+          f'{position_tables.ENCODER_POSITIONS}, got {self.positions!r}')
     if self.image_size % self.patch_size:
       raise ValueError(
           f'patch_size: must divide image_size {self.image_size}, got '
@@ -395,9 +415,12 @@ class VideoEncoder(nn.Module):
                 kernel_init=nn.initializers.xavier_uniform(),
                 name='patch_embed')(x)                       # [BT, g, g, D]
     x = x.reshape(b, t, self.grid * self.grid, self.width)
-    pos = jnp.asarray(sincos_2d(self.grid, self.grid, self.width))
-    time = TimeEmbedding(self.num_frames, self.width, self.time_embedding,
-                         name='time_embed')()
+    if self.positions == 'cls_tables':
+      _, pos, time = tables if tables is not None else self._tables()
+    else:
+      pos = jnp.asarray(sincos_2d(self.grid, self.grid, self.width))
+      time = TimeEmbedding(self.num_frames, self.width, self.time_embedding,
+                           name='time_embed')()
     x = x + pos[None, None] + time[None, :, None]
     return x.reshape(b, t * self.grid * self.grid, self.width)
 
@@ -413,14 +436,20 @@ class VideoEncoder(nn.Module):
 
     Returns:
       float32 [B, K, D] (K = T*L when keep_idx is None), after the final
-      LayerNorm, in the order of keep_idx.
+      LayerNorm, in the order of keep_idx ('cls_tables': the cls token runs
+      first through the blocks and is dropped after the LayerNorm).
     """
-    x = self.embed(video)
+    tables = self._tables() if self.positions == 'cls_tables' else None
+    x = self.embed(video, tables)
     if keep_idx is not None:
       x = jnp.take_along_axis(x, keep_idx[..., None], axis=1)
-    return Transformer(self.depth, self.num_heads, self.mlp_dim, self.dropout,
-                       self.attention, self.remat, self.dtype,
-                       self.scan_layers, name='transformer')(x, train=train)
+    if tables is not None:
+      cls = jnp.broadcast_to(tables[0], (x.shape[0], 1, self.width))
+      x = jnp.concatenate([cls.astype(x.dtype), x], 1)
+    x = Transformer(self.depth, self.num_heads, self.mlp_dim, self.dropout,
+                    self.attention, self.remat, self.dtype,
+                    self.scan_layers, name='transformer')(x, train=train)
+    return x if tables is None else x[:, 1:]
 
 
 def make_encoder(config: Any, name: str = 'encoder') -> VideoEncoder:
@@ -431,7 +460,8 @@ def make_encoder(config: Any, name: str = 'encoder') -> VideoEncoder:
       num_frames=config.num_frames, width=sizes['width'],
       depth=sizes['depth'], num_heads=sizes['num_heads'],
       mlp_dim=sizes['mlp_dim'], time_embedding=config.time_embedding,
-      dropout=config.get('dropout', 0.), name=name, **block_options(config))
+      dropout=config.get('dropout', 0.), name=name,
+      positions=config.encoder_positions, **block_options(config))
 
 
 COMPUTE_DTYPES = ('float32', 'bfloat16', 'float16')

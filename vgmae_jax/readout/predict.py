@@ -233,7 +233,7 @@ def evaluate_readout(config: ml_collections.ConfigDict, model: Any,
 
 
 ENCODER_FIELDS = ('variant', 'image_size', 'patch_size', 'num_frames',
-                  'time_embedding')
+                  'time_embedding', 'encoder_positions')
 
 
 def encoder_config(model_config: Any) -> ml_collections.FrozenConfigDict:
@@ -256,7 +256,10 @@ def create_model(config: ml_collections.ConfigDict) -> readout.TrackingModel:
       # Configs saved before the option existed used the absolute head.
       position_head=r.get('position_head', 'absolute'),
       num_blocks=int(r.get('num_blocks', 1)),
-      query_token=bool(r.get('query_token', False)))
+      query_token=bool(r.get('query_token', False)),
+      fourier_form=r.fourier_form, query_time=r.query_time,
+      query_hidden=int(r.query_hidden), token_embed=r.token_embed,
+      norm_eps=float(r.norm_eps), mlp_residual=bool(r.mlp_residual))
 
 
 def load_readout(checkpoint: str, *, step: int = -1
@@ -267,17 +270,28 @@ def load_readout(checkpoint: str, *, step: int = -1
   Only the params are restored (no optimiser state, no trainer import).
 
   Args:
-    checkpoint: a readout workdir (with checkpoints/) or its checkpoint dir.
-    step: checkpoint step, -1 = newest.
+    checkpoint: a readout workdir (with checkpoints/), its checkpoint dir,
+      or a release `.npz` whose `.json` sidecar holds the readout config
+      (e.g. `tools.convert_authors` of the authors' finetuned file).
+    step: checkpoint step, -1 = newest (directories only).
 
   Returns:
     (readout config, TrackingModel, params) on one device; use with
     `predict_readout(model, params, video, query_points)`.
+
+  Raises:
+    FileNotFoundError / ValueError: a missing file or sidecar.
   """
+  if checkpoint.endswith('.npz'):
+    config = loading.read_stored_readout_config(
+        loading.read_sidecar(checkpoint))
+    params = jax.tree.map(jnp.asarray, checkpointing.load_npz(checkpoint))
+    return config, create_model(config), params
   wanted = None if step < 0 else step
   with checkpointing.Checkpointer(
       checkpointing.checkpoint_directory(checkpoint), read_only=True) as ckpt:
-    config = ml_collections.ConfigDict(ckpt.restore_meta(wanted)['config'])
+    config = loading.read_stored_readout_config(
+        ckpt.restore_meta(wanted)['config'])
     model = create_model(config)
     m = config.model
     video = jnp.zeros((1, m.num_frames, m.image_size, m.image_size, 3),
