@@ -144,6 +144,9 @@ def get_config(arg=None):
   config.checkpoint_every = 1000
   config.keep_checkpoints = 3
   config.init_from = ''                # checkpoint dir to initialise params from
+  # Set by tools.convert_authors: the authors' file and which of its weights
+  # (EMA or live) this model holds ('' = trained here).
+  config.source_weights = ''
   # Multiplies the delta head's kernel after init_from: when the delta bound
   # changes from b0 to b1, b0 / b1 keeps the small-motion response
   # (b * tanh(r) ~ b * r) while the larger bound stops saturating.

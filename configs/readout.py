@@ -57,6 +57,9 @@ def get_config(arg=None):
   # Pretraining checkpoint: a checkpoint dir, a pretraining workdir (with
   # checkpoints/) or an .npz of params; '' = random encoder (a baseline).
   config.init_from = ''
+  # Set by tools.convert_authors: the authors' file and which of its weights
+  # (EMA or live) this model holds ('' = trained here).
+  config.source_weights = ''
   # Builds the pretraining config for an .npz without a .json sidecar.
   config.pretrain_config = f'configs/pretrain.py:{arg.variant}'
   config.model = ml_collections.ConfigDict(pre.model.to_dict())

@@ -10,7 +10,8 @@ training data:
   pip install without the repository).
 * `describe_training(config)`: one line, e.g. "real-photo videos
   (photo_scenes; 768 train videos of 64x64) at 64x64, 2-frame windows, 3000
-  steps, continued from tiny_2frame.npz, warping loss x 0.5".
+  steps, continued from tiny_2frame.npz, warping loss x 0.5" (for weights
+  converted by `tools.convert_authors`: which file and weights).
 * `default_beta(config)`: the zero-shot tracker's anchor blend that matches
   the checkpoint's training data (0 for real-photo models, chosen on
   validation photos in docs/real_imagery.md; the paper's 0.3 otherwise).
@@ -63,6 +64,11 @@ def describe_training(config: Any) -> str:
   """
   model, data = config['model'], config['data']
   size = int(model['image_size'])
+  # Converted weights (tools.convert_authors); files before the field: ''.
+  source = config.get('source_weights', '')
+  if source:
+    return (f"the Video-GMAE authors' released weights ({source}) at "
+            f"{size}x{size}, {int(model['num_frames'])}-frame windows")
   parts = [f'{_data_phrase(data)} at {size}x{size}',
            f"{int(model['num_frames'])}-frame windows"]
   stride = int(data.get('frame_stride', 1))

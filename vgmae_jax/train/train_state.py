@@ -22,6 +22,7 @@ import numpy as np
 import optax
 
 from vgmae_jax import models
+from vgmae_jax.models import position_tables
 from vgmae_jax.train import checkpointing
 from vgmae_jax.train import delta_head
 from vgmae_jax.train import sharding
@@ -72,9 +73,15 @@ def create_learning_rate_fn(config: ml_collections.ConfigDict
 def weight_decay_mask(params: Any) -> Any:
   """True for params that get weight decay: kernels/embeddings (ndim > 1).
 
-  Biases, LayerNorm scales and other 1-D (or scalar) params are excluded.
+  Biases, LayerNorm scales and other 1-D (or scalar) params are excluded,
+  and so are the frozen position tables of `encoder_positions='cls_tables'`
+  (`position_tables.FROZEN_TABLES`: no gradient, and no decay either, so
+  they keep their values as in the authors' code).
   """
-  return jax.tree.map(lambda p: jnp.ndim(p) > 1, params)
+  def decays(path, p):
+    name = getattr(path[-1], 'key', None) if path else None
+    return jnp.ndim(p) > 1 and name not in position_tables.FROZEN_TABLES
+  return jax.tree_util.tree_map_with_path(decays, params)
 
 
 def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
