@@ -20,6 +20,7 @@ from configs import pretrain
 from configs import readout as readout_configs
 from vgmae_jax import safe_pickle
 from vgmae_jax import torch_checkpoint
+from vgmae_jax.evals import checkpoint_info
 from vgmae_jax.evals import loading
 from vgmae_jax.readout import predict as readout_predict
 from vgmae_jax.tools import authors_keys
@@ -341,3 +342,53 @@ def test_frozen_tables_get_no_weight_decay():
   assert mask['encoder']['position_tables'] == {
       'pos_embed': False, 'pos_embed_t': False, 'cls_token': False}
   assert mask['encoder']['patch_embed']['kernel']
+
+
+def test_stored_configs_get_the_new_fields():
+  """Release .json files written before the authors' switches still load,
+  with today's defaults (the paper's behaviour)."""
+  stored = pretrain.get_config('tiny').to_dict()
+  for name in loading.NEW_MODEL_FIELDS:
+    del stored['model'][name]
+  config = loading.read_stored_config(stored)
+  assert (config.model.encoder_positions, config.model.token_shuffle_seed,
+          config.model.rotation_head) == ('sincos', -1, 'normalize')
+  stored = readout_configs.get_config('tiny').to_dict()
+  for name in loading.NEW_READOUT_FIELDS:
+    del stored['readout'][name]
+  del stored['model']['encoder_positions']
+  config = loading.read_stored_readout_config(stored)
+  assert config.readout.fourier_form == 'gaussian'
+  assert config.readout.mlp_residual and config.readout.norm_eps == 1e-6
+  assert config.model.encoder_positions == 'sincos'
+
+
+def test_describe_training_names_the_source(tmp_path):
+  path, _ = write_zeroshot(tmp_path, ema_shift=2.0)
+  out = str(tmp_path / 'd.npz')
+  convert_authors.convert_file(path, out, config=micro_zeroshot_config())
+  config, _, _ = loading.load_model(out)
+  line = checkpoint_info.describe_training(config)
+  assert line.startswith("the Video-GMAE authors' pretraining data")
+  assert "zs.ckpt, EMA weights from optimizer_states[0]['ema']" in line
+  assert checkpoint_info.default_beta(config) == 0.3
+
+
+@pytest.mark.slow
+def test_zero_shot_notebook_runs_on_a_converted_file(monkeypatch, tmp_path):
+  """notebooks/zero_shot_tracking.ipynb with a converted (reduced-size)
+  authors' file as its checkpoint."""
+  import test_notebooks  # pylint: disable=g-import-not-at-top
+  path, _ = write_zeroshot(tmp_path)
+  out = str(tmp_path / 'nb.npz')
+  convert_authors.convert_file(path, out, config=micro_zeroshot_config())
+  media = tmp_path / 'media'
+  media.mkdir()
+  nb = test_notebooks._execute('zero_shot_tracking', monkeypatch, {  # pylint: disable=protected-access
+      'VGMAE_NOTEBOOK_CHECKPOINT': out,
+      'VGMAE_NOTEBOOK_OUTPUT_DIR': str(media)})
+  text = ''.join(o.get('text', '') for c in nb.cells if c.cell_type == 'code'
+                 for o in c.outputs if o.output_type == 'stream')
+  assert f'Loaded params from {out}' in text
+  assert "authors' pretraining data" in text
+  assert 'tracks.mp4' in os.listdir(media)

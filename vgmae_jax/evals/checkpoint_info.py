@@ -67,8 +67,10 @@ def describe_training(config: Any) -> str:
   # Converted weights (tools.convert_authors); files before the field: ''.
   source = config.get('source_weights', '')
   if source:
-    return (f"the Video-GMAE authors' released weights ({source}) at "
-            f"{size}x{size}, {int(model['num_frames'])}-frame windows")
+    return ("the Video-GMAE authors' pretraining data (unlabeled Kinetics, "
+            'Kubric and DAVIS videos, paper section 3; their released '
+            f"weights: {source}) at {size}x{size}, "
+            f"{int(model['num_frames'])}-frame windows")
   parts = [f'{_data_phrase(data)} at {size}x{size}',
            f"{int(model['num_frames'])}-frame windows"]
   stride = int(data.get('frame_stride', 1))

@@ -273,10 +273,13 @@ def main(argv):
   summary = convert_file(flags.FLAGS.ckpt, flags.FLAGS.out,
                          kind=flags.FLAGS.kind, weights=flags.FLAGS.weights,
                          config_spec=flags.FLAGS.config_spec)
-  head = ', '.join(f'{k} {v}' for k, v in summary['header'].items())
+  h = summary['header']
+  head = ', '.join(f'{name} {h[k]}' for k, name in (
+      ('pytorch-lightning_version', 'Lightning'), ('epoch', 'epoch'),
+      ('global_step', 'global step')) if k in h)
   c = summary['counts']
   print(f"read {flags.FLAGS.ckpt}: {summary['kind']} model"
-        + (f' (Lightning {head})' if head else ''))
+        + (f' ({head})' if head else ''))
   print(f"weights: {summary['weights']}")
   print(f"converted {c['converted']} tensors into {summary['config']}; "
         f"{c['unused']} known and unused, {c['skipped']} outside the model "
