@@ -392,3 +392,49 @@ def test_zero_shot_notebook_runs_on_a_converted_file(monkeypatch, tmp_path):
   assert f'Loaded params from {out}' in text
   assert "authors' pretraining data" in text
   assert 'tracks.mp4' in os.listdir(media)
+
+
+DATA = os.path.join(os.path.dirname(__file__), 'data')
+
+
+def _gaussians(module, video):
+  """Encode with nothing masked, decode (no render)."""
+  visible, keep_idx, _, _ = module.encode_visible(video, train=False,
+                                                  mask_ratio=0.0)
+  return module.decode(visible, keep_idx=keep_idx)[0]
+
+
+def test_a_real_lightning_file_agrees_with_the_authors_model(tmp_path):
+  """tests/data/authors_zeroshot_micro.ckpt was written by torch 2.13 and
+  lightning 2.4 around the authors' own model class (reduced size, random
+  weights, their LightningModule layout, NeMo EMA with each EMA tensor offset
+  by 1000 + its optimizer index, DictConfig hyper-parameters); the reference
+  holds the Gaussians their `forward_render` handed to gsplat for the stored
+  clip in raster token order. Converted, our model gives them to 1e-5 (a
+  wrong mapping, activation or mask moves them by > 1e-2), and the EMA copy
+  is mapped by name."""
+  ref = np.load(os.path.join(DATA, 'authors_zeroshot_micro_reference.npz'))
+  ckpt = os.path.join(DATA, 'authors_zeroshot_micro.ckpt')
+  out = str(tmp_path / 'real.npz')
+  convert_authors.convert_file(ckpt, out, weights='state_dict',
+                               config=micro_zeroshot_config())
+  _, model, params = loading.load_model(out)
+  clip = jnp.asarray(ref['clip'], jnp.float32)[None] / 255.0
+  g = jax.jit(lambda p, v: model.apply({'params': p}, v,
+                                       method=_gaussians))(params, clip)
+  for name in ('means', 'colors', 'scales', 'quats', 'opacities'):
+    np.testing.assert_allclose(np.asarray(g[name][0]), ref[name], atol=1e-5,
+                               err_msg=name)
+  ema_out = str(tmp_path / 'real_ema.npz')
+  summary = convert_authors.convert_file(ckpt, ema_out,
+                                         config=micro_zeroshot_config())
+  assert summary['weights'].startswith('EMA weights from optimizer_states')
+  live, ema = (_flatten(checkpointing.load_npz(p)) for p in (out, ema_out))
+  paths = {'encoder.norm.weight': 'encoder/transformer/norm/scale',
+           'encoder.mask_token': 'mask_token',
+           'encoder.decoder_norm.bias': 'decoder/norm/bias',
+           'encoder.linear_gaussian.weight': 'gaussian_head/kernel'}
+  for key, offset in zip(ref['ema_keys'], ref['ema_offsets']):
+    path = paths[str(key)]
+    np.testing.assert_allclose(ema[path] - live[path], offset, atol=1e-3,
+                               err_msg=str(key))
