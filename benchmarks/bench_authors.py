@@ -31,15 +31,22 @@ from vgmae_jax.tracking import zero_shot
 
 
 def _timed(fn, repeats):
+  """(output, first-call wall s, best wall s, CPU s of that best run).
+
+  CPU seconds (this process, all threads) are what holds on a shared
+  machine; the wall time depends on what else runs.
+  """
   start = time.perf_counter()
   out = jax.block_until_ready(fn())
   first = time.perf_counter() - start
-  best = float('inf')
+  best, cpu = float('inf'), float('inf')
   for _ in range(repeats):
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     jax.block_until_ready(fn())
-    best = min(best, time.perf_counter() - start)
-  return out, first, best
+    wall = time.perf_counter() - start
+    if wall < best:
+      best, cpu = wall, time.process_time() - start_cpu
+  return out, first, best, cpu
 
 
 def main():
@@ -67,10 +74,11 @@ def main():
   clip = windows.resize_video(jnp.asarray(video, jnp.float32) / 255.0,
                               height=size, width=size)
   predict = protocols.make_gaussian_predictor(model, params)
-  g, first, best = _timed(lambda: predict(clip), args.repeats)
+  g, first, best, cpu = _timed(lambda: predict(clip), args.repeats)
   print(f'{video.shape[1]}x{video.shape[2]} video -> {size}x{size}, {k} '
-        f'frames: model forward {best:.2f} s per window, '
-        f'{best / k:.3f} s per frame ({first:.1f} s incl. compile)')
+        f'frames: model forward {best:.2f} s wall ({cpu:.1f} CPU-s) per '
+        f'window, {best / k:.3f} s wall ({cpu / k:.2f} CPU-s) per frame '
+        f'({first:.1f} s incl. compile)')
   rng = np.random.default_rng(0)
   queries = np.concatenate([np.zeros((args.queries, 1)), rng.uniform(
       0, size, (args.queries, 2))], 1).astype(np.float32)
@@ -78,11 +86,14 @@ def main():
   track = jax.jit(lambda g, q: zero_shot.track_zero_shot(
       g['means'], g['scales'], g['quats'], g['opacities'], camera, q,
       top_k=zero_shot.TOP_K, tau_vis=zero_shot.TAU_VIS, beta=zero_shot.BETA))
-  _, first_t, best_t = _timed(lambda: track(g, queries), args.repeats)
-  print(f'zero-shot tracker, {args.queries} queries: {best_t:.2f} s per '
-        f'window, {best_t / k:.3f} s per frame ({first_t:.1f} s incl. '
-        f'compile); together {(best + best_t) / k:.3f} s per frame '
-        f'({(best + best_t) / (k - 1):.3f} s per frame of chained windows)')
+  _, first_t, best_t, cpu_t = _timed(lambda: track(g, queries),
+                                     args.repeats)
+  print(f'zero-shot tracker, {args.queries} queries: {best_t:.2f} s wall '
+        f'({cpu_t:.1f} CPU-s) per window ({first_t:.1f} s incl. compile); '
+        f'together {(best + best_t) / k:.3f} s wall '
+        f'({(cpu + cpu_t) / k:.2f} CPU-s) per frame, '
+        f'{(best + best_t) / (k - 1):.3f} s wall per frame of chained '
+        'windows')
 
 
 if __name__ == '__main__':
