@@ -114,7 +114,8 @@ def test_cls_tables_encoder():
 def test_token_shuffle_order():
   """token_shuffle_seed permutes the visible tokens with the seed's fixed
   permutation and keeps ids_restore consistent; with the causal decoder the
-  Gaussians depend on the order, without it they do not."""
+  Gaussians depend on the order of the visible tokens, without it they do
+  not (so comparing with the authors needs one explicit order)."""
   keep = jnp.broadcast_to(jnp.arange(6), (2, 6))
   ids = jnp.broadcast_to(jnp.arange(9), (2, 9))
   k2, i2 = mae.shuffle_visible(keep, ids, 3)
@@ -122,22 +123,26 @@ def test_token_shuffle_order():
   np.testing.assert_array_equal(k2[0], perm)
   np.testing.assert_array_equal(np.asarray(i2)[0][np.asarray(k2[0])],
                                 np.arange(6))
-  video = test_models.random_video()
-  means = {}
+  num = test_models.T * test_models.L
   for causal in (True, False):
-    for seed in (-1, 5):
-      cfg = test_models.tiny_config(causal_decoder=causal,
-                                    token_shuffle_seed=seed, mask_ratio=0.0)
-      model = models.create_model('vgmae', cfg)
-      params = jax.jit(lambda v: model.init(
-          {'params': jax.random.key(0)}, v, train=False))(video)
-
-      def gaussians(module, v):
-        vis, keep_idx, _, _ = module.encode_visible(v, train=False)
-        return module.decode(vis, keep_idx=keep_idx)[0]['means']
-      means[causal, seed] = model.apply(params, video, method=gaussians)
-  assert float(jnp.abs(means[True, -1] - means[True, 5]).max()) > 1e-4
-  np.testing.assert_allclose(means[False, -1], means[False, 5], atol=1e-5)
+    model, params, _ = test_models.init_decoder(causal_decoder=causal)
+    width = vit.decode_variant('tiny')['width']
+    visible = jax.random.normal(jax.random.key(1), (1, num, width))
+    keep_idx = jnp.arange(num)[None]
+    order = np.random.default_rng(5).permutation(num)
+    decode = jax.jit(lambda p, v, k: model.apply(
+        p, v, keep_idx=k, method=model.decode)[0]['means'])
+    diff = float(jnp.abs(decode(params, visible, keep_idx) - decode(
+        params, visible[:, order], keep_idx[:, order])).max())
+    assert diff > 1e-4 if causal else diff < 1e-5, (causal, diff)
+  config = test_models.tiny_config(token_shuffle_seed=5, mask_ratio=0.0)
+  model = models.create_model('vgmae', config)
+  video = test_models.random_video(batch=1)
+  got = jax.jit(lambda v: model.init_with_output(
+      {'params': jax.random.key(0)}, v, train=False,
+      method=model.encode_visible)[0][1])(video)
+  np.testing.assert_array_equal(got[0],
+                                np.random.default_rng(5).permutation(num))
 
 
 def test_octave_features():

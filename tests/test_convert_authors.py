@@ -37,11 +37,11 @@ HPARAMS = {'model_name': 'mae_vit_base_patch16', 'seq_length': 2,
            'finetune_params': {'freeze_encoder': False}}
 
 
-def micro_zeroshot_config() -> ml_collections.ConfigDict:
+def micro_zeroshot_config(gaussians: int = 4) -> ml_collections.ConfigDict:
   config = pretrain.get_config('authors_base')
   with config.unlocked():
     config.model.update(variant='micro', image_size=32, patch_size=8,
-                        num_frames=2, num_gaussians=4, remat='none',
+                        num_frames=2, num_gaussians=gaussians, remat='none',
                         scan_layers='none')
   return config
 
@@ -56,9 +56,9 @@ def micro_finetune_config() -> ml_collections.ConfigDict:
 
 
 def write_zeroshot(tmp_path, name='zs.ckpt', *, ema_shift=None,
-                   ema_as_list=False, edit=None, probes=True):
+                   ema_as_list=False, edit=None, probes=True, gaussians=4):
   state = authors_ckpt.random_state(
-      authors_ckpt.zeroshot_keys(**MICRO),
+      authors_ckpt.zeroshot_keys(**{**MICRO, 'gaussians': gaussians}),
       probes=authors_ckpt.probe_keys(32, 1) if probes else ())
   if edit:
     edit(state)
@@ -379,9 +379,10 @@ def test_zero_shot_notebook_runs_on_a_converted_file(monkeypatch, tmp_path):
   """notebooks/zero_shot_tracking.ipynb with a converted (reduced-size)
   authors' file as its checkpoint."""
   import test_notebooks  # pylint: disable=g-import-not-at-top
-  path, _ = write_zeroshot(tmp_path)
+  # 16 Gaussians: the tracker's top-k (8) needs at least 8.
+  path, _ = write_zeroshot(tmp_path, gaussians=16)
   out = str(tmp_path / 'nb.npz')
-  convert_authors.convert_file(path, out, config=micro_zeroshot_config())
+  convert_authors.convert_file(path, out, config=micro_zeroshot_config(16))
   media = tmp_path / 'media'
   media.mkdir()
   nb = test_notebooks._execute('zero_shot_tracking', monkeypatch, {  # pylint: disable=protected-access
