@@ -20,6 +20,11 @@ Variants (config argument, big_vision style):
   scene=photos  (with any variant) the real-photo fine-tuning recipe:
          data.dataset='photos' (data.photo_*; tiny: 768 train videos,
          continuing pretrained/tiny_2frame.npz; docs/real_imagery.md).
+         Video family: --config.data.photo_family=rigid (default, the
+         recipe's videos) | fast | occluders | lighting | nonrigid |
+         blur_noise | hard; photos: --config.data.photo_pool=all (every
+         photograph the packages ship), per-video photo scale
+         --config.data.photo_min_view / photo_max_view.
 
 Any field can be overridden: `--config.total_steps=200 --config.model.mask_ratio=0.9`.
 Derived quantities (mask counts, per-device batch) are computed in code, never
@@ -101,6 +106,13 @@ def get_config(arg=None):
   model.norm_pix_loss = False          # pixel_mae: per-patch normalised targets
   model.loss_pyramid_levels = 1        # >1: coarse-to-fine MSE (losses.pyramid_mse)
   model.flow_loss_weight = 0.0         # >0: warping loss on the rendered flow (tracking/flow_loss.py)
+  model.flow_photometric = 'charbonnier'  # its error: 'charbonnier' | 'census' (UFlow's, lighting-robust)
+  model.flow_occlusion_mask = False     # leave out forward-backward-inconsistent pixels (UnFlow)
+  # Not in the paper (its Limitations: the static camera): 'pose' = the
+  # decoder predicts each frame's camera relative to frame 0, zero-initialised
+  # to the paper's static camera (models/camera_motion.py).
+  model.camera_motion = 'none'          # 'none' (the paper) | 'pose'
+  model.gaussian_motion_weight = 0.0    # >0: L1 prior on the Gaussians' delta-means (camera takes global motion)
   config.model = model
 
   # ----------------------------------------------------------------- data

@@ -6,9 +6,8 @@ config): params are restored into an abstract target built from the model
 alone (no optimiser state, no `train.trainer` import). Stored configs are
 read in today's fields (`read_stored_config`, `read_stored_readout_config`):
 this is the one place where a config written before a field existed gets
-that field's default (`NEW_MODEL_FIELDS`, `NEW_READOUT_FIELDS`, with the
-defaults of configs/pretrain.py and configs/readout.py). Imports no
-TensorFlow.
+the value it was trained with (`NEW_MODEL_FIELDS`, `NEW_READOUT_FIELDS`).
+Imports no TensorFlow.
 """
 import inspect
 import json
@@ -35,21 +34,12 @@ def load_pretrain_config(spec: str) -> ml_collections.ConfigDict:
   return config_files.load_config(spec)
 
 
-# Model fields added after release files were written; stored configs
-# without them get today's default (the paper's behaviour).
-NEW_MODEL_FIELDS = ('encoder_positions', 'token_shuffle_seed',
-                    'rotation_head')
-NEW_READOUT_FIELDS = ('fourier_form', 'query_time', 'query_hidden',
-                      'token_embed', 'norm_eps', 'mlp_residual')
-
-
-def _fill_missing(section: ml_collections.ConfigDict, defaults: Any,
-                  names: tuple[str, ...]) -> None:
-  """Adds each of `names` missing from `section` with its default."""
-  with section.unlocked():
-    for name in names:
-      if name not in section:
-        section[name] = defaults[name]
+# Readout fields added after readout configs were stored (the authors'
+# layout switches, models/readout.py), with the value those were trained
+# with.
+NEW_READOUT_FIELDS = {'fourier_form': 'gaussian', 'query_time': 'normalized',
+                      'query_hidden': 0, 'token_embed': 'frame',
+                      'norm_eps': 1e-6, 'mlp_residual': True}
 
 
 def read_sidecar(npz_path: str) -> dict[str, Any]:
@@ -72,9 +62,10 @@ def read_stored_readout_config(stored: Mapping[str, Any]
                                ) -> ml_collections.ConfigDict:
   """A stored readout config (configs/readout.py), in today's fields."""
   config = ml_collections.ConfigDict(stored)
-  defaults = config_files.load_config('configs/readout.py:tiny')
-  _fill_missing(config.model, defaults.model, NEW_MODEL_FIELDS)
-  _fill_missing(config.readout, defaults.readout, NEW_READOUT_FIELDS)
+  _add_new_model_fields(config)
+  for name, value in NEW_READOUT_FIELDS.items():
+    if name not in config.readout:
+      config.readout[name] = value
   return config
 
 
@@ -82,7 +73,6 @@ def read_stored_config(stored: Mapping[str, Any]
                        ) -> ml_collections.ConfigDict:
   """A checkpoint's stored pretraining config, in today's fields.
 
-  Model fields added since (`NEW_MODEL_FIELDS`) get today's defaults.
   Configs written before the photo videos had one route chose them with
   data.synthetic_scene = 'photos' (sizes in data.synthetic_*, the
   generator's default ranges); they are read as the same videos under
@@ -93,10 +83,7 @@ def read_stored_config(stored: Mapping[str, Any]
     ValueError: a data.synthetic_scene other than 'shapes' / 'photos'.
   """
   config = ml_collections.ConfigDict(stored)
-  if 'model' in config:
-    _fill_missing(config.model,
-                  load_pretrain_config('configs/pretrain.py:tiny').model,
-                  NEW_MODEL_FIELDS)
+  _add_new_model_fields(config)
   data = config.get('data')
   if data is None or 'synthetic_scene' not in data:
     return config
@@ -118,6 +105,26 @@ def read_stored_config(stored: Mapping[str, Any]
         photo_num_eval=fields['synthetic_num_eval'])
   config.data = ml_collections.ConfigDict(fields)
   return config
+
+
+# Model fields added after checkpoints were released, with the value that
+# reproduces what those checkpoints were trained with (the paper's choice).
+NEW_MODEL_FIELDS = {'camera_motion': 'none', 'gaussian_motion_weight': 0.0,
+                    'flow_photometric': 'charbonnier',
+                    'flow_occlusion_mask': False,
+                    # The authors' layout switches (docs/authors_weights.md).
+                    'encoder_positions': 'sincos', 'token_shuffle_seed': -1,
+                    'rotation_head': 'normalize'}
+
+
+def _add_new_model_fields(config: ml_collections.ConfigDict) -> None:
+  """Fills `NEW_MODEL_FIELDS` a stored config predates (in place)."""
+  model = config.get('model')
+  if model is None:
+    return
+  for name, value in NEW_MODEL_FIELDS.items():
+    if name not in model:
+      model[name] = value
 
 
 def load_model(checkpoint: str, *, step: int = -1,
