@@ -59,8 +59,9 @@ def init_decoder(**overrides):
 
 
 def decode(model, params, visible):
+  """(gaussians, delta_means) of `Model.decode` (its camera pose dropped)."""
   return jax.jit(functools.partial(model.apply, method=model.decode))(
-      params, visible)
+      params, visible)[:2]
 
 
 @pytest.fixture(scope='module')
