@@ -4,7 +4,10 @@
 checkpoint directory, a training workdir or a released `.npz` (+ its `.json`
 config): params are restored into an abstract target built from the model
 alone (no optimiser state, no `train.trainer` import). Stored configs are
-read in today's fields (`read_stored_config`). Imports no TensorFlow.
+read in today's fields (`read_stored_config`, `read_stored_readout_config`):
+this is the one place where a config written before a field existed gets
+the value it was trained with (`NEW_MODEL_FIELDS`, `NEW_READOUT_FIELDS`).
+Imports no TensorFlow.
 """
 import inspect
 import json
@@ -29,6 +32,41 @@ def load_pretrain_config(spec: str) -> ml_collections.ConfigDict:
     FileNotFoundError: no such file (`config_files.resolve`).
   """
   return config_files.load_config(spec)
+
+
+# Readout fields added after readout configs were stored (the authors'
+# layout switches, models/readout.py), with the value those were trained
+# with.
+NEW_READOUT_FIELDS = {'fourier_form': 'gaussian', 'query_time': 'normalized',
+                      'query_hidden': 0, 'token_embed': 'frame',
+                      'norm_eps': 1e-6, 'mlp_residual': True}
+
+
+def read_sidecar(npz_path: str) -> dict[str, Any]:
+  """The `.json` config next to a release `.npz` (as stored).
+
+  Raises:
+    FileNotFoundError: no such .npz or no sidecar.
+  """
+  if not os.path.isfile(npz_path):
+    raise FileNotFoundError(f'checkpoint .npz not found: {npz_path!r}')
+  sidecar = npz_path[:-4] + '.json'
+  if not os.path.isfile(sidecar):
+    raise FileNotFoundError(f'checkpoint {npz_path!r}: its config {sidecar!r} '
+                            'is missing')
+  with open(sidecar) as f:
+    return json.load(f)
+
+
+def read_stored_readout_config(stored: Mapping[str, Any]
+                               ) -> ml_collections.ConfigDict:
+  """A stored readout config (configs/readout.py), in today's fields."""
+  config = ml_collections.ConfigDict(stored)
+  _add_new_model_fields(config)
+  for name, value in NEW_READOUT_FIELDS.items():
+    if name not in config.readout:
+      config.readout[name] = value
+  return config
 
 
 def read_stored_config(stored: Mapping[str, Any]
@@ -73,7 +111,10 @@ def read_stored_config(stored: Mapping[str, Any]
 # reproduces what those checkpoints were trained with (the paper's choice).
 NEW_MODEL_FIELDS = {'camera_motion': 'none', 'gaussian_motion_weight': 0.0,
                     'flow_photometric': 'charbonnier',
-                    'flow_occlusion_mask': False, 'flow_normalize': False}
+                    'flow_occlusion_mask': False, 'flow_normalize': False,
+                    # The authors' layout switches (docs/authors_weights.md).
+                    'encoder_positions': 'sincos', 'token_shuffle_seed': -1,
+                    'rotation_head': 'normalize'}
 
 
 def _add_new_model_fields(config: ml_collections.ConfigDict) -> None:
