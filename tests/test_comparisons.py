@@ -9,6 +9,7 @@ import pytest
 
 from configs import comparisons as comparisons_config
 from vgmae_jax import models
+from vgmae_jax.evals import loading
 from vgmae_jax.tools import comparison_tables
 from vgmae_jax.tools import comparisons
 
@@ -165,7 +166,9 @@ def test_checkpoint_configs_use_the_recorded_budget():
   assert pix.model_name == 'pixel_mae' and pix.init_from == ''
   for key in ('total_steps', 'batch_size', 'lr', 'warmup_steps'):
     assert pix[key] == recorded[key], key
-  assert pix.model.to_dict() == gmae.model.to_dict() == recorded['model']
+  # Fields added since the run hold the value it was trained with.
+  stored = loading.read_stored_config(recorded).model.to_dict()
+  assert pix.model.to_dict() == gmae.model.to_dict() == stored
   assert pix.data.frame_stride == 3 and pix.data.synthetic_num_train == 1024
   assert not pix.track_eval.enabled and not gmae.track_eval.enabled
   text = comparisons.describe_scale(config, pix)

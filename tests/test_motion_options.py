@@ -6,6 +6,7 @@ import ml_collections
 import numpy as np
 import pytest
 
+from configs import pretrain as pretrain_config
 from vgmae_jax.train import delta_head
 from vgmae_jax.train import losses
 from vgmae_jax.train import train_state
@@ -45,7 +46,9 @@ def test_coarse_to_fine_loss_pulls_a_far_misplaced_blob():
 
 
 def test_loss_fn_binds_levels_and_keeps_full_res_metric():
-  cfg = ml_collections.ConfigDict({'loss_pyramid_levels': 2})
+  cfg = pretrain_config.get_config().model
+  cfg.loss_pyramid_levels = 2
+  assert cfg.flow_loss_weight == 0 and cfg.gaussian_motion_weight == 0
   fn = losses.make_loss_fn('vgmae', cfg)
   rng = np.random.default_rng(1)
   render = jnp.asarray(rng.random((1, 2, 4, 4, 3)), jnp.float32)
@@ -56,8 +59,8 @@ def test_loss_fn_binds_levels_and_keeps_full_res_metric():
   np.testing.assert_allclose(metrics['loss_rgb'], jnp.mean((render - video)**2),
                              rtol=1e-6)
   with pytest.raises(ValueError, match='loss_pyramid_levels'):
-    losses.make_loss_fn('vgmae', ml_collections.ConfigDict(
-        {'loss_pyramid_levels': 0}))
+    cfg.loss_pyramid_levels = 0
+    losses.make_loss_fn('vgmae', cfg)
 
 
 def _opt_config(mult):
