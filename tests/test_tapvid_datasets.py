@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from vgmae_jax import safe_pickle
 from vgmae_jax.evals import tapvid_datasets
 
 T, H, W = 7, 16, 16
@@ -304,3 +305,79 @@ def test_kubric_end_to_end_on_fake_movi_e(tmp_path):
   np.testing.assert_allclose(at_query, ex['query_points'][0, :, :0:-1],
                              atol=0.02)
   assert not ex['occluded'][0, np.arange(32), t].any()
+
+
+class _RunsACommand:
+  """Unpickling this with plain `pickle.load` runs `touch <marker>`."""
+
+  def __init__(self, marker):
+    self.marker = marker
+
+  def __reduce__(self):
+    import os  # pylint: disable=g-import-not-at-top
+    return os.system, (f'touch {self.marker}',)
+
+
+def test_a_pickle_that_runs_a_command_is_refused_and_nothing_runs(tmp_path):
+  """A DAVIS file / Kinetics shard holding an os.system call is refused.
+
+  Would catch: `_load_pickle` going back to plain `pickle.load` (the marker
+  file appears); a refusal that does not name the file or the global.
+  """
+  marker = tmp_path / 'ran'
+  points, occ = _tracks()
+  davis = _davis_file(tmp_path, {'bear': {
+      'video': _video(), 'points': points, 'occluded': occ,
+      'extra': _RunsACommand(marker)}})
+  with pytest.raises(safe_pickle.RefusedPickle) as error:
+    list(tapvid_datasets.create_davis_dataset(davis, resolution=None))
+  message = str(error.value)
+  assert '\n' not in message and davis in message, message
+  assert 'posix.system' in message and 'nothing from the file was run' in (
+      message), message
+  shard = tmp_path / 'shards' / '0_of_1.pkl'
+  shard.parent.mkdir()
+  with open(shard, 'wb') as f:
+    pickle.dump([{'video': [_jpeg(_video()[0])], 'points': points[:, :1],
+                  'occluded': occ[:, :1], 'video_id': _RunsACommand(marker)}],
+                f)
+  with pytest.raises(safe_pickle.RefusedPickle, match='0_of_1.pkl'):
+    list(tapvid_datasets.create_kinetics_dataset(str(shard.parent)))
+  assert not marker.exists()
+
+
+@pytest.mark.parametrize('protocol', [0, 2, 4, 5])
+def test_real_layouts_load_under_every_protocol_and_numpy_1_names(
+    tmp_path, protocol):
+  """DAVIS (dict of dicts: uint8 video, float32 points, bool occluded) and
+  Kinetics (list of dicts, 'video' a list of JPEG bytes) load through
+  `safe_pickle` with the arrays intact, for pickles written by numpy 2 and
+  (protocols 0 and 2, where the module path is text) by numpy 1.x, whose
+  globals live in `numpy.core`.
+
+  Would catch: an allow-list missing a global real TAP-Vid files use (the
+  numpy 1.x `numpy.core.multiarray._reconstruct`, protocol 5's
+  `_frombuffer`, dtype classes), or a loader that changes the values.
+  """
+  points, occ = _tracks()
+  video = _video()
+  data = pickle.dumps({'bear': {'video': video, 'points': points,
+                                'occluded': occ}}, protocol=protocol)
+  if protocol <= 2:
+    assert b'numpy._core' in data
+    data = data.replace(b'numpy._core', b'numpy.core')
+  path = tmp_path / 'tapvid_davis.pkl'
+  path.write_bytes(data)
+  (ex,) = tapvid_datasets.create_davis_dataset(str(path), 'first',
+                                               resolution=None)
+  np.testing.assert_array_equal(ex['video'][0],
+                                video.astype(np.float32) / 255 * 2 - 1)
+  np.testing.assert_array_equal(ex['occluded'][0], occ[[0, 1, 2]])
+  shard = [{'video': [_jpeg(f) for f in video], 'points': points,
+            'occluded': occ, 'video_id': 'abc'}]
+  (tmp_path / 'k').mkdir()
+  (tmp_path / 'k' / '0_of_1.pkl').write_bytes(
+      pickle.dumps(shard, protocol=protocol))
+  (ex,) = tapvid_datasets.create_kinetics_dataset(str(tmp_path / 'k'),
+                                                  'first', resolution=None)
+  assert ex['video_name'] == 'abc' and ex['video'].shape == (1, T, H, W, 3)

@@ -19,7 +19,10 @@ Input layout (one video, "TAP-Vid pickle layout"):
    'occluded': bool [N, T]}.
 TAP-Vid-DAVIS is one pickle {video_name: such a dict}; TAP-Vid-Kinetics is a
 set of pickle shards, each a list (or dict) of such dicts whose 'video' is a
-list of JPEG-encoded frames (bytes).
+list of JPEG-encoded frames (bytes). The pickles come from outside, so they
+are read with `safe_pickle.load` (numpy arrays and dtypes, containers,
+strings, bytes and numbers only): a pickle naming any other global is refused
+with one line naming the file and the global, and nothing from it runs.
 
 Every reader yields, per video (leading batch axis of 1):
   'video':         float32 [1, T, h, w, 3] in [-1, 1] (resized to `resolution`)
@@ -37,13 +40,13 @@ they are the raster pixels `compute_tapvid_metrics` expects. Query sampling
 import glob
 import io
 import os
-import pickle
 from typing import Any, Dict, Iterable, Iterator, Mapping, Optional, Tuple
 
 import mediapy
 import numpy as np
 from PIL import Image
 
+from vgmae_jax import safe_pickle
 from vgmae_jax.data import synthetic
 
 DEFAULT_RESOLUTION = (256, 256)
@@ -220,14 +223,18 @@ def convert_example(example: Mapping[str, Any], name: str, query_mode: str,
 
 
 def _load_pickle(path: str, what: str) -> Any:
+  """The pickle at `path`, read with `safe_pickle.load` (numpy's globals).
+
+  Raises:
+    FileNotFoundError: no such file.
+    safe_pickle.RefusedPickle: it names a global outside numpy's arrays,
+      dtypes and scalars (one line naming the file and `module.name`).
+    ValueError: not a readable pickle.
+  """
   if not os.path.isfile(path):
     raise FileNotFoundError(f'{what} file not found: {path!r}.')
   with open(path, 'rb') as f:
-    try:
-      return pickle.load(f)
-    except Exception as e:
-      raise ValueError(f'{what} file {path!r} is not a readable pickle: '
-                       f'{e}') from e
+    return safe_pickle.load(f, source=f'{what} file {path!r}')
 
 
 def create_davis_dataset(
