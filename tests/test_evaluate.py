@@ -449,7 +449,9 @@ def test_predictor_flow_fit_moves_only_the_later_frames():
   assert plain['colors'].shape == (4, 16, 3)
   np.testing.assert_array_equal(np.asarray(fitted['means'][0]),
                                 np.asarray(plain['means'][0]))
-  assert np.abs(np.asarray(fitted['means'][1:] - plain['means'][1:])).max() > 0
+  # 3 fit steps move later means by up to 0.15 (float32 rounding: ~1e-6).
+  assert np.abs(np.asarray(fitted['means'][1:] - plain['means'][1:])).max() > (
+      0.01)
   for key in ('scales', 'quats', 'opacities'):
     np.testing.assert_array_equal(np.asarray(fitted[key]),
                                   np.asarray(plain[key]))

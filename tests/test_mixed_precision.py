@@ -102,6 +102,8 @@ def test_bfloat16_tracks_float32_and_keeps_float32_state():
     ), (run[:NUM_BATCHES], run[-NUM_BATCHES:])
   assert rel.max() <= LOSS_RTOL, (int(rel.argmax()), rel.max(), loss32,
                                   loss16)
-  assert rel.max() > 0  # bf16 rounding changes something
+  # bf16 rounding changes the loss (measured up to 4e-4 relative), far more
+  # than float32 reduction order would (~1e-7).
+  assert rel.max() > 1e-5
   _assert_float32(state16)
   assert int(state16.step) == STEPS

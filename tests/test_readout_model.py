@@ -44,8 +44,10 @@ def test_readout_shapes_and_ranges():
   assert p['cross_attention']['query']['kernel'].shape == (D, 16, D // 16)
   assert p['mlp']['fc1']['kernel'].shape == (D, 4 * D)
   assert p['head']['kernel'].shape == (D, 3)
-  # Different queries give different predictions.
-  assert float(jnp.abs(out['tracks'][:, 0] - out['tracks'][:, 1]).max()) > 0
+  # Different queries give different predictions (by 0.40 of the frame at
+  # init; float32 rounding is ~1e-7).
+  assert float(jnp.abs(out['tracks'][:, 0] - out['tracks'][:, 1]).max()) > (
+      0.01)
 
 
 def test_query_normalisation():
@@ -98,9 +100,9 @@ def test_tracking_model_frozen_gradients():
 
   g_frozen = grads(frozen)
   assert norm(g_frozen['encoder']) == 0.
-  assert norm(g_frozen['readout']) > 0.
+  assert norm(g_frozen['readout']) > 1.  # measured 638 (sum of |grad|)
   g_finetune = grads(readout.TrackingModel(cfg, frozen=False))
-  assert norm(g_finetune['encoder']) > 0.
+  assert norm(g_finetune['encoder']) > 1.  # measured 1675
 
 
 def test_offset_position_head_starts_at_the_query():
@@ -163,6 +165,13 @@ def test_sample_query_tokens_reads_the_token_grid_bilinearly():
 
 
 def test_more_blocks_and_query_tokens_keep_the_one_block_names():
+  """Extra blocks add names without renaming block 0; query_token adds one
+  path from the token under the query.
+
+  Would catch: renamed block-0 parameters (one-block checkpoints stop
+  loading); a query-token projection that is not added, reads the wrong
+  frame or patch, or changes anything else in the head.
+  """
   tokens = jax.random.normal(jax.random.key(0), (B, T, L, D))
   queries = jax.random.uniform(jax.random.key(1), (B, Q, 3))
   base = readout.Readout(num_frames=T).init(jax.random.key(2), tokens, queries)
@@ -177,20 +186,37 @@ def test_more_blocks_and_query_tokens_keep_the_one_block_names():
   out = readout.Readout(num_frames=T, num_blocks=3, query_token=True).apply(
       wide, tokens, queries)
   assert out['tracks'].shape == (B, Q, T, 2)
-  # With query_token the output depends on the tokens under the query: a
-  # change of only that frame's token at the query moves the prediction.
+  # With query_token the output depends on the token under the query. The
+  # bump is a random direction (a constant added to every channel of a token
+  # is removed by its LayerNorm, which left only float32 rounding to see).
   q = jnp.asarray([[[0.0, 0.5 / (S // P), 0.5 / (S // P)]]] * B)
   head = readout.Readout(num_frames=T, query_token=True)
   params = head.init(jax.random.key(3), tokens, q)
-  bumped = tokens.at[:, 0, 0].add(1.0)
+  bump = 3.0 * jax.random.normal(jax.random.key(9), (D,))
+  bumped = tokens.at[:, 0, 0].add(bump)
   plain = readout.Readout(num_frames=T)
   p_plain = {'params': {k: v for k, v in params['params'].items()
                         if k != 'query_token_proj'}}
-  d_token = np.abs(np.asarray(head.apply(params, bumped, q)['tracks'])
-                   - np.asarray(head.apply(params, tokens, q)['tracks'])).max()
-  d_plain = np.abs(np.asarray(plain.apply(p_plain, bumped, q)['tracks'])
-                   - np.asarray(plain.apply(p_plain, tokens, q)['tracks'])).max()
-  assert d_token > 2 * d_plain > 0
+
+  def tracks(model, variables, x):
+    return np.asarray(model.apply(variables, x, q)['tracks'])
+
+  # Structure: with the query-token projection zeroed, the head IS the plain
+  # head (bit for bit), so the projection is its only extra path.
+  zeroed = jax.tree.map(jnp.zeros_like, params['params']['query_token_proj'])
+  p_zeroed = {'params': {**params['params'], 'query_token_proj': zeroed}}
+  for x in (tokens, bumped):
+    np.testing.assert_array_equal(tracks(head, p_zeroed, x),
+                                  tracks(plain, p_plain, x))
+  # Effect: the bump under the query moves the prediction by far more than
+  # float32 rounding (measured 0.32 of the frame), and by far more than the
+  # same bump moves the plain head, which sees it only as one of T * L keys
+  # (measured 0.0025).
+  d_token = np.abs(tracks(head, params, bumped)
+                   - tracks(head, params, tokens)).max()
+  d_plain = np.abs(tracks(plain, p_plain, bumped)
+                   - tracks(plain, p_plain, tokens)).max()
+  assert d_token > 0.05 and d_token > 10 * d_plain, (d_token, d_plain)
   with pytest.raises(ValueError, match='num_blocks: expected >= 1, got 0'):
     readout.Readout(num_frames=T, num_blocks=0).init(
         jax.random.key(2), tokens, queries)
