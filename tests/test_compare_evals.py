@@ -86,3 +86,27 @@ def test_a_file_that_is_not_an_evaluator_table_is_refused(tmp_path):
   with pytest.raises(cli.UsageError,
                      match=r"--a='.*x.csv': expected a metrics_<tracker>.csv"):
     compare_evals.read_table(str(path), '--a')
+
+
+@pytest.mark.parametrize('repeated_in', ['a', 'b'])
+def test_a_video_repeated_in_either_table_is_refused(tmp_path, repeated_in):
+  """Same 3 videos in both tables, one of them with a fourth row repeating
+  a video (so the two tables name the same set of videos).
+
+  Would catch: no duplicate check on table a (its repeat collapsed by
+  name), none on table b (before: its last row silently won), or a message
+  that does not name the table and the video.
+  """
+  names = ['photos_test/0', 'photos_test/1', 'photos_test/2', 'photos_test/1']
+  unique = _write(tmp_path / 'u', 'readout', [0.1, 0.2, 0.3])
+  twice = _write(tmp_path / 't', 'readout', [0.1, 0.2, 0.3, 0.9],
+                 names=names)
+  paths = {'a': unique, 'b': unique, repeated_in: twice}
+  rows = {k: compare_evals.read_table(v, f'--{k}') for k, v in paths.items()}
+  with pytest.raises(ValueError) as error:
+    compare_evals.compare(rows['a'], rows['b'])
+  message = str(error.value)
+  assert '\n' not in message
+  assert message.startswith(f'table {repeated_in} scores a video more than '
+                            'once'), message
+  assert "['photos_test/1']" in message, message

@@ -134,3 +134,54 @@ def test_trainer_hook_runs_the_configured_tracker_list(tmp_path):
   summary = (tmp_path / 'track_eval' / 'synthetic_tapvid_strided_256x256' /
              'summary.txt').read_text()
   assert 'lucas_kanade' in summary and 'zero_motion' in summary
+
+
+def point_symmetric_texture(dx, dy):
+  """Grey texture with value(c + d) = value(c - d) about its centre c."""
+  return (0.5 + 0.2 * np.cos(0.31 * dx + 0.17 * dy)
+          + 0.15 * np.cos(0.07 * dx - 0.23 * dy)
+          + 0.1 * np.cos(0.45 * dy + 0.05 * dx))
+
+
+@pytest.mark.parametrize('zoom, angle', [(0.05, 0.0), (0.0, 0.05)])
+def test_zoom_and_rotation_keep_their_centre(zoom, angle):
+  """A point-symmetric texture zoomed (5 % per frame) or rotated (0.05 rad
+  per frame) about the image centre c over 6 frames.
+
+  By symmetry the true track of c is c, and the LK errors of the 25
+  queries on a grid symmetric about c cancel in their mean, so a correct
+  tracker keeps both within 0.001 px (measured). A pure translation cannot
+  show the pixel-centre convention; here the flow's gradient turns a 0.5 px
+  slip into an error.
+
+  Would catch: dropping both 0.5 shifts between raster and OpenCV pixels
+  (measured: the centre off by 0.35 px under the zoom, 0.08 under the
+  rotation; the mean off by 0.16 / 0.12); a shift applied on one side only
+  (0.5 px everywhere).
+  """
+  size, frames, c = 64, 6, 32.0
+  cols, rows = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5)
+  video = []
+  for t in range(frames):
+    scale, a = (1 + zoom)**t, angle * t
+    x, y = (cols - c) / scale, (rows - c) / scale
+    g = point_symmetric_texture(np.cos(a) * x + np.sin(a) * y,
+                                -np.sin(a) * x + np.cos(a) * y)
+    video.append(np.stack([g, 0.8 * g, 1.0 - g], -1))
+  video = np.clip(np.stack(video), 0.0, 1.0).astype(np.float32)
+  offsets = np.array([-8., -4., 0., 4., 8.])
+  gx, gy = np.meshgrid(offsets + c, offsets + c)
+  queries = np.stack([np.zeros(25), gy.ravel(), gx.ravel()],
+                     -1).astype(np.float32)
+  tracks, occluded = lucas_kanade.track_lucas_kanade(video, queries)
+  scale = (1 + zoom)**np.arange(frames)
+  a = angle * np.arange(frames)
+  d = queries[:, None, [2, 1]] - c
+  truth = c + scale[None, :, None] * np.stack(
+      [np.cos(a) * d[..., 0] - np.sin(a) * d[..., 1],
+       np.sin(a) * d[..., 0] + np.cos(a) * d[..., 1]], -1)
+  error = tracks - truth
+  assert not occluded.any()
+  centre = int(np.flatnonzero((gx.ravel() == c) & (gy.ravel() == c))[0])
+  assert np.abs(error[centre]).max() < 0.02, error[centre]
+  assert np.abs(error.mean(axis=0)).max() < 0.02, error.mean(axis=0)

@@ -102,3 +102,32 @@ def test_incomplete_last_window_is_dropped():
                                         SCORE)
   assert [c[0] for c in calls] == [0, 4]    # [8, 10) is incomplete
   assert len(result['query_points']) == 9
+
+
+def test_a_video_shorter_than_the_window_is_one_window():
+  """A 3-frame video under a 4-frame window: one window of all 3 frames,
+  queried at frame 0 and scored on min(score_frames, 3) frames, through
+  `run_paper_protocol` and `evaluate_examples`.
+
+  Would catch: dropping the max(T - k, 0) clamp of the window starts (no
+  window at all: no queries, NaN metrics), cutting the clip to k frames
+  past the video's end or scoring score_frames frames the video lacks
+  (shape errors), or re-querying from another frame.
+  """
+  example, tracks = moving_example()
+  short = {k: (v[:, :3] if k == 'video' else
+               v[:, :, :3] if k in ('target_points', 'occluded') else v)
+           for k, v in example.items()}
+  calls = []
+  result = protocols.run_paper_protocol(short, oracle(tracks, calls), WINDOW,
+                                        SCORE + 1)
+  assert [(c[0], c[1]) for c in calls] == [(0, 3)]
+  np.testing.assert_allclose(calls[0][2][:, 2:0:-1], tracks[:, 0])
+  assert result['target_points'].shape == (5, 3, 2)
+  np.testing.assert_array_equal(result['window_start'], [0] * 5)
+  np.testing.assert_allclose(result['target_points'], tracks[:, :3])
+  row = protocols.evaluate_examples(
+      [short], {'oracle': oracle(tracks, [])}, protocol='paper',
+      window=WINDOW, score_frames=SCORE)['rows']['oracle'][0]
+  assert row['num_queries'] == 5
+  assert row['average_jaccard'] == pytest.approx(1.0)

@@ -51,6 +51,15 @@ def _column(rows: Sequence[Mapping[str, str]], metric: str,
   return np.asarray([by_name[name] for name in order], np.float64)
 
 
+def _repeated_names(rows: Sequence[Mapping[str, str]]) -> list[str]:
+  """The `video_name`s that occur in more than one row, sorted."""
+  seen, repeated = set(), set()
+  for row in rows:
+    name = row['video_name']
+    (repeated if name in seen else seen).add(name)
+  return sorted(repeated)
+
+
 def _mean_se(values: np.ndarray) -> tuple[float, float]:
   se = (values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1
         else float('nan'))
@@ -68,8 +77,9 @@ def compare(rows_a: Sequence[Mapping[str, str]],
      'wins_a' (videos where a > b)}.
 
   Raises:
-    ValueError: the tables differ in protocol, query mode, resolution or
-      videos, or `metric` is not a TAP-Vid metric.
+    ValueError: a table repeats a `video_name`, the tables differ in
+      protocol, query mode, resolution or videos, or `metric` is not a
+      TAP-Vid metric.
   """
   if metric not in tapvid_metrics.METRIC_NAMES:
     raise ValueError(f'metric: expected one of '
@@ -79,13 +89,20 @@ def compare(rows_a: Sequence[Mapping[str, str]],
     if va != vb:
       raise ValueError(f'the two tables differ in {key}: a has '
                        f'{sorted(va)}, b has {sorted(vb)}')
+  for label, rows in (('a', rows_a), ('b', rows_b)):
+    repeated = _repeated_names(rows)
+    if repeated:
+      raise ValueError(
+          f'table {label} scores a video more than once (every video must '
+          f'have one row): {len(repeated)} repeated video_name(s), e.g. '
+          f'{repeated[:3]}')
   names_a = [r['video_name'] for r in rows_a]
   names_b = {r['video_name'] for r in rows_b}
-  if len(set(names_a)) != len(names_a) or set(names_a) != names_b:
+  if set(names_a) != names_b:
     only_a = sorted(set(names_a) - names_b)[:3]
     only_b = sorted(names_b - set(names_a))[:3]
     raise ValueError(
-        f'the two tables must score the same videos once each: a has '
+        f'the two tables must score the same videos: a has '
         f'{len(names_a)} rows, b {len(rows_b)}; only in a: {only_a}, only '
         f'in b: {only_b}')
   a, b = _column(rows_a, metric, names_a), _column(rows_b, metric, names_a)
