@@ -125,6 +125,11 @@ def get_config(arg=None):
   config.log_every = 50
   config.checkpoint_every = 1000
   config.keep_checkpoints = 3
+  # Multi-process runs: a process whose peer has sent no heartbeat for this
+  # long (or whose coordinator stops answering) exits with one line and code
+  # 75 (train.interruptions.PeerWatch); JAX's own heartbeat timeout is set
+  # to twice it (jax.distributed.initialize(heartbeat_timeout_seconds=)).
+  config.peer_timeout_s = 60
   config.init_from = ''                # checkpoint dir to initialise params from
   # Multiplies the delta head's kernel after init_from: when the delta bound
   # changes from b0 to b1, b0 / b1 keeps the small-motion response

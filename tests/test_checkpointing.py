@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from vgmae_jax.train import checkpointing
+from vgmae_jax.train import interruptions
 from vgmae_jax.train import sharding
 from vgmae_jax.train import train_state
 
@@ -93,7 +94,7 @@ def test_npz_roundtrip_and_init_from(tmp_path, states):
 
 
 def test_preemption_watcher_sigterm():
-  watcher = checkpointing.PreemptionWatcher()
+  watcher = interruptions.PreemptionWatcher()
   try:
     assert not watcher.should_stop(1)
     os.kill(os.getpid(), signal.SIGTERM)

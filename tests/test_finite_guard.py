@@ -115,7 +115,7 @@ def test_lr_1e30_from_good_checkpoint_stops_and_keeps_it(tmp_path,
                                  keep_checkpoints=1, lr=1e30, log_every=4)
   with pytest.raises(FloatingPointError, match=(
       r"^Non-finite .*parameters at step \d+ \(config.on_nonfinite='stop'\)"
-      r'.*last good checkpoint is step \d+ in ')) as info:
+      r'.*newest verified checkpoint is step \d+ in ')) as info:
     trainer.train_and_evaluate(bad, workdir)
   assert '\n' not in str(info.value)
   steps, state = _restore(config, workdir)

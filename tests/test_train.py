@@ -21,6 +21,7 @@ import pytest
 from vgmae_jax.evals import post_training
 from vgmae_jax import models
 from vgmae_jax.train import checkpointing
+from vgmae_jax.train import interruptions
 from vgmae_jax.train import losses
 from vgmae_jax.train import metric_writers
 from vgmae_jax.train import run_status
@@ -242,7 +243,7 @@ def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, fake_pipeline):
   config = tiny_config(total_steps=4, checkpoint_every=2, log_every=3)
   workdir = str(tmp_path)
   with pytest.raises(FloatingPointError, match=r'Non-finite loss.* step 4.*'
-                     r'last good checkpoint is step 2'):
+                     r'newest verified checkpoint is step 2'):
     trainer.train_and_evaluate(config, workdir)
   with checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
                                   read_only=True) as ckpt:
@@ -258,7 +259,7 @@ def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, fake_pipeline):
 def test_sigterm_saves_and_resumes(tmp_path, fake_pipeline):
   config = tiny_config(total_steps=4, checkpoint_every=100)
   workdir = str(tmp_path)
-  watcher = checkpointing.PreemptionWatcher()
+  watcher = interruptions.PreemptionWatcher()
   try:
     os.kill(os.getpid(), signal.SIGTERM)  # handled: sets the flag
     state = trainer.train_and_evaluate(config, workdir, preemption=watcher)

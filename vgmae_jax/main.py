@@ -10,7 +10,9 @@ input is one line on stderr (`vgmae_jax.cli`; `--verbose` for tracebacks).
 Multi-host: `--multihost=auto` (default)
 calls `jax.distributed.initialize()` (which reads SLURM, Open MPI, TPU-VM and
 JAX_COORDINATOR_ADDRESS settings itself) when one of those environments says
-there is more than one process; `--multihost=true|false` forces it.
+there is more than one process; `--multihost=true|false` forces it. A lost
+peer ends every survivor within `config.peer_timeout_s` with one line and
+exit code 75 (`train.interruptions`).
 """
 from absl import flags
 from absl import logging
@@ -19,6 +21,7 @@ from ml_collections import config_flags
 
 from vgmae_jax import cli
 from vgmae_jax.evals import post_training
+from vgmae_jax.train import interruptions
 from vgmae_jax.train import run_status
 from vgmae_jax.train import sharding
 from vgmae_jax.train import trainer
@@ -39,9 +42,16 @@ flags.mark_flags_as_required(['config', 'workdir'])
 
 def main(argv):
   del argv  # cli.run rejects extra arguments
+  watch = None
   if FLAGS.multihost == 'true' or (FLAGS.multihost == 'auto'
                                    and sharding.multihost_from_env()):
-    jax.distributed.initialize()
+    watch = interruptions.initialize_multihost(FLAGS.config, FLAGS.workdir)
+  with interruptions.watching(watch):
+    _run()
+
+
+def _run():
+  """The run itself (in `main`, under the peer watch)."""
   try:  # Keep TensorFlow (data pipeline, summaries) off the accelerators.
     import tensorflow as tf  # pylint: disable=g-import-not-at-top
     tf.config.set_visible_devices([], 'GPU')

@@ -18,6 +18,7 @@ import ml_collections
 from vgmae_jax import config_files
 from vgmae_jax import models
 from vgmae_jax.data import photo_scenes
+from vgmae_jax.train import checkpoint_digests
 from vgmae_jax.train import checkpointing
 from vgmae_jax.train import sharding
 
@@ -76,7 +77,9 @@ def load_model(checkpoint: str, *, step: int = -1,
     checkpoint: a checkpoint directory (`checkpointing.Checkpointer`), a
       training workdir holding `checkpoints/`, or a flat `.npz` of params
       (`checkpointing.export_npz`).
-    step: checkpoint step, -1 = newest (directories only).
+    step: checkpoint step, -1 = the newest that passes its integrity check
+      (directories only; `checkpointing.Checkpointer`). A release `.npz`
+      is checked against the digest in its `.json`.
     pretrain_config: 'path.py[:arg]' building the pretraining config; needed
       for `.npz` files (unless `<file>.json` holds the config), otherwise it
       overrides the config stored in the checkpoint.
@@ -87,6 +90,7 @@ def load_model(checkpoint: str, *, step: int = -1,
 
   Raises:
     FileNotFoundError / ValueError: missing checkpoint or config.
+    checkpoint_digests.IntegrityError: the file(s) differ from their digests.
   """
   config = load_pretrain_config(pretrain_config) if pretrain_config else None
   if checkpoint.endswith('.npz'):
@@ -94,8 +98,9 @@ def load_model(checkpoint: str, *, step: int = -1,
       raise FileNotFoundError(f'checkpoint .npz not found: {checkpoint!r}')
     sidecar = checkpoint[:-4] + '.json'
     if config is None and os.path.isfile(sidecar):
-      with open(sidecar) as f:
-        config = read_stored_config(json.load(f))
+      with open(sidecar) as f:  # the config, and the .npz digest beside it
+        stored, _ = checkpoint_digests.split_release_json(json.load(f))
+      config = read_stored_config(stored)
     if config is None:
       raise ValueError(f'checkpoint {checkpoint!r} is an .npz without a '
                        f'config: pass pretrain_config (e.g. '
@@ -104,7 +109,9 @@ def load_model(checkpoint: str, *, step: int = -1,
   else:
     with checkpointing.Checkpointer(
         checkpointing.checkpoint_directory(checkpoint), read_only=True) as ckpt:
-      wanted = None if step < 0 else step
+      # The step that passes its integrity check (the newest that does for
+      # step -1), then its config and params.
+      wanted = ckpt.usable_step(None if step < 0 else step)
       if config is None:
         config = read_stored_config(ckpt.restore_meta(wanted)['config'])
       model = models.create_model(config.model_name, config.model)

@@ -229,10 +229,10 @@ def evaluate_only(config: ml_collections.ConfigDict, workdir: str, *,
     raise ValueError(f'--workdir: no checkpoints/ in {workdir!r} to '
                      'evaluate (train first)')
   with checkpointing.Checkpointer(directory, read_only=True) as ckpt:
-    step = ckpt.latest_step()
-    if step is None:
+    if not ckpt.all_steps():
       raise ValueError(f'--workdir: no checkpoint in {directory!r} to '
                        'evaluate (train first)')
+    step = ckpt.usable_step()  # the newest that passes its integrity check
   _, _, params = loading.load_model(workdir, step=step)
   state = types.SimpleNamespace(params=params, step=step)
   tracking = run_status.run_post_training_eval(config, workdir, state,

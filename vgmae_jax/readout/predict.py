@@ -268,15 +268,15 @@ def load_readout(checkpoint: str, *, step: int = -1
 
   Args:
     checkpoint: a readout workdir (with checkpoints/) or its checkpoint dir.
-    step: checkpoint step, -1 = newest.
+    step: checkpoint step, -1 = the newest that passes its integrity check.
 
   Returns:
     (readout config, TrackingModel, params) on one device; use with
     `predict_readout(model, params, video, query_points)`.
   """
-  wanted = None if step < 0 else step
   with checkpointing.Checkpointer(
       checkpointing.checkpoint_directory(checkpoint), read_only=True) as ckpt:
+    wanted = ckpt.usable_step(None if step < 0 else step)  # integrity-checked
     config = ml_collections.ConfigDict(ckpt.restore_meta(wanted)['config'])
     model = create_model(config)
     m = config.model

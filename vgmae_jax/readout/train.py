@@ -46,6 +46,7 @@ from vgmae_jax.evals import loading
 from vgmae_jax.models import readout
 from vgmae_jax.readout import predict as readout_predict
 from vgmae_jax.train import checkpointing
+from vgmae_jax.train import interruptions
 from vgmae_jax.train import loop
 from vgmae_jax.train import metric_writers
 from vgmae_jax.train import sharding
@@ -277,10 +278,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   model, abstract, init_fn, train_fn = components(config, mesh)
   ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
                                     keep=config.keep_checkpoints)
-  start = ckpt.latest_step()
-  if start is not None:
-    state, meta = ckpt.restore(abstract, start)
-    start, how = int(meta['data']['start_step']), f'resumed at {start}'
+  verified = True
+  if ckpt.all_steps():  # the newest checkpoint that passes its check
+    state, meta = ckpt.restore(abstract)
+    step, verified = ckpt.last_restore
+    start, how = int(meta['data']['start_step']), f'resumed at {step}'
   else:
     state = init_fn(np.asarray(jax.random.PRNGKey(config.seed), np.uint32))
     start, how = 0, 'random encoder'
@@ -311,12 +313,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   timer = loop.StepTimer(int(config.total_steps))
   iterator = track_pipeline.create_track_iterator(config, seed=config.seed,
                                                   start_step=start)
-  watcher = checkpointing.PreemptionWatcher()
+  watcher = interruptions.PreemptionWatcher()
   try:
     state, _, stopped = loop.run_steps(
         config, state, train_fn, iterator, start=start, mesh=mesh, ckpt=ckpt,
         writer=writer, watcher=watcher, timer=timer, stop_at_step=stop_at_step,
-        run_eval=run_eval,
+        run_eval=run_eval, start_verified=verified,
         eval_every=config.eval.eval_every if examples else 0,
         format_line=_format_line)
   finally:

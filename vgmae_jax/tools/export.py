@@ -4,11 +4,14 @@ r"""Exports a training checkpoint as a release file: `.npz` params + `.json` con
       --out=pretrained/tiny_2frame.npz [--step=-1]
 
 Writes `<out>.npz` (flat '/'-joined keys, no pickle; `checkpointing.export_npz`)
-and `<out>.json` (the pretraining config), the pair `loading.load_model`
+and `<out>.json` (the pretraining config, plus the `.npz`'s size and sha256
+under `release_digest`, checked whenever the `.npz` is loaded), the pair
+`loading.load_model`
 reads without any other argument, e.g. `--config.checkpoint=<out>.npz` for
 `python -m vgmae_jax.evaluate` or `track_eval.pretrained_checkpoint` for the
 trainer. Only the model parameters are kept (no optimiser state), so the files
-are small and load on any device count.
+are small and load on any device count. The checkpoint is read only if it
+passes its integrity check (the newest that does, for --step=-1).
 """
 import json
 import os
@@ -17,6 +20,7 @@ from absl import flags
 
 from vgmae_jax import cli
 from vgmae_jax.evals import loading
+from vgmae_jax.train import checkpoint_digests
 from vgmae_jax.train import checkpointing
 
 
@@ -35,8 +39,11 @@ def export_checkpoint(checkpoint: str, out: str, *, step: int = -1) -> str:
   checkpointing.export_npz(params, out)
   sidecar = out[:-4] + '.json'
   tmp = sidecar + '.tmp'
+  stored = {**config.to_dict(),
+            checkpoint_digests.RELEASE_DIGEST_KEY: (
+                checkpoint_digests.npz_digest(out))}
   with open(tmp, 'w') as f:
-    json.dump(config.to_dict(), f, indent=1, sort_keys=True)
+    json.dump(stored, f, indent=1, sort_keys=True)
   os.replace(tmp, sidecar)
   return out
 

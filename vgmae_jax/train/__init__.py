@@ -9,7 +9,11 @@ Modules (imported explicitly; this package imports nothing itself):
   delta_head      the delta head's learning rate and init_from rescale
   grad_accum      micro-batch gradient accumulation
   finite_guard    non-finite update checks ('stop' / 'skip')
-  checkpointing   the only Orbax import: Checkpointer, export_npz, load_npz
+  checkpointing   the only Orbax import: Checkpointer (digest-checked
+                  restores), export_npz, load_npz
+  checkpoint_digests  digest records and their checks, release-file
+                  digests (no Orbax)
+  interruptions   PreemptionWatcher (SIGTERM, multi-host sync point)
   sharding        mesh, replicated / data shardings, batch placement
   metric_writers  metrics.jsonl, TensorBoard, stdout lines, write_json
   run_status      finished workdirs and the post-training hook

@@ -1,37 +1,48 @@
 """Checkpoints: the only module that imports `orbax.checkpoint`.
 
 A checkpoint directory holds one sub-directory per saved step (`<dir>/<step>/`)
-with two items:
+with two items and a digest record:
   `state`: the train state pytree (params, opt_state, step, rng), saved with
     `StandardSave` (OCDBT/tensorstore, sharding-agnostic on disk);
   `meta`: JSON with the config, the data-iterator position
-    (`data.start_step`, the index of the next batch to draw) and metadata
-    (wall time, versions, device count at save time).
-Saves are asynchronous (device->host copy is synchronous, file writes happen
-in a background thread), atomic (orbax writes to a temporary directory and
-renames it when complete, so a crash never leaves a half-written step that
-restore would pick), and only the last `keep` steps are kept. A state with
-a non-finite leaf is never saved (`save` raises), so keep-N never deletes
-the newest finite checkpoint for a broken one.
+    (`data.start_step`, the index of the next batch to draw), the name of
+    the digest record and metadata (wall time, versions, device count);
+  `digests.json`: the sha256 of every array (taken in memory at save time,
+    the RNG key and step included) and of every file of the step, with the
+    data position (`checkpoint_digests`). Process 0 writes it only after
+    orbax has committed the step, so a torn or interrupted save has none.
+Saves are asynchronous (device->host copy is synchronous, file writes and
+the digests happen in background threads), atomic (orbax writes to a
+temporary directory and renames it when complete) and only the last `keep`
+steps are kept, plus the newest verified one (keep-N never deletes the last
+verified checkpoint to make room). A state with a non-finite leaf is never
+saved (`save` raises).
+
+Every restore (`restore`, `restore_params`, `restore_meta`,
+`saved_params_shapes`) checks the step first: its record is there and its
+files have their recorded sizes and sha256, then the restored arrays and
+data position match the record. A step that fails, or whose files cannot be
+read, is never used: with no step given, the newest step that passes is
+used, each failing one is reported in one line (step, file, what failed)
+and moved to `<dir>/unverified/` (never deleted; left in place when
+read-only); if none passes, `NoVerifiedCheckpointError` says so in one line.
+A step saved before digests existed (its meta names no record) loads with a
+one-line warning as unverified (`last_restore.verified` False).
 
 Restores go into an abstract target (`jax.ShapeDtypeStruct`s carrying the
 CURRENT mesh's shardings, from `jax.eval_shape`), so a checkpoint written on 4
 devices restores on 1 and vice versa, and loads on a CPU-only machine.
 
-Preemption: `PreemptionWatcher` turns SIGTERM into a flag the training loop
-polls at step boundaries; on multi-host jobs it uses JAX's preemption sync
-point so that all hosts save the same step.
-
 Weights for notebooks: `export_npz` / `load_npz` (flat '/'-joined keys, no
-pickle).
+pickle); `load_npz` checks the file against the digest in its `.json`
+sidecar (`checkpoint_digests.verify_release`).
 """
 import json
 import logging as std_logging
 import os
-import signal
 import threading
 import time
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from absl import logging
 import flax
@@ -40,10 +51,13 @@ from jax.experimental import multihost_utils
 import numpy as np
 import orbax.checkpoint as ocp
 
+from vgmae_jax import cli
+from vgmae_jax.train import checkpoint_digests as digests
 from vgmae_jax.train import finite_guard
 
 _STATE = 'state'
 _META = 'meta'
+UNVERIFIED_DIR = 'unverified'
 
 
 class _QuietOrbax:
@@ -57,11 +71,30 @@ class _QuietOrbax:
 logging.get_absl_logger().addFilter(_QuietOrbax())
 
 
+class _KeepNewestVerified(ocp.checkpoint_managers.PreservationPolicy):
+  """Preserves the newest `keep` steps and the newest verified one, so
+  keep-N never deletes the last verified checkpoint to make room."""
+
+  def __init__(self, keep: int, newest_verified: Callable[[], int | None]):
+    self._keep = keep
+    self._newest_verified = newest_verified
+
+  def should_preserve(self, checkpoints, *, context):
+    del context
+    protected = self._newest_verified()
+    n = len(checkpoints)
+    return [i >= n - self._keep or info.step == protected
+            for i, info in enumerate(checkpoints)]
+
+
 class Checkpointer:
-  """Thin wrapper over `ocp.CheckpointManager` (state + JSON metadata).
+  """Thin wrapper over `ocp.CheckpointManager` (state + JSON metadata),
+  with digests checked on every restore (module docstring).
 
   Attributes:
     directory: absolute path of the checkpoint directory.
+    last_restore: `checkpoint_digests.RestoreInfo` (step, verified) of
+      the last restore, or None.
   """
 
   def __init__(self, directory: str, *, keep: int = 3,
@@ -69,38 +102,68 @@ class Checkpointer:
     """Opens (or creates) a checkpoint directory.
 
     Args:
-      directory: local path or a path orbax/epath understands (e.g. gs://).
-      keep: number of most recent checkpoints kept (older ones deleted).
+      directory: a filesystem path (local or mounted, e.g. NFS or a
+        gcsfuse bucket): the digests are files next to orbax's.
+      keep: number of most recent checkpoints kept (older ones deleted,
+        except the newest verified one).
       async_save: write files in a background thread.
-      read_only: open an existing directory without creating or deleting.
+      read_only: open an existing directory without creating, deleting or
+        moving anything.
     """
     if keep < 1:
       raise ValueError(f'keep must be >= 1, got {keep}')
-    if '://' not in directory:
-      directory = os.path.abspath(directory)
-    self.directory = directory
+    if '://' in directory:
+      raise ValueError(f'checkpoint directory {directory!r}: expected a '
+                       'filesystem path (mount the bucket, e.g. with gcsfuse)')
+    self.directory = os.path.abspath(directory)
+    self._read_only = read_only
+    self._keep = keep
+    self._pending = None       # the thread recording the last save's digests
+    self._files_ok = set()     # steps whose files passed (no re-hashing)
+    self._warned_legacy = set()
+    self.last_restore = None
     options = ocp.CheckpointManagerOptions(
-        max_to_keep=keep,
+        preservation_policy=None if read_only else _KeepNewestVerified(
+            keep, self.latest_verified_step),
         create=not read_only,
         read_only=read_only,
         enable_async_checkpointing=async_save,
         cleanup_tmp_directories=not read_only,
     )
     self._manager = ocp.CheckpointManager(
-        directory, item_names=(_STATE, _META), options=options)
+        self.directory, item_names=(_STATE, _META), options=options)
 
   def latest_step(self) -> int | None:
-    """The newest complete checkpoint step, or None if there is none."""
+    """The newest complete checkpoint step (verified or not), or None."""
     return self._manager.latest_step()
 
   def all_steps(self) -> list[int]:
-    """All complete checkpoint steps, ascending."""
+    """All complete checkpoint steps, ascending (verified or not)."""
     return sorted(self._manager.all_steps())
+
+  def _step_dir(self, step: int) -> str:
+    """`<dir>/<step>` in orbax's step naming (it may not exist yet)."""
+    return os.fspath(ocp.path.step.build_step_path(
+        self.directory, ocp.path.step.standard_name_format(), int(step)))
+
+  def verified_steps(self) -> list[int]:
+    """Steps whose digest record was written, ascending (cheap: the record
+    is checked against the files on restore)."""
+    return [s for s in self.all_steps()
+            if digests.has_record(self._step_dir(s))]
+
+  def latest_verified_step(self) -> int | None:
+    """The newest step with a digest record, or None."""
+    steps = self.verified_steps()
+    return steps[-1] if steps else None
 
   def save(self, step: int, state: Any, *, config: Any = None,
            data_position: int | None = None,
            metadata: Mapping[str, Any] | None = None) -> bool:
     """Starts an (async) save of `state` at `step`.
+
+    The arrays' digests are taken from `state` now; the digest record is
+    written once orbax has committed the step (`checkpoint_digests`).
 
     Args:
       step: the number of completed optimiser updates in `state`.
@@ -117,6 +180,7 @@ class Checkpointer:
       FloatingPointError: `state` has a non-finite floating leaf. It is not
         saved, so keep-N never deletes the newest finite checkpoint.
     """
+    self._finish_pending()
     if step in self._manager.all_steps():
       return False
     if not finite_guard.tree_all_finite(state):
@@ -124,12 +188,13 @@ class Checkpointer:
       self.wait_until_finished()
       raise FloatingPointError(
           f'Refusing to save step {step}: {bad} of {total} state arrays are '
-          f'non-finite; the newest finite checkpoint is step '
-          f'{self.latest_step()} in {self.directory}.')
+          f'non-finite; the newest verified checkpoint is step '
+          f'{self.latest_verified_step()} in {self.directory}.')
+    position = int(step if data_position is None else data_position)
     meta = {
         'step': int(step),
-        'data': {'start_step': int(step if data_position is None
-                                   else data_position)},
+        'data': {'start_step': position},
+        'digests': digests.DIGEST_FILE,
         'config': (json.loads(config.to_json_best_effort())
                    if config is not None else None),
         'metadata': {
@@ -140,50 +205,181 @@ class Checkpointer:
             **dict(metadata or {}),
         },
     }
-    return self._manager.save(
+    leaves = digests.host_leaves(state)  # before `state` is donated
+    started = self._manager.save(
         int(step),
         args=ocp.args.Composite(**{
             _STATE: ocp.args.StandardSave(state),
             _META: ocp.args.JsonSave(meta),
         }),
         force=True)
+    if started:
+      self._pending = threading.Thread(
+          target=self._record, args=(int(step), position, leaves),
+          name=f'checkpoint-digests-{step}', daemon=True)
+      self._pending.start()
+    return started
 
-  def _step_or_latest(self, step: int | None) -> int:
-    """`step`, or the newest one when None; FileNotFoundError if none."""
-    if step is None:
-      step = self.latest_step()
-    if step is None:
+  def _record(self, step: int, position: int,
+              leaves: list[tuple[str, np.ndarray]]) -> None:
+    """Waits for orbax's commit of `step`, then writes its digest record
+    (process 0). A save that did not commit gets none (it is never used)."""
+    try:
+      self._manager.wait_until_finished()
+      if jax.process_index() != 0:
+        return
+      step_dir = self._step_dir(step)
+      if not ocp.path.step.is_path_finalized(step_dir):
+        raise RuntimeError(f'{step_dir} is not a committed checkpoint')
+      arrays = digests.tree_digests(leaves)
+      digests.write_record(step_dir, digests.make_record(
+          step, position, arrays, step_dir))
+    except Exception as e:  # pylint: disable=broad-except
+      logging.warning('Checkpoint step %d in %s has no digest record (%s: '
+                      '%s): it will not be used.', step, self.directory,
+                      type(e).__name__, cli.one_line(e))
+
+  def _finish_pending(self) -> None:
+    """Joins the digest thread of the last save, then deletes the steps
+    keep-N no longer needs (the newest `keep` and the newest verified one
+    stay; process 0's view decides for every process)."""
+    if self._pending is None:
+      return
+    self._pending.join()
+    self._pending = None
+    steps = self.all_steps()
+    protected = self.latest_verified_step()
+    drop = np.asarray([s not in steps[-self._keep:] and s != protected
+                       for s in steps], np.bool_)
+    if jax.process_count() > 1:
+      drop = multihost_utils.broadcast_one_to_all(drop)
+    for step, dropped in zip(steps, np.asarray(drop)):
+      if dropped:
+        self._manager.delete(step)
+
+  def _expects_record(self, step: int) -> bool:
+    """True if `step` was saved with digests (its meta names the record)."""
+    restored = self._manager.restore(
+        int(step), args=ocp.args.Composite(**{_META: ocp.args.JsonRestore()}))
+    return 'digests' in dict(restored[_META])
+
+  def _checked(self, step: int, read: Callable[[int], Any],
+               tree_of: Callable[[Any], Any] | None = None,
+               position_of: Callable[[Any], int] | None = None
+               ) -> tuple[Any, bool]:
+    """`checkpoint_digests.check_step` of `step` (result, verified)."""
+    self._finish_pending()
+    result, verified = digests.check_step(
+        self._step_dir(step), step, read,
+        saved_with_digests=self._expects_record, tree_of=tree_of,
+        position_of=position_of, files_ok=self._files_ok)
+    if not verified and step not in self._warned_legacy:
+      self._warned_legacy.add(step)
+      logging.warning('Checkpoint step %d in %s was saved without digests '
+                      '(an older version): loaded unverified.', step,
+                      self.directory)
+    return result, verified
+
+  def _first_good(self, step: int | None, read: Callable[[int], Any],
+                  **checks) -> Any:
+    """`_checked` on `step`, or on the newest step that passes (step None):
+    each failing one is reported in one line and moved aside (unless
+    read-only)."""
+    if step is not None:
+      step = int(step)
+      try:
+        result, verified = self._checked(step, read, **checks)
+      except digests.IntegrityError as e:
+        raise digests.IntegrityError(
+            f'checkpoint step {step} in {self.directory} failed its '
+            f'integrity check: {e.what}', step=step, what=e.what) from e
+      self.last_restore = digests.RestoreInfo(step, verified)
+      return result
+    steps = self.all_steps()
+    if not steps:
       raise FileNotFoundError(f'no checkpoint in {self.directory}')
-    return step
+    failed = []
+    for candidate in reversed(steps):
+      error = None
+      try:
+        result, verified = self._checked(candidate, read, **checks)
+      except digests.IntegrityError as e:
+        error = e
+      if not digests.all_processes(error is None) and error is None:
+        error = digests.IntegrityError('failed on another process',
+                                       step=candidate)
+      if error is None:
+        self.last_restore = digests.RestoreInfo(candidate, verified)
+        if failed:
+          logging.warning('Using checkpoint step %d in %s: %s.', candidate,
+                          self.directory, '; '.join(failed))
+        return result
+      failed.append(self._set_aside(candidate, error))
+    what_to_do = ('pass --step with a good checkpoint or copy one back' if
+                  self._read_only else 'rerun to start from config.init_from '
+                  'or scratch, or copy a good checkpoint back into it')
+    raise digests.NoVerifiedCheckpointError(
+        f'no checkpoint in {self.directory} passes its integrity check: '
+        f"{'; '.join(failed)}; {what_to_do}")
+
+  def _set_aside(self, step: int, error: digests.IntegrityError) -> str:
+    """Moves a failing step to `<dir>/unverified/` (never deletes it);
+    returns the phrase that reports it."""
+    said = f'step {step} failed its integrity check ({error.what})'
+    if self._read_only:
+      return said + ' (left in place: read-only)'
+    target = os.path.join(self.directory, UNVERIFIED_DIR, str(step))
+    if jax.process_index() == 0:
+      suffix = 0
+      while os.path.exists(target + (f'.{suffix}' if suffix else '')):
+        suffix += 1
+      target += f'.{suffix}' if suffix else ''
+      os.makedirs(os.path.dirname(target), exist_ok=True)
+      os.rename(self._step_dir(step), target)
+    if jax.process_count() > 1:
+      multihost_utils.sync_global_devices(f'vgmae_set_aside_{step}')
+    self._manager.reload()
+    self._files_ok.discard(step)
+    logging.warning('Checkpoint step %d in %s %s; moved to %s (not '
+                    'deleted).', step, self.directory,
+                    said[len(f'step {step} '):], target)
+    return f'{said}, moved to {target}'
 
   def restore(self, abstract_state: Any,
               step: int | None = None) -> tuple[Any, dict[str, Any]]:
-    """Restores `step` (default: latest) into the layout of `abstract_state`.
+    """Restores and checks `step` (default: the newest that passes).
 
     Args:
       abstract_state: pytree of `jax.ShapeDtypeStruct` with `.sharding` set
         (the current mesh), e.g. from `jax.eval_shape` + shardings.
-      step: the step to restore, or None for the latest.
+      step: the step to restore, or None for the newest that passes its
+        check (failing ones are reported and moved aside unless read-only).
 
     Returns:
       (state, meta): the restored pytree (arrays placed as in
-      `abstract_state`) and the JSON metadata dict.
+      `abstract_state`) and the JSON metadata dict. `last_restore` says
+      which step and whether it was verified.
 
     Raises:
       FileNotFoundError: if there is no checkpoint.
+      checkpoint_digests.IntegrityError: `step` fails its check.
+      checkpoint_digests.NoVerifiedCheckpointError: no step passes.
     """
-    step = self._step_or_latest(step)
-    restored = self._manager.restore(
-        int(step),
-        args=ocp.args.Composite(**{
-            _STATE: ocp.args.StandardRestore(abstract_state),
-            _META: ocp.args.JsonRestore(),
-        }))
-    return restored[_STATE], dict(restored[_META])
+    def read(s):
+      restored = self._manager.restore(
+          s, args=ocp.args.Composite(**{
+              _STATE: ocp.args.StandardRestore(abstract_state),
+              _META: ocp.args.JsonRestore(),
+          }))
+      return restored[_STATE], dict(restored[_META])
+
+    return self._first_good(
+        step, read, tree_of=lambda result: result[0],
+        position_of=lambda result: result[1]['data']['start_step'])
 
   def restore_params(self, abstract_params: Any,
                      step: int | None = None) -> Any:
-    """Restores only the `params` of the saved state (no optimiser state).
+    """Restores and checks only the `params` of the saved state.
 
     For evaluation and export: the caller builds `abstract_params` from the
     model alone (`jax.eval_shape` of its init), without the optimiser.
@@ -191,56 +387,68 @@ class Checkpointer:
     Args:
       abstract_params: the params pytree as `jax.ShapeDtypeStruct`s with
         `.sharding` set.
-      step: the step to restore, or None for the latest.
+      step: the step to restore, or None for the newest that passes.
 
     Returns:
       The params pytree, placed as in `abstract_params`.
 
     Raises:
-      FileNotFoundError: if there is no checkpoint.
+      As `restore`.
     """
-    step = self._step_or_latest(step)
     item = {'params': abstract_params}
-    restored = self._manager.restore(
-        int(step),
-        args=ocp.args.Composite(**{
-            _STATE: ocp.args.PyTreeRestore(
-                item=item,
-                restore_args=ocp.checkpoint_utils.construct_restore_args(item),
-                partial_restore=True),
-        }))
-    return restored[_STATE]['params']
+
+    def read(s):
+      restored = self._manager.restore(
+          s, args=ocp.args.Composite(**{
+              _STATE: ocp.args.PyTreeRestore(
+                  item=item,
+                  restore_args=ocp.checkpoint_utils.construct_restore_args(
+                      item),
+                  partial_restore=True),
+          }))
+      return restored[_STATE]['params']
+
+    return self._first_good(step, read,
+                            tree_of=lambda params: {'params': params})
 
   def saved_params_shapes(self, step: int | None = None) -> dict[str, Any]:
     """Shapes of the saved `params` (nested dict of tuples), read from the
-    checkpoint's metadata without loading any array.
+    checkpoint's metadata without loading any array (after the file check).
 
     `restore_params` places the saved arrays into the caller's shapes and
     does not check them, so callers that bring their own model compare
     these first (`train_state.load_init_params`).
     """
-    step = self._step_or_latest(step)
-    path = ocp.path.step.find_step_path(      # the manager's step naming
-        self.directory, ocp.path.step.standard_name_format(),
-        step=int(step)) / _STATE
-    tree = ocp.StandardCheckpointer().metadata(path).item_metadata
-    tree = getattr(tree, 'tree', tree)
+    def read(s):
+      path = os.path.join(self._step_dir(s), _STATE)
+      tree = ocp.StandardCheckpointer().metadata(path).item_metadata
+      return getattr(tree, 'tree', tree)
+
+    tree = self._first_good(step, read)
     return jax.tree.map(lambda m: tuple(m.shape), dict(tree)['params'])
 
   def restore_meta(self, step: int | None = None) -> dict[str, Any]:
-    """Reads only the JSON metadata of `step` (default: latest)."""
-    step = self._step_or_latest(step)
-    restored = self._manager.restore(
-        int(step), args=ocp.args.Composite(**{_META: ocp.args.JsonRestore()}))
-    return dict(restored[_META])
+    """The JSON metadata of `step` (default: the newest that passes)."""
+    def read(s):
+      restored = self._manager.restore(
+          s, args=ocp.args.Composite(**{_META: ocp.args.JsonRestore()}))
+      return dict(restored[_META])
+
+    return self._first_good(step, read)
+
+  def usable_step(self, step: int | None = None) -> int:
+    """`step` after its file check, or the newest step that passes."""
+    self.restore_meta(step)
+    return self.last_restore.step
 
   def wait_until_finished(self) -> None:
-    """Blocks until pending async saves are on disk."""
+    """Blocks until pending async saves are on disk with their digests."""
     self._manager.wait_until_finished()
+    self._finish_pending()
 
   def close(self) -> None:
     """Waits for pending saves and releases resources."""
-    self._manager.wait_until_finished()
+    self.wait_until_finished()
     self._manager.close()
 
   def __enter__(self) -> 'Checkpointer':
@@ -264,54 +472,6 @@ def abstract_with_shardings(abstract_tree: Any, shardings: Any) -> Any:
       abstract_tree, shardings)
 
 
-class PreemptionWatcher:
-  """Turns SIGTERM (and optionally other signals) into a polled flag.
-
-  Single process: a Python signal handler sets a flag; the loop calls
-  `should_stop(step)` at every step boundary, saves and exits cleanly.
-  Multi-process (after `jax.distributed.initialize()`): JAX's preemption
-  sync manager (it installs its own SIGTERM handler) picks a step that all
-  hosts reach, and `should_stop` returns True on all of them at that step.
-  `request_stop()` sets the flag programmatically (tests, notebooks).
-  """
-
-  def __init__(self, signals: tuple[int, ...] = (signal.SIGTERM,)):
-    self._flag = threading.Event()
-    self._previous = {}
-    self._multihost = jax.process_count() > 1
-    if not self._multihost and (
-        threading.current_thread() is threading.main_thread()):
-      for sig in signals:
-        self._previous[sig] = signal.signal(sig, self._handler)
-
-  def _handler(self, signum, frame):  # pylint: disable=unused-argument
-    logging.warning('Received signal %d: will save a checkpoint and stop at '
-                    'the next step boundary.', signum)
-    self._flag.set()
-
-  def request_stop(self) -> None:
-    """Asks the loop to save and stop at the next step boundary."""
-    self._flag.set()
-
-  def should_stop(self, step: int) -> bool:
-    """True when the loop should save at `step` and exit (same on all hosts)."""
-    if self._multihost:
-      try:
-        if multihost_utils.reached_preemption_sync_point(int(step)):
-          return True
-      except RuntimeError:  # preemption service disabled
-        pass
-    # Multi-host: `request_stop` must be called on every host for the same
-    # step (no collective here, so a one-host flag cannot deadlock the job).
-    return self._flag.is_set()
-
-  def restore_handlers(self) -> None:
-    """Puts back the signal handlers that were active before."""
-    for sig, previous in self._previous.items():
-      signal.signal(sig, previous)
-    self._previous = {}
-
-
 def export_npz(params: Any, path: str) -> None:
   """Writes a params pytree as a flat `.npz` (keys joined with '/').
 
@@ -330,7 +490,9 @@ def export_npz(params: Any, path: str) -> None:
 
 
 def load_npz(path: str) -> dict[str, Any]:
-  """Reads a `.npz` written by `export_npz` back into a nested dict of numpy."""
+  """Reads a `.npz` written by `export_npz` back into a nested dict of
+  numpy, after `checkpoint_digests.verify_release`."""
+  digests.verify_release(path)
   with np.load(path, allow_pickle=False) as data:
     flat = {k: data[k] for k in data.files}
   return flax.traverse_util.unflatten_dict(flat, sep='/')

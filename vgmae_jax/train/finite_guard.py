@@ -15,8 +15,10 @@ Host side (the training loop, `train.loop.run_steps`):
   `Monitor` reads the per-step codes at logging/checkpoint steps (no extra
   device sync) and, by `config.on_nonfinite`:
     'stop': raises `FloatingPointError` at the first non-finite step (one
-      line naming the step, what went non-finite and the checkpoint to
-      resume from); nothing after the last check is saved.
+      line naming the step, what went non-finite, the newest verified
+      checkpoint to resume from and, when the run started from a verified
+      state, the learning-rate advice); nothing after the last check is
+      saved.
     'skip': the update is dropped and counted (`skipped_steps` in the logged
       row); more than `config.max_nonfinite_skips` consecutive skips stops
       the run as above.
@@ -175,7 +177,9 @@ class Monitor:
       rows: host metric dicts with the CODE_KEY entry.
       first_step: the step of rows[0] (1-based, the state after it).
       resume_hint: called only on failure (it may wait for pending saves),
-        e.g. -> 'the last good checkpoint is step 10 in DIR'.
+        e.g. -> 'the newest verified checkpoint is step 10 in DIR
+        (rerunning resumes from it) (lower config.lr or raise
+        config.warmup_steps)': where to resume from and what to change.
 
     Returns:
       The rows of applied (finite) steps.
@@ -197,13 +201,12 @@ class Monitor:
         raise FloatingPointError(
             f"Non-finite {what} at step {step} (config.on_nonfinite='stop'): "
             f'the update was not applied and nothing after it was saved; '
-            f'{resume_hint()} (lower config.lr or raise config.warmup_steps).')
+            f'{resume_hint()}.')
       self.skipped += 1
       self.consecutive += 1
       if self.consecutive > self.max_consecutive:
         raise FloatingPointError(
             f'Non-finite {what} at step {step}: {self.consecutive} '
             f'consecutive updates skipped (config.max_nonfinite_skips='
-            f'{self.max_consecutive}): stopping; {resume_hint()} (lower '
-            f'config.lr or raise config.warmup_steps).')
+            f'{self.max_consecutive}): stopping; {resume_hint()}.')
     return kept

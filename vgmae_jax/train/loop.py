@@ -78,6 +78,7 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
               start: int, mesh: jax.sharding.Mesh, ckpt: Any, writer: Any,
               watcher: Any, timer: StepTimer, stop_at_step: int | None,
               run_eval: Callable[[int, Any], Any],
+              start_verified: bool = True,
               eval_every: int | None = None,
               format_line: Callable[[int, int, Mapping[str, Any]], str] = (
                   metric_writers.format_train_line)
@@ -105,6 +106,10 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
     stop_at_step: save and stop at this step (or None).
     run_eval: `run_eval(step, params)` runs the held-out eval (every
       `eval_every` steps, 0 = never inside the loop).
+    start_verified: whether `state` is known good (scratch, or restored
+      from a checkpoint or release file whose digests passed); a
+      non-finite step after an unverified start names that start as the
+      likely cause instead of suggesting a lower learning rate.
     eval_every: overrides config.eval_every.
     format_line: `format_line(step, total, row)` -> the stdout line.
 
@@ -114,8 +119,8 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
 
   Raises:
     FloatingPointError: a non-finite step under 'stop' (or too many skips);
-      one line naming the step, what went non-finite and the checkpoint to
-      resume from. Nothing non-finite is ever saved.
+      one line naming the step, what went non-finite and the newest
+      verified checkpoint to resume from. Nothing non-finite is ever saved.
   """
   total = int(config.total_steps)
   if eval_every is None:
@@ -129,12 +134,18 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
 
   def resume_hint():
     ckpt.wait_until_finished()
-    latest = ckpt.latest_step()
+    latest = ckpt.latest_verified_step()
     if latest is None:
-      return ('no checkpoint was saved yet (rerunning starts from '
-              'config.init_from or scratch)')
-    return (f'the last good checkpoint is step {latest} in {ckpt.directory} '
-            '(rerunning resumes from it)')
+      where = ('no verified checkpoint was saved yet (rerunning starts from '
+               'config.init_from or scratch)')
+    else:
+      where = (f'the newest verified checkpoint is step {latest} in '
+               f'{ckpt.directory} (rerunning resumes from it)')
+    if start_verified:
+      return f'{where} (lower config.lr or raise config.warmup_steps)'
+    return (f'{where}; this run started from a state without digests (a '
+            'checkpoint or release file saved before them), which may be '
+            'what is broken: check it before changing config.lr')
 
   def check_window():
     """The applied (finite) rows of the window; raises on a bad state."""
@@ -147,8 +158,7 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
     if bad is not None:
       raise FloatingPointError(
           f'Non-finite {bad[1]} = {bad[2]} at step {bad[0]}: stopping. The '
-          f'state was not saved; {resume_hint()} (lower config.lr or raise '
-          'config.warmup_steps).')
+          f'state was not saved; {resume_hint()}.')
     return rows, None
 
   for step in range(start + 1, total + 1):  # step = updates done after it

@@ -22,6 +22,7 @@ import numpy as np
 import optax
 
 from vgmae_jax import models
+from vgmae_jax.train import checkpoint_digests
 from vgmae_jax.train import checkpointing
 from vgmae_jax.train import delta_head
 from vgmae_jax.train import sharding
@@ -216,22 +217,28 @@ def _check_same_structure(shapes: Any, abstract: Any, source: str) -> None:
         f'model) {shapes}')
 
 
-def load_init_params(path: str, abstract_state: Any) -> Any:
+def load_init_params(path: str, abstract_state: Any, *,
+                     return_verified: bool = False) -> Any:
   """Params for `config.init_from`, placed like `abstract_state.params`.
 
   Args:
-    path: an `.npz` from `checkpointing.export_npz`, a checkpoint directory,
-      or a workdir containing `checkpoints/` (the newest step is used; only
-      its params are read, so the run that wrote it may have had another
-      optimiser, e.g. `config.delta_lr_mult`).
+    path: an `.npz` from `checkpointing.export_npz` (checked against the
+      digest in its `.json`), a checkpoint directory, or a workdir
+      containing `checkpoints/` (its newest step that passes its integrity
+      check is used; only its params are read, so the run that wrote it may
+      have had another optimiser, e.g. `config.delta_lr_mult`).
     abstract_state: TrainState of ShapeDtypeStructs with shardings.
+    return_verified: also return whether digests vouched for the params.
 
   Returns:
-    The params pytree (jax.Arrays in the abstract shardings).
+    The params pytree (jax.Arrays in the abstract shardings); with
+    `return_verified`, (params, verified), verified False for a release
+    file or checkpoint from before digests existed.
   """
   target = abstract_state.params
   if path.endswith('.npz'):
     loaded = checkpointing.load_npz(path)
+    verified = checkpoint_digests.verify_release(path)  # warned once above
     _check_same_structure(jax.tree.map(np.shape, loaded), target, path)
     flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
                                            sep='/')
@@ -242,15 +249,18 @@ def load_init_params(path: str, abstract_state: Any) -> Any:
       return jax.make_array_from_callback(value.shape, target.sharding,
                                           lambda index: value[index])
     arrays = [place(flat[k], flat_target[k]) for k in flat_target]
-    return flax.traverse_util.unflatten_dict(dict(zip(flat_target, arrays)),
-                                             sep='/')
+    params = flax.traverse_util.unflatten_dict(
+        dict(zip(flat_target, arrays)), sep='/')
+    return (params, verified) if return_verified else params
   with checkpointing.Checkpointer(checkpointing.checkpoint_directory(path),
                                   read_only=True) as ckpt:
-    step = ckpt.latest_step()
-    if step is None:
+    if not ckpt.all_steps():
       raise ValueError(f'config.init_from={path!r}: no checkpoint in it')
+    step = ckpt.usable_step()
     # Params only (the run that wrote them may have had another optimiser),
     # checked first: the restore would fit another model's arrays into
     # these shapes without a word.
     _check_same_structure(ckpt.saved_params_shapes(step), target, path)
-    return ckpt.restore_params(target, step)
+    params = ckpt.restore_params(target, step)
+    verified = ckpt.last_restore.verified
+  return (params, verified) if return_verified else params

@@ -11,9 +11,9 @@ runs on 1 CPU, on N forced CPU devices and on many hosts after
 `jax.distributed.initialize()` (see `vgmae_jax.main`, docs/training.md).
 
 Resume order in `train_and_evaluate`: the newest checkpoint in
-`<workdir>/checkpoints`, else `config.init_from` (params only, from a
-checkpoint directory or an `.npz` of `checkpointing.export_npz`), else
-scratch. Step convention: `state.step` = number of completed updates; the
+`<workdir>/checkpoints` that passes its integrity check, else
+`config.init_from` (params only, from a checkpoint directory or an `.npz` of
+`checkpointing.export_npz`, checked the same way), else scratch. Step convention: `state.step` = number of completed updates; the
 checkpoint at step s holds the state after s updates and the data iterator
 restarts at batch index s.
 """
@@ -33,6 +33,7 @@ from vgmae_jax.train import checkpointing
 from vgmae_jax.train import delta_head
 from vgmae_jax.train import finite_guard
 from vgmae_jax.train import grad_accum
+from vgmae_jax.train import interruptions
 from vgmae_jax.train import loop
 from vgmae_jax.train import losses
 from vgmae_jax.train import metric_writers
@@ -189,27 +190,34 @@ def _cached_components(model_name, model_config, optimizer_items, mesh):
 def _restore_or_initialize(config, mesh, model, tx, ckpt):
   """Resume order: workdir checkpoint, then config.init_from, then scratch.
 
+  The workdir's newest checkpoint that passes its integrity check is used
+  (`checkpointing.Checkpointer.restore`: failing ones are reported and moved
+  aside; none passing raises `NoVerifiedCheckpointError`).
+
   Returns:
-    (state, start_step, description).
+    (state, start_step, description, verified): `verified` is False when
+    the state comes from a checkpoint or release file without digests.
   """
   abstract = train_state.abstract_train_state(config, mesh, model=model, tx=tx)
-  latest = ckpt.latest_step()
-  if latest is not None:
-    state, meta = ckpt.restore(abstract, latest)
+  if ckpt.all_steps():
+    state, meta = ckpt.restore(abstract)
+    step, verified = ckpt.last_restore
     start = int(meta['data']['start_step'])
-    if int(jax.device_get(state.step)) != latest:
-      raise ValueError(f'checkpoint {latest} in {ckpt.directory} holds state '
+    if int(jax.device_get(state.step)) != step:
+      raise ValueError(f'checkpoint {step} in {ckpt.directory} holds state '
                        f'step {int(state.step)}')
-    return state, start, f'resumed from {ckpt.directory} at step {latest}'
+    how = f'resumed from {ckpt.directory} at step {step}'
+    return state, start, how + ('' if verified else ' (unverified)'), verified
   state = train_state.create_train_state(
       config, jax.random.PRNGKey(config.seed), mesh, model=model, tx=tx)
   if config.init_from:
-    params = train_state.load_init_params(config.init_from, abstract)
+    params, verified = train_state.load_init_params(
+        config.init_from, abstract, return_verified=True)
     params = delta_head.scale_delta_head(params, float(config.get('init_delta_scale',
                                                        1.0)))
     return (state.replace(params=params), 0,
-            f'params initialised from {config.init_from}')
-  return state, 0, 'initialised from scratch'
+            f'params initialised from {config.init_from}', verified)
+  return state, 0, 'initialised from scratch', True
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
@@ -226,7 +234,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
       (held-out inputs, masked inputs, renders, errors).
     stop_at_step: if set, save and return once `state.step` reaches it (as
       on preemption; a later call resumes). For time-limited jobs and tests.
-    preemption: a `checkpointing.PreemptionWatcher` (default: a new one
+    preemption: a `interruptions.PreemptionWatcher` (default: a new one
       handling SIGTERM).
     after_training: `(config, workdir, params) -> metrics dict or None`,
       run after the final eval when `config.track_eval.enabled`
@@ -244,7 +252,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
     run_status.TrackEvalError: the post-training tracking eval failed; the
       training outputs and checkpoint are written first.
   """
-  watcher = preemption or checkpointing.PreemptionWatcher()
+  watcher = preemption or interruptions.PreemptionWatcher()
   try:
     return _train_and_evaluate(config, workdir, stop_at_step, watcher,
                                after_training)
@@ -270,7 +278,8 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
       tuple((k, config[k]) for k in _OPTIMIZER_FIELDS if k in config), mesh)
   ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'),
                                     keep=config.keep_checkpoints)
-  state, start, how = _restore_or_initialize(config, mesh, model, tx, ckpt)
+  state, start, how, verified = _restore_or_initialize(config, mesh, model,
+                                                       tx, ckpt)
   if start >= config.total_steps and run_status.is_finished(config, workdir):
     logging.info('%s', run_status.finished_line(workdir))
     ckpt.close()
@@ -310,7 +319,8 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
     state, last_row, stopped = loop.run_steps(
         config, state, p_train_step, iterator, start=start, mesh=mesh,
         ckpt=ckpt, writer=writer, watcher=watcher, timer=timer,
-        stop_at_step=stop_at_step, run_eval=run_eval)
+        stop_at_step=stop_at_step, run_eval=run_eval,
+        start_verified=verified)
   finally:
     if hasattr(iterator, 'close'):
       iterator.close()
