@@ -135,7 +135,7 @@ def test_a_damaged_newest_step_is_set_aside_and_the_previous_used(
   assert meta['data']['start_step'] == 10 and int(restored.step) == 10
   lines = [m for m in _warnings(caplog) if 'step 15' in m]
   assert len(lines) == 2, _warnings(caplog)  # the set-aside, the fallback
-  moved = os.path.join(directory, checkpointing.UNVERIFIED_DIR, '15')
+  moved = os.path.join(directory, checkpoint_digests.UNVERIFIED_DIR, '15')
   for line in lines:
     assert '\n' not in line and directory in line and rel in line, line
     assert 'sha256 mismatch' in line and moved in line, line
@@ -209,7 +209,7 @@ def test_none_passing_says_so_and_what_to_do(tmp_path, setup):
                             'integrity check: step 2 failed'), message
   assert 'step 1 failed' in message and 'rerun to start from ' in message
   assert sorted(os.listdir(os.path.join(
-      directory, checkpointing.UNVERIFIED_DIR))) == ['1', '2']
+      directory, checkpoint_digests.UNVERIFIED_DIR))) == ['1', '2']
 
 
 def test_keep_n_never_deletes_the_last_verified_step(tmp_path, setup,

@@ -40,6 +40,7 @@ from vgmae_jax import cli
 
 FORMAT = 1
 DIGEST_FILE = 'digests.json'
+UNVERIFIED_DIR = 'unverified'   # failing steps are moved here
 RELEASE_DIGEST_KEY = 'release_digest'
 _CHUNK = 1 << 20
 
@@ -169,6 +170,15 @@ def newest_recorded_step(directory: str) -> int | None:
   steps = [s for s in steps
            if has_record(os.path.join(directory, str(s)))]
   return max(steps) if steps else None
+
+
+def aside_path(directory: str, step: int) -> str:
+  """`<directory>/unverified/<step>`, or `<step>.1`, `.2`, ... if taken."""
+  target = os.path.join(directory, UNVERIFIED_DIR, str(step))
+  suffix = 0
+  while os.path.exists(target + (f'.{suffix}' if suffix else '')):
+    suffix += 1
+  return target + (f'.{suffix}' if suffix else '')
 
 
 def has_record(step_dir: str) -> bool:

@@ -57,7 +57,6 @@ from vgmae_jax.train import finite_guard
 
 _STATE = 'state'
 _META = 'meta'
-UNVERIFIED_DIR = 'unverified'
 
 
 class _QuietOrbax:
@@ -119,6 +118,8 @@ class Checkpointer:
     self._read_only = read_only
     self._keep = keep
     self._pending = None       # the thread recording the last save's digests
+    self._recorded = None      # (step, record written) of that thread
+    self._verified = None      # steps with a record (verified_steps)
     self._files_ok = set()     # steps whose files passed (no re-hashing)
     self._warned_legacy = set()
     self.last_restore = None
@@ -148,9 +149,17 @@ class Checkpointer:
 
   def verified_steps(self) -> list[int]:
     """Steps whose digest record was written, ascending (cheap: the record
-    is checked against the files on restore)."""
-    return [s for s in self.all_steps()
-            if digests.has_record(self._step_dir(s))]
+    is checked against the files on restore).
+
+    Steps found on disk are looked at once; a save of this Checkpointer
+    counts once process 0 has written its record (process 0 tells the
+    others), so every process has the same list whatever its filesystem
+    cache shows.
+    """
+    if self._verified is None:
+      self._verified = {s for s in self.all_steps()
+                        if digests.has_record(self._step_dir(s))}
+    return [s for s in self.all_steps() if s in self._verified]
 
   def latest_verified_step(self) -> int | None:
     """The newest step with a digest record, or None."""
@@ -214,6 +223,7 @@ class Checkpointer:
         }),
         force=True)
     if started:
+      self._recorded = (int(step), False)
       self._pending = threading.Thread(
           target=self._record, args=(int(step), position, leaves),
           name=f'checkpoint-digests-{step}', daemon=True)
@@ -234,28 +244,32 @@ class Checkpointer:
       arrays = digests.tree_digests(leaves)
       digests.write_record(step_dir, digests.make_record(
           step, position, arrays, step_dir))
+      self._recorded = (step, True)
     except Exception as e:  # pylint: disable=broad-except
       logging.warning('Checkpoint step %d in %s has no digest record (%s: '
                       '%s): it will not be used.', step, self.directory,
                       type(e).__name__, cli.one_line(e))
 
   def _finish_pending(self) -> None:
-    """Joins the digest thread of the last save, then deletes the steps
-    keep-N no longer needs (the newest `keep` and the newest verified one
-    stay; process 0's view decides for every process)."""
+    """Joins the digest thread of the last save, shares whether its record
+    was written (process 0's word, to every process), then deletes the
+    steps keep-N no longer needs: all but the newest `keep` and the newest
+    verified one."""
     if self._pending is None:
       return
     self._pending.join()
     self._pending = None
+    step, written = self._recorded
+    if jax.process_count() > 1:
+      written = bool(multihost_utils.broadcast_one_to_all(np.int32(written)))
+    self.verified_steps()  # the steps found on disk, before adding this one
+    if written:
+      self._verified.add(step)
     steps = self.all_steps()
     protected = self.latest_verified_step()
-    drop = np.asarray([s not in steps[-self._keep:] and s != protected
-                       for s in steps], np.bool_)
-    if jax.process_count() > 1:
-      drop = multihost_utils.broadcast_one_to_all(drop)
-    for step, dropped in zip(steps, np.asarray(drop)):
-      if dropped:
-        self._manager.delete(step)
+    for old in steps[:-self._keep]:
+      if old != protected:
+        self._manager.delete(old)
 
   def _expects_record(self, step: int) -> bool:
     """True if `step` was saved with digests (its meta names the record)."""
@@ -328,18 +342,15 @@ class Checkpointer:
     said = f'step {step} failed its integrity check ({error.what})'
     if self._read_only:
       return said + ' (left in place: read-only)'
-    target = os.path.join(self.directory, UNVERIFIED_DIR, str(step))
+    target = digests.aside_path(self.directory, step)
     if jax.process_index() == 0:
-      suffix = 0
-      while os.path.exists(target + (f'.{suffix}' if suffix else '')):
-        suffix += 1
-      target += f'.{suffix}' if suffix else ''
       os.makedirs(os.path.dirname(target), exist_ok=True)
       os.rename(self._step_dir(step), target)
     if jax.process_count() > 1:
       multihost_utils.sync_global_devices(f'vgmae_set_aside_{step}')
     self._manager.reload()
     self._files_ok.discard(step)
+    self._verified = None
     logging.warning('Checkpoint step %d in %s %s; moved to %s (not '
                     'deleted).', step, self.directory,
                     said[len(f'step {step} '):], target)
@@ -379,21 +390,12 @@ class Checkpointer:
 
   def restore_params(self, abstract_params: Any,
                      step: int | None = None) -> Any:
-    """Restores and checks only the `params` of the saved state.
-
-    For evaluation and export: the caller builds `abstract_params` from the
-    model alone (`jax.eval_shape` of its init), without the optimiser.
-
-    Args:
-      abstract_params: the params pytree as `jax.ShapeDtypeStruct`s with
-        `.sharding` set.
-      step: the step to restore, or None for the newest that passes.
+    """Restores and checks only the `params` of the saved state (as
+    `restore`; for evaluation and export: `abstract_params` comes from the
+    model alone, `jax.eval_shape` of its init, without the optimiser).
 
     Returns:
       The params pytree, placed as in `abstract_params`.
-
-    Raises:
-      As `restore`.
     """
     item = {'params': abstract_params}
 

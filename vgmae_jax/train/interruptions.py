@@ -103,7 +103,7 @@ def _distributed_client() -> Any:
   jax 0.10 has no public handle on it; orbax reads the same attribute
   (its `multihost.get_jax_distributed_client`).
   """
-  state = getattr(getattr(jax, '_src').distributed, 'global_state', None)
+  state = getattr(jax._src.distributed, 'global_state', None)  # pylint: disable=protected-access
   return getattr(state, 'client', None)
 
 
@@ -136,6 +136,7 @@ class PeerWatch:
     self._stop = threading.Event()
     self._thread = threading.Thread(target=self._run, name='peer-watch',
                                     daemon=True)
+    self._unhook = None  # puts back the SIGABRT handler (_hook_abort)
 
   def start(self) -> 'PeerWatch':
     """Beats once, starts the thread and hooks JAX's abort (below)."""
@@ -182,6 +183,14 @@ class PeerWatch:
 
     self._abort_handler = handler_type(on_abort)  # keep it alive
     previous.append(libc.signal(signal.SIGABRT, self._abort_handler))
+
+    def unhook():
+      if previous[0] is not None:
+        libc.signal(signal.SIGABRT, handler_type(previous[0]))
+      else:
+        signal.signal(signal.SIGABRT, signal.SIG_DFL)
+
+    self._unhook = unhook
 
   def _probe(self) -> tuple[int, str] | None:
     """(lost peer, why) from a fresh look at the store, or None."""
@@ -273,6 +282,8 @@ class PeerWatch:
     """Tells the peers this process ends on purpose and stops beating."""
     self._stop.set()
     self._thread.join()
+    if self._unhook is not None:
+      self._unhook()
     try:
       self._beat(_DONE if exit_code == 0 else f'exit {exit_code}')
     except Exception:  # pylint: disable=broad-except

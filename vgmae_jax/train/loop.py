@@ -43,6 +43,36 @@ def first_non_finite(rows: Sequence[Mapping[str, Any]], first_step: int,
   return None
 
 
+def resume_hint(ckpt: Any, start_verified: bool) -> str:
+  """Where a stopped run resumes from and what to change, for its error line.
+
+  Args:
+    ckpt: the run's `checkpointing.Checkpointer` (pending saves are waited
+      for, so their digest records count).
+    start_verified: the run started from a verified state (scratch, or a
+      checkpoint / release file whose digests passed).
+
+  Returns:
+    E.g. 'the newest verified checkpoint is step 10 in DIR (rerunning
+    resumes from it) (lower config.lr or raise config.warmup_steps)'; after
+    an unverified start, that start is named as the likely cause instead of
+    the learning rate.
+  """
+  ckpt.wait_until_finished()
+  latest = ckpt.latest_verified_step()
+  if latest is None:
+    where = ('no verified checkpoint was saved yet (rerunning starts from '
+             'config.init_from or scratch)')
+  else:
+    where = (f'the newest verified checkpoint is step {latest} in '
+             f'{ckpt.directory} (rerunning resumes from it)')
+  if start_verified:
+    return f'{where} (lower config.lr or raise config.warmup_steps)'
+  return (f'{where}; this run started from a state without digests (a '
+          'checkpoint or release file saved before them), which may be what '
+          'is broken: check it before changing config.lr')
+
+
 class StepTimer:
   """Steps/s between logging steps, excluding the first (compiling) step."""
 
@@ -132,33 +162,21 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
 
   guard = finite_guard.Monitor.from_config(config)
 
-  def resume_hint():
-    ckpt.wait_until_finished()
-    latest = ckpt.latest_verified_step()
-    if latest is None:
-      where = ('no verified checkpoint was saved yet (rerunning starts from '
-               'config.init_from or scratch)')
-    else:
-      where = (f'the newest verified checkpoint is step {latest} in '
-               f'{ckpt.directory} (rerunning resumes from it)')
-    if start_verified:
-      return f'{where} (lower config.lr or raise config.warmup_steps)'
-    return (f'{where}; this run started from a state without digests (a '
-            'checkpoint or release file saved before them), which may be '
-            'what is broken: check it before changing config.lr')
+  def hint():
+    return resume_hint(ckpt, start_verified)
 
   def check_window():
     """The applied (finite) rows of the window; raises on a bad state."""
     rows = jax.device_get(window)
     if rows and finite_guard.CODE_KEY in rows[0]:
-      kept = guard.observe(rows, window_start, resume_hint)
+      kept = guard.observe(rows, window_start, hint)
       skipped = len(rows) - len(kept)
       return kept, skipped
     bad = first_non_finite(rows, window_start)
     if bad is not None:
       raise FloatingPointError(
           f'Non-finite {bad[1]} = {bad[2]} at step {bad[0]}: stopping. The '
-          f'state was not saved; {resume_hint()}.')
+          f'state was not saved; {hint()}.')
     return rows, None
 
   for step in range(start + 1, total + 1):  # step = updates done after it
