@@ -134,12 +134,12 @@ def test_a_damaged_newest_step_is_set_aside_and_the_previous_used(
     assert ckpt.all_steps() == [5, 10]
   assert meta['data']['start_step'] == 10 and int(restored.step) == 10
   lines = [m for m in _warnings(caplog) if 'step 15' in m]
-  assert len(lines) == 2, _warnings(caplog)  # the set-aside, the fallback
+  assert len(lines) == 1, _warnings(caplog)
   moved = os.path.join(directory, checkpoint_digests.UNVERIFIED_DIR, '15')
-  for line in lines:
-    assert '\n' not in line and directory in line and rel in line, line
-    assert 'sha256 mismatch' in line and moved in line, line
-  assert lines[1].startswith('Using checkpoint step 10 in ')
+  assert lines[0] == (
+      f'Using checkpoint step 10 in {directory}: step 15 failed its '
+      f'integrity check ({rel}: sha256 mismatch (its bytes changed since '
+      f'the save)), moved to {moved} (not deleted).'), lines[0]
   assert os.path.isfile(os.path.join(moved, rel))  # kept, not deleted
 
 

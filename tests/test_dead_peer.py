@@ -163,9 +163,10 @@ def test_a_dead_peer_stops_the_survivor_and_the_rerun_is_exact(tmp_path):
     assert [p.wait(timeout=JOB_TIMEOUT_S) for p in procs] == [0, 0], (
         log_text(log_dir, 'three', 0)[-3000:])
     text = log_text(log_dir, 'three', 0)
-    assert ('Checkpoint step 6 in ' + ckpts + ' failed its integrity check '
-            '(digests.json: missing (the save did not finish)); moved to '
-            + os.path.join(ckpts, 'unverified', '6')) in text
+    assert (f'Using checkpoint step 4 in {ckpts}: step 6 failed its '
+            'integrity check (digests.json: missing (the save did not '
+            f"finish)), moved to {os.path.join(ckpts, 'unverified', '6')} "
+            '(not deleted).') in text
     assert f'resumed from {ckpts} at step 4' in text
     third = losses(workdir)
     assert sorted(third) == list(range(1, STEPS + 1))

@@ -175,23 +175,36 @@ def test_the_lost_line(tmp_path, capsys, monkeypatch):
 
 
 class _Ckpt:
+  """The two calls `loop.resume_hint` makes, on a directory whose rerun
+  step is `rerun`."""
   directory = '/w/checkpoints'
+
+  def __init__(self, rerun):
+    self.rerun = rerun
 
   def wait_until_finished(self):
     pass
 
-  def latest_verified_step(self):
-    return 10
+  def rerun_step(self):
+    return self.rerun
 
 
 def test_resume_advice_suggests_the_lr_only_after_a_verified_start():
   """Would catch: lr advice after a start from unverified state (before:
-  every rerun failed the same way on a broken checkpoint)."""
-  assert loop.resume_hint(_Ckpt(), True) == (
+  every rerun failed the same way on a broken checkpoint), or naming a
+  step other than the one a rerun uses."""
+  verified = checkpoint_digests.RestoreInfo(10, True)
+  assert loop.resume_hint(_Ckpt(verified), True) == (
       'the newest verified checkpoint is step 10 in /w/checkpoints '
       '(rerunning resumes from it) (lower config.lr or raise '
       'config.warmup_steps)')
-  unverified = loop.resume_hint(_Ckpt(), False)
+  unverified = loop.resume_hint(_Ckpt(verified), False)
   assert 'lower config.lr' not in unverified
   assert unverified.startswith('the newest verified checkpoint is step 10')
   assert 'started from a state without digests' in unverified
+  legacy = loop.resume_hint(_Ckpt(checkpoint_digests.RestoreInfo(5, False)),
+                            False)
+  assert legacy.startswith('rerunning resumes from step 5 in /w/checkpoints, '
+                           'saved without digests (unverified);'), legacy
+  assert loop.resume_hint(_Ckpt(None), True).startswith(
+      'no checkpoint to resume from was saved yet')

@@ -84,22 +84,26 @@ def leaf_name(path: Any) -> str:
   return jax.tree_util.keystr(path, simple=True, separator='/')
 
 
-def host_leaves(tree: Any) -> list[tuple[str, np.ndarray]]:
+def host_leaves(tree: Any, *, keep: bool = True
+                ) -> list[tuple[str, np.ndarray]]:
   """(name, host numpy copy) of every leaf, in tree order.
 
   A fully replicated or fully addressable jax.Array is copied from this
   process's devices; an array sharded across processes is gathered
   (`process_allgather`, a collective: every process must call this with the
-  same tree).
+  same tree). `keep=False` only takes part in the gathers and returns [].
   """
   out = []
   for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
     if isinstance(leaf, jax.Array) and not (
         leaf.is_fully_addressable or leaf.is_fully_replicated):
       value = multihost_utils.process_allgather(leaf, tiled=True)
-    else:
+    elif keep:
       value = jax.device_get(leaf)
-    out.append((leaf_name(path), np.asarray(value)))
+    else:
+      continue
+    if keep:
+      out.append((leaf_name(path), np.asarray(value)))
   return out
 
 

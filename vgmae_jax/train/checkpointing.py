@@ -13,29 +13,26 @@ with two items and a digest record:
     orbax has committed the step, so a torn or interrupted save has none.
 Saves are asynchronous (device->host copy is synchronous, file writes and
 the digests happen in background threads), atomic (orbax writes to a
-temporary directory and renames it when complete) and only the last `keep`
-steps are kept, plus the newest verified one (keep-N never deletes the last
-verified checkpoint to make room). A state with a non-finite leaf is never
-saved (`save` raises).
+temporary directory and renames it when complete); the last `keep` steps
+are kept, plus the newest verified one (keep-N never deletes the last
+verified checkpoint to make room); a non-finite state is never saved.
 
 Every restore (`restore`, `restore_params`, `restore_meta`,
 `saved_params_shapes`) checks the step first: its record is there and its
 files have their recorded sizes and sha256, then the restored arrays and
 data position match the record. A step that fails, or whose files cannot be
-read, is never used: with no step given, the newest step that passes is
-used, each failing one is reported in one line (step, file, what failed)
-and moved to `<dir>/unverified/` (never deleted; left in place when
-read-only); if none passes, `NoVerifiedCheckpointError` says so in one line.
-A step saved before digests existed (its meta names no record) loads with a
-one-line warning as unverified (`last_restore.verified` False).
+read, is never used: with no step given, the newest that passes is used
+(one line names it and each skipped step's file and failure; skipped steps
+go to `<dir>/unverified/`, never deleted, unless read-only); none passing is
+one line (`NoVerifiedCheckpointError`). A step from before digests (its meta
+names no record) loads unverified with a one-line warning.
 
-Restores go into an abstract target (`jax.ShapeDtypeStruct`s carrying the
-CURRENT mesh's shardings, from `jax.eval_shape`), so a checkpoint written on 4
-devices restores on 1 and vice versa, and loads on a CPU-only machine.
+Restores go into an abstract target (`jax.ShapeDtypeStruct`s with the
+CURRENT mesh's shardings, from `jax.eval_shape`): a checkpoint written on 4
+devices restores on 1 and vice versa, and on a CPU-only machine.
 
 Weights for notebooks: `export_npz` / `load_npz` (flat '/'-joined keys, no
-pickle); `load_npz` checks the file against the digest in its `.json`
-sidecar (`checkpoint_digests.verify_release`).
+pickle; `load_npz` checks the digest in the `.json`: `verify_release`).
 """
 import json
 import logging as std_logging
@@ -101,13 +98,11 @@ class Checkpointer:
     """Opens (or creates) a checkpoint directory.
 
     Args:
-      directory: a filesystem path (local or mounted, e.g. NFS or a
-        gcsfuse bucket): the digests are files next to orbax's.
-      keep: number of most recent checkpoints kept (older ones deleted,
-        except the newest verified one).
+      directory: a filesystem path (local, NFS, a gcsfuse mount): the
+        digests are files next to orbax's.
+      keep: most recent checkpoints kept (and the newest verified one).
       async_save: write files in a background thread.
-      read_only: open an existing directory without creating, deleting or
-        moving anything.
+      read_only: never create, delete or move anything.
     """
     if keep < 1:
       raise ValueError(f'keep must be >= 1, got {keep}')
@@ -166,13 +161,25 @@ class Checkpointer:
     steps = self.verified_steps()
     return steps[-1] if steps else None
 
+  def rerun_step(self) -> digests.RestoreInfo | None:
+    """The step a rerun would resume from without reading it: the newest
+    with a digest record, or from before digests (unverified); None if
+    none (torn saves, whose meta names a missing record, are skipped)."""
+    for step in reversed(self.all_steps()):
+      if step in self.verified_steps():
+        return digests.RestoreInfo(step, True)
+      try:
+        if not self._expects_record(step):
+          return digests.RestoreInfo(step, False)
+      except Exception:  # pylint: disable=broad-except
+        continue
+    return None
+
   def save(self, step: int, state: Any, *, config: Any = None,
            data_position: int | None = None,
            metadata: Mapping[str, Any] | None = None) -> bool:
-    """Starts an (async) save of `state` at `step`.
-
-    The arrays' digests are taken from `state` now; the digest record is
-    written once orbax has committed the step (`checkpoint_digests`).
+    """Starts an (async) save of `state` (its digests are taken now, the
+    record written once orbax has committed the step).
 
     Args:
       step: the number of completed optimiser updates in `state`.
@@ -186,8 +193,7 @@ class Checkpointer:
       True if a save was started (False if `step` is already saved).
 
     Raises:
-      FloatingPointError: `state` has a non-finite floating leaf. It is not
-        saved, so keep-N never deletes the newest finite checkpoint.
+      FloatingPointError: `state` has a non-finite floating leaf (not saved).
     """
     self._finish_pending()
     if step in self._manager.all_steps():
@@ -214,7 +220,8 @@ class Checkpointer:
             **dict(metadata or {}),
         },
     }
-    leaves = digests.host_leaves(state)  # before `state` is donated
+    # Host copies before `state` is donated (process 0 hashes them).
+    leaves = digests.host_leaves(state, keep=jax.process_index() == 0)
     started = self._manager.save(
         int(step),
         args=ocp.args.Composite(**{
@@ -271,11 +278,14 @@ class Checkpointer:
       if old != protected:
         self._manager.delete(old)
 
-  def _expects_record(self, step: int) -> bool:
-    """True if `step` was saved with digests (its meta names the record)."""
+  def _read_meta(self, step: int) -> dict[str, Any]:
     restored = self._manager.restore(
         int(step), args=ocp.args.Composite(**{_META: ocp.args.JsonRestore()}))
-    return 'digests' in dict(restored[_META])
+    return dict(restored[_META])
+
+  def _expects_record(self, step: int) -> bool:
+    """True if `step` was saved with digests (its meta names the record)."""
+    return 'digests' in self._read_meta(step)
 
   def _checked(self, step: int, read: Callable[[int], Any],
                tree_of: Callable[[Any], Any] | None = None,
@@ -338,7 +348,8 @@ class Checkpointer:
 
   def _set_aside(self, step: int, error: digests.IntegrityError) -> str:
     """Moves a failing step to `<dir>/unverified/` (never deletes it);
-    returns the phrase that reports it."""
+    returns the phrase that reports it (in the line naming the step used,
+    or in the error when none passes)."""
     said = f'step {step} failed its integrity check ({error.what})'
     if self._read_only:
       return said + ' (left in place: read-only)'
@@ -351,10 +362,7 @@ class Checkpointer:
     self._manager.reload()
     self._files_ok.discard(step)
     self._verified = None
-    logging.warning('Checkpoint step %d in %s %s; moved to %s (not '
-                    'deleted).', step, self.directory,
-                    said[len(f'step {step} '):], target)
-    return f'{said}, moved to {target}'
+    return f'{said}, moved to {target} (not deleted)'
 
   def restore(self, abstract_state: Any,
               step: int | None = None) -> tuple[Any, dict[str, Any]]:
@@ -414,13 +422,10 @@ class Checkpointer:
                             tree_of=lambda params: {'params': params})
 
   def saved_params_shapes(self, step: int | None = None) -> dict[str, Any]:
-    """Shapes of the saved `params` (nested dict of tuples), read from the
-    checkpoint's metadata without loading any array (after the file check).
-
-    `restore_params` places the saved arrays into the caller's shapes and
-    does not check them, so callers that bring their own model compare
-    these first (`train_state.load_init_params`).
-    """
+    """Shapes of the saved `params` (nested dict of tuples) from the
+    metadata, no array loaded (after the file check): `restore_params` fits
+    arrays into the caller's shapes unchecked, so callers with their own
+    model compare these first (`train_state.load_init_params`)."""
     def read(s):
       path = os.path.join(self._step_dir(s), _STATE)
       tree = ocp.StandardCheckpointer().metadata(path).item_metadata
@@ -431,12 +436,7 @@ class Checkpointer:
 
   def restore_meta(self, step: int | None = None) -> dict[str, Any]:
     """The JSON metadata of `step` (default: the newest that passes)."""
-    def read(s):
-      restored = self._manager.restore(
-          s, args=ocp.args.Composite(**{_META: ocp.args.JsonRestore()}))
-      return dict(restored[_META])
-
-    return self._first_good(step, read)
+    return self._first_good(step, self._read_meta)
 
   def usable_step(self, step: int | None = None) -> int:
     """`step` after its file check, or the newest step that passes."""

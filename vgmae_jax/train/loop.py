@@ -48,7 +48,7 @@ def resume_hint(ckpt: Any, start_verified: bool) -> str:
 
   Args:
     ckpt: the run's `checkpointing.Checkpointer` (pending saves are waited
-      for, so their digest records count).
+      for, so their digest records count; `rerun_step` is the step named).
     start_verified: the run started from a verified state (scratch, or a
       checkpoint / release file whose digests passed).
 
@@ -59,13 +59,16 @@ def resume_hint(ckpt: Any, start_verified: bool) -> str:
     the learning rate.
   """
   ckpt.wait_until_finished()
-  latest = ckpt.latest_verified_step()
-  if latest is None:
-    where = ('no verified checkpoint was saved yet (rerunning starts from '
-             'config.init_from or scratch)')
-  else:
-    where = (f'the newest verified checkpoint is step {latest} in '
+  rerun = ckpt.rerun_step()
+  if rerun is None:
+    where = ('no checkpoint to resume from was saved yet (rerunning starts '
+             'from config.init_from or scratch)')
+  elif rerun.verified:
+    where = (f'the newest verified checkpoint is step {rerun.step} in '
              f'{ckpt.directory} (rerunning resumes from it)')
+  else:
+    where = (f'rerunning resumes from step {rerun.step} in {ckpt.directory}, '
+             'saved without digests (unverified)')
   if start_verified:
     return f'{where} (lower config.lr or raise config.warmup_steps)'
   return (f'{where}; this run started from a state without digests (a '
