@@ -9,24 +9,27 @@ tests/peer_faults.py, which can inject one fault) with the tiny in-memory
 config of test_multiprocess, 8 steps, checkpoints every 2 steps and
 config.peer_timeout_s = PEER_TIMEOUT_S.
 
-  1. Process 1 is SIGKILLed mid-run (after step 5 is logged): process 0
-     must exit 75 within the bound with one line naming process 1 and the
-     newest verified checkpoint (step 4).
-  2. The same command again; process 0 (the coordinator) SIGKILLs itself
-     during the save of step 6, after orbax committed it and before its
-     digest record: process 1 must exit 75 with one line naming process 0
-     and step 4, and step 6 stays on disk with its commit markers.
-  3. The same command again, no fault: step 6 (no record) is set aside, the
-     run resumes from step 4 and finishes; the losses of steps 5 and 6 equal
-     those the killed runs logged (bit for bit: same state, data position and
-     RNG), so the rerun is exact.
+  1. Process 0 (the coordinator) SIGKILLs itself during the save of step
+     4, after orbax committed it and before its digest record: process 1
+     must exit 75 within the bound with one line naming process 0 and the
+     newest verified checkpoint (step 2); step 4 stays on disk with its
+     commit markers.
+  2. The same command again: step 4 (no record) is set aside in one line,
+     the run resumes from step 2 and its steps 3 and 4 give the losses job 1
+     logged, bit for bit (same state, data position and RNG: the rerun is
+     exact). Then process 1 is SIGKILLed mid-run (after step 5 is logged
+     and step 4's new record is written):
+     process 0 must exit 75 within the bound with one line naming process 1
+     and step 4 (saved again, verified this time).
 
-Run time is XLA's CPU compile (init, train step, eval) in each process of
-the 3 jobs, at test_multiprocess's optimisation level 0.
+Run time is XLA's CPU compile (init and train step; neither job reaches the
+final eval) in each process of the 2 jobs, at test_multiprocess's
+optimisation level 0.
 """
 import json
 import os
 import re
+import resource
 import signal
 import subprocess
 import sys
@@ -105,72 +108,73 @@ def lost_line(text: str) -> str:
   return lines[0]
 
 
+def survivor_exit(proc: subprocess.Popen, since: float, what: str) -> int:
+  """The survivor's exit code; asserts it came within EXIT_BOUND_S."""
+  rc = proc.wait(timeout=EXIT_BOUND_S + 60)
+  took = time.monotonic() - since
+  print(f'{what}: the survivor exited {rc} {took:.1f} s later')
+  assert took <= EXIT_BOUND_S, took
+  return rc
+
+
 @pytest.mark.slow
 def test_a_dead_peer_stops_the_survivor_and_the_rerun_is_exact(tmp_path):
   """Would catch: a survivor that hangs, crashes without the project's line
   or with exit 0; a line that names the wrong process or checkpoint; a
-  rerun that uses the save the death interrupted (step 6 without its
+  rerun that uses the save the death interrupted (step 4 without its
   record), or resumes inexactly."""
   workdir, log_dir = str(tmp_path / 'run'), str(tmp_path / 'logs')
   os.makedirs(log_dir)
   ckpts = os.path.join(workdir, 'checkpoints')
+  rerun = 'rerun all processes with the same command to resume from it'
   procs = []
+  started = time.monotonic()
   try:
-    # 1. Process 1 SIGKILLed mid-run.
-    procs = start_job(workdir, log_dir, 'one')
+    # 1. Process 0 dies during the save of step 4 (committed, no record).
+    procs = start_job(workdir, log_dir, 'one',
+                      VGMAE_TEST_DIE_BEFORE_RECORD='0:4')
+    assert procs[0].wait(timeout=JOB_TIMEOUT_S) == -signal.SIGKILL, (
+        log_text(log_dir, 'one', 0)[-3000:])
+    assert survivor_exit(procs[1], time.monotonic(),
+                         'job 1, process 0 killed') == LOST
+    line = lost_line(log_text(log_dir, 'one', 1))
+    print(line)
+    assert line.startswith('error: lost JAX process 0 of 2 ('), line
+    assert line.endswith(f'stopping process 1 (exit 75); the newest verified '
+                         f'checkpoint is step 2 in {ckpts}: {rerun}'), line
+    assert os.path.isfile(os.path.join(ckpts, '4', 'commit_success.txt'))
+    assert not os.path.exists(os.path.join(ckpts, '4', 'digests.json'))
+    first = losses(workdir)
+    assert sorted(first) == [1, 2, 3, 4], first
+
+    # 2. The rerun sets step 4 aside and resumes exactly from step 2; then
+    # process 1 is SIGKILLed mid-run.
+    procs = start_job(workdir, log_dir, 'two')
     deadline = time.monotonic() + JOB_TIMEOUT_S
-    while max(losses(workdir), default=0) < 5:
-      assert all(p.poll() is None for p in procs), log_text(log_dir, 'one', 0)
-      assert time.monotonic() < deadline, 'job 1 did not reach step 5'
+    recorded = os.path.join(ckpts, '4', 'digests.json')
+    while max(losses(workdir), default=0) < 5 or not os.path.exists(recorded):
+      assert all(p.poll() is None for p in procs), log_text(log_dir, 'two', 0)
+      assert time.monotonic() < deadline, 'job 2 did not reach step 5'
       time.sleep(0.2)
     os.kill(procs[1].pid, signal.SIGKILL)
-    killed = time.monotonic()
-    rc = procs[0].wait(timeout=EXIT_BOUND_S + 60)
-    took = time.monotonic() - killed
-    print(f'job 1: process 0 exited {rc} {took:.1f} s after the kill')
-    line = lost_line(log_text(log_dir, 'one', 0))
+    assert survivor_exit(procs[0], time.monotonic(),
+                         'job 2, process 1 killed') == LOST
+    text = log_text(log_dir, 'two', 0)
+    assert (f'Using checkpoint step 2 in {ckpts}: step 4 failed its '
+            'integrity check (digests.json: missing (the save did not '
+            f"finish)), moved to {os.path.join(ckpts, 'unverified', '4')} "
+            '(not deleted).') in text
+    assert f'resumed from {ckpts} at step 2' in text
+    second = losses(workdir)
+    assert second[3] == first[3] and second[4] == first[4], (first, second)
+    line = lost_line(text)
     print(line)
-    assert rc == LOST and took <= EXIT_BOUND_S, (rc, took)
     assert re.fullmatch(
         r'error: lost JAX process 1 of 2 \(no heartbeat for \d+ s\): '
         rf'stopping process 0 \(exit 75\); the newest verified checkpoint '
-        rf'is step 4 in {re.escape(ckpts)}: rerun all processes with the '
-        r'same command to resume from it', line), line
-    first = losses(workdir)
-
-    # 2. Process 0 dies during the save of step 6 (committed, no record).
-    procs = start_job(workdir, log_dir, 'two',
-                      VGMAE_TEST_DIE_BEFORE_RECORD='0:6')
-    assert procs[0].wait(timeout=JOB_TIMEOUT_S) == -signal.SIGKILL
-    died = time.monotonic()
-    rc = procs[1].wait(timeout=EXIT_BOUND_S + 60)
-    took = time.monotonic() - died
-    print(f'job 2: process 1 exited {rc} {took:.1f} s after process 0 died')
-    line = lost_line(log_text(log_dir, 'two', 1))
-    print(line)
-    assert rc == LOST and took <= EXIT_BOUND_S, (rc, took)
-    assert line.startswith('error: lost JAX process 0 of 2 ('), line
-    assert line.endswith(f'stopping process 1 (exit 75); the newest verified '
-                         f'checkpoint is step 4 in {ckpts}: rerun all '
-                         'processes with the same command to resume from '
-                         'it'), line
-    assert os.path.isfile(os.path.join(ckpts, '6', 'commit_success.txt'))
-    assert not os.path.exists(os.path.join(ckpts, '6', 'digests.json'))
-    second = losses(workdir)
-
-    # 3. The rerun: step 6 set aside, resumed from 4, exact.
-    procs = start_job(workdir, log_dir, 'three')
-    assert [p.wait(timeout=JOB_TIMEOUT_S) for p in procs] == [0, 0], (
-        log_text(log_dir, 'three', 0)[-3000:])
-    text = log_text(log_dir, 'three', 0)
-    assert (f'Using checkpoint step 4 in {ckpts}: step 6 failed its '
-            'integrity check (digests.json: missing (the save did not '
-            f"finish)), moved to {os.path.join(ckpts, 'unverified', '6')} "
-            '(not deleted).') in text
-    assert f'resumed from {ckpts} at step 4' in text
-    third = losses(workdir)
-    assert sorted(third) == list(range(1, STEPS + 1))
-    assert first[5] == second[5] == third[5] and second[6] == third[6], (
-        first, second, third)
+        rf'is step 4 in {re.escape(ckpts)}: {rerun}', line), line
   finally:
     kill_all(procs)
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    print(f'2 jobs: {time.monotonic() - started:.0f} s wall, '
+          f'{usage.ru_utime + usage.ru_stime:.0f} CPU-s')
