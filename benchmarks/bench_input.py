@@ -2,26 +2,33 @@ r"""Input-pipeline benchmark: 'video_files' (mp4s) vs 'clip_shards' (JPEGs).
 
   python -m benchmarks.bench_input                        # 6 mp4s, 64 x 320x240
   python -m benchmarks.bench_input --workers=1,2 --steps=4 --json=input.json
+  python -m benchmarks.bench_input --readers=clip_shards --workers=1,2,8 \
+      --frames=64,300 --steps=12 --repeats=2   # shards, 64- and 300-frame
   python -m benchmarks.bench_input --gpu_clips_per_s=40   # a measured GPU rate
 
-Writes `--files` H.264 mp4s (`--frames` frames at `--width` x `--height`, a
-textured pattern panning across the frame plus noise, so that the encoder
-cannot collapse it) to a temporary directory and converts them once to
-clip shards at short side `--image_size` (`tools.encode_clip_shards`,
-JPEG quality 90). Then reads both through
-`input_pipeline.create_pretrain_iterator` exactly as training does, with the
-same seed, so both readers take the same videos, starts and flips: dataset
-'video_files' (FFmpeg decodes from the file start to the clip's end, one
-process per clip) and dataset 'clip_shards' (the clip's JPEGs only). Each
-clip a random 16-frame window (random start), short side at 224
+For each video length in `--frames`, writes `--files` H.264 mp4s (that many
+frames at `--width` x `--height`, a textured pattern panning across the
+frame plus noise, so that the encoder cannot collapse it) to a temporary
+directory and converts them once to clip shards at short side
+`--image_size` (`tools.encode_clip_shards`, JPEG quality 90). Then reads
+them through `input_pipeline.create_pretrain_iterator` exactly as training
+does, with the same seed, so every reader takes the same videos, starts and
+flips: dataset 'video_files' (FFmpeg decodes from the file start to the
+clip's end, one process per clip) and dataset 'clip_shards' (the clip's
+JPEGs only), a pool of `data.num_workers` threads decoding each batch's
+clips. Each clip a random 16-frame window (random start), short side at 224
 (antialiased), centre-cropped to 224x224, random horizontal flip
 (`data.random_flip=True`), to float32; as host 0 of `--hosts` hosts (each
-host decodes only its slice of every global batch), decoding the clips of a
-batch on `data.num_workers` threads. For each reader and worker count:
-clips/s (wall), CPU seconds per clip (this process and its FFmpeg children,
-from getrusage: the figure that holds on a shared machine) and clips per
-CPU-second, i.e. per fully used core. Files are in the page cache after the
-warm-up batch: disk or network reads are not measured.
+host decodes only its slice of every global batch).
+
+For each reader and worker count: clips/s (wall), CPU seconds per clip and
+clips per CPU-second, i.e. per fully used core. CPU time is that of this
+process and its FFmpeg children (getrusage): the figure that holds on a
+shared machine. Timed over `--steps` batches after one warm-up batch.
+`--repeats` runs every setting that many times, in turn (so that a change
+of machine load hits all settings), and reports the median and the range.
+Files are in the page cache after the warm-up: disk or network reads are
+not measured.
 
 Cores to feed one GPU = the GPU's clips/s x CPU-s per clip. The GPU rate is
 `--gpu_clips_per_s`, default ESTIMATED_GPU_CLIPS_PER_S: no GPU step time has
@@ -229,32 +236,67 @@ def cores_to_feed(cpu_s_per_clip: float, gpu_clips_per_s: float) -> float:
   return cpu_s_per_clip * gpu_clips_per_s
 
 
-def run(*, files: int = 6, frames: int = 64, width: int = 320,
+def summarize(records: list[dict]) -> list[dict]:
+  """Per (frames, reader, workers), in first-seen order: the median
+  clips/s and CPU-s per clip over its repeats, and their (min, max)."""
+  groups = {}
+  for r in records:
+    key = (r['frames'], r['reader'], r['workers'])
+    groups.setdefault(key, []).append(r)
+  out = []
+  for (frames, reader, workers), runs in groups.items():
+    row = {'frames': frames, 'reader': reader, 'workers': workers,
+           'repeats': len(runs)}
+    for name in ('clips_per_s', 'cpu_s_per_clip'):
+      values = [r[name] for r in runs]
+      row[name] = float(np.median(values))
+      row[name + '_range'] = (min(values), max(values))
+    row['clips_per_cpu_s'] = 1 / row['cpu_s_per_clip']
+    out.append(row)
+  return out
+
+
+def run(*, files: int = 6, frames=(64,), width: int = 320,
         height: int = 240, workers=(1, 2), steps: int = 3,
         local_batch: int = 8, hosts: int = 2, num_frames: int = 16,
-        image_size: int = 224,
+        image_size: int = 224, readers=READERS, repeats: int = 1,
         gpu_clips_per_s: float = ESTIMATED_GPU_CLIPS_PER_S) -> dict:
-  """Writes the videos and their shards, measures each reader and worker
-  count on the same positions; returns the results."""
-  with tempfile.TemporaryDirectory() as directory:
-    t0 = time.perf_counter()
-    paths = write_videos(directory, files, frames, height, width)
-    write_s = time.perf_counter() - t0
-    shards_dir = os.path.join(directory, 'shards')
-    conversion = convert(paths, shards_dir, short_side=image_size)
-    sources = {'video_files': os.path.join(directory, '*.mp4'),
-               'clip_shards': shards_dir}
-    records = [measure(sources[reader], workers=w, dataset=reader,
-                       num_frames=num_frames, image_size=image_size,
-                       local_batch=local_batch, hosts=hosts, steps=steps)
-               for reader in READERS for w in workers]
-    stages = stage_seconds(paths[0], num_frames=num_frames,
-                           image_size=image_size)
-    shard_stages = shard_stage_seconds(shards_dir, num_frames=num_frames,
-                                       image_size=image_size)
+  """For each video length in `frames`: writes the videos and their shards,
+  measures each reader and worker count on the same positions,
+  `repeats` times in turn; returns the results ('records': every run, with
+  'frames' and 'repeat'; 'summary': per setting, the median and range over
+  the repeats)."""
+  records, conversion, stages, shard_stages = [], {}, {}, {}
+  write_s = 0.0
+  for length in frames:
+    with tempfile.TemporaryDirectory() as directory:
+      t0 = time.perf_counter()
+      paths = write_videos(directory, files, length, height, width)
+      write_s += time.perf_counter() - t0
+      shards_dir = os.path.join(directory, 'shards')
+      conversion[str(length)] = convert(paths, shards_dir,
+                                        short_side=image_size)
+      sources = {'video_files': os.path.join(directory, '*.mp4'),
+                 'clip_shards': shards_dir}
+      for repeat in range(repeats):  # interleaved: load changes hit all
+        for reader, w in ((r, w) for r in readers for w in workers):
+          record = measure(sources[reader], workers=w, dataset=reader,
+                           num_frames=num_frames,
+                           image_size=image_size, local_batch=local_batch,
+                           hosts=hosts, steps=steps)
+          records.append({'frames': length, 'repeat': repeat, **record})
+      if 'video_files' in readers:
+        stages[str(length)] = stage_seconds(
+            paths[0], num_frames=num_frames, image_size=image_size)
+      if 'clip_shards' in readers:
+        shard_stages[str(length)] = shard_stage_seconds(
+            shards_dir, num_frames=num_frames, image_size=image_size)
   for r in records:
     r['cores_per_gpu'] = cores_to_feed(r['cpu_s_per_clip'], gpu_clips_per_s)
-  return {'videos': {'files': files, 'frames': frames, 'width': width,
+  summary = summarize(records)
+  for r in summary:
+    r['cores_per_gpu'] = cores_to_feed(r['cpu_s_per_clip'], gpu_clips_per_s)
+  return {'videos': {'files': files, 'frames': list(frames), 'width': width,
                      'height': height, 'write_s': write_s},
           'conversion': conversion,
           'gpu_clips_per_s': gpu_clips_per_s,
@@ -263,40 +305,59 @@ def run(*, files: int = 6, frames: int = 64, width: int = 320,
                               'estimate: 1.66 TFLOP/clip at 40 % of an H100 '
                               "TF32 peak (bench_input's module doc)"),
           'stage_cpu_s_per_clip': stages,
-          'shard_stage_cpu_s_per_clip': shard_stages, 'records': records}
+          'shard_stage_cpu_s_per_clip': shard_stages, 'records': records,
+          'summary': summary}
 
 
 def format_report(result: dict) -> str:
-  """The table and the cores-per-GPU line."""
+  """The table, the stage lines and the cores-per-GPU lines."""
   v, rate = result['videos'], result['gpu_clips_per_s']
-  r0, c = result['records'][0], result['conversion']
-  lines = [f"{v['files']} mp4s of {v['frames']} frames at {v['width']}x"
-           f"{v['height']} -> clips {r0['num_frames']}x{r0['image_size']}x"
-           f"{r0['image_size']}, host 0 of {r0['hosts']}, "
-           f"{r0['local_batch']} clips per batch; {r0['cpu_count']} cores, "
-           f"1-min load {r0['load_average_1min']:.1f}",
-           f"Conversion to clip shards (once): short side {c['short_side']}, "
-           f"JPEG quality {c['jpeg_quality']}, "
-           f"{c['bytes_per_frame'] / 1024:.1f} KiB per frame, "
-           f"{c['cpu_s_per_video']:.2f} CPU-s per video",
-           '| reader | decode threads | clips/s (wall) | CPU-s per clip | '
-           f'clips per CPU-s (one core) | cores for {rate:.0f} clips/s |',
-           '|---|---|---|---|---|---|']
-  for r in result['records']:
-    lines.append(f"| {r['reader']} | {r['workers']} | "
-                 f"{r['clips_per_s']:.2f} | {r['cpu_s_per_clip']:.3f} | "
+  r0 = result['records'][0]
+  lines = [f"{v['files']} mp4s of {'/'.join(map(str, v['frames']))} frames "
+           f"at {v['width']}x{v['height']} -> clips {r0['num_frames']}x"
+           f"{r0['image_size']}x{r0['image_size']}, host 0 of "
+           f"{r0['hosts']}, {r0['local_batch']} clips per batch; "
+           f"{r0['cpu_count']} cores, 1-min load "
+           f"{max(r['load_average_1min'] for r in result['records']):.1f} "
+           '(highest)']
+  for length, c in result['conversion'].items():
+    lines.append(f'Conversion to clip shards (once), {length}-frame videos: '
+                 f"short side {c['short_side']}, JPEG quality "
+                 f"{c['jpeg_quality']}, {c['bytes_per_frame'] / 1024:.1f} KiB "
+                 f"per frame, {c['cpu_s_per_video']:.2f} CPU-s per video")
+  repeats = result['summary'][0]['repeats']
+  spread = ' (median, min-max of ' + str(repeats) + ' runs)' if (
+      repeats > 1) else ''
+  lines += [f'| videos | reader | workers | clips/s (wall){spread} '
+            f'| CPU-s per clip{spread} | clips per CPU-s (one core) | '
+            f'cores for {rate:.0f} clips/s |',
+            '|---|---|---|---|---|---|---|']
+
+  def cell(row, name, digits):
+    low, high = row[name + '_range']
+    text = f'{row[name]:.{digits}f}'
+    return text + (f' ({low:.{digits}f}-{high:.{digits}f})'
+                   if repeats > 1 else '')
+
+  for r in result['summary']:
+    lines.append(f"| {r['frames']} frames | {r['reader']} | "
+                 f"{r['workers']} | {cell(r, 'clips_per_s', 2)} | "
+                 f"{cell(r, 'cpu_s_per_clip', 3)} | "
                  f"{r['clips_per_cpu_s']:.2f} | {r['cores_per_gpu']:.1f} |")
   for name, key in (('video_files', 'stage_cpu_s_per_clip'),
                     ('clip_shards', 'shard_stage_cpu_s_per_clip')):
-    stages = ', '.join(f'{k} {x:.4f}' for k, x in result[key].items())
-    lines.append(f'{name} CPU-s per clip by stage (serial, central clip): '
-                 f'{stages}')
+    for length, times in result[key].items():
+      stages = ', '.join(f'{k} {x:.4f}' for k, x in times.items())
+      lines.append(f'{name} CPU-s per clip by stage ({length}-frame videos, '
+                   f'serial, central clip): {stages}')
   for reader in READERS:
-    worst = max(r['cores_per_gpu'] for r in result['records']
-                if r['reader'] == reader)
-    lines.append(f"GPU rate {rate:.1f} clips/s ({result['gpu_rate_source']})"
-                 f' needs about {worst:.1f} cores of decoding per GPU with '
-                 f'{reader}.')
+    worst = [r['cores_per_gpu'] for r in result['summary']
+             if r['reader'] == reader]
+    if worst:
+      lines.append(f"GPU rate {rate:.1f} clips/s "
+                   f"({result['gpu_rate_source']}) needs up to "
+                   f'{max(worst):.1f} cores of decoding per GPU with '
+                   f'{reader}.')
   return '\n'.join(lines)
 
 
@@ -304,12 +365,17 @@ def main(argv=None) -> dict:
   parser = cli_args.Parser(prog='python -m benchmarks.bench_input',
                            description=__doc__.split('\n')[0])
   parser.add_argument('--files', type=cli_args.positive_int, default=6)
-  parser.add_argument('--frames', type=cli_args.positive_int, default=64)
+  parser.add_argument('--frames', type=cli_args.int_list(1), default=[64],
+                      help='video lengths to measure (frames per video)')
   parser.add_argument('--width', type=cli_args.positive_int, default=320)
   parser.add_argument('--height', type=cli_args.positive_int, default=240)
   parser.add_argument('--workers', type=cli_args.int_list(1), default=[1, 2],
                       help='decode threads to compare (data.num_workers)')
+  parser.add_argument('--readers', type=cli_args.choice_list(READERS),
+                      default=list(READERS))
   parser.add_argument('--steps', type=cli_args.positive_int, default=3)
+  parser.add_argument('--repeats', type=cli_args.positive_int, default=1,
+                      help='runs of every setting, in turn (median shown)')
   parser.add_argument('--local_batch', type=cli_args.positive_int, default=8)
   parser.add_argument('--hosts', type=cli_args.positive_int, default=2)
   parser.add_argument('--num_frames', type=cli_args.positive_int, default=16)
@@ -318,9 +384,9 @@ def main(argv=None) -> dict:
                       default=ESTIMATED_GPU_CLIPS_PER_S)
   parser.add_argument('--json', default='')
   args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-  if args.frames < args.num_frames:
-    parser.error(f'argument --frames: {args.frames} frames are fewer than '
-                 f'the clip (--num_frames={args.num_frames})')
+  if min(args.frames) < args.num_frames:
+    parser.error(f'argument --frames: {min(args.frames)} frames are fewer '
+                 f'than the clip (--num_frames={args.num_frames})')
   if args.json and not os.path.isdir(os.path.dirname(args.json) or '.'):
     parser.error(f'argument --json: no such directory: '
                  f'{os.path.dirname(args.json)!r}')
@@ -328,7 +394,8 @@ def main(argv=None) -> dict:
                height=args.height, workers=args.workers, steps=args.steps,
                local_batch=args.local_batch, hosts=args.hosts,
                num_frames=args.num_frames, image_size=args.image_size,
-               gpu_clips_per_s=args.gpu_clips_per_s)
+               readers=args.readers,
+               repeats=args.repeats, gpu_clips_per_s=args.gpu_clips_per_s)
   print(format_report(result))
   if args.json:
     with open(args.json, 'w') as f:

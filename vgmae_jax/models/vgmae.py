@@ -10,13 +10,18 @@ Pipeline (paper section 3, "Model"):
      the shared mask token + a learnable per-query embedding [T * n, dec]
      (init uniform [0, 1) or normal(0.02), `query_init`). Masked patch tokens
      are not re-inserted.
-  4. With `causal_decoder`, attention is block-causal in time: a visible
-     token attends to visible tokens only; a query token of frame t attends to
-     all visible tokens and to the query tokens of frames <= t. So frame t's
-     Gaussians never depend on the query tokens of later frames.
+  4. With `causal_decoder`, attention is token-level causal over the whole
+     decoder sequence [K visible tokens ; T*n queries] (the authors' decoder
+     blocks: `scaled_dot_product_attention(is_causal=True)`): position i
+     attends to positions j <= i, so a visible token sees the visible tokens
+     before it, and a query sees every visible token and the queries up to
+     itself (also those of its own frame). The output then depends on the
+     order of the visible tokens (raster order unless
+     `token_shuffle_seed` >= 0, `mae.MaskedAutoencoder.encode_visible`).
      Otherwise attention is full (bidirectional, the paper's text).
   5. Heads on the decoder's query outputs (after its final LayerNorm):
-     frame 0 -> Dense(dec -> 14, no bias) -> `gaussians.frame0`;
+     frame 0 -> Dense(dec -> 14, no bias) -> `gaussians.frame0` (rotation
+     as `rotation_head` says);
      frames >= 1 -> a separate Dense(dec -> 6, no bias) delta head (mean,
      colour), zero-initialised with `zero_init_delta` so Gaussians start
      static. (The authors apply one shared 14-channel linear to all query
@@ -30,10 +35,10 @@ from typing import Any, Optional
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from vgmae_jax import render
 from vgmae_jax.models import attention
+from vgmae_jax.models import camera_motion
 from vgmae_jax.models import gaussians as gaussians_lib
 from vgmae_jax.models import mae
 from vgmae_jax.models import vit
@@ -67,54 +72,39 @@ def render_video(gaussians: dict[str, jax.Array], camera: 'render.Camera',
   Args:
     gaussians: {'means' [B,T,N,3], 'scales' [B,N,3], 'quats' [B,N,4],
       'opacities' [B,N], 'colors' [B,T,N,3]} in world space.
-    camera: render.Camera shared by all clips and frames.
+    camera: render.Camera shared by all clips and frames, or per-frame
+      cameras whose fields carry [B, T] leading axes (`model_camera`).
     background: [3] colour behind the Gaussians.
     **perf_opts: passed to render.render (e.g. tile size).
 
   Returns:
     {'image': [B,T,H,W,3], 'alpha': [B,T,H,W]}.
   """
-  def one_frame(means, colors, scales, quats, opacities):
-    out = render.render(means, scales, quats, opacities, colors, camera,
+  def one_frame(means, colors, scales, quats, opacities, cam):
+    out = render.render(means, scales, quats, opacities, colors, cam,
                         background, **perf_opts)
     return {'image': out['image'], 'alpha': out['alpha']}
 
-  per_frame = jax.vmap(one_frame, in_axes=(0, 0, None, None, None))
-  per_clip = jax.vmap(per_frame)
+  cam_axis = 0 if render.is_per_frame(camera) else None
+  per_frame = jax.vmap(one_frame, in_axes=(0, 0, None, None, None, cam_axis))
+  per_clip = jax.vmap(per_frame, in_axes=(0, 0, 0, 0, 0, cam_axis))
   return per_clip(gaussians['means'], gaussians['colors'],
                   gaussians['scales'], gaussians['quats'],
-                  gaussians['opacities'])
+                  gaussians['opacities'], camera)
 
 
-def causal_mask(num_visible: int, num_frames: int,
-                num_gaussians: int) -> np.ndarray:
-  """Block-causal attention mask bool [1, 1, S, S], S = K + T * n.
-
-  True = may attend. Visible tokens attend to visible tokens; the query
-  tokens of frame t attend to all visible tokens and the queries of frames
-  <= t.
-  """
-  group = np.concatenate([
-      np.full(num_visible, -1),
-      np.repeat(np.arange(num_frames), num_gaussians)])
-  allowed = (group[None, :] == -1) | (
-      (group[:, None] >= 0) & (group[None, :] <= group[:, None]))
-  return allowed[None, None]
-
-
-def causal_block_mask(num_visible: int, num_frames: int,
-                      num_gaussians: int) -> attention.BlockCausalMask:
-  """`causal_mask` as a per-block structure (never an S x S array for
-  'blockwise' attention; `attention.dense` gives the [1, 1, S, S] array)."""
-  groups = np.concatenate([
-      np.full(num_visible, -1),
-      np.repeat(np.arange(num_frames), num_gaussians)]).astype(np.int32)
-  return attention.BlockCausalMask(jnp.asarray(groups))
+def model_camera(model_config: Any, aux: dict[str, Any]) -> 'render.Camera':
+  """The camera a model output renders with: aux['camera'] (per-frame
+  cameras [B, T], `model.camera_motion = 'pose'`) or the shared paper
+  camera (`make_camera`)."""
+  if 'camera' in aux:
+    return aux['camera']
+  return make_camera(model_config)
 
 
 def color_delta_form(model_config: Any) -> str:
-  """'authors' | 'paper' (release .json files that predate the field:
-  'authors')."""
+  """'authors' | 'paper' | 'absolute' (release .json files that predate
+  the field: 'authors')."""
   return model_config.get('color_delta_form', 'authors')
 
 
@@ -122,7 +112,8 @@ class Model(mae.MaskedAutoencoder):
   """Video-GMAE; `config` is `config.model` (configs/pretrain.py).
 
   Config fields used: variant, image_size, patch_size, num_frames,
-  num_gaussians, mask_ratio, time_embedding, causal_decoder, delta_mean,
+  num_gaussians, mask_ratio, time_embedding, encoder_positions,
+  token_shuffle_seed, causal_decoder, rotation_head, delta_mean,
   decoder_pos_embed and the small-budget priors (models/decoder_priors.py;
   configs/pretrain.py defines every field, off by default): decoder_locality
   (0 = off),
@@ -162,6 +153,13 @@ class Model(mae.MaskedAutoencoder):
     self.delta_head = nn.Dense(
         gaussians_lib.NUM_DELTA_CHANNELS, use_bias=False,
         kernel_init=delta_init)
+    camera_motion.check_option(cfg.camera_motion)
+    if cfg.camera_motion == 'pose':
+      self.camera_embed = self.param(
+          'camera_embed', query_init, (cfg.num_frames - 1, dec))
+      self.camera_head = nn.Dense(
+          camera_motion.NUM_POSE_CHANNELS, use_bias=False,
+          kernel_init=nn.initializers.zeros)
     if cfg.head_centering:
       self.gaussian_mean_head = nn.Dense(
           gaussians_lib.NUM_CHANNELS, use_bias=False,
@@ -191,13 +189,25 @@ class Model(mae.MaskedAutoencoder):
     heads = vit.decode_variant(self.config.variant)['decoder_num_heads']
     # [H, T*n, T*L]
     table = jnp.asarray(decoder_priors.locality_bias(self.config, heads))
+    extra = self._num_camera_tokens()
+    if extra:  # camera tokens attend without a locality bias
+      table = jnp.pad(table, ((0, 0), (0, extra), (0, 0)))
     return attention.QueryOnTokenBias(table, keep_idx)
+
+  def _num_camera_tokens(self) -> int:
+    """T - 1 camera query tokens for camera_motion 'pose', else 0."""
+    cfg = self.config
+    return cfg.num_frames - 1 if cfg.camera_motion == 'pose' else 0
 
   def decode(self, visible: jax.Array, *, train: bool = False,
              keep_idx: Optional[jax.Array] = None,
              patch_colors: Optional[jax.Array] = None) -> tuple[
-                 dict[str, jax.Array], jax.Array]:
-    """Encoder tokens [B, K, D] -> (gaussians G, delta_means [B,T-1,N,3]).
+                 dict[str, jax.Array], jax.Array, Optional[jax.Array]]:
+    """Encoder tokens [B, K, D] -> (G, delta_means [B,T-1,N,3], pose).
+
+    pose: [B, T, 7] per-frame camera poses relative to frame 0
+    (`camera_motion.py`; frame 0's are zero) for camera_motion 'pose', else
+    None.
 
     The paper's decoder (section 2.2): embed the visible tokens, append T*n
     learnable queries, run the transformer, read frame 0's queries with the
@@ -223,12 +233,21 @@ class Model(mae.MaskedAutoencoder):
       keep_idx = decoder_priors.all_if_none(
           None, b, k, cfg.num_frames * self.tokens_per_frame)
     tokens, queries = self._embed(visible, keep_idx)
+    if cfg.camera_motion == 'pose':
+      cams = jnp.broadcast_to(self.mask_token + self.camera_embed,
+                              (b,) + self.camera_embed.shape)
+      queries = jnp.concatenate([queries, cams.astype(queries.dtype)], 1)
     x = self._transformer(tokens, queries, keep_idx, train=train)
+    pose = None
+    if cfg.camera_motion == 'pose':
+      x, x_cam = x
+      pose = camera_motion.pose_with_frame0(self.camera_head(x_cam))
     raw0, raw_delta = self._heads(x)
     if cfg.color_init != 'none':
       raw0, raw_delta = self._add_color_prior(raw0, raw_delta, keep_idx,
                                               patch_colors)
-    return self._activate(raw0, raw_delta)
+    gaussians, delta_means = self._activate(raw0, raw_delta)
+    return gaussians, delta_means, pose
 
   def _uses_token_positions(self) -> bool:
     """Whether an option needs each visible token's index (keep_idx)."""
@@ -261,19 +280,25 @@ class Model(mae.MaskedAutoencoder):
   def _transformer(self, tokens: jax.Array, queries: jax.Array,
                    keep_idx: Optional[jax.Array], *, train: bool
                    ) -> jax.Array:
-    """The decoder transformer; returns the query outputs [B, T, n, dec].
+    """The decoder transformer; returns the query outputs [B, T, n, dec]
+    (and, with camera tokens after the Gaussian queries, their outputs
+    [B, T-1, dec] as a second value).
 
-    `causal_decoder` masks frame t's queries from later frames' queries;
-    `decoder_locality` > 0 biases query->token attention to nearby patches.
+    `causal_decoder`: token-level causal attention over [tokens ; queries]
+    (`attention.CausalMask`); `decoder_locality` > 0 biases query->token
+    attention to nearby patches.
     """
     cfg = self.config
     t, n = cfg.num_frames, cfg.num_gaussians
     b, k = tokens.shape[:2]
     x = jnp.concatenate([tokens, queries], 1)
-    mask = causal_block_mask(k, t, n) if cfg.causal_decoder else None
+    mask = attention.CausalMask() if cfg.causal_decoder else None
     bias = self._locality_bias(keep_idx) if cfg.decoder_locality else None
     x = self.decoder(x, mask, train=train, bias=bias)[:, k:]
-    return x.reshape(b, t, n, -1)
+    gaussian_out = x[:, :t * n].reshape(b, t, n, -1)
+    if self._num_camera_tokens():
+      return gaussian_out, x[:, t * n:]
+    return gaussian_out
 
   def _heads(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Raw head outputs: frame 0 [B, n, 14], deltas [B, T-1, n, 6].
@@ -311,8 +336,13 @@ class Model(mae.MaskedAutoencoder):
     prior = decoder_priors.visible_color_prior(
         cfg, patch_colors, keep_idx, all_frames=all_frames)
     if all_frames:  # [B, T, n, 3]; deltas as color_delta_form applies
-      step = (jnp.diff(prior, axis=1) if color_delta_form(cfg) == 'paper'
-              else prior[:, 1:] - prior[:, :1])
+      form = color_delta_form(cfg)
+      if form == 'paper':
+        step = jnp.diff(prior, axis=1)
+      elif form == 'absolute':
+        step = prior[:, 1:]
+      else:
+        step = prior[:, 1:] - prior[:, :1]
       raw_delta = raw_delta.at[..., gaussians_lib.DELTA_COLOR].add(step)
       prior = prior[:, 0]
     raw0 = raw0.at[..., gaussians_lib.COLOR].add(prior)
@@ -326,7 +356,8 @@ class Model(mae.MaskedAutoencoder):
         raw0, mean_bound=decoder_priors.mean_bounds(cfg),
         scale_min=cfg.scale_min, scale_max=cfg.scale_max,
         opacity_bias=cfg.opacity_bias,
-        mean_offset=decoder_priors.initial_mean_offset(cfg))
+        mean_offset=decoder_priors.initial_mean_offset(cfg),
+        rotation=cfg.rotation_head)
     return gaussians_lib.integrate(
         first, raw_delta,
         delta_mean_bound=cfg.delta_mean_bound, delta_mean=cfg.delta_mean,
@@ -350,7 +381,9 @@ class Model(mae.MaskedAutoencoder):
     Returns:
       (out, aux): out = {'render': [B,T,S,S,3], 'alpha': [B,T,S,S]};
       aux = {'gaussians': G (DESIGN.md layout), 'mask': bool [B, T*L],
-      'delta_means': [B, T-1, N, 3]}.
+      'delta_means': [B, T-1, N, 3]}; with camera_motion 'pose' also
+      'camera_pose' [B, T, 7] and 'camera' (per-frame render.Camera whose
+      fields carry [B, T]).
     """
     cfg = self.config
     visible, keep_idx, mask, _ = self.encode_visible(
@@ -360,14 +393,17 @@ class Model(mae.MaskedAutoencoder):
       patch_colors = jnp.take_along_axis(
           decoder_priors.patch_mean_colors(video, cfg.patch_size),
           keep_idx[..., None], 1)
-    gaussians, delta_means = self.decode(visible, train=train,
-                                         keep_idx=keep_idx,
-                                         patch_colors=patch_colors)
+    gaussians, delta_means, pose = self.decode(visible, train=train,
+                                               keep_idx=keep_idx,
+                                               patch_colors=patch_colors)
+    aux = {'gaussians': gaussians, 'mask': mask, 'delta_means': delta_means}
+    if pose is not None:
+      aux['camera_pose'] = pose
+      aux['camera'] = camera_motion.cameras_from_pose(make_camera(cfg), pose)
     rendered = render_video(
-        gaussians, make_camera(cfg), background_color(cfg.background),
+        gaussians, model_camera(cfg, aux), background_color(cfg.background),
         **render_options(cfg))
     out = {'render': rendered['image'], 'alpha': rendered['alpha']}
-    aux = {'gaussians': gaussians, 'mask': mask, 'delta_means': delta_means}
     return out, aux
 
   def reconstruct(self, video: jax.Array, mask_ratio: float = 0.,

@@ -13,7 +13,6 @@ trainer. Only the model parameters are kept (no optimiser state), so the files
 are small and load on any device count. The checkpoint is read only if it
 passes its integrity check (the newest that does, for --step=-1).
 """
-import json
 import os
 
 from absl import flags
@@ -37,14 +36,7 @@ def export_checkpoint(checkpoint: str, out: str, *, step: int = -1) -> str:
     out += '.npz'
   config, _, params = loading.load_model(checkpoint, step=step)
   checkpointing.export_npz(params, out)
-  sidecar = out[:-4] + '.json'
-  tmp = sidecar + '.tmp'
-  stored = {**config.to_dict(),
-            checkpoint_digests.RELEASE_DIGEST_KEY: (
-                checkpoint_digests.npz_digest(out))}
-  with open(tmp, 'w') as f:
-    json.dump(stored, f, indent=1, sort_keys=True)
-  os.replace(tmp, sidecar)
+  checkpoint_digests.write_release_json(out, config.to_dict())
   return out
 
 

@@ -4,7 +4,8 @@ Implements section 4 of the paper ("Zero-shot Point Tracking"). Given the
 integrated per-frame means of one window of Gaussians, and the camera the
 model renders with:
 
-1. Project the means: x_i^t = Pi(K [R|t], mu_i^t), pixels.
+1. Project the means: x_i^t = Pi(K [R|t], mu_i^t), pixels (with per-frame
+   cameras, frame t's K [R|t]: `models/camera_motion.py`).
 2. Per-Gaussian one-step displacement d_i^t = x_i^{t+1} - x_i^t.
 3. Render d^t as a 2-channel colour with frame t's Gaussians over a BLACK
    background: F^t(u) = sum_i w_i^t(u) d_i^t, where w_i = alpha_i T_i are the
@@ -71,6 +72,9 @@ EPS = 1e-12
 # real contribution is at least ~4e-7 times a bilinear factor).
 MIN_ANCHOR_MASS = 1e-6
 FLOW_SOURCES = ('render', 'weights')
+# `normalize`d flow divides by alpha = sum_i w_i; below this (a pixel no
+# Gaussian reaches) the division would only amplify rounding.
+NORMALIZE_MIN_ALPHA = 1e-4
 # The paper's tracker settings (section 4), the one home of these defaults:
 # anchors per query, visibility threshold, and the occlusion weight's beta.
 TOP_K = 8
@@ -110,7 +114,7 @@ def inside_image(points: Array, height: int, width: int) -> Array:
 
 
 def flow_fields(means: Array, scales: Array, quats: Array, opacities: Array,
-                camera: render.Camera) -> Array:
+                camera: render.Camera, *, normalize: bool = False) -> Array:
   """Renders forward and backward one-step flow for every frame.
 
   Args:
@@ -118,21 +122,24 @@ def flow_fields(means: Array, scales: Array, quats: Array, opacities: Array,
     scales: [N, 3]; quats: [N, 4] (w, x, y, z); opacities: [N] in [0, 1].
     camera: the model's render camera.
 
+    normalize: divide the render by its alpha (`render_displacements`).
+
   Returns:
     [T, H, W, 4] float32: channels 0-1 are F_fwd^t (displacement to frame
     t + 1, zero at t = T - 1), channels 2-3 are F_bwd^t (to frame t - 1, zero
     at t = 0), each rendered with frame t's Gaussians over black, in pixels.
   """
-  uv, _ = render.project_points(means, camera)
+  uv, _ = render.project_frames(means, camera)
   d_fwd, d_bwd = displacements(uv)
   return render_displacements(means, scales, quats, opacities, d_fwd, d_bwd,
-                              camera)
+                              camera, normalize=normalize)
 
 
 def render_displacements(means: Array, scales: Array, quats: Array,
                          opacities: Array, d_fwd: Array, d_bwd: Array,
                          camera: render.Camera, *,
-                         tile_size: int = 16) -> Array:
+                         tile_size: int = 16,
+                         normalize: bool = False) -> Array:
   """`flow_fields` for given per-Gaussian displacements.
 
   Args:
@@ -140,6 +147,10 @@ def render_displacements(means: Array, scales: Array, quats: Array,
       Gaussians render frame t's flow).
     d_fwd, d_bwd: [T, N, 2] pixel displacements (`displacements`).
     tile_size: renderer tile edge (performance only).
+    normalize: False (the paper): F = sum_i w_i d_i; True: F / alpha with
+      alpha = sum_i w_i, the weighted mean displacement of what is visible
+      at the pixel (0 where nothing is), so partial coverage does not
+      shorten the motion (`model.flow_normalize`).
 
   Returns:
     [T, H, W, 4] float32: channels 0-1 from d_fwd, 2-3 from d_bwd.
@@ -147,11 +158,26 @@ def render_displacements(means: Array, scales: Array, quats: Array,
   features = jnp.concatenate([d_fwd, d_bwd], axis=-1)  # [T, N, 4]
   background = jnp.zeros((4,), means.dtype)
 
+  def finish(out):
+    if not normalize:
+      return out['image']
+    return out['image'] / jnp.maximum(out['alpha'], NORMALIZE_MIN_ALPHA)[
+        ..., None]
+
+  if render.is_per_frame(camera):  # frame t rendered by frame t's camera
+    def render_posed(args):
+      means_t, features_t, camera_t = args
+      return finish(render.render(means_t, scales, quats, opacities,
+                                  features_t, camera_t, background,
+                                  tile_size=tile_size))
+
+    return jax.lax.map(render_posed, (means, features, camera))
+
   def render_frame(args):
     means_t, features_t = args
     out = render.render(means_t, scales, quats, opacities, features_t, camera,
                         background, tile_size=tile_size)
-    return out['image']
+    return finish(out)
 
   return jax.lax.map(render_frame, (means, features))
 
@@ -224,13 +250,15 @@ def _track_one_direction(weights_fn, flow_fn, next_uv, next_valid, query_t,
   return jnp.swapaxes(tracks, 0, 1), jnp.swapaxes(visible, 0, 1)
 
 
-@functools.partial(jax.jit, static_argnames=('top_k', 'flow_source'))
+@functools.partial(jax.jit, static_argnames=('top_k', 'flow_source',
+                                             'flow_normalize'))
 def _track_zero_shot(means, scales, quats, opacities, camera, query_points,
-                     tau_vis, beta, *, top_k, flow_source):
+                     tau_vis, beta, *, top_k, flow_source,
+                     flow_normalize=False):
   """Jitted core of `track_zero_shot` (inputs already validated)."""
   num_frames = means.shape[0]
   height, width = camera.height, camera.width
-  uv, depth = render.project_points(means, camera)  # [T, N, 2], [T, N]
+  uv, depth = render.project_frames(means, camera)  # [T, N, 2], [T, N]
   d_fwd, d_bwd = displacements(uv)
   valid = depth >= render.camera.NEAR_PLANE
   next_valid_fwd = jnp.concatenate([valid[1:], valid[-1:]], axis=0)
@@ -240,15 +268,21 @@ def _track_zero_shot(means, scales, quats, opacities, camera, query_points,
 
   def weights_fn(t, pos):
     return render.contribution_weights(means[t], scales, quats, opacities,
-                                       camera, pos)
+                                       render.frame_camera(camera, t), pos)
 
   if flow_source == 'render':
-    flows = flow_fields(means, scales, quats, opacities, camera)
+    flows = flow_fields(means, scales, quats, opacities, camera,
+                        normalize=flow_normalize)
     flow_fwd = lambda t, pos, w: bilinear_sample(flows[t, ..., :2], pos)
     flow_bwd = lambda t, pos, w: bilinear_sample(flows[t, ..., 2:], pos)
   else:  # 'weights': F^t(p) = sum_i w_i^t(p) d_i^t, no dense render.
-    flow_fwd = lambda t, pos, w: w @ d_fwd[t]
-    flow_bwd = lambda t, pos, w: w @ d_bwd[t]
+    def scale(w):
+      if not flow_normalize:
+        return w
+      return w / jnp.maximum(jnp.sum(w, -1, keepdims=True),
+                             NORMALIZE_MIN_ALPHA)
+    flow_fwd = lambda t, pos, w: scale(w) @ d_fwd[t]
+    flow_bwd = lambda t, pos, w: scale(w) @ d_bwd[t]
 
   common = dict(top_k=top_k, num_frames=num_frames, height=height,
                 width=width)
@@ -283,7 +317,8 @@ def track_zero_shot(means: Array,
                     top_k: int = TOP_K,
                     tau_vis: float = TAU_VIS,
                     beta: float = BETA,
-                    flow_source: str = 'render') -> tuple[Array, Array]:
+                    flow_source: str = 'render',
+                    flow_normalize: bool = False) -> tuple[Array, Array]:
   """Tracks query points through one window of predicted Gaussians.
 
   Args:
@@ -291,8 +326,11 @@ def track_zero_shot(means: Array,
     scales: [N, 3] float, frame-0 scales (world units; they stay fixed).
     quats: [N, 4] float, frame-0 rotations (w, x, y, z).
     opacities: [N] float in [0, 1].
-    camera: the camera the model renders with (`models.vgmae.make_camera`);
-      its height and width define the image the tracks live in.
+    camera: the camera the model renders with (`models.vgmae.make_camera`),
+      or per-frame cameras (fields with a leading axis of T; a Gaussian's
+      image motion is then its projection under frame t + 1's camera minus
+      its projection under frame t's); its height and width define the
+      image the tracks live in.
     query_points: [Q, 3] float (t, y, x); t is a frame index in [0, T)
       (rounded half to even, as TAP-Vid does), (x, y) raster pixels of the
       camera image.
@@ -306,6 +344,9 @@ def track_zero_shot(means: Array,
       field) or 'weights' (F(p) = sum_i w_i(p) d_i from the compositing
       weights at p: the same quantity without the dense render, see
       `docs/tracking.md`).
+    flow_normalize: False (the paper): F(p) = sum_i w_i(p) d_i; True:
+      divided by sum_i w_i(p) (`render_displacements`), for models trained
+      with `model.flow_normalize`.
 
   Returns:
     tracks: [Q, T, 2] float32 (x, y) raster pixels; at the query frame the
@@ -330,6 +371,10 @@ def track_zero_shot(means: Array,
   _check_shape('query_points', query_points, (None, 3), '[Q, 3] (t, y, x)')
   if not isinstance(camera, render.Camera):
     raise ValueError(f'camera must be a render.Camera, got {type(camera)}')
+  if render.is_per_frame(camera) and np.shape(camera.fx) != (num_frames,):
+    raise ValueError(f'camera: a per-frame camera needs fields with a leading '
+                     f'axis of T = {num_frames} (means), got fx of shape '
+                     f'{np.shape(camera.fx)}')
   if not 1 <= int(top_k) <= num_gaussians:
     raise ValueError(f'top_k must be in [1, N] = [1, {num_gaussians}], got '
                      f'{top_k}')
@@ -363,7 +408,8 @@ def track_zero_shot(means: Array,
             jnp.zeros((0, num_frames), bool))
   args = _core_args(means, scales, quats, opacities, camera, query_points,
                     tau_vis, beta)
-  return _track_zero_shot(*args, top_k=int(top_k), flow_source=flow_source)
+  return _track_zero_shot(*args, top_k=int(top_k), flow_source=flow_source,
+                          flow_normalize=bool(flow_normalize))
 
 
 def _core_args(means, scales, quats, opacities, camera, query_points,

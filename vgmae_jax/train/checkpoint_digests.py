@@ -21,8 +21,8 @@ finish) and is not used (`checkpointing.Checkpointer`).
 
 Release files: `npz_digest(path)` is the digest (size, sha256) of an `.npz`
 of `checkpointing.export_npz`, kept in its `.json` sidecar under
-RELEASE_DIGEST_KEY (`tools.export` writes it; `split_release_json` takes it
-out of the config); `verify_release(path)` checks it on every load. A file
+RELEASE_DIGEST_KEY (`write_release_json`, for `tools.export` and
+`tools.convert_authors`; `split_release_json` takes it out of the config); `verify_release(path)` checks it on every load. A file
 whose `.json` has none (exported before digests) loads with a one-line
 warning, once per file, as unverified.
 """
@@ -293,6 +293,17 @@ def npz_digest(path: str) -> dict[str, Any]:
   """{'file', 'bytes', 'sha256'} of a release `.npz`."""
   return {'file': os.path.basename(path), 'bytes': os.path.getsize(path),
           'sha256': file_sha256(path)}
+
+
+def write_release_json(npz_path: str, config: Mapping[str, Any]) -> str:
+  """Writes `<npz_path minus .npz>.json`: `config` plus the `.npz`'s digest
+  under RELEASE_DIGEST_KEY (atomically); returns its path."""
+  sidecar = npz_path[:-4] + '.json'
+  stored = {**config, RELEASE_DIGEST_KEY: npz_digest(npz_path)}
+  with open(sidecar + '.tmp', 'w') as f:
+    json.dump(stored, f, indent=1, sort_keys=True)
+  os.replace(sidecar + '.tmp', sidecar)
+  return sidecar
 
 
 def split_release_json(stored: Mapping[str, Any]

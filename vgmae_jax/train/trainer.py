@@ -212,7 +212,7 @@ def _restore_or_initialize(config, mesh, model, tx, ckpt):
       config, jax.random.PRNGKey(config.seed), mesh, model=model, tx=tx)
   if config.init_from:
     params, verified = train_state.load_init_params(
-        config.init_from, abstract, return_verified=True)
+        config.init_from, abstract, fresh=state.params, return_verified=True)
     params = delta_head.scale_delta_head(params, float(config.get('init_delta_scale',
                                                        1.0)))
     return (state.replace(params=params), 0,
