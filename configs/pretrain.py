@@ -159,6 +159,11 @@ def get_config(arg=None):
   config.log_every = 50
   config.checkpoint_every = 1000
   config.keep_checkpoints = 3
+  # Multi-process runs: a process whose peer has sent no heartbeat for this
+  # long (or whose coordinator stops answering) exits with one line and code
+  # 75 (train.interruptions.PeerWatch); JAX's own heartbeat timeout is set
+  # to twice it (jax.distributed.initialize(heartbeat_timeout_seconds=)).
+  config.peer_timeout_s = 60
   config.init_from = ''                # checkpoint dir to initialise params from
   # Set by tools.convert_authors: the authors' file and which of its weights
   # (EMA or live) this model holds ('' = trained here).

@@ -273,7 +273,8 @@ def load_readout(checkpoint: str, *, step: int = -1
     checkpoint: a readout workdir (with checkpoints/), its checkpoint dir,
       or a release `.npz` whose `.json` sidecar holds the readout config
       (e.g. `tools.convert_authors` of the authors' finetuned file).
-    step: checkpoint step, -1 = newest (directories only).
+    step: checkpoint step, -1 = the newest that passes its integrity check
+      (directories only).
 
   Returns:
     (readout config, TrackingModel, params) on one device; use with
@@ -287,9 +288,9 @@ def load_readout(checkpoint: str, *, step: int = -1
         loading.read_sidecar(checkpoint))
     params = jax.tree.map(jnp.asarray, checkpointing.load_npz(checkpoint))
     return config, create_model(config), params
-  wanted = None if step < 0 else step
   with checkpointing.Checkpointer(
       checkpointing.checkpoint_directory(checkpoint), read_only=True) as ckpt:
+    wanted = ckpt.usable_step(None if step < 0 else step)  # integrity-checked
     config = loading.read_stored_readout_config(
         ckpt.restore_meta(wanted)['config'])
     model = create_model(config)

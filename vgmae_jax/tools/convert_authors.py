@@ -32,7 +32,6 @@ what the authors' own evaluation (vidgmae/validate.py, which loads
 `state_dict` and never swaps in the EMA copy under `trainer.validate`)
 scores.
 """
-import json
 import os
 from typing import Any, Optional
 
@@ -48,6 +47,7 @@ from vgmae_jax import torch_checkpoint
 from vgmae_jax.models import vit
 from vgmae_jax.readout import predict as readout_predict
 from vgmae_jax.tools import authors_keys
+from vgmae_jax.train import checkpoint_digests
 from vgmae_jax.train import checkpointing
 
 KINDS = ('auto', 'zeroshot', 'finetune')
@@ -250,10 +250,7 @@ def convert_file(ckpt: str, out: str, *, kind: str = 'auto',
         _abstract(kind, config), source=ckpt, read=opened.array)
   config.source_weights = f'{os.path.basename(ckpt)}, {which}'
   checkpointing.export_npz(params, out)
-  sidecar = out[:-4] + '.json'
-  with open(sidecar + '.tmp', 'w') as f:
-    json.dump(config.to_dict(), f, indent=1, sort_keys=True)
-  os.replace(sidecar + '.tmp', sidecar)
+  checkpoint_digests.write_release_json(out, config.to_dict())
   header = {k: root[k] for k in ('pytorch-lightning_version', 'epoch',
                                  'global_step') if isinstance(root, dict)
             and k in root}

@@ -43,6 +43,39 @@ def first_non_finite(rows: Sequence[Mapping[str, Any]], first_step: int,
   return None
 
 
+def resume_hint(ckpt: Any, start_verified: bool) -> str:
+  """Where a stopped run resumes from and what to change, for its error line.
+
+  Args:
+    ckpt: the run's `checkpointing.Checkpointer` (pending saves are waited
+      for, so their digest records count; `rerun_step` is the step named).
+    start_verified: the run started from a verified state (scratch, or a
+      checkpoint / release file whose digests passed).
+
+  Returns:
+    E.g. 'the newest verified checkpoint is step 10 in DIR (rerunning
+    resumes from it) (lower config.lr or raise config.warmup_steps)'; after
+    an unverified start, that start is named as the likely cause instead of
+    the learning rate.
+  """
+  ckpt.wait_until_finished()
+  rerun = ckpt.rerun_step()
+  if rerun is None:
+    where = ('no checkpoint to resume from was saved yet (rerunning starts '
+             'from config.init_from or scratch)')
+  elif rerun.verified:
+    where = (f'the newest verified checkpoint is step {rerun.step} in '
+             f'{ckpt.directory} (rerunning resumes from it)')
+  else:
+    where = (f'rerunning resumes from step {rerun.step} in {ckpt.directory}, '
+             'saved without digests (unverified)')
+  if start_verified:
+    return f'{where} (lower config.lr or raise config.warmup_steps)'
+  return (f'{where}; this run started from a state without digests (a '
+          'checkpoint or release file saved before them), which may be what '
+          'is broken: check it before changing config.lr')
+
+
 class StepTimer:
   """Steps/s between logging steps, excluding the first (compiling) step."""
 
@@ -78,6 +111,7 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
               start: int, mesh: jax.sharding.Mesh, ckpt: Any, writer: Any,
               watcher: Any, timer: StepTimer, stop_at_step: int | None,
               run_eval: Callable[[int, Any], Any],
+              start_verified: bool = True,
               eval_every: int | None = None,
               format_line: Callable[[int, int, Mapping[str, Any]], str] = (
                   metric_writers.format_train_line)
@@ -105,6 +139,10 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
     stop_at_step: save and stop at this step (or None).
     run_eval: `run_eval(step, params)` runs the held-out eval (every
       `eval_every` steps, 0 = never inside the loop).
+    start_verified: whether `state` is known good (scratch, or restored
+      from a checkpoint or release file whose digests passed); a
+      non-finite step after an unverified start names that start as the
+      likely cause instead of suggesting a lower learning rate.
     eval_every: overrides config.eval_every.
     format_line: `format_line(step, total, row)` -> the stdout line.
 
@@ -114,8 +152,8 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
 
   Raises:
     FloatingPointError: a non-finite step under 'stop' (or too many skips);
-      one line naming the step, what went non-finite and the checkpoint to
-      resume from. Nothing non-finite is ever saved.
+      one line naming the step, what went non-finite and the newest
+      verified checkpoint to resume from. Nothing non-finite is ever saved.
   """
   total = int(config.total_steps)
   if eval_every is None:
@@ -127,28 +165,21 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
 
   guard = finite_guard.Monitor.from_config(config)
 
-  def resume_hint():
-    ckpt.wait_until_finished()
-    latest = ckpt.latest_step()
-    if latest is None:
-      return ('no checkpoint was saved yet (rerunning starts from '
-              'config.init_from or scratch)')
-    return (f'the last good checkpoint is step {latest} in {ckpt.directory} '
-            '(rerunning resumes from it)')
+  def hint():
+    return resume_hint(ckpt, start_verified)
 
   def check_window():
     """The applied (finite) rows of the window; raises on a bad state."""
     rows = jax.device_get(window)
     if rows and finite_guard.CODE_KEY in rows[0]:
-      kept = guard.observe(rows, window_start, resume_hint)
+      kept = guard.observe(rows, window_start, hint)
       skipped = len(rows) - len(kept)
       return kept, skipped
     bad = first_non_finite(rows, window_start)
     if bad is not None:
       raise FloatingPointError(
           f'Non-finite {bad[1]} = {bad[2]} at step {bad[0]}: stopping. The '
-          f'state was not saved; {resume_hint()} (lower config.lr or raise '
-          'config.warmup_steps).')
+          f'state was not saved; {hint()}.')
     return rows, None
 
   for step in range(start + 1, total + 1):  # step = updates done after it

@@ -24,6 +24,7 @@ import optax
 
 from vgmae_jax import models
 from vgmae_jax.models import position_tables
+from vgmae_jax.train import checkpoint_digests
 from vgmae_jax.train import checkpointing
 from vgmae_jax.train import delta_head
 from vgmae_jax.train import sharding
@@ -245,32 +246,37 @@ def _check_same_structure(shapes: Any, abstract: Any, source: str,
 
 
 def load_init_params(path: str, abstract_state: Any, *,
-                     fresh: Any = None) -> Any:
+                     fresh: Any = None, return_verified: bool = False) -> Any:
   """Params for `config.init_from`, placed like `abstract_state.params`.
 
   Args:
-    path: an `.npz` from `checkpointing.export_npz`, a checkpoint directory,
-      or a workdir containing `checkpoints/` (the newest step is used; only
-      its params are read, so the run that wrote it may have had another
-      optimiser, e.g. `config.delta_lr_mult`).
+    path: an `.npz` from `checkpointing.export_npz` (checked against the
+      digest in its `.json`), a checkpoint directory, or a workdir
+      containing `checkpoints/` (its newest step that passes its integrity
+      check is used; only its params are read, so the run that wrote it may
+      have had another optimiser, e.g. `config.delta_lr_mult`).
     abstract_state: TrainState of ShapeDtypeStructs with shardings.
     fresh: the freshly initialised params; with it, params of
       `GROWABLE_PARAMS` the checkpoint lacks keep these values.
+    return_verified: also return whether digests vouched for the params.
 
   Returns:
     The params pytree (jax.Arrays in the abstract shardings); the names
-    kept fresh are logged in one line.
+    kept fresh are logged in one line. With `return_verified`, (params,
+    verified), verified False for a release file or checkpoint from before
+    digests existed.
   """
   target = abstract_state.params
   if path.endswith('.npz'):
     loaded = checkpointing.load_npz(path)
+    verified = checkpoint_digests.verify_release(path)  # warned once above
     shapes = jax.tree.map(np.shape, loaded)
   else:
     with checkpointing.Checkpointer(checkpointing.checkpoint_directory(path),
                                     read_only=True) as ckpt:
-      step = ckpt.latest_step()
-      if step is None:
+      if not ckpt.all_steps():
         raise ValueError(f'config.init_from={path!r}: no checkpoint in it')
+      step = ckpt.usable_step()  # the newest that passes its check
       shapes = ckpt.saved_params_shapes(step)
   grown = growable_missing(shapes, target) if fresh is not None else []
   # Checked first: a restore would fit another model's arrays into these
@@ -296,10 +302,12 @@ def load_init_params(path: str, abstract_state: Any, *,
       restored = flax.traverse_util.flatten_dict(
           flax.core.unfreeze(ckpt.restore_params(partial_target, step)),
           sep='/')
+      verified = ckpt.last_restore.verified
   if grown:
     flat_fresh = flax.traverse_util.flatten_dict(flax.core.unfreeze(fresh),
                                                  sep='/')
     restored.update({k: flat_fresh[k] for k in grown})
     logging.info('config.init_from=%s has no %s: freshly initialised', path,
                  ', '.join(grown))
-  return flax.traverse_util.unflatten_dict(restored, sep='/')
+  params = flax.traverse_util.unflatten_dict(restored, sep='/')
+  return (params, verified) if return_verified else params
