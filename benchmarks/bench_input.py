@@ -12,13 +12,12 @@ frame plus noise, so that the encoder cannot collapse it) to a temporary
 directory and converts them once to clip shards at short side
 `--image_size` (`tools.encode_clip_shards`, JPEG quality 90). Then reads
 them through `input_pipeline.create_pretrain_iterator` exactly as training
-does, with the same seed, so every reader takes the same videos, starts and
-flips: dataset 'video_files' (FFmpeg decodes from the file start to the
+does, with the same seed, so every reader takes the same videos and
+starts: dataset 'video_files' (FFmpeg decodes from the file start to the
 clip's end, one process per clip) and dataset 'clip_shards' (the clip's
 JPEGs only), a pool of `data.num_workers` threads decoding each batch's
 clips. Each clip a random 16-frame window (random start), short side at 224
-(antialiased), centre-cropped to 224x224, random horizontal flip
-(`data.random_flip=True`), to float32; as host 0 of `--hosts` hosts (each
+(antialiased), centre-cropped to 224x224, to float32; as host 0 of `--hosts` hosts (each
 host decodes only its slice of every global batch).
 
 For each reader and worker count: clips/s (wall), CPU seconds per clip and
@@ -128,7 +127,6 @@ def measure(source: str, *, workers: int, dataset: str = 'video_files',
     else:
       config.data.clip_shards_dir = source
     config.data.num_workers = workers
-    config.data.random_flip = True
     config.model.num_frames = num_frames
     config.model.image_size = image_size
     config.batch_size = local_batch * hosts
@@ -178,13 +176,12 @@ def _stage_timer(out: dict, repeats: int):
   return timed
 
 
-def _resize_and_flip_stages(timed, resize_name: str, clip, image_size: int):
+def _resize_and_float_stages(timed, resize_name: str, clip, image_size: int):
   """The stages both readers share after decoding: the short-side resize and
-  centre crop (timed as `resize_name`), then flip + to float."""
+  centre crop (timed as `resize_name`), then to float."""
   clip = timed(resize_name, lambda: (
       transforms.resize_short_side_center_crop(clip, image_size)))
-  timed('flip + to float', lambda: transforms.to_float(
-      transforms.flip_left_right(clip)))
+  timed('to float', lambda: transforms.to_float(clip))
 
 
 def stage_seconds(path: str, *, num_frames: int, image_size: int,
@@ -195,8 +192,7 @@ def stage_seconds(path: str, *, num_frames: int, image_size: int,
   own; the reader's `FrameCounts` pays it once per file, not per clip);
   'decode': `read_frames` with the count cached (FFmpeg decode to the end of
   the clip + the pipe); 'resize + crop': the numpy resize of the central
-  square (`resize_short_side_center_crop`); 'flip + to float'. Central
-  clips.
+  square (`resize_short_side_center_crop`); 'to float'. Central clips.
   """
   out = {}
   timed = _stage_timer(out, repeats)
@@ -206,7 +202,7 @@ def stage_seconds(path: str, *, num_frames: int, image_size: int,
   counts(path)
   clip = timed('decode', lambda: video_files.read_frames(
       path, num_frames, frame_counts=counts))
-  _resize_and_flip_stages(timed, 'resize + crop', clip, image_size)
+  _resize_and_float_stages(timed, 'resize + crop', clip, image_size)
   return out
 
 
@@ -217,7 +213,7 @@ def shard_stage_seconds(shards_dir: str, *, num_frames: int,
   'record read': the ArrayRecord read and header parse (all of the video's
   JPEGs are read, only the clip's decoded); 'JPEG decode': the clip's
   frames (PIL); 'crop': `resize_short_side_center_crop` (a crop when the
-  stored short side is the image size); 'flip + to float'. Central clips.
+  stored short side is the image size); 'to float'. Central clips.
   """
   shards = clip_shards.ClipShards(shards_dir)
   out = {}
@@ -226,7 +222,7 @@ def shard_stage_seconds(shards_dir: str, *, num_frames: int,
   record = timed('record read', lambda: shards.record(0))
   clip = timed('JPEG decode', lambda: clip_shards.read_frames(
       record, num_frames, image_size=image_size))
-  _resize_and_flip_stages(timed, 'crop', clip, image_size)
+  _resize_and_float_stages(timed, 'crop', clip, image_size)
   shards.close()
   return out
 

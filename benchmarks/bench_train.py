@@ -140,7 +140,7 @@ def bench_tiny(steps: int) -> dict:
       rngs={'masking': jax.random.PRNGKey(1)})
   gaussians = jax.device_get(aux['gaussians'])
   camera = vgmae.make_camera(m)
-  background = vgmae.background_color(m.background)
+  background = vgmae.background_color()
   opts = vgmae.render_options(m)
 
   @jax.jit

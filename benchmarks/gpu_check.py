@@ -173,7 +173,7 @@ def render_check(spec: dict, record: dict) -> dict:
   with config.unlocked():
     config.image_size = r['size']
   camera = vgmae.make_camera(config)
-  background = vgmae.background_color(config.background)
+  background = vgmae.background_color()
   opts = vgmae.render_options(config)
   b, s = r['batch'], r['size']
   gaussians = jax.device_put(bench_render.make_video_gaussians(

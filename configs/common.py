@@ -5,6 +5,8 @@ The config argument follows big_vision: `--config=configs/pretrain.py:tiny` or
 is taken as the value of the first key (the variant).
 """
 import ast
+import dataclasses
+from typing import Any, Mapping
 
 import ml_collections
 
@@ -57,6 +59,54 @@ def parse_arg(arg, lazy=False, **spec):
       value = type(default)(ast.literal_eval(value))
     result[key] = value
   return result
+
+
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+  """A named config: a variant (and scene) plus the fields it changes.
+
+  `get_config('<name>')` of the config file holding it builds the variant
+  with `scene`, then sets `changes` ({'dotted.field': value}); other options
+  of the argument (e.g. runlocal) apply as usual.
+  """
+  variant: str
+  scene: str = 'shapes'
+  changes: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+
+def recipe_for(arg: ml_collections.ConfigDict,
+               recipes: Mapping[str, Recipe]) -> Recipe | None:
+  """The recipe `arg.variant` names (then `arg` is set to its variant and
+  scene), or None for a plain variant.
+
+  Raises:
+    ValueError: a recipe together with a scene of the argument.
+  """
+  if arg.variant not in recipes:
+    return None
+  recipe = recipes[arg.variant]
+  if arg.scene not in ('shapes', recipe.scene):
+    raise ValueError(f'config argument: recipe {arg.variant!r} sets scene='
+                     f'{recipe.scene!r}; got scene={arg.scene!r}')
+  arg.variant, arg.scene = recipe.variant, recipe.scene
+  return recipe
+
+
+def apply_changes(config: ml_collections.ConfigDict,
+                  changes: Mapping[str, Any]) -> None:
+  """Sets each 'dotted.field' of `changes` in `config` (in place).
+
+  Raises:
+    KeyError: a field the config does not have (naming it).
+  """
+  for path, value in changes.items():
+    *parents, name = path.split('.')
+    section = config
+    for parent in parents:
+      section = section[parent]
+    if name not in section:
+      raise KeyError(f'recipe change {path!r}: no such config field')
+    section[name] = value
 
 
 def add_photo_fields(data, *, split_sizes=True, **overrides):

@@ -82,8 +82,6 @@ def get_config(arg=None):
   # Synthetic: eval-split videos synthetic_first_video .. + num_videos - 1
   # (e.g. 100: validation videos disjoint from the reported 0..15).
   config.synthetic_first_video = 0
-  # Held-out split of 'synthetic' ('eval'; 'test' names the same videos).
-  config.synthetic_split = 'eval'
   # dataset=photos: the real-photo videos (data.photo_sets) of split
   # photo_split ('validation': for choosing, 'test': for reporting; none of
   # their photos is in training), family photo_family, generated at

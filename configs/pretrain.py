@@ -1,7 +1,8 @@
 r"""Video-GMAE self-supervised pretraining.
 
-Variants (config argument, big_vision style):
+Config argument (big_vision style): a variant or a recipe, then options.
 
+Variants:
   tiny   CPU-sized model on the built-in synthetic dataset (the README demo).
          python -m vgmae_jax.main --config=configs/pretrain.py:tiny --workdir=/tmp/tiny
   base   ViT-B/16 encoder, 512x8 decoder, 16 frames at 224x224, 256 Gaussians
@@ -17,7 +18,18 @@ Variants (config argument, big_vision style):
          ratio 0, their code paths; docs/authors_weights.md). Convert their
          file with `python -m vgmae_jax.tools.convert_authors`.
 
-  scene=photos  (with any variant) the real-photo fine-tuning recipe:
+Recipes (`RECIPES`): the variant, scene and changes that rebuild a shipped
+checkpoint, `pretrained/<name>.npz` (docs/checkpoints.md):
+  tiny_2frame       tiny with 2-frame windows, 25k steps (synthetic scenes).
+  tiny_photos_flow  tiny_2frame fine-tuned on real-photo videos with the
+                    warping loss (the shipped default checkpoint).
+         python -m vgmae_jax.main --config=configs/pretrain.py:tiny_photos_flow \
+             --workdir=runs/tiny_photos_flow
+
+Options:
+  dataset=synthetic | photos | video_files | clip_shards | kubric
+  model_name=vgmae | pixel_mae (the paper's Table 1 baseline, same encoder)
+  scene=photos  (with a variant) the real-photo fine-tuning recipe:
          data.dataset='photos' (data.photo_*; tiny: 768 train videos,
          continuing pretrained/tiny_2frame.npz; docs/real_imagery.md).
          Video family: --config.data.photo_family=rigid (default, the
@@ -25,12 +37,14 @@ Variants (config argument, big_vision style):
          blur_noise | hard; photos: --config.data.photo_pool=all (every
          photograph the packages ship), per-video photo scale
          --config.data.photo_min_view / photo_max_view.
+  runlocal  a few steps of a small batch (smoke tests).
 
 Any field can be overridden: `--config.total_steps=200 --config.model.mask_ratio=0.9`.
-Derived quantities (mask counts, per-device batch) are computed in code, never
-here. Training length is `config.total_steps`; nothing converts epochs to steps
-(the paper's 90 epochs of Kinetics-400, ~240k clips, at batch 128 are ~170k steps; set
-`--config.total_steps` to match a dataset).
+`defaults()` holds every field's one default (the paper's behaviour); a
+variant, scene or recipe lists only what it changes. Derived quantities (mask
+counts, per-device batch) are computed in code, never here. Training length
+is `config.total_steps`; nothing converts epochs to steps (the paper's 90
+epochs of Kinetics-400, ~240k clips, at batch 128 are ~170k steps).
 """
 import ml_collections
 
@@ -39,113 +53,95 @@ from vgmae_jax.tracking import zero_shot
 
 common = config_files.sibling(__file__, 'common')
 
+VARIANTS = ('tiny', 'base', 'large', 'authors_base')
+SCENES = ('shapes', 'photos')
+
+# Shipped checkpoints: `configs/pretrain.py:<name>` rebuilds
+# `pretrained/<name>.npz` with no further flag (tests/test_configs.py checks
+# each `pretrained/<name>.json` against it). A new one is one entry here.
+RECIPES = {
+    # What made tracking emerge on 2 CPU cores (docs/checkpoints.md):
+    # 2-frame windows trained 25k steps, frame stride 3, no colour deltas.
+    'tiny_2frame': common.Recipe('tiny', changes={
+        'model.num_frames': 2,
+        'model.delta_color': False,
+        'model.priors.color_init': 'visible',
+        'data.frame_stride': 3,
+        'data.synthetic_num_train': 1024,
+        'total_steps': 25_000,
+        'warmup_steps': 300,
+        'log_every': 250,
+        'checkpoint_every': 1000,
+        'eval_every': 2500,
+        'track_eval.num_videos': 8,
+        'track_eval.pretrained_checkpoint': '',
+        'track_eval.showcase_checkpoint': '',
+    }),
+    # tiny_2frame fine-tuned on real-photo videos (scene=photos) with the
+    # warping loss on the rendered flow (docs/motion_fit.md).
+    'tiny_photos_flow': common.Recipe('tiny', scene='photos', changes={
+        'model.flow_loss_weight': 0.5,
+    }),
+}
+
 
 def get_config(arg=None):
   """Returns the locked pretraining config for `arg` (see module docstring)."""
   arg = common.parse_arg(arg, variant='tiny', dataset='synthetic',
                          runlocal=False, model_name='vgmae', scene='shapes')
+  recipe = common.recipe_for(arg, RECIPES)
+  if arg.variant not in VARIANTS:
+    raise ValueError(f'config variant must be one of {VARIANTS} or a recipe '
+                     f'{sorted(RECIPES)}, got {arg.variant!r}')
+  if arg.scene not in SCENES:
+    raise ValueError(f'config argument scene: expected one of {SCENES}, '
+                     f'got {arg.scene!r}')
+  config = defaults()
+  config.variant = config.model.variant = arg.variant
+  config.model_name = arg.model_name
+  config.data.dataset = arg.dataset
+  if arg.variant == 'tiny':
+    _tiny(config)
+  else:
+    _paper_scale(config)
+  if arg.variant == 'authors_base':
+    _authors_base(config)
+  if arg.scene == 'photos':
+    _photos(config)
+  if recipe is not None:
+    common.apply_changes(config, recipe.changes)
+  if arg.runlocal:
+    config.batch_size = 4
+    config.total_steps = 10
+    config.log_every = 2
+  config.lock()
+  return config
+
+
+def defaults() -> ml_collections.ConfigDict:
+  """Every field with its one default: the paper's model and schedule.
+
+  Where the paper's text and the authors' released code differ, a switch
+  selects either; its comment says which value follows which source (the
+  authors' code: docs/authors_weights.md). Stored checkpoint configs that
+  predate a field are read with this value
+  (`vgmae_jax.evals.loading.read_stored_config`).
+  """
   config = ml_collections.ConfigDict()
-  config.variant = arg.variant
+  config.variant = 'base'
   config.seed = 0
   # 'vgmae' (Gaussian decoder) or 'pixel_mae' (MAE-ST style patch decoder,
   # the paper's Table 1 baseline, same encoder).
-  config.model_name = arg.model_name
+  config.model_name = 'vgmae'
+  config.model = _model()
+  config.data = _data()
 
-  # ---------------------------------------------------------------- model
-  model = ml_collections.ConfigDict()
-  model.variant = arg.variant          # size table: vgmae_jax.models.vit
-  model.image_size = 224               # square input frames
-  model.patch_size = 16                # frame-level 2-D patches
-  model.num_frames = 16                # k
-  model.num_gaussians = 256            # n (per frame)
-  model.mask_ratio = 0.95              # over all T x L tokens
-  model.time_embedding = 'learnable'   # or 'sincos'
-  # 'cls_tables': the authors' released layout (their training type
-  # 'interpolate'): stored spatial table with a cls row + temporal table and a
-  # cls token (models/position_tables.py); 'sincos': fixed 2-D sin-cos +
-  # time_embedding, no cls token (the paper's text).
-  model.encoder_positions = 'sincos'
-  # Token-level causal decoder attention over [visible ; queries] (the
-  # authors' CausalBlock, sdpa is_causal=True; models/attention.CausalMask).
-  model.causal_decoder = False         # authors' code: True
-  # >= 0: visible tokens in a fixed permutation drawn from this seed (the
-  # authors shuffle at every call); -1: raster order (models/mae.py).
-  model.token_shuffle_seed = -1
-  # 'normalize': raw + (1,0,0,0) normalised; 'shoemake': the authors'
-  # sigmoid + Shoemake's uniform mapping (models/gaussians.py).
-  model.rotation_head = 'normalize'
-  model.delta_mean = True              # Table 3 ablation switches
-  model.delta_color = True
-  model.color_delta_form = 'authors'   # 'authors': logit_0 + d_t | 'paper': cumulative | 'absolute': d_t (authors' release)
-  model.mean_bound = 5.0               # mean = mean_bound * tanh (x, y)
-  model.mean_bound_z = 5.0             # same for z (depth = camera_tz + z)
-  model.mean_init = 'none'             # 'none' | 'grid' (start tiling the view)
-  model.mean_init_extent = 1.0         # grid half-extent / view half-width
-  model.head_init_scale = 1.0          # variance scale of the frame-0 head init
-  model.decoder_pos_embed = False      # fixed sin-cos (x, y, t) on decoder tokens
-  model.decoder_locality = 0.0         # >0: local query->patch attention bias (patches)
-  model.query_from_patches = False     # add the visible patch token under each query
-  model.head_centering = False         # heads on (query - mean over queries) + on the mean
-  model.color_init = 'none'            # 'visible'/'visible_all': colours start at nearby visible pixels
-  model.color_init_sigma = 1.0         # its kernel width (patches, frames)
-  model.delta_mean_bound = 0.5         # delta = delta_mean_bound * tanh
-  model.scale_min = 0.0                # scale = min + (max-min) * sigmoid
-  model.scale_max = 1.0                # world units
-  model.query_init = 'uniform'         # per-query embedding init: 'uniform' [0,1) or 'normal'
-  model.zero_init_delta = False        # zero-init the delta channels of the head
-  model.opacity_bias = 0.0             # initial opacity logit offset
-  model.background = 'white'           # 'white' | 'black'
-  model.camera_fov_deg = 90.0          # horizontal FOV, fx = fy = W / 2 / tan(fov/2)
-  model.camera_tz = 8.0                # world-to-camera translation along z
-  model.render_tile_size = 16          # renderer tiling (performance only)
-  model.dropout = 0.0
-  model.attention = 'auto'             # 'xla' | 'cudnn' | 'blockwise' | 'auto' (models/attention.py)
-  model.remat = 'none'                 # per block: 'none' | 'full' | 'save_dots' (docs/training.md)
-  model.scan_layers = 'none'           # 'none' | 'decoder' | 'all' (models/layer_scan.py)
-  model.dtype = 'float32'              # compute dtype; params/optimiser/renderer/loss stay float32
-  model.norm_pix_loss = False          # pixel_mae: per-patch normalised targets
-  model.loss_pyramid_levels = 1        # >1: coarse-to-fine MSE (losses.pyramid_mse)
-  model.flow_loss_weight = 0.0         # >0: warping loss on the rendered flow (tracking/flow_loss.py)
-  model.flow_photometric = 'charbonnier'  # its error: 'charbonnier' | 'census' (UFlow's, lighting-robust)
-  model.flow_occlusion_mask = False     # leave out forward-backward-inconsistent pixels (UnFlow)
-  # The flow of the tracker and of the warping loss: the paper's
-  # sum_i w_i d_i (False) or that divided by alpha = sum_i w_i (True), so
-  # partial coverage does not shorten the motion (tracking/zero_shot.py).
-  model.flow_normalize = False
-  # Not in the paper (its Limitations: the static camera): 'pose' = the
-  # decoder predicts each frame's camera relative to frame 0, zero-initialised
-  # to the paper's static camera (models/camera_motion.py).
-  model.camera_motion = 'none'          # 'none' (the paper) | 'pose'
-  model.gaussian_motion_weight = 0.0    # >0: L1 prior on the Gaussians' delta-means (camera takes global motion)
-  config.model = model
-
-  # ----------------------------------------------------------------- data
-  data = ml_collections.ConfigDict()
-  data.dataset = arg.dataset           # 'synthetic' | 'photos' | 'video_files' | 'clip_shards' | 'kubric'
-  data.data_dir = ''                   # tfds data_dir ('' = <workdir>/tfds for synthetic)
-  data.video_glob = ''                 # for 'video_files': glob or comma-separated list
-  data.synthetic_resolution = 256      # synthetic videos are generated at this size
-  data.synthetic_num_frames = 24       # frames per synthetic video
-  data.synthetic_num_train = 2000
-  data.synthetic_num_eval = 64
-  data.synthetic_camera_pan = False
-  data.synthetic_texture_scale = 1.0   # texture frequency multiplier (synthetic.generate_video)
-  data.shuffle_buffer = 256
-  data.random_flip = False
-  data.frame_stride = 1                # clip = every frame_stride-th frame
-  data.eval_video_glob = ''            # 'video_files' held-out clips ('' = video_glob)
-  data.clip_shards_dir = ''            # for 'clip_shards': tools.encode_clip_shards output (docs/input_pipeline.md)
-  data.eval_clip_shards_dir = ''       # 'clip_shards' held-out clips ('' = clip_shards_dir)
-  data.num_workers = 0                 # 'video_files'/'clip_shards' decode threads (0 = min(16, cores); 1 = serial)
-  common.add_photo_fields(data)        # 'photos': data.photo_* (photo_sets)
-  config.data = data
-
-  # ------------------------------------------------------------ optimiser
+  # Optimiser (the paper: AdamW 1e-3, wd 5e-2, 2000 warm-up steps, cosine
+  # decay to 0, clip 2.0, batch 128; betas as MAE-ST).
   config.batch_size = 128              # global
   config.total_steps = 100_000
   config.warmup_steps = 2000
   config.lr = 1e-3
-  config.end_lr_ratio = 0.0            # cosine decays to lr * end_lr_ratio
   config.weight_decay = 5e-2           # not applied to biases and norm scales
   config.b1 = 0.9
   config.b2 = 0.95
@@ -155,7 +151,7 @@ def get_config(arg=None):
   config.on_nonfinite = 'stop'         # 'stop' | 'skip' a non-finite update (finite_guard)
   config.max_nonfinite_skips = 10      # 'skip': consecutive skips before stopping
 
-  # ---------------------------------------------------- logging / ckpts
+  # Logging and checkpoints.
   config.log_every = 50
   config.checkpoint_every = 1000
   config.keep_checkpoints = 3
@@ -169,8 +165,123 @@ def get_config(arg=None):
   config.init_delta_scale = 1.0
   config.eval_every = 0                # 0 = only at the end
   config.eval_num_clips = 16           # held-out clips for PSNR vs mean-colour floor
+  config.track_eval = _track_eval()
+  return config
 
-  # ------------------------------------------- zero-shot tracking eval
+
+def _model() -> ml_collections.ConfigDict:
+  """`config.model`: the paper's Video-GMAE (section 3, "Model")."""
+  model = ml_collections.ConfigDict()
+  model.variant = 'base'               # size table: vgmae_jax.models.vit
+  model.image_size = 224               # square input frames
+  model.patch_size = 16                # frame-level 2-D patches
+  model.num_frames = 16                # k
+  model.num_gaussians = 256            # n (per frame)
+  model.mask_ratio = 0.95              # over all T x L tokens
+  # 'learnable': the paper's text; 'sincos': the authors' code (fixed).
+  model.time_embedding = 'learnable'
+  # 'sincos': fixed 2-D sin-cos + time_embedding, no cls token (the paper's
+  # text); 'cls_tables': the authors' release (their training type
+  # 'interpolate'): stored spatial table with a cls row + temporal table and
+  # a cls token (models/position_tables.py).
+  model.encoder_positions = 'sincos'
+  # False: full decoder attention (the paper's text); True: token-level
+  # causal attention over [visible ; queries] (the authors' CausalBlock,
+  # sdpa is_causal=True; models/attention.CausalMask).
+  model.causal_decoder = False
+  # -1: visible tokens in raster order (deterministic); >= 0: a fixed
+  # permutation drawn from this seed (the authors shuffle at every call;
+  # models/mae.py).
+  model.token_shuffle_seed = -1
+  # 'normalize': raw + (1,0,0,0) normalised (ours; the paper does not say);
+  # 'shoemake': the authors' sigmoid + Shoemake's uniform mapping
+  # (models/gaussians.py).
+  model.rotation_head = 'normalize'
+  model.delta_mean = True              # the paper's Table 3 ablation switches
+  model.delta_color = True
+  # Colour of frame t >= 1: 'authors': sigmoid(logit_0 + d_t) (the authors'
+  # code); 'paper': cumulative, G_t = dG_t + G_{t-1} (the paper's text);
+  # 'absolute': sigmoid(d_t) (the authors' released checkpoint).
+  model.color_delta_form = 'authors'
+  model.mean_bound = 5.0               # mean = mean_bound * tanh (x, y)
+  model.mean_bound_z = 5.0             # same for z (depth = camera_tz + z)
+  model.delta_mean_bound = 0.5         # delta = delta_mean_bound * tanh
+  model.scale_max = 1.0                # scale = scale_max * sigmoid, world units
+  model.opacity_bias = 0.0             # initial opacity logit offset
+  # The authors' camera: horizontal FOV, fx = fy = W / 2 / tan(fov / 2), at
+  # this world-to-camera z translation (render/camera.py).
+  model.camera_fov_deg = 90.0
+  model.camera_tz = 8.0
+  model.priors = _priors()
+  model.render_tile_size = 16          # renderer tiling (performance only)
+  model.dropout = 0.0
+  model.attention = 'auto'             # 'xla' | 'cudnn' | 'blockwise' | 'auto' (models/attention.py)
+  model.remat = 'none'                 # per block: 'none' | 'full' | 'save_dots' (docs/training.md)
+  model.scan_layers = 'none'           # 'none' | 'decoder' | 'all' (models/layer_scan.py)
+  model.dtype = 'float32'              # compute dtype; params/optimiser/renderer/loss stay float32
+  # pixel_mae only: False = raw pixel targets; True = MAE's per-patch
+  # normalised targets (MAE / MAE-ST's norm_pix_loss).
+  model.norm_pix_loss = False
+  model.loss_pyramid_levels = 1        # >1: coarse-to-fine MSE (losses.pyramid_mse)
+  # Not in the paper: the warping loss on the rendered flow
+  # (train/flow_loss.py, docs/motion_fit.md), off at 0.
+  model.flow_loss_weight = 0.0
+  model.flow_photometric = 'charbonnier'  # its error: 'charbonnier' | 'census' (UFlow's, lighting-robust)
+  model.flow_occlusion_mask = False     # leave out forward-backward-inconsistent pixels (UnFlow)
+  # The flow of the tracker and of the warping loss: the paper's
+  # sum_i w_i d_i (False) or that divided by alpha = sum_i w_i (True), so
+  # partial coverage does not shorten the motion (tracking/zero_shot.py).
+  model.flow_normalize = False
+  # Not in the paper (its Limitations: the static camera): 'pose' = the
+  # decoder predicts each frame's camera relative to frame 0, zero-initialised
+  # to the paper's static camera (models/camera_motion.py).
+  model.camera_motion = 'none'          # 'none' (the paper) | 'pose'
+  model.gaussian_motion_weight = 0.0    # >0: L1 prior on the Gaussians' delta-means (camera takes global motion)
+  return model
+
+
+def _priors() -> ml_collections.ConfigDict:
+  """`config.model.priors`: decoder priors for small budgets, all off.
+
+  Not in the paper; `tiny` switches them on (docs/training.md, "Decoder
+  priors"; models/decoder_priors.py).
+  """
+  priors = ml_collections.ConfigDict()
+  priors.mean_init = 'none'            # 'none' | 'grid' (start tiling the view)
+  priors.zero_init_delta = False       # zero-init the delta head (static at init)
+  priors.head_init_scale = 1.0         # variance scale of the frame-0 head init
+  priors.decoder_pos_embed = False     # fixed sin-cos (x, y, t) on decoder tokens
+  priors.decoder_locality = 0.0        # >0: local query->patch attention bias (patches)
+  priors.query_from_patches = False    # add the visible patch token under each query
+  priors.color_init = 'none'           # 'visible'/'visible_all': colours start at nearby visible pixels
+  priors.color_init_sigma = 1.0        # its kernel width (patches, frames)
+  return priors
+
+
+def _data() -> ml_collections.ConfigDict:
+  """`config.data`: the pretraining videos."""
+  data = ml_collections.ConfigDict()
+  data.dataset = 'synthetic'           # 'synthetic' | 'photos' | 'video_files' | 'clip_shards' | 'kubric'
+  data.data_dir = ''                   # tfds data_dir ('' = <workdir>/tfds for synthetic)
+  data.video_glob = ''                 # for 'video_files': glob or comma-separated list
+  data.synthetic_resolution = 256      # synthetic videos are generated at this size
+  data.synthetic_num_frames = 24       # frames per synthetic video
+  data.synthetic_num_train = 2000
+  data.synthetic_num_eval = 64
+  data.synthetic_camera_pan = False
+  data.synthetic_texture_scale = 1.0   # texture frequency multiplier (synthetic.generate_video)
+  data.shuffle_buffer = 256            # 'kubric' (tf.data)
+  data.frame_stride = 1                # clip = every frame_stride-th frame
+  data.eval_video_glob = ''            # 'video_files' held-out clips ('' = video_glob)
+  data.clip_shards_dir = ''            # for 'clip_shards': tools.encode_clip_shards output (docs/input_pipeline.md)
+  data.eval_clip_shards_dir = ''       # 'clip_shards' held-out clips ('' = clip_shards_dir)
+  data.num_workers = 0                 # 'video_files'/'clip_shards' decode threads (0 = min(16, cores); 1 = serial)
+  common.add_photo_fields(data)        # 'photos': data.photo_* (photo_sets)
+  return data
+
+
+def _track_eval() -> ml_collections.ConfigDict:
+  """`config.track_eval`: the zero-shot tracking eval after training."""
   track = ml_collections.ConfigDict()
   track.enabled = True
   track.num_videos = 8
@@ -188,88 +299,76 @@ def get_config(arg=None):
   # the shipped checkpoint on photo validation videos).
   track.showcase_checkpoint = ''
   track.showcase_videos = 2
-  config.track_eval = track
+  return track
 
-  if arg.variant == 'authors_base':
-    _authors_base(config)
-  if arg.variant in ('base', 'large', 'authors_base'):
-    # The paper's sizes on the paper's hardware: blocks recomputed in the
-    # backward and the decoder run as one scan, so one layer's activations
-    # are live at a time (temporaries per clip: base 1.04 GB instead of 31.3,
-    # large 1.90; docs/training.md, "Measured memory"). Same values as 'none'.
-    model.remat = 'full'
-    model.scan_layers = 'decoder'
-  if arg.variant == 'tiny':
-    # CPU-sized choices, each measured (README "What the demo shows"):
-    # Mask ratio 0.5: +3.3 dB at 300 steps where 0.75 gives +2.5 dB (README).
-    # 64 Gaussians on a grid (full coverage at step 0, so the tracker starts at
-    # the zero-motion floor), opaque (sigmoid(2) = 0.88), depth kept near 8
-    # (mean_bound_z = 1) so projected motion cannot blow up, x/y bound 10 so
-    # the image border is reachable, static Gaussians at init
-    # (zero_init_delta), and a camera pan in the data so the zero-motion
-    # baseline is not trivially perfect on the static background. Colour
-    # deltas on (as the paper): without them later frames fall behind frame 0
-    # (the decoder does not learn the motion at this budget; README).
-    # Textures 0.35x as fine as the default
-    # scenes (at 64x64 the default textures are mostly detail finer than the
-    # 8-px Gaussian spacing: even the exact 8x8-block mean image is only
-    # +1.4 dB over the mean-colour floor; at 0.35x it is +3.7 dB). Decoder
-    # priors that make every query read its own grid cell: local attention
-    # bias (sigma 1 patch), the visible patch token added to its query, and
-    # every frame's colours starting at the nearby visible pixels (sigma 0.5
-    # patch), with a head that starts at ~0 (head_init_scale 1e-6) so the
-    # step-0 render is that data-initialised one (+1.9 dB unmasked) instead
-    # of a perturbed one (-3.4 dB at 0.05).
-    model.image_size = 64
-    model.patch_size = 8
-    model.num_frames = 8
-    model.num_gaussians = 64
-    model.mask_ratio = 0.5
-    model.zero_init_delta = True
-    model.mean_init = 'grid'
-    model.mean_bound = 10.0
-    model.mean_bound_z = 1.0
-    model.scale_max = 2.5
-    model.opacity_bias = 2.0
-    model.head_init_scale = 1e-6
-    model.delta_color = True
-    model.decoder_pos_embed = True
-    model.decoder_locality = 1.0
-    model.query_from_patches = True
-    model.color_init = 'visible_all'
-    model.color_init_sigma = 0.5
-    data.synthetic_resolution = 64
-    data.synthetic_num_frames = 24
-    data.synthetic_num_train = 256
-    data.synthetic_num_eval = 16
-    data.synthetic_camera_pan = True
-    data.synthetic_texture_scale = 0.35
-    config.batch_size = 8
-    config.total_steps = 300
-    config.warmup_steps = 30
-    config.log_every = 25
-    config.checkpoint_every = 200
-    config.eval_num_clips = 16
-    track.num_videos = 16
-    # The longer run on these scenes (2-frame windows, 25k steps,
-    # docs/checkpoints.md); its zero-shot column sits beside this run's.
-    track.pretrained_checkpoint = common.SYNTHETIC_CHECKPOINT
-    track.showcase_checkpoint = common.SHIPPED_CHECKPOINT
-  if arg.scene == 'photos':
-    _photos_recipe(config)
-  elif arg.scene != 'shapes':
-    raise ValueError(f"config argument scene: expected 'shapes' or 'photos', "
-                     f'got {arg.scene!r}')
-  if arg.variant not in ('tiny', 'base', 'large', 'authors_base'):
-    raise ValueError('config variant must be tiny|base|large|authors_base, '
-                     f'got {arg.variant!r}')
 
-  if arg.runlocal:
-    config.batch_size = 4
-    config.total_steps = 10
-    config.log_every = 2
-  config.lock()
-  return config
+def _paper_scale(config: ml_collections.ConfigDict) -> None:
+  """`base`, `large`, `authors_base`: the paper's sizes on its hardware.
+
+  Blocks recomputed in the backward and the decoder run as one scan, so one
+  layer's activations are live at a time (temporaries per clip: base 1.04 GB
+  instead of 31.3, large 1.90; docs/training.md, "Memory"). Same values as
+  'none'.
+  """
+  config.model.remat = 'full'
+  config.model.scan_layers = 'decoder'
+
+
+def _tiny(config: ml_collections.ConfigDict) -> None:
+  """`tiny`: the CPU-sized demo (64x64, 8 frames, 64 Gaussians).
+
+  Each choice measured (docs/log/): mask ratio 0.5 (+3.3 dB at 300 steps
+  where 0.75 gives +2.5 dB); 64 Gaussians on a grid (full coverage at step
+  0, so the tracker starts at the zero-motion floor), opaque (sigmoid(2) =
+  0.88), depth kept near 8 (mean_bound_z = 1) so projected motion cannot
+  blow up, x/y bound 10 so the image border is reachable, static Gaussians
+  at init (zero_init_delta), and a camera pan in the data so the
+  zero-motion baseline is not trivially perfect on the static background.
+  Colour deltas on (as the paper): without them later frames fall behind
+  frame 0. Textures 0.35x as fine as the default scenes (at 64x64 the
+  default textures are mostly detail finer than the 8-px Gaussian spacing:
+  even the exact 8x8-block mean image is only +1.4 dB over the mean-colour
+  floor; at 0.35x it is +3.7 dB). Decoder priors that make every query read
+  its own grid cell: local attention bias (sigma 1 patch), the visible patch
+  token added to its query, and every frame's colours starting at the nearby
+  visible pixels (sigma 0.5 patch), with a head that starts at ~0
+  (head_init_scale 1e-6) so the step-0 render is that data-initialised one
+  (+1.9 dB unmasked) instead of a perturbed one (-3.4 dB at 0.05).
+  """
+  m, p, d, track = (config.model, config.model.priors, config.data,
+                    config.track_eval)
+  m.image_size = 64
+  m.patch_size = 8
+  m.num_frames = 8
+  m.num_gaussians = 64
+  m.mask_ratio = 0.5
+  m.mean_bound = 10.0
+  m.mean_bound_z = 1.0
+  m.scale_max = 2.5
+  m.opacity_bias = 2.0
+  p.mean_init = 'grid'
+  p.zero_init_delta = True
+  p.head_init_scale = 1e-6
+  p.decoder_pos_embed = True
+  p.decoder_locality = 1.0
+  p.query_from_patches = True
+  p.color_init = 'visible_all'
+  p.color_init_sigma = 0.5
+  d.synthetic_resolution = 64
+  d.synthetic_num_train = 256
+  d.synthetic_num_eval = 16
+  d.synthetic_camera_pan = True
+  d.synthetic_texture_scale = 0.35
+  config.batch_size = 8
+  config.total_steps = 300
+  config.warmup_steps = 30
+  config.log_every = 25
+  config.checkpoint_every = 200
+  track.num_videos = 16
+  # The longer run on these scenes (RECIPES['tiny_2frame']); its zero-shot
+  # column sits beside this run's.
+  track.pretrained_checkpoint = common.SYNTHETIC_CHECKPOINT
+  track.showcase_checkpoint = common.SHIPPED_CHECKPOINT
 
 
 def _authors_base(config: ml_collections.ConfigDict) -> None:
@@ -285,8 +384,8 @@ def _authors_base(config: ml_collections.ConfigDict) -> None:
   scale_vocab 1) whose frame t >= 1 mean channels are 0.5 tanh deltas
   (mean_deltas on) and colour channels the frame's own logits (rgb_deltas
   off); scales 1.0 * sigmoid, Shoemake rotations, opacity sigmoid; camera
-  90-degree FOV at z = 8, white background. Each choice and the key
-  mapping: docs/authors_weights.md.
+  90-degree FOV at z = 8, white background. Everything else is the
+  defaults. Each choice and the key mapping: docs/authors_weights.md.
   """
   m = config.model
   m.variant = 'base'
@@ -295,34 +394,21 @@ def _authors_base(config: ml_collections.ConfigDict) -> None:
   m.causal_decoder = True
   m.rotation_head = 'shoemake'
   m.color_delta_form = 'absolute'
-  m.delta_color = True
-  m.delta_mean = True
-  m.mean_bound = 5.0
-  m.mean_bound_z = 5.0
-  m.delta_mean_bound = 0.5
-  m.scale_min = 0.0
-  m.scale_max = 1.0
-  m.opacity_bias = 0.0
-  m.query_init = 'uniform'
-  m.background = 'white'
-  m.camera_fov_deg = 90.0
-  m.camera_tz = 8.0
 
 
-def _photos_recipe(config: ml_collections.ConfigDict) -> None:
+def _photos(config: ml_collections.ConfigDict) -> None:
   """`scene=photos`: pretraining on the real-photo videos (data.photo_sets).
 
-  For `tiny`, the photo fine-tune measured in docs/real_imagery.md (alone a
-  negative result; with `model.flow_loss_weight=0.5` it made the shipped
-  `pretrained/tiny_photos_flow.npz`): continue the synthetic checkpoint
-  (`pretrained/tiny_2frame.npz`, same architecture: 2-frame windows, no
-  colour deltas, 64 Gaussians) on real-photo clips at frame stride 1 (the
-  evaluator's adjacent frames), with a 4x larger delta bound (the synthetic
-  bound saturates at 2 px per frame at 64x64; the head kernel is scaled by
-  1/4 so small motions keep their response), a 3-level coarse-to-fine loss,
-  the delta head at 3x the learning rate, and a fine-tuning schedule.
-  Other variants only switch the data (photos of the sizes of the variant's
-  synthetic set).
+  For `tiny`, the photo fine-tune measured in docs/log/ (alone a negative
+  result; with the warping loss it is RECIPES['tiny_photos_flow']): continue
+  the synthetic checkpoint (`pretrained/tiny_2frame.npz`, same architecture:
+  2-frame windows, no colour deltas, 64 Gaussians) on real-photo clips at
+  frame stride 1 (the evaluator's adjacent frames), with a 4x larger delta
+  bound (the synthetic bound saturates at 2 px per frame at 64x64; the head
+  kernel is scaled by 1/4 so small motions keep their response), a 3-level
+  coarse-to-fine loss, the delta head at 3x the learning rate, and a
+  fine-tuning schedule. Other variants only switch the data (photos of the
+  sizes of the variant's synthetic set).
   """
   d = config.data
   d.dataset = 'photos'
@@ -335,10 +421,10 @@ def _photos_recipe(config: ml_collections.ConfigDict) -> None:
   m = config.model
   m.num_frames = 2
   m.delta_color = False
-  m.color_init = 'visible'
+  m.priors.color_init = 'visible'
   m.delta_mean_bound = 2.0
   m.loss_pyramid_levels = 3
-  config.init_from = 'pretrained/tiny_2frame.npz'
+  config.init_from = common.SYNTHETIC_CHECKPOINT
   config.init_delta_scale = 0.25
   config.delta_lr_mult = 3.0
   d.frame_stride = 1

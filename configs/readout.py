@@ -50,9 +50,38 @@ def get_config(arg=None):
         f'config dataset must be synthetic|photos|kubric, got {arg.dataset!r}')
   authors = arg.variant == 'authors_large'
   pre = pretrain.get_config('large' if authors else arg.variant)
-  config = ml_collections.ConfigDict()
+  config = defaults()
   config.variant = arg.variant
-  config.mode = arg.mode               # 'frozen' | 'finetune'
+  config.mode = arg.mode
+  config.data.dataset = arg.dataset
+  config.pretrain_config = f'configs/pretrain.py:{pre.variant}'
+  config.model = ml_collections.ConfigDict(pre.model.to_dict())
+  if authors:
+    _authors_large(config)
+  if arg.variant == 'tiny':
+    _tiny(config)
+  if arg.runlocal:
+    e = config.eval
+    config.total_steps = 4
+    config.log_every = 2
+    e.num_videos = 1
+    e.synthetic_num_frames = 12
+    e.synthetic_num_points = 32
+    e.photo_num_frames = 12
+    e.photo_num_points = 32
+  config.lock()
+  return config
+
+
+def defaults() -> ml_collections.ConfigDict:
+  """Every field with its one default: the paper's readout (section 5).
+
+  Stored readout configs that predate a field are read with this value
+  (`vgmae_jax.evals.loading.read_stored_readout_config`).
+  """
+  config = ml_collections.ConfigDict()
+  config.variant = 'base'
+  config.mode = 'frozen'               # 'frozen' | 'finetune'
   config.seed = 0
   # Pretraining checkpoint: a checkpoint dir, a pretraining workdir (with
   # checkpoints/) or an .npz of params; '' = random encoder (a baseline).
@@ -61,9 +90,40 @@ def get_config(arg=None):
   # (EMA or live) this model holds ('' = trained here).
   config.source_weights = ''
   # Builds the pretraining config for an .npz without a .json sidecar.
-  config.pretrain_config = f'configs/pretrain.py:{arg.variant}'
-  config.model = ml_collections.ConfigDict(pre.model.to_dict())
+  config.pretrain_config = 'configs/pretrain.py:base'
+  # The encoder's fields: configs/pretrain.py's `model` of the variant.
+  config.model = pretrain.defaults().model
+  config.readout = _readout()
 
+  loss = ml_collections.ConfigDict()   # as in the authors' code
+  loss.huber_weight = 100.0            # Huber on normalised (x, y)
+  loss.huber_delta = 1.0
+  loss.occlusion_weight = 0.1          # BCE on the occlusion logit
+  config.loss = loss
+  config.data = _data()
+
+  # AdamW (paper: wd 5e-2, batch 8, 16 tracks, 50k steps, lr in the sweep).
+  config.batch_size = 8
+  config.total_steps = 50_000
+  config.lr = 1e-4
+  config.warmup_steps = 1000
+  config.weight_decay = 5e-2
+  config.b1 = 0.9
+  config.b2 = 0.999
+  config.grad_clip = 1.0
+  config.sweep_lrs = (5e-5, 1e-4, 3e-4)
+  config.on_nonfinite = 'stop'         # 'stop' | 'skip' a non-finite update (finite_guard)
+  config.max_nonfinite_skips = 10      # 'skip': consecutive skips before stopping
+
+  config.log_every = 100
+  config.checkpoint_every = 5000
+  config.keep_checkpoints = 2
+  config.eval = _eval()
+  return config
+
+
+def _readout() -> ml_collections.ConfigDict:
+  """`config.readout`: the paper's head (models/readout.py)."""
   readout = ml_collections.ConfigDict()
   readout.num_heads = 16               # paper
   readout.fourier_dim = 64             # paper
@@ -71,23 +131,21 @@ def get_config(arg=None):
   readout.position_head = 'absolute'   # | 'offset': query + displacement (models/readout.py)
   readout.num_blocks = 1               # cross-attention + MLP blocks (paper: 1)
   readout.query_token = False          # + the token under the query (models/readout.py)
-  # The authors' CrossAttentionReadout layout (models/readout.py docstring):
+  # The paper's layout; the authors' CrossAttentionReadout (`authors_large`,
+  # models/readout.py docstring) differs in each of these:
   readout.fourier_form = 'gaussian'    # | 'octaves': 2^k pi bands per coordinate
   readout.query_time = 'normalized'    # | 'frames': t as the window's frame index
   readout.query_hidden = 0             # >0: Fourier -> Dense(this) -> Dense(D)
   readout.token_embed = 'frame'        # | 'token': one learnable row per token
   readout.norm_eps = 1e-6              # LayerNorm epsilon (torch default 1e-5)
   readout.mlp_residual = True          # False: x = MLP(x) (no residual, no norm)
-  config.readout = readout
+  return readout
 
-  loss = ml_collections.ConfigDict()   # as in the authors' code
-  loss.huber_weight = 100.0            # Huber on normalised (x, y)
-  loss.huber_delta = 1.0
-  loss.occlusion_weight = 0.1          # BCE on the occlusion logit
-  config.loss = loss
 
+def _data() -> ml_collections.ConfigDict:
+  """`config.data`: the readout's training videos and tracks."""
   data = ml_collections.ConfigDict()
-  data.dataset = arg.dataset           # 'synthetic' | 'photos' | 'kubric'
+  data.dataset = 'synthetic'           # 'synthetic' | 'photos' | 'kubric'
   data.num_tracks = 16                 # per video (paper)
   # 'random': each query on a random visible frame (what the TAP-Vid
   # protocol's strided queries and chained windows need); 'first': frame 0,
@@ -118,25 +176,12 @@ def get_config(arg=None):
   data.crop_aspect_min = 0.5
   data.crop_aspect_max = 2.0
   data.prefetch = 2
-  config.data = data
+  return data
 
-  # AdamW (paper: wd 5e-2, batch 8, 16 tracks, 50k steps, lr in the sweep).
-  config.batch_size = 8
-  config.total_steps = 50_000
-  config.lr = 1e-4
-  config.warmup_steps = 1000
-  config.end_lr_ratio = 0.0
-  config.weight_decay = 5e-2
-  config.b1 = 0.9
-  config.b2 = 0.999
-  config.grad_clip = 1.0
-  config.sweep_lrs = (5e-5, 1e-4, 3e-4)
 
-  config.log_every = 100
-  config.checkpoint_every = 5000
-  config.keep_checkpoints = 2
-
-  evaluation = ml_collections.ConfigDict()   # held-out AJ (also the sweep)
+def _eval() -> ml_collections.ConfigDict:
+  """`config.eval`: held-out AJ (also the sweep's choice)."""
+  evaluation = ml_collections.ConfigDict()
   evaluation.dataset = 'synthetic'     # synthetic | photos | davis | kinetics | kubric
   evaluation.num_videos = 16
   evaluation.protocol = 'tapvid'       # 'tapvid' | 'paper'
@@ -155,35 +200,27 @@ def get_config(arg=None):
   evaluation.kubric_split = 'validation'
   evaluation.paper_score_frames = 5
   evaluation.eval_every = 0            # 0 = only at the end
-  config.eval = evaluation
+  return evaluation
 
-  if authors:
-    _authors_large(config)
-  if arg.variant == 'tiny':
-    data.synthetic_resolution = 64
-    data.synthetic_num_train = 256
-    # The scenes of configs/pretrain.py:tiny (its encoder is read out here).
-    data.synthetic_camera_pan = evaluation.synthetic_camera_pan = True
-    data.synthetic_texture_scale = evaluation.synthetic_texture_scale = 0.35
-    config.total_steps = 400
-    config.warmup_steps = 20
-    config.lr = 1e-3
-    config.sweep_lrs = (3e-4, 1e-3, 3e-3)
-    config.log_every = 20
-    config.checkpoint_every = 200
-    evaluation.num_videos = 8
-    evaluation.synthetic_resolution = 64
-    data.photo_resolution = evaluation.photo_resolution = 64  # as pretrain.py:tiny
-  if arg.runlocal:
-    config.total_steps = 4
-    config.log_every = 2
-    evaluation.num_videos = 1
-    evaluation.synthetic_num_frames = 12
-    evaluation.synthetic_num_points = 32
-    evaluation.photo_num_frames = 12
-    evaluation.photo_num_points = 32
-  config.lock()
-  return config
+
+def _tiny(config: ml_collections.ConfigDict) -> None:
+  """`tiny`: a readout of configs/pretrain.py:tiny's encoder on its scenes
+  (~5 min on 2 CPU cores, docs/readout.md)."""
+  d, e = config.data, config.eval
+  d.synthetic_resolution = 64
+  d.synthetic_num_train = 256
+  # The scenes of configs/pretrain.py:tiny (its encoder is read out here).
+  d.synthetic_camera_pan = e.synthetic_camera_pan = True
+  d.synthetic_texture_scale = e.synthetic_texture_scale = 0.35
+  config.total_steps = 400
+  config.warmup_steps = 20
+  config.lr = 1e-3
+  config.sweep_lrs = (3e-4, 1e-3, 3e-3)
+  config.log_every = 20
+  config.checkpoint_every = 200
+  e.num_videos = 8
+  e.synthetic_resolution = 64
+  d.photo_resolution = e.photo_resolution = 64  # as pretrain.py:tiny
 
 
 def _authors_large(config: ml_collections.ConfigDict) -> None:
@@ -213,4 +250,3 @@ def _authors_large(config: ml_collections.ConfigDict) -> None:
   r.position_head = 'absolute'
   r.num_blocks = 1
   r.query_token = False
-  config.pretrain_config = 'configs/pretrain.py:large'

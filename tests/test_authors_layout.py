@@ -25,7 +25,7 @@ def test_shoemake_rotation():
   """sigmoid(raw[6:9]) -> Shoemake's unit quaternion (w, x, y, z); raw[9]
   unused (a normalised 4-vector, or another channel order, fails)."""
   raw = np.random.default_rng(0).standard_normal((5, 14)).astype(np.float32)
-  g = gaussians_lib.frame0(jnp.asarray(raw), mean_bound=5., scale_min=0.,
+  g = gaussians_lib.frame0(jnp.asarray(raw), mean_bound=5.,
                            scale_max=1., opacity_bias=0., rotation='shoemake')
   u = 1 / (1 + np.exp(-raw[:, 6:9].astype(np.float64)))
   want = np.stack([np.sqrt(1 - u[:, 0]) * np.sin(2 * np.pi * u[:, 1]),
@@ -35,12 +35,12 @@ def test_shoemake_rotation():
   np.testing.assert_allclose(g['quats'], want, atol=1e-6)
   raw2 = raw.copy()
   raw2[:, 9] += 3.0
-  g2 = gaussians_lib.frame0(jnp.asarray(raw2), mean_bound=5., scale_min=0.,
+  g2 = gaussians_lib.frame0(jnp.asarray(raw2), mean_bound=5.,
                             scale_max=1., opacity_bias=0., rotation='shoemake')
   np.testing.assert_array_equal(g['quats'], g2['quats'])
   with pytest.raises(ValueError, match=r"^model.rotation_head: expected one "
                      r"of \('normalize', 'shoemake'\), got 'euler'$"):
-    gaussians_lib.frame0(jnp.asarray(raw), mean_bound=5., scale_min=0.,
+    gaussians_lib.frame0(jnp.asarray(raw), mean_bound=5.,
                          scale_max=1., opacity_bias=0., rotation='euler')
 
 
@@ -48,7 +48,7 @@ def test_absolute_colours():
   """'absolute': frame t's colour is sigmoid of its own channels, whatever
   frame 0's logits ('authors' adds them, and fails)."""
   first = gaussians_lib.frame0(
-      jnp.full((1, 2, 14), 2.0), mean_bound=5., scale_min=0., scale_max=1.,
+      jnp.full((1, 2, 14), 2.0), mean_bound=5., scale_max=1.,
       opacity_bias=0.)
   delta = jnp.full((1, 3, 2, 6), -1.0)
   g, _ = gaussians_lib.integrate(first, delta, delta_mean_bound=0.5,

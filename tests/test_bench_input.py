@@ -26,11 +26,11 @@ def test_tiny_run_reports_every_reader_and_worker_count(tmp_path, capsys):
     assert r['cores_per_gpu'] == pytest.approx(50 * r['cpu_s_per_clip'])
   stages = result['stage_cpu_s_per_clip']['20']
   assert set(stages) == {'frame count', 'decode', 'resize + crop',
-                         'flip + to float'}
+                         'to float'}
   # FFmpeg's CPU time is counted (it runs in child processes).
   assert stages['frame count'] > 0 and stages['decode'] > 0
   assert set(result['shard_stage_cpu_s_per_clip']['20']) == {
-      'record read', 'JPEG decode', 'crop', 'flip + to float'}
+      'record read', 'JPEG decode', 'crop', 'to float'}
   conversion = result['conversion']['20']
   assert conversion['videos'] == 2 and conversion['frames'] == 40
   assert conversion['short_side'] == 32 and conversion['cpu_s_per_video'] > 0

@@ -9,6 +9,7 @@ from configs import common
 from configs import pretrain
 from vgmae_jax.data import synthetic
 from vgmae_jax.evals import checkpoint_info
+from vgmae_jax.evals import loading
 from vgmae_jax.tools import track_video
 from vgmae_jax.tracking import zero_shot
 
@@ -28,8 +29,9 @@ def test_shipped_checkpoint_is_read_from_one_place():
 
 
 def _sidecar(relative_npz):
+  """The checkpoint's stored config, as loading reads it."""
   with open(os.path.join(REPO, relative_npz[:-4] + '.json')) as f:
-    return json.load(f)
+    return loading.read_stored_config(json.load(f))
 
 
 def test_describe_training_of_both_checkpoints_and_a_photo_config():

@@ -157,7 +157,6 @@ def _config(shards_dir, **data):
   config.model.image_size = 16
   config.batch_size = 4
   config.data.frame_stride = 2
-  config.data.random_flip = True
   config.data.num_workers = 1
   for k, v in data.items():
     config.data[k] = v
@@ -183,7 +182,7 @@ def test_pipeline_deterministic_resumable_and_parallel(shards):
 
 def test_pipeline_matches_video_files_positions(shards, videos):
   """Same videos, same seed: the 'clip_shards' batches are the
-  'video_files' batches (same examples, starts, flips, fallbacks for
+  'video_files' batches (same examples, starts, fallbacks for
   short.mp4) up to the JPEG error (at the stored size: no second resize)."""
   config = _config(shards)
   config.model.image_size = 32
@@ -193,7 +192,7 @@ def test_pipeline_matches_video_files_positions(shards, videos):
   config.data.video_glob = str(videos / '*.mp4')
   config.model.num_frames, config.model.image_size = 3, 32
   config.batch_size, config.data.frame_stride = 4, 2
-  config.data.random_flip, config.data.num_workers = True, 1
+  config.data.num_workers = 1
   theirs = next(input_pipeline.create_pretrain_iterator(
       config, seed=5, process_index=0, process_count=1, prefetch=0))['video']
   assert np.abs(ours - theirs).mean() < 3 / 255

@@ -38,12 +38,12 @@ def test_row_configs_apply_the_switches():
   base = comparisons.pretrain_config(config)
   assert base.model.num_frames == config.base_frames
   assert base.model.delta_mean and base.model.delta_color
-  assert base.model.color_init == 'visible_all'
+  assert base.model.priors.color_init == 'visible_all'
   # Without colour deltas only frame 0's colour prior applies (the per-frame
   # one raises), and the model builds.
   mean_only = comparisons.pretrain_config(config, deltas='mean')
   assert not mean_only.model.delta_color
-  assert mean_only.model.color_init == 'visible'
+  assert mean_only.model.priors.color_init == 'visible'
   model = models.create_model(mean_only.model_name, mean_only.model)
   m = mean_only.model
   jax.eval_shape(lambda: model.init(

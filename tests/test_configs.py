@@ -136,3 +136,77 @@ def test_configs_load_by_path_from_any_directory(tmp_path):
           "assert c.is_locked and 'configs' not in sys.modules, sys.modules")
   subprocess.run([sys.executable, '-c', code], check=True, cwd=str(tmp_path),
                  env={**os.environ, 'PYTHONPATH': ROOT})
+
+
+def _leaves(tree, prefix=''):
+  out = {}
+  for key, value in tree.items():
+    if isinstance(value, dict):
+      out.update(_leaves(value, f'{prefix}{key}.'))
+    else:
+      out[f'{prefix}{key}'] = value
+  return out
+
+
+@pytest.mark.parametrize('name', sorted(
+    os.path.basename(p)[:-5]
+    for p in glob.glob(os.path.join(ROOT, 'pretrained', '*.json'))))
+def test_shipped_checkpoint_config_is_its_recipe(name):
+  """Each `pretrained/<name>.json`, read as loading reads it, equals what
+  `configs/pretrain.py:<name>` builds: every shipped checkpoint is rebuilt
+  by its named recipe with no extra flag.
+
+  Catches: a recipe that lost or changed a field the checkpoint was trained
+  with, a changed default of a variant, an upgrade that reads a stored
+  field with another value."""
+  from configs import pretrain  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.evals import loading  # pylint: disable=g-import-not-at-top
+  import json  # pylint: disable=g-import-not-at-top
+  assert name in pretrain.RECIPES, (
+      f'pretrained/{name}.npz has no recipe in configs/pretrain.py:RECIPES')
+  with open(os.path.join(ROOT, 'pretrained', f'{name}.json')) as f:
+    stored = loading.read_stored_config(json.load(f))
+  built = _leaves(pretrain.get_config(name).to_dict())
+  stored = _leaves(stored.to_dict())
+  assert set(stored) == set(built)
+  differ = {k: (stored[k], built[k]) for k in built if stored[k] != built[k]}
+  assert not differ, f'pretrained/{name}.json (stored, recipe): {differ}'
+
+
+def test_recipe_is_its_variant_plus_its_changes():
+  """A recipe builds its variant and scene with exactly its listed changes
+  (so the list in configs/pretrain.py is the whole difference)."""
+  from configs import pretrain  # pylint: disable=g-import-not-at-top
+  for name, recipe in pretrain.RECIPES.items():
+    base = _leaves(pretrain.get_config(
+        f'{recipe.variant},scene={recipe.scene}').to_dict())
+    built = _leaves(pretrain.get_config(name).to_dict())
+    changed = {k for k in built if built[k] != base[k]}
+    assert changed == {k for k, v in recipe.changes.items() if base[k] != v}
+    assert pretrain.get_config(f'{name},runlocal').total_steps == 10
+  with pytest.raises(ValueError, match="recipe 'tiny_2frame' sets scene"):
+    pretrain.get_config('tiny_2frame,scene=photos')
+
+
+def test_stored_configs_upgrade_in_one_place():
+  """`loading.read_stored_config`: fields a stored config predates take
+  their defaults, the decoder priors move under model.priors, deleted
+  options are dropped when they held the one value this code reproduces
+  and refused otherwise, unknown fields are refused."""
+  from configs import pretrain  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.evals import loading  # pylint: disable=g-import-not-at-top
+  fresh = pretrain.get_config('tiny').to_dict()
+  old = pretrain.get_config('tiny').to_dict()
+  priors = old['model'].pop('priors')
+  old['model'].update(priors, head_centering=False, scale_min=0.0)
+  old['data']['random_flip'] = True  # training only: dropped
+  del old['model']['camera_motion'], old['grad_accum_steps']
+  config = loading.read_stored_config(old)
+  assert _leaves(config.to_dict()) == _leaves(fresh)
+  old['model']['head_centering'] = True
+  with pytest.raises(ValueError, match='model.head_centering=True'):
+    loading.read_stored_config(old)
+  old['model']['head_centering'] = False
+  old['model']['surely_new'] = 1
+  with pytest.raises(ValueError, match='does not know:.*model.surely_new'):
+    loading.read_stored_config(old)

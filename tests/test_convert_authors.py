@@ -347,14 +347,18 @@ def test_frozen_tables_get_no_weight_decay():
 def test_stored_configs_get_the_new_fields():
   """Release .json files written before the authors' switches still load,
   with today's defaults (the paper's behaviour)."""
-  stored = pretrain.get_config('tiny').to_dict()
-  for name in loading.NEW_MODEL_FIELDS:
+  stored = pretrain.get_config('authors_base').to_dict()
+  for name in ('encoder_positions', 'token_shuffle_seed', 'rotation_head',
+               'causal_decoder', 'color_delta_form'):
     del stored['model'][name]
   config = loading.read_stored_config(stored)
   assert (config.model.encoder_positions, config.model.token_shuffle_seed,
-          config.model.rotation_head) == ('sincos', -1, 'normalize')
-  stored = readout_configs.get_config('tiny').to_dict()
-  for name in loading.NEW_READOUT_FIELDS:
+          config.model.rotation_head, config.model.causal_decoder,
+          config.model.color_delta_form) == (
+              'sincos', -1, 'normalize', False, 'authors')
+  stored = readout_configs.get_config('authors_large').to_dict()
+  for name in ('fourier_form', 'query_time', 'query_hidden', 'token_embed',
+               'norm_eps', 'mlp_residual'):
     del stored['readout'][name]
   del stored['model']['encoder_positions']
   config = loading.read_stored_readout_config(stored)

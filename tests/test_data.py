@@ -194,7 +194,7 @@ def _take(iterator, n):
 
 
 def test_pretrain_batches_shape_range_and_determinism():
-  config = _config(random_flip=True)
+  config = _config()
   a = input_pipeline.create_pretrain_iterator(
       config, seed=0, process_index=0, process_count=1)
   batches = _take(a, 3)
@@ -211,7 +211,7 @@ def test_pretrain_batches_shape_range_and_determinism():
 
 
 def test_pretrain_resume_is_exact():
-  config = _config(random_flip=True)
+  config = _config()
   full = _take(input_pipeline.create_pretrain_iterator(
       config, seed=3, process_index=0, process_count=1), 7)
   resumed = input_pipeline.create_pretrain_iterator(
@@ -289,7 +289,7 @@ def test_kubric_stream_resumes_exactly(monkeypatch):
     return tf.data.Dataset.from_tensor_slices({'video': videos})
 
   monkeypatch.setattr(kubric, 'create_kubric_pretrain_dataset', fake)
-  config = _config(dataset='kubric', data_dir='/nowhere', random_flip=True,
+  config = _config(dataset='kubric', data_dir='/nowhere',
                    shuffle_buffer=4)
   full = _take(input_pipeline.create_pretrain_iterator(
       config, seed=0, process_index=0, process_count=1), 5)

@@ -35,7 +35,6 @@ DETERMINISTIC = {
         transforms.temporal_sample(v, 2, 0)[:, :, :11], 7),
     'center_crop': lambda v: transforms.center_crop(v, (9, 14)),
     'crop': lambda v: transforms.crop(v, 3, 5, 10, 12),
-    'flip_left_right': transforms.flip_left_right,
     'to_float': transforms.to_float,
     'chain': lambda v: transforms.to_float(transforms.center_crop(
         transforms.resize_short_side(transforms.temporal_sample(v, 4, 2), 16),
@@ -67,8 +66,6 @@ def test_op_values():
   assert transforms.resize_short_side(VIDEO, 10).shape == (6, 10, 14, 3)
   np.testing.assert_array_equal(transforms.center_crop(VIDEO, 10),
                                 VIDEO[:, 5:15, 9:19])
-  np.testing.assert_array_equal(transforms.flip_left_right(VIDEO)[:, :, 0],
-                                VIDEO[:, :, -1])
   out = transforms.to_float(VIDEO)
   assert out.dtype == np.float32 and out.max() <= 1 and out.min() >= 0
   # Resizing keeps constant frames constant and linear ramps linear.
@@ -97,7 +94,6 @@ def test_numpy_resize_equals_jax_image_resize(size):
 
 RANDOM = {
     'random_crop': lambda v, s: transforms.random_crop(v, (8, 9), s),
-    'random_flip_left_right': transforms.random_flip_left_right,
     'random_temporal_sample': lambda v, s: transforms.random_temporal_sample(
         v, 3, 2, s),
 }
@@ -124,7 +120,7 @@ def test_bad_arguments_raise():
   with pytest.raises(ValueError, match='does not fit'):
     transforms.center_crop(VIDEO, 21)
   with pytest.raises(ValueError, match=r'\[T, H, W, C\]'):
-    transforms.flip_left_right(VIDEO[0])
+    transforms.crop(VIDEO[0], 0, 0, 2, 2)
   with pytest.raises(ValueError, match='size'):
     transforms.resize(VIDEO, (0, 3))
 

@@ -101,7 +101,6 @@ def _config(video_dir):
   config.model.image_size = 8
   config.batch_size = 4
   config.data.frame_stride = 2
-  config.data.random_flip = True
   return config
 
 

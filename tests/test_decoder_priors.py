@@ -1,7 +1,7 @@
 """Tests for the decoder's locality options and the synthetic texture scale.
 
 `decoder_locality` (query -> patch attention bias), `query_from_patches`,
-`color_init='visible'` / `'visible_all'`, `head_centering` (vgmae_jax.models.vgmae) and
+`color_init='visible'` / `'visible_all'` (vgmae_jax.models.vgmae) and
 `texture_scale` (vgmae_jax.data.synthetic). 32x32 frames, 8x8 patches
 (L = 16), 4 frames, 16 Gaussians on the 4 x 4 grid, so Gaussian i starts on
 patch i.
@@ -17,6 +17,7 @@ import test_models
 from vgmae_jax import models
 from vgmae_jax.data import synthetic
 from vgmae_jax.data import synthetic_builder
+from vgmae_jax.evals import loading
 from vgmae_jax.models import decoder_priors
 from vgmae_jax.models import vgmae
 
@@ -30,7 +31,8 @@ def grid_config(**overrides):
       mean_init='grid', mean_bound=10.0, mean_bound_z=1.0, num_gaussians=N,
       head_init_scale=1e-6, zero_init_delta=True, opacity_bias=2.0,
       scale_max=2.5)
-  cfg.update(overrides)
+  for name, value in overrides.items():
+    (cfg.priors if name in loading.PRIOR_FIELDS else cfg)[name] = value
   return cfg
 
 
@@ -168,17 +170,6 @@ def test_decode_needs_keep_idx_for_a_subset_of_tokens(option):
   model = models.create_model('vgmae', cfg)
   with pytest.raises(ValueError, match='keep_idx: needed for 5 of 64'):
     model.init(jax.random.key(0), jnp.zeros((B, 5, 128)), method=model.decode)
-
-
-def test_head_centering_params_and_shapes():
-  cfg = grid_config(head_centering=True, head_init_scale=1.0)
-  params, (out, aux) = apply_model(cfg, test_models.random_video())
-  names = set(params['params'])
-  assert {'gaussian_mean_head', 'delta_mean_head'} <= names
-  assert out['render'].shape == (B, T, S, S, 3)
-  assert np.all(np.isfinite(np.asarray(out['render'])))
-  # Zero-initialised delta heads: Gaussians start static.
-  np.testing.assert_allclose(np.asarray(aux['delta_means']), 0.)
 
 
 def test_texture_scale_changes_texture_not_geometry():

@@ -20,6 +20,7 @@ from vgmae_jax.models import gaussians as gaussians_lib
 from vgmae_jax.models import pixel_mae
 from vgmae_jax.models import vgmae
 from vgmae_jax.models import vit
+from vgmae_jax.evals import loading
 from vgmae_jax import render
 from vgmae_jax.train import losses
 
@@ -30,15 +31,13 @@ L = (S // P)**2
 
 
 def tiny_config(**overrides) -> ml_collections.ConfigDict:
-  cfg = ml_collections.ConfigDict(pretrain.get_config('tiny').model.to_dict())
-  cfg.update(image_size=S, patch_size=P, num_frames=T, num_gaussians=N,
-             mask_ratio=0.75, zero_init_delta=False)
-  # The paper's decoder (the tiny demo's CPU choices are tested separately).
-  cfg.update(mean_init='none', delta_color=True, decoder_pos_embed=False,
-             mean_bound=5.0, mean_bound_z=5.0, head_init_scale=1.0,
-             opacity_bias=0.0, scale_max=1.0, decoder_locality=0.0,
-             query_from_patches=False, color_init='none')
-  cfg.update(overrides)
+  """The paper's decoder (configs/pretrain.py defaults: every prior off) at
+  the 'tiny' width; `overrides` may name `model.priors` fields directly."""
+  cfg = ml_collections.ConfigDict(pretrain.defaults().model.to_dict())
+  cfg.update(variant='tiny', image_size=S, patch_size=P, num_frames=T,
+             num_gaussians=N, mask_ratio=0.75)
+  for name, value in overrides.items():
+    (cfg.priors if name in loading.PRIOR_FIELDS else cfg)[name] = value
   return cfg
 
 
@@ -135,7 +134,7 @@ def test_means_within_bounds():
   assert float(jnp.abs(delta).max()) <= cfg.delta_mean_bound
   bound = cfg.mean_bound + cfg.delta_mean_bound * np.arange(T)
   assert np.all(np.abs(g['means']).max(axis=(0, 2, 3)) <= bound + 1e-5)
-  assert float(g['scales'].min()) >= cfg.scale_min
+  assert float(g['scales'].min()) >= 0.
   assert float(g['scales'].max()) <= cfg.scale_max
   np.testing.assert_allclose(jnp.linalg.norm(g['quats'], axis=-1), 1.,
                              rtol=1e-5)
@@ -176,7 +175,7 @@ def test_zero_init_delta_gives_static_gaussians():
 
 def test_colour_delta_is_relative_to_frame0():
   first = gaussians_lib.frame0(
-      jnp.zeros((1, 2, 14)), mean_bound=5., scale_min=0., scale_max=1.,
+      jnp.zeros((1, 2, 14)), mean_bound=5., scale_max=1.,
       opacity_bias=0.)
   delta = jnp.ones((1, 3, 2, 6))
   g, _ = gaussians_lib.integrate(first, delta, delta_mean_bound=0.5)
@@ -407,13 +406,8 @@ def test_bad_video_raises(shape):
 def test_bad_names_raise():
   with pytest.raises(ValueError, match='model_name'):
     models.create_model('nope', tiny_config())
-  with pytest.raises(ValueError, match='background'):
-    vgmae.background_color('grey')
   with pytest.raises(ValueError, match='time_embedding'):
     vit.TimeEmbedding(T, 8, 'rope').init(jax.random.key(0))
-  model = models.create_model('vgmae', tiny_config(query_init='zeros'))
-  with pytest.raises(ValueError, match='query_init'):
-    model.init(jax.random.key(0), jnp.zeros((1, 4, 128)), method=model.decode)
   with pytest.raises(ValueError, match='mask'):
     vit.masking_from_mask(np.array([[True, False], [True, True]]))
 

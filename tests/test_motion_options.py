@@ -62,7 +62,7 @@ def test_loss_fn_binds_levels_and_keeps_full_res_metric():
 
 def _opt_config(mult):
   return ml_collections.ConfigDict(dict(
-      lr=1e-2, warmup_steps=0, total_steps=10, end_lr_ratio=1.0,
+      lr=1e-2, warmup_steps=0, total_steps=10,
       weight_decay=0.5, b1=0.9, b2=0.95, grad_clip=0.0, delta_lr_mult=mult))
 
 

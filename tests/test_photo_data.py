@@ -58,7 +58,8 @@ def test_splits_share_no_photo_and_videos_use_their_split():
   seeds = {s: {photo_scenes.split_seed(s, i) for i in range(50)}
            for s in splits}
   assert not seeds['train'] & seeds['validation'] & seeds['test']
-  assert photo_scenes.canonical_split('eval') == 'validation'
+  with pytest.raises(ValueError, match="split: expected one of.*got 'eval'"):
+    photo_scenes.split_seed('eval', 0)
 
 
 def test_missing_photo_package_gives_one_line(monkeypatch):

@@ -30,6 +30,7 @@ from vgmae_jax.data import photo_scenes
 from vgmae_jax.data import photo_sets
 from vgmae_jax.data import photo_warps
 from vgmae_jax.evals import checkpoint_info
+from vgmae_jax.evals import loading
 
 FAMILY_NAMES = ('rigid', 'fast', 'occluders', 'lighting', 'nonrigid',
                 'blur_noise', 'hard')
@@ -447,21 +448,28 @@ def test_families_are_presets_that_fields_override():
 
 def test_configs_saved_before_the_families_read_as_rigid():
   """The shipped checkpoint's .json has no photo_family or later fields: it
-  reads as the original videos (and its held-out videos are those)."""
+  reads as the original videos (and its held-out videos are those).
+
+  Catches: the upgrade reading a pre-family config as another family, or
+  its stored ranges as other values."""
   with open(os.path.join(REPO, 'pretrained', 'tiny_photos_flow.json')) as f:
     stored = json.load(f)
   assert 'photo_family' not in stored['data']
+  upgraded = loading.read_stored_config(stored)
+  assert upgraded.data.photo_family == 'rigid'
+  assert upgraded.data.photo_max_pan is None  # 0.03: the family's value
   fresh = pretrain.get_config('tiny,scene=photos').data
-  assert (photo_sets.generator_kwargs(stored['data'])
+  assert (photo_sets.generator_kwargs(upgraded.data)
           == photo_sets.generator_kwargs(fresh))
-  video = checkpoint_info.held_out_video(stored, 0, num_frames=2,
+  # A stored range that differs from the family's is kept.
+  stored['data']['photo_max_pan'] = 0.05
+  assert loading.read_stored_config(stored).data.photo_max_pan == 0.05
+  video = checkpoint_info.held_out_video(upgraded, 0, num_frames=2,
                                          resolution=16, num_points=4)
   expected = photo_scenes.generate_video(
       photo_scenes.split_seed('validation', 0), split='validation',
       num_frames=2, resolution=16, num_points=4)
   np.testing.assert_array_equal(video['video'], expected['video'])
-  with pytest.raises(KeyError):
-    photo_sets.photo_field({}, 'photo_max_pan')
 
 
 def test_tfds_key_follows_every_argument_and_keeps_old_names():

@@ -1,7 +1,7 @@
 """vgmae_jax.load_tracker: tracking from Python in one call.
 
 Models: an untrained tiny model written here (its Gaussians start static,
-`zero_init_delta`, so with beta = 0 every point stays where it was queried:
+`priors.zero_init_delta`, so with beta = 0 every point stays where it was queried:
 the coordinate mapping is visible exactly), and the shipped checkpoint for
 the comparison with `python -m vgmae_jax.track_video`.
 """

@@ -103,23 +103,22 @@ def _opt_counts(state):
 
 
 def test_optimizer_schedule_and_decay_mask():
-  config = tiny_config(total_steps=10, warmup_steps=4, lr=1.0,
-                       end_lr_ratio=0.1)
+  config = tiny_config(total_steps=10, warmup_steps=4, lr=1.0)
   lr_fn = train_state.create_learning_rate_fn(config)
   lrs = [float(lr_fn(s)) for s in range(11)]
   np.testing.assert_allclose(lrs[:4], [0.25, 0.5, 0.75, 1.0], rtol=1e-6)
   assert lrs[4] == pytest.approx(1.0)
-  assert lrs[10] == pytest.approx(0.1)
+  assert lrs[10] == pytest.approx(0.0, abs=1e-7)
+  assert lrs[7] == pytest.approx(0.5)  # half-way through the cosine
   assert all(a >= b for a, b in zip(lrs[4:], lrs[5:]))
   # The closed form of the docstring (the hand-written schedule it replaced).
   for warmup, total in ((4, 10), (0, 5), (1, 3), (3, 3)):
-    config = tiny_config(total_steps=total, warmup_steps=warmup, lr=3e-4,
-                         end_lr_ratio=0.1)
+    config = tiny_config(total_steps=total, warmup_steps=warmup, lr=3e-4)
     steps = np.arange(total + 2)
     progress = np.clip((steps - warmup) / max(1, total - warmup), 0, 1)
     want = np.where(
         steps < warmup, 3e-4 * (steps + 1) / max(1, warmup),
-        3e-5 + (3e-4 - 3e-5) * 0.5 * (1 + np.cos(np.pi * progress)))
+        3e-4 * 0.5 * (1 + np.cos(np.pi * progress)))
     got = [float(train_state.create_learning_rate_fn(config)(s)) for s in steps]
     np.testing.assert_allclose(got, want, rtol=1e-6, err_msg=f'{warmup=}')
   params = {'dense': {'kernel': np.ones((2, 3)), 'bias': np.ones(3)},

@@ -40,10 +40,10 @@ Loader = Callable[[int, float | None], 'np.ndarray | None']
 def decode_workers(config) -> int:
   """Threads decoding the clips of one batch ('video_files', 'clip_shards').
 
-  config.data.num_workers: 0 (or absent) = min(16, os.cpu_count()), 1 = in
+  config.data.num_workers: 0 = min(16, os.cpu_count()), 1 = in
   the calling thread (serial), k > 1 = a pool of k threads.
   """
-  workers = int(config.data.get('num_workers', 0))
+  workers = int(config.data.num_workers)
   if workers < 0:
     raise ValueError(f'config.data.num_workers must be >= 0, got {workers}')
   return workers or min(16, os.cpu_count() or 1)
@@ -55,12 +55,12 @@ def _source(config, split: str) -> tuple[str, str]:
                      'clip_shards': ('clip_shards_dir',
                                      'eval_clip_shards_dir')}[
                                          config.data.dataset]
-  if split != 'train' and config.data.get(held_out, ''):
-    return held_out, config.data.get(held_out)
+  if split != 'train' and config.data[held_out]:
+    return held_out, config.data[held_out]
   if split != 'train':
     logger.warning('config.data.%s is empty: evaluation clips come from the '
                    'training videos (not held out)', held_out)
-  return train, config.data.get(train, '')
+  return train, config.data[train]
 
 
 def _loader(config, split: str) -> tuple[Loader, int]:
@@ -109,15 +109,13 @@ def batch_fn(config, *, split: str, seed: int, process_index: int,
 
   def clip(position):
     rng = positions.position_rng(seed, position)
-    u, flip = rng.random(), rng.random() < 0.5
+    u = rng.random()
     index = positions.example_index(seed, position, num)
     for attempt in range(positions.MAX_FALLBACKS + 1):
       if attempt:
         index = positions.fallback_index(seed, position, attempt, num)
       out = None if index in bad else load(index, u)
       if out is not None:
-        if config.data.random_flip and flip:
-          out = transforms.flip_left_right(out)
         return out
       bad.add(index)
     raise RuntimeError(f'{positions.MAX_FALLBACKS + 1} unreadable videos in '
@@ -146,7 +144,7 @@ def eval_clips(config, num_clips: int) -> np.ndarray:
 
   The central clip of each held-out video in order (unreadable ones
   skipped), then further passes at random starts (default_rng([0, 4])).
-  The same on every host and every call. No flips.
+  The same on every host and every call.
 
   Raises:
     ValueError: fewer than `num_clips` readable clips exist.

@@ -11,7 +11,7 @@ held-out clips from their validation split). The global example stream is a
 sequence of positions g = 0, 1, 2, ...; step s consumes positions
 [s * B, (s + 1) * B) of it (B = config.batch_size) and host p takes its slice
 of B_local; position g maps to an example of a seeded per-epoch permutation
-and draws its clip start and flip from its own generator (the rule is
+and draws its clip start from its own generator (the rule is
 `positions`). So the batch of step s is a pure function of (seed, s, process
 index, process count): `start_step=k` yields exactly the batches the
 uninterrupted iterator yields from step k on (the checkpoint only needs the
@@ -21,7 +21,7 @@ repeat, map, batch" with the shuffle and the repeat done by the epoch
 permutations: raw uint8 videos are cached in memory (synthetic, photos) or
 decoded per clip from files (`file_batches`: mp4s through FFmpeg, or the
 clip's JPEGs from pre-decoded ArrayRecord shards), then mapped (clip, resize,
-flip, to float) and batched. A video that cannot be read is replaced by a
+to float) and batched. A video that cannot be read is replaced by a
 deterministic fallback draw, so batches stay full.
 
 'kubric' streams tfds MOVi-E through tf.data (per-host split by
@@ -148,7 +148,7 @@ def _synthetic_kwargs(config) -> dict[str, Any]:
               num_frames=d.synthetic_num_frames,
               num_train=d.synthetic_num_train, num_eval=d.synthetic_num_eval,
               camera_pan=d.synthetic_camera_pan,
-              texture_scale=d.get('synthetic_texture_scale', 1.0))
+              texture_scale=d.synthetic_texture_scale)
 
 
 @functools.lru_cache(maxsize=4)
@@ -167,9 +167,11 @@ def _synthetic_videos(split: str, data_dir: str, image_size: int,
 
 
 def _memory_videos(config, split, data_dir, image_size, process_index):
-  """uint8 [V, T_gen, S, S, 3] of dataset 'synthetic' or 'photos'."""
+  """uint8 [V, T_gen, S, S, 3] of dataset 'synthetic' or 'photos' (split
+  'train' or 'eval': the held-out split, for photos 'validation')."""
   if config.data.dataset == 'photos':
-    return photo_sets.training_videos(config.data, split, image_size,
+    photo_split = 'validation' if split == 'eval' else split
+    return photo_sets.training_videos(config.data, photo_split, image_size,
                                       data_dir=data_dir,
                                       process_index=process_index)
   return _synthetic_videos(split, data_dir, image_size, process_index,
@@ -193,10 +195,7 @@ def _synthetic_batch_fn(config, *, split, seed, process_index, process_count,
     rng = positions.position_rng(seed, position)
     video = videos[positions.example_index(seed, position, num)]
     start = int(rng.integers(total - positions.clip_span(t, stride) + 1))
-    out = transforms.temporal_sample(video, t, start, stride)
-    if config.data.random_flip and rng.random() < 0.5:
-      out = transforms.flip_left_right(out)
-    return out
+    return transforms.temporal_sample(video, t, start, stride)
 
   def batch_fn(step):
     first = positions.first_position(config, step, process_index,
@@ -233,12 +232,8 @@ def _kubric_iterator(config, *, split, seed, process_index, process_count,
   ds = ds.shuffle(config.data.shuffle_buffer, seed=seed).repeat()
   ds = ds.enumerate().skip(start_step * b_local)
 
-  def prepare(position, example):
-    video = example['video']
-    if config.data.random_flip:
-      video = transforms.random_flip_left_right(
-          video, tf.stack([tf.cast(seed, tf.int64), position]))
-    return {'video': transforms.to_float(video)}
+  def prepare(unused_position, example):
+    return {'video': transforms.to_float(example['video'])}
 
   ds = ds.map(prepare, num_parallel_calls=tf.data.AUTOTUNE,
               deterministic=True)
@@ -260,7 +255,8 @@ def create_pretrain_iterator(config, *, split: str = 'train', seed: int,
   Args:
     config: the pretraining config (`configs/pretrain.py`); reads batch_size,
       model.num_frames, model.image_size and config.data.
-    split: 'train' (or 'eval' to iterate held-out data the same way).
+    split: 'train' (or 'eval' to iterate held-out data the same way: the
+      held-out files, synthetic split 'eval', photo split 'validation').
     seed: non-negative int; the whole stream is a function of it.
     process_index, process_count: this host (default jax.process_index() /
       jax.process_count()).
@@ -307,7 +303,7 @@ def create_eval_clips(config, num_clips: int, *,
   V videos, a fixed random start on later passes. 'video_files' /
   'clip_shards': the central clip of each video of config.data.eval_video_glob
   / eval_clip_shards_dir (unreadable ones skipped; `file_batches.eval_clips`).
-  'kubric': the first clips of split 'validation'. No flips.
+  'kubric': the first clips of split 'validation'.
 
   Args:
     config: the pretraining config.
@@ -359,7 +355,7 @@ def create_eval_tracks(config, num_videos: int, *,
   """
   data_dir = config.data.data_dir if data_dir is None else data_dir
   if config.data.dataset == 'photos':  # validation-split videos
-    arrays = photo_sets.load_config_arrays(config.data, 'eval',
+    arrays = photo_sets.load_config_arrays(config.data, 'validation',
                                            data_dir=data_dir,
                                            with_tracks=True)
     if num_videos > len(arrays['video']):

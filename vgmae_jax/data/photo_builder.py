@@ -162,7 +162,7 @@ def read_split(data_dir: str, split: str, num_videos: int, *,
 
   Args:
     data_dir: tfds data_dir.
-    split: 'train', 'validation' ('eval') or 'test'.
+    split: 'train', 'validation' or 'test'.
     num_videos: >= 1, at most the split's count.
     counts: (num_train, num_validation, num_test) of the build.
     process_index: see `prepare_photos`.
@@ -171,7 +171,7 @@ def read_split(data_dir: str, split: str, num_videos: int, *,
   Returns:
     A list of {'video', 'points', 'occluded'} numpy dicts.
   """
-  split = photo_scenes.canonical_split(split)
+  split = photo_scenes.check_split(split)
   sizes = {k: kwargs.pop(k) for k in photo_scenes.SIZE_FIELDS if k in kwargs}
   builder = prepare_photos(
       data_dir, process_index=process_index, num_train=int(counts[0]),

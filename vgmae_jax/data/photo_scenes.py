@@ -93,7 +93,6 @@ SPRITE_ONLY: dict[str, tuple[Any, ...]] = {
     'train': ('microaneurysms', LFW_FACES), 'validation': (), 'test': ()}
 POOLS = ('original', 'all')
 SPLITS = ('train', 'validation', 'test')
-_SPLIT_ALIASES = {'eval': 'validation'}
 # Seeds of the splits are disjoint (as data.synthetic's): video i of a split
 # has seed SPLIT_SEED_OFFSET[split] + i.
 SPLIT_SEED_OFFSET = {'train': 0, 'validation': 1_000_000_000,
@@ -113,20 +112,22 @@ _MISSING = ("the real-photo videos need scikit-image and scikit-learn: "
             "pip install 'vgmae_jax[photos]'")
 
 
-def canonical_split(split: str) -> str:
-  """'train' | 'validation' | 'test' ('eval' is an alias of 'validation')."""
-  name = _SPLIT_ALIASES.get(split, split)
-  if name not in SPLITS:
-    raise ValueError(f"split: expected one of {SPLITS} (or 'eval'), got "
-                     f'{split!r}')
-  return name
+def check_split(split: str) -> str:
+  """`split` if it is one of SPLITS ('train' | 'validation' | 'test').
+
+  Raises:
+    ValueError: any other name.
+  """
+  if split not in SPLITS:
+    raise ValueError(f'split: expected one of {SPLITS}, got {split!r}')
+  return split
 
 
 def split_seed(split: str, index: int) -> int:
   """Generation seed of video `index` of `split`."""
   if int(index) < 0 or int(index) >= 1_000_000_000:
     raise ValueError(f'index: expected 0 <= index < 1e9, got {index}')
-  return SPLIT_SEED_OFFSET[canonical_split(split)] + int(index)
+  return SPLIT_SEED_OFFSET[check_split(split)] + int(index)
 
 
 def pool_photos(split: str, pool: str = 'original'
@@ -136,7 +137,7 @@ def pool_photos(split: str, pool: str = 'original'
   Sprites are cut from the backgrounds (never the video's own background
   when there is another) and from the sprite-only sources.
   """
-  split = canonical_split(split)
+  split = check_split(split)
   if pool not in POOLS:
     raise ValueError(f'pool: expected one of {POOLS}, got {pool!r}')
   backgrounds = PHOTO_SPLITS[split]
@@ -396,7 +397,7 @@ def generate_video(seed: int, *, split: str = 'train', num_frames: int = 24,
 
   Args:
     seed: non-negative int (see `split_seed`).
-    split: 'train' | 'validation' | 'test' ('eval' = 'validation'): the
+    split: 'train' | 'validation' | 'test': the
       photo pool (`pool_photos`).
     num_frames: T >= 1.
     resolution: H = W (int) or (H, W).
@@ -443,7 +444,7 @@ def generate_video(seed: int, *, split: str = 'train', num_frames: int = 24,
     ValueError: on out-of-range arguments.
     ImportError: scikit-image / scikit-learn missing.
   """
-  split = canonical_split(split)
+  split = check_split(split)
   height, width = synthetic.check_video_args(
       seed, resolution, num_frames, num_points, num_sprites=num_sprites)
   if edge not in ('hard', 'soft', 'mixed'):

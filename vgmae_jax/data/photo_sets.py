@@ -17,10 +17,10 @@ trainer's tracking hook and the evaluator all see the same videos:
 * `photo_eval_videos(data, split, num_videos=...)`: held-out videos in the
   TAP-Vid pickle layout with a 'video_name', for the evaluators.
 
-Splits: 'train', 'validation' (model selection; 'eval' is its alias, the
-name the pretraining pipeline uses for held-out data) and 'test'
-(reporting). The photo pools of the splits are disjoint
-(`photo_scenes.PHOTO_SPLITS`) and so are their seeds; video i of a split is
+Splits: 'train', 'validation' (model selection; the pretraining
+pipeline's held-out clips) and 'test' (reporting). The photo pools of the
+splits are disjoint (`photo_scenes.PHOTO_SPLITS`) and so are their seeds;
+video i of a split is
 `photo_scenes.generate_video(photo_scenes.split_seed(split, i), ...)`.
 
 Config fields (`configs/common.add_photo_fields`: under `data` in
@@ -105,48 +105,31 @@ def family_kwargs(family: str, **overrides: Any) -> dict[str, Any]:
   return out
 
 
-def photo_field(data: Any, name: str) -> Any:
-  """data[name] for a photo field; the one place configs saved before the
-  families are read: they lack 'photo_family' (read as 'rigid') and the
-  `photo_scenes.ADDED_FIELDS` (read as None, the family's value), and
-  show the original videos.
-
-  Raises:
-    KeyError: any other field missing.
-  """
-  if name in data:
-    return data[name]
-  if name == 'photo_family':
-    return 'rigid'
-  if name[len('photo_'):] in photo_scenes.ADDED_FIELDS:
-    return None
-  raise KeyError(name)
-
-
 def generator_kwargs(data: Any) -> dict[str, Any]:
   """A config section's `photo_*` fields -> `generate_video` kwargs.
 
   Args:
     data: a ConfigDict (or mapping) holding photo_family and photo_<name>
       for every name in `photo_scenes.GENERATOR_FIELDS` (None: the
-      family's value; see `photo_field` for older configs).
+      family's value; older configs are read in these fields by
+      `evals.loading.read_stored_config`).
 
   Returns:
     {'resolution': int, 'num_frames': int, 'num_points': int, 'max_pan':
      float, ..., 'pool': str, ...}: every name of GENERATOR_FIELDS.
   """
-  sizes = {name: int(photo_field(data, f'photo_{name}'))
+  sizes = {name: int(data[f'photo_{name}'])
            for name in photo_scenes.SIZE_FIELDS}
-  overrides = {name: photo_field(data, f'photo_{name}')
+  overrides = {name: data[f'photo_{name}']
                for name in photo_scenes.GENERATOR_FIELDS
                if name not in photo_scenes.SIZE_FIELDS}
   return {**sizes,
-          **family_kwargs(photo_field(data, 'photo_family'), **overrides)}
+          **family_kwargs(data['photo_family'], **overrides)}
 
 
 def split_size(data: Any, split: str) -> int:
-  """photo_num_train for 'train', photo_num_eval for 'validation'/'eval'."""
-  split = photo_scenes.canonical_split(split)
+  """photo_num_train for 'train', photo_num_eval for 'validation'."""
+  split = photo_scenes.check_split(split)
   if split == 'test':
     raise ValueError("split: training configs hold no 'test' size; the test "
                      'videos are for reporting (photo_eval_videos)')
@@ -182,7 +165,7 @@ def load_photo_arrays(split: str, num_videos: int, *,
   """Videos 0..num_videos-1 of a split in memory (cached, read-only).
 
   Args:
-    split: 'train', 'validation' ('eval') or 'test'.
+    split: 'train', 'validation' or 'test'.
     num_videos: >= 1.
     data_dir: a tfds data_dir to build / read the split from
       (`photo_builder`); None or '' generates in memory (identical arrays).
@@ -196,7 +179,7 @@ def load_photo_arrays(split: str, num_videos: int, *,
     {'video': uint8 [V, T, R, R, 3]} (+ 'points' float32 [V, N, T, 2] (x, y)
     in [0, 1], 'occluded' bool [V, N, T] with `with_tracks`).
   """
-  split = photo_scenes.canonical_split(split)
+  split = photo_scenes.check_split(split)
   if int(num_videos) < 1:
     raise ValueError(f'num_videos: expected >= 1, got {num_videos}')
   return _cached_arrays(split, int(num_videos), data_dir or '',
@@ -235,14 +218,14 @@ def training_videos(data: Any, split: str, image_size: int, *,
 
   Args:
     data: the config section with the photo_* fields (`config.data`).
-    split: 'train' or 'eval' / 'validation' (held-out clips).
+    split: 'train' or 'validation' (held-out clips).
     image_size: S, the model's input size.
     data_dir, process_index: as `load_photo_arrays`.
   """
   fields = tuple(sorted(  # hashable: a list (from a .json) as a tuple
       (k, tuple(v) if isinstance(v, list) else v)
       for k, v in dict(data).items() if k.startswith('photo_')))
-  return _resized(photo_scenes.canonical_split(split), int(image_size),
+  return _resized(photo_scenes.check_split(split), int(image_size),
                   data_dir or '', process_index, fields)
 
 
@@ -259,7 +242,7 @@ def photo_eval_videos(data: Any, split: str = 'validation', *,
     data: a config section holding the photo_* generator fields
       (`configs/common.add_photo_fields`; `config.data` of a training
       config, the evaluator config itself).
-    split: 'validation' ('eval'; model selection) or 'test' (reporting);
+    split: 'validation' (model selection) or 'test' (reporting);
       'train' is accepted for diagnostics.
     num_videos: how many (-1 = `PHOTO_EVAL_ALL`).
     first_video: index of the first video in the split.
@@ -272,14 +255,14 @@ def photo_eval_videos(data: Any, split: str = 'validation', *,
      (family 'rigid'), 'photos_<split>_<family>/<i>' otherwise};
     feed them to `tapvid_datasets.create_synthetic_dataset`.
   """
-  split = photo_scenes.canonical_split(split)
+  split = photo_scenes.check_split(split)
   if int(first_video) < 0:
     raise ValueError(f'first_video: expected >= 0, got {first_video}')
   num = PHOTO_EVAL_ALL if num_videos < 0 else int(num_videos)
   kwargs = {**generator_kwargs(data), **overrides}
   videos = photo_scenes.generate_split(split, num, start=int(first_video),
                                        **kwargs)
-  family = photo_field(data, 'photo_family')
+  family = data['photo_family']
   prefix = f'photos_{split}' + ('' if family == 'rigid' else f'_{family}')
   for i, video in enumerate(videos, start=int(first_video)):
     yield dict(video, video_name=f'{prefix}/{i}')

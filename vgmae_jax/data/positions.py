@@ -4,8 +4,8 @@ The global example stream is a sequence of positions g = 0, 1, 2, ...; step
 s consumes positions [s * B, (s + 1) * B) (B = config.batch_size) and host p
 takes [s * B + p * B_local, s * B + (p + 1) * B_local). Position g maps to
 example perm_e[g mod N] of epoch e = g // N, where
-perm_e = default_rng([seed, 1, e]).permutation(N), and its clip start and
-flip come from default_rng([seed, 2, g]). Unreadable examples are replaced by
+perm_e = default_rng([seed, 1, e]).permutation(N), and its clip start
+comes from default_rng([seed, 2, g]). Unreadable examples are replaced by
 default_rng([seed, 3, g, attempt]) draws (`fallback_index`). Used by
 `input_pipeline` (in-memory videos) and `file_batches` (videos in files).
 """
@@ -30,7 +30,7 @@ def example_index(seed: int, position: int, num: int) -> int:
 
 
 def position_rng(seed: int, position: int) -> np.random.Generator:
-  """The generator of the clip start and flip of `position`."""
+  """The generator of the clip start of `position`."""
   return np.random.default_rng([seed, 2, position])
 
 

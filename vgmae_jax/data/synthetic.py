@@ -51,7 +51,7 @@ def split_seed(split: str, index: int) -> int:
   """Returns the generation seed of video `index` of split 'train' or 'eval'."""
   if split == 'train':
     return TRAIN_SEED_OFFSET + int(index)
-  if split in ('eval', 'validation', 'test'):
+  if split == 'eval':
     return EVAL_SEED_OFFSET + int(index)
   raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
 

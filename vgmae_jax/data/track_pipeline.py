@@ -195,7 +195,7 @@ def _example_kwargs(config) -> dict[str, Any]:
   return dict(num_frames=config.model.num_frames,
               image_size=config.model.image_size, num_tracks=d.num_tracks,
               query_frame=d.query_frame, crop=d.crop,
-              window_start=d.get('window_start', 'first'),
+              window_start=d.window_start,
               area_range=(d.crop_area_min, d.crop_area_max),
               aspect_range=(d.crop_aspect_min, d.crop_aspect_max))
 
@@ -223,7 +223,7 @@ def synthetic_track_arrays(config) -> dict[str, np.ndarray]:
       'train', data_dir=None, resolution=d.synthetic_resolution,
       num_frames=d.synthetic_num_frames, num_train=d.synthetic_num_train,
       camera_pan=d.synthetic_camera_pan, num_points=d.synthetic_num_points,
-      texture_scale=d.get('synthetic_texture_scale', 1.0), with_tracks=True)
+      texture_scale=d.synthetic_texture_scale, with_tracks=True)
 
 
 def _synthetic_batch_fn(config, *, seed, process_index, process_count):

@@ -7,12 +7,11 @@ float tolerance); the random ops take an explicit seed (a pair of ints): in TF
 they use stateless random ops, in numpy `np.random.default_rng(seed)`, so each
 backend is deterministic but the two draw different values.
 
-Ops compose explicitly, e.g. (big_vision's decode|crop|flip|value_range,
+Ops compose explicitly, e.g. (big_vision's decode|crop|value_range,
 without a string language):
 
   clip = temporal_sample(video, num_frames=16, start=s, stride=2)
-  clip = center_crop(resize_short_side(clip, 224), 224)
-  clip = to_float(random_flip_left_right(clip, seed=(0, step)))
+  clip = to_float(center_crop(resize_short_side(clip, 224), 224))
 
 TensorFlow is imported lazily, only when a tensor is passed.
 """
@@ -332,25 +331,6 @@ def random_crop(video: Video, size: int | Sequence[int],
   left = tf.random.stateless_uniform([], seeds[1], 0, shape[2] - w + 1,
                                      dtype=tf.int32)
   return crop(video, top, left, h, w)
-
-
-def flip_left_right(video: Video) -> Video:
-  """Mirrors every frame horizontally."""
-  _check_video(video)
-  if _is_numpy(video):
-    return video[:, :, ::-1]
-  return _tf().reverse(video, axis=[2])
-
-
-def random_flip_left_right(video: Video, seed: Sequence[int]) -> Video:
-  """Mirrors the whole clip with probability 1/2."""
-  if _is_numpy(video):
-    if np.random.default_rng(list(seed)).random() < 0.5:
-      return flip_left_right(video)
-    return video
-  tf = _tf()
-  coin = tf.random.stateless_uniform([], tf.cast(seed, tf.int32)) < 0.5
-  return tf.cond(coin, lambda: flip_left_right(video), lambda: video)
 
 
 def to_float(video: Video) -> Video:

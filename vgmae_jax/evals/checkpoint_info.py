@@ -39,7 +39,7 @@ def _data_phrase(data: Any) -> str:
     details = ['procedural shapes']
     if data['synthetic_camera_pan']:
       details.append('camera pan')
-    scale = float(data.get('synthetic_texture_scale', 1.0))
+    scale = float(data['synthetic_texture_scale'])
     if scale != 1.0:
       details.append(f'texture scale {scale:g}')
     return (f"synthetic videos ({', '.join(details)}; "
@@ -59,13 +59,12 @@ def describe_training(config: Any) -> str:
   """One line: training data, model resolution, window, stride, steps.
 
   Args:
-    config: a pretraining config (ConfigDict or the nested dict of a
-      checkpoint's `.json` sidecar).
+    config: a pretraining config (a checkpoint's, as
+      `loading.read_stored_config` reads it).
   """
   model, data = config['model'], config['data']
   size = int(model['image_size'])
-  # Converted weights (tools.convert_authors); files before the field: ''.
-  source = config.get('source_weights', '')
+  source = config['source_weights']  # converted weights (tools.convert_authors)
   if source:
     return ("the Video-GMAE authors' pretraining data (unlabeled Kinetics, "
             'Kubric and DAVIS videos, paper section 3; their released '
@@ -73,13 +72,13 @@ def describe_training(config: Any) -> str:
             f"{int(model['num_frames'])}-frame windows")
   parts = [f'{_data_phrase(data)} at {size}x{size}',
            f"{int(model['num_frames'])}-frame windows"]
-  stride = int(data.get('frame_stride', 1))
+  stride = int(data['frame_stride'])
   if stride != 1:
     parts.append(f'frame stride {stride}')
   parts.append(f"{int(config['total_steps'])} steps")
-  if config.get('init_from', ''):
+  if config['init_from']:
     parts.append(f"continued from {os.path.basename(config['init_from'])}")
-  flow_weight = float(model.get('flow_loss_weight', 0.0))
+  flow_weight = float(model['flow_loss_weight'])
   if flow_weight:
     parts.append(f'warping loss x {flow_weight:g}')
   return ', '.join(parts)
@@ -95,7 +94,7 @@ def default_beta(config: Any) -> float:
   training data keep the paper's value (`zero_shot.BETA`).
 
   Args:
-    config: a pretraining config (ConfigDict or a `.json` sidecar's dict).
+    config: a pretraining config (as `loading.read_stored_config` reads it).
   """
   return 0.0 if config['data']['dataset'] == 'photos' else zero_shot.BETA
 
@@ -123,8 +122,8 @@ def held_out_video(config: Any, index: int = 0, *, num_frames: int = 24,
   from vgmae_jax.data import synthetic  # pylint: disable=g-import-not-at-top
   pan, scale = False, 1.0
   if data['dataset'] == 'synthetic':
-    pan = bool(data.get('synthetic_camera_pan', False))
-    scale = float(data.get('synthetic_texture_scale', 1.0))
+    pan = bool(data['synthetic_camera_pan'])
+    scale = float(data['synthetic_texture_scale'])
   return synthetic.generate_video(
       synthetic.split_seed('eval', index), camera_pan=pan,
       texture_scale=scale, **sizes)

@@ -34,7 +34,6 @@ from vgmae_jax.evals import protocols
 from vgmae_jax.evals import result_files
 from vgmae_jax.evals import tapvid_datasets
 from vgmae_jax.readout import predict as readout_predict
-from vgmae_jax.tracking import flow_fit
 
 _DATASET_PATHS = {'davis': ('davis_path', 'TAP-Vid DAVIS pickle'),
                   'kinetics': ('kinetics_path', 'TAP-Vid Kinetics shards'),
@@ -102,9 +101,8 @@ def create_examples(config):
         num_frames=config.synthetic_num_frames, resolution=config.resolution,
         num_points=config.synthetic_num_points,
         camera_pan=config.synthetic_camera_pan,
-        texture_scale=config.get('synthetic_texture_scale', 1.0),
-        first_video=config.get('synthetic_first_video', 0),
-        split=config.get('synthetic_split', 'eval'))
+        texture_scale=config.synthetic_texture_scale,
+        first_video=config.synthetic_first_video)
     return tapvid_datasets.create_synthetic_dataset(videos, mode, res)
   if config.dataset == 'davis':
     return tapvid_datasets.create_davis_dataset(config.davis_path, mode, res)
@@ -127,8 +125,7 @@ def evaluate(config, workdir: str) -> dict:
            'trackers': names, 'top_k': config.top_k,
            'tau_vis': config.tau_vis, 'beta': config.beta,
            'flow_source': config.flow_source, 'mask_ratio': config.mask_ratio,
-           'fit_steps': config.get('fit_steps', 0),
-           'fit_lr': config.get('fit_lr', flow_fit.DEFAULT_LR)}
+           'fit_steps': config.fit_steps, 'fit_lr': config.fit_lr}
   window = 16
   if 'zero_shot' in names:
     if not config.checkpoint:

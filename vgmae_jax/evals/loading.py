@@ -9,7 +9,6 @@ this is the one place where a config written before a field existed gets
 the value it was trained with (`NEW_MODEL_FIELDS`, `NEW_READOUT_FIELDS`).
 Imports no TensorFlow.
 """
-import inspect
 import json
 import os
 from typing import Any, Callable, Mapping
@@ -21,6 +20,7 @@ import ml_collections
 from vgmae_jax import config_files
 from vgmae_jax import models
 from vgmae_jax.data import photo_scenes
+from vgmae_jax.data import photo_sets
 from vgmae_jax.train import checkpointing
 from vgmae_jax.train import sharding
 
@@ -32,14 +32,6 @@ def load_pretrain_config(spec: str) -> ml_collections.ConfigDict:
     FileNotFoundError: no such file (`config_files.resolve`).
   """
   return config_files.load_config(spec)
-
-
-# Readout fields added after readout configs were stored (the authors'
-# layout switches, models/readout.py), with the value those were trained
-# with.
-NEW_READOUT_FIELDS = {'fourier_form': 'gaussian', 'query_time': 'normalized',
-                      'query_hidden': 0, 'token_embed': 'frame',
-                      'norm_eps': 1e-6, 'mlp_residual': True}
 
 
 def read_sidecar(npz_path: str) -> dict[str, Any]:
@@ -58,73 +50,134 @@ def read_sidecar(npz_path: str) -> dict[str, Any]:
     return json.load(f)
 
 
-def read_stored_readout_config(stored: Mapping[str, Any]
-                               ) -> ml_collections.ConfigDict:
-  """A stored readout config (configs/readout.py), in today's fields."""
-  config = ml_collections.ConfigDict(stored)
-  _add_new_model_fields(config)
-  for name, value in NEW_READOUT_FIELDS.items():
-    if name not in config.readout:
-      config.readout[name] = value
-  return config
+# ------------------------------------------------ stored configs, upgraded
+# The files holding every field's default (`defaults()`), loaded by path.
+PRETRAIN_CONFIG_FILE = 'configs/pretrain.py'
+READOUT_CONFIG_FILE = 'configs/readout.py'
+# Fields regrouped since checkpoints were stored: the decoder priors, once
+# flat under `model`, are `model.priors.*` (configs/pretrain.py).
+PRIOR_FIELDS = ('mean_init', 'zero_init_delta', 'head_init_scale',
+                'decoder_pos_embed', 'decoder_locality', 'query_from_patches',
+                'color_init', 'color_init_sigma')
+MOVED_FIELDS = {f'model.{name}': f'model.priors.{name}'
+                for name in PRIOR_FIELDS}
+# Fields deleted since (options no recipe used), with the one value this
+# code reproduces; a stored config holding another value is refused. None:
+# a training-only field, dropped whatever it holds.
+DELETED_FIELDS = {
+    'model.head_centering': False, 'model.query_init': 'uniform',
+    'model.mean_init_extent': 1.0, 'model.scale_min': 0.0,
+    'model.background': 'white', 'data.random_flip': None,
+    'end_lr_ratio': None}
 
 
 def read_stored_config(stored: Mapping[str, Any]
                        ) -> ml_collections.ConfigDict:
   """A checkpoint's stored pretraining config, in today's fields.
 
-  Configs written before the photo videos had one route chose them with
-  data.synthetic_scene = 'photos' (sizes in data.synthetic_*, the
-  generator's default ranges); they are read as the same videos under
-  data.dataset = 'photos' (data.photo_*). data.synthetic_scene = 'shapes'
-  was the synthetic set: the field is dropped.
+  The one place where a config written by older code is read: fields
+  moved since (`MOVED_FIELDS`) are moved, deleted ones (`DELETED_FIELDS`)
+  checked and dropped, the photo fields read as today's
+  (`_upgrade_photo_fields`), and every field the config predates takes its
+  default (`configs/pretrain.py:defaults`; each option's default is the
+  behaviour from before it existed).
 
   Raises:
-    ValueError: a data.synthetic_scene other than 'shapes' / 'photos'.
+    ValueError: a deleted field with a value this code cannot reproduce, a
+      field this code does not know, or a data.synthetic_scene other than
+      'shapes' / 'photos'.
   """
-  config = ml_collections.ConfigDict(stored)
-  _add_new_model_fields(config)
-  data = config.get('data')
-  if data is None or 'synthetic_scene' not in data:
-    return config
-  scene = data.synthetic_scene
-  if scene not in ('shapes', 'photos'):
-    raise ValueError(f'stored config: data.synthetic_scene={scene!r} is not '
-                     "a generator this code has ('shapes' | 'photos')")
-  fields = data.to_dict()
-  del fields['synthetic_scene']
-  if scene == 'photos' and fields['dataset'] == 'synthetic':
-    defaults = inspect.signature(photo_scenes.generate_video).parameters
-    fields.update({f'photo_{name}': defaults[name].default
-                   for name in photo_scenes.GENERATOR_FIELDS})
-    fields.update(
-        dataset='photos', photo_resolution=fields['synthetic_resolution'],
-        photo_num_frames=fields['synthetic_num_frames'],
-        photo_num_points=fields.get('synthetic_num_points', 256),
-        photo_num_train=fields['synthetic_num_train'],
-        photo_num_eval=fields['synthetic_num_eval'])
-  config.data = ml_collections.ConfigDict(fields)
+  defaults = config_files.load_module(PRETRAIN_CONFIG_FILE).defaults()
+  return _upgrade(stored, defaults, 'stored config')
+
+
+def read_stored_readout_config(stored: Mapping[str, Any]
+                               ) -> ml_collections.ConfigDict:
+  """A stored readout config (configs/readout.py), in today's fields (as
+  `read_stored_config`; defaults from `configs/readout.py:defaults`)."""
+  defaults = config_files.load_module(READOUT_CONFIG_FILE).defaults()
+  return _upgrade(stored, defaults, 'stored readout config')
+
+
+def _upgrade(stored: Mapping[str, Any], config: ml_collections.ConfigDict,
+             what: str) -> ml_collections.ConfigDict:
+  """`stored` (a nested dict) written over `config` (the defaults)."""
+  fields = _flatten(stored)
+  for old, new in MOVED_FIELDS.items():
+    if old in fields:
+      fields[new] = fields.pop(old)
+  for name, value in DELETED_FIELDS.items():
+    if name in fields and value is not None and fields[name] != value:
+      raise ValueError(f'{what}: {name}={fields[name]!r}; this code only '
+                       f'reproduces {name}={value!r} (the option is gone)')
+    fields.pop(name, None)
+  for section in ('data', 'eval'):
+    if section in config:
+      _upgrade_photo_fields(fields, section + '.')
+  defaults = _flatten(config.to_dict())
+  unknown = sorted(set(fields) - set(defaults))
+  if unknown:
+    raise ValueError(f'{what}: fields this code does not know: {unknown}')
+  with config.unlocked():
+    for name, value in fields.items():
+      if isinstance(value, list):  # JSON has no tuples
+        value = tuple(value)
+      *parents, leaf = name.split('.')
+      section = config
+      for parent in parents:
+        section = section[parent]
+      section[leaf] = value
   return config
 
 
-# Model fields added after checkpoints were released, with the value that
-# reproduces what those checkpoints were trained with (the paper's choice).
-NEW_MODEL_FIELDS = {'camera_motion': 'none', 'gaussian_motion_weight': 0.0,
-                    'flow_photometric': 'charbonnier',
-                    'flow_occlusion_mask': False, 'flow_normalize': False,
-                    # The authors' layout switches (docs/authors_weights.md).
-                    'encoder_positions': 'sincos', 'token_shuffle_seed': -1,
-                    'rotation_head': 'normalize'}
+def _flatten(tree: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
+  """{'a': {'b': 1}} -> {'a.b': 1}."""
+  out = {}
+  for key, value in tree.items():
+    if isinstance(value, Mapping):
+      out.update(_flatten(value, f'{prefix}{key}.'))
+    else:
+      out[f'{prefix}{key}'] = value
+  return out
 
 
-def _add_new_model_fields(config: ml_collections.ConfigDict) -> None:
-  """Fills `NEW_MODEL_FIELDS` a stored config predates (in place)."""
-  model = config.get('model')
-  if model is None:
+def _upgrade_photo_fields(fields: dict[str, Any], prefix: str) -> None:
+  """The photo videos of older configs, in today's fields (in place).
+
+  Configs written before the photo videos had one route chose them with
+  data.synthetic_scene = 'photos' (sizes in data.synthetic_*, the
+  generator's default ranges); they are read as the same videos under
+  data.dataset = 'photos'. data.synthetic_scene = 'shapes' was the
+  synthetic set: the field is dropped. Configs written before the video
+  families (no photo_family) showed the original videos, family 'rigid':
+  a range equal to that family's value is read as None (the family's).
+  """
+  scene = fields.pop(f'{prefix}synthetic_scene', 'shapes')
+  if scene not in ('shapes', 'photos'):
+    raise ValueError(f'stored config: data.synthetic_scene={scene!r} is not '
+                     "a generator this code has ('shapes' | 'photos')")
+  if scene == 'photos' and fields.get(f'{prefix}dataset') == 'synthetic':
+    for name in photo_scenes.GENERATOR_FIELDS:
+      fields.pop(f'{prefix}photo_{name}', None)
+    fields[f'{prefix}dataset'] = 'photos'
+    for name in ('resolution', 'num_frames', 'num_points', 'num_train',
+                 'num_eval'):
+      if f'{prefix}synthetic_{name}' in fields:
+        fields[f'{prefix}photo_{name}'] = fields[f'{prefix}synthetic_{name}']
+  if f'{prefix}photo_family' in fields:
     return
-  for name, value in NEW_MODEL_FIELDS.items():
-    if name not in model:
-      model[name] = value
+  rigid = photo_sets.family_kwargs('rigid')
+  for name, value in rigid.items():
+    key = f'{prefix}photo_{name}'
+    stored = fields.get(key)
+    if stored is not None and _same(stored, value):
+      fields[key] = None
+
+
+def _same(stored: Any, value: Any) -> bool:
+  if isinstance(value, tuple):
+    return tuple(stored) == value
+  return stored == value
 
 
 def load_model(checkpoint: str, *, step: int = -1,

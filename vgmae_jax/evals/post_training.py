@@ -90,13 +90,13 @@ def evaluate_after_training(config: ml_collections.ConfigDict, workdir: str,
     examples = tapvid_datasets.synthetic_eval_videos(
         track.num_videos, num_frames=config.data.synthetic_num_frames,
         resolution=RESOLUTION, camera_pan=config.data.synthetic_camera_pan,
-        texture_scale=config.data.get('synthetic_texture_scale', 1.0))
+        texture_scale=config.data.synthetic_texture_scale)
   settings = dict(top_k=track.top_k, tau_vis=track.tau_vis, beta=track.beta)
   model = models.create_model(config.model_name, config.model)
   header = {'dataset': f'{source}_eval', 'model_window':
             int(config.model.num_frames), **settings}
   extra = {}
-  pretrained = resolve_pretrained(track.get('pretrained_checkpoint', ''))
+  pretrained = resolve_pretrained(track.pretrained_checkpoint)
   if pretrained:
     p_config, p_model, p_params = loading.load_model(pretrained)
     extra['zero_shot_pretrained'] = protocols.make_trackers(
@@ -175,8 +175,8 @@ def evaluate_showcase(config: ml_collections.ConfigDict,
     when no checkpoint is named or found or `showcase_videos` <= 0.
   """
   track = config.track_eval
-  path = resolve_pretrained(track.get('showcase_checkpoint', ''))
-  num_videos = int(track.get('showcase_videos', 0))
+  path = resolve_pretrained(track.showcase_checkpoint)
+  num_videos = int(track.showcase_videos)
   if not path or num_videos <= 0:
     return None
   s_config, s_model, s_params = loading.load_model(path)

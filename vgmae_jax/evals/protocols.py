@@ -90,7 +90,7 @@ def make_gaussian_predictor(model: Any, params: Any, *,
   if not int(fit_steps):
     return lambda clip: predict(params, jnp.asarray(clip, jnp.float32))
   camera = vgmae.make_camera(model.config)
-  tile_size = int(model.config.get('render_tile_size', 16))
+  tile_size = int(model.config.render_tile_size)
 
   def predict_and_fit(clip):
     clip = jnp.asarray(clip, jnp.float32)

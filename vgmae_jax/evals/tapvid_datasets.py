@@ -348,8 +348,7 @@ SYNTHETIC_EVAL_ALL = 8
 def synthetic_eval_videos(num_videos: int, *, num_frames: int = 24,
                           resolution: int = 256, num_points: int = 256,
                           camera_pan: bool = False,
-                          texture_scale: float = 1.0, first_video: int = 0,
-                          split: str = 'eval'
+                          texture_scale: float = 1.0, first_video: int = 0
                           ) -> Iterator[Dict[str, Any]]:
   """The held-out synthetic videos first_video .. first_video + num_videos - 1
   (default 0..num_videos-1), named for the evaluator.
@@ -362,26 +361,23 @@ def synthetic_eval_videos(num_videos: int, *, num_frames: int = 24,
   TensorFlow. (The real-photo eval set is `photo_sets.photo_eval_videos`.)
 
   A later `first_video` gives a disjoint set, e.g. validation videos for
-  choosing a checkpoint apart from the videos that are reported. `split`
-  only names the videos ('eval' | 'test' are the same eval seeds).
+  choosing a checkpoint apart from the videos that are reported.
 
   Yields:
     {'video': uint8 [T, R, R, 3], 'points': float32 [N, T, 2] in [0, 1],
-     'occluded': bool [N, T], 'video_name': 'synthetic_<split>/<i>'} (i the
+     'occluded': bool [N, T], 'video_name': 'synthetic_eval/<i>'} (i the
     eval-split index); feed them to `create_synthetic_dataset`.
   """
   if num_videos < 0:
     raise ValueError(f'num_videos: expected >= 0, got {num_videos}')
   if first_video < 0:
     raise ValueError(f'first_video: expected >= 0, got {first_video}')
-  if split not in ('eval', 'test'):
-    raise ValueError(f"split: expected 'eval' or 'test', got {split!r}")
   videos = synthetic.generate_split(
-      split, num_videos, start=first_video, resolution=resolution,
+      'eval', num_videos, start=first_video, resolution=resolution,
       num_frames=num_frames, num_points=num_points, camera_pan=camera_pan,
       texture_scale=texture_scale)
   for i, video in enumerate(videos, start=first_video):
-    yield dict(video, video_name=f'synthetic_{split}/{i}')
+    yield dict(video, video_name=f'synthetic_eval/{i}')
 
 
 def create_kubric_dataset(

@@ -34,16 +34,16 @@ def mean_bounds(model_config: Any) -> tuple[float, float, float]:
 
 def initial_mean_offset(model_config: Any) -> Optional[np.ndarray]:
   """[N, 3] pre-tanh mean offsets for `mean_init` ('none' | 'grid')."""
-  if model_config.mean_init == 'none':
+  if model_config.priors.mean_init == 'none':
     return None
-  if model_config.mean_init != 'grid':
+  if model_config.priors.mean_init != 'grid':
     raise ValueError(f"mean_init: expected 'none' or 'grid', got "
-                     f'{model_config.mean_init!r}')
+                     f'{model_config.priors.mean_init!r}')
   half = model_config.camera_tz * np.tan(
       np.deg2rad(model_config.camera_fov_deg) / 2)
   return gaussians_lib.grid_mean_offset(
       model_config.num_gaussians, mean_bound=mean_bounds(model_config),
-      half_extent=float(half) * model_config.mean_init_extent)
+      half_extent=float(half))
 
 
 def decoder_position_embeddings(model_config: Any, dim: int) -> tuple[
@@ -71,7 +71,7 @@ def decoder_position_embeddings(model_config: Any, dim: int) -> tuple[
                            vit.sincos_at(frames, d_time)], 1)
 
   token_pos = embed(*_patch_centres(model_config).T)
-  if model_config.mean_init == 'none':
+  if model_config.priors.mean_init == 'none':
     q_rows = q_cols = np.zeros(t * n)
     query_pos = embed(q_rows, q_cols, np.repeat(np.arange(t), n))
     query_pos[:, :2 * d_axis] = 0.
@@ -111,7 +111,7 @@ def query_patch_positions(model_config: Any) -> tuple[np.ndarray, np.ndarray]:
   offset = initial_mean_offset(model_config)
   if offset is None:
     raise ValueError("query positions need model.mean_init='grid', got "
-                     f'{model_config.mean_init!r}')
+                     f'{model_config.priors.mean_init!r}')
   s, p = model_config.image_size, model_config.patch_size
   focal = s / (2 * np.tan(np.deg2rad(model_config.camera_fov_deg) / 2))
   xyz = np.asarray(mean_bounds(model_config)) * np.tanh(offset)   # [n, 3]
@@ -158,14 +158,14 @@ def visible_color_prior(model_config: Any, patch_colors: jax.Array,
     keep_idx: int [B, K] their indices among the T*L patch tokens.
     all_frames: return [B, T, n, 3], one prior per frame.
   """
-  if model_config.color_init not in COLOR_INITS[1:]:
+  if model_config.priors.color_init not in COLOR_INITS[1:]:
     raise ValueError(f'color_init: expected one of {COLOR_INITS}, got '
-                     f'{model_config.color_init!r}')
+                     f'{model_config.priors.color_init!r}')
   n = model_config.num_gaussians
   d2 = query_patch_sq_dist(model_config)                    # [T*n, T*L]
   if not all_frames:
     d2 = d2[:n]                                             # frame 0
-  sigma = float(model_config.color_init_sigma)
+  sigma = float(model_config.priors.color_init_sigma)
   # Subtract the row minimum so a far cell cannot underflow to all zeros.
   logw = -(d2 - d2.min(1, keepdims=True)) / (2. * sigma**2)
   weights = jnp.exp(jnp.asarray(logw, jnp.float32))[:, keep_idx]  # [n,B,K]
@@ -213,7 +213,7 @@ def locality_bias(model_config: Any, num_heads: int) -> np.ndarray:
     float32 [heads, T * n, T * L] (rows frame-major like the queries,
     columns like the patch tokens).
   """
-  sigma = float(model_config.decoder_locality)
+  sigma = float(model_config.priors.decoder_locality)
   if sigma <= 0:
     raise ValueError(f'decoder_locality: expected > 0, got {sigma}')
   d2 = query_patch_sq_dist(model_config)

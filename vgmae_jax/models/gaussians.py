@@ -3,7 +3,7 @@
 The frame-0 head predicts 14 raw channels per Gaussian (paper section 2.2):
 
   [0:3]   mean       mean_bound * tanh              world units, (x, y, z)
-  [3:6]   scale      scale_min + (scale_max - scale_min) * sigmoid  world units
+  [3:6]   scale      scale_max * sigmoid            world units
   [6:10]  rotation   normalise(raw + (1, 0, 0, 0))  unit quaternion (w, x, y, z)
   [10:13] colour     sigmoid                        RGB in [0, 1]
   [13]    opacity    sigmoid(raw + opacity_bias)    in [0, 1]
@@ -69,8 +69,8 @@ def shoemake_quaternion(u: jax.Array) -> jax.Array:
                           b * jnp.cos(2 * jnp.pi * u3)], -1)
 
 
-def frame0(raw: jax.Array, *, mean_bound: Any, scale_min: float,
-           scale_max: float, opacity_bias: float,
+def frame0(raw: jax.Array, *, mean_bound: Any, scale_max: float,
+           opacity_bias: float,
            mean_offset: Any = None,
            rotation: str = 'normalize') -> dict[str, jax.Array]:
   """Activates the frame-0 head output.
@@ -78,7 +78,7 @@ def frame0(raw: jax.Array, *, mean_bound: Any, scale_min: float,
   Args:
     raw: float [..., N, 14] head output.
     mean_bound: scalar or per-axis (x, y, z) bound of mean = bound * tanh.
-    scale_min, scale_max, opacity_bias: see module docstring.
+    scale_max, opacity_bias: see module docstring.
     mean_offset: optional [N, 3] pre-activation offset added to the mean
       channels (e.g. `grid_mean_offset`, which starts the Gaussians on a grid
       covering the image); None = no offset (the paper).
@@ -92,10 +92,8 @@ def frame0(raw: jax.Array, *, mean_bound: Any, scale_min: float,
   if raw.shape[-1] != NUM_CHANNELS:
     raise ValueError(
         f'raw: expected {NUM_CHANNELS} channels, got shape {raw.shape}')
-  if not scale_max > scale_min >= 0.:
-    raise ValueError(
-        f'scale_min/scale_max: expected 0 <= min < max, got {scale_min}, '
-        f'{scale_max}')
+  if not scale_max > 0.:
+    raise ValueError(f'scale_max: expected > 0, got {scale_max}')
   if rotation == 'shoemake':
     quat = shoemake_quaternion(jax.nn.sigmoid(raw[..., ROTATION][..., :3]))
   elif rotation == 'normalize':
@@ -110,8 +108,7 @@ def frame0(raw: jax.Array, *, mean_bound: Any, scale_min: float,
     mean_raw = mean_raw + jnp.asarray(mean_offset, raw.dtype)
   return {
       'means': jnp.asarray(mean_bound, raw.dtype) * jnp.tanh(mean_raw),
-      'scales': scale_min + (scale_max - scale_min) * jax.nn.sigmoid(
-          raw[..., SCALE]),
+      'scales': scale_max * jax.nn.sigmoid(raw[..., SCALE]),
       'quats': quat,
       'opacities': jax.nn.sigmoid(raw[..., OPACITY] + opacity_bias),
       'colors': jax.nn.sigmoid(color_logits),

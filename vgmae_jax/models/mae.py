@@ -68,7 +68,7 @@ class MaskedAutoencoder(nn.Module):
         'mask_token', nn.initializers.normal(0.02), (dec,))
     self.decoder = vit.Transformer(
         sizes['decoder_depth'], sizes['decoder_num_heads'],
-        sizes['decoder_mlp_dim'], cfg.get('dropout', 0.),
+        sizes['decoder_mlp_dim'], cfg.dropout,
         **vit.block_options(cfg, 'decoder'))
 
   @property

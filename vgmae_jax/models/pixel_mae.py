@@ -100,7 +100,7 @@ class Model(mae.MaskedAutoencoder):
     pred = self.decoder_pred(self.decoder(x, train=train))
     target = patchify(vit.imagenet_normalize(video.astype(jnp.float32)),
                       cfg.patch_size)
-    if cfg.get('norm_pix_loss', False):
+    if cfg.norm_pix_loss:
       mean = target.mean(-1, keepdims=True)
       var = target.var(-1, keepdims=True)
       target = (target - mean) / jnp.sqrt(var + 1e-6)

@@ -8,8 +8,8 @@ Pipeline (paper section 3, "Model"):
   3. Decoder input = Dense(enc -> dec)(visible tokens) ++ T x n query tokens
      (frame-major: query t * n + i is Gaussian i of frame t); a query token is
      the shared mask token + a learnable per-query embedding [T * n, dec]
-     (init uniform [0, 1) or normal(0.02), `query_init`). Masked patch tokens
-     are not re-inserted.
+     (init uniform [0, 1), as the authors' code). Masked patch tokens are
+     not re-inserted.
   4. With `causal_decoder`, attention is token-level causal over the whole
      decoder sequence [K visible tokens ; T*n queries] (the authors' decoder
      blocks: `scaled_dot_product_attention(is_causal=True)`): position i
@@ -23,12 +23,12 @@ Pipeline (paper section 3, "Model"):
      frame 0 -> Dense(dec -> 14, no bias) -> `gaussians.frame0` (rotation
      as `rotation_head` says);
      frames >= 1 -> a separate Dense(dec -> 6, no bias) delta head (mean,
-     colour), zero-initialised with `zero_init_delta` so Gaussians start
-     static. (The authors apply one shared 14-channel linear to all query
+     colour), zero-initialised with `priors.zero_init_delta` so Gaussians
+     start static. (The authors apply one shared 14-channel linear to all query
      tokens and ignore the unused channels for t >= 1; the separate head is
      what makes the zero init possible without also zeroing frame 0.)
   6. `gaussians.integrate`, then render every frame with `render.render`
-     (camera `make_camera`, background white or black).
+     (camera `make_camera`, white background `BACKGROUND`).
 """
 from typing import Any, Optional
 
@@ -57,12 +57,14 @@ def make_camera(model_config: Any) -> 'render.Camera':
       tz=model_config.camera_tz)
 
 
-def background_color(name: str) -> jax.Array:
-  """[3] RGB background for 'white' | 'black'."""
-  colors = {'white': (1., 1., 1.), 'black': (0., 0., 0.)}
-  if name not in colors:
-    raise ValueError(f"background: expected 'white' or 'black', got {name!r}")
-  return jnp.asarray(colors[name], jnp.float32)
+# [3] RGB behind the Gaussians: white, as the paper and the authors' code
+# (a white background makes the Gaussians cover the whole frame).
+BACKGROUND = (1., 1., 1.)
+
+
+def background_color() -> jax.Array:
+  """`BACKGROUND` as a float32 [3] array."""
+  return jnp.asarray(BACKGROUND, jnp.float32)
 
 
 def render_video(gaussians: dict[str, jax.Array], camera: 'render.Camera',
@@ -102,27 +104,19 @@ def model_camera(model_config: Any, aux: dict[str, Any]) -> 'render.Camera':
   return make_camera(model_config)
 
 
-def color_delta_form(model_config: Any) -> str:
-  """'authors' | 'paper' | 'absolute' (release .json files that predate
-  the field: 'authors')."""
-  return model_config.get('color_delta_form', 'authors')
-
-
 class Model(mae.MaskedAutoencoder):
   """Video-GMAE; `config` is `config.model` (configs/pretrain.py).
 
   Config fields used: variant, image_size, patch_size, num_frames,
   num_gaussians, mask_ratio, time_embedding, encoder_positions,
   token_shuffle_seed, causal_decoder, rotation_head, delta_mean,
-  decoder_pos_embed and the small-budget priors (models/decoder_priors.py;
-  configs/pretrain.py defines every field, off by default): decoder_locality
-  (0 = off),
-  query_from_patches, color_init ('none' | 'visible' | 'visible_all'),
-  color_init_sigma,
-  head_centering,
-  delta_color, mean_bound, delta_mean_bound, scale_min, scale_max,
-  query_init, zero_init_delta, opacity_bias, background, camera_fov_deg,
-  camera_tz, render_tile_size, dropout.
+  delta_color, color_delta_form, mean_bound, mean_bound_z,
+  delta_mean_bound, scale_max, opacity_bias, camera_fov_deg, camera_tz,
+  camera_motion, render_tile_size, dropout, and the small-budget priors
+  `priors.*` (models/decoder_priors.py; configs/pretrain.py defines every
+  field, off by default): mean_init, zero_init_delta, head_init_scale,
+  decoder_pos_embed, decoder_locality (0 = off), query_from_patches,
+  color_init ('none' | 'visible' | 'visible_all'), color_init_sigma.
 
   RNG streams: 'masking' (random masking; not needed for mask_ratio=0 or a
   given mask) and 'dropout' (only when train=True and dropout > 0).
@@ -135,20 +129,14 @@ class Model(mae.MaskedAutoencoder):
     super().setup()   # encoder, decoder_embed, mask_token, decoder
     cfg = self.config
     dec = vit.decode_variant(cfg.variant)['decoder_width']
-    if cfg.query_init == 'uniform':
-      query_init = nn.initializers.uniform(1.0)     # U[0, 1)
-    elif cfg.query_init == 'normal':
-      query_init = nn.initializers.normal(0.02)
-    else:
-      raise ValueError(
-          f"query_init: expected 'uniform' or 'normal', got {cfg.query_init!r}")
+    query_init = nn.initializers.uniform(1.0)     # U[0, 1)
     self.query_embed = self.param(
         'query_embed', query_init, (cfg.num_frames * cfg.num_gaussians, dec))
     self.gaussian_head = nn.Dense(
         gaussians_lib.NUM_CHANNELS, use_bias=False,
         kernel_init=nn.initializers.variance_scaling(
-            cfg.head_init_scale, 'fan_in', 'truncated_normal'))
-    delta_init = (nn.initializers.zeros if cfg.zero_init_delta
+            cfg.priors.head_init_scale, 'fan_in', 'truncated_normal'))
+    delta_init = (nn.initializers.zeros if cfg.priors.zero_init_delta
                   else nn.initializers.lecun_normal())
     self.delta_head = nn.Dense(
         gaussians_lib.NUM_DELTA_CHANNELS, use_bias=False,
@@ -160,14 +148,6 @@ class Model(mae.MaskedAutoencoder):
       self.camera_head = nn.Dense(
           camera_motion.NUM_POSE_CHANNELS, use_bias=False,
           kernel_init=nn.initializers.zeros)
-    if cfg.head_centering:
-      self.gaussian_mean_head = nn.Dense(
-          gaussians_lib.NUM_CHANNELS, use_bias=False,
-          kernel_init=nn.initializers.variance_scaling(
-              cfg.head_init_scale, 'fan_in', 'truncated_normal'))
-      self.delta_mean_head = nn.Dense(
-          gaussians_lib.NUM_DELTA_CHANNELS, use_bias=False,
-          kernel_init=delta_init)
 
   def _patch_tokens_at_queries(self, tokens: jax.Array,
                                keep_idx: jax.Array) -> jax.Array:
@@ -215,7 +195,7 @@ class Model(mae.MaskedAutoencoder):
     integrate the deltas. Each small-budget option (configs/pretrain.py,
     off by default) is one named piece: `_embed` (decoder_pos_embed,
     query_from_patches), `_transformer` (causal_decoder, decoder_locality),
-    `_heads` (head_centering), `_add_color_prior` (color_init) and
+    `_add_color_prior` (color_init) and
     `_activate` (mean_init via `decoder_priors.initial_mean_offset`).
 
     Args:
@@ -242,8 +222,8 @@ class Model(mae.MaskedAutoencoder):
     if cfg.camera_motion == 'pose':
       x, x_cam = x
       pose = camera_motion.pose_with_frame0(self.camera_head(x_cam))
-    raw0, raw_delta = self._heads(x)
-    if cfg.color_init != 'none':
+    raw0, raw_delta = self.gaussian_head(x[:, 0]), self.delta_head(x[:, 1:])
+    if cfg.priors.color_init != 'none':
       raw0, raw_delta = self._add_color_prior(raw0, raw_delta, keep_idx,
                                               patch_colors)
     gaussians, delta_means = self._activate(raw0, raw_delta)
@@ -251,9 +231,9 @@ class Model(mae.MaskedAutoencoder):
 
   def _uses_token_positions(self) -> bool:
     """Whether an option needs each visible token's index (keep_idx)."""
-    cfg = self.config
-    return bool(cfg.decoder_pos_embed or cfg.decoder_locality
-                or cfg.query_from_patches or cfg.color_init != 'none')
+    p = self.config.priors
+    return bool(p.decoder_pos_embed or p.decoder_locality
+                or p.query_from_patches or p.color_init != 'none')
 
   def _embed(self, visible: jax.Array, keep_idx: Optional[jax.Array]
              ) -> tuple[jax.Array, jax.Array]:
@@ -266,14 +246,14 @@ class Model(mae.MaskedAutoencoder):
     cfg = self.config
     queries = self.mask_token + self.query_embed          # [T*n, dec]
     tokens = self.decoder_embed(visible)
-    if cfg.decoder_pos_embed:
+    if cfg.priors.decoder_pos_embed:
       token_pos, query_pos = decoder_priors.decoder_position_embeddings(
           cfg, tokens.shape[-1])
       tokens = tokens + jnp.asarray(token_pos)[keep_idx]
       queries = queries + query_pos
     queries = jnp.broadcast_to(queries[None],
                                (tokens.shape[0],) + queries.shape)
-    if cfg.query_from_patches:
+    if cfg.priors.query_from_patches:
       queries = queries + self._patch_tokens_at_queries(tokens, keep_idx)
     return tokens, queries
 
@@ -293,30 +273,13 @@ class Model(mae.MaskedAutoencoder):
     b, k = tokens.shape[:2]
     x = jnp.concatenate([tokens, queries], 1)
     mask = attention.CausalMask() if cfg.causal_decoder else None
-    bias = self._locality_bias(keep_idx) if cfg.decoder_locality else None
+    bias = (self._locality_bias(keep_idx) if cfg.priors.decoder_locality
+            else None)
     x = self.decoder(x, mask, train=train, bias=bias)[:, k:]
     gaussian_out = x[:, :t * n].reshape(b, t, n, -1)
     if self._num_camera_tokens():
       return gaussian_out, x[:, t * n:]
     return gaussian_out
-
-  def _heads(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Raw head outputs: frame 0 [B, n, 14], deltas [B, T-1, n, 6].
-
-    With `head_centering`, per clip and frame the heads read the deviation
-    from the mean over the n query outputs, plus heads on that mean (same
-    function class, but the per-Gaussian head no longer sees the dominant
-    shared component).
-    """
-    if not self.config.head_centering:
-      return self.gaussian_head(x[:, 0]), self.delta_head(x[:, 1:])
-    x_mean = jnp.mean(x, axis=2, keepdims=True)
-    x = x - x_mean
-    raw0 = self.gaussian_head(x[:, 0]) + self.gaussian_mean_head(
-        x_mean[:, 0])
-    raw_delta = self.delta_head(x[:, 1:]) + self.delta_mean_head(
-        x_mean[:, 1:])
-    return raw0, raw_delta
 
   def _add_color_prior(self, raw0: jax.Array, raw_delta: jax.Array,
                        keep_idx: jax.Array, patch_colors: Optional[jax.Array]
@@ -327,8 +290,8 @@ class Model(mae.MaskedAutoencoder):
     cfg = self.config
     if patch_colors is None:
       raise ValueError("patch_colors: needed for color_init="
-                       f"{cfg.color_init!r}")
-    all_frames = cfg.color_init == 'visible_all'
+                       f"{cfg.priors.color_init!r}")
+    all_frames = cfg.priors.color_init == 'visible_all'
     if all_frames and not cfg.delta_color:
       raise ValueError("color_init='visible_all' sets every frame's colour "
                        'and needs delta_color=True (got False); use '
@@ -336,7 +299,7 @@ class Model(mae.MaskedAutoencoder):
     prior = decoder_priors.visible_color_prior(
         cfg, patch_colors, keep_idx, all_frames=all_frames)
     if all_frames:  # [B, T, n, 3]; deltas as color_delta_form applies
-      form = color_delta_form(cfg)
+      form = cfg.color_delta_form
       if form == 'paper':
         step = jnp.diff(prior, axis=1)
       elif form == 'absolute':
@@ -354,7 +317,7 @@ class Model(mae.MaskedAutoencoder):
     cfg = self.config
     first = gaussians_lib.frame0(
         raw0, mean_bound=decoder_priors.mean_bounds(cfg),
-        scale_min=cfg.scale_min, scale_max=cfg.scale_max,
+        scale_max=cfg.scale_max,
         opacity_bias=cfg.opacity_bias,
         mean_offset=decoder_priors.initial_mean_offset(cfg),
         rotation=cfg.rotation_head)
@@ -362,7 +325,7 @@ class Model(mae.MaskedAutoencoder):
         first, raw_delta,
         delta_mean_bound=cfg.delta_mean_bound, delta_mean=cfg.delta_mean,
         delta_color=cfg.delta_color,
-        color_delta_form=color_delta_form(cfg))
+        color_delta_form=cfg.color_delta_form)
 
   def __call__(self, video: jax.Array, *, train: bool,
                mask_ratio: Optional[float] = None,
@@ -389,7 +352,7 @@ class Model(mae.MaskedAutoencoder):
     visible, keep_idx, mask, _ = self.encode_visible(
         video, train=train, mask_ratio=mask_ratio, mask=mask)
     patch_colors = None
-    if cfg.color_init != 'none':
+    if cfg.priors.color_init != 'none':
       patch_colors = jnp.take_along_axis(
           decoder_priors.patch_mean_colors(video, cfg.patch_size),
           keep_idx[..., None], 1)
@@ -401,7 +364,7 @@ class Model(mae.MaskedAutoencoder):
       aux['camera_pose'] = pose
       aux['camera'] = camera_motion.cameras_from_pose(make_camera(cfg), pose)
     rendered = render_video(
-        gaussians, model_camera(cfg, aux), background_color(cfg.background),
+        gaussians, model_camera(cfg, aux), background_color(),
         **render_options(cfg))
     out = {'render': rendered['image'], 'alpha': rendered['alpha']}
     return out, aux

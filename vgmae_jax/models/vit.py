@@ -460,7 +460,7 @@ def make_encoder(config: Any, name: str = 'encoder') -> VideoEncoder:
       num_frames=config.num_frames, width=sizes['width'],
       depth=sizes['depth'], num_heads=sizes['num_heads'],
       mlp_dim=sizes['mlp_dim'], time_embedding=config.time_embedding,
-      dropout=config.get('dropout', 0.), name=name,
+      dropout=config.dropout, name=name,
       positions=config.encoder_positions, **block_options(config))
 
 
@@ -475,20 +475,19 @@ SCAN_LAYERS = ('none', 'decoder', 'all')
 def block_options(config: Any, part: str = 'encoder') -> dict[str, Any]:
   """attention, remat, dtype and scan_layers of the `part` ('encoder' |
   'decoder') transformer's blocks from a model config (`model.attention`,
-  `model.remat`, `model.dtype`, `model.scan_layers` in SCAN_LAYERS; defaults
-  'xla', 'none', 'float32', 'none' for configs that predate them)."""
-  dtype = config.get('dtype', 'float32')
+  `model.remat`, `model.dtype`, `model.scan_layers` in SCAN_LAYERS)."""
+  dtype = config.dtype
   if dtype not in COMPUTE_DTYPES:
     raise ValueError(
         f'model.dtype: expected one of {COMPUTE_DTYPES}, got {dtype!r}')
-  name = config.get('attention', 'xla')
+  name = config.attention
   if name not in attention_lib.ATTENTIONS:
     raise ValueError(f'model.attention: expected one of '
                      f'{attention_lib.ATTENTIONS}, got {name!r}')
-  block_class(config.get('remat', 'none'))   # validates
-  scan = config.get('scan_layers', 'none')
+  block_class(config.remat)   # validates
+  scan = config.scan_layers
   if scan not in SCAN_LAYERS:
     raise ValueError(
         f'model.scan_layers: expected one of {SCAN_LAYERS}, got {scan!r}')
-  return dict(attention=name, remat=config.get('remat', 'none'),
+  return dict(attention=name, remat=config.remat,
               dtype=jnp.dtype(dtype), scan_layers=scan in ('all', part))

@@ -185,8 +185,8 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
         tapvid_datasets.SYNTHETIC_EVAL_ALL if num is None else num,
         num_frames=e.synthetic_num_frames,
         resolution=e.synthetic_resolution, num_points=e.synthetic_num_points,
-        camera_pan=e.get('synthetic_camera_pan', False),
-        texture_scale=e.get('synthetic_texture_scale', 1.0))
+        camera_pan=e.synthetic_camera_pan,
+        texture_scale=e.synthetic_texture_scale)
     return list(tapvid_datasets.create_synthetic_dataset(videos, mode, res))
   if e.dataset == 'davis':
     examples = tapvid_datasets.create_davis_dataset(e.davis_path, mode, res)
@@ -232,15 +232,17 @@ def evaluate_readout(config: ml_collections.ConfigDict, model: Any,
                            window=int(config.model.num_frames))
 
 
+# The fields that fix the encoder's parameters (checked against a
+# checkpoint's stored config), and those that only say how it runs.
 ENCODER_FIELDS = ('variant', 'image_size', 'patch_size', 'num_frames',
                   'time_embedding', 'encoder_positions')
+RUN_FIELDS = ('dropout', 'attention', 'remat', 'scan_layers', 'dtype')
 
 
 def encoder_config(model_config: Any) -> ml_collections.FrozenConfigDict:
-  """The encoder fields (+ dropout) of a pretraining `config.model`."""
-  fields = {k: model_config[k] for k in ENCODER_FIELDS}
-  fields['dropout'] = float(model_config.get('dropout', 0.0))
-  return ml_collections.FrozenConfigDict(fields)
+  """The encoder and run fields of a pretraining `config.model`."""
+  return ml_collections.FrozenConfigDict(
+      {k: model_config[k] for k in ENCODER_FIELDS + RUN_FIELDS})
 
 
 def create_model(config: ml_collections.ConfigDict) -> readout.TrackingModel:
@@ -252,11 +254,8 @@ def create_model(config: ml_collections.ConfigDict) -> readout.TrackingModel:
   return readout.TrackingModel(
       encoder_config(config.model), frozen=config.mode == 'frozen',
       num_heads=r.num_heads, fourier_dim=r.fourier_dim,
-      fourier_scale=r.fourier_scale,
-      # Configs saved before the option existed used the absolute head.
-      position_head=r.get('position_head', 'absolute'),
-      num_blocks=int(r.get('num_blocks', 1)),
-      query_token=bool(r.get('query_token', False)),
+      fourier_scale=r.fourier_scale, position_head=r.position_head,
+      num_blocks=int(r.num_blocks), query_token=bool(r.query_token),
       fourier_form=r.fourier_form, query_time=r.query_time,
       query_hidden=int(r.query_hidden), token_embed=r.token_embed,
       norm_eps=float(r.norm_eps), mlp_residual=bool(r.mlp_residual))

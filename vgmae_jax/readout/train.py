@@ -9,7 +9,7 @@ params['encoder'] (Video-GMAE or the pixel-MAE baseline; `config.init_from`).
 Modes: 'frozen' (the encoder gets no gradient, `stop_gradient` in the model,
 and no update: `optax.multi_transform` sends the encoder subtree to
 `optax.set_to_zero`, so AdamW's weight decay cannot move it either) and
-'finetune' (everything trains). Optimiser: `train_state.create_optimizer`
+'finetune' (everything trains). Optimiser: `train_state.adamw_optimizer`
 (AdamW, warm-up + cosine, clipping, no decay on 1-D params) with the
 readout config's values.
 
@@ -51,8 +51,8 @@ from vgmae_jax.train import metric_writers
 from vgmae_jax.train import sharding
 from vgmae_jax.train import train_state
 
-_OPTIMIZER_FIELDS = ('lr', 'warmup_steps', 'total_steps', 'end_lr_ratio',
-                     'weight_decay', 'b1', 'b2', 'grad_clip')
+_OPTIMIZER_FIELDS = ('lr', 'warmup_steps', 'total_steps', 'weight_decay',
+                     'b1', 'b2', 'grad_clip')
 
 
 def readout_loss(out: Mapping[str, jax.Array], batch: Mapping[str, Any], *,
@@ -101,8 +101,8 @@ def param_labels(params: Any, mode: str) -> Any:
 
 def create_optimizer(config: ml_collections.ConfigDict
                      ) -> tuple[optax.GradientTransformation, Callable]:
-  """`train_state.create_optimizer`; frozen: the encoder goes to set_to_zero."""
-  tx, lr_fn = train_state.create_optimizer(config)
+  """`train_state.adamw_optimizer`; frozen: the encoder goes to set_to_zero."""
+  tx, lr_fn = train_state.adamw_optimizer(config)
   if config.mode == 'frozen':
     tx = optax.multi_transform(
         {'train': tx, 'frozen': optax.set_to_zero()},

@@ -41,7 +41,7 @@ def readout_cells(runs: Sequence[Mapping[str, Any]]) -> list[float | str]:
 
 def seed_columns(config: ml_collections.ConfigDict) -> list[str]:
   """The extra column of readout tables with several readout seeds."""
-  n = int(config.get('readout_repeats', 1))
+  n = int(config.readout_repeats)
   return [f'AJ per seed ({n} seeds)'] if n > 1 else []
 
 

@@ -62,10 +62,10 @@ def pretrain_config(config: ml_collections.ConfigDict, *,
       c.model[key] = p[key]
     c.model.num_frames = int(frames or config.base_frames)
     c.model.delta_mean, c.model.delta_color = DELTAS[deltas]
-    if not c.model.delta_color and c.model.color_init == 'visible_all':
+    if not c.model.delta_color and c.model.priors.color_init == 'visible_all':
       # No colour deltas: every frame shows frame 0's colours, so only
       # frame 0's colour prior applies.
-      c.model.color_init = 'visible'
+      c.model.priors.color_init = 'visible'
     for key in ('batch_size', 'total_steps', 'warmup_steps', 'lr',
                 'eval_num_clips'):
       c[key] = p[key]
@@ -133,10 +133,10 @@ def readout_config(config: ml_collections.ConfigDict,
       c[key] = r[key]
     c.checkpoint_every = r.total_steps
     c.data.num_tracks = r.num_tracks
-    c.data.window_start = r.get('window_start', 'first')
+    c.data.window_start = r.window_start
     for key in _SCENE_KEYS + ('synthetic_resolution', 'synthetic_num_train'):
       c.data[key] = pre.data[key]
-    if r.get('synthetic_num_train', 0):
+    if r.synthetic_num_train:
       c.data.synthetic_num_train = r.synthetic_num_train
     for key in ('num_videos', 'synthetic_num_frames', 'synthetic_resolution',
                 'synthetic_num_points', 'resolution', 'query_mode'):
@@ -225,7 +225,7 @@ class Runner:
                ) -> list[dict[str, Any]]:
     """`readout` for each of the `config.readout_repeats` readout seeds."""
     return [self.readout(name, pre_name, pre, mode, repeat=i)
-            for i in range(int(self.config.get('readout_repeats', 1)))]
+            for i in range(int(self.config.readout_repeats))]
 
   def zero_shot(self, pre_name: str, pre: ml_collections.ConfigDict
                 ) -> dict[str, Any]:
@@ -277,7 +277,7 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
   base_name = _pre_name('vgmae', f0, 'mean+color')
   pix_name = _pre_name('pixel_mae', f0, 'mean+color')
   gmae_label = 'Video-GMAE'
-  if config.get('base_checkpoint', ''):
+  if config.base_checkpoint:
     base = checkpoint_pretrain_config(config)
     pix = checkpoint_pretrain_config(config, model_name='pixel_mae')
     f0 = int(base.model.num_frames)
@@ -290,7 +290,7 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
   readout_cells = comparison_tables.readout_cells
   mean_cells = comparison_tables.mean_cells
   if '1' in tables:
-    if not config.get('base_checkpoint', ''):
+    if not config.base_checkpoint:
       pix = pretrain_config(config, model_name='pixel_mae', frames=f0)
     rows = []
     for label, name, pre in (
@@ -359,7 +359,7 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
                 'columns': ['frames F', 'Stride = F', 'zero motion',
                             f'Stride = {short}', 'zero motion'],
                 'rows': rows})
-  recorded = pix if config.get('base_checkpoint', '') else None
+  recorded = pix if config.base_checkpoint else None
   return {'tables': out, 'wall': runner.wall,
           'scale': describe_scale(config, recorded)}
 
@@ -383,7 +383,7 @@ def describe_scale(config: ml_collections.ConfigDict,
         f'Tables 1-2 encoder: the checkpoint {config.base_checkpoint} '
         f'({recorded.variant} ViT, {m.image_size}x{m.image_size} frames, '
         f'{m.num_frames}-frame windows at frame stride '
-        f'{scene.get("frame_stride", 1)}, {m.patch_size}-px patches, '
+        f'{scene.frame_stride}, {m.patch_size}-px patches, '
         f'{m.num_gaussians} Gaussians, colour deltas '
         f'{"on" if m.delta_color else "off"}, mask ratio {m.mask_ratio}; '
         f'pretrained {recorded.total_steps} steps x batch '
@@ -418,7 +418,7 @@ def main(argv: Sequence[str]) -> None:
   config = flags.FLAGS.config
   if config is None:
     config = comparisons_config.get_config('quick' if flags.FLAGS.quick else None)
-  base = config.get('base_checkpoint', '')
+  base = config.base_checkpoint
   root = config_files.REPO_ROOT
   if base and not any(os.path.exists(p) for p in (base,
                                                   os.path.join(root, base))):

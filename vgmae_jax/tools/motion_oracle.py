@@ -298,7 +298,7 @@ def main(argv):
     raise cli.UsageError('--checkpoint: the oracle needs a square model '
                          f'image, got {camera.height}x{camera.width}')
   predictor = protocols.make_gaussian_predictor(model, params)
-  background = vgmae.background_color(config.model.background)
+  background = vgmae.background_color()
   per_video = []
   for i in range(FLAGS.num_videos):
     per_video.append(evaluate_video(

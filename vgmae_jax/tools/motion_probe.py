@@ -134,7 +134,7 @@ def probe(model: Any, params: Any, config: Any, *, num_clips: int = 8,
   from vgmae_jax.data import input_pipeline  # pylint: disable=g-import-not-at-top
   m = config.model
   t, s = int(m.num_frames), int(m.image_size)
-  stride = int(config.data.get('frame_stride', 1) if frame_stride is None
+  stride = int(config.data.frame_stride if frame_stride is None
                else frame_stride)
   if stride < 1:
     raise ValueError(f'frame_stride: expected >= 1, got {stride}')

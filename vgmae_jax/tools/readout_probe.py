@@ -98,7 +98,7 @@ def held_out_examples(config: Any, num_videos: int, split: str
   return list(tapvid_datasets.synthetic_eval_videos(
       num_videos, num_frames=int(data.synthetic_num_frames), resolution=size,
       camera_pan=bool(data.synthetic_camera_pan),
-      texture_scale=float(data.get('synthetic_texture_scale', 1.0))))
+      texture_scale=float(data.synthetic_texture_scale)))
 
 
 FLAGS = flags.FLAGS

@@ -45,7 +45,7 @@ def with_delta_head_rate(tx: optax.GradientTransformation,
   """`tx` for every param but the delta head, which gets Adam at
   `config.delta_lr_mult * lr_fn(step)` (b1, b2 from config, no weight
   decay); `tx` itself when the multiplier is 1."""
-  mult = float(config.get('delta_lr_mult', 1.0))
+  mult = float(config.delta_lr_mult)
   if mult <= 0:
     raise ValueError(f'config.delta_lr_mult: expected > 0, got {mult}')
   if mult == 1.0:

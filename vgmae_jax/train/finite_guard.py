@@ -162,10 +162,8 @@ class Monitor:
 
   @classmethod
   def from_config(cls, config: Any) -> 'Monitor':
-    """From `config.on_nonfinite` / `config.max_nonfinite_skips` (defaults
-    'stop' / 10 for configs without them, e.g. older readout configs)."""
-    return cls(str(config.get('on_nonfinite', 'stop')),
-               int(config.get('max_nonfinite_skips', 10)))
+    """From `config.on_nonfinite` / `config.max_nonfinite_skips`."""
+    return cls(str(config.on_nonfinite), int(config.max_nonfinite_skips))
 
   def observe(self, rows: Sequence[Mapping[str, Any]], first_step: int,
               resume_hint: Callable[[], str]) -> list[Mapping[str, Any]]:

@@ -142,17 +142,17 @@ LOSSES = {
 
 def make_loss_fn(model_name: str, model_config: Any) -> Callable:
   """LOSSES[model_name] with its config options bound (vgmae:
-  `model_config.loss_pyramid_levels`, default 1, and
-  `model_config.flow_loss_weight`, default 0)."""
+  `model_config.loss_pyramid_levels`, `flow_loss_weight`, its options and
+  `gaussian_motion_weight`)."""
   if model_name not in LOSSES:
     raise ValueError(f'model_name: expected one of {sorted(LOSSES)}, got '
                      f'{model_name!r}')
   if model_name == 'vgmae':
-    levels = int(model_config.get('loss_pyramid_levels', 1))
+    levels = int(model_config.loss_pyramid_levels)
     if levels < 1:
       raise ValueError('config.model.loss_pyramid_levels: expected >= 1, got '
                        f'{levels}')
-    weight = float(model_config.get('flow_loss_weight', 0.))
+    weight = float(model_config.flow_loss_weight)
     if not weight >= 0.:
       raise ValueError('config.model.flow_loss_weight: expected >= 0, got '
                        f'{weight}')
@@ -169,5 +169,5 @@ def make_loss_fn(model_name: str, model_config: Any) -> Callable:
         vgmae_loss, pyramid_levels=levels, flow_weight=weight, camera=camera,
         motion_weight=motion_weight,
         flow_options=flow_loss.options_from_config(model_config),
-        tile_size=int(model_config.get('render_tile_size', 16)))
+        tile_size=int(model_config.render_tile_size))
   return LOSSES[model_name]

@@ -53,12 +53,12 @@ class TrainState:
 
 def create_learning_rate_fn(config: ml_collections.ConfigDict
                             ) -> Callable[[jax.Array], jax.Array]:
-  """Linear warm-up to `config.lr`, then cosine decay to lr * end_lr_ratio.
+  """Linear warm-up to `config.lr`, then cosine decay to 0 (the paper's).
 
   lr(s) = lr * (s + 1) / warmup_steps for s < warmup_steps (the first update
   is not wasted with lr 0), then
-  lr(s) = end + (lr - end) * (1 + cos(pi * p)) / 2, p = (s - warmup) /
-  (total_steps - warmup) clipped to [0, 1], end = lr * end_lr_ratio.
+  lr(s) = lr * (1 + cos(pi * p)) / 2, p = (s - warmup) /
+  (total_steps - warmup) clipped to [0, 1].
   `s` is the index of the update (0-based). Built from optax's linear and
   cosine schedules (`optax.warmup_cosine_decay_schedule` starts at lr 0 and
   ends its warm-up one update later).
@@ -66,8 +66,7 @@ def create_learning_rate_fn(config: ml_collections.ConfigDict
   base, warmup = float(config.lr), int(config.warmup_steps)
   total = int(config.total_steps)
   warm = optax.linear_schedule(base / max(1, warmup), base, max(0, warmup - 1))
-  cosine = optax.cosine_decay_schedule(base, max(1, total - warmup),
-                                       alpha=float(config.end_lr_ratio))
+  cosine = optax.cosine_decay_schedule(base, max(1, total - warmup))
   return optax.join_schedules([warm, cosine], [warmup])
 
 
@@ -105,24 +104,49 @@ def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
   return optax.GradientTransformation(optax.init_empty_state, update_fn)
 
 
-def create_optimizer(config: ml_collections.ConfigDict
-                     ) -> tuple[optax.GradientTransformation, Callable]:
+def adamw_optimizer(config: ml_collections.ConfigDict
+                    ) -> tuple[optax.GradientTransformation, Callable]:
   """AdamW + global-norm clipping with the warm-up/cosine schedule.
+
+  Fields read: lr, warmup_steps, total_steps, weight_decay, b1, b2,
+  grad_clip (the readout's optimiser; pretraining adds the delta head's
+  rate, `create_optimizer`).
 
   Returns:
     (tx, lr_fn): `tx` = clip_by_global_norm(grad_clip) (skipped if <= 0) then
     AdamW(lr_fn, b1, b2, weight_decay, mask=weight_decay_mask).
   """
   lr_fn = create_learning_rate_fn(config)
-  parts = []
-  if config.grad_clip > 0:
-    parts.append(clip_by_global_norm(config.grad_clip))
-  adamw = optax.adamw(lr_fn, b1=config.b1, b2=config.b2,
-                      weight_decay=config.weight_decay,
-                      mask=weight_decay_mask)
-  adamw = delta_head.with_delta_head_rate(adamw, config, lr_fn)
-  parts.append(adamw)
-  return optax.chain(*parts), lr_fn
+  return _clipped(config, _adamw(config, lr_fn)), lr_fn
+
+
+def create_optimizer(config: ml_collections.ConfigDict
+                     ) -> tuple[optax.GradientTransformation, Callable]:
+  """The pretraining optimiser: `adamw_optimizer` with the delta head at
+  `config.delta_lr_mult` times the rate (`delta_head.with_delta_head_rate`).
+
+  Returns:
+    (tx, lr_fn) as `adamw_optimizer`.
+  """
+  lr_fn = create_learning_rate_fn(config)
+  adamw = delta_head.with_delta_head_rate(_adamw(config, lr_fn), config,
+                                          lr_fn)
+  return _clipped(config, adamw), lr_fn
+
+
+def _adamw(config: ml_collections.ConfigDict,
+           lr_fn: Callable) -> optax.GradientTransformation:
+  return optax.adamw(lr_fn, b1=config.b1, b2=config.b2,
+                     weight_decay=config.weight_decay, mask=weight_decay_mask)
+
+
+def _clipped(config: ml_collections.ConfigDict,
+             tx: optax.GradientTransformation
+             ) -> optax.GradientTransformation:
+  """clip_by_global_norm(grad_clip) then `tx` (no clipping if <= 0)."""
+  if config.grad_clip <= 0:
+    return optax.chain(tx)
+  return optax.chain(clip_by_global_norm(config.grad_clip), tx)
 
 
 def _init_fn(rng: jax.Array, *, model: Any, tx: Any,

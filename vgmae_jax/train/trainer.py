@@ -160,8 +160,8 @@ def jit_steps(model: Any, loss_fn: Callable, lr_fn: Callable,
   return train_fn, eval_fn
 
 
-_OPTIMIZER_FIELDS = ('lr', 'warmup_steps', 'total_steps', 'end_lr_ratio',
-                     'weight_decay', 'b1', 'b2', 'grad_clip', 'delta_lr_mult',
+_OPTIMIZER_FIELDS = ('lr', 'warmup_steps', 'total_steps', 'weight_decay',
+                     'b1', 'b2', 'grad_clip', 'delta_lr_mult',
                      'grad_accum_steps')
 
 
@@ -182,7 +182,7 @@ def _cached_components(model_name, model_config, optimizer_items, mesh):
                                 losses.make_loss_fn(model_name, model_config),
                                 lr_fn,
                                 jax.tree.map(lambda x: x.sharding, abstract),
-                                mesh, config.get('grad_accum_steps', 1))
+                                mesh, config.grad_accum_steps)
   return model, tx, lr_fn, train_fn, eval_fn
 
 
@@ -206,8 +206,8 @@ def _restore_or_initialize(config, mesh, model, tx, ckpt):
   if config.init_from:
     params = train_state.load_init_params(config.init_from, abstract,
                                           fresh=state.params)
-    params = delta_head.scale_delta_head(params, float(config.get('init_delta_scale',
-                                                       1.0)))
+    params = delta_head.scale_delta_head(params,
+                                         float(config.init_delta_scale))
     return (state.replace(params=params), 0,
             f'params initialised from {config.init_from}')
   return state, 0, 'initialised from scratch'
