@@ -157,9 +157,8 @@ def test_checkpoint_configs_use_the_recorded_budget():
   gmae = comparisons.checkpoint_pretrain_config(config)
   pix = comparisons.checkpoint_pretrain_config(config, model_name='pixel_mae')
   # The shipped run's recorded config (pretrained/tiny_2frame.json).
-  with open(os.path.join(os.path.dirname(__file__), '..', 'pretrained',
-                         'tiny_2frame.json')) as f:
-    recorded = json.load(f)
+  recorded = loading.read_sidecar(os.path.join(
+      os.path.dirname(__file__), '..', 'pretrained', 'tiny_2frame.npz'))
   assert gmae.model_name == 'vgmae' and gmae.total_steps == 0
   assert gmae.init_from.endswith('tiny_2frame.npz')
   assert os.path.isfile(gmae.init_from)

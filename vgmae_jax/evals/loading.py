@@ -103,8 +103,9 @@ def read_stored_readout_config(stored: Mapping[str, Any]
 
 def _upgrade(stored: Mapping[str, Any], config: ml_collections.ConfigDict,
              what: str) -> ml_collections.ConfigDict:
-  """`stored` (a nested dict) written over `config` (the defaults)."""
-  fields = _flatten(stored)
+  """`stored` (a nested dict) written over `config` (the defaults); a
+  release sidecar's `.npz` digest is not a config field and is left out."""
+  fields = _flatten(checkpoint_digests.split_release_json(stored)[0])
   for old, new in MOVED_FIELDS.items():
     if old in fields:
       fields[new] = fields.pop(old)
