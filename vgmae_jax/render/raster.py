@@ -96,12 +96,12 @@ def _chunk(pixels, params, idx, trans, done):
               conic=conic, colors=colors)
 
 
-def _loop(cfg, setup, step_fn, tile_state, shared, tile_consts):
-  """Runs `step_fn` over all passes, tile groups and chunks.
+def _loop(cfg, fp, step_fn, tile_state, shared, tile_consts):
+  """Runs `step_fn` over all pair windows, passes, tile groups and chunks.
 
   Args:
     cfg: `tiles.TileConfig`.
-    setup: `tiles.Setup`.
+    fp: `tiles.Footprints` of the frame.
     step_fn: (group_state, shared, group_consts, idx [G, K]) ->
       (group_state, shared).
     tile_state: dict of [T', P, ...] per-pixel loop state; must hold 'done'.
@@ -112,57 +112,71 @@ def _loop(cfg, setup, step_fn, tile_state, shared, tile_consts):
     (tile_state, shared) after the last chunk.
   """
   cap, k, group = cfg.capacity, cfg.chunk_size, cfg.group_tiles
-  num_passes = (setup.counts[setup.tile_order[0]] + cap - 1) // cap
+  n = fp.order.shape[0]
+  if n == 0:  # Nothing to composite (and nothing to index).
+    return tile_state, shared
   take = lambda tree, ids: jax.tree.map(lambda x: x[ids], tree)
 
-  def pass_body(state):
-    pass_index, tile_state, shared = state
-    lists = tiles.pass_lists(setup, pass_index, cfg)
-    pass_counts = jnp.clip(setup.counts - pass_index * cap, 0, cap)
+  def window_body(state):
+    window, tile_state, shared = state
+    setup = tiles.window_setup(fp, window, cfg)
+    num_passes = (setup.counts[setup.tile_order[0]] + cap - 1) // cap
 
-    def group_body(group_carry):
-      group_index, tile_state, shared = group_carry
-      ids = jax.lax.dynamic_slice_in_dim(setup.tile_order, group_index * group,
-                                         group)
-      group_state = take(tile_state, ids)
-      group_consts = take(tile_consts, ids)
-      group_lists = lists[ids]
-      num_chunks = (pass_counts[ids[0]] + k - 1) // k
+    def pass_body(state):
+      pass_index, tile_state, shared = state
+      pass_counts = jnp.clip(setup.counts - pass_index * cap, 0, cap)
 
-      def chunk_body(chunk_carry):
-        chunk, group_state, shared = chunk_carry
-        idx = jax.lax.dynamic_slice_in_dim(group_lists, chunk * k, k, axis=1)
-        group_state, shared = step_fn(group_state, shared, group_consts, idx)
-        return chunk + 1, group_state, shared
+      def group_body(group_carry):
+        group_index, tile_state, shared = group_carry
+        ids = jax.lax.dynamic_slice_in_dim(setup.tile_order,
+                                           group_index * group, group)
+        group_state = take(tile_state, ids)
+        group_consts = take(tile_consts, ids)
+        group_counts = setup.counts[ids]
+        num_chunks = (pass_counts[ids[0]] + k - 1) // k
 
-      def chunk_cond(chunk_carry):
-        chunk, group_state, _ = chunk_carry
-        return (chunk < num_chunks) & ~jnp.all(group_state['done'])
+        def chunk_body(chunk_carry):
+          chunk, group_state, shared = chunk_carry
+          idx = tiles.chunk_indices(setup, ids, pass_index * cap + chunk * k,
+                                    group_counts, k, n)
+          group_state, shared = step_fn(group_state, shared, group_consts,
+                                        idx)
+          return chunk + 1, group_state, shared
 
-      _, group_state, shared = jax.lax.while_loop(
-          chunk_cond, chunk_body, (jnp.int32(0), group_state, shared))
-      tile_state = jax.tree.map(lambda x, y: x.at[ids].set(y), tile_state,
-                                group_state)
-      return group_index + 1, tile_state, shared
+        def chunk_cond(chunk_carry):
+          chunk, group_state, _ = chunk_carry
+          return (chunk < num_chunks) & ~jnp.all(group_state['done'])
 
-    def group_cond(group_carry):
-      group_index = group_carry[0]
-      first = jnp.minimum(group_index * group, cfg.padded_tiles - 1)
-      return (group_index < cfg.num_groups) & (
-          pass_counts[setup.tile_order[first]] > 0)
+        _, group_state, shared = jax.lax.while_loop(
+            chunk_cond, chunk_body, (jnp.int32(0), group_state, shared))
+        tile_state = jax.tree.map(lambda x, y: x.at[ids].set(y), tile_state,
+                                  group_state)
+        return group_index + 1, tile_state, shared
+
+      def group_cond(group_carry):
+        group_index = group_carry[0]
+        first = jnp.minimum(group_index * group, cfg.padded_tiles - 1)
+        return (group_index < cfg.num_groups) & (
+            pass_counts[setup.tile_order[first]] > 0)
+
+      _, tile_state, shared = jax.lax.while_loop(
+          group_cond, group_body, (jnp.int32(0), tile_state, shared))
+      return pass_index + 1, tile_state, shared
 
     _, tile_state, shared = jax.lax.while_loop(
-        group_cond, group_body, (jnp.int32(0), tile_state, shared))
-    return pass_index + 1, tile_state, shared
+        lambda state: state[0] < num_passes, pass_body,
+        (jnp.int32(0), tile_state, shared))
+    return window + 1, tile_state, shared
 
   _, tile_state, shared = jax.lax.while_loop(
-      lambda state: state[0] < num_passes, pass_body,
+      lambda state: (state[0] < fp.num_windows) & ~jnp.all(
+          state[1]['done']), window_body,
       (jnp.int32(0), tile_state, shared))
   return tile_state, shared
 
 
 def _forward(cfg, mean2d, conic, opacity, colors, depth):
-  setup = tiles.make_setup(mean2d, conic, opacity, depth, cfg)
+  fp = tiles.make_footprints(mean2d, conic, opacity, depth, cfg)
   params = tuple(_pad(p) for p in (mean2d, conic, opacity, colors))
   pixels, inside = tiles.tile_pixels(cfg, mean2d.dtype)
   shape = (cfg.padded_tiles, cfg.tile_pixels)
@@ -175,7 +189,7 @@ def _forward(cfg, mean2d, conic, opacity, colors, depth):
 
   state = dict(acc=jnp.zeros(shape + (colors.shape[1],), colors.dtype),
                trans=jnp.ones(shape, mean2d.dtype), done=~inside)
-  state, _ = _loop(cfg, setup, step, state, (), dict(pixels=pixels))
+  state, _ = _loop(cfg, fp, step, state, (), dict(pixels=pixels))
   return tiles.from_tiles(state['acc'], cfg), tiles.from_tiles(
       state['trans'], cfg)
 
@@ -183,7 +197,7 @@ def _forward(cfg, mean2d, conic, opacity, colors, depth):
 def _backward(cfg, mean2d, conic, opacity, colors, depth, acc, t_final,
               g_acc_image, g_trans):
   """Gradients w.r.t. (mean2d, conic, opacity, colors, depth)."""
-  setup = tiles.make_setup(mean2d, conic, opacity, depth, cfg)
+  fp = tiles.make_footprints(mean2d, conic, opacity, depth, cfg)
   params = tuple(_pad(p) for p in (mean2d, conic, opacity, colors))
   pixels, inside = tiles.tile_pixels(cfg, mean2d.dtype)
   g_acc = tiles.to_tiles(g_acc_image, cfg)
@@ -229,7 +243,7 @@ def _backward(cfg, mean2d, conic, opacity, colors, depth, acc, t_final,
                g_prefix=jnp.zeros(shape, mean2d.dtype))
   grads = tuple(jnp.zeros_like(p) for p in params)
   consts = dict(pixels=pixels, g_acc=g_acc, g_total=g_total)
-  _, grads = _loop(cfg, setup, step, state, grads, consts)
+  _, grads = _loop(cfg, fp, step, state, grads, consts)
   n = mean2d.shape[0]
   return tuple(g[:n] for g in grads) + (jnp.zeros_like(depth),)
 
@@ -309,12 +323,12 @@ rasterize.defvjp(_rasterize_fwd, _rasterize_bwd)
 
 def render_tiled(means, scales, quats, opacities, features, camera,
                  background, *, tile_size=16, chunk_size=8, capacity=None,
-                 group_size=32, sequential_batch=True):
+                 group_size=32, sequential_batch=True, pair_capacity=None):
   """Tiled render (no validation; see `splat.render` for the contract)."""
   proj = camera_lib.project_gaussians(means, scales, quats, opacities, camera)
   cfg = tiles.make_config(camera.height, camera.width, means.shape[0],
                           tile_size, chunk_size, capacity, group_size,
-                          sequential_batch)
+                          sequential_batch, pair_capacity)
   num_channels = features.shape[1]
   colors = jnp.concatenate([features, proj['camera_z'][:, None]], axis=1)
   acc, t_final = rasterize(cfg, proj['mean2d'], proj['conic'],

@@ -140,17 +140,18 @@ def _prepare(means, scales, quats, opacities, camera, features=None,
 @functools.partial(
     jax.jit,
     static_argnames=('method', 'tile_size', 'chunk_size', 'capacity',
-                     'group_size', 'sequential_batch'))
+                     'group_size', 'sequential_batch', 'pair_capacity'))
 def _render_jit(means, scales, quats, opacities, features, camera, background,
                 method, tile_size, chunk_size, capacity, group_size,
-                sequential_batch):
+                sequential_batch, pair_capacity):
   if method == 'dense':
     return dense.render_dense(means, scales, quats, opacities, features,
                               camera, background)
   return raster.render_tiled(
       means, scales, quats, opacities, features, camera, background,
       tile_size=tile_size, chunk_size=chunk_size, capacity=capacity,
-      group_size=group_size, sequential_batch=sequential_batch)
+      group_size=group_size, sequential_batch=sequential_batch,
+      pair_capacity=pair_capacity)
 
 
 def render(means: Array,
@@ -166,7 +167,8 @@ def render(means: Array,
            chunk_size: int = 8,
            capacity: Optional[int] = None,
            group_size: int = 32,
-           sequential_batch: bool = True) -> dict[str, Array]:
+           sequential_batch: bool = True,
+           pair_capacity: Optional[int] = None) -> dict[str, Array]:
   """Renders 3-D Gaussians with front-to-back alpha compositing.
 
   Args:
@@ -181,12 +183,16 @@ def render(means: Array,
       autodiff over all Gaussian-pixel pairs; memory heavy).
     tile_size: tile edge, pixels ('tiled' only).
     chunk_size: Gaussians composited per loop step ('tiled' only).
-    capacity: per-tile list capacity ('tiled'; None = N). Tiles with more
-      Gaussians are finished in extra passes, so results stay exact.
+    capacity: per-tile entries per pass ('tiled'; None = N). Tiles with
+      more Gaussians are finished in extra passes, so results stay exact.
     group_size: tiles per load-balancing group ('tiled' only).
     sequential_batch: under `jax.vmap`, rasterise the frames one after the
       other with `lax.map` (default; per-frame loop lengths and memory,
       faster on CPU) instead of batching the loops ('tiled' only).
+    pair_capacity: (tile, Gaussian) pair slots per window ('tiled'; None =
+      max(4096, 16 N), at most N x tiles). The Gaussians' tile rectangles
+      are enumerated in depth order; scenes with more pairs are finished in
+      further windows, so results stay exact. Memory O(pair_capacity).
 
   Returns:
     dict with 'image' [H, W, C], 'alpha' [H, W] (= 1 - T_final) and 'depth'
@@ -205,13 +211,15 @@ def render(means: Array,
                       ('group_size', group_size)):
     if int(value) <= 0:
       raise ValueError(f'{name} must be a positive int, got {value}')
-  if capacity is not None and int(capacity) <= 0:
-    raise ValueError(f'capacity must be None or a positive int, got '
-                     f'{capacity}')
+  for name, value in (('capacity', capacity),
+                      ('pair_capacity', pair_capacity)):
+    if value is not None and int(value) <= 0:
+      raise ValueError(f'{name} must be None or a positive int, got {value}')
   return _render_jit(means, scales, quats, opacities, features, camera,
                      background, method, int(tile_size), int(chunk_size),
                      None if capacity is None else int(capacity),
-                     int(group_size), bool(sequential_batch))
+                     int(group_size), bool(sequential_batch),
+                     None if pair_capacity is None else int(pair_capacity))
 
 
 def _parse_weights_args(args, kwargs):
