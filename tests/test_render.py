@@ -30,6 +30,8 @@ HEIGHT, WIDTH = 16, 24
 # padding, several chunks and (with capacity) several passes.
 TILED = dict(tile_size=8, chunk_size=4, group_size=4)
 OVERFLOW = dict(tile_size=8, chunk_size=2, capacity=2, group_size=2)
+# A pair buffer of 5 slots: every scene takes many pair windows.
+WINDOWS = dict(tile_size=8, chunk_size=4, group_size=4, pair_capacity=5)
 
 
 def _camera(height=HEIGHT, width=WIDTH):
@@ -92,7 +94,7 @@ def references():
 
 @pytest.mark.parametrize('kind', SCENES)
 @pytest.mark.parametrize('opts', [dict(method='dense'), TILED,
-                                  OVERFLOW, dict()])
+                                  OVERFLOW, WINDOWS, dict()])
 def test_render_matches_reference(kind, opts, references):
   means, scales, quats, opacities, features, background = _scene(kind)
   out = render.render(means, scales, quats, opacities, features, _camera(),
@@ -132,6 +134,55 @@ def test_overflow_capacity_passes_match():
   small = render.render(means, scales, quats, opacities, features, cam,
                         background, **OVERFLOW)
   np.testing.assert_allclose(small['image'], full['image'], atol=1e-6)
+
+
+def test_pair_windows_cover_every_pair():
+  """A tiny pair buffer gives many windows with the same image (a window
+  dropping or repeating pairs, or compositing out of depth order, would
+  change it); the tile rectangles hold every pair the exact test keeps."""
+  means, scales, quats, opacities, features, background = _scene('opaque')
+  cam = _camera()
+  stats = tiles.tile_statistics(means, scales, quats, opacities, cam,
+                                tile_size=8, pair_capacity=5)
+  assert int(stats['num_windows']) >= 4
+  assert int(stats['generated_pairs']) >= int(stats['listed_pairs']) > 5
+  one = render.render(means, scales, quats, opacities, features, cam,
+                      background, **TILED)
+  many = render.render(means, scales, quats, opacities, features, cam,
+                       background, **WINDOWS)
+  np.testing.assert_allclose(many['image'], one['image'], atol=1e-6)
+  np.testing.assert_allclose(many['depth'], one['depth'], atol=1e-5)
+
+
+def test_tile_ranges_hold_every_overlapping_pair():
+  """Stage 1 (screen-space tile rectangles) never drops a pair that the
+  exact ellipse-vs-tile test keeps: thin, rotated, huge, off-screen and
+  sub-pixel Gaussians (a rectangle built from the wrong axis or without
+  the opacity bound would lose pairs here)."""
+  rng = np.random.default_rng(5)
+  n = 400
+  cfg = tiles.make_config(40, 56, n, tile_size=4)
+  mean2d = rng.uniform(-30, 90, (n, 2))
+  angle = rng.uniform(0, np.pi, n)
+  major = np.exp(rng.uniform(np.log(0.3), np.log(3e3), n))
+  minor = np.full(n, 0.3) + rng.uniform(0, 2, n)
+  cos, sin = np.cos(angle), np.sin(angle)
+  cov = np.stack([major * cos**2 + minor * sin**2, (major - minor) * cos * sin,
+                  major * sin**2 + minor * cos**2], -1)
+  det = cov[:, 0] * cov[:, 2] - cov[:, 1]**2
+  conic = np.stack([cov[:, 2] / det, -cov[:, 1] / det, cov[:, 0] / det], -1)
+  opacity = rng.uniform(0, 1, n)
+  mean2d, conic, opacity = (jnp.asarray(x, jnp.float32) for x in (
+      mean2d, conic, opacity))
+  overlap = np.asarray(tiles.tile_overlap(mean2d, conic, opacity, cfg))
+  bound, live = tiles.cull_bound(opacity)
+  ranges = np.asarray(tiles.tile_ranges(mean2d, conic, bound, live, cfg))
+  tile = np.arange(cfg.padded_tiles)[:, None]
+  tx, ty = tile % cfg.tiles_x, tile // cfg.tiles_x
+  in_box = ((tx >= ranges[None, :, 0]) & (tx <= ranges[None, :, 1]) &
+            (ty >= ranges[None, :, 2]) & (ty <= ranges[None, :, 3]))
+  assert np.all(in_box | ~overlap)
+  assert overlap.sum() > 1000 and in_box.mean() < 0.3  # And it culls.
 
 
 def test_culling_is_conservative():
@@ -206,7 +257,7 @@ def _loss_fn(method, cam, channels, opts):
 
 @pytest.mark.parametrize('kind,channels,opts', [
     ('random', 3, TILED), ('opaque', 2, OVERFLOW),
-    ('clipped', 3, dict())])
+    ('clipped', 3, dict()), ('opaque', 3, WINDOWS)])
 def test_gradients_match_dense_autodiff(kind, channels, opts):
   args = [jnp.asarray(a) for a in _scene(kind, channels=channels)]
   cam = _camera()
@@ -280,6 +331,87 @@ def test_nested_vmap_gradients_over_clips_and_frames():
                              atol=1e-5)
 
 
+def test_vmap_batched_camera_translation_gradients():
+  """Per-frame cameras as one batched Camera pytree under jax.vmap: the
+  gradient of the rendered images w.r.t. every frame's camera translation
+  (and rotation) matches finite differences in float64 (a camera leaf cut
+  from the gradient, or a batched camera shared across frames, breaks
+  this)."""
+  with jax.enable_x64(True):
+    frames = [_scene('random', seed=s, n=6, dtype=np.float64)
+              for s in range(3)]  # 3 frames, each with its own camera.
+    stacked = [jnp.asarray(np.stack(x)) for x in zip(*frames)]
+    focal = jnp.asarray([12.0, 11.0, 13.0])
+    rotations = jnp.asarray(np.stack([np.eye(3)] * 3))
+    translations = jnp.asarray([[0.0, 0.0, 8.0], [0.3, -0.2, 8.5],
+                                [-0.4, 0.1, 7.5]])
+    weights = jnp.asarray(np.random.default_rng(2).normal(
+        size=(3, HEIGHT, WIDTH, 3)))
+
+    def loss(translations, rotations):
+      cams = render.Camera(fx=focal, fy=focal, cx=jnp.full(3, WIDTH / 2.0),
+                           cy=jnp.full(3, HEIGHT / 2.0), rotation=rotations,
+                           translation=translations, height=HEIGHT,
+                           width=WIDTH)
+      images = jax.vmap(lambda m, s, q, o, f, c, b: render.render(
+          m, s, q, o, f, c, b, **TILED)['image'])(*stacked[:5], cams,
+                                                   stacked[5])
+      return jnp.sum(images * weights)
+
+    grad = jax.jit(jax.grad(loss))(translations, rotations)
+    assert float(jnp.min(jnp.max(jnp.abs(grad), axis=1))) > 1e-2
+    jax.test_util.check_grads(jax.jit(loss), (translations, rotations),
+                              order=1, modes=('rev',), eps=1e-6, atol=1e-5,
+                              rtol=1e-5)
+
+
+def test_largest_budget_matches_reference():
+  """4096 Gaussians (the largest benchmarked budget) on a small image with
+  the default options: long tile lists, several pair windows of the default
+  buffer; image, alpha and depth equal the float64 reference."""
+  n = 4096
+  rng = np.random.default_rng(11)
+  means = np.stack([rng.uniform(-9, 9, n), rng.uniform(-6, 6, n),
+                    rng.uniform(-1, 1, n)], -1)
+  scales = rng.uniform(0.5, 3.0, (n, 3))
+  quats = rng.normal(size=(n, 4))
+  opacities = rng.uniform(0.05, 0.6, n)
+  features = rng.uniform(0, 1, (n, 3))
+  background = np.array([1.0, 0.5, 0.0])
+  args = [np.asarray(a, np.float32) for a in (
+      means, scales, quats, opacities, features, background)]
+  cam = render.default_camera(8, 12)
+  stats = tiles.tile_statistics(*args[:4], cam, tile_size=4)
+  assert int(stats['num_windows']) >= 2
+  assert int(np.max(stats['counts'])) > 1000
+  out = render.render(*args[:5], cam, args[5], tile_size=4)
+  image, alpha, depth = render_reference.render(
+      *args[:5], _ref_camera(cam), args[5])
+  assert 0.5 < float(alpha.min())
+  np.testing.assert_allclose(out['image'], image, atol=1e-5)
+  np.testing.assert_allclose(out['alpha'], alpha, atol=1e-5)
+  np.testing.assert_allclose(out['depth'], depth, atol=1e-5, rtol=1e-5)
+
+
+def test_memory_grows_with_gaussians_not_tiles_times_gaussians():
+  """Compiled forward+backward temporaries grow by well under 1 KB per
+  added Gaussian on a 256-tile image (a [tiles, N] list or overlap array
+  costs >= 1 KB per Gaussian here; a [pixels, N] one 16 KB)."""
+  cam = render.default_camera(64, 64)
+
+  def temp_bytes(n):
+    args = [jnp.asarray(a) for a in _scene('random', n=n)]
+
+    def loss(*args):
+      return jnp.sum(render.render(*args[:5], cam, args[5],
+                                   tile_size=4)['image'])
+
+    compiled = jax.jit(jax.grad(loss, argnums=(0, 4))).lower(*args).compile()
+    return compiled.memory_analysis().temp_size_in_bytes
+
+  assert temp_bytes(4096) - temp_bytes(1024) < 3072 * 700
+
+
 def test_camera_and_projection():
   cam = render.default_camera(224, 224)
   np.testing.assert_allclose([cam.fx, cam.fy, cam.cx, cam.cy],
@@ -323,6 +455,8 @@ def _bad(**overrides):
                                rotation=np.eye(3), translation=np.zeros(3),
                                height=16, width=24)), 'cx'),
     (dict(camera='not a camera'), 'camera'),
+    (dict(pair_capacity=0), 'pair_capacity'),
+    (dict(capacity=-1), 'capacity'),
 ])
 def test_bad_input_raises(overrides, match):
   args = _bad(**overrides)

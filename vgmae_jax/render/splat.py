@@ -190,7 +190,7 @@ def render(means: Array,
       other with `lax.map` (default; per-frame loop lengths and memory,
       faster on CPU) instead of batching the loops ('tiled' only).
     pair_capacity: (tile, Gaussian) pair slots per window ('tiled'; None =
-      max(4096, 16 N), at most N x tiles). The Gaussians' tile rectangles
+      max(4096, 4 N), at most N x tiles). The Gaussians' tile rectangles
       are enumerated in depth order; scenes with more pairs are finished in
       further windows, so results stay exact. Memory O(pair_capacity).
 

@@ -59,7 +59,7 @@ CULL_MARGIN = 1e-2  # Absolute slack on sigma in the culling test.
 EXTENT_SLACK = 1e-2  # Relative slack on the footprint's squared extent.
 EXTENT_PIXELS = 1.0  # Absolute slack on the footprint's extent, pixels.
 MIN_PAIR_CAPACITY = 4096  # Default pair buffer: at least this many slots,
-PAIRS_PER_GAUSSIAN = 16  # or this many per Gaussian (at most N x tiles).
+PAIRS_PER_GAUSSIAN = 4  # or this many per Gaussian (at most N x tiles).
 _KEY_LIMIT = 2**31 - 1  # Packed sort keys are int32.
 
 
@@ -103,8 +103,10 @@ class TileConfig(NamedTuple):
 def default_pair_capacity(num_gaussians: int, num_tiles: int) -> int:
   """Pair buffer size for `pair_capacity=None`.
 
-  max(4096, 16 N) slots, at most N x tiles (then one window always holds
-  every pair): one window for Gaussians covering up to 16 tiles on average.
+  max(4096, 4 N) slots, at most N x tiles (then one window always holds
+  every pair). Gaussians of realistic size touch 1 to 4 tiles each; larger
+  ones take further windows (each costs one more sort of the buffer and one
+  more walk over the tile groups; measured in docs/renderer.md).
   """
   return max(1, min(num_gaussians * num_tiles,
                     max(MIN_PAIR_CAPACITY, PAIRS_PER_GAUSSIAN * num_gaussians)))
