@@ -197,12 +197,14 @@ def _flops(compiled) -> float:
 def bench_size(variant: str, attention: str = 'xla', remat: str = 'none',
                batch_size: int = 1, stub: bool = True,
                scan_layers: str = 'none', fast_compile: bool = False,
-               full: bool = True) -> dict:
+               full: bool = True, model_overrides=None) -> dict:
   """Compiled FLOPs and memory of one train step of `variant` at
   `batch_size` clips on one device, with the given model.attention,
   model.remat and model.scan_layers (no allocation). `stub` adds the
   renderer-stubbed compile, `full=False` drops the one with the renderer
-  (at least one of the two); `fast_compile` uses FAST_CPU_COMPILE."""
+  (at least one of the two); `fast_compile` uses FAST_CPU_COMPILE;
+  `model_overrides` ({field: value}) sets further config.model fields
+  (e.g. num_gaussians)."""
   if not (stub or full):
     raise ValueError('bench_size: stub and full are both False: nothing to '
                      'compile')
@@ -212,6 +214,7 @@ def bench_size(variant: str, attention: str = 'xla', remat: str = 'none',
     config.model.attention = attention
     config.model.remat = remat
     config.model.scan_layers = scan_layers
+    config.model.update(dict(model_overrides or {}))
   mesh = sharding.make_mesh(jax.local_devices()[:1])
   m = config.model
   batch = {'video': jax.ShapeDtypeStruct(
