@@ -201,9 +201,10 @@ def _flops(compiled) -> float:
 
 def size_config(variant: str, *, attention: str | None = None,
                 remat: str | None = None, scan_layers: str | None = None,
-                batch_size: int = 1):
+                batch_size: int = 1, model_overrides=None):
   """`configs/pretrain.py:<variant>` at `batch_size` clips, with the given
-  model.attention / remat / scan_layers (None keeps the variant's own)."""
+  model.attention / remat / scan_layers (None keeps the variant's own) and
+  further config.model fields (`model_overrides`, e.g. num_gaussians)."""
   config = pretrain.get_config(variant)
   with config.unlocked():
     config.batch_size = batch_size
@@ -211,24 +212,29 @@ def size_config(variant: str, *, attention: str | None = None,
                          ('scan_layers', scan_layers)):
       if value is not None:
         config.model[field] = value
+    config.model.update(dict(model_overrides or {}))
   return config
 
 
 def bench_size(variant: str, attention: str | None = None,
                remat: str | None = None, batch_size: int = 1,
                stub: bool = True, scan_layers: str | None = None,
-               fast_compile: bool = False, full: bool = True) -> dict:
+               fast_compile: bool = False, full: bool = True,
+               model_overrides=None) -> dict:
   """Compiled FLOPs and memory of one train step of `variant` at
   `batch_size` clips on one device, with the given model.attention,
   model.remat and model.scan_layers (None = the variant's own, as
   `configs/pretrain.py` sets them; no allocation). `stub` adds the
   renderer-stubbed compile, `full=False` drops the one with the renderer
-  (at least one of the two); `fast_compile` uses FAST_CPU_COMPILE."""
+  (at least one of the two); `fast_compile` uses FAST_CPU_COMPILE;
+  `model_overrides` ({field: value}) sets further config.model fields
+  (e.g. num_gaussians)."""
   if not (stub or full):
     raise ValueError('bench_size: stub and full are both False: nothing to '
                      'compile')
   config = size_config(variant, attention=attention, remat=remat,
-                       scan_layers=scan_layers, batch_size=batch_size)
+                       scan_layers=scan_layers, batch_size=batch_size,
+                       model_overrides=model_overrides)
   attention, remat = config.model.attention, config.model.remat
   scan_layers = config.model.scan_layers
   mesh = sharding.make_mesh(jax.local_devices()[:1])
