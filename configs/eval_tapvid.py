@@ -95,6 +95,15 @@ def get_config(arg=None):
   # (tracking/flow_fit.py, not in the paper; docs/motion_fit.md).
   config.fit_steps = 0
   config.fit_lr = flow_fit.DEFAULT_LR  # its Adam rate, pixels per step
+  # The fit's speed levers (docs/motion_fit.md, "The fit's options"; the
+  # defaults are the plain fit above, one window at a time):
+  config.fit_solver = 'adam'           # 'adam' | 'gauss_newton' (IRLS)
+  config.fit_schedule = 'constant'     # Adam rate: 'constant' | 'cosine'
+  config.fit_coarse_steps = 0          # steps at 1/2 size first
+  config.fit_weights_every = 0         # 0: tiled render each step; r: dense
+                                       # weights recomputed every r steps
+  config.fit_window_group = 1          # windows predicted + fitted per call
+  config.fit_warm_start = False        # start from the previous window's fit
 
   config.num_overlays = 3              # videos with overlay strip + mp4
   config.overlay_max_points = 32

@@ -34,8 +34,12 @@ from vgmae_jax.evals import protocols
 from vgmae_jax.evals import result_files
 from vgmae_jax.evals import tapvid_datasets
 from vgmae_jax.readout import predict as readout_predict
-from vgmae_jax.tracking import flow_fit
 
+# The test-time fit's fields of configs/eval_tapvid.py: the keyword
+# arguments of `protocols.make_gaussian_predictor` of the same names.
+FIT_FIELDS = ('fit_steps', 'fit_lr', 'fit_solver', 'fit_schedule',
+              'fit_coarse_steps', 'fit_weights_every', 'fit_window_group',
+              'fit_warm_start')
 _DATASET_PATHS = {'davis': ('davis_path', 'TAP-Vid DAVIS pickle'),
                   'kinetics': ('kinetics_path', 'TAP-Vid Kinetics shards'),
                   'kubric': ('kubric_data_dir', 'tfds data_dir (MOVi-E)')}
@@ -67,7 +71,7 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   Raises:
     cli.UsageError: naming the flag (`--config.<field>`): an unknown
       dataset/protocol, a missing dataset path, checkpoint or readout
-      checkpoint.
+      checkpoint, a bad test-time fit option.
   """
   datasets = ('synthetic', 'photos', *_DATASET_PATHS)
   if config.dataset not in datasets:
@@ -83,6 +87,12 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   if 'readout' in names:
     cli.require_path('config.readout_checkpoint', config.readout_checkpoint,
                      'readout.train workdir or checkpoint dir')
+  try:
+    protocols.check_fit_options(
+        prefix='--config.fit_',
+        **{name[len('fit_'):]: config[name] for name in FIT_FIELDS})
+  except ValueError as e:
+    raise cli.UsageError(str(e)) from None
 
 
 def create_examples(config):
@@ -127,8 +137,7 @@ def evaluate(config, workdir: str) -> dict:
            'trackers': names, 'top_k': config.top_k,
            'tau_vis': config.tau_vis, 'beta': config.beta,
            'flow_source': config.flow_source, 'mask_ratio': config.mask_ratio,
-           'fit_steps': config.get('fit_steps', 0),
-           'fit_lr': config.get('fit_lr', flow_fit.DEFAULT_LR)}
+           **{name: config[name] for name in FIT_FIELDS}}
   window = 16
   if 'zero_shot' in names:
     if not config.checkpoint:
@@ -141,7 +150,7 @@ def evaluate(config, workdir: str) -> dict:
     window = int(model_config.num_frames)
     predictor = protocols.make_gaussian_predictor(
         model, params, mask_ratio=config.mask_ratio, seed=config.seed,
-        fit_steps=extra['fit_steps'], fit_lr=extra['fit_lr'])
+        **{name: config[name] for name in FIT_FIELDS})
     extra.update(model_name=pretrain.model_name,
                  model_resolution=int(model_config.image_size),
                  model_window=window)

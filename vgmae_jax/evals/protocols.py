@@ -36,6 +36,7 @@ from vgmae_jax.evals import tapvid_datasets
 from vgmae_jax.evals import tapvid_metrics
 from vgmae_jax.models import vgmae
 from vgmae_jax.tracking import baselines
+from vgmae_jax.tracking import fit_windows
 from vgmae_jax.tracking import flow_fit
 from vgmae_jax.tracking import lucas_kanade
 from vgmae_jax.tracking import windows
@@ -48,10 +49,40 @@ DEFAULT_TRACKERS = ('zero_shot', 'zero_motion')
 QUERY_MODES = ('first', 'strided', 'random')
 
 
+def check_fit_options(*, prefix: str = 'fit_', window_group: int = 1,
+                      warm_start: bool = False, camera: Any = None,
+                      **settings: Any) -> None:
+  """One-line ValueError naming the first bad test-time fit option.
+
+  Args:
+    prefix: prepended to each option's name in the message ('fit_' for
+      the keyword arguments of `make_gaussian_predictor`, '--config.fit_'
+      or '--fit_' for the command lines).
+    window_group, warm_start: the grouping options.
+    camera: the model's camera (checks the coarse level divides it).
+    **settings: steps, lr, solver, schedule, coarse_steps, weights_every
+      (`flow_fit.check_settings`).
+  """
+  flow_fit.check_settings(prefix=prefix, camera=camera, **settings)
+  if (isinstance(window_group, bool) or int(window_group) != window_group
+      or int(window_group) < 1):
+    raise ValueError(f'{prefix}window_group: expected an integer >= 1, got '
+                     f'{window_group!r}')
+  if not isinstance(warm_start, (bool, np.bool_)):
+    raise ValueError(f'{prefix}warm_start: expected True or False, got '
+                     f'{warm_start!r}')
+
+
 def make_gaussian_predictor(model: Any, params: Any, *,
                             mask_ratio: float = 0.0,
                             seed: int = 0, fit_steps: int = 0,
-                            fit_lr: float = flow_fit.DEFAULT_LR
+                            fit_lr: float = flow_fit.DEFAULT_LR,
+                            fit_solver: str = 'adam',
+                            fit_schedule: str = 'constant',
+                            fit_coarse_steps: int = 0,
+                            fit_weights_every: int = 0,
+                            fit_window_group: int = 1,
+                            fit_warm_start: bool = False
                             ) -> windows.PredictFn:
   """Wraps a Video-GMAE model as `predict_gaussians(clip) -> gaussians`.
 
@@ -60,39 +91,72 @@ def make_gaussian_predictor(model: Any, params: Any, *,
     params: its 'params' collection.
     mask_ratio: token mask ratio at inference (0 = the encoder sees every
       token; the paper does not say what it used).
-    seed: masking rng seed (used only when mask_ratio > 0).
+    seed: masking rng seed (used only when mask_ratio > 0; a group call
+      draws one mask per window of the batch, so with mask_ratio > 0 its
+      masks differ from one-window calls').
     fit_steps: > 0: refit each window's displacements to its frames with
-      this many Adam steps (`tracking.flow_fit`; not in the paper).
+      this many steps (`tracking.flow_fit`; not in the paper).
     fit_lr: that fit's Adam rate (pixels per step).
+    fit_solver, fit_schedule, fit_coarse_steps, fit_weights_every: the
+      fit's `flow_fit.FitSettings` (defaults: plain Adam).
+    fit_window_group: > 1: predict and fit up to this many consecutive
+      windows per call (`windows.WindowGroupPredictor`,
+      `fit_windows.fit_windows_motion`); 1 = one window at a time.
+    fit_warm_start: start each window's fit from its predecessor's fitted
+      motion (`fit_windows.warm_start_offsets`; uses the group path, also
+      with fit_window_group = 1).
 
   Returns:
     Callable float32 [k, S, S, 3] in [0, 1] -> {'means' [k, N, 3], 'scales'
     [N, 3], 'quats' [N, 4], 'opacities' [N], 'colors' [k, N, 3]} (jitted;
-    render is dropped).
+    render is dropped); a `windows.WindowGroupPredictor` (also callable on
+    one window) when fit_window_group > 1 or fit_warm_start.
+
+  Raises:
+    ValueError: on a bad fit option (one line naming its argument).
   """
   key = jax.random.PRNGKey(seed)
+  camera = vgmae.make_camera(model.config)
+  fit = dict(steps=fit_steps, lr=fit_lr, solver=fit_solver,
+             schedule=fit_schedule, coarse_steps=fit_coarse_steps,
+             weights_every=fit_weights_every)
+  check_fit_options(camera=camera, window_group=fit_window_group,
+                    warm_start=fit_warm_start, **fit)
+  fitting = bool(int(fit_steps) or int(fit_coarse_steps))
+  tile_size = int(model.config.get('render_tile_size', 16))
 
   @jax.jit
-  def predict(params, clip):
-    _, aux = model.apply({'params': params}, clip[None], train=False,
+  def predict(params, clips):
+    _, aux = model.apply({'params': params}, clips, train=False,
                          mask_ratio=mask_ratio, rngs={'masking': key})
     g = aux['gaussians']
-    return {'means': g['means'][0], 'scales': g['scales'][0],
-            'quats': g['quats'][0], 'opacities': g['opacities'][0],
-            'colors': g['colors'][0]}
+    return {k: g[k] for k in ('means', 'scales', 'quats', 'opacities',
+                              'colors')}
 
-  if int(fit_steps) < 0:
-    raise ValueError(f'fit_steps: expected >= 0, got {fit_steps}')
-  if not int(fit_steps):
-    return lambda clip: predict(params, jnp.asarray(clip, jnp.float32))
-  camera = vgmae.make_camera(model.config)
-  tile_size = int(model.config.get('render_tile_size', 16))
+  if int(fit_window_group) > 1 or fit_warm_start:
+    def predict_group(clips, shared, carry):
+      out = predict(params, jnp.asarray(clips, jnp.float32))
+      if not fitting and not fit_warm_start:
+        return out, carry
+      return fit_windows.fit_windows_motion(
+          clips, out, camera, warm_start=bool(fit_warm_start),
+          shared=shared, carry=carry, tile_size=tile_size, **fit)
+
+    return windows.WindowGroupPredictor(predict_group, int(fit_window_group))
+
+  def predict_one(clip):
+    out = predict(params, jnp.asarray(clip, jnp.float32)[None])
+    return {k: v[0] for k, v in out.items()}
+
+  if not fitting:
+    return predict_one
 
   def predict_and_fit(clip):
     clip = jnp.asarray(clip, jnp.float32)
-    return flow_fit.fit_window_motion(clip, predict(params, clip), camera,
-                                      steps=int(fit_steps), lr=fit_lr,
-                                      tile_size=tile_size)
+    fit_kwargs = dict(fit)
+    return flow_fit.fit_window_motion(clip, predict_one(clip), camera,
+                                      steps=int(fit_kwargs.pop('steps')),
+                                      tile_size=tile_size, **fit_kwargs)
 
   return predict_and_fit
 

@@ -95,7 +95,22 @@ def clip_flow_loss(video: jax.Array, gaussians: dict[str, jax.Array],
       (means, gaussians['scales'], gaussians['quats'], gaussians['opacities']))
   flows = zero_shot.render_displacements(*geometry, d_fwd, d_bwd, camera,
                                          tile_size=tile_size)  # [T, H, W, 4]
-  pixels = pixel_centres(camera.height, camera.width)
+  return warp_loss(video, flows)
+
+
+def warp_loss(video: jax.Array, flows: jax.Array) -> jax.Array:
+  """L_flow of one clip from its flow fields (the second half of
+  `clip_flow_loss`, for callers that render the flow another way).
+
+  Args:
+    video: float [T, H, W, 3] in [0, 1], T >= 2.
+    flows: float [T, H, W, 4] pixels: channels 0-1 F_fwd^t, 2-3 F_bwd^t
+      (`zero_shot.render_displacements` layout).
+
+  Returns:
+    scalar float32, as `clip_flow_loss`.
+  """
+  pixels = pixel_centres(video.shape[1], video.shape[2])
 
   def pair(args):
     i0, i1, fwd, bwd = args  # frames t, t + 1; F_fwd^t, F_bwd^{t+1}

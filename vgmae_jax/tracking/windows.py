@@ -37,7 +37,18 @@ x_256 = x_model * 256 / image_size.
 
 Query counts are padded to fixed buckets (powers of two, `bucket_size`), so
 a new number of points does not recompile the tracker.
+
+Window groups: a `WindowGroupPredictor` predicts (and fits) G consecutive
+windows per call instead of one. The windows are then computed in video
+order, a group at a time, whenever the chain first needs a window not yet
+computed; each group's Gaussians are held until the chain has used them
+(and cached as above). A video of at most G windows is one call of its
+own window count; longer videos are cut into groups of G and a last group
+padded to a power of two (repeating its last window), so a video length
+compiles at most twice. The predictor's carry (e.g. the last fitted
+window, for warm starts) passes from each group to the next.
 """
+import dataclasses
 import functools
 from typing import Any, Callable, Mapping
 
@@ -50,6 +61,29 @@ from vgmae_jax.tracking import zero_shot
 
 Array = Any
 PredictFn = Callable[[np.ndarray], Mapping[str, Array]]
+
+
+@dataclasses.dataclass(frozen=True)
+class WindowGroupPredictor:
+  """Predicts the Gaussians of consecutive windows in groups (docstring).
+
+  Attributes:
+    predict_group: (clips float32 [G, k, S_h, S_w, 3], shared int [G],
+      carry) -> (Gaussians with a leading G axis: 'means' [G, k, N, 3],
+      'scales' [G, N, 3], ..., new carry). shared[g] is the frame of the
+      previous window that window g's frame 0 is (k - 1 but for a shifted
+      last window); carry is None for a video's first group.
+    group_size: G, the most windows per call (>= 1).
+  """
+  predict_group: Callable[..., tuple[Mapping[str, Array], Any]]
+  group_size: int
+
+  def __call__(self, clip: Array) -> dict[str, Array]:
+    """One window on its own (a `PredictFn`; no predecessor)."""
+    clip = jnp.asarray(clip, jnp.float32)
+    shared = np.asarray([clip.shape[0] - 1], np.int32)
+    out, _ = self.predict_group(clip[None], shared, None)
+    return {k: v[0] for k, v in out.items()}
 
 
 def window_starts(num_frames: int, window: int) -> list[int]:
@@ -219,6 +253,52 @@ def chain_windows(num_frames: int, window: int, query_t: np.ndarray,
   return tracks, occluded
 
 
+def group_sizes(num_windows: int, group_size: int) -> list[tuple[int, int]]:
+  """(windows, padded size) of each group call (module docstring)."""
+  if int(group_size) < 1:
+    raise ValueError(f'group_size: expected >= 1, got {group_size}')
+  if num_windows <= group_size:
+    return [(num_windows, num_windows)]
+  sizes = [(group_size, group_size)] * (num_windows // group_size)
+  rest = num_windows % group_size
+  if rest:
+    sizes.append((rest, min(bucket_size(rest, 1), group_size)))
+  return sizes
+
+
+def _grouped(predictor: WindowGroupPredictor, read_clip: Callable[[int], Any],
+             starts: list[int], window: int) -> Callable[[int], Any]:
+  """Window index -> its Gaussians, computed a group at a time, in order."""
+  sizes = group_sizes(len(starts), predictor.group_size)
+  ready = {}
+  state = {'group': 0, 'next': 0, 'carry': None}
+
+  def compute_group():
+    count, padded = sizes[state['group']]
+    first = state['next']
+    ids = list(range(first, first + count))
+    clips = [read_clip(w) for w in ids]
+    clips += clips[-1:] * (padded - count)
+    shared = [starts[w] - starts[w - 1] if w else window - 1 for w in ids]
+    shared += [window - 1] * (padded - count)
+    out, state['carry'] = predictor.predict_group(
+        jnp.stack(clips), np.asarray(shared, np.int32), state['carry'])
+    for j, w in enumerate(ids):
+      ready[w] = {k: v[j] for k, v in out.items()}
+    state['group'] += 1
+    state['next'] = first + count
+
+  def predict_window(w):
+    while w not in ready:
+      if w < state['next']:
+        raise RuntimeError(f'window {w} was requested twice without being '
+                           'cached')
+      compute_group()
+    return ready.pop(w)
+
+  return predict_window
+
+
 def track_long_video(frames: Any,
                      query_points: Array,
                      predict_gaussians: PredictFn,
@@ -240,7 +320,9 @@ def track_long_video(frames: Any,
       pixels of the H x W frames.
     predict_gaussians: maps a window float32 [k, S_h, S_w, 3] in [0, 1] to
       {'means': [k, N, 3], 'scales': [N, 3], 'quats': [N, 4],
-      'opacities': [N]} (a leading batch axis of 1 is accepted).
+      'opacities': [N]} (a leading batch axis of 1 is accepted), or a
+      `WindowGroupPredictor` (windows computed in groups, module
+      docstring).
     camera: the model's camera; its size is (S_h, S_w).
     window: k, the model's number of frames (>= 2).
     top_k, tau_vis, beta, flow_source: see `zero_shot.track_zero_shot`.
@@ -271,15 +353,22 @@ def track_long_video(frames: Any,
   cache = {}
   last_home = int(home.max())
 
-  def gaussians_of(w):
-    if w in cache:
-      return cache[w]
+  def read_clip(w):
     clip = _as_float_window(frames[starts[w]:ends[w] + 1])
     if len(clip) < window:  # short video: repeat the last frame
       clip = np.concatenate(
           [clip, np.repeat(clip[-1:], window - len(clip), axis=0)], axis=0)
-    clip = resize_video(jnp.asarray(clip), height=model_h, width=model_w)
-    g = _squeeze_gaussians(predict_gaussians(clip), window)
+    return resize_video(jnp.asarray(clip), height=model_h, width=model_w)
+
+  if isinstance(predict_gaussians, WindowGroupPredictor):
+    predict_window = _grouped(predict_gaussians, read_clip, starts, window)
+  else:
+    predict_window = lambda w: predict_gaussians(read_clip(w))
+
+  def gaussians_of(w):
+    if w in cache:
+      return cache[w]
+    g = _squeeze_gaussians(predict_window(w), window)
     if w < last_home:
       cache[w] = g
     return g

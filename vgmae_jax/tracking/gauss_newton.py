@@ -1,0 +1,211 @@
+"""Gauss-Newton (IRLS) steps on the warping loss of one window's motion.
+
+A solver for the test-time fit (`tracking/flow_fit.py`, `solver=
+'gauss_newton'`; not in the paper). It minimises the same objective as the
+Adam fit, `flow_loss.clip_flow_loss` (tested: its loss value and gradient
+are that function's), but uses the structure of the loss:
+
+* With the rendering geometry held fixed (as the loss does), the flow of
+  frame pair (t, t + 1) is linear in that pair's displacements
+  d_i = x_i^{t+1} - x_i^t (pixels): F_fwd^t(p) = sum_i w_i^t(p) d_i with
+  frame t's compositing weights, F_bwd^{t+1}(p) = -sum_i w_i^{t+1}(p) d_i
+  with frame t + 1's (`flow_weights.pixel_weights`).
+* Residuals r(p, c) = I_{t+1}(p + F_fwd(p)) - I_t(p) (and the backward
+  one) are linearised in d with the exact derivative of the bilinear
+  sample; the Charbonnier penalty is handled by iteratively reweighted least
+  squares, psi = rho'(r) / r = 1 / sqrt(r^2 + eps^2). Pixels whose target
+  leaves the image are left out, as in the loss.
+* The normal equations of one pair couple all 2N unknowns: H = sum_p psi
+  (w(p) w(p)^T) (x) (g g^T), b = sum_p psi r w(p) (x) g, g the image
+  gradient at the warped point. Each step solves (H + lambda diag(H) +
+  mu I) delta = -b (Levenberg-Marquardt damping `DAMPING`; mu a tiny ridge
+  so Gaussians without pixels stay put) and moves each Gaussian by at most
+  `MAX_STEP` pixels (the bilinear linearisation holds within a pixel).
+* H is summed over `HESSIAN_BLOCK` x `HESSIAN_BLOCK` pixel blocks (the
+  blocks' summed image terms with their mean weights, `hessian_blocks`):
+  it only shapes the step; b, and so the fixed point, use every pixel.
+* Pairs decouple given the weights (each pair's residuals depend only on its
+  own d), so all pairs of a window are solved at once. The weights of
+  frames 1 .. k - 1 move with the fit; they are recomputed every
+  `weights_every` steps.
+
+One step costs about as much as a few Adam steps (the [N, P] x [P, 3N]
+product for H dominates); about 10 steps reach the Adam fit's 80-step AJ
+(docs/motion_fit.md).
+"""
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from vgmae_jax import render
+from vgmae_jax.tracking import flow_loss
+from vgmae_jax.tracking import flow_weights
+from vgmae_jax.tracking import zero_shot
+
+Array = Any
+DAMPING = 0.1         # Levenberg-Marquardt lambda, relative to diag(H)
+RIDGE = 1e-6          # mu, relative to the mean of diag(H)
+MAX_STEP = 1.0        # pixels (of the level) per Gaussian and step
+HESSIAN_BLOCK = 2     # H from 2 x 2 pixel blocks (`hessian_blocks`)
+
+
+def sample_with_gradient(image: Array, points: Array
+                         ) -> tuple[jax.Array, jax.Array]:
+  """`zero_shot.bilinear_sample` and its derivative in the points.
+
+  Args:
+    image: [H, W, C]; points: [P, 2] (x, y) raster pixels.
+
+  Returns:
+    values [P, C] and gradients [P, C, 2] (d/dx, d/dy; zero where the
+    sample is clamped at the border, as autodiff of the sample gives).
+  """
+  sample = lambda q: zero_shot.bilinear_sample(image, q)
+  unit = lambda axis: jnp.zeros_like(points).at[:, axis].set(1.)
+  values, grad_x = jax.jvp(sample, (points,), (unit(0),))
+  _, grad_y = jax.jvp(sample, (points,), (unit(1),))
+  return values, jnp.stack([grad_x, grad_y], axis=-1)
+
+
+def hessian_blocks(weights: Array, comps: Array, height: int, width: int
+                   ) -> tuple[jax.Array, jax.Array]:
+  """Pools pixels into HESSIAN_BLOCK x HESSIAN_BLOCK blocks for H.
+
+  Args:
+    weights: [H * W, N]; comps: [H * W, 3] per-pixel (xx, xy, yy) terms.
+
+  Returns:
+    (the blocks' mean weights [B, N], their summed terms [B, 3]): H is then
+    sum_B comps_B w_B w_B^T, exact where the weights are constant over a
+    block. Sizes not divisible by the block are left unpooled.
+  """
+  block = HESSIAN_BLOCK
+  if block == 1 or height % block or width % block:
+    return weights, comps
+  pool = lambda x: x.reshape(height // block, block, width // block, block,
+                             x.shape[-1])
+  w_blocks = jnp.mean(pool(weights), axis=(1, 3)).reshape(-1,
+                                                          weights.shape[-1])
+  c_blocks = jnp.sum(pool(comps), axis=(1, 3)).reshape(-1, 3)
+  return w_blocks, c_blocks
+
+
+def direction_terms(source: Array, target: Array, weights: Array,
+                    disp: Array, sign: float, height: int, width: int
+                    ) -> dict[str, jax.Array]:
+  """Linearised warp residuals of one direction of one frame pair.
+
+  The flow is sign * weights @ disp; the residual target(p + flow(p)) -
+  source(p) (module docstring).
+
+  Args:
+    source, target: [H, W, C] frames.
+    weights: [H * W, N] compositing weights of the rendering frame.
+    disp: [N, 2] pair displacements x^{t+1} - x^t, pixels.
+    sign: +1 (forward flow) or -1 (backward).
+    height, width: the image size.
+
+  Returns:
+    {'b' [N, 2] gradient of the summed penalty in disp, 'h' [N, 2, N, 2]
+     its Gauss-Newton matrix (from pixel blocks), 'loss' summed Charbonnier
+     error, 'count' number of inside pixels}.
+  """
+  pixels = flow_loss.pixel_centres(height, width)
+  where = pixels + sign * (weights @ disp)
+  inside = zero_shot.inside_image(where, height, width)
+  values, grads = sample_with_gradient(target, where)
+  resid = values - source.reshape(-1, source.shape[-1])  # [P, C]
+  eps = flow_loss.CHARBONNIER_EPS
+  psi = jnp.where(inside[:, None], 1. / jnp.sqrt(resid**2 + eps**2), 0.)
+  pixel_grad = jnp.sum((psi * resid)[..., None] * grads, axis=1)  # [P, 2]
+  b = sign * (weights.T @ pixel_grad)
+  outer = jnp.einsum('pc,pca,pcb->pab', psi, grads, grads)  # [P, 2, 2]
+  n = weights.shape[1]
+  comps = jnp.stack([outer[:, 0, 0], outer[:, 0, 1], outer[:, 1, 1]], -1)
+  w_sub, comps = hessian_blocks(weights, comps, height, width)
+  prod = (w_sub.T @ (comps[:, :, None] * w_sub[:, None, :]).reshape(
+      w_sub.shape[0], 3 * n)).reshape(n, 3, n)  # [i, (xx, xy, yy), j]
+  xx, xy, yy = prod[:, 0], prod[:, 1], prod[:, 2]
+  h = jnp.stack([jnp.stack([xx, xy], -1), jnp.stack([xy, yy], -1)], -2)
+  loss = jnp.sum(jnp.where(inside[:, None], flow_loss.charbonnier(resid),
+                           0.))
+  return {'b': b, 'h': jnp.transpose(h, (0, 2, 1, 3)), 'loss': loss,
+          'count': jnp.sum(inside.astype(jnp.float32))}
+
+
+def pair_terms(frames: Array, weights: Array, disp: Array, height: int,
+               width: int) -> dict[str, jax.Array]:
+  """Both directions of one pair: frames [2, H, W, C], weights [2, P, N]
+  (frames t and t + 1), disp [N, 2] -> summed `direction_terms`."""
+  fwd = direction_terms(frames[0], frames[1], weights[0], disp, 1., height,
+                        width)
+  bwd = direction_terms(frames[1], frames[0], weights[1], disp, -1., height,
+                        width)
+  return jax.tree.map(jnp.add, fwd, bwd)
+
+
+def damped_step(b: Array, h: Array) -> jax.Array:
+  """Levenberg-Marquardt step [N, 2] from b [N, 2], h [N, 2, N, 2]."""
+  n = b.shape[0]
+  h = h.reshape(2 * n, 2 * n)
+  diag = jnp.diag(h)
+  ridge = RIDGE * jnp.mean(diag) + 1e-12
+  step = -jnp.linalg.solve(h + jnp.diag(DAMPING * diag + ridge),
+                           b.reshape(-1)).reshape(n, 2)
+  step = jnp.where(jnp.isfinite(step), step, 0.)
+  norm = jnp.linalg.norm(step, axis=-1, keepdims=True)
+  return step * jnp.minimum(1., MAX_STEP / jnp.maximum(norm, 1e-12))
+
+
+def fit_offsets(clip: Array, gaussians: dict[str, Array],
+                camera: render.Camera, offsets: Array, *,
+                window_means: Callable[[Array], Array], steps: int,
+                weights_every: int = 1, factor: int = 1) -> jax.Array:
+  """Gauss-Newton steps on a window's image-plane offsets (traceable).
+
+  Args:
+    clip: float32 [k, S_h, S_w, 3], the window at the camera's size.
+    gaussians: 'scales', 'quats', 'opacities' of the window.
+    camera: the model's camera.
+    offsets: [k - 1, N, 2] starting offsets, pixels of the camera.
+    window_means: offsets [k - 1, N, 2] -> means [k, N, 3] (the window with
+      its later frames shifted, `flow_fit.shift_means`).
+    steps: Gauss-Newton steps (static).
+    weights_every: recompute the compositing weights every this many steps
+      (static, >= 1).
+    factor: fit at 1/factor of the camera's size (static; 1 = full).
+
+  Returns:
+    [k - 1, N, 2] fitted offsets (pixels of the camera).
+  """
+  level = flow_weights.scaled_camera(camera, factor)
+  frames = (flow_weights.downsample_frames(clip, factor) if factor > 1
+            else clip)
+  pairs = jnp.stack([frames[:-1], frames[1:]], axis=1)  # [k-1, 2, h, w, 3]
+
+  first = flow_weights.window_weights(window_means(offsets)[:1], gaussians,
+                                      level)  # frame 0 never moves
+
+  def step(weights, offsets):
+    uv, _ = render.project_points(window_means(offsets), level)
+    disp = uv[1:] - uv[:-1]  # [k - 1, N, 2]
+    pair_w = jnp.stack([weights[:-1], weights[1:]], axis=1)
+    terms = jax.vmap(lambda f, w, d: pair_terms(
+        f, w, d, level.height, level.width))(pairs, pair_w, disp)
+    new_disp = disp + jax.vmap(damped_step)(terms['b'], terms['h'])
+    new_uv = uv[:1] + jnp.cumsum(new_disp, axis=0)  # frames 1 .. k - 1
+    return offsets + factor * (new_uv - uv[1:])
+
+  def chunk(offsets, num):
+    later = flow_weights.window_weights(window_means(offsets)[1:],
+                                        gaussians, level)
+    weights = jnp.concatenate([first, later], axis=0)
+    return jax.lax.fori_loop(0, num, lambda _, o: step(weights, o), offsets)
+
+  every = max(int(weights_every), 1)
+  offsets = jax.lax.fori_loop(0, int(steps) // every,
+                              lambda _, o: chunk(o, every), offsets)
+  if int(steps) % every:
+    offsets = chunk(offsets, int(steps) % every)
+  return offsets
