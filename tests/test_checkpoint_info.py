@@ -9,7 +9,7 @@ from configs import common
 from configs import pretrain
 from vgmae_jax.data import synthetic
 from vgmae_jax.evals import checkpoint_info
-from vgmae_jax.tools import track_video
+from vgmae_jax.tools import track_progress
 from vgmae_jax.tracking import zero_shot
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -90,11 +90,11 @@ def test_progress_on_long_videos_only():
     calls.append(clip)
     return {}
 
-  wrapped = track_video.with_progress(predictor, 40, 2, write=lines.append)
+  wrapped = track_progress.with_progress(predictor, 40, 2, write=lines.append)
   total = 39  # windows of 2 frames sharing one frame
   for _ in range(total):
     wrapped(None)
   assert len(calls) == total
   assert lines and lines[-1].startswith(f'tracking: window {total}/{total}')
   assert 3 <= len(lines) <= 11
-  assert track_video.with_progress(predictor, 4, 2) is predictor
+  assert track_progress.with_progress(predictor, 4, 2) is predictor

@@ -38,14 +38,13 @@ the model's square input; tracks are mapped back exactly by (W / S, H / S).
 Before tracking it prints what the model was trained on and at what
 resolution (`checkpoint_info.describe_training`, from the checkpoint's
 config or `.json`), and on videos of more than a few windows it prints
-progress (windows done, frames covered, elapsed time).
+progress (windows done, elapsed time and time left: `track_progress`).
 This path imports no TensorFlow.
 """
 import collections
 import csv
 import os
 import sys
-import time
 from typing import Any, Callable
 import warnings
 
@@ -59,6 +58,8 @@ from vgmae_jax.evals import checkpoint_info
 from vgmae_jax.evals import loading
 from vgmae_jax.evals import protocols
 from vgmae_jax.models import vgmae
+from vgmae_jax.tools import track_progress
+from vgmae_jax.tracking import flow_fit
 from vgmae_jax.tracking import windows
 from vgmae_jax.tracking import zero_shot
 from vgmae_jax.viz import draw
@@ -95,6 +96,25 @@ _FIT_STEPS = flags.DEFINE_integer(
     'fit_steps', 0, '>0: refit each window\'s motion to its frames with this '
     'many Adam steps (tracking/flow_fit.py, not in the paper; 80 with '
     '--beta=0 tracks real photos far better: docs/motion_fit.md).')
+_FIT_LR = flags.DEFINE_float('fit_lr', flow_fit.DEFAULT_LR,
+                             "The fit's Adam rate (pixels per step).")
+_FIT_SOLVER = flags.DEFINE_enum(
+    'fit_solver', 'adam', list(flow_fit.SOLVERS),
+    "The fit's solver (docs/motion_fit.md, \"The fit's options\").")
+_FIT_SCHEDULE = flags.DEFINE_enum('fit_schedule', 'constant',
+                                  list(flow_fit.SCHEDULES),
+                                  "The Adam fit's rate schedule.")
+_FIT_COARSE_STEPS = flags.DEFINE_integer(
+    'fit_coarse_steps', 0, 'Fit steps at half the model size first.')
+_FIT_WEIGHTS_EVERY = flags.DEFINE_integer(
+    'fit_weights_every', 0, '0: re-render the flow with the tiled renderer '
+    'every fit step; r >= 1: dense compositing weights recomputed every r '
+    'steps.')
+_FIT_WINDOW_GROUP = flags.DEFINE_integer(
+    'fit_window_group', 1, 'Windows predicted and fitted per batched call.')
+_FIT_WARM_START = flags.DEFINE_bool(
+    'fit_warm_start', False, "Start each window's fit from the previous "
+    "window's fitted motion.")
 _FLOW_SOURCE = flags.DEFINE_enum('flow_source', 'render',
                                  ['render', 'weights'], 'Flow evaluation.')
 
@@ -312,42 +332,6 @@ def write_overlay(path: str, frames: VideoFrames, tracks: np.ndarray,
         writer.add_image(np.ascontiguousarray(frame))
 
 
-def with_progress(predictor: Any, num_frames: int, window: int, *,
-                  min_windows: int = 5, every: int = 0,
-                  write: Callable[[str], None] | None = None) -> Any:
-  """Wraps a Gaussian predictor so that it reports tracking progress.
-
-  Args:
-    predictor: window [k, S, S, 3] -> Gaussians (`make_gaussian_predictor`).
-    num_frames: T, the video length.
-    window: k, the model's window.
-    min_windows: report only when the video needs at least this many
-      windows (short videos stay quiet).
-    every: report every this many windows (0 = about every 10 %).
-    write: sink for the lines (default: stderr).
-
-  Returns:
-    The predictor (unchanged when the video is short).
-  """
-  total = len(windows.window_starts(int(num_frames), int(window)))
-  if total < min_windows:
-    return predictor
-  every = every or max(1, -(-total // 10))  # ceil: <= 10 lines + the last
-  write = write or (lambda line: print(line, file=sys.stderr, flush=True))
-  state = {'calls': 0, 'start': time.time()}
-
-  def predict(clip):
-    out = predictor(clip)
-    state['calls'] += 1
-    calls = state['calls']
-    if calls % every == 0 or calls == total:
-      write(f'tracking: window {min(calls, total)}/{total} '
-            f'({num_frames} frames, {time.time() - state["start"]:.0f} s)')
-    return out
-
-  return predict
-
-
 def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
                model_config: Any, out: str, *, grid: int = 10,
                grid_frame: int = 0, max_frames: int = -1,
@@ -381,8 +365,8 @@ def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
                                clip=clip_queries)
   to_model = np.asarray([1.0, camera.height / height, camera.width / width],
                         np.float32)
-  predictor = with_progress(predictor, frames.shape[0],
-                            int(model_config.num_frames))
+  predictor = track_progress.with_progress(predictor, frames.shape[0],
+                                           int(model_config.num_frames))
   tracks, occluded = windows.track_long_video(
       frames, query_points * to_model, predictor, camera,
       window=int(model_config.num_frames), **tracker_kwargs)
@@ -397,6 +381,17 @@ def track_file(video: str, query_points: np.ndarray | None, predictor: Any,
     full.close()
   return {'tracks': tracks, 'occluded': occluded,
           'query_points': query_points}
+
+
+def fit_options() -> dict[str, Any]:
+  """The --fit_* flags as `make_gaussian_predictor` keyword arguments."""
+  return {'fit_steps': _FIT_STEPS.value, 'fit_lr': _FIT_LR.value,
+          'fit_solver': _FIT_SOLVER.value,
+          'fit_schedule': _FIT_SCHEDULE.value,
+          'fit_coarse_steps': _FIT_COARSE_STEPS.value,
+          'fit_weights_every': _FIT_WEIGHTS_EVERY.value,
+          'fit_window_group': _FIT_WINDOW_GROUP.value,
+          'fit_warm_start': _FIT_WARM_START.value}
 
 
 def main(argv):
@@ -434,8 +429,12 @@ def main(argv):
         clip=_CLIP_QUERIES.value, name=f'--{flag}')
   except ValueError as e:
     raise cli.UsageError(str(e)) from None
-  if _FIT_STEPS.value < 0:
-    raise cli.UsageError(f'--fit_steps: expected >= 0, got {_FIT_STEPS.value}')
+  fit = fit_options()
+  try:
+    protocols.check_fit_options(
+        prefix='--fit_', **{k[len('fit_'):]: v for k, v in fit.items()})
+  except ValueError as e:
+    raise cli.UsageError(str(e)) from None
   if _BETA.value is not None and not 0.0 <= _BETA.value <= 1.0:
     raise cli.UsageError(f'--beta: expected a blend in [0, 1], got '
                          f'{_BETA.value}')
@@ -448,8 +447,7 @@ def main(argv):
         f'beta={beta:g}' + ('' if _BETA.value is not None
                             else " (the checkpoint's default)"),
         file=sys.stderr, flush=True)
-  predictor = protocols.make_gaussian_predictor(model, params,
-                                                fit_steps=_FIT_STEPS.value)
+  predictor = protocols.make_gaussian_predictor(model, params, **fit)
   result = track_file(
       _VIDEO.value, queries, predictor, pretrain.model, _OUT.value,
       max_frames=_MAX_FRAMES.value, overlay=_OVERLAY.value,
