@@ -15,9 +15,9 @@ tracked (`windows.track_long_video`) and scored (TAP-Vid AJ / OA).
 
 Timing: fit seconds per video frame, counted around the fit calls only
 (prediction and tracking are printed apart; tracking without video 0,
-which compiles the tracker); a setting's first call
-(on video 0) compiles it, and its compile time is that call minus a second,
-steady one. Settings are interleaved per video, so a shared machine's load
+which compiles the tracker). Compile time is apart too: before video 0 is
+timed, its first fit call (one window, or the first group) is made twice,
+and the compile time is the first minus the second. Settings are interleaved per video, so a shared machine's load
 hits them alike; "x" is the speed-up over the first setting measured in the
 same run (the baseline, today's fit). "dAJ" is the paired AJ difference to
 the baseline (mean +- s.e. over videos).
@@ -75,11 +75,13 @@ PRESETS = {
 }
 
 
-def fit_video(clips, gaussians, camera, fit, group, warm, tile_size):
-  """Fitted means [W, k, N, 3] of one video's windows under one setting."""
+def fit_video(clips, gaussians, camera, fit, group, warm, tile_size,
+              first_call_only=False):
+  """Fitted means [W, k, N, 3] of one video's windows under one setting
+  (only the first window or group with `first_call_only`)."""
   if group == 1 and not warm:
     out = []
-    for w in range(clips.shape[0]):
+    for w in range(1 if first_call_only else clips.shape[0]):
       g = {k: v[w] for k, v in gaussians.items()}
       out.append(flow_fit.fit_window_motion(clips[w], g, camera,
                                             tile_size=tile_size,
@@ -94,6 +96,8 @@ def fit_video(clips, gaussians, camera, fit, group, warm, tile_size):
         tile_size=tile_size, **fit)
     out.append(fitted['means'][:count])
     first += count
+    if first_call_only:
+      break
   return jax.block_until_ready(jnp.concatenate(out))
 
 
@@ -172,18 +176,18 @@ def main(argv=None):
   for index, (example, clips, gaussians) in enumerate(videos):
     for name in names:
       fit, group, warm = PRESETS[name]
-      run = lambda: fit_video(clips, gaussians, camera, fit, group, warm,
-                              tile_size)
-      if index == 0:
-        start = time.perf_counter()
-        run()
-        rows[name]['first'] = time.perf_counter() - start
+      run = lambda first=False: fit_video(clips, gaussians, camera, fit,
+                                          group, warm, tile_size, first)
+      if index == 0:  # compile: the first call minus the same call again
+        times = []
+        for _ in range(2):
+          start = time.perf_counter()
+          run(first=True)
+          times.append(time.perf_counter() - start)
+        rows[name]['compile'] = times[0] - times[1]
       start = time.perf_counter()
       means = run()
-      elapsed = time.perf_counter() - start
-      rows[name]['seconds'] += elapsed
-      if index == 0:
-        rows[name]['compile'] = rows[name]['first'] - elapsed
+      rows[name]['seconds'] += time.perf_counter() - start
       start = time.perf_counter()
       metrics = track_and_score(example, gaussians, means, camera, args.beta,
                                 args.query_mode)

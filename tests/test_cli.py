@@ -121,6 +121,7 @@ def test_every_entry_usage_errors(args, pattern):
     ('outside', '--points: 1 of 1 queries lie outside the 64x64 video with '
      '6 frames (first: #0 t=0, x=500, y=500'),
     ('fit', '--fit_steps: expected >= 0, got -3'),
+    ('group', '--fit_window_group: expected an integer >= 1, got 0'),
     ('beta', '--beta: expected a blend in [0, 1], got 1.5'),
 ])
 def test_track_video_bad_input(files, which, pattern):
@@ -132,6 +133,8 @@ def test_track_video_bad_input(files, which, pattern):
     args.append(f'--points={files[which]}')
   if which == 'fit':
     args.append('--fit_steps=-3')
+  if which == 'group':
+    args.append('--fit_window_group=0')
   if which == 'beta':
     args.append('--beta=1.5')
   proc = run_cli(*args)

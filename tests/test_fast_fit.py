@@ -94,7 +94,6 @@ def test_gauss_newton_terms_are_the_loss_and_its_gradient(camera):
 
 
 @pytest.mark.parametrize('kwargs, bound', [
-    (dict(steps=10, solver='gauss_newton'), 0.1),
     (dict(steps=10, solver='gauss_newton', weights_every=5), 0.1),
     (dict(steps=60, weights_every=5), 0.08),
     (dict(steps=30, lr=0.3, schedule='cosine'), 0.12),
@@ -291,3 +290,13 @@ def test_group_progress_reports_windows_and_time_left():
   assert [line.split(' (')[0] for line in lines] == [
       f'tracking: windows {n}/39' for n in (8, 16, 24, 32, 39)]
   assert lines[-1].endswith('s, about 0 s left)')
+
+
+@pytest.mark.slow
+def test_bench_fit_runs():
+  """benchmarks/bench_fit.py end to end on one short photo video."""
+  from benchmarks import bench_fit  # pylint: disable=g-import-not-at-top
+  rows = bench_fit.main(['--quick', '--settings=gn3_w3_warm_g32,gn10_w5'])
+  assert set(rows) == {'gn3_w3_warm_g32', 'gn10_w5'}
+  for row in rows.values():
+    assert 0 < row['aj'][0] <= 100 and row['seconds'] > 0

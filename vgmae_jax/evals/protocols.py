@@ -43,6 +43,14 @@ from vgmae_jax.tracking import windows
 from vgmae_jax.tracking import zero_shot
 
 TrackFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+# The fast test-time fit chosen on validation photo videos (docs/motion_fit.md,
+# "Measured: the fit's speed"): 5 Gauss-Newton steps per window, weights
+# computed once per window, warm starts, 32 windows per call; about 25x
+# faster than 80 Adam steps at the same AJ. `track_video`'s default.
+FAST_FIT = {'fit_steps': 5, 'fit_solver': 'gauss_newton',
+            'fit_schedule': 'constant', 'fit_coarse_steps': 0,
+            'fit_weights_every': 5, 'fit_window_group': 32,
+            'fit_warm_start': True}
 PROTOCOLS = ('tapvid', 'paper')
 TRACKERS = ('zero_shot', 'zero_motion', 'lucas_kanade')
 DEFAULT_TRACKERS = ('zero_shot', 'zero_motion')
@@ -104,13 +112,13 @@ def make_gaussian_predictor(model: Any, params: Any, *,
       `fit_windows.fit_windows_motion`); 1 = one window at a time.
     fit_warm_start: start each window's fit from its predecessor's fitted
       motion (`fit_windows.warm_start_offsets`; uses the group path, also
-      with fit_window_group = 1).
+      with fit_window_group = 1; no effect without a fit).
 
   Returns:
     Callable float32 [k, S, S, 3] in [0, 1] -> {'means' [k, N, 3], 'scales'
     [N, 3], 'quats' [N, 4], 'opacities' [N], 'colors' [k, N, 3]} (jitted;
     render is dropped); a `windows.WindowGroupPredictor` (also callable on
-    one window) when fit_window_group > 1 or fit_warm_start.
+    one window) when fit_window_group > 1 or a fit is warm-started.
 
   Raises:
     ValueError: on a bad fit option (one line naming its argument).
@@ -133,10 +141,10 @@ def make_gaussian_predictor(model: Any, params: Any, *,
     return {k: g[k] for k in ('means', 'scales', 'quats', 'opacities',
                               'colors')}
 
-  if int(fit_window_group) > 1 or fit_warm_start:
+  if int(fit_window_group) > 1 or (fitting and fit_warm_start):
     def predict_group(clips, shared, carry):
       out = predict(params, jnp.asarray(clips, jnp.float32))
-      if not fitting and not fit_warm_start:
+      if not fitting:
         return out, carry
       return fit_windows.fit_windows_motion(
           clips, out, camera, warm_start=bool(fit_warm_start),

@@ -92,29 +92,33 @@ _BETA = flags.DEFINE_float(
 _CLIP_QUERIES = flags.DEFINE_bool(
     'clip_queries', False, 'Clip query points outside the video into it '
     '(with a warning) instead of stopping with an error.')
+_FIT = protocols.FAST_FIT  # the fit's defaults (docs/motion_fit.md)
 _FIT_STEPS = flags.DEFINE_integer(
-    'fit_steps', 0, '>0: refit each window\'s motion to its frames with this '
-    'many Adam steps (tracking/flow_fit.py, not in the paper; 80 with '
-    '--beta=0 tracks real photos far better: docs/motion_fit.md).')
+    'fit_steps', _FIT['fit_steps'], "Steps of the test-time fit of each "
+    "window's motion to its frames (tracking/flow_fit.py, not in the paper; "
+    'the default, with --beta=0, tracks real footage far better: '
+    "docs/motion_fit.md); 0 = the paper's tracker, no fit.")
 _FIT_LR = flags.DEFINE_float('fit_lr', flow_fit.DEFAULT_LR,
-                             "The fit's Adam rate (pixels per step).")
+                             "The Adam fit's rate (pixels per step).")
 _FIT_SOLVER = flags.DEFINE_enum(
-    'fit_solver', 'adam', list(flow_fit.SOLVERS),
+    'fit_solver', _FIT['fit_solver'], list(flow_fit.SOLVERS),
     "The fit's solver (docs/motion_fit.md, \"The fit's options\").")
-_FIT_SCHEDULE = flags.DEFINE_enum('fit_schedule', 'constant',
+_FIT_SCHEDULE = flags.DEFINE_enum('fit_schedule', _FIT['fit_schedule'],
                                   list(flow_fit.SCHEDULES),
                                   "The Adam fit's rate schedule.")
 _FIT_COARSE_STEPS = flags.DEFINE_integer(
-    'fit_coarse_steps', 0, 'Fit steps at half the model size first.')
+    'fit_coarse_steps', _FIT['fit_coarse_steps'],
+    'Fit steps at half the model size first.')
 _FIT_WEIGHTS_EVERY = flags.DEFINE_integer(
-    'fit_weights_every', 0, '0: re-render the flow with the tiled renderer '
-    'every fit step; r >= 1: dense compositing weights recomputed every r '
-    'steps.')
+    'fit_weights_every', _FIT['fit_weights_every'], '0: re-render the flow '
+    'with the tiled renderer every fit step; r >= 1: dense compositing '
+    'weights recomputed every r steps.')
 _FIT_WINDOW_GROUP = flags.DEFINE_integer(
-    'fit_window_group', 1, 'Windows predicted and fitted per batched call.')
+    'fit_window_group', _FIT['fit_window_group'],
+    'Windows predicted and fitted per batched call.')
 _FIT_WARM_START = flags.DEFINE_bool(
-    'fit_warm_start', False, "Start each window's fit from the previous "
-    "window's fitted motion.")
+    'fit_warm_start', _FIT['fit_warm_start'], "Start each window's fit from "
+    "the previous window's fitted motion.")
 _FLOW_SOURCE = flags.DEFINE_enum('flow_source', 'render',
                                  ['render', 'weights'], 'Flow evaluation.')
 
