@@ -43,7 +43,7 @@ recompile. Before tracking it prints what the model was trained on and at
 what resolution (`checkpoint_info.describe_training`, from the checkpoint's
 config or `.json`) and, in one line, how the frames map to the model's
 square input; on videos of more than a few windows it prints progress
-(windows done, frames covered, elapsed time).
+(windows done, elapsed time and time left: `track_progress`).
 This path imports no TensorFlow.
 """
 import collections
@@ -51,8 +51,7 @@ import csv
 import dataclasses
 import os
 import sys
-import time
-from typing import Any, Callable
+from typing import Any
 import warnings
 
 from absl import flags
@@ -62,6 +61,9 @@ import numpy as np
 from vgmae_jax import cli
 from vgmae_jax import tracker
 from vgmae_jax.evals import checkpoint_info
+from vgmae_jax.evals import protocols
+from vgmae_jax.tools import track_progress
+from vgmae_jax.tracking import flow_fit
 from vgmae_jax.tracking import windows
 from vgmae_jax.tracking import zero_shot
 from vgmae_jax.viz import draw
@@ -94,10 +96,33 @@ _BETA = flags.DEFINE_float(
 _CLIP_QUERIES = flags.DEFINE_bool(
     'clip_queries', False, 'Clip query points outside the video into it '
     '(with a warning) instead of stopping with an error.')
+_FIT = protocols.FAST_FIT  # the fit's defaults (docs/motion_fit.md)
 _FIT_STEPS = flags.DEFINE_integer(
-    'fit_steps', 0, '>0: refit each window\'s motion to its frames with this '
-    'many Adam steps (tracking/flow_fit.py, not in the paper; 80 with '
-    '--beta=0 tracks real photos far better: docs/motion_fit.md).')
+    'fit_steps', _FIT['fit_steps'], "Steps of the test-time fit of each "
+    "window's motion to its frames (tracking/flow_fit.py, not in the paper; "
+    'the default, with --beta=0, tracks real footage far better: '
+    "docs/motion_fit.md); 0 = the paper's tracker, no fit.")
+_FIT_LR = flags.DEFINE_float('fit_lr', flow_fit.DEFAULT_LR,
+                             "The Adam fit's rate (pixels per step).")
+_FIT_SOLVER = flags.DEFINE_enum(
+    'fit_solver', _FIT['fit_solver'], list(flow_fit.SOLVERS),
+    "The fit's solver (docs/motion_fit.md, \"The fit's options\").")
+_FIT_SCHEDULE = flags.DEFINE_enum('fit_schedule', _FIT['fit_schedule'],
+                                  list(flow_fit.SCHEDULES),
+                                  "The Adam fit's rate schedule.")
+_FIT_COARSE_STEPS = flags.DEFINE_integer(
+    'fit_coarse_steps', _FIT['fit_coarse_steps'],
+    'Fit steps at half the model size first.')
+_FIT_WEIGHTS_EVERY = flags.DEFINE_integer(
+    'fit_weights_every', _FIT['fit_weights_every'], '0: re-render the flow '
+    'with the tiled renderer every fit step; r >= 1: dense compositing '
+    'weights recomputed every r steps.')
+_FIT_WINDOW_GROUP = flags.DEFINE_integer(
+    'fit_window_group', _FIT['fit_window_group'],
+    'Windows predicted and fitted per batched call.')
+_FIT_WARM_START = flags.DEFINE_bool(
+    'fit_warm_start', _FIT['fit_warm_start'], "Start each window's fit from "
+    "the previous window's fitted motion.")
 _FLOW_SOURCE = flags.DEFINE_enum('flow_source', 'render',
                                  ['render', 'weights'], 'Flow evaluation.')
 
@@ -259,42 +284,6 @@ def write_overlay(path: str, frames: VideoFrames, tracks: np.ndarray,
         writer.add_image(np.ascontiguousarray(frame))
 
 
-def with_progress(predictor: Any, num_frames: int, window: int, *,
-                  min_windows: int = 5, every: int = 0,
-                  write: Callable[[str], None] | None = None) -> Any:
-  """Wraps a Gaussian predictor so that it reports tracking progress.
-
-  Args:
-    predictor: window [k, S, S, 3] -> Gaussians (`make_gaussian_predictor`).
-    num_frames: T, the video length.
-    window: k, the model's window.
-    min_windows: report only when the video needs at least this many
-      windows (short videos stay quiet).
-    every: report every this many windows (0 = about every 10 %).
-    write: sink for the lines (default: stderr).
-
-  Returns:
-    The predictor (unchanged when the video is short).
-  """
-  total = len(windows.window_starts(int(num_frames), int(window)))
-  if total < min_windows:
-    return predictor
-  every = every or max(1, -(-total // 10))  # ceil: <= 10 lines + the last
-  write = write or (lambda line: print(line, file=sys.stderr, flush=True))
-  state = {'calls': 0, 'start': time.time()}
-
-  def predict(clip):
-    out = predictor(clip)
-    state['calls'] += 1
-    calls = state['calls']
-    if calls % every == 0 or calls == total:
-      write(f'tracking: window {min(calls, total)}/{total} '
-            f'({num_frames} frames, {time.time() - state["start"]:.0f} s)')
-    return out
-
-  return predict
-
-
 def track_file(video: str, query_points: np.ndarray | None,
                point_tracker: tracker.Tracker, out: str, *, grid: int = 10,
                grid_frame: int = 0, max_frames: int = -1,
@@ -329,7 +318,7 @@ def track_file(video: str, query_points: np.ndarray | None,
   query_points = tracker.check_queries(query_points, len(frames), height,
                                        width, clip=clip_queries)
   reporting = dataclasses.replace(
-      point_tracker, predictor=with_progress(point_tracker.predictor,
+      point_tracker, predictor=track_progress.with_progress(point_tracker.predictor,
                                              len(frames), window))
   tracks, occluded = reporting(frames, query_points)
   write_tracks(out, query_points, tracks, occluded, height, width, frames.fps)
@@ -341,6 +330,17 @@ def track_file(video: str, query_points: np.ndarray | None,
     full.close()
   return {'tracks': tracks, 'occluded': occluded,
           'query_points': query_points}
+
+
+def fit_options() -> dict[str, Any]:
+  """The --fit_* flags as `make_gaussian_predictor` keyword arguments."""
+  return {'fit_steps': _FIT_STEPS.value, 'fit_lr': _FIT_LR.value,
+          'fit_solver': _FIT_SOLVER.value,
+          'fit_schedule': _FIT_SCHEDULE.value,
+          'fit_coarse_steps': _FIT_COARSE_STEPS.value,
+          'fit_weights_every': _FIT_WEIGHTS_EVERY.value,
+          'fit_window_group': _FIT_WINDOW_GROUP.value,
+          'fit_warm_start': _FIT_WARM_START.value}
 
 
 def main(argv):
@@ -378,14 +378,18 @@ def main(argv):
         clip=_CLIP_QUERIES.value, name=f'--{flag}')
   except ValueError as e:
     raise cli.UsageError(str(e)) from None
-  if _FIT_STEPS.value < 0:
-    raise cli.UsageError(f'--fit_steps: expected >= 0, got {_FIT_STEPS.value}')
+  fit = fit_options()
+  try:
+    protocols.check_fit_options(
+        prefix='--fit_', **{k[len('fit_'):]: v for k, v in fit.items()})
+  except ValueError as e:
+    raise cli.UsageError(str(e)) from None
   if _BETA.value is not None and not 0.0 <= _BETA.value <= 1.0:
     raise cli.UsageError(f'--beta: expected a blend in [0, 1], got '
                          f'{_BETA.value}')
   point_tracker = tracker.load_tracker(
       checkpoint, pretrain_config=_PRETRAIN_CONFIG.value, beta=_BETA.value,
-      fit_steps=_FIT_STEPS.value, top_k=_TOP_K.value, tau_vis=_TAU_VIS.value,
+      **fit, top_k=_TOP_K.value, tau_vis=_TAU_VIS.value,
       flow_source=_FLOW_SOURCE.value)
   print(point_tracker.describe(), file=sys.stderr, flush=True)
   print(point_tracker.describe_input(height, width), file=sys.stderr,
