@@ -170,9 +170,7 @@ def test_loss_fn_adds_the_weighted_flow_loss(camera):
   np.testing.assert_allclose(float(loss), float(metrics['loss_rgb']) +
                              0.5 * flow, rtol=1e-6)
   plain = losses.make_loss_fn('vgmae', ml_collections.ConfigDict(
-      {'loss_pyramid_levels': 1, 'gaussian_motion_weight': 0.,
-       'flow_photometric': 'charbonnier', 'flow_occlusion_mask': False,
-       'flow_normalize': False}))
+      dict(cfg, flow_loss_weight=0.)))
   assert 'loss_flow' not in plain({'render': render_out}, {},
                                   {'video': video})[1]
   with pytest.raises(ValueError, match='config.model.flow_loss_weight: '

@@ -191,7 +191,9 @@ def test_same_tracks_as_track_video_and_a_quiet_run(tmp_path):
   decoded = track_video.VideoFrames(video)
   decoded = decoded[0:len(decoded)]
   assert decoded.shape == (5, 40, 72, 3)
-  tracks, occluded = vgmae_jax.load_tracker()(decoded, grid=3)
+  # The CLI's default fit (protocols.FAST_FIT) passed to load_tracker.
+  tracks, occluded = vgmae_jax.load_tracker(**protocols.FAST_FIT)(
+      decoded, grid=3)
   with np.load(os.path.join(out, 'tracks.npz')) as data:
     np.testing.assert_array_equal(data['tracks'], tracks)
     np.testing.assert_array_equal(data['occluded'], occluded)
