@@ -10,7 +10,7 @@ at 224 x 224, 256 Gaussians with model-like statistics (means in the
 Reports the best of `--repeats` timed runs after one compile run, for
 queries all on frame 0 ('first') and on frames 0, 5, 10, 15 ('strided'):
   render flow   `track_zero_shot(flow_source='render')` (the paper), split
-                into the [T, H, W, 4] flow render (`zero_shot.flow_fields`),
+                into the [T, H, W, 4] flow render (`rendered_flow.flow_fields`),
                 the `contribution_weights` calls at [Q, 2] points (frames a
                 scan has no active query on are skipped) and the rest
                 (projection, top-k, bilinear sampling, update)
@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vgmae_jax import render
+from vgmae_jax.render import rendered_flow
 from vgmae_jax.tracking import zero_shot
 
 
@@ -81,7 +82,7 @@ def main():
                   (num_frames - 1 - max(strided_t))),
   }
 
-  flow = jax.jit(zero_shot.flow_fields)
+  flow = jax.jit(rendered_flow.flow_fields)
 
   @jax.jit
   def weights_only(means, points):

@@ -18,7 +18,7 @@ The zero-shot tracker needs a network that computes clip-specific motion.
 This measures how hard that is at the `tiny` scale, with the strongest
 signal there is: direct supervision. Two regressors are trained side by side
 on the same batches to predict a clip's ground-truth displacement (median
-over the visible tracks, `motion_probe.clip_motion`, pixels) from its first
+over the visible tracks, `gaussian_motion_probe.clip_motion`, pixels) from its first
 and last frame:
 
   encoder   the `tiny` Video-GMAE encoder (trained from scratch) -> per patch
@@ -46,7 +46,7 @@ from configs import pretrain
 from vgmae_jax.data import synthetic
 from vgmae_jax.models import pixel_mae
 from vgmae_jax.models import vgmae
-from vgmae_jax.tools import motion_probe
+from vgmae_jax.tools import gaussian_motion_probe
 
 
 class Regressor(nn.Module):
@@ -85,7 +85,7 @@ def sample(data, index, start, span):
   videos, points, occluded = data
   frames = np.stack([start, start + span], 1)
   clips = videos[index[:, None], frames]
-  targets = np.stack([motion_probe.clip_motion(points[i][:, f],
+  targets = np.stack([gaussian_motion_probe.clip_motion(points[i][:, f],
                                                occluded[i][:, f])
                       for i, f in zip(index, frames)])
   return clips, np.nan_to_num(targets).astype(np.float32)

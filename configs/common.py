@@ -17,7 +17,7 @@ import ml_collections
 SHIPPED_CHECKPOINT = 'pretrained/tiny_photos_flow.npz'
 # The model of the demo's synthetic scenes (configs/pretrain.py:tiny): 2-frame
 # windows, 25k steps. The demo scores it beside every run
-# (track_eval.pretrained_checkpoint) and configs/comparisons.py:shipped reads
+# (track_eval.pretrained_checkpoint) and configs/paper_tables.py:shipped reads
 # out its encoder (the Tables 1-2 figures of docs/readout.md).
 SYNTHETIC_CHECKPOINT = 'pretrained/tiny_2frame.npz'
 

@@ -21,11 +21,11 @@ Any photo_* field replaces the family's value (e.g. --config.photo_lighting=0).
 
 Examples:
   # Standard TAP-Vid protocol on held-out synthetic videos:
-  python -m vgmae_jax.evaluate --config=configs/eval_tapvid.py:\
+  python -m vgmae_jax.evals.evaluator --config=configs/eval_tapvid.py:\
 dataset=synthetic,protocol=tapvid,query_mode=strided \
       --config.checkpoint=/tmp/tiny --workdir=/tmp/tiny_eval
   # TAP-Vid-DAVIS, the authors' windowed protocol (compare with the paper):
-  python -m vgmae_jax.evaluate \
+  python -m vgmae_jax.evals.evaluator \
       --config=configs/eval_tapvid.py:dataset=davis,protocol=paper \
       --config.checkpoint=/ckpt/base \
       --config.davis_path=/data/tapvid_davis.pkl --workdir=/tmp/davis_paper
@@ -64,7 +64,7 @@ def get_config(arg=None):
   # checkpoints/), or a flat .npz of params (checkpointing.export_npz).
   config.checkpoint = ''
   config.checkpoint_step = -1          # -1 = newest (checkpoint dirs only)
-  config.readout_checkpoint = ''       # readout.train workdir (tracker 'readout')
+  config.readout_checkpoint = ''       # readout.trainer workdir (tracker 'readout')
   # Pretraining config ('configs/pretrain.py:tiny') that builds the model
   # when the checkpoint carries none (.npz), or to override the stored one.
   config.pretrain_config = ''

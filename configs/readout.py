@@ -12,16 +12,16 @@ Config argument (big_vision style, all optional):
 
 Examples:
   # CPU: frozen readout on a tiny pretraining run (synthetic tracks):
-  python -m vgmae_jax.readout.train --config=configs/readout.py:tiny \
+  python -m vgmae_jax.readout.trainer --config=configs/readout.py:tiny \
       --config.init_from=/tmp/tiny --workdir=/tmp/tiny_readout
   # GPU: the paper's finetune setting on Kubric MOVi-E (one A100, 50k steps):
-  python -m vgmae_jax.readout.train \
+  python -m vgmae_jax.readout.trainer \
       --config=configs/readout.py:base,mode=finetune,dataset=kubric \
       --config.init_from=/ckpt/vgmae_base \
       --config.data.kubric_data_dir=/data/tfds \
       --config.lr=1e-4 --workdir=/runs/base_finetune
   # The paper's learning-rate sweep {5e-5, 1e-4, 3e-4}, best by held-out AJ:
-  python -m vgmae_jax.readout.train --config=configs/readout.py:base --sweep \
+  python -m vgmae_jax.readout.trainer --config=configs/readout.py:base --sweep \
       --config.init_from=/ckpt/vgmae_base --workdir=/runs/base_frozen_sweep
 
 `model` is a copy of the pretraining config's `model` of the same variant

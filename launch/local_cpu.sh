@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Local CPU run (the README demo, used by ./run_demo.sh): tiny Video-GMAE
 # pretraining on the built-in synthetic dataset, then the final eval (PSNR vs
-# the mean-colour floor) and, when vgmae_jax.evaluate is present, zero-shot
+# the mean-colour floor) and, when vgmae_jax.evals.evaluator is present, zero-shot
 # tracking. Everything lands in WORKDIR (metrics.jsonl, final_metrics.json,
 # training_curve.png, checkpoints/, tensorboard/). Rerunning with the same
 # WORKDIR resumes from its newest checkpoint.

@@ -268,7 +268,7 @@ def test_track_video_end_to_end(tmp_path):
 
 
 def test_track_video_imports_no_tensorflow():
-  code = ('import sys; import vgmae_jax.track_video; '
+  code = ('import sys; import vgmae_jax.tools.track_video; '
           'import vgmae_jax.evals.loading, vgmae_jax.evals.protocols; '
           "assert 'tensorflow' not in sys.modules, 'tensorflow imported'; "
           "print('ok')")
@@ -419,7 +419,7 @@ def test_trainer_and_evaluator_do_not_import_each_other():
        "assert 'vgmae_jax.train.trainer' not in sys.modules"),
       ('import sys, vgmae_jax.train.trainer, vgmae_jax.train.run_status; '
        "assert not [m for m in sys.modules if m.startswith('vgmae_jax.evals')]"
-       '; import vgmae_jax.main, vgmae_jax.evaluate'),
+       '; import vgmae_jax.main, vgmae_jax.evals.evaluator'),
   ]
   for code in checks:
     subprocess.run([sys.executable, '-c', code], check=True,

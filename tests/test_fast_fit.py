@@ -14,14 +14,14 @@ from vgmae_jax import cli
 from vgmae_jax import render
 from vgmae_jax.evals import evaluator
 from vgmae_jax.evals import protocols
+from vgmae_jax.render import rendered_flow
 from vgmae_jax.tools import track_progress
 from vgmae_jax.tracking import fit_windows
 from vgmae_jax.tracking import flow_fit
-from vgmae_jax.tracking import flow_loss
 from vgmae_jax.tracking import flow_weights
 from vgmae_jax.tracking import gauss_newton
 from vgmae_jax.tracking import windows
-from vgmae_jax.tracking import zero_shot
+from vgmae_jax.train import flow_loss
 
 from configs import eval_tapvid
 
@@ -44,7 +44,7 @@ def jittered(camera, motion, seed=0, spread=0.6):
 
 def flow_error(means, g, camera):
   """Median |F_fwd^0 - SHIFT| (px) of the rendered flow over the centre."""
-  flows = zero_shot.flow_fields(means, g['scales'], g['quats'],
+  flows = rendered_flow.flow_fields(means, g['scales'], g['quats'],
                                 g['opacities'], camera)
   inner = np.asarray(flows[0, 8:24, 8:24, :2]).reshape(-1, 2)
   return float(np.median(np.linalg.norm(inner - SHIFT, axis=-1)))
@@ -57,7 +57,7 @@ def test_dense_weights_give_the_rendered_flow_and_loss(camera):
   uv, _ = render.project_points(g['means'], camera)
   weights = flow_weights.window_weights(g['means'], g, camera)
   flows = flow_weights.flows_from_weights(weights, uv, SIZE, SIZE)
-  rendered = zero_shot.flow_fields(g['means'], g['scales'], g['quats'],
+  rendered = rendered_flow.flow_fields(g['means'], g['scales'], g['quats'],
                                    g['opacities'], camera)
   assert float(jnp.max(jnp.abs(rendered))) > 1.
   np.testing.assert_allclose(np.asarray(flows), np.asarray(rendered),

@@ -7,7 +7,7 @@ import pytest
 
 from vgmae_jax import render
 from vgmae_jax.tracking import flow_fit
-from vgmae_jax.tracking import flow_loss
+from vgmae_jax.train import flow_loss
 from vgmae_jax.train import losses
 
 SIZE = 32

@@ -7,8 +7,9 @@ import pytest
 
 from tests import test_flow_loss as plain
 from vgmae_jax import render
-from vgmae_jax.tracking import flow_loss
+from vgmae_jax.render import rendered_flow
 from vgmae_jax.tracking import zero_shot
+from vgmae_jax.train import flow_loss
 
 SIZE = plain.SIZE
 SHIFT = plain.SHIFT
@@ -164,7 +165,7 @@ def test_normalized_flow_is_the_visible_motion_under_partial_coverage():
   uv, _ = render.project_frames(g['means'], cam)
   flows = {}
   for normalize in (False, True):
-    flows[normalize] = np.asarray(zero_shot.flow_fields(
+    flows[normalize] = np.asarray(rendered_flow.flow_fields(
         g['means'], g['scales'], g['quats'], g['opacities'], cam,
         normalize=normalize))[0, 8:24, 8:24, :2]
   np.testing.assert_allclose(flows[True], np.broadcast_to(SHIFT, (16, 16, 2)),

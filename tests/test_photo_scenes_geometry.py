@@ -15,7 +15,7 @@ pytest.importorskip('sklearn')
 # pylint: disable=g-import-not-at-top,wrong-import-position
 from vgmae_jax.data import photo_scenes
 from vgmae_jax.data import photo_warps
-from vgmae_jax.tracking import zero_shot
+from vgmae_jax.render import rendered_flow
 
 
 @pytest.mark.parametrize('height, width', [(48, 96), (96, 48)])
@@ -41,7 +41,7 @@ def test_non_square_tracks_are_tapvid_normalised(height, width):
   assert (at_query >= 0).all() and (at_query < [width, height]).all()
   video = jnp.asarray(ex['video'].astype(np.float32) / 255.)
   points = jnp.asarray(xy, jnp.float32)
-  samples = np.stack([np.asarray(zero_shot.bilinear_sample(
+  samples = np.stack([np.asarray(rendered_flow.bilinear_sample(
       video[t], points[:, t])) for t in range(video.shape[0])])  # [T, N, 3]
   reference = samples[tq, np.arange(n)]
   errors = np.abs(samples - reference[None]).mean(-1).T[~ex['occluded']]

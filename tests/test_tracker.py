@@ -3,7 +3,7 @@
 Models: an untrained tiny model written here (its Gaussians start static,
 `priors.zero_init_delta`, so with beta = 0 every point stays where it was queried:
 the coordinate mapping is visible exactly), and the shipped checkpoint for
-the comparison with `python -m vgmae_jax.track_video`.
+the comparison with `python -m vgmae_jax.tools.track_video`.
 """
 import functools
 import os
@@ -180,7 +180,7 @@ def test_same_tracks_as_track_video_and_a_quiet_run(tmp_path):
          if k not in ('JAX_PLATFORMS', 'TF_CPP_MIN_LOG_LEVEL')}
   env['XLA_FLAGS'] = tiny_configs.one_device_xla_flags()
   proc = subprocess.run(
-      [sys.executable, '-m', 'vgmae_jax.track_video', f'--video={video}',
+      [sys.executable, '-m', 'vgmae_jax.tools.track_video', f'--video={video}',
        '--grid=3', f'--out={out}', '--overlay=none'], cwd=ROOT, env=env,
       capture_output=True, text=True, timeout=600)
   assert proc.returncode == 0, proc.stderr[-3000:]

@@ -17,7 +17,7 @@
 Checks that name a flag (`require_file`, `require_path`) run before any
 model is built or compiled, so a mistyped path costs no compile time.
 `define_config_and_workdir` defines the `--config`/`--workdir` pair the
-config-driven CLIs share (evaluate, readout.train, tools.comparisons).
+config-driven CLIs share (evaluate, readout.trainer, tools.paper_tables).
 """
 import difflib
 import importlib.util

@@ -5,7 +5,7 @@ ml_collections, which executes the file; a config file reaches its siblings
 (`common.py`, `pretrain.py`) through `sibling(__file__, name)`, so it works
 from the repo root and, given an absolute path, from any directory, and no
 top-level `configs` package is installed. Library code that builds a config
-(`comparisons`, `evals.loading.load_pretrain_config`) uses `load_config`.
+(`tools.paper_tables`, `evals.loading.load_pretrain_config`) uses `load_config`.
 """
 import importlib.util
 import os

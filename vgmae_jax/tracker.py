@@ -4,7 +4,7 @@
   tracks, occluded = tracker(video, query_points)
   tracks, occluded = tracker(video, grid=10)      # 10 x 10 points, frame 0
 
-`python -m vgmae_jax.track_video` is this tracker on a video file, so the
+`python -m vgmae_jax.tools.track_video` is this tracker on a video file, so the
 two give the same tracks for the same frames and options.
 
 Conventions (TAP-Vid raster, as `evals.tapvid_metrics`):

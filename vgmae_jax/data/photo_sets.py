@@ -235,7 +235,7 @@ def photo_eval_videos(data: Any, split: str = 'validation', *,
   """Held-out photo videos first_video .. first_video + num_videos - 1.
 
   The one definition of "the photo eval set" for every evaluation path (the
-  trainer's tracking hook, `vgmae_jax.evaluate`, the readout scoring,
+  trainer's tracking hook, `vgmae_jax.evals.evaluator`, the readout scoring,
   `checkpoint_info.held_out_video`).
 
   Args:

@@ -9,7 +9,7 @@ only the metrics and the readers). Modules:
   checkpoint_info  what a checkpoint was trained on, matching held-out video
   protocols        trackers, the 'tapvid' / 'paper' protocols, scoring
   result_files     metrics.json / csv / summary, predictions, overlays
-  evaluator        `python -m vgmae_jax.evaluate` (the TAP-Vid evaluator)
+  evaluator        `python -m vgmae_jax.evals.evaluator` (the TAP-Vid evaluator)
   post_training    the trainer's after_training hook and --eval_only
 """
 from vgmae_jax.evals import tapvid_metrics

@@ -1,6 +1,6 @@
 r"""The TAP-Vid evaluator: DAVIS, Kinetics, Kubric, synthetic and photo videos.
 
-  python -m vgmae_jax.evaluate --config=configs/eval_tapvid.py:\
+  python -m vgmae_jax.evals.evaluator --config=configs/eval_tapvid.py:\
 dataset=synthetic,protocol=tapvid,query_mode=strided \
       --config.checkpoint=/tmp/tiny --workdir=/tmp/tiny_eval
 
@@ -86,7 +86,7 @@ def check_config(config: ml_collections.ConfigDict) -> None:
                      'checkpoint (workdir, checkpoint dir or .npz)')
   if 'readout' in names:
     cli.require_path('config.readout_checkpoint', config.readout_checkpoint,
-                     'readout.train workdir or checkpoint dir')
+                     'readout.trainer workdir or checkpoint dir')
   try:
     protocols.check_fit_options(
         prefix='--config.fit_',
@@ -162,7 +162,7 @@ def evaluate(config, workdir: str) -> dict:
     # windows exactly like the zero-shot tracker.
     if not config.readout_checkpoint:
       raise ValueError("tracker 'readout' needs --config.readout_checkpoint "
-                       '(a readout.train workdir or checkpoint dir)')
+                       '(a readout.trainer workdir or checkpoint dir)')
     _, ro_model, ro_params = readout_predict.load_readout(
         config.readout_checkpoint)
     trackers['readout'] = readout_predict.make_readout_tracker(
@@ -215,7 +215,7 @@ def main(argv):
 
 
 def run() -> None:
-  """`python -m vgmae_jax.evaluate`: defines the flags, then runs `main`."""
+  """`python -m vgmae_jax.evals.evaluator`: defines the flags, runs `main`."""
   define_flags()
   cli.run(main)
 

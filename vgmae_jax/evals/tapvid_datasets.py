@@ -361,7 +361,7 @@ def synthetic_eval_videos(num_videos: int, *, num_frames: int = 24,
   (default 0..num_videos-1), named for the evaluator.
 
   One definition of "the synthetic eval set" for every evaluation path (the
-  trainer's zero-shot hook, `vgmae_jax.evaluate`, the readout scoring):
+  trainer's zero-shot hook, `vgmae_jax.evals.evaluator`, the readout scoring):
   `synthetic.generate_split('eval', ...)` (the videos the tfds builder stores
   as its eval split) with these parameters; pass the training data's
   camera_pan and texture_scale so the held-out clips match it. Imports no

@@ -6,10 +6,9 @@ r"""Exports a training checkpoint as a release file: `.npz` params + `.json` con
 Writes `<out>.npz` (flat '/'-joined keys, no pickle; `checkpointing.export_npz`)
 and `<out>.json` (the pretraining config, plus the `.npz`'s size and sha256
 under `release_digest`, checked whenever the `.npz` is loaded), the pair
-`loading.load_model`
-reads without any other argument, e.g. `--config.checkpoint=<out>.npz` for
-`python -m vgmae_jax.evaluate` or `track_eval.pretrained_checkpoint` for the
-trainer. Only the model parameters are kept (no optimiser state), so the files
+`loading.load_model` reads without any other argument, e.g.
+`--config.checkpoint=<out>.npz` for `python -m vgmae_jax.evals.evaluator` or
+`track_eval.pretrained_checkpoint` for the trainer. Only the model parameters are kept (no optimiser state), so the files
 are small and load on any device count. The checkpoint is read only if it
 passes its integrity check (the newest that does, for --step=-1).
 """

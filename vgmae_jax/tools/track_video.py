@@ -1,9 +1,9 @@
 r"""Zero-shot tracking of points in a user's video file.
 
-  python -m vgmae_jax.track_video --video=in.mp4 --grid=10 --out=/tmp/tracks
-  python -m vgmae_jax.track_video --checkpoint=/tmp/tiny --video=in.mp4 \
+  python -m vgmae_jax.tools.track_video --video=in.mp4 --grid=10 --out=/tmp/tracks
+  python -m vgmae_jax.tools.track_video --checkpoint=/tmp/tiny --video=in.mp4 \
       --grid=10 --out=/tmp/tracks
-  python -m vgmae_jax.track_video --checkpoint=weights.npz \
+  python -m vgmae_jax.tools.track_video --checkpoint=weights.npz \
       --pretrain_config=configs/pretrain.py:tiny --video=in.mp4 \
       --points=points.csv --out=/tmp/tracks
 
@@ -406,7 +406,7 @@ def main(argv):
 
 
 def run() -> None:
-  """`python -m vgmae_jax.track_video`: requires --video / --out, runs
+  """`python -m vgmae_jax.tools.track_video`: requires --video / --out, runs
   `main`."""
   flags.mark_flags_as_required(['video', 'out'])
   cli.run(main)

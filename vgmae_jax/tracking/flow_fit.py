@@ -5,7 +5,7 @@ Gaussians' displacements. `fit_window_motion` keeps everything the model
 predicted (frame-0 Gaussians, sizes, opacities, colours) and adjusts only the
 displacements: each Gaussian of frames 1 .. k - 1 gets a 2-D image-plane
 offset o_i^t (pixels) on top of its predicted mean, fitted with Adam to the
-window's own frames under the warping loss of `tracking/flow_loss.py`
+window's own frames under the warping loss of `train/flow_loss.py`
 (brightness constancy of the rendered forward and backward flow). No labels
 are used: it is the same self-supervised signal `model.flow_loss_weight`
 trains with, applied to one window at inference. The result is a normal set
@@ -29,9 +29,9 @@ import jax.numpy as jnp
 import optax
 
 from vgmae_jax import render
-from vgmae_jax.tracking import flow_loss
 from vgmae_jax.tracking import flow_weights
 from vgmae_jax.tracking import gauss_newton
+from vgmae_jax.train import flow_loss
 
 Array = Any
 GAUSSIAN_KEYS = ('means', 'scales', 'quats', 'opacities')

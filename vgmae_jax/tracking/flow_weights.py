@@ -1,6 +1,6 @@
 """Rendered flow from explicit compositing weights, and the fit's pyramid.
 
-The warping loss (`tracking/flow_loss.py`) holds the rendering geometry
+The warping loss (`train/flow_loss.py`) holds the rendering geometry
 fixed, so the flow it scores is linear in the displacements:
 F^t(p) = sum_i w_i^t(p) d_i^t with w_i^t(p) = alpha_i T_i, the compositing
 weights of frame t's Gaussians at pixel centre p. The tiled renderer
@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from vgmae_jax import render
 from vgmae_jax.render import dense
-from vgmae_jax.tracking import zero_shot
+from vgmae_jax.render import rendered_flow
 
 Array = Any
 
@@ -63,7 +63,7 @@ def window_weights(means: Array, gaussians: dict[str, Array],
 
 def flows_from_weights(weights: Array, uv: Array, height: int,
                        width: int) -> jax.Array:
-  """The forward / backward flow fields of `zero_shot.flow_fields`.
+  """The forward / backward flow fields of `rendered_flow.flow_fields`.
 
   Args:
     weights: [T, H * W, N] (`window_weights`).
@@ -75,7 +75,7 @@ def flows_from_weights(weights: Array, uv: Array, height: int,
     F_bwd^t = W^t (x^{t-1} - x^t) (zero at the last / first frame), the
     layout `flow_loss.warp_loss` reads.
   """
-  d_fwd, d_bwd = zero_shot.displacements(uv)
+  d_fwd, d_bwd = rendered_flow.displacements(uv)
   features = jnp.concatenate([d_fwd, d_bwd], axis=-1)  # [T, N, 4]
   flows = jnp.einsum('tpn,tnc->tpc', weights, features)
   return flows.reshape(uv.shape[0], height, width, 4)

@@ -39,9 +39,9 @@ import jax
 import jax.numpy as jnp
 
 from vgmae_jax import render
-from vgmae_jax.tracking import flow_loss
+from vgmae_jax.render import rendered_flow
 from vgmae_jax.tracking import flow_weights
-from vgmae_jax.tracking import zero_shot
+from vgmae_jax.train import flow_loss
 
 Array = Any
 DAMPING = 0.1         # Levenberg-Marquardt lambda, relative to diag(H)
@@ -52,7 +52,7 @@ HESSIAN_BLOCK = 2     # H from 2 x 2 pixel blocks (`hessian_blocks`)
 
 def sample_with_gradient(image: Array, points: Array
                          ) -> tuple[jax.Array, jax.Array]:
-  """`zero_shot.bilinear_sample` and its derivative in the points.
+  """`rendered_flow.bilinear_sample` and its derivative in the points.
 
   Args:
     image: [H, W, C]; points: [P, 2] (x, y) raster pixels.
@@ -61,7 +61,7 @@ def sample_with_gradient(image: Array, points: Array
     values [P, C] and gradients [P, C, 2] (d/dx, d/dy; zero where the
     sample is clamped at the border, as autodiff of the sample gives).
   """
-  sample = lambda q: zero_shot.bilinear_sample(image, q)
+  sample = lambda q: rendered_flow.bilinear_sample(image, q)
   unit = lambda axis: jnp.zeros_like(points).at[:, axis].set(1.)
   values, grad_x = jax.jvp(sample, (points,), (unit(0),))
   _, grad_y = jax.jvp(sample, (points,), (unit(1),))
@@ -113,7 +113,7 @@ def direction_terms(source: Array, target: Array, weights: Array,
   """
   pixels = flow_loss.pixel_centres(height, width)
   where = pixels + sign * (weights @ disp)
-  inside = zero_shot.inside_image(where, height, width)
+  inside = rendered_flow.inside_image(where, height, width)
   values, grads = sample_with_gradient(target, where)
   resid = values - source.reshape(-1, source.shape[-1])  # [P, C]
   eps = flow_loss.CHARBONNIER_EPS

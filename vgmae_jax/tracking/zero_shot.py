@@ -45,10 +45,10 @@ the track is the query point itself, and its visibility is the same mass test
 (omega >= tau_vis at the query point, inside the image).
 
 Implementation notes (see `docs/tracking.md`): the flow fields of both
-directions are one 4-channel render per frame ([T, H, W, 4] in total); the
-compositing weights are evaluated only at the Q current track positions via
-`render.contribution_weights` ([Q, N] per frame, never [H, W, N]); frames are
-a `lax.scan`, queries are vectorised.
+directions are one 4-channel render per frame (`render/rendered_flow.py`;
+[T, H, W, 4] in total); the compositing weights are evaluated only at the Q
+current track positions via `render.contribution_weights` ([Q, N] per frame,
+never [H, W, N]); frames are a `lax.scan`, queries are vectorised.
 """
 
 import functools
@@ -59,6 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vgmae_jax import render
+from vgmae_jax.render import rendered_flow
 
 Array = Any
 
@@ -72,123 +73,11 @@ EPS = 1e-12
 # real contribution is at least ~4e-7 times a bilinear factor).
 MIN_ANCHOR_MASS = 1e-6
 FLOW_SOURCES = ('render', 'weights')
-# `normalize`d flow divides by alpha = sum_i w_i; below this (a pixel no
-# Gaussian reaches) the division would only amplify rounding.
-NORMALIZE_MIN_ALPHA = 1e-4
 # The paper's tracker settings (section 4), the one home of these defaults:
 # anchors per query, visibility threshold, and the occlusion weight's beta.
 TOP_K = 8
 TAU_VIS = 0.5
 BETA = 0.3
-
-
-def bilinear_sample(image: Array, points: Array) -> Array:
-  """Samples an image bilinearly at sub-pixel raster points.
-
-  Args:
-    image: [H, W, C] float.
-    points: [P, 2] (x, y) raster pixels; pixel (i, j) has its centre at
-      (j + 0.5, i + 0.5). Points outside are clamped to the border pixels.
-
-  Returns:
-    [P, C] interpolated values.
-  """
-  height, width = image.shape[:2]
-  u = jnp.clip(points[:, 0] - 0.5, 0.0, width - 1.0)
-  v = jnp.clip(points[:, 1] - 0.5, 0.0, height - 1.0)
-  j0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, max(width - 2, 0))
-  i0 = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, max(height - 2, 0))
-  j1 = jnp.minimum(j0 + 1, width - 1)
-  i1 = jnp.minimum(i0 + 1, height - 1)
-  fu = (u - j0)[:, None]
-  fv = (v - i0)[:, None]
-  top = image[i0, j0] * (1 - fu) + image[i0, j1] * fu
-  bottom = image[i1, j0] * (1 - fu) + image[i1, j1] * fu
-  return top * (1 - fv) + bottom * fv
-
-
-def inside_image(points: Array, height: int, width: int) -> Array:
-  """True where (x, y) points [..., 2] lie in [0, W] x [0, H] (bool [...])."""
-  x, y = points[..., 0], points[..., 1]
-  return (x >= 0) & (x <= width) & (y >= 0) & (y <= height)
-
-
-def flow_fields(means: Array, scales: Array, quats: Array, opacities: Array,
-                camera: render.Camera, *, normalize: bool = False) -> Array:
-  """Renders forward and backward one-step flow for every frame.
-
-  Args:
-    means: [T, N, 3] integrated world-space means.
-    scales: [N, 3]; quats: [N, 4] (w, x, y, z); opacities: [N] in [0, 1].
-    camera: the model's render camera.
-
-    normalize: divide the render by its alpha (`render_displacements`).
-
-  Returns:
-    [T, H, W, 4] float32: channels 0-1 are F_fwd^t (displacement to frame
-    t + 1, zero at t = T - 1), channels 2-3 are F_bwd^t (to frame t - 1, zero
-    at t = 0), each rendered with frame t's Gaussians over black, in pixels.
-  """
-  uv, _ = render.project_frames(means, camera)
-  d_fwd, d_bwd = displacements(uv)
-  return render_displacements(means, scales, quats, opacities, d_fwd, d_bwd,
-                              camera, normalize=normalize)
-
-
-def render_displacements(means: Array, scales: Array, quats: Array,
-                         opacities: Array, d_fwd: Array, d_bwd: Array,
-                         camera: render.Camera, *,
-                         tile_size: int = 16,
-                         normalize: bool = False) -> Array:
-  """`flow_fields` for given per-Gaussian displacements.
-
-  Args:
-    means, scales, quats, opacities, camera: as `flow_fields` (frame t's
-      Gaussians render frame t's flow).
-    d_fwd, d_bwd: [T, N, 2] pixel displacements (`displacements`).
-    tile_size: renderer tile edge (performance only).
-    normalize: False (the paper): F = sum_i w_i d_i; True: F / alpha with
-      alpha = sum_i w_i, the weighted mean displacement of what is visible
-      at the pixel (0 where nothing is), so partial coverage does not
-      shorten the motion (`model.flow_normalize`).
-
-  Returns:
-    [T, H, W, 4] float32: channels 0-1 from d_fwd, 2-3 from d_bwd.
-  """
-  features = jnp.concatenate([d_fwd, d_bwd], axis=-1)  # [T, N, 4]
-  background = jnp.zeros((4,), means.dtype)
-
-  def finish(out):
-    if not normalize:
-      return out['image']
-    return out['image'] / jnp.maximum(out['alpha'], NORMALIZE_MIN_ALPHA)[
-        ..., None]
-
-  if render.is_per_frame(camera):  # frame t rendered by frame t's camera
-    def render_posed(args):
-      means_t, features_t, camera_t = args
-      return finish(render.render(means_t, scales, quats, opacities,
-                                  features_t, camera_t, background,
-                                  tile_size=tile_size))
-
-    return jax.lax.map(render_posed, (means, features, camera))
-
-  def render_frame(args):
-    means_t, features_t = args
-    out = render.render(means_t, scales, quats, opacities, features_t, camera,
-                        background, tile_size=tile_size)
-    return finish(out)
-
-  return jax.lax.map(render_frame, (means, features))
-
-
-def displacements(uv: Array) -> tuple[Array, Array]:
-  """[T, N, 2] projected means -> (x^{t+1} - x^t, x^{t-1} - x^t), each
-  [T, N, 2], zero at the last and the first frame respectively."""
-  zero = jnp.zeros_like(uv[:1])
-  d_fwd = jnp.concatenate([uv[1:] - uv[:-1], zero], axis=0)
-  d_bwd = jnp.concatenate([zero, uv[:-1] - uv[1:]], axis=0)
-  return d_fwd, d_bwd
 
 
 def _track_one_direction(weights_fn, flow_fn, next_uv, next_valid, query_t,
@@ -239,7 +128,7 @@ def _track_one_direction(weights_fn, flow_fn, next_uv, next_valid, query_t,
     hidden = jnp.where(defined, proposal, pos)
     new_pos = jnp.where(visible_mass[:, None], blended, hidden)
     new_pos = jnp.where(active[:, None], new_pos, pos)
-    visible = visible_mass & inside_image(pos, height, width)
+    visible = visible_mass & rendered_flow.inside_image(pos, height, width)
     return (new_pos, anchors, anchor_ok), (pos, visible)
 
   init = (query_xy, jnp.zeros((num_queries, top_k), jnp.int32),
@@ -259,7 +148,7 @@ def _track_zero_shot(means, scales, quats, opacities, camera, query_points,
   num_frames = means.shape[0]
   height, width = camera.height, camera.width
   uv, depth = render.project_frames(means, camera)  # [T, N, 2], [T, N]
-  d_fwd, d_bwd = displacements(uv)
+  d_fwd, d_bwd = rendered_flow.displacements(uv)
   valid = depth >= render.camera.NEAR_PLANE
   next_valid_fwd = jnp.concatenate([valid[1:], valid[-1:]], axis=0)
   next_valid_bwd = jnp.concatenate([valid[:1], valid[:-1]], axis=0)
@@ -271,16 +160,17 @@ def _track_zero_shot(means, scales, quats, opacities, camera, query_points,
                                        render.frame_camera(camera, t), pos)
 
   if flow_source == 'render':
-    flows = flow_fields(means, scales, quats, opacities, camera,
-                        normalize=flow_normalize)
-    flow_fwd = lambda t, pos, w: bilinear_sample(flows[t, ..., :2], pos)
-    flow_bwd = lambda t, pos, w: bilinear_sample(flows[t, ..., 2:], pos)
+    flows = rendered_flow.flow_fields(means, scales, quats, opacities, camera,
+                             normalize=flow_normalize)
+    sample = rendered_flow.bilinear_sample
+    flow_fwd = lambda t, pos, w: sample(flows[t, ..., :2], pos)
+    flow_bwd = lambda t, pos, w: sample(flows[t, ..., 2:], pos)
   else:  # 'weights': F^t(p) = sum_i w_i^t(p) d_i^t, no dense render.
     def scale(w):
       if not flow_normalize:
         return w
       return w / jnp.maximum(jnp.sum(w, -1, keepdims=True),
-                             NORMALIZE_MIN_ALPHA)
+                             rendered_flow.NORMALIZE_MIN_ALPHA)
     flow_fwd = lambda t, pos, w: scale(w) @ d_fwd[t]
     flow_bwd = lambda t, pos, w: scale(w) @ d_bwd[t]
 
@@ -345,8 +235,8 @@ def track_zero_shot(means: Array,
       weights at p: the same quantity without the dense render, see
       `docs/tracking.md`).
     flow_normalize: False (the paper): F(p) = sum_i w_i(p) d_i; True:
-      divided by sum_i w_i(p) (`render_displacements`), for models trained
-      with `model.flow_normalize`.
+      divided by sum_i w_i(p) (`render.rendered_flow.render_displacements`), for
+      models trained with `model.flow_normalize`.
 
   Returns:
     tracks: [Q, T, 2] float32 (x, y) raster pixels; at the query frame the

@@ -6,7 +6,7 @@
     clip's PSNR (peak 1, from that clip's MSE over all its frames).
     Optional (not in the paper): `loss_pyramid_levels` > 1 (coarse-to-fine
     MSE) and `flow_loss_weight` > 0 (photometric warping loss on the
-    rendered flow, `tracking/flow_loss.py`; metric 'loss_flow').
+    rendered flow, `train/flow_loss.py`; metric 'loss_flow').
   * 'pixel_mae': MSE in target space (ImageNet-normalised, optionally
     per-patch normalised patches), mean over the hidden tokens only.
     Metrics: 'loss_pix'.
@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from vgmae_jax.models import vgmae
-from vgmae_jax.tracking import flow_loss
+from vgmae_jax.train import flow_loss
 
 Metrics = dict[str, jax.Array]
 
@@ -93,7 +93,7 @@ def vgmae_loss(out: dict[str, jax.Array], aux: dict[str, Any],
   With pyramid_levels > 1 the loss is `pyramid_mse` (the 'loss_rgb' metric
   stays the full-resolution MSE). With flow_weight > 0 (and the model's
   `camera`), `flow_weight * flow_loss.flow_loss(video, aux['gaussians'])`
-  is added (metric 'loss_flow'; not in the paper, see `tracking/flow_loss.py`);
+  is added (metric 'loss_flow'; not in the paper, see `train/flow_loss.py`);
   a model with per-frame cameras (aux['camera']) uses those. With
   motion_weight > 0, `motion_weight * mean |delta-mean|` (world units per
   frame, Charbonnier) is added (metric 'loss_motion'): a prior that lets the

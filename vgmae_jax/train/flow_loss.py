@@ -57,7 +57,7 @@ import jax
 import jax.numpy as jnp
 
 from vgmae_jax import render
-from vgmae_jax.tracking import zero_shot
+from vgmae_jax.render import rendered_flow
 
 CHARBONNIER_EPS = 1e-3
 # Forward-backward occlusion test (UnFlow): relative and absolute slack.
@@ -73,7 +73,7 @@ class FlowLossOptions:
   are the plain loss."""
   photometric: str = 'charbonnier'
   occlusion_mask: bool = False
-  normalize_flow: bool = False  # F / alpha (zero_shot.render_displacements)
+  normalize_flow: bool = False  # F / alpha (render_displacements)
 
   def __post_init__(self):
     if self.photometric not in PHOTOMETRIC:
@@ -143,7 +143,7 @@ def forward_backward_visible(flow: jax.Array, flow_back: jax.Array,
   """[H * W] bool: flow [H, W, 2] at p is undone by flow_back [H, W, 2] at
   p + flow(p) (module docstring, `occlusion_mask`); held fixed."""
   f = flow.reshape(-1, 2)
-  b = zero_shot.bilinear_sample(flow_back, pixels + f)
+  b = rendered_flow.bilinear_sample(flow_back, pixels + f)
   mismatch = jnp.sum((f + b)**2, axis=-1)
   bound = OCC_ALPHA1 * (jnp.sum(f * f, -1) + jnp.sum(b * b, -1)) + OCC_ALPHA2
   return jax.lax.stop_gradient(mismatch < bound)
@@ -170,21 +170,21 @@ def warp_error(source: jax.Array, target_frame: jax.Array, flow: jax.Array,
   """
   height, width, channels = source.shape
   where = pixels + flow.reshape(-1, 2)
-  keep = zero_shot.inside_image(where, height, width)
+  keep = rendered_flow.inside_image(where, height, width)
   if options.occlusion_mask:
     if flow_back is None:
       raise ValueError('flow_back: the occlusion mask needs the backward '
                        'flow [H, W, 2], got None')
     keep = keep & forward_backward_visible(flow, flow_back, pixels)
   if options.photometric == 'census':
-    warped = zero_shot.bilinear_sample(target_frame, where).reshape(
+    warped = rendered_flow.bilinear_sample(target_frame, where).reshape(
         height, width, channels)
     err = census_error(census_transform(warped),
                        census_transform(source)).reshape(-1)
     keep = keep & border_mask(height, width, CENSUS_RADIUS)
     err = jnp.where(keep, err, 0.)
     return jnp.sum(err), jnp.sum(keep.astype(jnp.float32))
-  warped = zero_shot.bilinear_sample(target_frame, where)
+  warped = rendered_flow.bilinear_sample(target_frame, where)
   err = charbonnier(warped - source.reshape(-1, channels))
   err = jnp.where(keep[:, None], err, 0.)
   return jnp.sum(err), jnp.sum(keep.astype(jnp.float32)) * channels
@@ -216,10 +216,10 @@ def clip_flow_loss(video: jax.Array, gaussians: dict[str, jax.Array],
                      f'{means.shape[0]} >= 2 frames (the Gaussians), got '
                      f'{video.shape}')
   uv, _ = render.project_frames(means, camera)  # [T, N, 2]
-  d_fwd, d_bwd = zero_shot.displacements(uv)
+  d_fwd, d_bwd = rendered_flow.displacements(uv)
   geometry = jax.lax.stop_gradient(
       (means, gaussians['scales'], gaussians['quats'], gaussians['opacities']))
-  flows = zero_shot.render_displacements(
+  flows = rendered_flow.render_displacements(
       *geometry, d_fwd, d_bwd, camera, tile_size=tile_size,
       normalize=options.normalize_flow)  # [T, H, W, 4]
   return warp_loss(video, flows, options=options)
@@ -233,7 +233,7 @@ def warp_loss(video: jax.Array, flows: jax.Array, *,
   Args:
     video: float [T, H, W, 3] in [0, 1], T >= 2.
     flows: float [T, H, W, 4] pixels: channels 0-1 F_fwd^t, 2-3 F_bwd^t
-      (`zero_shot.render_displacements` layout).
+      (`rendered_flow.render_displacements` layout).
     options: photometric term and occlusion mask (`options.normalize_flow`
       is the caller's: it shapes how `flows` were rendered).
 

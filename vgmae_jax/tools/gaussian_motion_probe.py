@@ -7,7 +7,8 @@ and reports the per-frame reconstruction PSNR above the mean-colour floor. A
 model whose Gaussians follow the camera pan has slope ~1; static Gaussians
 have slope 0 (and then the zero-shot tracker cannot beat zero motion).
 
-  python -m vgmae_jax.tools.motion_probe --checkpoint=/tmp/tiny [--num_clips=8]
+  python -m vgmae_jax.tools.gaussian_motion_probe --checkpoint=/tmp/tiny \
+      [--num_clips=8]
       [--frame_stride=N]   (default: the training clips' stride)
 
 Conventions: pixels of the model's input resolution, (x, y) raster

@@ -1,11 +1,11 @@
 r"""Two trackers' TAP-Vid results on the same videos, paired by video.
 
-Reads two per-video metric tables written by `vgmae_jax.evaluate`
+Reads two per-video metric tables written by `vgmae_jax.evals.evaluator`
 (`<workdir>/<tag>/metrics_<tracker>.csv`, one row per video), e.g. the
 frozen readouts of two encoders evaluated in separate runs, and prints each
 one's mean +- s.e. over videos and their paired difference (a - b):
 
-  python -m vgmae_jax.tools.compare_evals \
+  python -m vgmae_jax.tools.paired_difference \
       --a=OUT_A/photos_tapvid_strided_256x256/metrics_readout.csv \
       --b=OUT_B/photos_tapvid_strided_256x256/metrics_readout.csv \
       [--metric=average_jaccard]
@@ -39,7 +39,7 @@ def read_table(path: str, flag: str) -> list[dict[str, str]]:
   if not rows or not need <= set(rows[0]):
     raise cli.UsageError(
         f'{flag}={path!r}: expected a metrics_<tracker>.csv of '
-        f'vgmae_jax.evaluate (columns {sorted(need)} and the TAP-Vid '
+        f'vgmae_jax.evals.evaluator (columns {sorted(need)} and the TAP-Vid '
         f'metrics, one row per video), got '
         f'{"no rows" if not rows else sorted(rows[0])}')
   return rows

@@ -1,11 +1,11 @@
-"""compare_evals: two evaluator tables paired by video."""
+"""paired_difference: two evaluator tables paired by video."""
 import numpy as np
 import pytest
 
 from vgmae_jax import cli
 from vgmae_jax.evals import result_files
 from vgmae_jax.evals import tapvid_metrics
-from vgmae_jax.tools import compare_evals
+from vgmae_jax.tools import paired_difference
 
 
 def _write(outdir, tracker, values, names=None, query_mode='strided'):
@@ -35,8 +35,8 @@ def test_paired_difference_matches_numpy(tmp_path):
   order = [3, 0, 4, 1, 2]
   path_b = _write(tmp_path / 'b', 'readout', b[order],
                   names=[f'photos_test/{i}' for i in order])
-  result = compare_evals.compare(compare_evals.read_table(path_a, '--a'),
-                                 compare_evals.read_table(path_b, '--b'))
+  result = paired_difference.compare(paired_difference.read_table(path_a, '--a'),
+                                 paired_difference.read_table(path_b, '--b'))
   d = a - b
   se = lambda v: v.std(ddof=1) / np.sqrt(len(v))
   np.testing.assert_allclose(result['diff'], d.mean())
@@ -45,7 +45,7 @@ def test_paired_difference_matches_numpy(tmp_path):
   np.testing.assert_allclose(result['combined_se'],
                              np.sqrt(se(a)**2 + se(b)**2))
   assert result['wins_a'] == 4 and result['num_videos'] == 5
-  text = compare_evals.format_comparison(result, 'A', 'B', 'average_jaccard')
+  text = paired_difference.format_comparison(result, 'A', 'B', 'average_jaccard')
   assert f"a - b: {100 * d.mean():+.2f} +- {100 * se(d):.2f}" in text
   assert 'a higher on 4/5' in text
   assert 'does not exceed' in text  # 4.8 < 2 x combined s.e. (~9.9)
@@ -55,13 +55,13 @@ def test_a_clear_gap_exceeds_twice_the_combined_se(tmp_path):
   base = np.linspace(0.1, 0.2, 8)
   path_a = _write(tmp_path / 'a', 'readout', base + 0.3)
   path_b = _write(tmp_path / 'b', 'zero_motion', base)
-  result = compare_evals.compare(compare_evals.read_table(path_a, '--a'),
-                                 compare_evals.read_table(path_b, '--b'))
+  result = paired_difference.compare(paired_difference.read_table(path_a, '--a'),
+                                 paired_difference.read_table(path_b, '--b'))
   np.testing.assert_allclose(result['diff'], 0.3)
   assert result['wins_a'] == 8
-  assert 'a - b: +30.00' in compare_evals.format_comparison(
+  assert 'a - b: +30.00' in paired_difference.format_comparison(
       result, 'A', 'B', 'average_jaccard')
-  assert ': exceeds it' in compare_evals.format_comparison(
+  assert ': exceeds it' in paired_difference.format_comparison(
       result, 'A', 'B', 'average_jaccard')
 
 
@@ -70,14 +70,14 @@ def test_mismatched_tables_are_refused(tmp_path):
   fewer = _write(tmp_path / 'b', 'readout', [0.1, 0.2])
   other_mode = _write(tmp_path / 'c', 'readout', [0.1, 0.2, 0.3],
                       query_mode='first')
-  rows_a = compare_evals.read_table(path_a, '--a')
+  rows_a = paired_difference.read_table(path_a, '--a')
   with pytest.raises(ValueError, match=r"only in a: \['photos_test/2'\]"):
-    compare_evals.compare(rows_a, compare_evals.read_table(fewer, '--b'))
+    paired_difference.compare(rows_a, paired_difference.read_table(fewer, '--b'))
   with pytest.raises(ValueError, match="differ in query_mode: a has "
                      r"\['strided'\], b has \['first'\]"):
-    compare_evals.compare(rows_a, compare_evals.read_table(other_mode, '--b'))
+    paired_difference.compare(rows_a, paired_difference.read_table(other_mode, '--b'))
   with pytest.raises(ValueError, match='metric: expected one of'):
-    compare_evals.compare(rows_a, rows_a, metric='aj')
+    paired_difference.compare(rows_a, rows_a, metric='aj')
 
 
 def test_a_file_that_is_not_an_evaluator_table_is_refused(tmp_path):
@@ -85,7 +85,7 @@ def test_a_file_that_is_not_an_evaluator_table_is_refused(tmp_path):
   path.write_text('foo,bar\n1,2\n')
   with pytest.raises(cli.UsageError,
                      match=r"--a='.*x.csv': expected a metrics_<tracker>.csv"):
-    compare_evals.read_table(str(path), '--a')
+    paired_difference.read_table(str(path), '--a')
 
 
 @pytest.mark.parametrize('repeated_in', ['a', 'b'])
@@ -102,9 +102,9 @@ def test_a_video_repeated_in_either_table_is_refused(tmp_path, repeated_in):
   twice = _write(tmp_path / 't', 'readout', [0.1, 0.2, 0.3, 0.9],
                  names=names)
   paths = {'a': unique, 'b': unique, repeated_in: twice}
-  rows = {k: compare_evals.read_table(v, f'--{k}') for k, v in paths.items()}
+  rows = {k: paired_difference.read_table(v, f'--{k}') for k, v in paths.items()}
   with pytest.raises(ValueError) as error:
-    compare_evals.compare(rows['a'], rows['b'])
+    paired_difference.compare(rows['a'], rows['b'])
   message = str(error.value)
   assert '\n' not in message
   assert message.startswith(f'table {repeated_in} scores a video more than '

@@ -1,11 +1,11 @@
-"""The ground-truth-motion oracle (tools/motion_oracle.py)."""
+"""The ground-truth-motion oracle (tools/tracking_ceiling.py)."""
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from vgmae_jax import render
 from vgmae_jax.data import photo_scenes
-from vgmae_jax.tools import motion_oracle
+from vgmae_jax.tools import tracking_ceiling
 from vgmae_jax.tracking import flow_fit
 from vgmae_jax.tracking import windows
 
@@ -38,14 +38,14 @@ def test_true_displacements_follow_the_generators_tracks(video):
                  for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0)
   keep = ~occ[:, s] & ~occ[:, s + 1] & same
   assert keep.sum() > 20
-  disp, inside, _ = motion_oracle.true_displacements(
+  disp, inside, _ = tracking_ceiling.true_displacements(
       aux['scene'], layer, s, pts[keep, s], RES, 2)
   assert inside.all()
   np.testing.assert_allclose(disp[0], 0.0)
   np.testing.assert_allclose(disp[1], pts[keep, s + 1] - pts[keep, s],
                              atol=1e-3)
   # A wrong start frame gives a different motion (the test can fail).
-  wrong, _, _ = motion_oracle.true_displacements(
+  wrong, _, _ = tracking_ceiling.true_displacements(
       aux['scene'], layer, s + 1, pts[keep, s], RES, 2)
   assert np.abs(wrong[1] - disp[1]).max() > 0.05
 
@@ -66,10 +66,10 @@ def test_oracle_gaussians_project_onto_the_true_motion(video, mode):
        'quats': jnp.tile(jnp.asarray([1., 0, 0, 0]), (n, 1)),
        'opacities': jnp.ones((n,))}
   aux = video['aux']
-  out = motion_oracle.oracle_gaussians(g, aux['scene'], aux['layer'], 1,
+  out = tracking_ceiling.oracle_gaussians(g, aux['scene'], aux['layer'], 1,
                                        camera, mode)
   uv_new = np.asarray(render.project_points(out['means'], camera)[0])
-  disp, inside, owner = motion_oracle.true_displacements(
+  disp, inside, owner = tracking_ceiling.true_displacements(
       aux['scene'], aux['layer'], 1, uv_new[0], 16, 2)
   if mode == 'global':
     disp[1] = np.median(disp[1][inside & (owner < 0)], axis=0)
@@ -86,7 +86,7 @@ def test_window_index_finds_every_window_start():
   camera = render.default_camera(8, 8)
   frames = np.random.default_rng(1).uniform(0, 1, (7, 32, 32, 3)).astype(
       np.float32)
-  start_of = motion_oracle.window_index(frames, 3, camera)
+  start_of = tracking_ceiling.window_index(frames, 3, camera)
   for s in windows.window_starts(7, 3):
     clip = windows.resize_video(jnp.asarray(frames[s:s + 3]), height=8,
                                 width=8)
@@ -96,8 +96,8 @@ def test_window_index_finds_every_window_start():
 def test_bad_betas_give_one_clear_error():
   with pytest.raises(Exception, match=r"--betas: expected a comma list of "
                      r"numbers in \[0, 1\], got '0.3,2'"):
-    motion_oracle.parse_betas('0.3,2')
-  assert motion_oracle.parse_betas('0.3, 0') == [0.3, 0.0]
+    tracking_ceiling.parse_betas('0.3,2')
+  assert tracking_ceiling.parse_betas('0.3, 0') == [0.3, 0.0]
 
 
 def test_window_mse_rows_are_the_renders_errors(video):
@@ -112,7 +112,7 @@ def test_window_mse_rows_are_the_renders_errors(video):
   fit = dict(g, means=g['means'].at[1].add(0.5))
   frames = video['video'].astype(np.float32) / 255.
   white = jnp.ones(3)
-  rows = motion_oracle.window_mse(frames, {0: g, 2: g}, {('flow', 2): fit},
+  rows = tracking_ceiling.window_mse(frames, {0: g, 2: g}, {('flow', 2): fit},
                                   video['aux']['scene'], video['aux']['layer'],
                                   camera, 2, white)
   clips = {s: np.asarray(windows.resize_video(jnp.asarray(frames[s:s + 2]),

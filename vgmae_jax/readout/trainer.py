@@ -1,6 +1,6 @@
 r"""Supervised tracking readout: frozen or finetuned encoder (paper section 5).
 
-  python -m vgmae_jax.readout.train --config=configs/readout.py:tiny \
+  python -m vgmae_jax.readout.trainer --config=configs/readout.py:tiny \
       --config.init_from=/tmp/tiny --workdir=/tmp/tiny_readout [--sweep]
 
 Model: `readout.TrackingModel` (encoder without masking + cross-attention

@@ -1,4 +1,4 @@
-"""Tests for tools.readout_probe and readout.predict.predict_window."""
+"""Tests for tools.readout_motion_probe and readout.predict.predict_window."""
 import types
 
 import jax
@@ -7,7 +7,7 @@ import pytest
 
 from configs import readout as readout_configs
 from vgmae_jax.readout import predict as readout_predict
-from vgmae_jax.tools import readout_probe
+from vgmae_jax.tools import readout_motion_probe
 
 S, K, T = 32, 2, 7
 MOTION = np.asarray([1.5, -0.5], np.float32)  # px / frame
@@ -38,7 +38,7 @@ def test_probe_slope_of_a_readout_that_moves_a_fraction_of_the_motion(
     return xy[:, None] + follows * MOTION * steps, np.zeros((len(xy), K), bool)
 
   monkeypatch.setattr(readout_predict, 'predict_window', predict_window)
-  fit = readout_probe.probe(fake_model(), None, [moving_example()])
+  fit = readout_motion_probe.probe(fake_model(), None, [moving_example()])
   # Windows start every K - 1 = 1 frame: 6 windows; point 0 is visible at
   # both ends of the first two only.
   assert fit['num_points'] == 9 * 6 + 2
@@ -54,7 +54,7 @@ def test_probe_rejects_videos_not_at_the_model_size():
   example = moving_example()
   example['video'] = np.zeros((T, 16, 16, 3), np.uint8)
   with pytest.raises(ValueError, match=r'must be 32x32 \(the model input\)'):
-    readout_probe.probe(fake_model(), None, [example])
+    readout_motion_probe.probe(fake_model(), None, [example])
 
 
 def test_predict_window_runs_the_readout_on_one_window():

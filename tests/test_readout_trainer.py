@@ -19,7 +19,7 @@ from configs import readout as readout_config
 from vgmae_jax.data import track_pipeline
 from vgmae_jax import models
 from vgmae_jax.readout import predict as readout_predict
-from vgmae_jax.readout import train as readout_train
+from vgmae_jax.readout import trainer as readout_trainer
 from vgmae_jax.tracking import windows
 from vgmae_jax.train import checkpointing
 from vgmae_jax.train import sharding
@@ -52,7 +52,7 @@ def tiny_config(mode='frozen', **overrides):
 
 def _state_and_step(config):
   mesh = sharding.make_mesh(jax.devices()[:1])
-  model, _, init_fn, train_fn = readout_train.components(config, mesh)
+  model, _, init_fn, train_fn = readout_trainer.components(config, mesh)
   state = init_fn(np.asarray(jax.random.PRNGKey(0), np.uint32))
   return mesh, model, state, train_fn
 
@@ -69,7 +69,7 @@ def test_loss_weights_hand_computed():
          'occlusion_logit': jnp.asarray([[[0.0, 2.0]]])}
   batch = {'target_tracks': np.asarray([[[[0.5, 0.5], [0.2, 0.2]]]]),
            'target_occluded': np.asarray([[[False, True]]])}
-  loss, metrics = readout_train.readout_loss(out, batch)
+  loss, metrics = readout_trainer.readout_loss(out, batch)
   huber = (0.5 * 0.1**2 + 0.0) / 2            # mean over visible coords
   bce = (np.log(2.0) + np.log1p(np.exp(-2.0))) / 2
   np.testing.assert_allclose(metrics['huber'], huber, rtol=1e-5)
@@ -77,7 +77,7 @@ def test_loss_weights_hand_computed():
   np.testing.assert_allclose(loss, 100.0 * huber + 0.1 * bce, rtol=1e-5)
   # Beyond delta the Huber term is linear: |e| - delta / 2.
   far = dict(out, tracks=jnp.asarray([[[[3.5, 0.5], [0.9, 0.1]]]]))
-  _, m = readout_train.readout_loss(far, batch)
+  _, m = readout_trainer.readout_loss(far, batch)
   np.testing.assert_allclose(m['huber'], (3.0 - 0.5) / 2, rtol=1e-5)
   assert float(metrics['occlusion_accuracy']) == 1.0  # logit 0 = visible
 
@@ -302,14 +302,14 @@ def test_steps_reduce_loss_and_freeze_encoder(mode):
 
 def test_frozen_optimizer_zeroes_encoder_updates():
   config = tiny_config('frozen')
-  tx, _ = readout_train.create_optimizer(config)
+  tx, _ = readout_trainer.create_optimizer(config)
   params = {'encoder': {'w': jnp.ones((3, 3))}, 'readout': {'w': jnp.ones((3,
                                                                           3))}}
   grads = jax.tree.map(jnp.ones_like, params)
   updates, _ = tx.update(grads, tx.init(params), params)
   assert float(jnp.abs(updates['encoder']['w']).max()) == 0.0
   assert float(jnp.abs(updates['readout']['w']).max()) > 0.0
-  assert readout_train.param_labels(params, 'finetune')['encoder']['w'] == (
+  assert readout_trainer.param_labels(params, 'finetune')['encoder']['w'] == (
       'train')
 
 
@@ -335,13 +335,13 @@ def test_train_and_evaluate_from_npz_and_resume(tmp_path):
     config.eval.synthetic_resolution = 32
     config.eval.synthetic_num_points = 16
   workdir = str(tmp_path / 'run')
-  state, final = readout_train.train_and_evaluate(config, workdir,
+  state, final = readout_trainer.train_and_evaluate(config, workdir,
                                                   stop_at_step=2)
   assert final['stopped'] and int(state.step) == 2
   np.testing.assert_array_equal(
       np.asarray(state.params['encoder']['patch_embed']['kernel']),
       np.asarray(pre_params['encoder']['patch_embed']['kernel']))
-  state, final = readout_train.train_and_evaluate(config, workdir)
+  state, final = readout_trainer.train_and_evaluate(config, workdir)
   assert final['step'] == 4
   assert 0.0 <= final['eval/readout/average_jaccard'] <= 1.0
   assert 'eval/zero_motion/average_jaccard' in final
@@ -367,7 +367,7 @@ def test_train_and_evaluate_from_npz_and_resume(tmp_path):
   with bad.unlocked():
     bad.model.patch_size = 4
   with pytest.raises(ValueError, match='patch_size'):
-    readout_train.load_encoder_params(bad)
+    readout_trainer.load_encoder_params(bad)
 
 
 # -------------------------------------------------------------- predict
@@ -418,8 +418,8 @@ def test_sweep_picks_the_best_lr(tmp_path, monkeypatch):
     aj = {5e-5: 0.2, 1e-4: 0.5, 3e-4: 0.4}[config.lr]
     return None, {'eval/readout/average_jaccard': aj, 'lr': config.lr}
 
-  monkeypatch.setattr(readout_train, 'train_and_evaluate', fake_train)
-  summary = readout_train.sweep_lrs(tiny_config(), str(tmp_path),
+  monkeypatch.setattr(readout_trainer, 'train_and_evaluate', fake_train)
+  summary = readout_trainer.sweep_lrs(tiny_config(), str(tmp_path),
                                     examples=['ex'])
   assert [s[:2] for s in seen] == [(5e-5, 'lr_5e-05'), (1e-4, 'lr_0.0001'),
                                    (3e-4, 'lr_0.0003')]
@@ -432,7 +432,7 @@ def test_sweep_picks_the_best_lr(tmp_path, monkeypatch):
 
 def test_all_synthetic_eval_videos_is_one_fixed_set_for_both_evaluators():
   # num_videos = -1 ("all") means tapvid_datasets.SYNTHETIC_EVAL_ALL videos in
-  # the readout scoring and in `python -m vgmae_jax.evaluate`.
+  # the readout scoring and in `python -m vgmae_jax.evals.evaluator`.
   from configs import eval_tapvid  # pylint: disable=g-import-not-at-top
   from vgmae_jax.evals import evaluator  # pylint: disable=g-import-not-at-top
   from vgmae_jax.evals import tapvid_datasets  # pylint: disable=g-import-not-at-top

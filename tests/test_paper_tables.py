@@ -1,4 +1,4 @@
-"""Tests for vgmae_jax.tools.comparisons (the Tables 1-3 script), its config."""
+"""Tests for vgmae_jax.tools.paper_tables (the Tables 1-3 script), its config."""
 import json
 import os
 import types
@@ -7,42 +7,42 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from configs import comparisons as comparisons_config
+from configs import paper_tables as paper_tables_config
 from vgmae_jax import models
 from vgmae_jax.evals import loading
-from vgmae_jax.tools import comparison_tables
-from vgmae_jax.tools import comparisons
+from vgmae_jax.tools import table_cells
+from vgmae_jax.tools import paper_tables
 
 import tiny_configs
 
 
 def test_configs_build_and_lock():
   for arg in (None, 'quick'):
-    config = comparisons_config.get_config(arg)
-    assert set(config.delta_variants) <= set(comparisons.DELTAS)
+    config = paper_tables_config.get_config(arg)
+    assert set(config.delta_variants) <= set(paper_tables.DELTAS)
     with pytest.raises(AttributeError):
       config.not_a_field = 1
-  full = comparisons_config.get_config()
+  full = paper_tables_config.get_config()
   assert tuple(full.frames) == (2, 4, 8, 16)
   assert full.table3_mode == 'finetune'
 
 
 def test_row_configs_apply_the_switches():
-  config = comparisons_config.get_config()
-  pre = comparisons.pretrain_config(config, model_name='pixel_mae', frames=4,
+  config = paper_tables_config.get_config()
+  pre = paper_tables.pretrain_config(config, model_name='pixel_mae', frames=4,
                                     deltas='color')
   assert pre.model_name == 'pixel_mae' and pre.model.num_frames == 4
   assert (pre.model.delta_mean, pre.model.delta_color) == (False, True)
   assert pre.model.image_size == config.pretrain.image_size
   assert pre.total_steps == config.pretrain.total_steps
   assert not pre.track_eval.enabled
-  base = comparisons.pretrain_config(config)
+  base = paper_tables.pretrain_config(config)
   assert base.model.num_frames == config.base_frames
   assert base.model.delta_mean and base.model.delta_color
   assert base.model.priors.color_init == 'visible_all'
   # Without colour deltas only frame 0's colour prior applies (the per-frame
   # one raises), and the model builds.
-  mean_only = comparisons.pretrain_config(config, deltas='mean')
+  mean_only = paper_tables.pretrain_config(config, deltas='mean')
   assert not mean_only.model.delta_color
   assert mean_only.model.priors.color_init == 'visible'
   model = models.create_model(mean_only.model_name, mean_only.model)
@@ -51,7 +51,7 @@ def test_row_configs_apply_the_switches():
       {'params': jax.random.PRNGKey(0), 'masking': jax.random.PRNGKey(1)},
       jnp.zeros((1, m.num_frames, m.image_size, m.image_size, 3)),
       train=False))
-  ro = comparisons.readout_config(config, pre, mode='finetune',
+  ro = paper_tables.readout_config(config, pre, mode='finetune',
                                   init_from='/x')
   assert ro.mode == 'finetune' and ro.init_from == '/x'
   assert ro.data.window_start == 'first'
@@ -66,48 +66,48 @@ def test_row_configs_apply_the_switches():
 
 
 def test_seed_cells():
-  assert comparison_tables.seed_cells([[7.24, 13.0, 90.0]]) == [
+  assert table_cells.seed_cells([[7.24, 13.0, 90.0]]) == [
       7.24, 13.0, 90.0]
-  cells = comparison_tables.seed_cells([[7.0, 13.0, 90.0], [8.0, 13.0, 91.0],
+  cells = table_cells.seed_cells([[7.0, 13.0, 90.0], [8.0, 13.0, 91.0],
                                         [9.0, 13.0, 92.0]])
   assert cells == ['8.0 ± 1.0', '13.0 ± 0.0', '91.0 ± 1.0', '7.0, 8.0, 9.0']
-  config = comparisons_config.get_config()
-  assert comparison_tables.seed_columns(config) == []
-  shipped = comparisons_config.get_config('shipped')
-  assert comparison_tables.seed_columns(shipped) == ['AJ per seed (2 seeds)']
-  pre = comparisons.pretrain_config(config)
-  ro = [comparisons.readout_config(config, pre, mode='frozen', init_from='',
+  config = paper_tables_config.get_config()
+  assert table_cells.seed_columns(config) == []
+  shipped = paper_tables_config.get_config('shipped')
+  assert table_cells.seed_columns(shipped) == ['AJ per seed (2 seeds)']
+  pre = paper_tables.pretrain_config(config)
+  ro = [paper_tables.readout_config(config, pre, mode='frozen', init_from='',
                                    repeat=i) for i in range(2)]
   assert (ro[0].seed, ro[1].seed) == (config.seed, config.seed + 1)
   assert ro[0].data.synthetic_num_train == pre.data.synthetic_num_train
   with config.unlocked():
     config.readout.synthetic_num_train = 64
-  assert comparisons.readout_config(
+  assert paper_tables.readout_config(
       config, pre, mode='frozen', init_from='').data.synthetic_num_train == 64
 
 
 def test_a_stopped_run_stops_the_comparisons(tmp_path, monkeypatch):
   # A preempted pretraining or readout (checkpoint saved, step < total) ends
   # the script with a resume message instead of reading missing metrics.
-  config = comparisons_config.get_config('quick')
-  runner = comparisons.Runner(config, str(tmp_path))
-  pre = comparisons.pretrain_config(config)
-  monkeypatch.setattr(comparisons.trainer, 'train_and_evaluate',
+  config = paper_tables_config.get_config('quick')
+  runner = paper_tables.Runner(config, str(tmp_path))
+  pre = paper_tables.pretrain_config(config)
+  monkeypatch.setattr(paper_tables.trainer, 'train_and_evaluate',
                       lambda c, w: types.SimpleNamespace(step=1))
-  with pytest.raises(comparisons.StoppedError,
+  with pytest.raises(paper_tables.StoppedError,
                      match=r'pretraining vgmae_f2 stopped at step 1/2; .*'
                            'rerun the same command to resume'):
     runner.pretrain('vgmae_f2', pre)
-  monkeypatch.setattr(comparisons.readout_train, 'train_and_evaluate',
+  monkeypatch.setattr(paper_tables.readout_trainer, 'train_and_evaluate',
                       lambda c, w, examples: (None, {'step': 1,
                                                      'stopped': True}))
-  with pytest.raises(comparisons.StoppedError,
+  with pytest.raises(paper_tables.StoppedError,
                      match=r'readout random_frozen stopped at step 1/2'):
     runner.readout('control', None, pre, 'frozen')
 
 
 def test_format_table():
-  text = comparison_tables.format_table({
+  text = table_cells.format_table({
       'title': 'T', 'columns': ['a', 'AJ'], 'rows': [['x', 12.345], [2, 0.0]]})
   assert text.splitlines() == ['**T**', '', '| a | AJ |', '|---|---|',
                                '| x | 12.3 |', '| 2 | 0.0 |']
@@ -117,13 +117,13 @@ def test_format_table():
 def test_quick_run_writes_all_tables(tmp_path):
   # The --quick scale with one frame count and one delta variant, so only two
   # encoders are pretrained (Video-GMAE and pixel-MAE).
-  config = comparisons_config.get_config('quick')
+  config = paper_tables_config.get_config('quick')
   with config.unlocked():
     config.frames = (2,)
     config.delta_variants = ('mean+color',)
   workdir = str(tmp_path)
-  results = comparisons.run_comparisons(config, workdir)
-  text = comparisons.write_tables(workdir, config, results, 'test', 1.0)
+  results = paper_tables.run_comparisons(config, workdir)
+  text = paper_tables.write_tables(workdir, config, results, 'test', 1.0)
   names = [t['name'] for t in results['tables']]
   assert names == ['table1', 'table2', 'table3_deltas', 'table3_frames']
   for title in ('Table 1', 'Table 2', 'Table 3 (left)', 'Table 3 (right)'):
@@ -151,11 +151,11 @@ def test_quick_run_writes_all_tables(tmp_path):
 
 
 def test_checkpoint_configs_use_the_recorded_budget():
-  config = comparisons_config.get_config('shipped')
+  config = paper_tables_config.get_config('shipped')
   assert config.base_checkpoint == 'pretrained/tiny_2frame.npz'
   assert config.tables == '1,2' and config.readout.total_steps == 5000
-  gmae = comparisons.checkpoint_pretrain_config(config)
-  pix = comparisons.checkpoint_pretrain_config(config, model_name='pixel_mae')
+  gmae = paper_tables.checkpoint_pretrain_config(config)
+  pix = paper_tables.checkpoint_pretrain_config(config, model_name='pixel_mae')
   # The shipped run's recorded config (pretrained/tiny_2frame.json).
   recorded = loading.read_sidecar(os.path.join(
       os.path.dirname(__file__), '..', 'pretrained', 'tiny_2frame.npz'))
@@ -170,11 +170,11 @@ def test_checkpoint_configs_use_the_recorded_budget():
   assert pix.model.to_dict() == gmae.model.to_dict() == stored
   assert pix.data.frame_stride == 3 and pix.data.synthetic_num_train == 1024
   assert not pix.track_eval.enabled and not gmae.track_eval.enabled
-  text = comparisons.describe_scale(config, pix)
+  text = paper_tables.describe_scale(config, pix)
   assert 'pretrained/tiny_2frame.npz' in text and '25000 steps' in text
   assert '2-frame windows at frame stride 3' in text
   # The readouts see the checkpoint's scenes and its encoder config.
-  ro = comparisons.readout_config(config, gmae, mode='frozen',
+  ro = paper_tables.readout_config(config, gmae, mode='frozen',
                                   init_from=gmae.init_from)
   assert ro.model.num_frames == 2 and not ro.model.delta_color
   assert ro.data.synthetic_num_train == 1024
@@ -184,13 +184,13 @@ def test_checkpoint_configs_use_the_recorded_budget():
   with pytest.raises(FileNotFoundError,
                      match="config.base_checkpoint: no checkpoint at "
                            "'no/such/file.npz'"):
-    comparisons.checkpoint_pretrain_config(config)
+    paper_tables.checkpoint_pretrain_config(config)
 
 
 def _write_checkpoint(tmp_path, config):
   """A quick-scale Video-GMAE .npz + .json (random params, 2 frames)."""
   from vgmae_jax.train import checkpointing  # pylint: disable=g-import-not-at-top
-  pre = comparisons.pretrain_config(config, frames=2)
+  pre = paper_tables.pretrain_config(config, frames=2)
   m = pre.model
   model = models.create_model('vgmae', m)
   params = tiny_configs.init_params(
@@ -205,7 +205,7 @@ def _write_checkpoint(tmp_path, config):
 
 @pytest.mark.slow
 def test_quick_run_on_a_checkpoint(tmp_path):
-  config = comparisons_config.get_config('quick')
+  config = paper_tables_config.get_config('quick')
   path, params = _write_checkpoint(tmp_path, config)
   with config.unlocked():
     config.base_checkpoint = path
@@ -215,7 +215,7 @@ def test_quick_run_on_a_checkpoint(tmp_path):
     config.readout_repeats = 2
     config.readout.synthetic_num_train = 4
   workdir = str(tmp_path / 'cmp')
-  results = comparisons.run_comparisons(config, workdir)
+  results = paper_tables.run_comparisons(config, workdir)
   tables = {t['name']: t for t in results['tables']}
   assert [r[0] for r in tables['table1']['rows']] == [
       'pixel-MAE (MAE-ST style)', 'Video-GMAE (ckpt.npz)']

@@ -23,7 +23,7 @@ tracker setting, under the standard TAP-Vid protocol at 256x256:
   table gives the later frames' reconstruction MSE of every set of
   Gaussians beside frame 0's own: what the training loss prefers.
 
-  python -m vgmae_jax.tools.motion_oracle --checkpoint=pretrained/tiny_2frame.npz \
+  python -m vgmae_jax.tools.tracking_ceiling --checkpoint=pretrained/tiny_2frame.npz \
       [--split=validation] [--num_videos=8] [--query_mode=first] \
       [--betas=0.3,0.0] [--fit_steps=40]
 

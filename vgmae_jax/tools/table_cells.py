@@ -1,4 +1,4 @@
-"""Table cells and the tables.md / tables.json writer of `comparisons`.
+"""Table cells and the tables.md / tables.json writer of `paper_tables`.
 
 Cells: readout metrics in percent, one value per metric for one seed, else
 'mean ± sd' strings and a per-seed AJ cell (`seed_cells`).

@@ -1,9 +1,9 @@
 r"""The paper's Tables 1-3 at small scale: pretrain, read out, score, tabulate.
 
-  python -m vgmae_jax.tools.comparisons --workdir=DIR [--quick] \
-      [--config=configs/comparisons.py --config.pretrain.total_steps=400]
-  python -m vgmae_jax.tools.comparisons --workdir=DIR \
-      --config=configs/comparisons.py:shipped   # on pretrained/tiny_2frame.npz
+  python -m vgmae_jax.tools.paper_tables --workdir=DIR [--quick] \
+      [--config=configs/paper_tables.py --config.pretrain.total_steps=400]
+  python -m vgmae_jax.tools.paper_tables --workdir=DIR \
+      --config=configs/paper_tables.py:shipped   # on pretrained/tiny_2frame.npz
 
 Tables (held-out synthetic videos, TAP-Vid metrics at 256x256, percent):
   1  frozen readout on Video-GMAE vs the pixel-MAE baseline encoder (same
@@ -40,8 +40,8 @@ from vgmae_jax.evals import loading
 from vgmae_jax.evals import post_training
 from vgmae_jax.evals import protocols
 from vgmae_jax.readout import predict as readout_predict
-from vgmae_jax.readout import train as readout_train
-from vgmae_jax.tools import comparison_tables
+from vgmae_jax.readout import trainer as readout_trainer
+from vgmae_jax.tools import table_cells
 from vgmae_jax.train import trainer
 
 DELTAS = {'mean+color': (True, True), 'mean': (True, False),
@@ -207,7 +207,7 @@ class Runner:
                               repeat=repeat)
       start = time.time()
       print(f'== readout {key} ({name})', flush=True)
-      state, final = readout_train.train_and_evaluate(
+      state, final = readout_trainer.train_and_evaluate(
           config, os.path.join(self.workdir, 'readout', key),
           examples=self.examples)
       self.wall[f'readout/{key}'] = time.time() - start
@@ -285,10 +285,10 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
     gmae_label = f'Video-GMAE ({os.path.basename(base.init_from)})'
   runner = Runner(config, workdir, scene=base.data)
   out = []
-  cols = [m for m, _ in comparison_tables.METRICS]
-  seed_cols = comparison_tables.seed_columns(config)
-  readout_cells = comparison_tables.readout_cells
-  mean_cells = comparison_tables.mean_cells
+  cols = [m for m, _ in table_cells.METRICS]
+  seed_cols = table_cells.seed_columns(config)
+  readout_cells = table_cells.readout_cells
+  mean_cells = table_cells.mean_cells
   if '1' in tables:
     if not config.base_checkpoint:
       pix = pretrain_config(config, model_name='pixel_mae', frames=f0)
@@ -297,7 +297,7 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
         ('pixel-MAE (MAE-ST style)', pix_name, pix),
         (gmae_label, base_name, base)):
       runs = runner.readouts(label, name, pre, 'frozen')
-      rows.append([label, *readout_cells(runs), comparison_tables.psnr_cell(
+      rows.append([label, *readout_cells(runs), table_cells.psnr_cell(
           runner.pretrain(name, pre)['final'])])
     if config.random_encoder_row:
       runs = runner.readouts('no pretraining', None, base, 'frozen')
@@ -348,7 +348,7 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
         per_seed = [runner.paper_protocol(run, frames, score_frames)
                     for run in runs]
         # Readout AJ over seeds (mean ± sd), zero motion (one value).
-        row += [comparison_tables.seed_cells(
+        row += [table_cells.seed_cells(
                     [[100 * m['readout']['average_jaccard']]
                      for m in per_seed])[0],
                 100 * per_seed[0]['zero_motion']['average_jaccard']]
@@ -403,21 +403,22 @@ def describe_scale(config: ml_collections.ConfigDict,
 def write_tables(workdir: str, config: ml_collections.ConfigDict,
                  results: Mapping[str, Any], command: str,
                  wall_time_s: float) -> str:
-  """Writes tables.md / tables.json (`comparison_tables.write_tables`, with
+  """Writes tables.md / tables.json (`table_cells.write_tables`, with
   the scale line of `describe_scale` if `results` has none); returns the
   markdown."""
   results = {**results, 'scale': results.get('scale')
              or describe_scale(config)}
-  return comparison_tables.write_tables(workdir, config, results, command,
+  return table_cells.write_tables(workdir, config, results, command,
                                         wall_time_s)
 
 
 def main(argv: Sequence[str]) -> None:
   del argv  # cli.run rejects extra arguments
-  comparisons_config = config_files.load_module('configs/comparisons.py')
+  paper_tables_config = config_files.load_module('configs/paper_tables.py')
   config = flags.FLAGS.config
   if config is None:
-    config = comparisons_config.get_config('quick' if flags.FLAGS.quick else None)
+    config = paper_tables_config.get_config(
+        'quick' if flags.FLAGS.quick else None)
   base = config.base_checkpoint
   root = config_files.REPO_ROOT
   if base and not any(os.path.exists(p) for p in (base,
@@ -431,7 +432,7 @@ def main(argv: Sequence[str]) -> None:
   except StoppedError as e:   # preempted: checkpoints saved, no tables yet
     logging.warning('%s', e)
     return
-  command = 'python -m vgmae_jax.tools.comparisons ' + ' '.join(sys.argv[1:])
+  command = 'python -m vgmae_jax.tools.paper_tables ' + ' '.join(sys.argv[1:])
   text = write_tables(flags.FLAGS.workdir, config, results, command,
                       time.time() - start)
   logging.info('Wrote %s', os.path.join(flags.FLAGS.workdir, 'tables.md'))
@@ -441,7 +442,7 @@ def main(argv: Sequence[str]) -> None:
 def _define_flags():
   """CLI flags (only when run as a script; shared names are reused)."""
   cli.define_config_and_workdir(
-      'configs/comparisons.py[:quick] (default: built in).',
+      'configs/paper_tables.py[:quick] (default: built in).',
       'Output directory.', config_required=False)
   flags.DEFINE_bool('quick', False, 'Tiny smoke-test scale (tests).')
 

@@ -1,15 +1,16 @@
 r"""Does a trained tracking readout predict the motion within a window?
 
-The readout's counterpart of `tools.motion_probe`: on held-out videos with
-exact tracks (the readout config's eval dataset: synthetic or real-photo
+The readout's counterpart of `tools.gaussian_motion_probe`: on held-out
+videos with exact tracks (the readout config's eval dataset: synthetic or real-photo
 videos) it queries every window of k frames (starts 0, k - 1, 2 (k - 1),
 ...) at its first frame, on points visible at the window's first and last
 frames, and fits the predicted first -> last displacement against the true
-one (`motion_probe.motion_fit`: slope 1 = follows the content, 0 = stands
-still). The chained TAP-Vid score adds these per-window errors up over a
+one (`gaussian_motion_probe.motion_fit`: slope 1 = follows the content,
+0 = stands still). The chained TAP-Vid score adds these per-window errors up over a
 video, so a readout near slope 0 scores like zero motion.
 
-  python -m vgmae_jax.tools.readout_probe --readout=/tmp/readout_workdir \
+  python -m vgmae_jax.tools.readout_motion_probe \
+      --readout=/tmp/readout_workdir \
       [--num_videos=8] [--split=validation] [--points=64]
 
 Conventions: pixels of the model's S x S input, (x, y) raster coordinates
@@ -22,7 +23,7 @@ import numpy as np
 
 from vgmae_jax import cli
 from vgmae_jax.readout import predict as readout_predict
-from vgmae_jax.tools import motion_probe
+from vgmae_jax.tools import gaussian_motion_probe
 from vgmae_jax.tracking import windows
 
 
@@ -77,7 +78,7 @@ def probe(model: Any, params: Any, examples: Iterable[dict[str, Any]], *,
   error (`zero_motion_rms_px`) and the number of points (`num_points`)."""
   predicted, true = window_displacements(model, params, examples,
                                          max_points=max_points)
-  fit = motion_probe.motion_fit(predicted, true)
+  fit = gaussian_motion_probe.motion_fit(predicted, true)
   fit['zero_motion_rms_px'] = float(np.sqrt(np.mean(np.sum(true**2, -1))))
   fit['num_points'] = int(len(true))
   return fit

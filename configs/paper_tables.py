@@ -1,16 +1,16 @@
-r"""The paper's Tables 1-3 at a 2-core-CPU scale (vgmae_jax.tools.comparisons).
+r"""The paper's Tables 1-3 at a 2-core-CPU scale (vgmae_jax.tools.paper_tables).
 
-  python -m vgmae_jax.tools.comparisons --workdir=/tmp/comparisons        # ~65 min on 2 CPU cores
-  python -m vgmae_jax.tools.comparisons --workdir=/tmp/cmp_quick --quick  # smoke test
-  python -m vgmae_jax.tools.comparisons --workdir=/tmp/cmp_shipped \
-      --config=configs/comparisons.py:shipped  # Tables 1-2, tiny_2frame encoder, ~2 h
-  python -m vgmae_jax.tools.comparisons --config=configs/comparisons.py \
+  python -m vgmae_jax.tools.paper_tables --workdir=/tmp/comparisons        # ~65 min on 2 CPU cores
+  python -m vgmae_jax.tools.paper_tables --workdir=/tmp/cmp_quick --quick  # smoke test
+  python -m vgmae_jax.tools.paper_tables --workdir=/tmp/cmp_shipped \
+      --config=configs/paper_tables.py:shipped  # Tables 1-2, tiny_2frame encoder, ~2 h
+  python -m vgmae_jax.tools.paper_tables --config=configs/paper_tables.py \
       --config.pretrain.total_steps=400 --workdir=/tmp/cmp_long     # longer
 
 Every row uses the same code paths as a full-scale run: pretraining through
 `train.trainer.train_and_evaluate` (configs/pretrain.py:tiny + `pretrain`
 overrides, the same budget for every encoder), readouts through
-`readout.train.train_and_evaluate` (configs/readout.py:tiny + `readout`
+`readout.trainer.train_and_evaluate` (configs/readout.py:tiny + `readout`
 overrides), zero-shot tracking and scoring through `evals.protocols`.
 Held-out data:
 eval-split synthetic videos (seeds disjoint from training), TAP-Vid metrics at
@@ -26,7 +26,7 @@ common = config_files.sibling(__file__, 'common')
 
 
 def get_config(arg=None):
-  """Returns the locked comparisons config (`quick` for tests)."""
+  """Returns the locked paper-tables config (`quick` for tests)."""
   arg = common.parse_arg(arg, quick=False, shipped=False)
   config = ml_collections.ConfigDict()
   config.seed = 0

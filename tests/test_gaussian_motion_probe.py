@@ -1,4 +1,4 @@
-"""Tests for vgmae_jax.tools.motion_probe (Gaussian motion vs true tracks)."""
+"""Tests for vgmae_jax.tools.gaussian_motion_probe (Gaussian motion vs true tracks)."""
 import os
 
 import jax
@@ -8,7 +8,7 @@ import pytest
 
 from vgmae_jax import models
 from vgmae_jax.models import vgmae
-from vgmae_jax.tools import motion_probe
+from vgmae_jax.tools import gaussian_motion_probe
 
 import tiny_configs
 
@@ -19,17 +19,17 @@ def test_clip_motion_is_the_median_over_tracks_visible_at_both_ends():
   points[:3] = np.stack([3. * t, -2. * t], -1) / 4 + 10.   # moves (3, -2)
   points[3] = np.stack([50. * t, 0. * t], -1)               # an outlier
   occluded = np.zeros((4, 5), bool)
-  np.testing.assert_allclose(motion_probe.clip_motion(points[:3], occluded[:3]),
+  np.testing.assert_allclose(gaussian_motion_probe.clip_motion(points[:3], occluded[:3]),
                              [3., -2.], atol=1e-6)
   occluded[3, -1] = True  # the outlier is dropped: hidden at the end
-  np.testing.assert_allclose(motion_probe.clip_motion(points, occluded),
+  np.testing.assert_allclose(gaussian_motion_probe.clip_motion(points, occluded),
                              [3., -2.], atol=1e-6)
-  assert np.all(np.isnan(motion_probe.clip_motion(points, np.ones((4, 5),
+  assert np.all(np.isnan(gaussian_motion_probe.clip_motion(points, np.ones((4, 5),
                                                                   bool))))
   with pytest.raises(ValueError, match='occluded'):
-    motion_probe.clip_motion(points, occluded[:, :2])
+    gaussian_motion_probe.clip_motion(points, occluded[:, :2])
   with pytest.raises(ValueError, match='points'):
-    motion_probe.clip_motion(points[..., :1], occluded)
+    gaussian_motion_probe.clip_motion(points[..., :1], occluded)
 
 
 def test_gaussian_motion_projects_world_shifts_to_pixels():
@@ -42,13 +42,13 @@ def test_gaussian_motion_projects_world_shifts_to_pixels():
   opacities = jnp.asarray(rng.uniform(0.2, 1, 6), jnp.float32)
   # Depth camera_tz = 8: one world unit is fx / 8 = 1 px.
   np.testing.assert_allclose(
-      motion_probe.gaussian_motion(means, opacities, camera),
+      gaussian_motion_probe.gaussian_motion(means, opacities, camera),
       shift[:2] * camera.fx / cfg.camera_tz, rtol=1e-5)
   static = jnp.asarray(np.stack([means0, means0]), jnp.float32)
   np.testing.assert_allclose(
-      motion_probe.gaussian_motion(static, opacities, camera), 0., atol=1e-6)
+      gaussian_motion_probe.gaussian_motion(static, opacities, camera), 0., atol=1e-6)
   with pytest.raises(ValueError, match='means'):
-    motion_probe.gaussian_motion(means[0], opacities, camera)
+    gaussian_motion_probe.gaussian_motion(means[0], opacities, camera)
 
 
 def test_camera_share_is_the_fraction_of_motion_the_camera_explains():
@@ -69,24 +69,24 @@ def test_camera_share_is_the_fraction_of_motion_the_camera_explains():
   opacities = jnp.ones(6)
   static = jnp.asarray(np.stack([means0, means0]), jnp.float32)
   np.testing.assert_allclose(
-      motion_probe.camera_share(static, opacities, panning), 1.0, atol=1e-6)
+      gaussian_motion_probe.camera_share(static, opacities, panning), 1.0, atol=1e-6)
   moving = jnp.asarray(np.stack([means0, means0 + [1., 0., 0.]]), jnp.float32)
   np.testing.assert_allclose(
-      motion_probe.camera_share(moving, opacities, base), 0.0, atol=1e-6)
+      gaussian_motion_probe.camera_share(moving, opacities, base), 0.0, atol=1e-6)
   np.testing.assert_allclose(
-      motion_probe.camera_share(moving, opacities, panning), 0.75, atol=1e-5)
+      gaussian_motion_probe.camera_share(moving, opacities, panning), 0.75, atol=1e-5)
   assert render.is_per_frame(panning)
 
 
 def test_motion_fit_slope_and_error():
   target = np.array([[4., 1.], [-3., 2.], [np.nan, np.nan], [0., -5.]])
-  fit = motion_probe.motion_fit(0.5 * target, target)
+  fit = gaussian_motion_probe.motion_fit(0.5 * target, target)
   assert fit['slope'] == pytest.approx(0.5)
   norms = np.linalg.norm(target[[0, 1, 3]], axis=-1)
   assert fit['rms_error_px'] == pytest.approx(
       np.sqrt(np.mean((0.5 * norms)**2)))
   assert fit['mean_gt_motion_px'] == pytest.approx(norms.mean())
-  assert motion_probe.motion_fit(np.zeros((3, 2)), target[[0, 1, 3]])[
+  assert gaussian_motion_probe.motion_fit(np.zeros((3, 2)), target[[0, 1, 3]])[
       'slope'] == 0.
 
 
@@ -99,7 +99,7 @@ def test_probe_runs_on_a_model():
   params = tiny_configs.init_params(
       model, {'params': jax.random.PRNGKey(0), 'masking': jax.random.PRNGKey(1)},
       video, train=False)['params']
-  result = motion_probe.probe(model, params, config, num_clips=2,
+  result = gaussian_motion_probe.probe(model, params, config, num_clips=2,
                               mask_ratios=(0.0, 0.5))
   assert set(result) == {0.0, 0.5}
   for r in result.values():
@@ -111,9 +111,9 @@ def test_probe_runs_on_a_model():
   with config.unlocked():
     config.data.synthetic_num_frames = 3
   with pytest.raises(ValueError, match='synthetic_num_frames'):
-    motion_probe.probe(model, params, config, num_clips=1)
+    gaussian_motion_probe.probe(model, params, config, num_clips=1)
   with pytest.raises(ValueError, match='frame_stride: expected >= 1, got 0'):
-    motion_probe.probe(model, params, config, num_clips=1, frame_stride=0)
+    gaussian_motion_probe.probe(model, params, config, num_clips=1, frame_stride=0)
 
 
 def test_probe_uses_the_training_clips_frame_stride(monkeypatch):
@@ -127,14 +127,14 @@ def test_probe_uses_the_training_clips_frame_stride(monkeypatch):
       model, {'params': jax.random.PRNGKey(0), 'masking': jax.random.PRNGKey(1)},
       jnp.zeros((1, 2, 16, 16, 3)), train=False)['params']
   seen = []
-  real = motion_probe.clip_motion
-  monkeypatch.setattr(motion_probe, 'clip_motion',
+  real = gaussian_motion_probe.clip_motion
+  monkeypatch.setattr(gaussian_motion_probe, 'clip_motion',
                       lambda p, o: seen.append(p) or real(p, o))
   want = next(iter(input_pipeline.create_eval_tracks(config, 1, data_dir='')))
   size = config.model.image_size
   for stride in (None, 1):
     seen.clear()
-    motion_probe.probe(model, params, config, num_clips=1, mask_ratios=(0.,),
+    gaussian_motion_probe.probe(model, params, config, num_clips=1, mask_ratios=(0.,),
                        frame_stride=stride)
     frames = [0, 3] if stride is None else [0, 1]
     np.testing.assert_allclose(seen[0], want['points'][:, frames] * size)
@@ -156,6 +156,6 @@ def test_the_shipped_checkpoint_moves_its_gaussians_with_the_content():
   for key in ('synthetic_resolution', 'synthetic_camera_pan',
               'synthetic_texture_scale'):
     assert config.data[key] == demo.data[key], key
-  fit = motion_probe.probe(model, params, config, num_clips=16,
+  fit = gaussian_motion_probe.probe(model, params, config, num_clips=16,
                            mask_ratios=(0.0,))[0.0]
   assert fit['slope'] > 0.1, fit  # an untrained model gives 0 (test above)
