@@ -116,7 +116,7 @@ def add_photo_fields(data, *, split_sizes=True, **overrides):
   videos are those of family `photo_family` (`photo_sets.FAMILIES`:
   'rigid' (default: the original generator, unchanged), 'fast',
   'occluders', 'lighting', 'nonrigid', 'blur_noise', 'hard' = fast +
-  occluders + lighting + nonrigid; docs/real_imagery.md); every generator
+  occluders + lighting + nonrigid; docs/photo_data.md); every generator
   field below defaults to None, the family's value (for 'rigid' the
   generator's default, given in brackets), and a value replaces it. Pass
   overrides as `resolution=128`.

@@ -31,7 +31,8 @@ Options:
   model_name=vgmae | pixel_mae (the paper's Table 1 baseline, same encoder)
   scene=photos  (with a variant) the real-photo fine-tuning recipe:
          data.dataset='photos' (data.photo_*; tiny: 768 train videos,
-         continuing pretrained/tiny_2frame.npz; docs/real_imagery.md).
+         continuing pretrained/tiny_2frame.npz;
+         docs/log/2026-12-24_real_photos.md).
          Video family: --config.data.photo_family=rigid (default, the
          recipe's videos) | fast | occluders | lighting | nonrigid |
          blur_noise | hard; photos: --config.data.photo_pool=all (every

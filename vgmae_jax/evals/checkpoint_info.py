@@ -14,7 +14,8 @@ training data:
   converted by `tools.convert_authors`: which file and weights).
 * `default_beta(config)`: the zero-shot tracker's anchor blend that matches
   the checkpoint's training data (0 for real-photo models, chosen on
-  validation photos in docs/real_imagery.md; the paper's 0.3 otherwise).
+  validation photos, docs/log/2026-12-24_real_photos.md; the paper's 0.3
+  otherwise).
 * `held_out_video(config, index, ...)`: video `index` of the held-out split
   of the data the config trained on (synthetic eval seeds, or the photo
   validation split), in the TAP-Vid pickle layout.
@@ -90,8 +91,8 @@ def default_beta(config: Any) -> float:
   On real-photo videos the paper's beta = 0.3 pulls every point towards its
   anchors' surface and costs accuracy at this model size; beta = 0 (flow
   advection only) was chosen on the photo validation split
-  (docs/real_imagery.md, "Where the tracking error comes from"). Other
-  training data keep the paper's value (`zero_shot.BETA`).
+  (docs/log/2026-12-24_real_photos.md, "Where the tracking error comes
+  from"). Other training data keep the paper's value (`zero_shot.BETA`).
 
   Args:
     config: a pretraining config (as `loading.read_stored_config` reads it).

@@ -43,8 +43,8 @@ from vgmae_jax.tracking import windows
 from vgmae_jax.tracking import zero_shot
 
 TrackFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
-# The fast test-time fit chosen on validation photo videos (docs/motion_fit.md,
-# "Measured: the fit's speed"): 5 Gauss-Newton steps per window, weights
+# The fast test-time fit chosen on validation photo videos (docs/log/
+# 2026-12-24_motion_fit.md): 5 Gauss-Newton steps per window, weights
 # computed once per window, warm starts, 32 windows per call; about 25x
 # faster than 80 Adam steps at the same AJ. `track_video`'s default.
 FAST_FIT = {'fit_steps': 5, 'fit_solver': 'gauss_newton',

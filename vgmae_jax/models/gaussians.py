@@ -174,8 +174,8 @@ def integrate(first: dict[str, jax.Array], delta_raw: jax.Array, *,
 
   Returns:
     (G, delta_means): G = {'means' [B,T,N,3], 'scales' [B,N,3],
-    'quats' [B,N,4], 'opacities' [B,N], 'colors' [B,T,N,3]} (the DESIGN.md
-    layout) and delta_means [B, T-1, N, 3], the applied mean deltas
+    'quats' [B,N,4], 'opacities' [B,N], 'colors' [B,T,N,3]} (the
+    docs/conventions.md layout) and delta_means [B, T-1, N, 3], the applied mean deltas
     (zeros when delta_mean is off), so means[:, t] - means[:, t-1] =
     delta_means[:, t-1].
   """
@@ -214,7 +214,7 @@ def integrate(first: dict[str, jax.Array], delta_raw: jax.Array, *,
 
 
 def check_layout(gaussians: Any, batch: int, frames: int, num: int) -> None:
-  """Raises ValueError if `gaussians` is not the DESIGN.md layout."""
+  """Raises ValueError if `gaussians` is not the docs/conventions.md layout."""
   expected = {'means': (batch, frames, num, 3), 'scales': (batch, num, 3),
               'quats': (batch, num, 4), 'opacities': (batch, num),
               'colors': (batch, frames, num, 3)}

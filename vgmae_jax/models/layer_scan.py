@@ -4,9 +4,9 @@ The unrolled blocks (`vit.Transformer` without the option) are separate HLO
 computations; XLA may schedule the rematerialised forward of every block
 before the backward of the next one, so with `model.remat` all blocks'
 recomputed activations can be live at once (measured on CPU: ~350 MB per
-base decoder block, docs/training.md "Measured memory"). Inside a scan the
-backward runs one layer per iteration, so only one layer's recomputed
-activations are live, plus the stacked layer inputs [depth, B, S, D].
+base decoder block, docs/log/2026-12-24_training_speed_memory.md). Inside
+a scan the backward runs one layer per iteration, so only one layer's
+recomputed activations are live, plus the stacked layer inputs [depth, B, S, D].
 
 The parameters keep the unrolled layout ('block00', 'block01', ... each its
 own subtree), so checkpoints, weight-decay masks and every other consumer

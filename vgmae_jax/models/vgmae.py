@@ -69,7 +69,7 @@ def background_color() -> jax.Array:
 
 def render_video(gaussians: dict[str, jax.Array], camera: 'render.Camera',
                  background: jax.Array, **perf_opts) -> dict[str, jax.Array]:
-  """Renders DESIGN.md-layout Gaussians for every clip and frame.
+  """Renders Gaussians (docs/conventions.md) for every clip and frame.
 
   Args:
     gaussians: {'means' [B,T,N,3], 'scales' [B,N,3], 'quats' [B,N,4],
@@ -343,7 +343,7 @@ class Model(mae.MaskedAutoencoder):
 
     Returns:
       (out, aux): out = {'render': [B,T,S,S,3], 'alpha': [B,T,S,S]};
-      aux = {'gaussians': G (DESIGN.md layout), 'mask': bool [B, T*L],
+      aux = {'gaussians': G (docs/conventions.md layout), 'mask': bool [B, T*L],
       'delta_means': [B, T-1, N, 3]}; with camera_motion 'pose' also
       'camera_pose' [B, T, 7] and 'camera' (per-frame render.Camera whose
       fields carry [B, T]).

@@ -26,6 +26,8 @@ Public API (conventions in `splat.py`, `camera.py` and `docs/renderer.md`):
   **perf_opts) -> {'image', 'alpha', 'depth'}`.
 * `contribution_weights(means, scales, quats, opacities, camera, points)
   -> [P, N]` (also the render argument order).
+* `rendered_flow` (imported explicitly): the one-step flow of moving
+  Gaussians rendered as a colour, and bilinear sampling at points.
 """
 
 from vgmae_jax.render.camera import Camera

@@ -1,8 +1,9 @@
 r"""Does a pretrained Video-GMAE move its Gaussians with the content?
 
-The diagnostic behind docs/findings.md, "The demo": on held-out synthetic
-clips (which carry ground-truth tracks) it compares the frame-0 -> frame-(k-1)
-displacement of the projected Gaussian means with the tracks' displacement,
+The diagnostic behind docs/log/2026-12-24_small_scale_runs.md, "The demo":
+on held-out synthetic clips (which carry ground-truth tracks) it compares the
+frame-0 -> frame-(k-1) displacement of the projected Gaussian means with the
+tracks' displacement,
 and reports the per-frame reconstruction PSNR above the mean-colour floor. A
 model whose Gaussians follow the camera pan has slope ~1; static Gaussians
 have slope 0 (and then the zero-shot tracker cannot beat zero motion).
@@ -12,7 +13,7 @@ have slope 0 (and then the zero-shot tracker cannot beat zero motion).
       [--frame_stride=N]   (default: the training clips' stride)
 
 Conventions: pixels of the model's input resolution, (x, y) raster
-coordinates (docs/DESIGN.md).
+coordinates (docs/conventions.md).
 """
 from typing import Any
 

@@ -14,7 +14,7 @@ video, so a readout near slope 0 scores like zero motion.
       [--num_videos=8] [--split=validation] [--points=64]
 
 Conventions: pixels of the model's S x S input, (x, y) raster coordinates
-(docs/DESIGN.md).
+(docs/conventions.md).
 """
 from typing import Any, Iterable
 

@@ -92,7 +92,7 @@ _BETA = flags.DEFINE_float(
     'beta', None, 'Anchor blend (the paper: 0.3; 0 = flow advection only). '
     'Default: the checkpoint\'s own (checkpoint_info.default_beta: 0 for '
     'models trained on real photos, which tracks them better at 64x64, '
-    'docs/real_imagery.md; 0.3 otherwise).')
+    'docs/log/2026-12-24_real_photos.md; 0.3 otherwise).')
 _CLIP_QUERIES = flags.DEFINE_bool(
     'clip_queries', False, 'Clip query points outside the video into it '
     '(with a warning) instead of stopping with an error.')

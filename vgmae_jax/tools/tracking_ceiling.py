@@ -28,7 +28,7 @@ tracker setting, under the standard TAP-Vid protocol at 256x256:
       [--betas=0.3,0.0] [--fit_steps=40]
 
 Conventions: query points (t, y, x) and tracks (x, y) in raster pixels of
-the 256x256 frames (pixel centres at +0.5, docs/DESIGN.md); the photo
+the 256x256 frames (pixel centres at +0.5, docs/conventions.md); the photo
 generator's coordinates are width units (x / W, y / W).
 """
 from typing import Any, Callable, Mapping, Sequence

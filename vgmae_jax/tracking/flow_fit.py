@@ -13,8 +13,9 @@ of Gaussians, tracked by `zero_shot.track_zero_shot` as before.
 
 `objective='render'` fits the same offsets to the reconstruction MSE of
 frames 1 .. k - 1 instead (the paper's training loss; needs 'colors' and the
-background): a diagnostic of what that loss prefers (docs/motion_fit.md,
-"Why motion is learned slowly"), not a tracker setting.
+background): a diagnostic of what that loss prefers (docs/log/
+2026-12-24_motion_fit.md, "Why motion is learned slowly"), not a tracker
+setting.
 
 Offsets are image-plane shifts at each Gaussian's current depth: a pixel
 shift (du, dv) at camera depth z is the camera-space shift

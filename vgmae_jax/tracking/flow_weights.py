@@ -16,8 +16,8 @@ divided by f) and compares against frames averaged over f x f pixel blocks
 (`downsample_frames`). The centre (J + 0.5, I + 0.5) of coarse pixel
 (row I, col J) is the fine point (f (J + 0.5), f (I + 0.5)), the centre of
 its f x f block: raster coordinates scale by exactly 1 / f with no
-half-pixel shift (DESIGN.md), which is what dividing fx, fy, cx, cy by f
-does. A displacement of one coarse pixel is f fine pixels.
+half-pixel shift (docs/conventions.md), which is what dividing fx, fy, cx,
+cy by f does. A displacement of one coarse pixel is f fine pixels.
 """
 from typing import Any
 

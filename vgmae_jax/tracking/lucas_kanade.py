@@ -21,7 +21,7 @@ Method (`track_lucas_kanade`):
   its own frame by definition).
 
 Coordinates: queries and tracks are raster pixels, (0, 0) the image corner
-and pixel (row i, col j) centred at (j + 0.5, i + 0.5) (docs/DESIGN.md);
+and pixel (row i, col j) centred at (j + 0.5, i + 0.5) (docs/conventions.md);
 OpenCV centres pixels on integers, so points are shifted by 0.5 on the way
 in and out.
 

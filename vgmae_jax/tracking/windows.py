@@ -32,7 +32,7 @@ backwards from its query frame):
 Resolution: each window is resized to the camera's size (bilinear,
 antialiased); query (x, y) are scaled by (S_w / W, S_h / H) and tracks are
 mapped back exactly by (W / S_w, H / S_h). Raster coordinates scale without
-half-pixel shifts because (0, 0) is the image corner (DESIGN.md), e.g.
+half-pixel shifts because (0, 0) is the image corner (docs/conventions.md), e.g.
 x_256 = x_model * 256 / image_size.
 
 Query counts are padded to fixed buckets (powers of two, `bucket_size`), so

@@ -33,9 +33,9 @@ model renders with:
    the renderer's transmittance stop zeroes their weights), so the flow at
    p^t is the occluder's motion, not the point's.
 
-Coordinates follow `docs/DESIGN.md`: query points are (t, y, x) with (x, y) in
-raster pixels (pixel (row i, col j) has its centre at (j + 0.5, i + 0.5));
-tracks are (x, y) in the same pixels; the image spans [0, W] x [0, H].
+Coordinates follow `docs/conventions.md`: query points are (t, y, x) with
+(x, y) in raster pixels (pixel (row i, col j) has its centre at (j + 0.5,
+i + 0.5)); tracks are (x, y) in the same pixels; the image spans [0, W] x [0, H].
 
 Queries may lie on any frame. Each query is tracked forwards from its query
 frame to T - 1 with the displacements x^{t+1} - x^t, and backwards to frame 0

@@ -99,8 +99,8 @@ def guarded_update(tx: optax.GradientTransformation, loss: jax.Array,
   recomputes it inside a `lax.cond` taken when the code is 0, writing over
   the (donated) old state. Selecting after one pass instead keeps the new
   parameters and both Adam moments (3 x the parameters) live beside the old
-  state until the whole-tree check is known (docs/training.md, "Measured
-  memory").
+  state until the whole-tree check is known (docs/log/
+  2026-12-24_training_speed_memory.md, "Measured memory").
   """
   updates, _ = tx.update(grads, opt_state, params)
   parts = [_square_sum_and_finite(u, p) for u, p in

@@ -8,7 +8,7 @@ small Gaussian budget (the tiny model's 64 Gaussians at 64x64) that MSE does
 not prefer the true motion: per-window test-time fits of the displacements
 lower frame t + 1's MSE below frame t's own reconstruction error while
 tracking worse, and the true motion scores no lower MSE than the model's
-(docs/motion_fit.md, "Why motion is learned slowly"). The input frames
+(docs/log/2026-12-24_motion_fit.md). The input frames
 themselves say where content moves (brightness constancy, as unsupervised
 optical flow is trained), so this loss scores the rendered flow directly:
 
@@ -48,7 +48,7 @@ census loss; defaults = the plain loss above):
   above.
 
 Coordinates: raster pixels of the model's image, pixel (row i, col j) has
-its centre at (j + 0.5, i + 0.5) (docs/DESIGN.md).
+its centre at (j + 0.5, i + 0.5) (docs/conventions.md).
 """
 import dataclasses
 from typing import Any
@@ -200,7 +200,7 @@ def clip_flow_loss(video: jax.Array, gaussians: dict[str, jax.Array],
     video: float [T, H, W, 3] in [0, 1], the model's input frames
       (H, W = the camera's size), T >= 2.
     gaussians: {'means' [T, N, 3], 'scales' [N, 3], 'quats' [N, 4],
-      'opacities' [N]} (DESIGN.md layout without the batch axis).
+      'opacities' [N]} (docs/conventions.md layout without the batch axis).
     camera: the model's camera: shared, or per-frame (fields [T]; frame t's
       Gaussians are projected and rendered with frame t's camera).
     tile_size: renderer tile edge (performance only).
@@ -259,8 +259,8 @@ def flow_loss(video: jax.Array, gaussians: dict[str, Any],
               camera: render.Camera, *, tile_size: int = 16,
               options: FlowLossOptions = FlowLossOptions()) -> jax.Array:
   """Mean `clip_flow_loss` over a batch: video [B, T, H, W, 3], gaussians
-  in the DESIGN.md layout ('means' [B, T, N, 3], 'scales' [B, N, 3], ...),
-  camera shared or per-frame per clip (fields [B, T])."""
+  in the docs/conventions.md layout ('means' [B, T, N, 3], 'scales'
+  [B, N, 3], ...), camera shared or per-frame per clip (fields [B, T])."""
   keys = ('means', 'scales', 'quats', 'opacities')
   cam_axis = 0 if render.is_per_frame(camera) else None
   per_clip = jax.vmap(

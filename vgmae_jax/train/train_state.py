@@ -94,7 +94,7 @@ def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
   multiply by a scalar into every consumer, but not a divide: optax's
   clipped gradient of every leaf was stored (330 M floats for 'large'),
   beside the raw gradients, inside the optimiser update
-  (docs/training.md, "Measured memory").
+  (docs/log/2026-12-24_training_speed_memory.md).
   """
   def update_fn(updates, state, params=None):
     del params

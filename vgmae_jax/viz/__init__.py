@@ -10,7 +10,7 @@ Modules (imported explicitly; this package imports nothing itself):
   plots           matplotlib figures: labelled grids, reconstruction and
                   track-overlay figures, plot_training_curves
 
-Conventions (docs/DESIGN.md): images [H, W, 3] / videos [T, H, W, 3] are
+Conventions (docs/conventions.md): images [H, W, 3] / videos [T, H, W, 3] are
 uint8 in [0, 255] or float in [0, 1] and every function returns uint8;
 points and tracks are (x, y) raster pixels (pixel (i, j) has its centre at
 (j + 0.5, i + 0.5)), tracks [Q, T, 2], occlusion [Q, T] bool; non-finite

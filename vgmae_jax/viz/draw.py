@@ -5,7 +5,7 @@ colormaps, compositing is numpy. JAX arrays are accepted and
 converted with `np.asarray`. Images are [H, W, 3] (or [H, W], [H, W, 4]) and
 videos [T, H, W, 3], either uint8 in [0, 255] or float in [0, 1]; outputs
 are uint8. Points are (x, y) raster pixels, pixel (row i, col j) having its
-centre at (j + 0.5, i + 0.5) (docs/DESIGN.md).
+centre at (j + 0.5, i + 0.5) (docs/conventions.md).
 
 `paint_disc` / `paint_segment` blend antialiased shapes into a float
 [H, W, 3] canvas in place: a `Pen` draws them with PIL on a greyscale mask

@@ -7,7 +7,7 @@ colours (`flow_to_rgb`, `flow_legend`). Used by the notebooks, the trainer
 (reconstruction.png) and the evaluator. Shapes are drawn by Pillow through
 `viz.draw` (no cv2, no JAX); matplotlib for colormaps.
 
-Conventions (docs/DESIGN.md):
+Conventions (docs/conventions.md):
   * Images [H, W, 3] / videos [T, H, W, 3]: uint8 in [0, 255] or float in
     [0, 1]. Every function returns uint8.
   * Points and tracks are (x, y) raster pixels: pixel (row i, col j) has its
