@@ -14,6 +14,7 @@ import pytest
 
 from vgmae_jax.data import kubric
 from vgmae_jax.data import kubric_features
+from vgmae_jax.data import kubric_tracks
 
 H = W = 32
 T = 8
@@ -182,15 +183,15 @@ def _tracks(movi_dir, split, **kwargs):
 def test_quaternion_and_projection_conventions():
   # (w, x, y, z) = rotation by 90 degrees about z: x -> y.
   q = np.array([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)])
-  np.testing.assert_allclose(kubric.quaternion_to_matrix(q) @ [1, 0, 0],
+  np.testing.assert_allclose(kubric_tracks.quaternion_to_matrix(q) @ [1, 0, 0],
                              [0, 1, 0], atol=1e-12)
   # That camera at z = 10 looking down (local -z) has its image x axis
   # (camera x) along world y and its up axis (camera y) along world -x: world
   # (0, 1, 0) is 1/10 right of the centre (fx = 1), world (1, 0, 0) 1/10
   # below it (image y grows downward).
-  rot = kubric.quaternion_to_matrix(q)[None]
+  rot = kubric_tracks.quaternion_to_matrix(q)[None]
   pts = np.array([[[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]], [[0, 0, 20.0]]])
-  xy, front = kubric.project_to_raster(pts, rot, np.array([[0, 0, 10.0]]),
+  xy, front = kubric_tracks.project_to_raster(pts, rot, np.array([[0, 0, 10.0]]),
                                        1.0, 1.0, 100, 100)
   np.testing.assert_allclose(xy[:2, 0], [[60, 50], [50, 60]], atol=1e-9)
   np.testing.assert_array_equal(front[:, 0], [True, True, False])
@@ -201,7 +202,7 @@ def test_allocate_tracks_equal_shares_from_smallest():
   # 40 -> want round(20/3)=7, cap 4 -> 4; 300 -> want 8, cap 30 -> 8;
   # 1000 -> want 8 -> 8. Total 20.
   np.testing.assert_array_equal(
-      kubric.allocate_tracks(np.array([1000, 40, 0, 300]), 20, 0.1),
+      kubric_tracks.allocate_tracks(np.array([1000, 40, 0, 300]), 20, 0.1),
       [8, 4, 0, 8])
 
 

@@ -28,7 +28,7 @@ perm_e[g mod N] (perm_e = default_rng([seed, 11, e]).permutation(N)) and the
 generator default_rng([seed, 12, g, attempt]) for the crop and the tracks.
 So a batch is a pure function of (seed, step, process index, count), and
 `start_step=k` resumes exactly. Kubric streams tfds MOVi-E (tracks computed
-by `kubric.compute_tracks`, visible at frame 0); it resumes by skipping
+by `kubric_tracks.compute_tracks`, visible at frame 0); it resumes by skipping
 `start_step * B_local` videos of the seeded stream (re-reading them).
 """
 from __future__ import annotations
@@ -268,6 +268,7 @@ class _KubricIterator:
   def _stream(self, skip: int) -> Iterator[tuple[int, dict[str, Any]]]:
     import tensorflow_datasets as tfds  # pylint: disable=g-import-not-at-top
     from vgmae_jax.data import kubric  # pylint: disable=g-import-not-at-top
+    from vgmae_jax.data import kubric_tracks  # pylint: disable=g-import-not-at-top
     import tensorflow as tf  # pylint: disable=g-import-not-at-top
     try:  # TF is only an input library here: keep it off the accelerators.
       tf.config.set_visible_devices([], 'GPU')
@@ -281,12 +282,13 @@ class _KubricIterator:
     ds = builder.as_dataset(
         split=split, shuffle_files=True,
         read_config=tfds.ReadConfig(shuffle_seed=self._seed),
-        decoders=tfds.decode.PartialDecoding(dict(kubric.TRACK_FEATURES)))
+        decoders=tfds.decode.PartialDecoding(
+            dict(kubric_tracks.TRACK_FEATURES)))
     # Decoded MOVi-E examples are ~30 MB each: a small buffer on top of the
     # seeded file shuffle.
     ds = ds.shuffle(16, seed=self._seed).repeat().skip(skip)
     for index, ex in enumerate(tfds.as_numpy(ds), start=skip):
-      tracks = kubric.compute_tracks(
+      tracks = kubric_tracks.compute_tracks(
           ex, d.kubric_candidate_tracks,
           np.random.default_rng([self._seed, 13, index]),
           num_frames=self._config.model.num_frames, query_frame0=True)
