@@ -91,6 +91,8 @@ def test_motion_fit_slope_and_error():
 
 
 def test_probe_runs_on_a_model():
+  """Catches wrong PSNR-above-floor or ground-truth motion values, and
+  missing checks of the clip length and stride."""
   config = tiny_configs.tiny_config()
   with config.unlocked():
     config.model.num_frames = 4
@@ -100,14 +102,45 @@ def test_probe_runs_on_a_model():
       model, {'params': jax.random.PRNGKey(0), 'masking': jax.random.PRNGKey(1)},
       video, train=False)['params']
   result = gaussian_motion_probe.probe(model, params, config, num_clips=2,
-                              mask_ratios=(0.0, 0.5))
+                                       mask_ratios=(0.0, 0.5))
   assert set(result) == {0.0, 0.5}
   for r in result.values():
     assert r['psnr_minus_floor_per_frame'].shape == (4,)
     assert np.all(np.isfinite(r['psnr_minus_floor_per_frame']))
     # zero-initialised delta head: the Gaussians start static.
     assert r['slope'] == pytest.approx(0., abs=1e-6)
-    assert r['mean_gt_motion_px'] > 0
+  # Values against a reference written here from the definitions: the
+  # unmasked render's per-frame PSNR minus each clip's mean-colour PSNR,
+  # averaged over clips, and the clips' mean first -> last ground-truth
+  # motion (median over the tracks visible at both ends). Catches a wrong
+  # frame slice or resize, an unclipped render, the floor of the wrong
+  # axes, or the motion of other frames.
+  from vgmae_jax.data import input_pipeline  # pylint: disable=g-import-not-at-top
+  clips, motions = [], []
+  for ex in input_pipeline.create_eval_tracks(config, 2, data_dir=''):
+    video = ex['video'][:4]
+    if video.shape[1:3] != (16, 16):  # antialiased, rounded to uint8
+      video = np.clip(np.round(np.asarray(jax.image.resize(
+          video.astype(np.float32), (4, 16, 16, 3), 'linear',
+          antialias=True))), 0, 255).astype(np.uint8)
+    clips.append(video.astype(np.float32) / 255.0)
+    points = ex['points'][:, :4] * 16
+    both = ~ex['occluded'][:, 0] & ~ex['occluded'][:, 3]
+    motions.append(np.linalg.norm(np.median(
+        points[both, 3] - points[both, 0], axis=0)))
+  clips = np.stack(clips)
+  out, _ = model.apply({'params': params}, jnp.asarray(clips), train=False,
+                       mask_ratio=0.0,
+                       rngs={'masking': jax.random.PRNGKey(0)})
+  render = np.clip(np.asarray(out['render'], np.float64), 0, 1)
+  psnr = -10 * np.log10(np.mean((render - clips)**2, axis=(2, 3, 4)))
+  mean = clips.mean(axis=(1, 2, 3), keepdims=True)
+  floor = -10 * np.log10(np.mean((mean - clips)**2, axis=(1, 2, 3, 4)))
+  np.testing.assert_allclose(result[0.0]['psnr_minus_floor_per_frame'],
+                             (psnr - floor[:, None]).mean(0), atol=0.02)
+  assert result[0.0]['mean_gt_motion_px'] == pytest.approx(
+      np.mean(motions), rel=1e-4)
+  assert np.mean(motions) > 0.5  # the clips move: the check is not 0 == 0
   with config.unlocked():
     config.data.synthetic_num_frames = 3
   with pytest.raises(ValueError, match='synthetic_num_frames'):

@@ -14,6 +14,7 @@ import pathlib
 import re
 
 import nbformat
+import numpy as np
 import pytest
 
 import tiny_configs
@@ -98,6 +99,13 @@ def _execute(name, monkeypatch, env):
   return nb
 
 
+def _number(text, pattern):
+  """The group(s) of `pattern`'s one match in `text` (fails if absent)."""
+  found = re.findall(pattern, text)
+  assert len(found) == 1, (pattern, text)
+  return found[0]
+
+
 def _outputs(nb, output_type):
   return [o for c in nb.cells if c.cell_type == 'code' for o in c.outputs
           if o.output_type == output_type]
@@ -113,6 +121,15 @@ def test_zero_shot_tracking_runs(monkeypatch, npz_checkpoint, tmp_path):
   assert sorted(os.listdir(tmp_path)) == ['tracks.gif', 'tracks.mp4',
                                           'tracks_strip.png']
   assert len(_outputs(nb, 'display_data')) >= 4  # Videos and images.
+  # The untrained tiny model's delta head starts at zero, so its Gaussians
+  # are static: the rendered flow is exactly zero and every anchor keeps its
+  # mass, so every point-frame stays visible. A flow render of the wrong
+  # displacements, or a broken visibility test, changes these.
+  assert 'largest rendered displacement: 0.00 px per frame' in text
+  assert 'visible: 100% of point-frames' in text
+  error = float(_number(text, r'mean distance to ground truth on visible '
+                              r'frames: ([\d.]+) px'))
+  assert 0.1 < error < 10, error  # static tracks on a panning clip
 
 
 @pytest.mark.slow
@@ -125,6 +142,20 @@ def test_tapvid_eval_runs(monkeypatch):
   assert 'held-out photos videos' in text and 'beta=0' in text
   assert 'average_jaccard' in text and 'zero_motion' in text
   assert len(_outputs(nb, 'display_data')) >= 2  # Best and worst videos.
+  # Dataset means (percent): zero motion on these videos depends only on the
+  # data and the metric (a change in either moves it); the shipped model
+  # beats it by a wide margin (about 17 vs 10 AJ on these 2 videos).
+  shot, still = (float(v) for v in _number(
+      text, r'\naverage_jaccard\s+([\d.]+)\s+([\d.]+)'))
+  assert still == pytest.approx(9.64, abs=0.015), still
+  assert shot > still + 3, (shot, still)
+  # Each tracker's dataset mean is the mean of its per-video rows.
+  rows = re.findall(r'\n(photos_\d+)\s+(zero_shot|zero_motion)\s+\d+\s+'
+                    r'([\d.]+)', text)
+  for tracker, mean in (('zero_shot', shot), ('zero_motion', still)):
+    values = [float(aj) for _, t, aj in rows if t == tracker]
+    assert len(values) >= 2
+    assert np.mean(values) == pytest.approx(mean, abs=0.06), tracker
 
 
 @pytest.mark.slow
@@ -132,5 +163,19 @@ def test_reconstruction_runs(monkeypatch):
   nb = _execute('reconstruction', monkeypatch,
                 {'VGMAE_NOTEBOOK_CHECKPOINT': ''})  # '' = train here
   text = ''.join(o.get('text', '') for o in _outputs(nb, 'stream'))
-  assert 'PSNR' in text
   assert len(_outputs(nb, 'display_data')) >= 4
+  # The held-out eval after the two steps: the data-initialised model
+  # renders above the mean-colour floor (about +1.5 dB), masked and
+  # unmasked, and the printed margin is the difference of the two figures.
+  # A broken render, colour init or floor changes these.
+  psnr, floor, margin, unmasked, unmasked_margin = (
+      float(v) for v in _number(
+          text, r'reconstruction PSNR ([\d.]+) dB vs mean-colour floor '
+                r'([\d.]+) dB \(\+([\d.]+) dB\); unmasked ([\d.]+) dB '
+                r'\(\+([\d.]+) dB\)'))
+  assert psnr - floor == pytest.approx(margin, abs=0.011)
+  assert unmasked - floor == pytest.approx(unmasked_margin, abs=0.011)
+  assert margin > 0.5 and unmasked_margin > 0.5, text
+  assert 10 < floor < 30, floor
+  shown = float(_number(text, r'mask ratio [\d.]+: PSNR ([\d.]+) dB'))
+  assert 12 < shown < 40, shown  # the pictures' clip (a black render: ~6)

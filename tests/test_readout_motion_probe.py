@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from configs import readout as readout_configs
+from vgmae_jax.models import readout as readout_model
 from vgmae_jax.readout import predict as readout_predict
 from vgmae_jax.tools import readout_motion_probe
 
@@ -58,6 +59,8 @@ def test_probe_rejects_videos_not_at_the_model_size():
 
 
 def test_predict_window_runs_the_readout_on_one_window():
+  """Catches predict_window disagreeing with the model itself (query
+  normalisation, padding, pixel scale, occlusion sign) and bad input."""
   config = readout_configs.get_config('tiny,runlocal')
   with config.unlocked():
     config.model.image_size = S
@@ -67,9 +70,26 @@ def test_predict_window_runs_the_readout_on_one_window():
   queries = np.zeros((1, 3, 3), np.float32)
   params = jax.jit(model.init)(jax.random.key(0), video, queries)['params']
   q = np.asarray([[0, 4.5, 8.5], [1, 20.0, 3.0], [0, 31.0, 31.0]], np.float32)
+  # A textured clip, so the queries see different tokens.
+  video = np.random.default_rng(1).uniform(0, 1, video.shape).astype(
+      np.float32)
   tracks, occluded = readout_predict.predict_window(model, params, video[0], q)
   assert tracks.shape == (3, K, 2) and occluded.shape == (3, K)
   assert tracks.dtype == np.float32 and occluded.dtype == bool
+  # The same numbers as the model applied directly to the unpadded queries:
+  # catches a wrong query normalisation ((t, y, x) order, t / (k - 1), pixel
+  # scale), padded queries leaking into real ones, or tracks not scaled back
+  # to pixels.
+  out = model.apply({'params': params}, video,
+                    readout_model.normalize_queries(q[None], K, S, S))
+  np.testing.assert_allclose(tracks, np.asarray(out['tracks'][0]) * S,
+                             rtol=1e-5, atol=1e-4)
+  np.testing.assert_array_equal(occluded,
+                                np.asarray(out['occlusion_logit'][0]) > 0)
+  assert np.ptp(tracks[:, 0, 0]) > 1e-3  # queries give different tracks
+  swapped = q[:, [0, 2, 1]]  # (t, x, y): must change the answer
+  moved, _ = readout_predict.predict_window(model, params, video[0], swapped)
+  assert np.max(np.abs(moved - tracks)) > 1e-3
   with pytest.raises(ValueError, match=r'clip: expected \[2, 32, 32, 3\]'):
     readout_predict.predict_window(model, params, video[0, :1], q)
   with pytest.raises(ValueError, match=r'query_points: expected \[Q, 3\]'):
