@@ -272,96 +272,135 @@ def run_comparisons(config: ml_collections.ConfigDict, workdir: str
     {'tables': [...], 'wall': {run: seconds}, 'scale': the scale line}.
   """
   tables = [t.strip() for t in str(config.tables).split(',') if t.strip()]
+  enc = _encoders(config)
+  runner = Runner(config, workdir, scene=enc['base'].data)
+  out = []
+  if '1' in tables:
+    out.append(_table1(config, runner, enc))
+  if '2' in tables:
+    out.append(_table2(config, runner, enc))
+  if '3' in tables:
+    out.append(_table3_deltas(config, runner, enc['frames']))
+    out.append(_table3_frames(config, runner))
+  recorded = enc['pixel_mae'] if config.base_checkpoint else None
+  return {'tables': out, 'wall': runner.wall,
+          'scale': describe_scale(config, recorded)}
+
+
+def _encoders(config: ml_collections.ConfigDict) -> dict[str, Any]:
+  """The Tables 1-2 encoders: {'base', 'pixel_mae' (None unless from the
+  base checkpoint's budget; Table 1 builds its own), 'frames', 'base_name',
+  'pixel_mae_name', 'label'}."""
   f0 = int(config.base_frames)
-  base = pretrain_config(config, frames=f0)
-  base_name = _pre_name('vgmae', f0, 'mean+color')
-  pix_name = _pre_name('pixel_mae', f0, 'mean+color')
-  gmae_label = 'Video-GMAE'
+  enc = {'base': pretrain_config(config, frames=f0), 'pixel_mae': None,
+         'frames': f0, 'base_name': _pre_name('vgmae', f0, 'mean+color'),
+         'pixel_mae_name': _pre_name('pixel_mae', f0, 'mean+color'),
+         'label': 'Video-GMAE'}
   if config.base_checkpoint:
     base = checkpoint_pretrain_config(config)
-    pix = checkpoint_pretrain_config(config, model_name='pixel_mae')
     f0 = int(base.model.num_frames)
-    base_name, pix_name = 'vgmae_checkpoint', f'pixel_mae_f{f0}_ckpt_budget'
-    gmae_label = f'Video-GMAE ({os.path.basename(base.init_from)})'
-  runner = Runner(config, workdir, scene=base.data)
-  out = []
+    enc.update(base=base, frames=f0, base_name='vgmae_checkpoint',
+               pixel_mae=checkpoint_pretrain_config(
+                   config, model_name='pixel_mae'),
+               pixel_mae_name=f'pixel_mae_f{f0}_ckpt_budget',
+               label=f'Video-GMAE ({os.path.basename(base.init_from)})')
+  return enc
+
+
+def _table1(config, runner, enc) -> dict[str, Any]:
+  """Table 1: frozen readouts on the pixel-MAE and Video-GMAE encoders (and
+  the random-encoder control)."""
+  cols = [m for m, _ in table_cells.METRICS]
+  readout_cells = table_cells.readout_cells
+  pix = enc['pixel_mae']
+  if not config.base_checkpoint:
+    pix = pretrain_config(config, model_name='pixel_mae', frames=enc['frames'])
+  rows = []
+  for label, name, pre in (
+      ('pixel-MAE (MAE-ST style)', enc['pixel_mae_name'], pix),
+      (enc['label'], enc['base_name'], enc['base'])):
+    runs = runner.readouts(label, name, pre, 'frozen')
+    rows.append([label, *readout_cells(runs), table_cells.psnr_cell(
+        runner.pretrain(name, pre)['final'])])
+  if config.random_encoder_row:
+    runs = runner.readouts('no pretraining', None, enc['base'], 'frozen')
+    rows.append(['random encoder (control)', *readout_cells(runs), '-'])
+  return {'name': 'table1', 'title': 'Table 1: frozen readout, '
+          'Video-GMAE vs pixel-MAE encoder (same pretraining budget)',
+          'columns': ['encoder', *cols, *table_cells.seed_columns(config),
+                      'pretrain eval'],
+          'rows': rows}
+
+
+def _table2(config, runner, enc) -> dict[str, Any]:
+  """Table 2: zero-shot, frozen and finetuned readouts, zero motion."""
   cols = [m for m, _ in table_cells.METRICS]
   seed_cols = table_cells.seed_columns(config)
   readout_cells = table_cells.readout_cells
   mean_cells = table_cells.mean_cells
-  if '1' in tables:
-    if not config.base_checkpoint:
-      pix = pretrain_config(config, model_name='pixel_mae', frames=f0)
-    rows = []
-    for label, name, pre in (
-        ('pixel-MAE (MAE-ST style)', pix_name, pix),
-        (gmae_label, base_name, base)):
-      runs = runner.readouts(label, name, pre, 'frozen')
-      rows.append([label, *readout_cells(runs), table_cells.psnr_cell(
-          runner.pretrain(name, pre)['final'])])
-    if config.random_encoder_row:
-      runs = runner.readouts('no pretraining', None, base, 'frozen')
-      rows.append(['random encoder (control)', *readout_cells(runs), '-'])
-    out.append({'name': 'table1', 'title': 'Table 1: frozen readout, '
-                'Video-GMAE vs pixel-MAE encoder (same pretraining budget)',
-                'columns': ['encoder', *cols, *seed_cols, 'pretrain eval'],
-                'rows': rows})
-  if '2' in tables:
-    means = runner.zero_shot(base_name, base)
-    frozen = runner.readouts('frozen', base_name, base, 'frozen')
-    tuned = runner.readouts('finetune', base_name, base, 'finetune')
-    # Deterministic rows fill the per-seed column with their single value.
-    extra = [[f'{100 * means[k]["average_jaccard"]:.1f}'] * len(
-        seed_cols) for k in ('zero_shot', 'zero_motion')]
-    out.append({'name': 'table2', 'title': 'Table 2: our rows on held-out '
-                'synthetic videos (TAP-Vid strided, 256x256)',
-                'columns': ['method', *cols, *seed_cols],
-                'rows': [['Video-GMAE zero-shot',
-                          *mean_cells(means['zero_shot']), *extra[0]],
-                         ['Video-GMAE frozen', *readout_cells(frozen)],
-                         ['Video-GMAE finetune', *readout_cells(tuned)],
-                         ['zero-motion floor',
-                          *mean_cells(means['zero_motion']), *extra[1]]]})
-  if '3' in tables:
-    mode = config.table3_mode
-    rows = []
-    for deltas in config.delta_variants:
-      name = _pre_name('vgmae', f0, deltas)
-      pre = pretrain_config(config, frames=f0, deltas=deltas)
-      runs = runner.readouts(deltas, name, pre, mode)
-      mean_on, color_on = DELTAS[deltas]
-      cells = readout_cells(runs)
-      rows.append(['yes' if mean_on else '-', 'yes' if color_on else '-',
-                   cells[0], *cells[len(cols):]])
-    out.append({'name': 'table3_deltas', 'title': f'Table 3 (left): delta '
-                f'ablations, {mode} readout AJ', 'columns': [
-                    'delta mean', 'delta colour', 'AJ',
-                    *seed_cols], 'rows': rows})
-    rows = []
-    short = int(config.short_stride)
-    for frames in config.frames:
-      name = _pre_name('vgmae', frames, 'mean+color')
-      pre = pretrain_config(config, frames=frames)
-      runs = runner.readouts(f'F={frames}', name, pre, mode)
-      row = [frames]
-      for score_frames in (frames, short):
-        per_seed = [runner.paper_protocol(run, frames, score_frames)
-                    for run in runs]
-        # Readout AJ over seeds (mean ± sd), zero motion (one value).
-        row += [table_cells.seed_cells(
-                    [[100 * m['readout']['average_jaccard']]
-                     for m in per_seed])[0],
-                100 * per_seed[0]['zero_motion']['average_jaccard']]
-      rows.append(row)
-    out.append({'name': 'table3_frames', 'title': f'Table 3 (right): frames '
-                f'F, {mode} readout AJ, windowed protocol (zero motion on '
-                'the same windows and scored frames beside it)',
-                'columns': ['frames F', 'Stride = F', 'zero motion',
-                            f'Stride = {short}', 'zero motion'],
-                'rows': rows})
-  recorded = pix if config.base_checkpoint else None
-  return {'tables': out, 'wall': runner.wall,
-          'scale': describe_scale(config, recorded)}
+  base_name, base = enc['base_name'], enc['base']
+  means = runner.zero_shot(base_name, base)
+  frozen = runner.readouts('frozen', base_name, base, 'frozen')
+  tuned = runner.readouts('finetune', base_name, base, 'finetune')
+  # Deterministic rows fill the per-seed column with their single value.
+  extra = [[f'{100 * means[k]["average_jaccard"]:.1f}'] * len(
+      seed_cols) for k in ('zero_shot', 'zero_motion')]
+  return {'name': 'table2', 'title': 'Table 2: our rows on held-out '
+          'synthetic videos (TAP-Vid strided, 256x256)',
+          'columns': ['method', *cols, *seed_cols],
+          'rows': [['Video-GMAE zero-shot',
+                    *mean_cells(means['zero_shot']), *extra[0]],
+                   ['Video-GMAE frozen', *readout_cells(frozen)],
+                   ['Video-GMAE finetune', *readout_cells(tuned)],
+                   ['zero-motion floor',
+                    *mean_cells(means['zero_motion']), *extra[1]]]}
+
+
+def _table3_deltas(config, runner, f0) -> dict[str, Any]:
+  """Table 3 (left): the delta ablations' readout AJ."""
+  cols = [m for m, _ in table_cells.METRICS]
+  mode = config.table3_mode
+  rows = []
+  for deltas in config.delta_variants:
+    name = _pre_name('vgmae', f0, deltas)
+    pre = pretrain_config(config, frames=f0, deltas=deltas)
+    runs = runner.readouts(deltas, name, pre, mode)
+    mean_on, color_on = DELTAS[deltas]
+    cells = table_cells.readout_cells(runs)
+    rows.append(['yes' if mean_on else '-', 'yes' if color_on else '-',
+                 cells[0], *cells[len(cols):]])
+  return {'name': 'table3_deltas', 'title': f'Table 3 (left): delta '
+          f'ablations, {mode} readout AJ', 'columns': [
+              'delta mean', 'delta colour', 'AJ',
+              *table_cells.seed_columns(config)], 'rows': rows}
+
+
+def _table3_frames(config, runner) -> dict[str, Any]:
+  """Table 3 (right): readout AJ by frame count F under the windowed
+  protocol, 'Stride = F' and 'Stride = short_stride', zero motion beside."""
+  mode = config.table3_mode
+  rows = []
+  short = int(config.short_stride)
+  for frames in config.frames:
+    name = _pre_name('vgmae', frames, 'mean+color')
+    pre = pretrain_config(config, frames=frames)
+    runs = runner.readouts(f'F={frames}', name, pre, mode)
+    row = [frames]
+    for score_frames in (frames, short):
+      per_seed = [runner.paper_protocol(run, frames, score_frames)
+                  for run in runs]
+      # Readout AJ over seeds (mean ± sd), zero motion (one value).
+      row += [table_cells.seed_cells(
+                  [[100 * m['readout']['average_jaccard']]
+                   for m in per_seed])[0],
+              100 * per_seed[0]['zero_motion']['average_jaccard']]
+    rows.append(row)
+  return {'name': 'table3_frames', 'title': f'Table 3 (right): frames '
+          f'F, {mode} readout AJ, windowed protocol (zero motion on '
+          'the same windows and scored frames beside it)',
+          'columns': ['frames F', 'Stride = F', 'zero motion',
+                      f'Stride = {short}', 'zero motion'],
+          'rows': rows}
 
 
 def describe_scale(config: ml_collections.ConfigDict,

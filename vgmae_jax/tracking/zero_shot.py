@@ -35,7 +35,8 @@ model renders with:
 
 Coordinates follow `docs/conventions.md`: query points are (t, y, x) with
 (x, y) in raster pixels (pixel (row i, col j) has its centre at (j + 0.5,
-i + 0.5)); tracks are (x, y) in the same pixels; the image spans [0, W] x [0, H].
+i + 0.5)); tracks are (x, y) in the same pixels; the image spans
+[0, W] x [0, H].
 
 Queries may lie on any frame. Each query is tracked forwards from its query
 frame to T - 1 with the displacements x^{t+1} - x^t, and backwards to frame 0
@@ -197,6 +198,66 @@ def _check_shape(name, array, expected, what):
     raise ValueError(f'{name} must have shape {what}, got {shape}')
 
 
+def _check_arrays(means, scales, quats, opacities, camera, query_points):
+  """Raises ValueError on malformed `track_zero_shot` arrays; returns
+  (T, N)."""
+  _check_shape('means', means, (None, None, 3), '[T, N, 3]')
+  num_frames, num_gaussians = np.shape(means)[:2]
+  if num_frames < 1 or num_gaussians < 1:
+    raise ValueError(f'means must have T >= 1 frames and N >= 1 Gaussians, '
+                     f'got shape {np.shape(means)}')
+  _check_shape('scales', scales, (num_gaussians, 3), f'[N, 3] = '
+               f'[{num_gaussians}, 3]')
+  _check_shape('quats', quats, (num_gaussians, 4), f'[N, 4] = '
+               f'[{num_gaussians}, 4]')
+  _check_shape('opacities', opacities, (num_gaussians,), f'[N] = '
+               f'[{num_gaussians}]')
+  _check_shape('query_points', query_points, (None, 3), '[Q, 3] (t, y, x)')
+  if not isinstance(camera, render.Camera):
+    raise ValueError(f'camera must be a render.Camera, got {type(camera)}')
+  if render.is_per_frame(camera) and np.shape(camera.fx) != (num_frames,):
+    raise ValueError(f'camera: a per-frame camera needs fields with a leading '
+                     f'axis of T = {num_frames} (means), got fx of shape '
+                     f'{np.shape(camera.fx)}')
+  return num_frames, num_gaussians
+
+
+def _check_query_frames(query_points, num_frames):
+  """Raises ValueError unless every query frame rounds into [0, T - 1]."""
+  if not isinstance(query_points, jax.core.Tracer):
+    frames = np.round(np.asarray(query_points, np.float64)[:, 0])
+    if frames.size and (frames.min() < 0 or frames.max() > num_frames - 1):
+      raise ValueError(f'query_points[:, 0] (frame index t) must round into '
+                       f'[0, {num_frames - 1}], got range '
+                       f'[{frames.min()}, {frames.max()}]')
+
+
+def _check_settings(num_gaussians, top_k, tau_vis, beta, flow_source):
+  """Raises ValueError on out-of-range `track_zero_shot` settings (traced
+  tau_vis / beta are not checked)."""
+  if not 1 <= int(top_k) <= num_gaussians:
+    raise ValueError(f'top_k must be in [1, N] = [1, {num_gaussians}], got '
+                     f'{top_k}')
+  if flow_source not in FLOW_SOURCES:
+    raise ValueError(f'flow_source must be one of {FLOW_SOURCES}, got '
+                     f'{flow_source!r}')
+  if not isinstance(tau_vis, jax.core.Tracer) and not float(tau_vis) >= 0:
+    raise ValueError(f'tau_vis must be >= 0, got {tau_vis}')
+  if not isinstance(beta, jax.core.Tracer) and not 0 <= float(beta) <= 1:
+    raise ValueError(f'beta must be in [0, 1], got {beta}')
+  if (int(top_k) >= num_gaussians and not isinstance(tau_vis, jax.core.Tracer)
+      and float(tau_vis) == 0.0 and not isinstance(beta, jax.core.Tracer)
+      and float(beta) != 0.0):
+    # The paper: "setting k = n and tau_vis = 0 recovers a pure flow-based
+    # update that ignores occlusions". Under its update rule that holds only
+    # with beta = 0 (the anchor term stays otherwise), so the mode is asked
+    # for explicitly instead of silently changing beta.
+    raise ValueError(
+        f'top_k = N = {num_gaussians} with tau_vis = 0 is the pure '
+        f'flow-advection mode, which needs beta = 0; got beta = {beta} '
+        '(pass beta=0, or tau_vis > 0 / top_k < N for the anchor update)')
+
+
 def track_zero_shot(means: Array,
                     scales: Array,
                     quats: Array,
@@ -235,8 +296,8 @@ def track_zero_shot(means: Array,
       weights at p: the same quantity without the dense render, see
       `docs/tracking.md`).
     flow_normalize: False (the paper): F(p) = sum_i w_i(p) d_i; True:
-      divided by sum_i w_i(p) (`render.rendered_flow.render_displacements`), for
-      models trained with `model.flow_normalize`.
+      divided by sum_i w_i(p) (`rendered_flow.render_displacements`),
+      for models trained with `model.flow_normalize`.
 
   Returns:
     tracks: [Q, T, 2] float32 (x, y) raster pixels; at the query frame the
@@ -247,51 +308,10 @@ def track_zero_shot(means: Array,
   Raises:
     ValueError: on malformed shapes or out-of-range arguments.
   """
-  _check_shape('means', means, (None, None, 3), '[T, N, 3]')
-  num_frames, num_gaussians = np.shape(means)[:2]
-  if num_frames < 1 or num_gaussians < 1:
-    raise ValueError(f'means must have T >= 1 frames and N >= 1 Gaussians, '
-                     f'got shape {np.shape(means)}')
-  _check_shape('scales', scales, (num_gaussians, 3), f'[N, 3] = '
-               f'[{num_gaussians}, 3]')
-  _check_shape('quats', quats, (num_gaussians, 4), f'[N, 4] = '
-               f'[{num_gaussians}, 4]')
-  _check_shape('opacities', opacities, (num_gaussians,), f'[N] = '
-               f'[{num_gaussians}]')
-  _check_shape('query_points', query_points, (None, 3), '[Q, 3] (t, y, x)')
-  if not isinstance(camera, render.Camera):
-    raise ValueError(f'camera must be a render.Camera, got {type(camera)}')
-  if render.is_per_frame(camera) and np.shape(camera.fx) != (num_frames,):
-    raise ValueError(f'camera: a per-frame camera needs fields with a leading '
-                     f'axis of T = {num_frames} (means), got fx of shape '
-                     f'{np.shape(camera.fx)}')
-  if not 1 <= int(top_k) <= num_gaussians:
-    raise ValueError(f'top_k must be in [1, N] = [1, {num_gaussians}], got '
-                     f'{top_k}')
-  if flow_source not in FLOW_SOURCES:
-    raise ValueError(f'flow_source must be one of {FLOW_SOURCES}, got '
-                     f'{flow_source!r}')
-  if not isinstance(tau_vis, jax.core.Tracer) and not float(tau_vis) >= 0:
-    raise ValueError(f'tau_vis must be >= 0, got {tau_vis}')
-  if not isinstance(beta, jax.core.Tracer) and not 0 <= float(beta) <= 1:
-    raise ValueError(f'beta must be in [0, 1], got {beta}')
-  if (int(top_k) >= num_gaussians and not isinstance(tau_vis, jax.core.Tracer)
-      and float(tau_vis) == 0.0 and not isinstance(beta, jax.core.Tracer)
-      and float(beta) != 0.0):
-    # The paper: "setting k = n and tau_vis = 0 recovers a pure flow-based
-    # update that ignores occlusions". Under its update rule that holds only
-    # with beta = 0 (the anchor term stays otherwise), so the mode is asked
-    # for explicitly instead of silently changing beta.
-    raise ValueError(
-        f'top_k = N = {num_gaussians} with tau_vis = 0 is the pure '
-        f'flow-advection mode, which needs beta = 0; got beta = {beta} '
-        '(pass beta=0, or tau_vis > 0 / top_k < N for the anchor update)')
-  if not isinstance(query_points, jax.core.Tracer):
-    frames = np.round(np.asarray(query_points, np.float64)[:, 0])
-    if frames.size and (frames.min() < 0 or frames.max() > num_frames - 1):
-      raise ValueError(f'query_points[:, 0] (frame index t) must round into '
-                       f'[0, {num_frames - 1}], got range '
-                       f'[{frames.min()}, {frames.max()}]')
+  num_frames, num_gaussians = _check_arrays(means, scales, quats, opacities,
+                                            camera, query_points)
+  _check_settings(num_gaussians, top_k, tau_vis, beta, flow_source)
+  _check_query_frames(query_points, num_frames)
   num_queries = np.shape(query_points)[0]
   if num_queries == 0:
     return (jnp.zeros((0, num_frames, 2), jnp.float32),

@@ -107,6 +107,58 @@ class StepTimer:
     return time.time() - self._start_time
 
 
+def _check_window(window: list, window_start: int,
+                  guard: finite_guard.Monitor,
+                  hint: Callable[[], str]) -> tuple[list, int | None]:
+  """The applied (finite) rows of the steps since the last check.
+
+  Args:
+    window: the steps' metrics (on device), from step `window_start` on.
+    window_start: the first step of `window`.
+    guard: the run's `finite_guard.Monitor` (used when the rows carry the
+      train step's finite_guard code).
+    hint: () -> where to resume from, for the error line.
+
+  Returns:
+    (kept rows, number of skipped steps, or None without a guard code).
+
+  Raises:
+    FloatingPointError: a non-finite step the guard does not skip.
+  """
+  rows = jax.device_get(window)
+  if rows and finite_guard.CODE_KEY in rows[0]:
+    kept = guard.observe(rows, window_start, hint)
+    skipped = len(rows) - len(kept)
+    return kept, skipped
+  bad = first_non_finite(rows, window_start)
+  if bad is not None:
+    raise FloatingPointError(
+        f'Non-finite {bad[1]} = {bad[2]} at step {bad[0]}: stopping. The '
+        f'state was not saved; {hint()}.')
+  return rows, None
+
+
+def _log_row(step: int, total: int, kept: list, skipped: int | None, *,
+             timer: StepTimer, batch_size: int, writer: Any,
+             format_line: Callable[[int, int, Mapping[str, Any]], str],
+             is_main: bool) -> dict:
+  """Averages the kept rows, adds the rates, writes the row and (on the
+  main process) prints its line; returns the row."""
+  row = average_rows(kept)
+  row.pop(finite_guard.CODE_KEY, None)
+  if skipped is not None:
+    row['skipped_steps'] = float(skipped)
+  row.update(timer.rates(step, batch_size))
+  writer.write(step, row)
+  if is_main:
+    line = format_line(step, total, row)
+    if row.get('skipped_steps'):
+      line += (f" | {int(row['skipped_steps'])} non-finite "
+               'update(s) skipped')
+    print(line, flush=True)
+  return row
+
+
 def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
               start: int, mesh: jax.sharding.Mesh, ckpt: Any, writer: Any,
               watcher: Any, timer: StepTimer, stop_at_step: int | None,
@@ -168,20 +220,6 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
   def hint():
     return resume_hint(ckpt, start_verified)
 
-  def check_window():
-    """The applied (finite) rows of the window; raises on a bad state."""
-    rows = jax.device_get(window)
-    if rows and finite_guard.CODE_KEY in rows[0]:
-      kept = guard.observe(rows, window_start, hint)
-      skipped = len(rows) - len(kept)
-      return kept, skipped
-    bad = first_non_finite(rows, window_start)
-    if bad is not None:
-      raise FloatingPointError(
-          f'Non-finite {bad[1]} = {bad[2]} at step {bad[0]}: stopping. The '
-          f'state was not saved; {hint()}.')
-    return rows, None
-
   for step in range(start + 1, total + 1):  # step = updates done after it
     batch = next(iterator)
     if batch['video'].shape[0] != local_batch:
@@ -197,20 +235,11 @@ def run_steps(config: Any, state: Any, train_fn: Callable, iterator: Any, *,
     stop = step < total and (watcher.should_stop(step)
                              or step == stop_at_step)
     if is_log or is_ckpt or stop:
-      kept, skipped = check_window()
+      kept, skipped = _check_window(window, window_start, guard, hint)
     if is_log:
-      last_row = average_rows(kept)
-      last_row.pop(finite_guard.CODE_KEY, None)
-      if skipped is not None:
-        last_row['skipped_steps'] = float(skipped)
-      last_row.update(timer.rates(step, config.batch_size))
-      writer.write(step, last_row)
-      if is_main:
-        line = format_line(step, total, last_row)
-        if last_row.get('skipped_steps'):
-          line += (f" | {int(last_row['skipped_steps'])} non-finite "
-                   'update(s) skipped')
-        print(line, flush=True)
+      last_row = _log_row(step, total, kept, skipped, timer=timer,
+                          batch_size=config.batch_size, writer=writer,
+                          format_line=format_line, is_main=is_main)
       window, window_start = [], step + 1
     if (is_ckpt or stop) and last_saved != step:
       ckpt.save(step, state, config=config, data_position=step)

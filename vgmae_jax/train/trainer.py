@@ -270,7 +270,6 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
   mesh = sharding.make_mesh()
   logging.info('Devices: %s', sharding.describe(mesh))
   is_main = jax.process_index() == 0
-  local_batch = sharding.local_batch_size(config.batch_size, mesh)
   grad_accum.check_batch(config.batch_size, config.grad_accum_steps,
                          mesh.devices.size)
   model, tx, _, p_train_step, p_eval_step = _cached_components(
@@ -292,20 +291,8 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
     with open(os.path.join(workdir, 'config.json'), 'w') as f:
       f.write(config.to_json_best_effort(indent=2))
 
-  eval_rng = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
-  eval_clips = None
-
-  def run_eval(step, params):
-    nonlocal eval_clips
-    if eval_clips is None:
-      eval_clips = input_pipeline.create_eval_clips(config,
-                                                    config.eval_num_clips)
-    metrics = evaluate_clips(p_eval_step, params, eval_clips,
-                                           mesh, eval_rng, config.batch_size)
-    writer.write(step, metrics, prefix='eval')
-    log_eval_side_by_side(step, metrics)
-    return metrics
-
+  run_eval = _HeldOutEval(config, p_eval_step, mesh, writer,
+                          input_pipeline.create_eval_clips)
   timer = loop.StepTimer(config.total_steps)
   iterator = None
   if start < config.total_steps:
@@ -314,7 +301,8 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
         process_index=jax.process_index(),
         process_count=jax.process_count(), start_step=start)
     logging.info('Training steps %d..%d, global batch %d (%d per process).',
-                 start + 1, config.total_steps, config.batch_size, local_batch)
+                 start + 1, config.total_steps, config.batch_size,
+                 sharding.local_batch_size(config.batch_size, mesh))
   try:
     state, last_row, stopped = loop.run_steps(
         config, state, p_train_step, iterator, start=start, mesh=mesh,
@@ -329,7 +317,38 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
     ckpt.close()
     writer.close()
     return state
+  _finish_run(config, workdir, model, state, last_row, timer, run_eval,
+              ckpt, writer, after_training)
+  return state
 
+
+class _HeldOutEval:
+  """`run_eval(step, params)` of the loop: the held-out reconstruction eval
+  (`evaluate_clips`), its clips built on first use, written under 'eval'."""
+
+  def __init__(self, config, p_eval_step, mesh, writer, create_eval_clips):
+    self._config, self._step_fn = config, p_eval_step
+    self._mesh, self._writer = mesh, writer
+    self._create = create_eval_clips
+    self.rng = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
+    self.clips = None
+
+  def __call__(self, step, params):
+    if self.clips is None:
+      self.clips = self._create(self._config, self._config.eval_num_clips)
+    metrics = evaluate_clips(self._step_fn, params, self.clips, self._mesh,
+                             self.rng, self._config.batch_size)
+    self._writer.write(step, metrics, prefix='eval')
+    log_eval_side_by_side(step, metrics)
+    return metrics
+
+
+def _finish_run(config, workdir, model, state, last_row, timer, run_eval,
+                ckpt, writer, after_training):
+  """After the last step: the final eval, final_metrics.json, the
+  post-training (tracking) eval and the pictures; closes ckpt and writer.
+  A failed tracking eval is re-raised after everything else is written."""
+  is_main = jax.process_index() == 0
   final_step = int(jax.device_get(state.step))
   final = {'step': final_step, 'wall_time_s': timer.elapsed(),
            **{f'train/{k}': v for k, v in last_row.items()}}
@@ -355,14 +374,13 @@ def _train_and_evaluate(config, workdir, stop_at_step, watcher,
                                os.path.join(workdir, 'training_curve.png'))
     try:
       save_reconstruction_png(
-          model, jax.device_get(state.params), eval_clips,
-          os.path.join(workdir, 'reconstruction.png'), rng=eval_rng)
+          model, jax.device_get(state.params), run_eval.clips,
+          os.path.join(workdir, 'reconstruction.png'), rng=run_eval.rng)
     except Exception:  # pylint: disable=broad-except
       logging.exception('Could not draw reconstruction.png.')
   writer.close()
   if tracking_error is not None:
     raise tracking_error
-  return state
 
 
 def log_eval_side_by_side(step: int, metrics: Mapping[str, float]) -> str:
