@@ -142,6 +142,8 @@ def main(argv=None):
   parser.add_argument('--checkpoint', default=CHECKPOINT)
   parser.add_argument('--num_videos', type=int, default=8)
   parser.add_argument('--split', default='validation')
+  parser.add_argument('--family', default='rigid',
+                      help='photo video family (data/photo_sets.py)')
   parser.add_argument('--query_mode', default='first')
   parser.add_argument('--beta', type=float, default=0.0)
   parser.add_argument('--settings', default=','.join(PRESETS),
@@ -159,6 +161,7 @@ def main(argv=None):
   with config.unlocked():
     config.num_videos = args.num_videos
     config.photo_split = args.split
+    config.photo_family = args.family
     if args.quick:
       config.num_videos, config.photo_num_frames = 1, 6
       config.photo_num_points = 32
@@ -196,7 +199,8 @@ def main(argv=None):
       rows[name]['aj'].append(100 * metrics['average_jaccard'])
       rows[name]['oa'].append(100 * metrics['occlusion_accuracy'])
   print(f'device: {jax.devices()[0].device_kind} x {jax.device_count()}; '
-        f'{len(videos)} {args.split} photo videos, {frames} frames, '
+        f'{len(videos)} {args.split} photo videos ({args.family}), '
+        f'{frames} frames, '
         f"query_mode '{args.query_mode}', beta {args.beta:g}, "
         f'{args.checkpoint}')
   print(f'prediction alone: {predict_spf:.4f} s/frame')
