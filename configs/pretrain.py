@@ -37,6 +37,12 @@ Options:
          blur_noise | hard; photos: --config.data.photo_pool=all (every
          photograph the packages ship), per-video photo scale
          --config.data.photo_min_view / photo_max_view.
+  camera=none | pose  a per-frame camera the decoder predicts
+         (model.camera_motion; docs/camera.md); default: the variant's own
+         (the paper's static camera).
+  gaussians=N  the Gaussian budget per frame (model.num_gaussians; default:
+         the variant's own, 256 at paper scale; docs/renderer.md for what a
+         larger budget costs). E.g. `:base,camera=pose,gaussians=1024`.
   runlocal  a few steps of a small batch (smoke tests).
 
 Any field can be overridden: `--config.total_steps=200 --config.model.mask_ratio=0.9`.
@@ -49,6 +55,7 @@ epochs of Kinetics-400, ~240k clips, at batch 128 are ~170k steps).
 import ml_collections
 
 from vgmae_jax import config_files
+from vgmae_jax.models import camera_motion
 from vgmae_jax.tracking import zero_shot
 
 common = config_files.sibling(__file__, 'common')
@@ -88,7 +95,8 @@ RECIPES = {
 def get_config(arg=None):
   """Returns the locked pretraining config for `arg` (see module docstring)."""
   arg = common.parse_arg(arg, variant='tiny', dataset='synthetic',
-                         runlocal=False, model_name='vgmae', scene='shapes')
+                         runlocal=False, model_name='vgmae', scene='shapes',
+                         camera='none', gaussians=0)
   recipe = common.recipe_for(arg, RECIPES)
   if arg.variant not in VARIANTS:
     raise ValueError(f'config variant must be one of {VARIANTS} or a recipe '
@@ -110,6 +118,16 @@ def get_config(arg=None):
     _photos(config)
   if recipe is not None:
     common.apply_changes(config, recipe.changes)
+  if arg.camera not in camera_motion.CAMERA_MOTIONS:
+    raise ValueError(f'config argument camera: expected one of '
+                     f'{camera_motion.CAMERA_MOTIONS}, got {arg.camera!r}')
+  if arg.camera != 'none':
+    config.model.camera_motion = arg.camera
+  if arg.gaussians < 0:
+    raise ValueError(f'config argument gaussians: expected n >= 1 (or 0: the '
+                     f"variant's own), got {arg.gaussians}")
+  if arg.gaussians:
+    config.model.num_gaussians = arg.gaussians
   if arg.runlocal:
     config.batch_size = 4
     config.total_steps = 10

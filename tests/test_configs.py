@@ -210,3 +210,27 @@ def test_stored_configs_upgrade_in_one_place():
   old['model']['surely_new'] = 1
   with pytest.raises(ValueError, match='does not know:.*model.surely_new'):
     loading.read_stored_config(old)
+
+
+def test_camera_and_budget_options_of_every_variant():
+  """`:<variant>,camera=pose,gaussians=N` sets exactly the two model fields
+  (the paper's two limitations as options), at every size; defaults keep
+  the variant's own; a bad value is one line naming the option.
+
+  Catches: an option that is parsed but not applied, one that also
+  changes another field, or a variant that ignores it."""
+  from configs import pretrain  # pylint: disable=g-import-not-at-top
+  for variant in pretrain.VARIANTS:
+    plain = _leaves(pretrain.get_config(variant).to_dict())
+    both = _leaves(pretrain.get_config(
+        f'{variant},camera=pose,gaussians=1024').to_dict())
+    differ = {k for k in plain if plain[k] != both[k]}
+    assert differ == {'model.camera_motion', 'model.num_gaussians'}, variant
+    assert both['model.camera_motion'] == 'pose'
+    assert both['model.num_gaussians'] == 1024
+    assert plain['model.camera_motion'] == 'none'
+  with pytest.raises(ValueError, match='config argument camera: expected '
+                     r"one of \('none', 'pose'\), got 'yes'"):
+    pretrain.get_config('tiny,camera=yes')
+  with pytest.raises(ValueError, match='config argument gaussians'):
+    pretrain.get_config('tiny,gaussians=-3')
