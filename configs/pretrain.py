@@ -186,6 +186,10 @@ def defaults() -> ml_collections.ConfigDict:
   # changes from b0 to b1, b0 / b1 keeps the small-motion response
   # (b * tanh(r) ~ b * r) while the larger bound stops saturating.
   config.init_delta_scale = 1.0
+  # init_from a model with a shorter window (e.g. 2 frames into 4): its
+  # per-frame params (time embeddings, per-frame queries) grow by repeating
+  # the last frame's rows (train_state.grow_window). Needs a release .npz.
+  config.init_grow_window = False
   config.eval_every = 0                # 0 = only at the end
   config.eval_num_clips = 16           # held-out clips for PSNR vs mean-colour floor
   config.track_eval = _track_eval()

@@ -247,6 +247,56 @@ def growable_missing(shapes: Any, abstract: Any) -> list[str]:
                 if k.split('/')[0] in GROWABLE_PARAMS)
 
 
+# Params with one block of rows per frame (rows per frame; None: n, the
+# Gaussian budget): the encoder's and the pixel decoder's time embeddings
+# ([T - 1, D], frames 1..T-1) and the Gaussian decoder's queries ([T*n, D]).
+FRAME_PARAMS = {'encoder/time_embed/time_embed': 1,
+                'decoder_time_embed/time_embed': 1, 'query_embed': None}
+
+
+def grow_window(flat: dict[str, np.ndarray], flat_target: dict[str, Any],
+                num_gaussians: int, source: str) -> tuple[dict, list[str]]:
+  """A model of T0 frames' params for a window of T > T0 frames.
+
+  Each of `FRAME_PARAMS` is extended by repeating its last frame's rows
+  (the new frames start as the last trained frame, told apart by the fixed
+  positional terms and by training); the rest is unchanged.
+
+  Args:
+    flat: '/'-joined name -> array, as loaded.
+    flat_target: name -> the target's ShapeDtypeStruct (or array).
+    num_gaussians: n (rows per frame of 'query_embed').
+    source: config.init_from, named in errors.
+
+  Returns:
+    (the grown flat params, the names grown).
+
+  Raises:
+    ValueError: a frame param whose loaded rows are not a whole number of
+      frames fewer than the target's, or whose other axes differ.
+  """
+  out, grown = dict(flat), []
+  for name, per_frame in FRAME_PARAMS.items():
+    if name not in flat or name not in flat_target:
+      continue
+    value = np.asarray(flat[name])
+    shape = tuple(flat_target[name].shape)
+    if value.shape == shape:
+      continue
+    rows = num_gaussians if per_frame is None else per_frame
+    extra = shape[0] - value.shape[0]
+    if (value.shape[1:] != shape[1:] or extra <= 0 or extra % rows
+        or value.shape[0] < rows):
+      raise ValueError(
+          f'config.init_from={source!r}: {name} has shape {value.shape}; '
+          f'config.init_grow_window needs fewer whole frames of {rows} '
+          f'row(s) than the model\'s {shape}')
+    last = value[-rows:]
+    out[name] = np.concatenate([value] + [last] * (extra // rows), 0)
+    grown.append(name)
+  return out, grown
+
+
 def _check_same_structure(shapes: Any, abstract: Any, source: str,
                           allow_missing: Any = ()) -> None:
   """ValueError naming config.init_from unless the nested dict `shapes`
@@ -270,7 +320,8 @@ def _check_same_structure(shapes: Any, abstract: Any, source: str,
 
 
 def load_init_params(path: str, abstract_state: Any, *,
-                     fresh: Any = None, return_verified: bool = False) -> Any:
+                     fresh: Any = None, return_verified: bool = False,
+                     grow_window_gaussians: int = 0) -> Any:
   """Params for `config.init_from`, placed like `abstract_state.params`.
 
   Args:
@@ -283,6 +334,9 @@ def load_init_params(path: str, abstract_state: Any, *,
     fresh: the freshly initialised params; with it, params of
       `GROWABLE_PARAMS` the checkpoint lacks keep these values.
     return_verified: also return whether digests vouched for the params.
+    grow_window_gaussians: n > 0: the `.npz` may hold a model of fewer
+      frames; its per-frame params grow to this model's window
+      (`grow_window`, config.init_grow_window; n is the Gaussian budget).
 
   Returns:
     The params pytree (jax.Arrays in the abstract shardings); the names
@@ -294,7 +348,22 @@ def load_init_params(path: str, abstract_state: Any, *,
   if path.endswith('.npz'):
     loaded = checkpointing.load_npz(path)
     verified = checkpoint_digests.verify_release(path)  # warned once above
+    if grow_window_gaussians:
+      flat_loaded, grown_rows = grow_window(
+          flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
+                                          sep='/'),
+          flax.traverse_util.flatten_dict(
+              flax.core.unfreeze(abstract_state.params), sep='/'),
+          int(grow_window_gaussians), path)
+      loaded = flax.traverse_util.unflatten_dict(flat_loaded, sep='/')
+      if grown_rows:
+        logging.info('config.init_from=%s: %s grown to the model\'s window '
+                     '(the last frame\'s rows repeated)', path,
+                     ', '.join(grown_rows))
     shapes = jax.tree.map(np.shape, loaded)
+  elif grow_window_gaussians:
+    raise ValueError(f'config.init_grow_window: needs config.init_from to '
+                     f'be a release .npz, got {path!r}')
   else:
     with checkpointing.Checkpointer(checkpointing.checkpoint_directory(path),
                                     read_only=True) as ckpt:

@@ -212,7 +212,9 @@ def _restore_or_initialize(config, mesh, model, tx, ckpt):
       config, jax.random.PRNGKey(config.seed), mesh, model=model, tx=tx)
   if config.init_from:
     params, verified = train_state.load_init_params(
-        config.init_from, abstract, fresh=state.params, return_verified=True)
+        config.init_from, abstract, fresh=state.params, return_verified=True,
+        grow_window_gaussians=(int(config.model.num_gaussians)
+                               if config.init_grow_window else 0))
     params = delta_head.scale_delta_head(params,
                                          float(config.init_delta_scale))
     return (state.replace(params=params), 0,
