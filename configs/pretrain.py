@@ -38,6 +38,12 @@ Options:
          blur_noise | hard; photos: --config.data.photo_pool=all (every
          photograph the packages ship), per-video photo scale
          --config.data.photo_min_view / photo_max_view.
+  camera=none | pose  a per-frame camera the decoder predicts
+         (model.camera_motion; docs/camera.md); default: the variant's own
+         (the paper's static camera).
+  gaussians=N  the Gaussian budget per frame (model.num_gaussians; default:
+         the variant's own, 256 at paper scale; docs/renderer.md for what a
+         larger budget costs). E.g. `:base,camera=pose,gaussians=1024`.
   runlocal  a few steps of a small batch (smoke tests).
 
 Any field can be overridden: `--config.total_steps=200 --config.model.mask_ratio=0.9`.
@@ -50,6 +56,7 @@ epochs of Kinetics-400, ~240k clips, at batch 128 are ~170k steps).
 import ml_collections
 
 from vgmae_jax import config_files
+from vgmae_jax.models import camera_motion
 from vgmae_jax.tracking import zero_shot
 
 common = config_files.sibling(__file__, 'common')
@@ -89,7 +96,8 @@ RECIPES = {
 def get_config(arg=None):
   """Returns the locked pretraining config for `arg` (see module docstring)."""
   arg = common.parse_arg(arg, variant='tiny', dataset='synthetic',
-                         runlocal=False, model_name='vgmae', scene='shapes')
+                         runlocal=False, model_name='vgmae', scene='shapes',
+                         camera='none', gaussians=0)
   recipe = common.recipe_for(arg, RECIPES)
   if arg.variant not in VARIANTS:
     raise ValueError(f'config variant must be one of {VARIANTS} or a recipe '
@@ -111,6 +119,16 @@ def get_config(arg=None):
     _photos(config)
   if recipe is not None:
     common.apply_changes(config, recipe.changes)
+  if arg.camera not in camera_motion.CAMERA_MOTIONS:
+    raise ValueError(f'config argument camera: expected one of '
+                     f'{camera_motion.CAMERA_MOTIONS}, got {arg.camera!r}')
+  if arg.camera != 'none':
+    config.model.camera_motion = arg.camera
+  if arg.gaussians < 0:
+    raise ValueError(f'config argument gaussians: expected n >= 1 (or 0: the '
+                     f"variant's own), got {arg.gaussians}")
+  if arg.gaussians:
+    config.model.num_gaussians = arg.gaussians
   if arg.runlocal:
     config.batch_size = 4
     config.total_steps = 10
@@ -169,6 +187,10 @@ def defaults() -> ml_collections.ConfigDict:
   # changes from b0 to b1, b0 / b1 keeps the small-motion response
   # (b * tanh(r) ~ b * r) while the larger bound stops saturating.
   config.init_delta_scale = 1.0
+  # init_from a model with a shorter window (e.g. 2 frames into 4): its
+  # per-frame params (time embeddings, per-frame queries) grow by repeating
+  # the last frame's rows (train_state.grow_window). Needs a release .npz.
+  config.init_grow_window = False
   config.eval_every = 0                # 0 = only at the end
   config.eval_num_clips = 16           # held-out clips for PSNR vs mean-colour floor
   config.track_eval = _track_eval()
