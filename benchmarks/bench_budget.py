@@ -169,7 +169,7 @@ def bench_tiny_case(size: int, n: int, steps: int) -> dict:
       bench_train.FAST_CPU_COMPILE)(params, video)
   gaussians = jax.device_get(aux['gaussians'])
   camera = vgmae.make_camera(m)
-  background = vgmae.background_color(m.background)
+  background = vgmae.background_color()
   opts = vgmae.render_options(m)
 
   @jax.jit

@@ -61,3 +61,19 @@ def test_bad_flags_are_one_line(flag, message, capsys):
   assert exit_info.value.code == 2
   err = capsys.readouterr().err.strip()
   assert len(err.splitlines()) == 1 and message in err
+
+
+@pytest.mark.slow
+def test_tiny_part_runs_at_a_toy_size():
+  """The tiny part end to end at 16 x 16 with 8 Gaussians: the step, its
+  memory and the renderer's share of it.
+
+  Catches: the part reading a config field that no longer exists, or a
+  share that is not the renderer's time over the step's."""
+  record = bench_budget.bench_tiny_case(16, 8, 1)
+  assert record['size'] == 16 and record['n'] == 8
+  assert record['time_s'] > 0 and record['render_s'] > 0
+  np.testing.assert_allclose(record['renderer_share'],
+                             record['render_s'] / record['time_s'])
+  assert record['memory']['temp_size_in_bytes'] > 0
+  assert bench_budget.format_tiny([record]).count('\n') >= 2
