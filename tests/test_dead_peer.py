@@ -144,8 +144,10 @@ def test_a_dead_peer_stops_the_survivor_and_the_rerun_is_exact(tmp_path):
                          f'checkpoint is step 2 in {ckpts}: {rerun}'), line
     assert os.path.isfile(os.path.join(ckpts, '4', 'commit_success.txt'))
     assert not os.path.exists(os.path.join(ckpts, '4', 'digests.json'))
+    # Step 4's save is asynchronous: under load the next steps may run (and
+    # be logged) before process 0 dies at the record; none after it counts.
     first = losses(workdir)
-    assert sorted(first) == [1, 2, 3, 4], first
+    assert sorted(first)[:4] == [1, 2, 3, 4], first
 
     # 2. The rerun sets step 4 aside and resumes exactly from step 2; then
     # process 1 is SIGKILLed mid-run.
