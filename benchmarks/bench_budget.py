@@ -65,7 +65,6 @@ from benchmarks import gpu_check
 from configs import pretrain
 from vgmae_jax import models
 from vgmae_jax import render
-from vgmae_jax.models import vgmae
 from vgmae_jax.render import tiles
 from vgmae_jax.train import sharding
 from vgmae_jax.train import train_state
@@ -168,15 +167,7 @@ def bench_tiny_case(size: int, n: int, steps: int) -> dict:
   _, aux = forward.lower(params, video).compile(
       bench_train.FAST_CPU_COMPILE)(params, video)
   gaussians = jax.device_get(aux['gaussians'])
-  camera = vgmae.make_camera(m)
-  background = vgmae.background_color()
-  opts = vgmae.render_options(m)
-
-  @jax.jit
-  def render_fwd_bwd(g):
-    return jax.value_and_grad(lambda g: jnp.sum(vgmae.render_video(
-        g, camera, background, **opts)['image']))(g)
-
+  render_fwd_bwd = bench_train.render_video_fwd_bwd(m)
   jax.block_until_ready(render_fwd_bwd(gaussians))
   times = [_timed(render_fwd_bwd, (gaussians,))[0] for _ in range(steps)]
   record = {k: v for k, v in record.items() if k in (

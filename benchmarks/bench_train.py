@@ -120,6 +120,22 @@ def _time_steps(config, mesh, batch, steps):
   return compile_s, float(np.median(times)), float(np.median(cpu)), state, model
 
 
+def render_video_fwd_bwd(model_config):
+  """Jitted renderer forward + backward of a batch of the model's Gaussians
+  (value and gradient of sum(images)), with the model's camera and options."""
+  camera = vgmae.make_camera(model_config)
+  background = vgmae.background_color()
+  opts = vgmae.render_options(model_config)
+
+  @jax.jit
+  def render_fwd_bwd(g):
+    def f(g):
+      return jnp.sum(vgmae.render_video(g, camera, background, **opts)['image'])
+    return jax.value_and_grad(f)(g)
+
+  return render_fwd_bwd
+
+
 def bench_tiny(steps: int) -> dict:
   config = pretrain.get_config('tiny')
   mesh = sharding.make_mesh(jax.local_devices())
@@ -139,15 +155,7 @@ def bench_tiny(steps: int) -> dict:
       {'params': state.params}, batch['video'],
       rngs={'masking': jax.random.PRNGKey(1)})
   gaussians = jax.device_get(aux['gaussians'])
-  camera = vgmae.make_camera(m)
-  background = vgmae.background_color()
-  opts = vgmae.render_options(m)
-
-  @jax.jit
-  def render_fwd_bwd(g):
-    def f(g):
-      return jnp.sum(vgmae.render_video(g, camera, background, **opts)['image'])
-    return jax.value_and_grad(f)(g)
+  render_fwd_bwd = render_video_fwd_bwd(m)
   jax.block_until_ready(render_fwd_bwd(gaussians))
   times, cpu = [], []
   for _ in range(steps):
