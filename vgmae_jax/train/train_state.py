@@ -345,6 +345,8 @@ def load_init_params(path: str, abstract_state: Any, *,
     digests existed.
   """
   target = abstract_state.params
+  flat_target = flax.traverse_util.flatten_dict(flax.core.unfreeze(target),
+                                                sep='/')
   if path.endswith('.npz'):
     loaded = checkpointing.load_npz(path)
     verified = checkpoint_digests.verify_release(path)  # warned once above
@@ -352,9 +354,7 @@ def load_init_params(path: str, abstract_state: Any, *,
       flat_loaded, grown_rows = grow_window(
           flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
                                           sep='/'),
-          flax.traverse_util.flatten_dict(
-              flax.core.unfreeze(abstract_state.params), sep='/'),
-          int(grow_window_gaussians), path)
+          flat_target, int(grow_window_gaussians), path)
       loaded = flax.traverse_util.unflatten_dict(flat_loaded, sep='/')
       if grown_rows:
         logging.info('config.init_from=%s: %s grown to the model\'s window '
@@ -375,8 +375,6 @@ def load_init_params(path: str, abstract_state: Any, *,
   # Checked first: a restore would fit another model's arrays into these
   # shapes without a word.
   _check_same_structure(shapes, target, path, allow_missing=grown)
-  flat_target = flax.traverse_util.flatten_dict(flax.core.unfreeze(target),
-                                                sep='/')
   if path.endswith('.npz'):
     flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
                                            sep='/')
