@@ -214,6 +214,43 @@ def test_camera_motion_option_is_checked():
     _pose_model(camera='poses')
 
 
+def test_per_frame_camera_model_in_the_evaluator_predictor():
+  """A pose model's predictor returns each window's cameras, in window
+  groups as one window at a time, and the same tracks either way; a fit
+  asked of it is refused in one line (the fit has one shared camera).
+
+  Catches: group outputs sliced per key (a Camera is a pytree, not an
+  array), cameras dropped by the grouped path (tracks under the shared
+  camera instead), or a fit silently run under the wrong camera."""
+  from vgmae_jax.evals import protocols  # pylint: disable=g-import-not-at-top
+  from vgmae_jax.tracking import windows  # pylint: disable=g-import-not-at-top
+  config, model, params, _ = _pose_model()
+  moved = dict(params, camera_head={'kernel': 0.05 * jax.random.normal(
+      jax.random.PRNGKey(3), params['camera_head']['kernel'].shape)})
+  video = np.asarray(jax.random.uniform(jax.random.PRNGKey(4),
+                                        (5, 32, 32, 3)))
+  queries = np.asarray([[0., 10., 12.], [2., 20., 8.], [4., 16., 16.]],
+                       np.float32)
+  camera = vgmae.make_camera(config.model)
+  tracks = {}
+  for group in (1, 2):
+    predictor = protocols.make_gaussian_predictor(model, moved,
+                                                  fit_window_group=group)
+    one = predictor(video[:2])
+    assert one['camera'].fx.shape == (2,)
+    assert float(jnp.max(jnp.abs(one['camera'].translation[1] -
+                                 one['camera'].translation[0]))) > 1e-4
+    tracks[group] = windows.track_long_video(video, queries, predictor,
+                                             camera, window=2, beta=0.0)
+  np.testing.assert_allclose(tracks[2][0], tracks[1][0], atol=1e-4)
+  np.testing.assert_array_equal(tracks[2][1], tracks[1][1])
+  with pytest.raises(ValueError, match=r"fit_steps=5, fit_coarse_steps=0: "
+                     'the test-time fit moves the Gaussians under one '
+                     "shared camera; this model has "
+                     "model.camera_motion='pose'"):
+    protocols.make_gaussian_predictor(model, moved, fit_steps=5)
+
+
 def test_gaussian_motion_prior_adds_its_weighted_term():
   """gaussian_motion_weight adds w * mean Charbonnier(delta-means).
 

@@ -83,7 +83,7 @@ class WindowGroupPredictor:
     clip = jnp.asarray(clip, jnp.float32)
     shared = np.asarray([clip.shape[0] - 1], np.int32)
     out, _ = self.predict_group(clip[None], shared, None)
-    return {k: v[0] for k, v in out.items()}
+    return jax.tree.map(lambda x: x[0], out)  # 'camera' is a pytree
 
 
 def window_starts(num_frames: int, window: int) -> list[int]:
