@@ -136,7 +136,8 @@ def test_a_dead_peer_stops_the_survivor_and_the_rerun_is_exact(tmp_path):
     assert procs[0].wait(timeout=JOB_TIMEOUT_S) == -signal.SIGKILL, (
         log_text(log_dir, 'one', 0)[-3000:])
     assert survivor_exit(procs[1], time.monotonic(),
-                         'job 1, process 0 killed') == LOST
+                         'job 1, process 0 killed') == LOST, (
+        log_text(log_dir, 'one', 1)[-4000:])
     line = lost_line(log_text(log_dir, 'one', 1))
     print(line)
     assert line.startswith('error: lost JAX process 0 of 2 ('), line
@@ -160,7 +161,8 @@ def test_a_dead_peer_stops_the_survivor_and_the_rerun_is_exact(tmp_path):
       time.sleep(0.2)
     os.kill(procs[1].pid, signal.SIGKILL)
     assert survivor_exit(procs[0], time.monotonic(),
-                         'job 2, process 1 killed') == LOST
+                         'job 2, process 1 killed') == LOST, (
+        log_text(log_dir, 'two', 0)[-4000:])
     text = log_text(log_dir, 'two', 0)
     assert (f'Using checkpoint step 2 in {ckpts}: step 4 failed its '
             'integrity check (digests.json: missing (the save did not '
@@ -172,7 +174,8 @@ def test_a_dead_peer_stops_the_survivor_and_the_rerun_is_exact(tmp_path):
     line = lost_line(text)
     print(line)
     assert re.fullmatch(
-        r'error: lost JAX process 1 of 2 \(no heartbeat for \d+ s\): '
+        r'error: lost JAX process 1 of 2 \(no heartbeat for \d+ s'
+        r"(; JAX's distributed runtime aborted)?\): "
         rf'stopping process 0 \(exit 75\); the newest verified checkpoint '
         rf'is step 4 in {re.escape(ckpts)}: {rerun}', line), line
   finally:

@@ -7,6 +7,7 @@ soon as every peer has beaten, and the finite guard's advice depends on
 whether the run started from a verified state.
 """
 import os
+import re
 import threading
 import time
 
@@ -23,16 +24,26 @@ class FakeStore:
   def __init__(self):
     self.values = {}
     self.down = False
+    self.hang = threading.Event()     # set: every call blocks until released
+    self.released = threading.Event()
     self.lock = threading.Lock()
+
+  def _call(self):
+    if self.hang.is_set():
+      self.released.wait()
+    if self.down:
+      raise RuntimeError('UNAVAILABLE: connection refused')
 
   def key_value_set(self, key, value, allow_overwrite=False):
     del allow_overwrite
+    self._call()
     if self.down:
       raise RuntimeError('UNAVAILABLE: connection refused')
     with self.lock:
       self.values[key] = value
 
   def key_value_dir_get(self, prefix):
+    self._call()
     if self.down:
       raise RuntimeError('UNAVAILABLE: connection refused')
     with self.lock:
@@ -132,6 +143,55 @@ def test_a_coordinator_that_stops_answering_is_lost():
   time.sleep(0.3)
   store.down = True
   assert not watch.decided.wait(1.5)
+
+
+def test_a_store_that_hangs_delays_no_verdict():
+  """Would catch: a watch whose own store call never returns (the
+  coordinator's service stuck on the dead peer) and so never judges: the
+  survivor then waits for JAX's abort, or forever."""
+  store, stop = FakeStore(), threading.Event()
+  beater = threading.Thread(target=lambda: [
+      store.values.__setitem__('vgmae_jax/alive/1', str(time.monotonic()))
+      for _ in iter(lambda: stop.wait(0.05), True)], daemon=True)
+  beater.start()   # peer 1 beats into the store directly (never blocks)
+  watch = _watch(store).start()
+  try:
+    assert not watch.decided.wait(1.0)
+    store.hang.set()     # this process's store calls block from now on
+    stop.set()           # and peer 1 dies
+    started = time.monotonic()
+    assert watch.decided.wait(3.0)
+    assert 0.8 <= time.monotonic() - started <= 2.5
+    assert watch.verdict[0] == 1
+    assert watch.verdict[1].startswith('no heartbeat for 1 s'), watch.verdict
+  finally:
+    stop.set()
+    store.released.set()
+
+
+def test_the_abort_verdict_on_a_coordinator_whose_store_is_gone():
+  """JAX's heartbeat abort is the backstop when the watch thread cannot
+  run; by then the coordinator's own store fails. Would catch: a
+  coordinator that passes the abort on (exit -6, no line) although its
+  memory shows which peer stopped beating, or one that blames a peer that
+  beat just now."""
+  store, stop = FakeStore(), threading.Event()
+  _beat_as(store, 1, stop)
+  watch = _watch(store, timeout_s=30.0).start()
+  try:
+    time.sleep(0.3)
+    store.down = True
+    assert watch._probe() is None   # pylint: disable=protected-access
+    stop.set()
+    time.sleep(0.3)                 # > 2 interval_s without a beat
+    peer, why = watch._probe()      # pylint: disable=protected-access
+    assert peer == 1 and re.fullmatch(r'no heartbeat for \d+ s', why), why
+    other = interruptions.PeerWatch(store, timeout_s=30.0, checkpoint_dir='',
+                                    process_index=1, process_count=2)
+    assert other._probe() == (0, 'the coordinator is gone')  # pylint: disable=protected-access
+  finally:
+    stop.set()
+    watch.stop()
 
 
 def test_settle_returns_once_every_peer_beats():

@@ -7,7 +7,9 @@ the same step.
 
 `PeerWatch` ends a multi-process run whose peer is gone. Every process beats
 a counter in JAX's distributed key-value store (`vgmae_jax/alive/<i>`) every
-`interval_s` and reads the others'. A peer whose counter has not moved for
+`interval_s` and reads the others' (one thread); a second thread judges
+what the first has heard, so a store call that hangs delays no verdict. A
+peer whose counter has not moved for
 `config.peer_timeout_s` (also one that announced its exit with an error
 while this process runs on), or a coordinator (process 0) that has not
 answered for that long unless it announced a normal end, is lost: this
@@ -133,14 +135,20 @@ class PeerWatch:
     self._beats = 0
     self._seen = {}      # peer -> (value, monotonic time it last changed)
     self._latest = {}    # peer -> the value it wrote last
+    self._started = self._answered = time.monotonic()
+    self._error = None   # the store's last error, if its last call failed
     self._stop = threading.Event()
     self._thread = threading.Thread(target=self._run, name='peer-watch',
                                     daemon=True)
+    self._exchanger = threading.Thread(target=self._exchange,
+                                       name='peer-beat', daemon=True)
     self._unhook = None  # puts back the SIGABRT handler (_hook_abort)
 
   def start(self) -> 'PeerWatch':
-    """Beats once, starts the thread and hooks JAX's abort (below)."""
+    """Beats once, starts the threads and hooks JAX's abort (below)."""
     self._beat()
+    self._started = self._answered = time.monotonic()
+    self._exchanger.start()
     self._thread.start()
     self._hook_abort()
     return self
@@ -152,9 +160,14 @@ class PeerWatch:
     (C++ `LOG(FATAL)` 'the JAX distributed service detected fatal errors',
     then abort()): faster than any heartbeat. A C-level SIGABRT handler
     (ctypes; Linux/glibc) asks the store within 2 interval_s whether a peer
-    is lost: then `_lost` prints the line and exits 75; otherwise it passes
-    the signal to the handler it replaced (e.g. faulthandler's) and the
-    abort goes on as before.
+    is lost (where the store is gone or hangs: the coordinator names the
+    peer whose beat stopped longest ago, at least 2 interval_s, as the
+    watch last heard it; another process names the coordinator): then
+    `_lost` prints the line and exits 75; otherwise it passes the signal to
+    the handler it replaced (e.g. faulthandler's) and the abort goes on as
+    before. That is also the backstop of a watch thread that cannot run
+    (a blocked call holding Python's lock): JAX's own heartbeat abort at
+    twice the timeout still ends the process with this project's line.
     """
     try:
       libc = ctypes.CDLL(None, use_errno=True)
@@ -173,8 +186,10 @@ class PeerWatch:
                                daemon=True)
       probe.start()
       probe.join(2 * self.interval_s)
-      if not verdict and self._index != 0:
-        verdict.append((0, 'the coordinator does not answer'))
+      if not verdict:  # the store hangs: judge from memory
+        verdict.append((0, 'the coordinator does not answer')
+                       if self._index != 0 else
+                       self._stale_peer(None, 2 * self.interval_s))
       if verdict and verdict[0] is not None:
         peer, why = verdict[0]
         self._lost(peer, f"{why}; JAX's distributed runtime aborted")
@@ -193,17 +208,29 @@ class PeerWatch:
     self._unhook = unhook
 
   def _probe(self) -> tuple[int, str] | None:
-    """(lost peer, why) from a fresh look at the store, or None."""
+    """(lost peer, why) from a fresh look at the store, or None. On the
+    coordinator, whose own store is torn down once JAX has seen the loss,
+    a store that fails is judged from the watch's memory of the beats."""
     try:
       values = self._values()
     except Exception:  # pylint: disable=broad-except
-      return (0, 'the coordinator is gone') if self._index != 0 else None
+      if self._index != 0:
+        return (0, 'the coordinator is gone')
+      values = None
+    return self._stale_peer(values, 2 * self.interval_s)
+
+  def _stale_peer(self, values: dict[int, str] | None,
+                  min_age_s: float) -> tuple[int, str] | None:
+    """The peer whose beat has not changed for longest, if at least
+    `min_age_s` (and, given fresh `values`, still unchanged there)."""
     now = time.monotonic()
-    for peer, (value, since) in sorted(self._seen.items()):
-      if values.get(peer) == value != _DONE and (
-          now - since >= 2 * self.interval_s):
-        return peer, f'no heartbeat for {now - since:.0f} s'
-    return None
+    stale = [(since, peer) for peer, (value, since) in dict(self._seen).items()
+             if value != _DONE and now - since >= min_age_s
+             and (values is None or values.get(peer) == value)]
+    if not stale:
+      return None
+    since, peer = min(stale)
+    return peer, f'no heartbeat for {now - since:.0f} s'
 
   def _beat(self, value: str | None = None) -> None:
     if value is None:
@@ -221,32 +248,50 @@ class PeerWatch:
         out[int(name)] = value
     return out
 
-  def _run(self) -> None:
-    started = answered = time.monotonic()
+  def _exchange(self) -> None:
+    """Beats and reads the store every interval_s. Its own thread, so that
+    a store call that hangs never holds back the verdict (`_run`)."""
     while not self._stop.wait(self.interval_s):
-      now = time.monotonic()
       try:
         self._beat()
         values = self._values()
-        answered = now
       except Exception as e:  # pylint: disable=broad-except
-        if self._latest.get(0) == _DONE:
-          return  # the coordinator ended on purpose: nothing to watch
-        if now - answered >= self.timeout_s:
-          self._lost(0, f'the coordinator has not answered for '
-                     f'{now - answered:.0f} s: {type(e).__name__}')
+        self._error = e
         continue
-      self._latest.update(values)
-      for peer in range(self._count):
-        value = values.get(peer)
-        if peer == self._index or value == _DONE:
-          continue
-        last = self._seen.get(peer, (None, started))
-        if value != last[0]:
+      now = time.monotonic()
+      for peer, value in values.items():
+        if self._seen.get(peer, (None,))[0] != value:
           self._seen[peer] = (value, now)
-        elif now - last[1] >= self.timeout_s:
-          said = f', its last word: {value}' if value.startswith('exit') else ''
-          self._lost(peer, f'no heartbeat for {now - last[1]:.0f} s{said}')
+      self._latest.update(values)
+      self._answered = now
+
+  def _verdict(self, now: float) -> tuple[int, str] | None:
+    """(lost peer, why) by the rules of the module docstring, or None."""
+    silent = now - self._answered
+    if silent >= self.timeout_s:
+      if self._latest.get(0) == _DONE:
+        return None  # the coordinator ended on purpose: nothing to watch
+      if self._index != 0:
+        what = type(self._error).__name__ if self._error else 'no answer'
+        return 0, (f'the coordinator has not answered for {silent:.0f} s: '
+                   f'{what}')
+      return self._stale_peer(None, self.timeout_s)
+    for peer in range(self._count):
+      value = self._latest.get(peer)
+      if peer == self._index or value == _DONE:
+        continue
+      since = self._seen.get(peer, (None, self._started))[1]
+      if now - since >= self.timeout_s:
+        said = f', its last word: {value}' if str(value).startswith(
+            'exit') else ''
+        return peer, f'no heartbeat for {now - since:.0f} s{said}'
+    return None
+
+  def _run(self) -> None:
+    while not self._stop.wait(self.interval_s):
+      verdict = self._verdict(time.monotonic())
+      if verdict is not None:
+        self._lost(*verdict)
 
   def _lost(self, peer: int, why: str) -> None:
     """Prints the line and exits the process (never returns)."""
@@ -282,6 +327,7 @@ class PeerWatch:
     """Tells the peers this process ends on purpose and stops beating."""
     self._stop.set()
     self._thread.join()
+    self._exchanger.join(self.timeout_s)  # no beat may land after the last
     if self._unhook is not None:
       self._unhook()
     try:
