@@ -5,7 +5,7 @@ r"""Gaussian-budget benchmark: renderer, tiny step and base memory against n.
   .venv/bin/python -m benchmarks.bench_budget --parts=render \
       --sizings=coverage --tile_sizes=8
   .venv/bin/python -m benchmarks.bench_budget --parts=tiny \
-      --tiny_cases=64:64,128:1024
+      --tiny_cases=64:64,128:1024,128:1024:4
   .venv/bin/python -m benchmarks.bench_budget --parts=base
 
 Every part runs its cases in this one process and prints one table with
@@ -33,8 +33,10 @@ Parts:
           and this process's CPU time); memory is the compiled forward +
           backward's temporaries; 'pairs/tile' the mean tile-list length.
   tiny    configs/pretrain.py:tiny with model.num_frames = 2 (2-frame
-          windows), model.image_size = S and model.num_gaussians = n
-          (--tiny_cases; by default n = 64, 256, 1024 at S = 64, 128), at
+          windows), model.image_size = S, model.num_gaussians = n and
+          model.gaussians_per_query = k (--tiny_cases S:n or S:n:k; by
+          default n = 64, 256, 1024 at S = 64, 128, and n = 1024 at k = 4:
+          the decoder of 256 queries), at
           its batch (8 clips) on one device, step 0 (initial Gaussians):
           the trainer's step (`gpu_check.measure_step`: median of --steps
           after a warm-up; whole-step memory from the compiled memory
@@ -43,7 +45,7 @@ Parts:
           model's own Gaussians for the batch, over the step time. Also
           the step's FLOPs from XLA's cost analysis (exact for the
           network; the renderer's while loops count once).
-  base    configs/pretrain.py:base (16 x 224 x 224) at n in
+  base    configs/pretrain.py:base (16 x 224 x 224) at n (or n:k) in
           --base_num_gaussians: the compiled train step's memory per clip
           (`bench_train.bench_size`: batch 1, blockwise attention, remat
           full, decoder scan, FAST_CPU_COMPILE; nothing is allocated).
@@ -74,8 +76,8 @@ SIZINGS = ('coverage', 'fixed')
 REFERENCE_N = 256  # Ratios are to this budget.
 # n = 4096 is left out by default: one step takes minutes on 2 CPU cores
 # (decoder attention over 2 x 4096 query tokens).
-TINY_CASES = [(64, 64), (64, 256), (64, 1024), (128, 64), (128, 256),
-              (128, 1024)]
+TINY_CASES = [(64, 64, 1), (64, 256, 1), (64, 1024, 1), (64, 1024, 4),
+              (128, 64, 1), (128, 256, 1), (128, 1024, 1), (128, 1024, 4)]
 VIEW_HALF_WIDTH = 8.0  # World units seen at depth 8 by default_camera.
 
 
@@ -138,19 +140,22 @@ def bench_render_cases(sizings, sizes, tile_sizes, budgets,
            if k not in ('args', 'fwd', 'fwd_bwd')} for case in cases]
 
 
-def tiny_config(size: int, n: int):
-  """configs/pretrain.py:tiny with 2-frame windows, S x S and n Gaussians."""
+def tiny_config(size: int, n: int, per_query: int = 1):
+  """configs/pretrain.py:tiny with 2-frame windows, S x S and n Gaussians,
+  k = per_query per query token."""
   config = pretrain.get_config('tiny')
   with config.unlocked():
     config.model.num_frames = 2
     config.model.image_size = size
     config.model.num_gaussians = n
+    config.model.gaussians_per_query = per_query
   return config
 
 
-def bench_tiny_case(size: int, n: int, steps: int) -> dict:
-  """The 'tiny' part for one (S, n)."""
-  config = tiny_config(size, n)
+def bench_tiny_case(size: int, n: int, steps: int, per_query: int = 1
+                    ) -> dict:
+  """The 'tiny' part for one (S, n, k)."""
+  config = tiny_config(size, n, per_query)
   record = gpu_check.measure_step(config, steps, None,
                                   {'part': 'tiny', 'na': ''})
   m = config.model
@@ -173,28 +178,29 @@ def bench_tiny_case(size: int, n: int, steps: int) -> dict:
   record = {k: v for k, v in record.items() if k in (
       'compile_s', 'time_s', 'steps_per_s', 'clips_per_s', 'memory',
       'train_flops', 'loss')}
-  record.update(size=size, n=n, num_frames=m.num_frames,
+  record.update(size=size, n=n, per_query=per_query, num_frames=m.num_frames,
                 batch_size=config.batch_size,
                 render_s=float(np.median(times)))
   record['renderer_share'] = record['render_s'] / record['time_s']
   return record
 
 
-def bench_base_case(n: int) -> dict:
-  """The 'base' part for one n (compiled memory only)."""
+def bench_base_case(n: int, per_query: int = 1) -> dict:
+  """The 'base' part for one (n, k) (compiled memory only)."""
   record = bench_train.bench_size(
       'base', attention='blockwise', remat='full', batch_size=1, stub=False,
       scan_layers='decoder', fast_compile=True,
-      model_overrides={'num_gaussians': n})
-  return {'n': n, 'compile_s': record['compile_s'],
+      model_overrides={'num_gaussians': n, 'gaussians_per_query': per_query})
+  return {'n': n, 'per_query': per_query, 'compile_s': record['compile_s'],
           'temp_bytes_per_clip': record['temp_bytes_per_clip'],
           'peak_estimate_bytes': record['memory']['peak_estimate_bytes'],
           'state_bytes': record['state_bytes']}
 
 
 def _ratio(records, record, key):
-  """record[key] over the n = REFERENCE_N record of the same group."""
-  same = [r for r in records if r['n'] == REFERENCE_N and all(
+  """record[key] over the n = REFERENCE_N, k = 1 record of the same group."""
+  same = [r for r in records if r['n'] == REFERENCE_N and r.get(
+      'per_query', 1) == 1 and all(
       r.get(k) == record.get(k) for k in ('sizing', 'size', 'tile_size'))]
   return record[key] / same[0][key] if same and same[0][key] else np.nan
 
@@ -217,14 +223,14 @@ def format_render(records) -> str:
 
 
 def format_tiny(records) -> str:
-  lines = ['| S | n | step s | x | steps/s | renderer fwd+bwd s | renderer '
-           'share | step memory GiB | x | step GFLOP (XLA) |',
-           '|---|---|---|---|---|---|---|---|---|---|']
+  lines = ['| S | n | k | step s | x | steps/s | renderer fwd+bwd s | '
+           'renderer share | step memory GiB | x | step GFLOP (XLA) |',
+           '|---|---|---|---|---|---|---|---|---|---|---|']
   for r in records:
     r['memory_gib'] = r['memory']['peak_estimate_bytes'] / 2**30
   for r in records:
     lines.append(
-        f"| {r['size']} | {r['n']} | {r['time_s']:.2f} | "
+        f"| {r['size']} | {r['n']} | {r['per_query']} | {r['time_s']:.2f} | "
         f"{_ratio(records, r, 'time_s'):.2f} | {r['steps_per_s']:.2f} | "
         f"{r['render_s']:.2f} | {100 * r['renderer_share']:.0f} % | "
         f"{r['memory_gib']:.3f} | {_ratio(records, r, 'memory_gib'):.2f} | "
@@ -233,26 +239,35 @@ def format_tiny(records) -> str:
 
 
 def format_base(records) -> str:
-  lines = ['| n | temporaries / clip GiB | x | whole step GiB | compile s |',
-           '|---|---|---|---|---|']
+  lines = ['| n | k | temporaries / clip GiB | x | whole step GiB | '
+           'compile s |', '|---|---|---|---|---|---|']
   for r in records:
     lines.append(
-        f"| {r['n']} | {r['temp_bytes_per_clip'] / 2**30:.3f} | "
+        f"| {r['n']} | {r['per_query']} | "
+        f"{r['temp_bytes_per_clip'] / 2**30:.3f} | "
         f"{_ratio(records, r, 'temp_bytes_per_clip'):.3f} | "
         f"{r['peak_estimate_bytes'] / 2**30:.2f} | {r['compile_s']:.0f} |")
   return '\n'.join(lines)
 
 
-def case_list(text: str) -> list[tuple[int, int]]:
-  """Type for '64:64,128:1024': (image size, Gaussians) pairs."""
+def case_list(text: str, width: int = 2) -> list[tuple[int, ...]]:
+  """Type for '64:64,128:1024,128:1024:4': (image size, Gaussians[,
+  Gaussians per query]) cases, k = 1 where left out (width 1: 'n[:k]')."""
   try:
     cases = [tuple(int(v) for v in c.split(':')) for c in text.split(',')]
   except ValueError:
     cases = []
-  if not cases or any(len(c) != 2 or min(c) < 1 for c in cases):
+  if not cases or any(len(c) not in (width, width + 1) or min(c) < 1
+                      for c in cases):
+    what = 'S:n or S:n:k' if width == 2 else 'n or n:k'
     raise argparse.ArgumentTypeError(
-        f"expected comma-separated S:n pairs of ints >= 1, got {text!r}")
-  return cases
+        f'expected comma-separated {what} cases of ints >= 1, got {text!r}')
+  return [c if len(c) == width + 1 else c + (1,) for c in cases]
+
+
+def budget_list(text: str) -> list[tuple[int, int]]:
+  """Type for '256,1024,1024:4': (Gaussians, Gaussians per query) cases."""
+  return case_list(text, width=1)
 
 
 def main(argv=None):
@@ -266,14 +281,15 @@ def main(argv=None):
                       help='render: tile sizes')
   parser.add_argument('--num_gaussians', type=cli_args.int_list(),
                       default=[64, 256, 1024, 4096])
-  parser.add_argument('--base_num_gaussians', type=cli_args.int_list(),
-                      default=[256, 1024])
+  parser.add_argument('--base_num_gaussians', type=budget_list,
+                      default=[(256, 1), (1024, 1), (1024, 4)],
+                      help="base: 'n[:k],...'")
   parser.add_argument('--repeats', type=cli_args.positive_int, default=5,
                       help='render: timing rounds')
   parser.add_argument('--steps', type=cli_args.positive_int, default=2,
                       help='tiny: timed steps (and renderer calls)')
   parser.add_argument('--tiny_cases', type=case_list,
-                      default=TINY_CASES, help="tiny: 'S:n,...'")
+                      default=TINY_CASES, help="tiny: 'S:n[:k],...'")
   parser.add_argument('--json', default='')
   args = parser.parse_args(argv)
   print(f'devices: {jax.device_count()} x {jax.devices()[0].device_kind}, '
@@ -287,12 +303,13 @@ def main(argv=None):
     print(format_render(results['render']), flush=True)
   if 'tiny' in args.parts:
     results['tiny'] = []
-    for size, n in args.tiny_cases:
-      results['tiny'].append(bench_tiny_case(size, n, args.steps))
+    for size, n, per_query in args.tiny_cases:
+      results['tiny'].append(bench_tiny_case(size, n, args.steps, per_query))
       print(json.dumps(results['tiny'][-1]), flush=True)
     print(format_tiny(results['tiny']), flush=True)
   if 'base' in args.parts:
-    results['base'] = [bench_base_case(n) for n in args.base_num_gaussians]
+    results['base'] = [bench_base_case(n, k)
+                       for n, k in args.base_num_gaussians]
     print(format_base(results['base']), flush=True)
   print(f'load average at the end: {os.getloadavg()[0]:.1f}')
   if args.json:

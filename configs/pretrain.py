@@ -44,6 +44,9 @@ Options:
   gaussians=N  the Gaussian budget per frame (model.num_gaussians; default:
          the variant's own, 256 at paper scale; docs/renderer.md for what a
          larger budget costs). E.g. `:base,camera=pose,gaussians=1024`.
+  per_query=K  Gaussians decoded per query token (model.gaussians_per_query;
+         default 1, the paper), e.g. `:tiny,gaussians=1024,per_query=4`: the
+         decoder of n = 256 with the renderer of n = 1024.
   runlocal  a few steps of a small batch (smoke tests).
 
 Any field can be overridden: `--config.total_steps=200 --config.model.mask_ratio=0.9`.
@@ -57,6 +60,7 @@ import ml_collections
 
 from vgmae_jax import config_files
 from vgmae_jax.models import camera_motion
+from vgmae_jax.models import decoder_priors
 from vgmae_jax.tracking import zero_shot
 
 common = config_files.sibling(__file__, 'common')
@@ -97,7 +101,7 @@ def get_config(arg=None):
   """Returns the locked pretraining config for `arg` (see module docstring)."""
   arg = common.parse_arg(arg, variant='tiny', dataset='synthetic',
                          runlocal=False, model_name='vgmae', scene='shapes',
-                         camera='none', gaussians=0)
+                         camera='none', gaussians=0, per_query=1)
   recipe = common.recipe_for(arg, RECIPES)
   if arg.variant not in VARIANTS:
     raise ValueError(f'config variant must be one of {VARIANTS} or a recipe '
@@ -129,6 +133,9 @@ def get_config(arg=None):
                      f"variant's own), got {arg.gaussians}")
   if arg.gaussians:
     config.model.num_gaussians = arg.gaussians
+  if arg.per_query != 1:
+    config.model.gaussians_per_query = arg.per_query
+  decoder_priors.num_queries(config.model)   # a divisor of n, or one line
   if arg.runlocal:
     config.batch_size = 4
     config.total_steps = 10
@@ -205,6 +212,11 @@ def _model() -> ml_collections.ConfigDict:
   model.patch_size = 16                # frame-level 2-D patches
   model.num_frames = 16                # k
   model.num_gaussians = 256            # n (per frame)
+  # k Gaussians decoded per query token, q = n / k queries per frame (not in
+  # the paper: 1 = its one query per Gaussian). The decoder's cost follows q,
+  # the renderer's grows well below n (docs/renderer.md): a larger budget n
+  # at k > 1 costs about what n / k costs (models/vgmae.py).
+  model.gaussians_per_query = 1
   model.mask_ratio = 0.95              # over all T x L tokens
   # 'learnable': the paper's text; 'sincos': the authors' code (fixed).
   model.time_embedding = 'learnable'

@@ -31,6 +31,12 @@ def test_render_part_records():
   assert record['pairs_per_tile'] > 0
 
 
+def test_cases_default_k_to_one():
+  assert bench_budget.case_list('64:256,128:1024:4') == [(64, 256, 1),
+                                                        (128, 1024, 4)]
+  assert bench_budget.budget_list('256,1024:4') == [(256, 1), (1024, 4)]
+
+
 def test_render_table_ratios_are_to_n_256_of_the_same_group():
   """Each row's ratio divides by the n = 256 row of its own (sizing, S,
   tile) group: 2.00 for the row twice as slow, 1.00 for 256 itself."""
@@ -47,7 +53,10 @@ def test_render_table_ratios_are_to_n_256_of_the_same_group():
 
 @pytest.mark.parametrize('flag, message', [
     ('--tiny_cases=64x64', 'argument --tiny_cases: expected comma-separated '
-                           'S:n pairs'),
+                           'S:n or S:n:k cases'),
+    ('--tiny_cases=64:8:2:1', 'argument --tiny_cases: expected'),
+    ('--base_num_gaussians=256:0', 'argument --base_num_gaussians: expected '
+                                   'comma-separated n or n:k cases'),
     ('--tiny_cases=64:0', 'argument --tiny_cases: expected'),
     ('--sizings=coverage,huge', 'argument --sizings: expected a '
                                 'comma-separated subset of coverage,fixed'),
@@ -70,8 +79,9 @@ def test_tiny_part_runs_at_a_toy_size():
 
   Catches: the part reading a config field that no longer exists, or a
   share that is not the renderer's time over the step's."""
-  record = bench_budget.bench_tiny_case(16, 8, 1)
+  record = bench_budget.bench_tiny_case(16, 8, 1, per_query=2)
   assert record['size'] == 16 and record['n'] == 8
+  assert record['per_query'] == 2
   assert record['time_s'] > 0 and record['render_s'] > 0
   np.testing.assert_allclose(record['renderer_share'],
                              record['render_s'] / record['time_s'])

@@ -7,8 +7,11 @@ initial grid cell, and the three small-budget priors built on it
 (docs/training.md, "Decoder priors"): `locality_bias` (`decoder_locality`),
 `query_patch_cells` (`query_from_patches`) and `visible_color_prior`
 (`color_init='visible'` / `'visible_all'`). Token order everywhere:
-frame-major, then row-major patches; query order: frame-major, then Gaussian
-index.
+frame-major, then row-major patches; query order: frame-major, then query
+index. A query decodes `model.gaussians_per_query` = k Gaussians (Gaussian
+j * k + s is output s of query j; k = 1, the paper: one each), so the query
+geometry here is that of the q = n / k query cells (`num_queries`), the
+mean initialisation that of the n Gaussians (k per cell).
 """
 from typing import Any, Optional
 
@@ -32,8 +35,23 @@ def mean_bounds(model_config: Any) -> tuple[float, float, float]:
   return (b, b, float(model_config.mean_bound_z))
 
 
-def initial_mean_offset(model_config: Any) -> Optional[np.ndarray]:
-  """[N, 3] pre-tanh mean offsets for `mean_init` ('none' | 'grid')."""
+def num_queries(model_config: Any) -> int:
+  """q = num_gaussians / gaussians_per_query, the query tokens per frame.
+
+  Raises:
+    ValueError: gaussians_per_query is not a divisor >= 1 of num_gaussians.
+  """
+  n, k = int(model_config.num_gaussians), model_config.gaussians_per_query
+  if isinstance(k, bool) or not isinstance(k, int) or k < 1 or n % k:
+    raise ValueError(f'model.gaussians_per_query: expected a divisor >= 1 of '
+                     f'model.num_gaussians={n}, got {k!r}')
+  return n // k
+
+
+def initial_mean_offset(model_config: Any, *, per_query: bool = False
+                        ) -> Optional[np.ndarray]:
+  """[N, 3] pre-tanh mean offsets for `mean_init` ('none' | 'grid'), k per
+  query cell; with per_query, [q, 3]: the query cells' centres."""
   if model_config.priors.mean_init == 'none':
     return None
   if model_config.priors.mean_init != 'grid':
@@ -41,9 +59,14 @@ def initial_mean_offset(model_config: Any) -> Optional[np.ndarray]:
                      f'{model_config.priors.mean_init!r}')
   half = model_config.camera_tz * np.tan(
       np.deg2rad(model_config.camera_fov_deg) / 2)
+  k = model_config.num_gaussians // num_queries(model_config)
+  if per_query:
+    return gaussians_lib.grid_mean_offset(
+        num_queries(model_config), mean_bound=mean_bounds(model_config),
+        half_extent=float(half))
   return gaussians_lib.grid_mean_offset(
       model_config.num_gaussians, mean_bound=mean_bounds(model_config),
-      half_extent=float(half))
+      half_extent=float(half), per_cell=k)
 
 
 def decoder_position_embeddings(model_config: Any, dim: int) -> tuple[
@@ -58,9 +81,9 @@ def decoder_position_embeddings(model_config: Any, dim: int) -> tuple[
   embedding, which lets the decoder's attention find a Gaussian's patch.
 
   Returns:
-    (tokens float32 [T*L, dim], queries float32 [T*n, dim]).
+    (tokens float32 [T*L, dim], queries float32 [T*q, dim]).
   """
-  t, n = model_config.num_frames, model_config.num_gaussians
+  t, q = model_config.num_frames, num_queries(model_config)
   d_time = (dim // 4) // 2 * 2
   d_axis = ((dim - d_time) // 2) // 2 * 2
   d_time = dim - 2 * d_axis
@@ -72,8 +95,8 @@ def decoder_position_embeddings(model_config: Any, dim: int) -> tuple[
 
   token_pos = embed(*_patch_centres(model_config).T)
   if model_config.priors.mean_init == 'none':
-    q_rows = q_cols = np.zeros(t * n)
-    query_pos = embed(q_rows, q_cols, np.repeat(np.arange(t), n))
+    q_rows = q_cols = np.zeros(t * q)
+    query_pos = embed(q_rows, q_cols, np.repeat(np.arange(t), q))
     query_pos[:, :2 * d_axis] = 0.
   else:
     query_pos = embed(*_query_centres(model_config).T)
@@ -92,29 +115,30 @@ def _patch_centres(model_config: Any) -> np.ndarray:
 
 
 def _query_centres(model_config: Any) -> np.ndarray:
-  """float64 [T*n, 3]: (row, col, frame) of every query's initial grid cell
+  """float64 [T*q, 3]: (row, col, frame) of every query's initial grid cell
   (query order; see `query_patch_positions`)."""
-  t, n = model_config.num_frames, model_config.num_gaussians
+  t, q = model_config.num_frames, num_queries(model_config)
   rows, cols = query_patch_positions(model_config)
   return np.stack([np.tile(rows, t), np.tile(cols, t),
-                   np.repeat(np.arange(t), n)], 1).astype(np.float64)
+                   np.repeat(np.arange(t), q)], 1).astype(np.float64)
 
 
 def query_patch_positions(model_config: Any) -> tuple[np.ndarray, np.ndarray]:
-  """Image position (rows, cols) [n] of each Gaussian's initial grid cell.
+  """Image position (rows, cols) [q] of each query's initial grid cell (of
+  its Gaussian's, for gaussians_per_query = 1).
 
   In patch units (pixel / patch_size, pixel centres at +0.5 like the patch
   centres of `decoder_position_embeddings`), from the default camera in numpy
   (this runs at trace time): fx = fy = S / (2 tan(fov / 2)), principal point
   S / 2, R = I, t = (0, 0, t_z). Needs `mean_init='grid'`.
   """
-  offset = initial_mean_offset(model_config)
+  offset = initial_mean_offset(model_config, per_query=True)
   if offset is None:
     raise ValueError("query positions need model.mean_init='grid', got "
                      f'{model_config.priors.mean_init!r}')
   s, p = model_config.image_size, model_config.patch_size
   focal = s / (2 * np.tan(np.deg2rad(model_config.camera_fov_deg) / 2))
-  xyz = np.asarray(mean_bounds(model_config)) * np.tanh(offset)   # [n, 3]
+  xyz = np.asarray(mean_bounds(model_config)) * np.tanh(offset)   # [q, 3]
   z = xyz[:, 2] + model_config.camera_tz
   u = focal * xyz[:, 0] / z + s / 2
   v = focal * xyz[:, 1] / z + s / 2
@@ -143,8 +167,8 @@ def visible_color_prior(model_config: Any, patch_colors: jax.Array,
                         all_frames: bool = False) -> jax.Array:
   """Colour-logit offsets [B, n, 3] (or [B, T, n, 3]) for `color_init`.
 
-  Gaussian i starts at the colour of the visible patches around its initial
-  grid cell (weights exp(-d^2 / (2 sigma^2)) over (row, col, frame) distance
+  Gaussian i starts at the colour of the visible patches around its query's
+  initial grid cell (weights exp(-d^2 / (2 sigma^2)) over (row, col, frame) distance
   to frame 0, in patch units, sigma = `color_init_sigma`), the way 3-D
   Gaussian splatting starts its Gaussians at the colours of the points they
   come from; the head predicts the correction. Only visible pixels are used.
@@ -161,26 +185,27 @@ def visible_color_prior(model_config: Any, patch_colors: jax.Array,
   if model_config.priors.color_init not in COLOR_INITS[1:]:
     raise ValueError(f'color_init: expected one of {COLOR_INITS}, got '
                      f'{model_config.priors.color_init!r}')
-  n = model_config.num_gaussians
-  d2 = query_patch_sq_dist(model_config)                    # [T*n, T*L]
+  q = num_queries(model_config)
+  d2 = query_patch_sq_dist(model_config)                    # [T*q, T*L]
   if not all_frames:
-    d2 = d2[:n]                                             # frame 0
+    d2 = d2[:q]                                             # frame 0
   sigma = float(model_config.priors.color_init_sigma)
   # Subtract the row minimum so a far cell cannot underflow to all zeros.
   logw = -(d2 - d2.min(1, keepdims=True)) / (2. * sigma**2)
-  weights = jnp.exp(jnp.asarray(logw, jnp.float32))[:, keep_idx]  # [n,B,K]
-  weights = jnp.moveaxis(weights, 1, 0)                           # [B,n,K]
+  weights = jnp.exp(jnp.asarray(logw, jnp.float32))[:, keep_idx]  # [q,B,K]
+  weights = jnp.moveaxis(weights, 1, 0)                           # [B,q,K]
   colors = jnp.einsum('bnk,bkc->bnc', weights, patch_colors) / jnp.maximum(
       jnp.sum(weights, -1, keepdims=True), 1e-30)
   colors = jnp.clip(colors, 0.02, 0.98)
   logits = jnp.log(colors) - jnp.log1p(-colors)
   if all_frames:
-    logits = logits.reshape(logits.shape[0], model_config.num_frames, n, 3)
-  return logits
+    logits = logits.reshape(logits.shape[0], model_config.num_frames, q, 3)
+  k = model_config.num_gaussians // q
+  return jnp.repeat(logits, k, axis=-2) if k > 1 else logits
 
 
 def query_patch_cells(model_config: Any) -> np.ndarray:
-  """int [T*n]: index among the T*L patch tokens of the patch under each
+  """int [T*q]: index among the T*L patch tokens of the patch under each
   query's initial grid cell, in the query's frame (frame-major like both)."""
   side = model_config.image_size // model_config.patch_size
   rows, cols = query_patch_positions(model_config)
@@ -191,7 +216,7 @@ def query_patch_cells(model_config: Any) -> np.ndarray:
 
 
 def query_patch_sq_dist(model_config: Any) -> np.ndarray:
-  """float64 [T*n, T*L]: squared (row, col, frame) distance from each
+  """float64 [T*q, T*L]: squared (row, col, frame) distance from each
   query's initial grid cell and frame to each patch centre and frame (patch
   units; one frame counts as one patch)."""
   q, k = _query_centres(model_config), _patch_centres(model_config)
@@ -210,7 +235,7 @@ def locality_bias(model_config: Any, num_heads: int) -> np.ndarray:
   weights give (which makes every query output the clip's mean colour).
 
   Returns:
-    float32 [heads, T * n, T * L] (rows frame-major like the queries,
+    float32 [heads, T * q, T * L] (rows frame-major like the queries,
     columns like the patch tokens).
   """
   sigma = float(model_config.priors.decoder_locality)

@@ -117,34 +117,48 @@ def frame0(raw: jax.Array, *, mean_bound: Any, scale_max: float,
 
 
 def grid_mean_offset(num_gaussians: int, *, mean_bound: Any,
-                     half_extent: float) -> np.ndarray:
+                     half_extent: float, per_cell: int = 1) -> np.ndarray:
   """Pre-tanh offsets [N, 3] that place N Gaussians on a square grid.
 
-  The grid has ceil(sqrt(N)) columns and covers [-half_extent, half_extent]^2
-  in world x and y (cell centres) at world z = 0; with the default camera
-  (R = I, t_z = camera_tz) half_extent = camera_tz * tan(fov / 2) is the edge
-  of the view at that depth, so the Gaussians start tiling the whole frame.
-  Rows fill from the top; a partial last row is centred.
+  The grid has ceil(sqrt(C)) columns of C = N / per_cell cells and covers
+  [-half_extent, half_extent]^2 in world x and y (cell centres) at world
+  z = 0; with the default camera (R = I, t_z = camera_tz) half_extent =
+  camera_tz * tan(fov / 2) is the edge of the view at that depth, so the
+  Gaussians start tiling the whole frame. Rows fill from the top; a partial
+  last row is centred. With per_cell = k > 1 (`model.gaussians_per_query`)
+  Gaussian c * k + s is point s of a ceil(sqrt(k))-column sub-grid centred
+  in cell c (rows fill from the top), so one query's k Gaussians tile its
+  cell.
 
   Args:
-    num_gaussians: N.
+    num_gaussians: N (a multiple of per_cell).
     mean_bound: scalar or (x, y, z) bound of mean = bound * tanh.
     half_extent: world half-width covered by the grid.
+    per_cell: k, Gaussians per grid cell.
 
   Returns:
     float32 [N, 3] with atanh(grid / bound) in x, y and 0 in z.
   """
   bound = np.broadcast_to(np.asarray(mean_bound, np.float64), (3,))
-  cols = int(np.ceil(np.sqrt(num_gaussians)))
-  rows = int(np.ceil(num_gaussians / cols))
+  cells = num_gaussians // per_cell
+  cols = int(np.ceil(np.sqrt(cells)))
+  rows = int(np.ceil(cells / cols))
   cell = 2.0 * half_extent / cols
   xy = []
   for r in range(rows):
-    count = min(cols, num_gaussians - r * cols)
+    count = min(cols, cells - r * cols)
     x0 = -half_extent + 0.5 * cell + 0.5 * (cols - count) * cell
     y = -half_extent + (r + 0.5) * (2.0 * half_extent / rows)
     xy += [(x0 + c * cell, y) for c in range(count)]
   xy = np.asarray(xy, np.float64)
+  if per_cell > 1:
+    sub_cols = int(np.ceil(np.sqrt(per_cell)))
+    sub_rows = int(np.ceil(per_cell / sub_cols))
+    r, c = np.divmod(np.arange(per_cell), sub_cols)
+    sub = np.stack([((c + 0.5) / sub_cols - 0.5) * cell,
+                    ((r + 0.5) / sub_rows - 0.5) * (2.0 * half_extent / rows)],
+                   1)
+    xy = (xy[:, None] + sub[None]).reshape(-1, 2)
   offset = np.zeros((num_gaussians, 3), np.float64)
   offset[:, :2] = np.arctanh(np.clip(xy / bound[:2], -0.95, 0.95))
   return offset.astype(np.float32)

@@ -9,7 +9,10 @@ Pipeline (paper section 3, "Model"):
      (frame-major: query t * n + i is Gaussian i of frame t); a query token is
      the shared mask token + a learnable per-query embedding [T * n, dec]
      (init uniform [0, 1), as the authors' code). Masked patch tokens are
-     not re-inserted.
+     not re-inserted. With `gaussians_per_query` = k > 1 (not in the paper;
+     default 1) there are q = n / k queries per frame and each decodes k
+     Gaussians (the heads below are k times as wide; Gaussian j * k + s is
+     output s of query j): the decoder's cost follows q, not n.
   4. With `causal_decoder`, attention is token-level causal over the whole
      decoder sequence [K visible tokens ; T*n queries] (the authors' decoder
      blocks: `scaled_dot_product_attention(is_causal=True)`): position i
@@ -108,7 +111,7 @@ class Model(mae.MaskedAutoencoder):
   """Video-GMAE; `config` is `config.model` (configs/pretrain.py).
 
   Config fields used: variant, image_size, patch_size, num_frames,
-  num_gaussians, mask_ratio, time_embedding, encoder_positions,
+  num_gaussians, gaussians_per_query, mask_ratio, time_embedding, encoder_positions,
   token_shuffle_seed, causal_decoder, rotation_head, delta_mean,
   delta_color, color_delta_form, mean_bound, mean_bound_z,
   delta_mean_bound, scale_max, opacity_bias, camera_fov_deg, camera_tz,
@@ -121,8 +124,8 @@ class Model(mae.MaskedAutoencoder):
   RNG streams: 'masking' (random masking; not needed for mask_ratio=0 or a
   given mask) and 'dropout' (only when train=True and dropout > 0).
   Parameters: 'encoder' (vit.VideoEncoder), 'decoder_embed', 'mask_token'
-  [dec], 'query_embed' [T*n, dec], 'decoder', 'gaussian_head' [dec, 14],
-  'delta_head' [dec, 6].
+  [dec], 'query_embed' [T*q, dec], 'decoder', 'gaussian_head' [dec, 14k],
+  'delta_head' [dec, 6k] (q = n / k, k = gaussians_per_query).
   """
 
   def setup(self):
@@ -130,16 +133,18 @@ class Model(mae.MaskedAutoencoder):
     cfg = self.config
     dec = vit.decode_variant(cfg.variant)['decoder_width']
     query_init = nn.initializers.uniform(1.0)     # U[0, 1)
+    per_query = cfg.num_gaussians // decoder_priors.num_queries(cfg)
     self.query_embed = self.param(
-        'query_embed', query_init, (cfg.num_frames * cfg.num_gaussians, dec))
+        'query_embed', query_init,
+        (cfg.num_frames * decoder_priors.num_queries(cfg), dec))
     self.gaussian_head = nn.Dense(
-        gaussians_lib.NUM_CHANNELS, use_bias=False,
+        per_query * gaussians_lib.NUM_CHANNELS, use_bias=False,
         kernel_init=nn.initializers.variance_scaling(
             cfg.priors.head_init_scale, 'fan_in', 'truncated_normal'))
     delta_init = (nn.initializers.zeros if cfg.priors.zero_init_delta
                   else nn.initializers.lecun_normal())
     self.delta_head = nn.Dense(
-        gaussians_lib.NUM_DELTA_CHANNELS, use_bias=False,
+        per_query * gaussians_lib.NUM_DELTA_CHANNELS, use_bias=False,
         kernel_init=delta_init)
     camera_motion.check_option(cfg.camera_motion)
     if cfg.camera_motion == 'pose':
@@ -223,6 +228,9 @@ class Model(mae.MaskedAutoencoder):
       x, x_cam = x
       pose = camera_motion.pose_with_frame0(self.camera_head(x_cam))
     raw0, raw_delta = self.gaussian_head(x[:, 0]), self.delta_head(x[:, 1:])
+    # [.., q, k * C] -> [.., n, C]: Gaussian j * k + s is output s of query j.
+    raw0 = raw0.reshape(b, cfg.num_gaussians, -1)
+    raw_delta = raw_delta.reshape(b, cfg.num_frames - 1, cfg.num_gaussians, -1)
     if cfg.priors.color_init != 'none':
       raw0, raw_delta = self._add_color_prior(raw0, raw_delta, keep_idx,
                                               patch_colors)
@@ -237,14 +245,14 @@ class Model(mae.MaskedAutoencoder):
 
   def _embed(self, visible: jax.Array, keep_idx: Optional[jax.Array]
              ) -> tuple[jax.Array, jax.Array]:
-    """Decoder inputs: tokens [B, K, dec] and queries [B, T*n, dec].
+    """Decoder inputs: tokens [B, K, dec] and queries [B, T*q, dec].
 
     Queries are mask token + per-query embedding; `decoder_pos_embed` adds
     fixed sin-cos (x, y, t) embeddings to both, `query_from_patches` adds
     the embedded visible token under each query's grid cell.
     """
     cfg = self.config
-    queries = self.mask_token + self.query_embed          # [T*n, dec]
+    queries = self.mask_token + self.query_embed          # [T*q, dec]
     tokens = self.decoder_embed(visible)
     if cfg.priors.decoder_pos_embed:
       token_pos, query_pos = decoder_priors.decoder_position_embeddings(
@@ -260,7 +268,7 @@ class Model(mae.MaskedAutoencoder):
   def _transformer(self, tokens: jax.Array, queries: jax.Array,
                    keep_idx: Optional[jax.Array], *, train: bool
                    ) -> jax.Array:
-    """The decoder transformer; returns the query outputs [B, T, n, dec]
+    """The decoder transformer; returns the query outputs [B, T, q, dec]
     (and, with camera tokens after the Gaussian queries, their outputs
     [B, T-1, dec] as a second value).
 
@@ -269,7 +277,7 @@ class Model(mae.MaskedAutoencoder):
     attention to nearby patches.
     """
     cfg = self.config
-    t, n = cfg.num_frames, cfg.num_gaussians
+    t, n = cfg.num_frames, decoder_priors.num_queries(cfg)
     b, k = tokens.shape[:2]
     x = jnp.concatenate([tokens, queries], 1)
     mask = attention.CausalMask() if cfg.causal_decoder else None

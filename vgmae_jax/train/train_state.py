@@ -247,9 +247,9 @@ def growable_missing(shapes: Any, abstract: Any) -> list[str]:
                 if k.split('/')[0] in GROWABLE_PARAMS)
 
 
-# Params with one block of rows per frame (rows per frame; None: n, the
-# Gaussian budget): the encoder's and the pixel decoder's time embeddings
-# ([T - 1, D], frames 1..T-1) and the Gaussian decoder's queries ([T*n, D]).
+# Params with one block of rows per frame (rows per frame; None: q, the
+# query tokens per frame): the encoder's and the pixel decoder's time embeddings
+# ([T - 1, D], frames 1..T-1) and the Gaussian decoder's queries ([T*q, D]).
 FRAME_PARAMS = {'encoder/time_embed/time_embed': 1,
                 'decoder_time_embed/time_embed': 1, 'query_embed': None}
 
@@ -265,7 +265,8 @@ def grow_window(flat: dict[str, np.ndarray], flat_target: dict[str, Any],
   Args:
     flat: '/'-joined name -> array, as loaded.
     flat_target: name -> the target's ShapeDtypeStruct (or array).
-    num_gaussians: n (rows per frame of 'query_embed').
+    num_gaussians: n, the rows per frame of 'query_embed' (q =
+      num_gaussians / gaussians_per_query: `decoder_priors.num_queries`).
     source: config.init_from, named in errors.
 
   Returns:
@@ -336,7 +337,8 @@ def load_init_params(path: str, abstract_state: Any, *,
     return_verified: also return whether digests vouched for the params.
     grow_window_gaussians: n > 0: the `.npz` may hold a model of fewer
       frames; its per-frame params grow to this model's window
-      (`grow_window`, config.init_grow_window; n is the Gaussian budget).
+      (`grow_window`, config.init_grow_window; n is the query rows per
+      frame, num_gaussians / gaussians_per_query).
 
   Returns:
     The params pytree (jax.Arrays in the abstract shardings); the names

@@ -29,6 +29,7 @@ import numpy as np
 import optax
 
 from vgmae_jax import models
+from vgmae_jax.models import decoder_priors
 from vgmae_jax.train import checkpointing
 from vgmae_jax.train import delta_head
 from vgmae_jax.train import finite_guard
@@ -213,7 +214,7 @@ def _restore_or_initialize(config, mesh, model, tx, ckpt):
   if config.init_from:
     params, verified = train_state.load_init_params(
         config.init_from, abstract, fresh=state.params, return_verified=True,
-        grow_window_gaussians=(int(config.model.num_gaussians)
+        grow_window_gaussians=(decoder_priors.num_queries(config.model)
                                if config.init_grow_window else 0))
     params = delta_head.scale_delta_head(params,
                                          float(config.init_delta_scale))
