@@ -198,6 +198,11 @@ def defaults() -> ml_collections.ConfigDict:
   # per-frame params (time embeddings, per-frame queries) grow by repeating
   # the last frame's rows (train_state.grow_window). Needs a release .npz.
   config.init_grow_window = False
+  # init_from a model of one Gaussian per query into one of
+  # model.gaussians_per_query = k (same queries, k times the Gaussians): the
+  # heads' columns are tiled k times (train_state.grow_budget). Needs a
+  # release .npz.
+  config.init_grow_budget = False
   config.eval_every = 0                # 0 = only at the end
   config.eval_num_clips = 16           # held-out clips for PSNR vs mean-colour floor
   config.track_eval = _track_eval()

@@ -234,3 +234,10 @@ def test_camera_and_budget_options_of_every_variant():
     pretrain.get_config('tiny,camera=yes')
   with pytest.raises(ValueError, match='config argument gaussians'):
     pretrain.get_config('tiny,gaussians=-3')
+  for variant in pretrain.VARIANTS:
+    plain = _leaves(pretrain.get_config(variant).to_dict())
+    grouped = _leaves(pretrain.get_config(
+        f'{variant},gaussians=1024,per_query=4').to_dict())
+    assert {k for k in plain if plain[k] != grouped[k]} == {
+        'model.num_gaussians', 'model.gaussians_per_query'}, variant
+    assert grouped['model.gaussians_per_query'] == 4

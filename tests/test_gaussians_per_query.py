@@ -14,6 +14,11 @@ from vgmae_jax import config_files
 from vgmae_jax import models
 from vgmae_jax.models import decoder_priors
 from vgmae_jax.models import gaussians as gaussians_lib
+from vgmae_jax.train import checkpointing
+from vgmae_jax.train import sharding
+from vgmae_jax.train import train_state
+
+import tiny_configs
 
 
 def _config(arg: str):
@@ -133,3 +138,42 @@ def test_gradients_reach_every_parameter():
 def test_bad_values_get_one_line(arg, match):
   with pytest.raises(ValueError, match=match):
     _config(arg)
+
+
+def test_init_from_another_budget_names_the_fields_or_grows(tmp_path):
+  """A model of n Gaussians, one per query, into one of 2n, two per query:
+  without config.init_grow_budget one line naming the params, the budget
+  fields and the option (before: only the shapes); with it the heads are
+  tiled (each query's two Gaussians start as copies of its one)."""
+  mesh = sharding.make_mesh(jax.local_devices()[:1])
+  one = tiny_configs.tiny_config(total_steps=2)
+  state = train_state.create_train_state(one, jax.random.PRNGKey(0), mesh)
+  path = str(tmp_path / 'one.npz')
+  checkpointing.export_npz(state.params, path)
+  two = tiny_configs.tiny_config(total_steps=2)
+  with two.unlocked():
+    two.model.num_gaussians *= 2
+    two.model.gaussians_per_query = 2
+  abstract = train_state.abstract_train_state(two, mesh)
+  with pytest.raises(ValueError) as error:
+    train_state.load_init_params(path, abstract)
+  line = str(error.value)
+  assert '\n' not in line and 'does not match the model' in line
+  assert line.endswith('(delta_head/kernel, gaussian_head/kernel: set '
+                       'model.num_gaussians and model.gaussians_per_query as '
+                       'the checkpoint was trained, or '
+                       'config.init_grow_budget=True to tile the heads of a '
+                       'model of one Gaussian per query)'), line
+  # With the option: the heads are tiled, everything else as saved.
+  grown = train_state.load_init_params(path, abstract,
+                                       grow_budget_per_query=2)
+  saved = state.params
+  np.testing.assert_array_equal(
+      grown['gaussian_head']['kernel'],
+      np.tile(saved['gaussian_head']['kernel'], (1, 2)))
+  np.testing.assert_array_equal(
+      grown['delta_head']['kernel'],
+      np.tile(saved['delta_head']['kernel'], (1, 2)))
+  np.testing.assert_array_equal(grown['query_embed'], saved['query_embed'])
+  with pytest.raises(ValueError, match='config.init_grow_budget needs 1/3'):
+    train_state.load_init_params(path, abstract, grow_budget_per_query=3)

@@ -298,6 +298,58 @@ def grow_window(flat: dict[str, np.ndarray], flat_target: dict[str, Any],
   return out, grown
 
 
+# Params whose shapes follow the Gaussian budget: q = n / k query rows per
+# frame, k x 14 and k x 6 head columns (models/vgmae.py).
+BUDGET_PARAMS = ('query_embed', 'gaussian_head/kernel', 'delta_head/kernel')
+
+
+def grow_budget(flat: dict[str, np.ndarray], flat_target: dict[str, Any],
+                per_query: int, source: str) -> tuple[dict, list[str]]:
+  """A model of n0 = q Gaussians (one per query) as one of n = k q.
+
+  The heads' columns (`GROW_BUDGET_PARAMS`) are tiled k times, so the k
+  Gaussians of a query start as copies of its one Gaussian (each placed at
+  its own point of the query cell's sub-grid by the mean initialisation,
+  `gaussians.grid_mean_offset`); the queries and the rest are unchanged.
+
+  Args:
+    flat: '/'-joined name -> array, as loaded.
+    flat_target: name -> the target's ShapeDtypeStruct (or array).
+    per_query: k (model.gaussians_per_query).
+    source: config.init_from, named in errors.
+
+  Returns:
+    (the grown flat params, the names grown).
+
+  Raises:
+    ValueError: a head whose loaded columns times k are not the target's.
+  """
+  out, grown = dict(flat), []
+  for name in GROW_BUDGET_PARAMS:
+    if name not in flat or name not in flat_target:
+      continue
+    value = np.asarray(flat[name])
+    shape = tuple(flat_target[name].shape)
+    if value.shape == shape:
+      continue
+    if value.shape[:-1] != shape[:-1] or value.shape[-1] * per_query != (
+        shape[-1]):
+      raise ValueError(
+          f'config.init_from={source!r}: {name} has shape {value.shape}; '
+          f'config.init_grow_budget needs 1/{per_query} of the model\'s '
+          f'{shape} columns (a model of one Gaussian per query)')
+    out[name] = np.tile(value, (1,) * (value.ndim - 1) + (per_query,))
+    grown.append(name)
+  return out, grown
+
+
+# Params whose shapes follow the Gaussian budget: q = n / k query rows per
+# frame, k x 14 and k x 6 head columns (models/vgmae.py); `grow_budget`
+# tiles the heads.
+GROW_BUDGET_PARAMS = ('gaussian_head/kernel', 'delta_head/kernel')
+BUDGET_PARAMS = ('query_embed',) + GROW_BUDGET_PARAMS
+
+
 def _check_same_structure(shapes: Any, abstract: Any, source: str,
                           allow_missing: Any = ()) -> None:
   """ValueError naming config.init_from unless the nested dict `shapes`
@@ -314,15 +366,22 @@ def _check_same_structure(shapes: Any, abstract: Any, source: str,
   if missing or unexpected or wrong:
     shapes = [(k, tuple(flat_loaded[k]), tuple(flat_abstract[k].shape))
               for k in wrong[:5]]
+    budget = set(wrong) & set(BUDGET_PARAMS)
+    hint = (f' ({", ".join(sorted(budget))}: set model.num_gaussians and '
+            'model.gaussians_per_query as the checkpoint was trained, or '
+            'config.init_grow_budget=True to tile the heads of a model of '
+            'one Gaussian per query)'
+            if budget else '')
     raise ValueError(
         f'config.init_from={source!r} does not match the model: missing '
         f'{missing[:5]}, unexpected {unexpected[:5]}, wrong shapes (saved, '
-        f'model) {shapes}')
+        f'model) {shapes}{hint}')
 
 
 def load_init_params(path: str, abstract_state: Any, *,
                      fresh: Any = None, return_verified: bool = False,
-                     grow_window_gaussians: int = 0) -> Any:
+                     grow_window_gaussians: int = 0,
+                     grow_budget_per_query: int = 0) -> Any:
   """Params for `config.init_from`, placed like `abstract_state.params`.
 
   Args:
@@ -339,6 +398,9 @@ def load_init_params(path: str, abstract_state: Any, *,
       frames; its per-frame params grow to this model's window
       (`grow_window`, config.init_grow_window; n is the query rows per
       frame, num_gaussians / gaussians_per_query).
+    grow_budget_per_query: k > 1: the `.npz` may hold a model of one
+      Gaussian per query; its heads grow to k Gaussians per query
+      (`grow_budget`, config.init_grow_budget).
 
   Returns:
     The params pytree (jax.Arrays in the abstract shardings); the names
@@ -362,9 +424,21 @@ def load_init_params(path: str, abstract_state: Any, *,
         logging.info('config.init_from=%s: %s grown to the model\'s window '
                      '(the last frame\'s rows repeated)', path,
                      ', '.join(grown_rows))
+    if grow_budget_per_query > 1:
+      flat_loaded, tiled = grow_budget(
+          flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
+                                          sep='/'),
+          flat_target, int(grow_budget_per_query), path)
+      loaded = flax.traverse_util.unflatten_dict(flat_loaded, sep='/')
+      if tiled:
+        logging.info('config.init_from=%s: %s tiled %d times (each query\'s '
+                     'Gaussians start as copies of its one)', path,
+                     ', '.join(tiled), grow_budget_per_query)
     shapes = jax.tree.map(np.shape, loaded)
-  elif grow_window_gaussians:
-    raise ValueError(f'config.init_grow_window: needs config.init_from to '
+  elif grow_window_gaussians or grow_budget_per_query > 1:
+    what = ('init_grow_window' if grow_window_gaussians else
+            'init_grow_budget')
+    raise ValueError(f'config.{what}: needs config.init_from to '
                      f'be a release .npz, got {path!r}')
   else:
     with checkpointing.Checkpointer(checkpointing.checkpoint_directory(path),

@@ -215,7 +215,9 @@ def _restore_or_initialize(config, mesh, model, tx, ckpt):
     params, verified = train_state.load_init_params(
         config.init_from, abstract, fresh=state.params, return_verified=True,
         grow_window_gaussians=(decoder_priors.num_queries(config.model)
-                               if config.init_grow_window else 0))
+                               if config.init_grow_window else 0),
+        grow_budget_per_query=(int(config.model.gaussians_per_query)
+                               if config.init_grow_budget else 0))
     params = delta_head.scale_delta_head(params,
                                          float(config.init_delta_scale))
     return (state.replace(params=params), 0,
