@@ -1,6 +1,6 @@
 """The finite-state guard: a non-finite update is never applied or saved.
 
-Cases (issue 14): lr = 1e30 resumed from a good checkpoint, an inf in one
+Cases: lr = 1e30 resumed from a good checkpoint, an inf in one
 parameter, a NaN gradient from one bad batch; in each the newest good
 checkpoint survives and restores finite. Uses test_train's FakeDataset.
 """

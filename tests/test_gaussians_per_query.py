@@ -12,6 +12,7 @@ import pytest
 
 from vgmae_jax import config_files
 from vgmae_jax import models
+from vgmae_jax.evals import loading
 from vgmae_jax.models import decoder_priors
 from vgmae_jax.models import gaussians as gaussians_lib
 from vgmae_jax.train import checkpointing
@@ -177,3 +178,32 @@ def test_init_from_another_budget_names_the_fields_or_grows(tmp_path):
   np.testing.assert_array_equal(grown['query_embed'], saved['query_embed'])
   with pytest.raises(ValueError, match='config.init_grow_budget needs 1/3'):
     train_state.load_init_params(path, abstract, grow_budget_per_query=3)
+
+
+@pytest.mark.parametrize('arg,field', [
+    ('tiny,camera=pose', 'model.camera_motion'),
+    ('tiny,gaussians=128,per_query=2',
+     'model.num_gaussians / model.gaussians_per_query'),
+])
+def test_loading_with_an_option_it_was_not_trained_with(tmp_path, arg, field):
+  """A plain tiny model's .npz loaded with a camera or budget option: one
+  line naming the field (before: a flax error at the first apply); loaded
+  with its own config it loads unchanged."""
+  config = _config('tiny')
+  model = models.create_model(config.model_name, config.model)
+  m = config.model
+  video = jnp.zeros((1, m.num_frames, m.image_size, m.image_size, 3))
+  params = model.init({'params': jax.random.PRNGKey(0),
+                       'masking': jax.random.PRNGKey(1)}, video,
+                      train=False)['params']
+  path = str(tmp_path / 'plain.npz')
+  checkpointing.export_npz(params, path)
+  with pytest.raises(ValueError) as error:
+    loading.load_model(path, pretrain_config=f'configs/pretrain.py:{arg}')
+  line = str(error.value)
+  assert '\n' not in line and 'does not fit the model of its config' in line
+  assert line.endswith(f': {field} differ from what it was trained with'), (
+      line)
+  _, _, loaded = loading.load_model(path,
+                                    pretrain_config='configs/pretrain.py:tiny')
+  np.testing.assert_array_equal(loaded['query_embed'], params['query_embed'])

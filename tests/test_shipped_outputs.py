@@ -30,10 +30,17 @@ from vgmae_jax.tracking import windows
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FIXTURE = os.path.join(ROOT, 'tests', 'data', 'shipped_outputs.npz')
 CHECKPOINTS = ('tiny_2frame', 'tiny_photos_flow')
-# Tolerances: far below any effect a changed option has (the renders move by
-# > 1e-2 and the tracks by > 0.1 px when e.g. a head or the camera changes)
-# and far above float32 rounding differences between CPUs.
-ATOL_GAUSSIANS = 1e-4
+# Tolerances, relative to each quantity's scale max(1, max |value|): far
+# below any effect a changed option has (the renders move by > 1e-2 and the
+# tracks by > 0.1 px when e.g. a head or the camera changes) and above the
+# float32 differences between CPUs. Measured between two x86 CPUs (the same
+# code, bit-identical on each): mean |diff| <= 1.6e-6 of the scale, max
+# |diff| <= 8e-4 (one render pixel where a Gaussian's tile cut-off flips;
+# the means' largest, 3.1e-4 of 7.7, is one Gaussian). So the mean is held
+# tight (12x the noise; a changed option moves every value) and the max
+# loosely (a single wrong Gaussian or pixel).
+MEAN_TOL = 2e-5
+MAX_TOL = 4e-3
 ATOL_TRACKS_PX = 1e-2
 
 
@@ -82,8 +89,13 @@ def test_shipped_checkpoint_outputs_are_unchanged(name):
     if value.dtype == bool:
       assert np.array_equal(value, want), key
     else:
-      atol = ATOL_TRACKS_PX if key.endswith('tracks') else ATOL_GAUSSIANS
-      np.testing.assert_allclose(value, want, rtol=0, atol=atol, err_msg=key)
+      diff = np.abs(value.astype(np.float64) - want)
+      if key.endswith('tracks'):
+        assert diff.max() <= ATOL_TRACKS_PX, (key, diff.max())
+        continue
+      scale = max(1.0, float(np.abs(want).max()))
+      assert diff.mean() <= MEAN_TOL * scale, (key, diff.mean(), scale)
+      assert diff.max() <= MAX_TOL * scale, (key, diff.max(), scale)
 
 
 if __name__ == '__main__':

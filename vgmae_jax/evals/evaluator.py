@@ -158,7 +158,7 @@ def evaluate(config, workdir: str) -> dict:
       model_config=model_config, top_k=config.top_k, tau_vis=config.tau_vis,
       beta=config.beta, flow_source=config.flow_source)
   if 'readout' in names:
-    # The frozen / finetuned cross-attention readout (issue 5), chained over
+    # The frozen / finetuned cross-attention readout, chained over
     # windows exactly like the zero-shot tracker.
     if not config.readout_checkpoint:
       raise ValueError("tracker 'readout' needs --config.readout_checkpoint "

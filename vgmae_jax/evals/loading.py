@@ -220,20 +220,61 @@ def load_model(checkpoint: str, *, step: int = -1,
                        f'config: pass pretrain_config (e.g. '
                        f"'configs/pretrain.py:tiny') or write {sidecar!r}")
     params = jax.tree.map(jnp.asarray, checkpointing.load_npz(checkpoint))
-  else:
-    with checkpointing.Checkpointer(
-        checkpointing.checkpoint_directory(checkpoint), read_only=True) as ckpt:
-      # The step that passes its integrity check (the newest that does for
-      # step -1), then its config and params.
-      wanted = ckpt.usable_step(None if step < 0 else step)
-      if config is None:
-        config = read_stored_config(ckpt.restore_meta(wanted)['config'])
-      model = models.create_model(config.model_name, config.model)
-      params = ckpt.restore_params(_abstract_params(model, config.model),
-                                   wanted)
+    model = models.create_model(config.model_name, config.model)
+    check_params_fit(jax.tree.map(jnp.shape, params),
+                     _abstract_params(model, config.model), checkpoint)
     return config, model, params
-  model = models.create_model(config.model_name, config.model)
+  with checkpointing.Checkpointer(
+      checkpointing.checkpoint_directory(checkpoint), read_only=True) as ckpt:
+    # The step that passes its integrity check (the newest that does for
+    # step -1), then its config and params.
+    wanted = ckpt.usable_step(None if step < 0 else step)
+    if config is None:
+      config = read_stored_config(ckpt.restore_meta(wanted)['config'])
+    model = models.create_model(config.model_name, config.model)
+    abstract = _abstract_params(model, config.model)
+    check_params_fit(ckpt.saved_params_shapes(wanted), abstract, checkpoint)
+    params = ckpt.restore_params(abstract, wanted)
   return config, model, params
+
+
+# The top-level params that one model option adds or reshapes: named when a
+# checkpoint does not fit the config it is loaded with.
+OPTION_PARAMS = {
+    'camera_embed': 'model.camera_motion',
+    'camera_head': 'model.camera_motion',
+    'query_embed': 'model.num_gaussians / model.gaussians_per_query',
+    'gaussian_head': 'model.num_gaussians / model.gaussians_per_query',
+    'delta_head': 'model.num_gaussians / model.gaussians_per_query'}
+
+
+def check_params_fit(saved: Any, abstract: Any, checkpoint: str) -> None:
+  """ValueError in one line unless the saved params (nested dict of
+  shapes) have the names and shapes of the model's (`abstract`), naming the
+  config fields behind the difference (`OPTION_PARAMS`)."""
+  flat_saved = {'/'.join(str(getattr(k, 'key', k)) for k in path): tuple(v)
+                for path, v in jax.tree_util.tree_flatten_with_path(
+                    saved, is_leaf=lambda x: isinstance(x, tuple))[0]}
+  flat_model = {'/'.join(str(getattr(k, 'key', k)) for k in path):
+                tuple(v.shape)
+                for path, v in jax.tree_util.tree_flatten_with_path(
+                    abstract)[0]}
+  missing = sorted(set(flat_model) - set(flat_saved))
+  unexpected = sorted(set(flat_saved) - set(flat_model))
+  wrong = sorted(k for k in set(flat_model) & set(flat_saved)
+                 if flat_model[k] != flat_saved[k])
+  if not (missing or unexpected or wrong):
+    return
+  fields = sorted({OPTION_PARAMS[k.split('/')[0]]
+                   for k in missing + unexpected + wrong
+                   if k.split('/')[0] in OPTION_PARAMS})
+  shapes = [(k, flat_saved[k], flat_model[k]) for k in wrong[:3]]
+  hint = (f': {", ".join(fields)} differ from what it was trained with'
+          if fields else '')
+  raise ValueError(
+      f'checkpoint {checkpoint!r} does not fit the model of its config '
+      f'(missing {missing[:3]}, unexpected {unexpected[:3]}, wrong shapes '
+      f'(saved, model) {shapes}){hint}')
 
 
 def abstract_params(init: Callable[[jax.Array], Any]) -> Any:

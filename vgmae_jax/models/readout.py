@@ -20,7 +20,7 @@ Position head (`position_head`): 'absolute' (the authors' code) = sigmoid of
 the two outputs, a position in [0, 1]; 'offset' = the query's own (x, y)
 plus the two outputs, a displacement from the query (unbounded), so an
 untrained head predicts zero motion instead of pulling every track toward
-the image centre (issue 13 measured +1 AJ held-out with it).
+the image centre.
 
 Two more options (defaults = the paper's single block, Fourier-only queries):
   * `num_blocks` > 1: that many (cross-attention, residual MLP) blocks, each
