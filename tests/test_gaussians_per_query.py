@@ -5,6 +5,8 @@ start (one query's k Gaussians tile its cell; for square grids the n points
 are exactly the fine grid of n), the priors at query level (colour prior
 repeated per query), a gradient through every part, and the bad values.
 """
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,6 +22,8 @@ from vgmae_jax.train import sharding
 from vgmae_jax.train import train_state
 
 import tiny_configs
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _config(arg: str):
@@ -207,3 +211,20 @@ def test_loading_with_an_option_it_was_not_trained_with(tmp_path, arg, field):
   _, _, loaded = loading.load_model(path,
                                     pretrain_config='configs/pretrain.py:tiny')
   np.testing.assert_array_equal(loaded['query_embed'], params['query_embed'])
+
+
+@pytest.mark.parametrize('arg,changed', [
+    ('camera=pose', "model.camera_motion: 'none' -> 'pose'"),
+    ('gaussians=256,per_query=4',
+     'model.gaussians_per_query: 1 -> 4, model.num_gaussians: 64 -> 256')])
+def test_a_release_loaded_with_an_option_names_what_changed(arg, changed):
+  """The shipped release (its .json holds the config it was trained with)
+  loaded with its recipe plus a camera or budget option: the line names
+  exactly the changed fields, trained value -> this config's."""
+  with pytest.raises(ValueError) as error:
+    loading.load_model(
+        os.path.join(ROOT, 'pretrained', 'tiny_photos_flow.npz'),
+        pretrain_config=f'configs/pretrain.py:tiny_photos_flow,{arg}')
+  line = str(error.value)
+  assert '\n' not in line and 'does not fit the model of its config' in line
+  assert line.endswith(f'; trained with -> this config: {changed}'), line

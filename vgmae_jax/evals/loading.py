@@ -211,10 +211,12 @@ def load_model(checkpoint: str, *, step: int = -1,
     if not os.path.isfile(checkpoint):
       raise FileNotFoundError(f'checkpoint .npz not found: {checkpoint!r}')
     sidecar = checkpoint[:-4] + '.json'
-    if config is None and os.path.isfile(sidecar):
+    trained = None  # the config it was trained with, where it says
+    if os.path.isfile(sidecar):
       with open(sidecar) as f:  # the config, and the .npz digest beside it
         stored, _ = checkpoint_digests.split_release_json(json.load(f))
-      config = read_stored_config(stored)
+      trained = _trained_config(stored, config)
+      config = config or trained
     if config is None:
       raise ValueError(f'checkpoint {checkpoint!r} is an .npz without a '
                        f'config: pass pretrain_config (e.g. '
@@ -222,55 +224,95 @@ def load_model(checkpoint: str, *, step: int = -1,
     params = jax.tree.map(jnp.asarray, checkpointing.load_npz(checkpoint))
     model = models.create_model(config.model_name, config.model)
     check_params_fit(jax.tree.map(jnp.shape, params),
-                     _abstract_params(model, config.model), checkpoint)
+                     _abstract_params(model, config.model), checkpoint,
+                     trained=trained, config=config)
     return config, model, params
   with checkpointing.Checkpointer(
       checkpointing.checkpoint_directory(checkpoint), read_only=True) as ckpt:
     # The step that passes its integrity check (the newest that does for
     # step -1), then its config and params.
     wanted = ckpt.usable_step(None if step < 0 else step)
-    if config is None:
-      config = read_stored_config(ckpt.restore_meta(wanted)['config'])
+    trained = _trained_config(ckpt.restore_meta(wanted)['config'], config)
+    config = config or trained
     model = models.create_model(config.model_name, config.model)
     abstract = _abstract_params(model, config.model)
-    check_params_fit(ckpt.saved_params_shapes(wanted), abstract, checkpoint)
+    check_params_fit(ckpt.saved_params_shapes(wanted), abstract, checkpoint,
+                     trained=trained, config=config)
     params = ckpt.restore_params(abstract, wanted)
   return config, model, params
 
 
+def _trained_config(stored: Mapping[str, Any],
+                    config: ml_collections.ConfigDict | None
+                    ) -> ml_collections.ConfigDict | None:
+  """The stored config a checkpoint was trained with. Where `config`
+  overrides it, it only names fields in `check_params_fit`'s message, so
+  one that no longer reads is None there instead of an error."""
+  if config is None:
+    return read_stored_config(stored)
+  try:
+    return read_stored_config(stored)
+  except (ValueError, KeyError, TypeError):
+    return None
+
+
 # The top-level params that one model option adds or reshapes: named when a
-# checkpoint does not fit the config it is loaded with.
+# checkpoint that holds no config does not fit the config it is loaded with.
 OPTION_PARAMS = {
     'camera_embed': 'model.camera_motion',
     'camera_head': 'model.camera_motion',
-    'query_embed': 'model.num_gaussians / model.gaussians_per_query',
+    'query_embed': ('model.num_gaussians / model.gaussians_per_query / '
+                    'model.num_frames'),
     'gaussian_head': 'model.num_gaussians / model.gaussians_per_query',
     'delta_head': 'model.num_gaussians / model.gaussians_per_query'}
 
 
-def check_params_fit(saved: Any, abstract: Any, checkpoint: str) -> None:
-  """ValueError in one line unless the saved params (nested dict of
-  shapes) have the names and shapes of the model's (`abstract`), naming the
-  config fields behind the difference (`OPTION_PARAMS`)."""
-  flat_saved = {'/'.join(str(getattr(k, 'key', k)) for k in path): tuple(v)
-                for path, v in jax.tree_util.tree_flatten_with_path(
-                    saved, is_leaf=lambda x: isinstance(x, tuple))[0]}
-  flat_model = {'/'.join(str(getattr(k, 'key', k)) for k in path):
-                tuple(v.shape)
-                for path, v in jax.tree_util.tree_flatten_with_path(
-                    abstract)[0]}
+def _flat_shapes(tree: Any) -> dict[str, tuple[int, ...]]:
+  """{'a/b/c': shape} of a nested dict of shapes (tuples) or arrays."""
+  leaves = jax.tree_util.tree_flatten_with_path(
+      tree, is_leaf=lambda x: isinstance(x, tuple))[0]
+  return {'/'.join(str(getattr(k, 'key', k)) for k in path):
+          tuple(v) if isinstance(v, tuple) else tuple(v.shape)
+          for path, v in leaves}
+
+
+def check_params_fit(saved: Any, abstract: Any, checkpoint: str, *,
+                     trained: ml_collections.ConfigDict | None = None,
+                     config: ml_collections.ConfigDict | None = None
+                     ) -> None:
+  """ValueError in one line unless the saved params have the names and
+  shapes of the model's.
+
+  Args:
+    saved: the checkpoint's params as a nested dict of shapes (or arrays).
+    abstract: the model's params (ShapeDtypeStructs) under `config`.
+    checkpoint: its path, for the message.
+    trained, config: the config the checkpoint was trained with (None where
+      it holds none) and the one it is loaded with: the message names the
+      model fields whose values differ; without `trained` it names the
+      fields behind the differing params (`OPTION_PARAMS`).
+  """
+  flat_saved, flat_model = _flat_shapes(saved), _flat_shapes(abstract)
   missing = sorted(set(flat_model) - set(flat_saved))
   unexpected = sorted(set(flat_saved) - set(flat_model))
   wrong = sorted(k for k in set(flat_model) & set(flat_saved)
                  if flat_model[k] != flat_saved[k])
   if not (missing or unexpected or wrong):
     return
-  fields = sorted({OPTION_PARAMS[k.split('/')[0]]
-                   for k in missing + unexpected + wrong
-                   if k.split('/')[0] in OPTION_PARAMS})
   shapes = [(k, flat_saved[k], flat_model[k]) for k in wrong[:3]]
-  hint = (f': {", ".join(fields)} differ from what it was trained with'
-          if fields else '')
+  if trained is not None and config is not None:
+    was, now = _flatten(trained.model.to_dict()), _flatten(
+        config.model.to_dict())
+    changed = [f'model.{k}: {was.get(k)!r} -> {now.get(k)!r}'
+               for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)]
+    hint = (f'; trained with -> this config: {", ".join(changed)}'
+            if changed else '')
+  else:
+    fields = sorted({OPTION_PARAMS[k.split('/')[0]]
+                     for k in missing + unexpected + wrong
+                     if k.split('/')[0] in OPTION_PARAMS})
+    hint = (f': {", ".join(fields)} differ from what it was trained with'
+            if fields else '')
   raise ValueError(
       f'checkpoint {checkpoint!r} does not fit the model of its config '
       f'(missing {missing[:3]}, unexpected {unexpected[:3]}, wrong shapes '
