@@ -6,7 +6,8 @@
 # Without arguments the suite runs in two parts: the tests marked `multidevice` on 8
 # forced CPU devices, then the rest on one device (XLA compiles each program for every
 # device of its mesh, so one device compiles faster; tests/conftest.py). With arguments,
-# one run on 8 devices. On 2 CPU cores: 2.1-2.7 + 24.6-28.8 min after the first install.
+# one run on 8 devices. On 2 CPU cores: 0.3 + 7.4 min (quiet) to ~15 min in all after the
+# first install.
 set -euo pipefail
 cd "$(dirname "$0")"
 source launch/setup_venv.sh train,test,photos,lk
