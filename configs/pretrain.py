@@ -23,6 +23,8 @@ checkpoint, `pretrained/<name>.npz` (docs/checkpoints.md):
   tiny_2frame       tiny with 2-frame windows, 25k steps (synthetic scenes).
   tiny_photos_flow  tiny_2frame fine-tuned on real-photo videos with the
                     warping loss (the shipped default checkpoint).
+  tiny_photos_flow_128  tiny_photos_flow continued 3000 steps at 128 x 128
+                    with 256 Gaussians, 4 per query.
          python -m vgmae_jax.main --config=configs/pretrain.py:tiny_photos_flow \
              --workdir=runs/tiny_photos_flow
 
@@ -93,6 +95,24 @@ RECIPES = {
     # warping loss on the rendered flow (docs/motion_fit.md).
     'tiny_photos_flow': common.Recipe('tiny', scene='photos', changes={
         'model.flow_loss_weight': 0.5,
+    }),
+    # tiny_photos_flow continued at 128 x 128 with 4 Gaussians per query
+    # (the same 64 queries per frame, n = 256; the sin-cos position tables
+    # take the 4x larger patch grid with the same params;
+    # docs/log/2026-12-24_real_footage_levers.md).
+    'tiny_photos_flow_128': common.Recipe('tiny', scene='photos', changes={
+        'model.flow_loss_weight': 0.5,
+        'model.image_size': 128,
+        'data.photo_resolution': 128,
+        'model.num_gaussians': 256,
+        'model.gaussians_per_query': 4,
+        'init_from': common.SHIPPED_CHECKPOINT,
+        'init_grow_budget': True,
+        'init_delta_scale': 1.0,
+        'warmup_steps': 100,
+        'checkpoint_every': 500,
+        'eval_every': 0,
+        'track_eval.enabled': False,
     }),
 }
 

@@ -7,6 +7,7 @@ Faults are injected as a bad disk block or a torn copy would leave them:
 (a save that did not finish), a record whose array or data-position entry
 disagrees with what orbax restores.
 """
+import glob
 import json
 import logging
 import os
@@ -326,9 +327,10 @@ def test_release_files_carry_and_check_a_digest(tmp_path, setup, caplog):
     checkpointing.load_npz(plain)
   assert sum('has no digest' in m for m in _warnings(caplog)) == 1
   repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  for name in ('tiny_2frame', 'tiny_photos_flow'):
-    assert checkpoint_digests.verify_release(
-        os.path.join(repo, 'pretrained', name + '.npz')), name
+  released = sorted(glob.glob(os.path.join(repo, 'pretrained', '*.npz')))
+  assert len(released) >= 2
+  for path in released:
+    assert checkpoint_digests.verify_release(path), path
 
 
 @pytest.mark.slow
