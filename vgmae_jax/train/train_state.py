@@ -299,8 +299,10 @@ def grow_window(flat: dict[str, np.ndarray], flat_target: dict[str, Any],
 
 
 # Params whose shapes follow the Gaussian budget: q = n / k query rows per
-# frame, k x 14 and k x 6 head columns (models/vgmae.py).
-BUDGET_PARAMS = ('query_embed', 'gaussian_head/kernel', 'delta_head/kernel')
+# frame, k x 14 and k x 6 head columns (models/vgmae.py); `grow_budget`
+# tiles the heads.
+GROW_BUDGET_PARAMS = ('gaussian_head/kernel', 'delta_head/kernel')
+BUDGET_PARAMS = ('query_embed',) + GROW_BUDGET_PARAMS
 
 
 def grow_budget(flat: dict[str, np.ndarray], flat_target: dict[str, Any],
@@ -341,13 +343,6 @@ def grow_budget(flat: dict[str, np.ndarray], flat_target: dict[str, Any],
     out[name] = np.tile(value, (1,) * (value.ndim - 1) + (per_query,))
     grown.append(name)
   return out, grown
-
-
-# Params whose shapes follow the Gaussian budget: q = n / k query rows per
-# frame, k x 14 and k x 6 head columns (models/vgmae.py); `grow_budget`
-# tiles the heads.
-GROW_BUDGET_PARAMS = ('gaussian_head/kernel', 'delta_head/kernel')
-BUDGET_PARAMS = ('query_embed',) + GROW_BUDGET_PARAMS
 
 
 def _check_same_structure(shapes: Any, abstract: Any, source: str,
@@ -414,26 +409,24 @@ def load_init_params(path: str, abstract_state: Any, *,
   if path.endswith('.npz'):
     loaded = checkpointing.load_npz(path)
     verified = checkpoint_digests.verify_release(path)  # warned once above
-    if grow_window_gaussians:
-      flat_loaded, grown_rows = grow_window(
-          flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
-                                          sep='/'),
-          flat_target, int(grow_window_gaussians), path)
+    if grow_window_gaussians or grow_budget_per_query > 1:
+      flat_loaded = flax.traverse_util.flatten_dict(
+          flax.core.unfreeze(loaded), sep='/')
+      if grow_window_gaussians:
+        flat_loaded, grown_rows = grow_window(
+            flat_loaded, flat_target, int(grow_window_gaussians), path)
+        if grown_rows:
+          logging.info('config.init_from=%s: %s grown to the model\'s '
+                       'window (the last frame\'s rows repeated)', path,
+                       ', '.join(grown_rows))
+      if grow_budget_per_query > 1:
+        flat_loaded, tiled = grow_budget(
+            flat_loaded, flat_target, int(grow_budget_per_query), path)
+        if tiled:
+          logging.info('config.init_from=%s: %s tiled %d times (each '
+                       'query\'s Gaussians start as copies of its one)',
+                       path, ', '.join(tiled), grow_budget_per_query)
       loaded = flax.traverse_util.unflatten_dict(flat_loaded, sep='/')
-      if grown_rows:
-        logging.info('config.init_from=%s: %s grown to the model\'s window '
-                     '(the last frame\'s rows repeated)', path,
-                     ', '.join(grown_rows))
-    if grow_budget_per_query > 1:
-      flat_loaded, tiled = grow_budget(
-          flax.traverse_util.flatten_dict(flax.core.unfreeze(loaded),
-                                          sep='/'),
-          flat_target, int(grow_budget_per_query), path)
-      loaded = flax.traverse_util.unflatten_dict(flat_loaded, sep='/')
-      if tiled:
-        logging.info('config.init_from=%s: %s tiled %d times (each query\'s '
-                     'Gaussians start as copies of its one)', path,
-                     ', '.join(tiled), grow_budget_per_query)
     shapes = jax.tree.map(np.shape, loaded)
   elif grow_window_gaussians or grow_budget_per_query > 1:
     what = ('init_grow_window' if grow_window_gaussians else
