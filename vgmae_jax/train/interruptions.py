@@ -313,13 +313,24 @@ class PeerWatch:
     again or ended on purpose (the error is this process's own), or never
     (the watch finds a peer lost and exits the process). Waits at most
     timeout_s + 2 interval_s."""
-    deadline = time.monotonic() + self.timeout_s + 2 * self.interval_s
+    start = time.monotonic()
+    deadline = start + self.timeout_s + 2 * self.interval_s
     before = dict(self._latest)
     peers = [p for p in range(self._count) if p != self._index]
+
+    def count(value):
+      return int(value) if str(value).isdigit() else 0
+
+    def answered(p, value):
+      # A beat the peer wrote just before it died can still be read after
+      # the error: alive means two more beats, the newest first seen now.
+      return (value == _DONE or str(value).startswith('exit') or (
+          count(value) >= count(before.get(p)) + 2
+          and self._seen.get(p, (None, start))[1] > start))
+
     while time.monotonic() < deadline:
       now = dict(self._latest)
-      if all(now.get(p) != before.get(p) or now.get(p) == _DONE or (
-          str(now.get(p)).startswith('exit')) for p in peers):
+      if all(answered(p, now.get(p)) for p in peers):
         return
       time.sleep(self.interval_s / 2)
 
