@@ -1,12 +1,12 @@
 r"""AJ against seconds per frame of the test-time motion fit's settings.
 
-  python benchmarks/bench_fit.py                       # every preset below
-  python benchmarks/bench_fit.py --num_videos=4 --settings=adam80,gn10_w5_g32
-  python benchmarks/bench_fit.py --quick               # 1 short video
+  python -m benchmarks.bench_fit                       # every preset below
+  python -m benchmarks.bench_fit --num_videos=4 --settings=adam80,gn10_w5_g32
+  python -m benchmarks.bench_fit --quick               # 1 short video
 
 Runs every setting on the SAME photo videos (`--split`, 24 frames at
 256 x 256, 'first' queries by default, beta = 0, the shipped
-`pretrained/tiny_photos_flow.npz`): each video's windows are resized and
+`configs.common.SHIPPED_CHECKPOINT`): each video's windows are resized and
 predicted once (without a fit), then each setting fits all of them
 (`flow_fit.fit_window_motion` per window, or `fit_windows.
 fit_windows_motion` in the groups `windows.group_sizes` makes, as
@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from configs import common
 from configs import eval_tapvid
 from vgmae_jax.evals import evaluator
 from vgmae_jax.evals import loading
@@ -44,7 +45,7 @@ from vgmae_jax.tracking import fit_windows
 from vgmae_jax.tracking import flow_fit
 from vgmae_jax.tracking import windows
 
-CHECKPOINT = 'pretrained/tiny_photos_flow.npz'
+CHECKPOINT = common.SHIPPED_CHECKPOINT
 # name -> (fit kwargs, window group, warm start)
 PRESETS = {
     'adam80': (dict(steps=80), 1, False),
@@ -72,6 +73,15 @@ PRESETS = {
                         32, True),
     'gn10_w5_warm_g32': (dict(steps=10, solver='gauss_newton',
                               weights_every=5), 32, True),
+    'gn0_c5_w5_warm_g32': (dict(steps=0, coarse_steps=5,
+                                solver='gauss_newton', weights_every=5), 32,
+                           True),
+    'gn2_c5_w5_warm_g32': (dict(steps=2, coarse_steps=5,
+                                solver='gauss_newton', weights_every=5), 32,
+                           True),
+    'gn0_c10_w5_warm_g32': (dict(steps=0, coarse_steps=10,
+                                 solver='gauss_newton', weights_every=5), 32,
+                            True),
 }
 
 

@@ -1,7 +1,7 @@
 r"""Zero-shot tracking throughput and where the time goes.
 
-  python benchmarks/bench_tracking.py            # paper sizes (below)
-  python benchmarks/bench_tracking.py --quick    # 64x64, 8 frames, smoke run
+  python -m benchmarks.bench_tracking            # paper sizes (below)
+  python -m benchmarks.bench_tracking --quick    # 64x64, 8 frames, smoke run
 
 Default sizes: 256 queries, one 16-frame window
 at 224 x 224, 256 Gaussians with model-like statistics (means in the

@@ -12,9 +12,13 @@ import ml_collections
 
 # The shipped checkpoint (+ its .json config), relative to the repository
 # root: the one place that names it (the notebooks and track_video read it).
-# The model that tracks real imagery best (docs/motion_fit.md): the synthetic
-# checkpoint below fine-tuned on real-photo videos with the warping loss.
-SHIPPED_CHECKPOINT = 'pretrained/tiny_photos_flow.npz'
+# The model that tracks real imagery best (docs/checkpoints.md): the
+# synthetic checkpoint below fine-tuned on real-photo videos with the warping
+# loss (PHOTOS_64_CHECKPOINT), continued at 128 x 128 with 256 Gaussians.
+SHIPPED_CHECKPOINT = 'pretrained/tiny_photos_flow_128.npz'
+# That fine-tune at 64 x 64 with 64 Gaussians (configs/pretrain.py:
+# tiny_photos_flow), the start of the shipped one.
+PHOTOS_64_CHECKPOINT = 'pretrained/tiny_photos_flow.npz'
 # The model of the demo's synthetic scenes (configs/pretrain.py:tiny): 2-frame
 # windows, 25k steps. The demo scores it beside every run
 # (track_eval.pretrained_checkpoint) and configs/paper_tables.py:shipped reads

@@ -106,7 +106,7 @@ RECIPES = {
         'data.photo_resolution': 128,
         'model.num_gaussians': 256,
         'model.gaussians_per_query': 4,
-        'init_from': common.SHIPPED_CHECKPOINT,
+        'init_from': common.PHOTOS_64_CHECKPOINT,
         'init_grow_budget': True,
         'init_delta_scale': 1.0,
         'warmup_steps': 100,

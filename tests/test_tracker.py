@@ -6,6 +6,7 @@ the coordinate mapping is visible exactly), and the shipped checkpoint for
 the comparison with `python -m vgmae_jax.tools.track_video`.
 """
 import functools
+import json
 import os
 import subprocess
 import sys
@@ -20,6 +21,7 @@ from configs import pretrain
 from vgmae_jax import models
 from vgmae_jax import tracker
 from vgmae_jax.data import synthetic
+from vgmae_jax.evals import checkpoint_info
 from vgmae_jax.evals import loading
 from vgmae_jax.evals import protocols
 from vgmae_jax.tools import track_video
@@ -187,7 +189,10 @@ def test_same_tracks_as_track_video_and_a_quiet_run(tmp_path):
   lines = [l for l in proc.stderr.splitlines() if l.strip()]
   assert len(lines) == 2, proc.stderr
   assert lines[0].startswith('model ') and 'beta=0' in lines[0]
-  assert lines[1].startswith("frames 72x40 -> the model's 64x64 input")
+  with open(checkpoint_info.shipped_checkpoint()[:-len('.npz')] + '.json') as f:
+    size = json.load(f)['model']['image_size']
+  assert lines[1].startswith(
+      f"frames 72x40 -> the model's {size}x{size} input"), lines[1]
   decoded = track_video.VideoFrames(video)
   decoded = decoded[0:len(decoded)]
   assert decoded.shape == (5, 40, 72, 3)

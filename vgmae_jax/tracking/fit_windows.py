@@ -31,6 +31,7 @@ import jax.numpy as jnp
 
 from vgmae_jax import render
 from vgmae_jax.tracking import flow_fit
+from vgmae_jax.tracking import gauss_newton
 
 Array = Any
 WARM_MIN_MASS = 1e-3
@@ -169,7 +170,9 @@ def fit_windows_motion(clips: Array, gaussians: Mapping[str, Array],
   settings = flow_fit.FitSettings(
       steps=int(steps), solver=solver, schedule=schedule,
       coarse_steps=int(coarse_steps), weights_every=int(weights_every),
-      tile_size=int(tile_size))
+      tile_size=int(tile_size),
+      tile_capacity=(gauss_newton.tile_capacity(core, camera)
+                     if solver == 'gauss_newton' and int(steps) else 0))
   fitted, carry = _fit_windows(
       clips, core, camera, jnp.float32(lr), jnp.zeros((3,)), shared, carry,
       settings=settings, warm_start=bool(warm_start))

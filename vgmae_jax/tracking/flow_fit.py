@@ -88,6 +88,9 @@ class FitSettings:
       r steps and applied by matmul in between.
     objective: 'flow' or 'render' (module docstring).
     tile_size: renderer tile edge (performance only).
+    tile_capacity: Gauss-Newton at the full size: 0 = dense weights, L > 0
+      = per-tile weights of L slots (performance only; the wrappers set it
+      from the Gaussians, `gauss_newton.tile_capacity`).
   """
   steps: int
   solver: str = 'adam'
@@ -96,6 +99,7 @@ class FitSettings:
   weights_every: int = 0
   objective: str = 'flow'
   tile_size: int = 16
+  tile_capacity: int = 0
 
 
 def check_settings(*, steps: int, lr: float = DEFAULT_LR,
@@ -213,7 +217,8 @@ def fit_offsets(clip: Array, gaussians: Mapping[str, Array],
       offsets = gauss_newton.fit_offsets(
           clip, gaussians, camera, offsets,
           window_means=lambda o: window_means(means, o, camera),
-          steps=steps, weights_every=settings.weights_every, factor=factor)
+          steps=steps, weights_every=settings.weights_every, factor=factor,
+          tile_capacity=settings.tile_capacity if factor == 1 else 0)
     else:
       offsets = _adam_offsets(clip, gaussians, camera, offsets, lr,
                               background, steps=steps, settings=settings,
@@ -295,7 +300,9 @@ def fit_window_motion(clip: Array, gaussians: Mapping[str, Array],
   settings = FitSettings(
       steps=int(steps), solver=solver, schedule=schedule,
       coarse_steps=int(coarse_steps), weights_every=int(weights_every),
-      objective=objective, tile_size=int(tile_size))
+      objective=objective, tile_size=int(tile_size),
+      tile_capacity=(gauss_newton.tile_capacity(core, camera)
+                     if solver == 'gauss_newton' and int(steps) else 0))
   out['means'] = _fit(clip, core, camera, jnp.float32(lr),
                       jnp.asarray(background, jnp.float32), init_offsets,
                       settings=settings)

@@ -31,7 +31,12 @@ are that function's), but uses the structure of the loss:
 
 One step costs about as much as a few Adam steps (the [N, P] x [P, 3N]
 product for H dominates); about 10 steps reach the Adam fit's 80-step AJ
-(docs/motion_fit.md).
+(docs/motion_fit.md). With `tile_capacity` = L > 0 (chosen by
+`tile_capacity` from the Gaussians, e.g. for n = 256 at 128 x 128) the
+weights are kept per tile instead (`tracking/tile_weights.py`: each
+tile's front-most L Gaussians that reach it), and the same terms cost
+T L^2 per pair (`tiled_direction_terms`) instead of N^2 P; they equal the
+dense terms wherever no tile overflows its slots.
 """
 from typing import Any, Callable
 
@@ -41,6 +46,7 @@ import jax.numpy as jnp
 from vgmae_jax import render
 from vgmae_jax.render import rendered_flow
 from vgmae_jax.tracking import flow_weights
+from vgmae_jax.tracking import tile_weights
 from vgmae_jax.train import flow_loss
 
 Array = Any
@@ -48,6 +54,7 @@ DAMPING = 0.1         # Levenberg-Marquardt lambda, relative to diag(H)
 RIDGE = 1e-6          # mu, relative to the mean of diag(H)
 MAX_STEP = 1.0        # pixels (of the level) per Gaussian and step
 HESSIAN_BLOCK = 2     # H from 2 x 2 pixel blocks (`hessian_blocks`)
+TILE_SIZE = 16        # tiles of the per-tile weights (`tile_capacity`)
 
 
 def sample_with_gradient(image: Array, points: Array
@@ -91,6 +98,39 @@ def hessian_blocks(weights: Array, comps: Array, height: int, width: int
   return w_blocks, c_blocks
 
 
+def _residual_terms(target: Array, source_values: Array, where: Array,
+                    inside: Array) -> dict[str, jax.Array]:
+  """The per-pixel IRLS terms shared by the dense and the tiled forms.
+
+  Args:
+    target: [H, W, C] frame sampled at `where`.
+    source_values: [P, C] the source frame at the pixels.
+    where: [P, 2] warped pixel positions; inside: [P] pixels kept.
+
+  Returns:
+    {'grad' [P, 2] d(penalty)/d(flow) per pixel, 'comps' [P, 3] its
+     Gauss-Newton terms (xx, xy, yy), 'loss', 'count'}.
+  """
+  values, grads = sample_with_gradient(target, where)
+  resid = values - source_values  # [P, C]
+  eps = flow_loss.CHARBONNIER_EPS
+  psi = jnp.where(inside[:, None], 1. / jnp.sqrt(resid**2 + eps**2), 0.)
+  pixel_grad = jnp.sum((psi * resid)[..., None] * grads, axis=1)  # [P, 2]
+  outer = jnp.einsum('pc,pca,pcb->pab', psi, grads, grads)  # [P, 2, 2]
+  comps = jnp.stack([outer[:, 0, 0], outer[:, 0, 1], outer[:, 1, 1]], -1)
+  loss = jnp.sum(jnp.where(inside[:, None], flow_loss.charbonnier(resid),
+                           0.))
+  return {'grad': pixel_grad, 'comps': comps, 'loss': loss,
+          'count': jnp.sum(inside.astype(jnp.float32))}
+
+
+def _hessian(prod: Array) -> jax.Array:
+  """[N, 3, N] summed (xx, xy, yy) products -> h [N, 2, N, 2]."""
+  xx, xy, yy = prod[:, 0], prod[:, 1], prod[:, 2]
+  h = jnp.stack([jnp.stack([xx, xy], -1), jnp.stack([xy, yy], -1)], -2)
+  return jnp.transpose(h, (0, 2, 1, 3))
+
+
 def direction_terms(source: Array, target: Array, weights: Array,
                     disp: Array, sign: float, height: int, width: int
                     ) -> dict[str, jax.Array]:
@@ -114,34 +154,74 @@ def direction_terms(source: Array, target: Array, weights: Array,
   pixels = flow_loss.pixel_centres(height, width)
   where = pixels + sign * (weights @ disp)
   inside = rendered_flow.inside_image(where, height, width)
-  values, grads = sample_with_gradient(target, where)
-  resid = values - source.reshape(-1, source.shape[-1])  # [P, C]
-  eps = flow_loss.CHARBONNIER_EPS
-  psi = jnp.where(inside[:, None], 1. / jnp.sqrt(resid**2 + eps**2), 0.)
-  pixel_grad = jnp.sum((psi * resid)[..., None] * grads, axis=1)  # [P, 2]
-  b = sign * (weights.T @ pixel_grad)
-  outer = jnp.einsum('pc,pca,pcb->pab', psi, grads, grads)  # [P, 2, 2]
+  terms = _residual_terms(target, source.reshape(-1, source.shape[-1]),
+                          where, inside)
+  b = sign * (weights.T @ terms['grad'])
   n = weights.shape[1]
-  comps = jnp.stack([outer[:, 0, 0], outer[:, 0, 1], outer[:, 1, 1]], -1)
-  w_sub, comps = hessian_blocks(weights, comps, height, width)
+  w_sub, comps = hessian_blocks(weights, terms['comps'], height, width)
   prod = (w_sub.T @ (comps[:, :, None] * w_sub[:, None, :]).reshape(
       w_sub.shape[0], 3 * n)).reshape(n, 3, n)  # [i, (xx, xy, yy), j]
-  xx, xy, yy = prod[:, 0], prod[:, 1], prod[:, 2]
-  h = jnp.stack([jnp.stack([xx, xy], -1), jnp.stack([xy, yy], -1)], -2)
-  loss = jnp.sum(jnp.where(inside[:, None], flow_loss.charbonnier(resid),
-                           0.))
-  return {'b': b, 'h': jnp.transpose(h, (0, 2, 1, 3)), 'loss': loss,
-          'count': jnp.sum(inside.astype(jnp.float32))}
+  return {'b': b, 'h': _hessian(prod), 'loss': terms['loss'],
+          'count': terms['count']}
+
+
+def tiled_direction_terms(source: Array, target: Array,
+                          weights: tile_weights.TileWeights, disp: Array,
+                          sign: float, height: int, width: int,
+                          tile_size: int) -> dict[str, jax.Array]:
+  """`direction_terms` from per-tile weights (`tracking/tile_weights.py`).
+
+  The same terms (equal up to float rounding where no tile overflows):
+  the flow gathers each tile's slots, b and H scatter-add back to the N
+  Gaussians, and H is summed over each tile's [L, L] slot products
+  (from HESSIAN_BLOCK x HESSIAN_BLOCK pixel blocks within the tile when the
+  tile divides into them), so its cost is T L^2 instead of N^2 pixels.
+  """
+  n = disp.shape[0]
+  ids, w = weights.ids, weights.weights  # [T, L], [T, P, L]
+  pixels, in_image = tile_weights.pixel_layout(height, width, tile_size)
+  slot_disp = jnp.concatenate([disp, jnp.zeros_like(disp[:1])])[ids]
+  flow = sign * jnp.einsum('tpl,tlc->tpc', w, slot_disp)
+  where = (pixels + flow).reshape(-1, 2)
+  inside = (rendered_flow.inside_image(where, height, width)
+            & in_image.reshape(-1))
+  cols = jnp.clip(pixels[..., 0].astype(jnp.int32), 0, width - 1)
+  rows = jnp.clip(pixels[..., 1].astype(jnp.int32), 0, height - 1)
+  terms = _residual_terms(target, source[rows, cols].reshape(
+      -1, source.shape[-1]), where, inside)
+  num_tiles, num_pixels, slots = w.shape
+  grad = terms['grad'].reshape(num_tiles, num_pixels, 2)
+  b = jnp.zeros((n + 1, 2), disp.dtype).at[ids].add(
+      sign * jnp.einsum('tpl,tpa->tla', w, grad))[:n]
+  comps = terms['comps'].reshape(num_tiles, num_pixels, 3)
+  block = HESSIAN_BLOCK
+  if block > 1 and tile_size % block == 0:
+    pool = lambda x: x.reshape(num_tiles, tile_size // block, block,
+                               tile_size // block, block, x.shape[-1])
+    w = jnp.mean(pool(w), axis=(2, 4)).reshape(num_tiles, -1, slots)
+    comps = jnp.sum(pool(comps), axis=(2, 4)).reshape(num_tiles, -1, 3)
+  slot_prod = jnp.einsum('tbl,tbc,tbm->tlmc', w, comps, w)  # [T, L, L, 3]
+  prod = jnp.zeros((n + 1, n + 1, 3), disp.dtype).at[
+      ids[:, :, None], ids[:, None, :]].add(slot_prod)[:n, :n]
+  return {'b': b, 'h': _hessian(jnp.transpose(prod, (0, 2, 1))),
+          'loss': terms['loss'], 'count': terms['count']}
 
 
 def pair_terms(frames: Array, weights: Array, disp: Array, height: int,
-               width: int) -> dict[str, jax.Array]:
+               width: int, tile_size: int = 0) -> dict[str, jax.Array]:
   """Both directions of one pair: frames [2, H, W, C], weights [2, P, N]
-  (frames t and t + 1), disp [N, 2] -> summed `direction_terms`."""
-  fwd = direction_terms(frames[0], frames[1], weights[0], disp, 1., height,
-                        width)
-  bwd = direction_terms(frames[1], frames[0], weights[1], disp, -1., height,
-                        width)
+  (frames t and t + 1; or `TileWeights` with a leading 2 and the
+  `tile_size` they were built with), disp [N, 2] -> summed
+  `direction_terms`."""
+  if tile_size:
+    terms = lambda f0, f1, w, sign: tiled_direction_terms(
+        f0, f1, w, disp, sign, height, width, tile_size)
+  else:
+    terms = lambda f0, f1, w, sign: direction_terms(f0, f1, w, disp, sign,
+                                                    height, width)
+  frame = lambda i: jax.tree.map(lambda x: x[i], weights)
+  fwd = terms(frames[0], frames[1], frame(0), 1.)
+  bwd = terms(frames[1], frames[0], frame(1), -1.)
   return jax.tree.map(jnp.add, fwd, bwd)
 
 
@@ -161,7 +241,8 @@ def damped_step(b: Array, h: Array) -> jax.Array:
 def fit_offsets(clip: Array, gaussians: dict[str, Array],
                 camera: render.Camera, offsets: Array, *,
                 window_means: Callable[[Array], Array], steps: int,
-                weights_every: int = 1, factor: int = 1) -> jax.Array:
+                weights_every: int = 1, factor: int = 1,
+                tile_capacity: int = 0) -> jax.Array:
   """Gauss-Newton steps on a window's image-plane offsets (traceable).
 
   Args:
@@ -175,6 +256,8 @@ def fit_offsets(clip: Array, gaussians: dict[str, Array],
     weights_every: recompute the compositing weights every this many steps
       (static, >= 1).
     factor: fit at 1/factor of the camera's size (static; 1 = full).
+    tile_capacity: 0: dense weights; L > 0: per-tile weights of L slots
+      (static; `tile_capacity`).
 
   Returns:
     [k - 1, N, 2] fitted offsets (pixels of the camera).
@@ -183,24 +266,30 @@ def fit_offsets(clip: Array, gaussians: dict[str, Array],
   frames = (flow_weights.downsample_frames(clip, factor) if factor > 1
             else clip)
   pairs = jnp.stack([frames[:-1], frames[1:]], axis=1)  # [k-1, 2, h, w, 3]
-
-  first = flow_weights.window_weights(window_means(offsets)[:1], gaussians,
-                                      level)  # frame 0 never moves
+  tile_size = TILE_SIZE if tile_capacity else 0
+  if tile_size:  # sparse in Gaussians (`tracking/tile_weights.py`)
+    frame_weights = lambda means: tile_weights.window_weights(
+        means, gaussians, level, tile_size=tile_size, capacity=tile_capacity)
+  else:
+    frame_weights = lambda means: flow_weights.window_weights(
+        means, gaussians, level)
+  first = frame_weights(window_means(offsets)[:1])  # frame 0 never moves
 
   def step(weights, offsets):
     uv, _ = render.project_points(window_means(offsets), level)
     disp = uv[1:] - uv[:-1]  # [k - 1, N, 2]
-    pair_w = jnp.stack([weights[:-1], weights[1:]], axis=1)
+    pair_w = jax.tree.map(lambda w: jnp.stack([w[:-1], w[1:]], axis=1),
+                          weights)
     terms = jax.vmap(lambda f, w, d: pair_terms(
-        f, w, d, level.height, level.width))(pairs, pair_w, disp)
+        f, w, d, level.height, level.width, tile_size))(pairs, pair_w, disp)
     new_disp = disp + jax.vmap(damped_step)(terms['b'], terms['h'])
     new_uv = uv[:1] + jnp.cumsum(new_disp, axis=0)  # frames 1 .. k - 1
     return offsets + factor * (new_uv - uv[1:])
 
   def chunk(offsets, num):
-    later = flow_weights.window_weights(window_means(offsets)[1:],
-                                        gaussians, level)
-    weights = jnp.concatenate([first, later], axis=0)
+    later = frame_weights(window_means(offsets)[1:])
+    weights = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0),
+                           first, later)
     return jax.lax.fori_loop(0, num, lambda _, o: step(weights, o), offsets)
 
   every = max(int(weights_every), 1)
@@ -209,3 +298,37 @@ def fit_offsets(clip: Array, gaussians: dict[str, Array],
   if int(steps) % every:
     offsets = chunk(offsets, int(steps) % every)
   return offsets
+
+
+
+@jax.jit
+def _max_overlap(means: Array, scales: Array, quats: Array,
+                 opacities: Array, camera: render.Camera) -> jax.Array:
+  """The most Gaussians reaching one tile, over windows [W] and frames."""
+  def window(ms, sc, q, o):
+    return jnp.max(jax.vmap(lambda m: tile_weights.overlap_counts(
+        m, sc, q, o, camera, tile_size=TILE_SIZE))(ms))
+  return jnp.max(jax.vmap(window)(means, scales, quats, opacities))
+
+
+def tile_capacity(gaussians: dict[str, Array], camera: render.Camera
+                  ) -> int:
+  """Slots per tile for the fit's per-tile weights, or 0 (dense weights).
+
+  From concrete Gaussians ('means' [W, k, N, 3], 'scales' [W, N, 3],
+  'quats' [W, N, 4], 'opacities' [W, N]; or one window without the W
+  axis): the most Gaussians that reach one TILE_SIZE tile in any frame,
+  plus an eighth and 2 for the fit's moves, rounded up to a power of two
+  (so few values compile). 0 when that is more than N / 4, where the
+  per-tile form saves little (e.g. 64 Gaussians at 64 x 64).
+  """
+  g = {k: jnp.asarray(gaussians[k], jnp.float32)
+       for k in ('means', 'scales', 'quats', 'opacities')}
+  if g['means'].ndim == 3:
+    g = {k: v[None] for k, v in g.items()}
+  num = int(g['means'].shape[-2])
+  most = int(_max_overlap(g['means'], g['scales'], g['quats'],
+                          g['opacities'], camera))
+  need = most + most // 8 + 2
+  slots = 1 << max(4, (need - 1).bit_length())
+  return slots if 4 * slots <= num else 0
