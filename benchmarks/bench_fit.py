@@ -26,7 +26,7 @@ Presets (`PRESETS`): adam80 is the plain fit (80 Adam steps, lr 0.1, the
 flow re-rendered by the tiled renderer every step, one window at a time);
 the names say what changes: _wR dense weights recomputed every R steps,
 _gG windows in groups of G, _cos cosine rate, _cC C coarse steps first,
-_warm warm starts, gnS S Gauss-Newton steps.
+_warm warm starts, gnS S Gauss-Newton steps, _gain the per-pair gain.
 """
 import argparse
 import time
@@ -73,6 +73,12 @@ PRESETS = {
                         32, True),
     'gn10_w5_warm_g32': (dict(steps=10, solver='gauss_newton',
                               weights_every=5), 32, True),
+    'gn5_w5_gain_warm_g32': (dict(steps=5, solver='gauss_newton',
+                                  weights_every=5, gain=True), 32, True),
+    'gn6_w3_warm_g32': (dict(steps=6, solver='gauss_newton',
+                             weights_every=3), 32, True),
+    'gn6_w3_gain_warm_g32': (dict(steps=6, solver='gauss_newton',
+                                  weights_every=3, gain=True), 32, True),
     'gn0_c5_w5_warm_g32': (dict(steps=0, coarse_steps=5,
                                 solver='gauss_newton', weights_every=5), 32,
                            True),

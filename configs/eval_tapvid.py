@@ -112,6 +112,8 @@ def get_config(arg=None):
   config.fit_coarse_steps = 0          # steps at 1/2 size first
   config.fit_weights_every = 0         # 0: tiled render each step; r: dense
                                        # weights recomputed every r steps
+  config.fit_gain = False              # Gauss-Newton: per-pair gain of
+                                       # frame t + 1 (lighting changes)
   config.fit_window_group = 1          # windows predicted + fitted per call
   config.fit_warm_start = False        # start from the previous window's fit
 

@@ -50,7 +50,7 @@ TrackFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 FAST_FIT = {'fit_steps': 5, 'fit_solver': 'gauss_newton',
             'fit_schedule': 'constant', 'fit_coarse_steps': 0,
             'fit_weights_every': 5, 'fit_window_group': 32,
-            'fit_warm_start': True}
+            'fit_warm_start': True, 'fit_gain': True}
 PROTOCOLS = ('tapvid', 'paper')
 TRACKERS = ('zero_shot', 'zero_motion', 'lucas_kanade')
 DEFAULT_TRACKERS = ('zero_shot', 'zero_motion')
@@ -68,8 +68,8 @@ def check_fit_options(*, prefix: str = 'fit_', window_group: int = 1,
       or '--fit_' for the command lines).
     window_group, warm_start: the grouping options.
     camera: the model's camera (checks the coarse level divides it).
-    **settings: steps, lr, solver, schedule, coarse_steps, weights_every
-      (`flow_fit.check_settings`).
+    **settings: steps, lr, solver, schedule, coarse_steps, weights_every,
+      gain (`flow_fit.check_settings`).
   """
   flow_fit.check_settings(prefix=prefix, camera=camera, **settings)
   if (isinstance(window_group, bool) or int(window_group) != window_group
@@ -89,6 +89,7 @@ def make_gaussian_predictor(model: Any, params: Any, *,
                             fit_schedule: str = 'constant',
                             fit_coarse_steps: int = 0,
                             fit_weights_every: int = 0,
+                            fit_gain: bool = False,
                             fit_window_group: int = 1,
                             fit_warm_start: bool = False
                             ) -> windows.PredictFn:
@@ -105,8 +106,8 @@ def make_gaussian_predictor(model: Any, params: Any, *,
     fit_steps: > 0: refit each window's displacements to its frames with
       this many steps (`tracking.flow_fit`; not in the paper).
     fit_lr: that fit's Adam rate (pixels per step).
-    fit_solver, fit_schedule, fit_coarse_steps, fit_weights_every: the
-      fit's `flow_fit.FitSettings` (defaults: plain Adam).
+    fit_solver, fit_schedule, fit_coarse_steps, fit_weights_every,
+      fit_gain: the fit's `flow_fit.FitSettings` (defaults: plain Adam).
     fit_window_group: > 1: predict and fit up to this many consecutive
       windows per call (`windows.WindowGroupPredictor`,
       `fit_windows.fit_windows_motion`); 1 = one window at a time.
@@ -131,7 +132,7 @@ def make_gaussian_predictor(model: Any, params: Any, *,
   camera = vgmae.make_camera(model.config)
   fit = dict(steps=fit_steps, lr=fit_lr, solver=fit_solver,
              schedule=fit_schedule, coarse_steps=fit_coarse_steps,
-             weights_every=fit_weights_every)
+             weights_every=fit_weights_every, gain=fit_gain)
   check_fit_options(camera=camera, window_group=fit_window_group,
                     warm_start=fit_warm_start, **fit)
   fitting = bool(int(fit_steps) or int(fit_coarse_steps))

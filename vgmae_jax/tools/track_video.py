@@ -117,6 +117,10 @@ _FIT_WEIGHTS_EVERY = flags.DEFINE_integer(
     'fit_weights_every', _FIT['fit_weights_every'], '0: re-render the flow '
     'with the tiled renderer every fit step; r >= 1: dense compositing '
     'weights recomputed every r steps.')
+_FIT_GAIN = flags.DEFINE_bool(
+    'fit_gain', _FIT['fit_gain'], "Gauss-Newton: rescale each pair's later "
+    'frame by its per-channel gain, so lighting changes do not pull the '
+    'flow.')
 _FIT_WINDOW_GROUP = flags.DEFINE_integer(
     'fit_window_group', _FIT['fit_window_group'],
     'Windows predicted and fitted per batched call.')
@@ -339,6 +343,7 @@ def fit_options() -> dict[str, Any]:
           'fit_schedule': _FIT_SCHEDULE.value,
           'fit_coarse_steps': _FIT_COARSE_STEPS.value,
           'fit_weights_every': _FIT_WEIGHTS_EVERY.value,
+          'fit_gain': _FIT_GAIN.value,
           'fit_window_group': _FIT_WINDOW_GROUP.value,
           'fit_warm_start': _FIT_WARM_START.value}
 

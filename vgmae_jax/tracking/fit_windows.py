@@ -115,6 +115,7 @@ def fit_windows_motion(clips: Array, gaussians: Mapping[str, Array],
                        lr: float = flow_fit.DEFAULT_LR,
                        solver: str = 'adam', schedule: str = 'constant',
                        coarse_steps: int = 0, weights_every: int = 0,
+                       gain: bool = False,
                        warm_start: bool = False, shared: Array = None,
                        carry: Mapping[str, Array] | None = None,
                        tile_size: int = 16
@@ -127,7 +128,8 @@ def fit_windows_motion(clips: Array, gaussians: Mapping[str, Array],
       [W, N, 4], 'opacities' [W, N]} (other keys are passed through).
     camera: the model's camera.
     steps, lr, tile_size: as `flow_fit.fit_window_motion`.
-    solver, schedule, coarse_steps, weights_every: `flow_fit.FitSettings`.
+    solver, schedule, coarse_steps, weights_every, gain:
+      `flow_fit.FitSettings`.
     warm_start: start each window from its predecessor's fitted motion.
     shared: int [W]: window w's frame 0 is frame shared[w] of window w - 1
       (default k - 1 for every window, the stride of `windows.
@@ -144,7 +146,8 @@ def fit_windows_motion(clips: Array, gaussians: Mapping[str, Array],
   """
   flow_fit.check_settings(steps=steps, lr=lr, solver=solver,
                           schedule=schedule, coarse_steps=coarse_steps,
-                          weights_every=weights_every, camera=camera)
+                          weights_every=weights_every, gain=gain,
+                          camera=camera)
   missing = [k for k in flow_fit.GAUSSIAN_KEYS if k not in gaussians]
   if missing:
     raise ValueError(f'gaussians: missing keys {missing}, got '
@@ -172,7 +175,8 @@ def fit_windows_motion(clips: Array, gaussians: Mapping[str, Array],
       coarse_steps=int(coarse_steps), weights_every=int(weights_every),
       tile_size=int(tile_size),
       tile_capacity=(gauss_newton.tile_capacity(core, camera)
-                     if solver == 'gauss_newton' and int(steps) else 0))
+                     if solver == 'gauss_newton' and int(steps) else 0),
+      gain=bool(gain))
   fitted, carry = _fit_windows(
       clips, core, camera, jnp.float32(lr), jnp.zeros((3,)), shared, carry,
       settings=settings, warm_start=bool(warm_start))

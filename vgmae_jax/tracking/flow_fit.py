@@ -27,6 +27,7 @@ from typing import Any, Mapping
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from vgmae_jax import render
@@ -91,6 +92,11 @@ class FitSettings:
     tile_capacity: Gauss-Newton at the full size: 0 = dense weights, L > 0
       = per-tile weights of L slots (performance only; the wrappers set it
       from the Gaussians, `gauss_newton.tile_capacity`).
+    gain: Gauss-Newton only: before each weights refresh, rescale frame
+      t + 1 of every pair by its per-channel gain against frame t on the
+      pixels the current flow maps into the image (`gauss_newton.
+      pair_gain`), so a global brightness / colour change does not pull
+      the flow (default off).
   """
   steps: int
   solver: str = 'adam'
@@ -100,12 +106,14 @@ class FitSettings:
   objective: str = 'flow'
   tile_size: int = 16
   tile_capacity: int = 0
+  gain: bool = False
 
 
 def check_settings(*, steps: int, lr: float = DEFAULT_LR,
                    solver: str = 'adam', schedule: str = 'constant',
                    coarse_steps: int = 0, weights_every: int = 0,
-                   objective: str = 'flow', prefix: str = '',
+                   objective: str = 'flow', gain: bool = False,
+                   prefix: str = '',
                    camera: render.Camera | None = None) -> None:
   """Raises a one-line ValueError naming the first bad fit setting.
 
@@ -133,6 +141,11 @@ def check_settings(*, steps: int, lr: float = DEFAULT_LR,
     raise ValueError(f"{prefix}solver: 'gauss_newton' fits the warping "
                      f"loss only (objective='flow'), got objective="
                      f'{objective!r}')
+  if not isinstance(gain, (bool, np.bool_)):
+    raise ValueError(f'{prefix}gain: expected True or False, got {gain!r}')
+  if gain and solver != 'gauss_newton':
+    raise ValueError(f"{prefix}gain: the per-pair gain is a Gauss-Newton "
+                     f"option, got solver={solver!r} (use 'gauss_newton')")
   if schedule != 'constant' and solver != 'adam':
     raise ValueError(f"{prefix}schedule: {schedule!r} is an Adam rate "
                      f"schedule, got solver={solver!r} (use 'constant')")
@@ -218,7 +231,8 @@ def fit_offsets(clip: Array, gaussians: Mapping[str, Array],
           clip, gaussians, camera, offsets,
           window_means=lambda o: window_means(means, o, camera),
           steps=steps, weights_every=settings.weights_every, factor=factor,
-          tile_capacity=settings.tile_capacity if factor == 1 else 0)
+          tile_capacity=settings.tile_capacity if factor == 1 else 0,
+          gain=settings.gain)
     else:
       offsets = _adam_offsets(clip, gaussians, camera, offsets, lr,
                               background, steps=steps, settings=settings,
@@ -239,6 +253,7 @@ def fit_window_motion(clip: Array, gaussians: Mapping[str, Array],
                       background: Array = None, tile_size: int = 16,
                       solver: str = 'adam', schedule: str = 'constant',
                       coarse_steps: int = 0, weights_every: int = 0,
+                      gain: bool = False,
                       init_offsets: Array = None) -> dict[str, jax.Array]:
   """Refits one window's displacements to its frames (module docstring).
 
@@ -255,8 +270,8 @@ def fit_window_motion(clip: Array, gaussians: Mapping[str, Array],
       reconstruction MSE of frames 1 .. k - 1; needs gaussians['colors']
       and `background` [3]).
     tile_size: renderer tile edge (performance only).
-    solver, schedule, coarse_steps, weights_every: see `FitSettings`
-      (defaults: the plain Adam fit).
+    solver, schedule, coarse_steps, weights_every, gain: see
+      `FitSettings` (defaults: the plain Adam fit).
     init_offsets: [k - 1, N, 2] starting image-plane offsets in pixels
       (None = zeros: start from the model's prediction), e.g.
       `fit_windows.warm_start_offsets`.
@@ -269,7 +284,7 @@ def fit_window_motion(clip: Array, gaussians: Mapping[str, Array],
   """
   check_settings(steps=steps, lr=lr, solver=solver, schedule=schedule,
                  coarse_steps=coarse_steps, weights_every=weights_every,
-                 objective=objective, camera=camera)
+                 objective=objective, gain=gain, camera=camera)
   needed = GAUSSIAN_KEYS + (('colors',) if objective == 'render' else ())
   missing = [k for k in needed if k not in gaussians]
   if missing:
@@ -302,7 +317,8 @@ def fit_window_motion(clip: Array, gaussians: Mapping[str, Array],
       coarse_steps=int(coarse_steps), weights_every=int(weights_every),
       objective=objective, tile_size=int(tile_size),
       tile_capacity=(gauss_newton.tile_capacity(core, camera)
-                     if solver == 'gauss_newton' and int(steps) else 0))
+                     if solver == 'gauss_newton' and int(steps) else 0),
+      gain=bool(gain))
   out['means'] = _fit(clip, core, camera, jnp.float32(lr),
                       jnp.asarray(background, jnp.float32), init_offsets,
                       settings=settings)

@@ -55,6 +55,7 @@ RIDGE = 1e-6          # mu, relative to the mean of diag(H)
 MAX_STEP = 1.0        # pixels (of the level) per Gaussian and step
 HESSIAN_BLOCK = 2     # H from 2 x 2 pixel blocks (`hessian_blocks`)
 TILE_SIZE = 16        # tiles of the per-tile weights (`tile_capacity`)
+GAIN_FLOOR = 0.05     # `pair_gain` ignores pixels darker than this
 
 
 def sample_with_gradient(image: Array, points: Array
@@ -225,6 +226,42 @@ def pair_terms(frames: Array, weights: Array, disp: Array, height: int,
   return jax.tree.map(jnp.add, fwd, bwd)
 
 
+def pair_gain(frames: Array, weights: Array, disp: Array, height: int,
+              width: int, tile_size: int = 0) -> jax.Array:
+  """Per-channel gain [C] of frame t + 1 against frame t of one pair.
+
+  The forward flow (frame t's weights, as `pair_terms` takes them) maps
+  each pixel p of frame t to p + F(p) in frame t + 1; the gain is
+  sum I_t(p) / sum I_{t+1}(p + F(p)) over the pixels mapped inside the
+  image, so pixels entering or leaving the view do not bias it, and a
+  small misregistration barely moves the sums. Clipped to [1/4, 4]; no
+  gradient.
+  """
+  first = jax.tree.map(lambda x: x[0], weights)
+  channels = frames.shape[-1]
+  if tile_size:
+    pixels, in_image = tile_weights.pixel_layout(height, width, tile_size)
+    slot_disp = jnp.concatenate([disp, jnp.zeros_like(disp[:1])])[first.ids]
+    where = (pixels + jnp.einsum('tpl,tlc->tpc', first.weights,
+                                 slot_disp)).reshape(-1, 2)
+    cols = jnp.clip(pixels[..., 0].astype(jnp.int32), 0, width - 1)
+    rows = jnp.clip(pixels[..., 1].astype(jnp.int32), 0, height - 1)
+    source = frames[0][rows, cols].reshape(-1, channels)
+    valid = in_image.reshape(-1)
+  else:
+    where = flow_loss.pixel_centres(height, width) + first @ disp
+    source = frames[0].reshape(-1, channels)
+    valid = jnp.ones(where.shape[:1], bool)
+  inside = (rendered_flow.inside_image(where, height, width) & valid)[:, None]
+  target = rendered_flow.bilinear_sample(frames[1], where)
+  usable = inside & (source > GAIN_FLOOR) & (target > GAIN_FLOOR)
+  ratio = jnp.log(jnp.maximum(source, GAIN_FLOOR)) - jnp.log(
+      jnp.maximum(target, GAIN_FLOOR))
+  log_gain = jnp.nanmedian(jnp.where(usable, ratio, jnp.nan), axis=0)
+  gain = jnp.where(jnp.isfinite(log_gain), jnp.exp(log_gain), 1.)
+  return jax.lax.stop_gradient(jnp.clip(gain, 0.25, 4.))
+
+
 def damped_step(b: Array, h: Array) -> jax.Array:
   """Levenberg-Marquardt step [N, 2] from b [N, 2], h [N, 2, N, 2]."""
   n = b.shape[0]
@@ -242,7 +279,7 @@ def fit_offsets(clip: Array, gaussians: dict[str, Array],
                 camera: render.Camera, offsets: Array, *,
                 window_means: Callable[[Array], Array], steps: int,
                 weights_every: int = 1, factor: int = 1,
-                tile_capacity: int = 0) -> jax.Array:
+                tile_capacity: int = 0, gain: bool = False) -> jax.Array:
   """Gauss-Newton steps on a window's image-plane offsets (traceable).
 
   Args:
@@ -258,6 +295,8 @@ def fit_offsets(clip: Array, gaussians: dict[str, Array],
     factor: fit at 1/factor of the camera's size (static; 1 = full).
     tile_capacity: 0: dense weights; L > 0: per-tile weights of L slots
       (static; `tile_capacity`).
+    gain: rescale each pair's frame t + 1 by its `pair_gain` under the
+      current flow whenever the weights are recomputed (static).
 
   Returns:
     [k - 1, N, 2] fitted offsets (pixels of the camera).
@@ -275,13 +314,19 @@ def fit_offsets(clip: Array, gaussians: dict[str, Array],
         means, gaussians, level)
   first = frame_weights(window_means(offsets)[:1])  # frame 0 never moves
 
-  def step(weights, offsets):
+  def pair_disp(offsets):
     uv, _ = render.project_points(window_means(offsets), level)
-    disp = uv[1:] - uv[:-1]  # [k - 1, N, 2]
-    pair_w = jax.tree.map(lambda w: jnp.stack([w[:-1], w[1:]], axis=1),
-                          weights)
+    return uv, uv[1:] - uv[:-1]  # [k - 1, N, 2]
+
+  def pair_weights(weights):
+    return jax.tree.map(lambda w: jnp.stack([w[:-1], w[1:]], axis=1),
+                        weights)
+
+  def step(pairs, weights, offsets):
+    uv, disp = pair_disp(offsets)
     terms = jax.vmap(lambda f, w, d: pair_terms(
-        f, w, d, level.height, level.width, tile_size))(pairs, pair_w, disp)
+        f, w, d, level.height, level.width, tile_size))(
+            pairs, pair_weights(weights), disp)
     new_disp = disp + jax.vmap(damped_step)(terms['b'], terms['h'])
     new_uv = uv[:1] + jnp.cumsum(new_disp, axis=0)  # frames 1 .. k - 1
     return offsets + factor * (new_uv - uv[1:])
@@ -290,7 +335,14 @@ def fit_offsets(clip: Array, gaussians: dict[str, Array],
     later = frame_weights(window_means(offsets)[1:])
     weights = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0),
                            first, later)
-    return jax.lax.fori_loop(0, num, lambda _, o: step(weights, o), offsets)
+    scaled = pairs
+    if gain:
+      gains = jax.vmap(lambda f, w, d: pair_gain(
+          f, w, d, level.height, level.width, tile_size))(
+              pairs, pair_weights(weights), pair_disp(offsets)[1])
+      scaled = pairs.at[:, 1].multiply(gains[:, None, None, :])
+    return jax.lax.fori_loop(0, num, lambda _, o: step(scaled, weights, o),
+                             offsets)
 
   every = max(int(weights_every), 1)
   offsets = jax.lax.fori_loop(0, int(steps) // every,

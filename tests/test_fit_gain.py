@@ -1,0 +1,80 @@
+"""The Gauss-Newton fit's per-pair gain (`fit_gain`): a global brightness /
+colour change of frame t + 1 neither biases the gain estimate nor pulls the
+fitted flow."""
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from test_flow_loss import grid_gaussians
+from test_flow_loss import moving_clip
+from test_flow_loss import SHIFT
+from test_flow_loss import SIZE
+from test_tile_weights import random_gaussians
+from vgmae_jax import render
+from vgmae_jax.evals import protocols
+from vgmae_jax.tracking import flow_fit
+from vgmae_jax.tracking import flow_weights
+from vgmae_jax.tracking import gauss_newton
+from vgmae_jax.tracking import tile_weights
+
+GAIN = np.array([0.7, 0.85, 1.2], np.float32)  # per channel
+
+
+@pytest.fixture(scope='module')
+def camera():
+  return render.default_camera(height=SIZE, width=SIZE, fov_deg=90., tz=8.)
+
+
+def lit_clip():
+  """moving_clip with frame 1 under the gain (a lighting change)."""
+  clip = moving_clip()
+  return clip.at[1].multiply(jnp.asarray(GAIN))
+
+
+def median_motion(means, camera):
+  uv, _ = render.project_points(means, camera)
+  return np.median(np.asarray(uv[1] - uv[0]), axis=0)
+
+
+def test_pair_gain_is_the_lighting_change_under_the_true_flow(camera):
+  g = grid_gaussians(camera, SHIFT)
+  uv, _ = render.project_points(g['means'], camera)
+  weights = flow_weights.window_weights(g['means'], g, camera)
+  gain = gauss_newton.pair_gain(lit_clip(), weights, uv[1] - uv[0], SIZE,
+                                SIZE)
+  np.testing.assert_allclose(np.asarray(gain), 1. / GAIN, rtol=2e-3)
+  # No lighting change: gain 1; the per-tile form gives the same estimate.
+  camera2, r = random_gaussians(100, SIZE, SIZE, seed=4)
+  disp = jnp.zeros((100, 2))
+  dense = flow_weights.window_weights(jnp.stack([r['means']] * 2), r,
+                                      camera2)
+  tiled = tile_weights.window_weights(jnp.stack([r['means']] * 2), r,
+                                      camera2, tile_size=16, capacity=100)
+  clip = moving_clip()
+  want = gauss_newton.pair_gain(clip, dense, disp, SIZE, SIZE)
+  got = gauss_newton.pair_gain(clip, tiled, disp, SIZE, SIZE, tile_size=16)
+  np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5)
+
+
+def test_a_lighting_change_does_not_pull_the_fit_with_the_gain(camera):
+  """From standing still, 10 Gauss-Newton steps recover the analytic
+  motion under a 0.7 / 0.85 / 1.2 gain with `gain=True`; without it the
+  same fit lands farther from it."""
+  g = grid_gaussians(camera, np.zeros(2))
+  fit = lambda gain: flow_fit.fit_window_motion(
+      lit_clip(), g, camera, steps=10, solver='gauss_newton',
+      weights_every=2, gain=gain)['means']
+  with_gain = np.abs(median_motion(fit(True), camera) - SHIFT).max()
+  without = np.abs(median_motion(fit(False), camera) - SHIFT).max()
+  assert with_gain < 0.1, with_gain
+  assert without > 2 * with_gain, (without, with_gain)
+
+
+def test_gain_option_is_checked():
+  with pytest.raises(ValueError, match=r"fit_gain: the per-pair gain is a "
+                     r"Gauss-Newton option, got solver='adam'"):
+    protocols.check_fit_options(steps=5, gain=True)
+  with pytest.raises(ValueError, match=r"fit_gain: expected True or False, "
+                     r"got 'yes'"):
+    protocols.check_fit_options(steps=5, solver='gauss_newton', gain='yes')
+  assert protocols.FAST_FIT['fit_gain'] is True
