@@ -166,6 +166,21 @@ def direction_terms(source: Array, target: Array, weights: Array,
           'count': terms['count']}
 
 
+def _tiled_points(source: Array, weights: tile_weights.TileWeights,
+                  disp: Array, sign: float, height: int, width: int,
+                  tile_size: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """Warped points [T * P, 2] of the tiles' pixels under the flow
+  sign * sum_l w_l disp[id_l], their in-image mask [T * P] and the source
+  frame's values there [T * P, C] (tile layout, `tile_weights`)."""
+  pixels, in_image = tile_weights.pixel_layout(height, width, tile_size)
+  slot_disp = jnp.concatenate([disp, jnp.zeros_like(disp[:1])])[weights.ids]
+  flow = sign * jnp.einsum('tpl,tlc->tpc', weights.weights, slot_disp)
+  cols = jnp.clip(pixels[..., 0].astype(jnp.int32), 0, width - 1)
+  rows = jnp.clip(pixels[..., 1].astype(jnp.int32), 0, height - 1)
+  return ((pixels + flow).reshape(-1, 2), in_image.reshape(-1),
+          source[rows, cols].reshape(-1, source.shape[-1]))
+
+
 def tiled_direction_terms(source: Array, target: Array,
                           weights: tile_weights.TileWeights, disp: Array,
                           sign: float, height: int, width: int,
@@ -180,16 +195,10 @@ def tiled_direction_terms(source: Array, target: Array,
   """
   n = disp.shape[0]
   ids, w = weights.ids, weights.weights  # [T, L], [T, P, L]
-  pixels, in_image = tile_weights.pixel_layout(height, width, tile_size)
-  slot_disp = jnp.concatenate([disp, jnp.zeros_like(disp[:1])])[ids]
-  flow = sign * jnp.einsum('tpl,tlc->tpc', w, slot_disp)
-  where = (pixels + flow).reshape(-1, 2)
-  inside = (rendered_flow.inside_image(where, height, width)
-            & in_image.reshape(-1))
-  cols = jnp.clip(pixels[..., 0].astype(jnp.int32), 0, width - 1)
-  rows = jnp.clip(pixels[..., 1].astype(jnp.int32), 0, height - 1)
-  terms = _residual_terms(target, source[rows, cols].reshape(
-      -1, source.shape[-1]), where, inside)
+  where, in_image, values = _tiled_points(source, weights, disp, sign,
+                                          height, width, tile_size)
+  inside = rendered_flow.inside_image(where, height, width) & in_image
+  terms = _residual_terms(target, values, where, inside)
   num_tiles, num_pixels, slots = w.shape
   grad = terms['grad'].reshape(num_tiles, num_pixels, 2)
   b = jnp.zeros((n + 1, 2), disp.dtype).at[ids].add(
@@ -240,14 +249,8 @@ def pair_gain(frames: Array, weights: Array, disp: Array, height: int,
   first = jax.tree.map(lambda x: x[0], weights)
   channels = frames.shape[-1]
   if tile_size:
-    pixels, in_image = tile_weights.pixel_layout(height, width, tile_size)
-    slot_disp = jnp.concatenate([disp, jnp.zeros_like(disp[:1])])[first.ids]
-    where = (pixels + jnp.einsum('tpl,tlc->tpc', first.weights,
-                                 slot_disp)).reshape(-1, 2)
-    cols = jnp.clip(pixels[..., 0].astype(jnp.int32), 0, width - 1)
-    rows = jnp.clip(pixels[..., 1].astype(jnp.int32), 0, height - 1)
-    source = frames[0][rows, cols].reshape(-1, channels)
-    valid = in_image.reshape(-1)
+    where, valid, source = _tiled_points(frames[0], first, disp, 1., height,
+                                         width, tile_size)
   else:
     where = flow_loss.pixel_centres(height, width) + first @ disp
     source = frames[0].reshape(-1, channels)
