@@ -22,9 +22,10 @@ Recipes (`RECIPES`): the variant, scene and changes that rebuild a shipped
 checkpoint, `pretrained/<name>.npz` (docs/checkpoints.md):
   tiny_2frame       tiny with 2-frame windows, 25k steps (synthetic scenes).
   tiny_photos_flow  tiny_2frame fine-tuned on real-photo videos with the
-                    warping loss (the shipped default checkpoint).
+                    warping loss.
   tiny_photos_flow_128  tiny_photos_flow continued 3000 steps at 128 x 128
-                    with 256 Gaussians, 4 per query.
+                    with 256 Gaussians, 4 per query (the shipped default
+                    checkpoint).
          python -m vgmae_jax.main --config=configs/pretrain.py:tiny_photos_flow \
              --workdir=runs/tiny_photos_flow
 

@@ -31,7 +31,6 @@ import jax.numpy as jnp
 
 from vgmae_jax import render
 from vgmae_jax.tracking import flow_fit
-from vgmae_jax.tracking import gauss_newton
 
 Array = Any
 WARM_MIN_MASS = 1e-3
@@ -174,8 +173,8 @@ def fit_windows_motion(clips: Array, gaussians: Mapping[str, Array],
       steps=int(steps), solver=solver, schedule=schedule,
       coarse_steps=int(coarse_steps), weights_every=int(weights_every),
       tile_size=int(tile_size),
-      tile_capacity=(gauss_newton.tile_capacity(core, camera)
-                     if solver == 'gauss_newton' and int(steps) else 0),
+      tile_capacity=flow_fit.tile_capacity_for(core, camera, solver=solver,
+                                               steps=steps),
       gain=bool(gain))
   fitted, carry = _fit_windows(
       clips, core, camera, jnp.float32(lr), jnp.zeros((3,)), shared, carry,

@@ -92,9 +92,9 @@ class FitSettings:
     tile_capacity: Gauss-Newton at the full size: 0 = dense weights, L > 0
       = per-tile weights of L slots (performance only; the wrappers set it
       from the Gaussians, `gauss_newton.tile_capacity`).
-    gain: Gauss-Newton only: before each weights refresh, rescale frame
-      t + 1 of every pair by its per-channel gain against frame t on the
-      pixels the current flow maps into the image (`gauss_newton.
+    gain: Gauss-Newton only: whenever the weights are recomputed, rescale
+      frame t + 1 of every pair by its per-channel gain against frame t on
+      the pixels the current flow maps into the image (`gauss_newton.
       pair_gain`), so a global brightness / colour change does not pull
       the flow (default off).
   """
@@ -107,6 +107,15 @@ class FitSettings:
   tile_size: int = 16
   tile_capacity: int = 0
   gain: bool = False
+
+
+def tile_capacity_for(gaussians: Mapping[str, Array], camera: render.Camera,
+                      *, solver: str, steps: int) -> int:
+  """`FitSettings.tile_capacity` for concrete Gaussians: the Gauss-Newton
+  fit's per-tile slots (`gauss_newton.tile_capacity`), 0 otherwise."""
+  if solver != 'gauss_newton' or not int(steps):
+    return 0
+  return gauss_newton.tile_capacity(gaussians, camera)
 
 
 def check_settings(*, steps: int, lr: float = DEFAULT_LR,
@@ -316,8 +325,8 @@ def fit_window_motion(clip: Array, gaussians: Mapping[str, Array],
       steps=int(steps), solver=solver, schedule=schedule,
       coarse_steps=int(coarse_steps), weights_every=int(weights_every),
       objective=objective, tile_size=int(tile_size),
-      tile_capacity=(gauss_newton.tile_capacity(core, camera)
-                     if solver == 'gauss_newton' and int(steps) else 0),
+      tile_capacity=tile_capacity_for(core, camera, solver=solver,
+                                      steps=steps),
       gain=bool(gain))
   out['means'] = _fit(clip, core, camera, jnp.float32(lr),
                       jnp.asarray(background, jnp.float32), init_offsets,

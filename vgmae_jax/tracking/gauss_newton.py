@@ -241,10 +241,11 @@ def pair_gain(frames: Array, weights: Array, disp: Array, height: int,
 
   The forward flow (frame t's weights, as `pair_terms` takes them) maps
   each pixel p of frame t to p + F(p) in frame t + 1; the gain is
-  sum I_t(p) / sum I_{t+1}(p + F(p)) over the pixels mapped inside the
-  image, so pixels entering or leaving the view do not bias it, and a
-  small misregistration barely moves the sums. Clipped to [1/4, 4]; no
-  gradient.
+  exp(median of log I_t(p) - log I_{t+1}(p + F(p))) over the pixels mapped
+  inside the image with both values above GAIN_FLOOR, so pixels entering
+  or leaving the view do not bias it, nor do the pixels the flow still
+  misregisters (a minority). 1 for a channel without such pixels; clipped
+  to [1/4, 4]; no gradient.
   """
   first = jax.tree.map(lambda x: x[0], weights)
   channels = frames.shape[-1]
@@ -353,7 +354,6 @@ def fit_offsets(clip: Array, gaussians: dict[str, Array],
   if int(steps) % every:
     offsets = chunk(offsets, int(steps) % every)
   return offsets
-
 
 
 @jax.jit
