@@ -26,7 +26,8 @@ Presets (`PRESETS`): adam80 is the plain fit (80 Adam steps, lr 0.1, the
 flow re-rendered by the tiled renderer every step, one window at a time);
 the names say what changes: _wR dense weights recomputed every R steps,
 _gG windows in groups of G, _cos cosine rate, _cC C coarse steps first,
-_warm warm starts, gnS S Gauss-Newton steps, _gain the per-pair gain.
+_warm warm starts, gnS S Gauss-Newton steps, _gain the per-pair gain,
+_sS frames blurred by sigma = S pixels (`smooth`).
 """
 import argparse
 import time
@@ -75,6 +76,9 @@ PRESETS = {
                               weights_every=5), 32, True),
     'gn5_w5_gain_warm_g32': (dict(steps=5, solver='gauss_newton',
                                   weights_every=5, gain=True), 32, True),
+    'gn5_w5_gain_s1_warm_g32': (dict(steps=5, solver='gauss_newton',
+                                     weights_every=5, gain=True, smooth=1.0),
+                                32, True),
     'gn6_w3_warm_g32': (dict(steps=6, solver='gauss_newton',
                              weights_every=3), 32, True),
     'gn6_w3_gain_warm_g32': (dict(steps=6, solver='gauss_newton',

@@ -19,6 +19,9 @@ SHIPPED_CHECKPOINT = 'pretrained/tiny_photos_flow_128.npz'
 # That fine-tune at 64 x 64 with 64 Gaussians (configs/pretrain.py:
 # tiny_photos_flow), the start of the shipped one.
 PHOTOS_64_CHECKPOINT = 'pretrained/tiny_photos_flow.npz'
+# Its 128 x 128 continuation as one 6000-step run (configs/pretrain.py:
+# tiny_photos_flow_128_6k), the start of tiny_photos_flow_128_12k.
+PHOTOS_128_6K_CHECKPOINT = 'pretrained/tiny_photos_flow_128_6k.npz'
 # The model of the demo's synthetic scenes (configs/pretrain.py:tiny): 2-frame
 # windows, 25k steps. The demo scores it beside every run
 # (track_eval.pretrained_checkpoint) and configs/paper_tables.py:shipped reads

@@ -114,6 +114,8 @@ def get_config(arg=None):
                                        # weights recomputed every r steps
   config.fit_gain = False              # Gauss-Newton: per-pair gain of
                                        # frame t + 1 (lighting changes)
+  config.fit_smooth = 0.0              # > 0: blur sigma (model pixels) of
+                                       # the frames the fit compares
   config.fit_window_group = 1          # windows predicted + fitted per call
   config.fit_warm_start = False        # start from the previous window's fit
 

@@ -24,8 +24,9 @@ checkpoint, `pretrained/<name>.npz` (docs/checkpoints.md):
   tiny_photos_flow  tiny_2frame fine-tuned on real-photo videos with the
                     warping loss.
   tiny_photos_flow_128  tiny_photos_flow continued 3000 steps at 128 x 128
-                    with 256 Gaussians, 4 per query (the shipped default
-                    checkpoint).
+                    with 256 Gaussians, 4 per query.
+  tiny_photos_flow_128_6k  the same as one 6000-step run.
+  tiny_photos_flow_128_12k  tiny_photos_flow_128_6k continued 6000 steps.
          python -m vgmae_jax.main --config=configs/pretrain.py:tiny_photos_flow \
              --workdir=runs/tiny_photos_flow
 
@@ -110,6 +111,38 @@ RECIPES = {
         'init_from': common.PHOTOS_64_CHECKPOINT,
         'init_grow_budget': True,
         'init_delta_scale': 1.0,
+        'warmup_steps': 100,
+        'checkpoint_every': 500,
+        'eval_every': 0,
+        'track_eval.enabled': False,
+    }),
+    # tiny_photos_flow_128 as one 6000-step run (the cosine schedule over
+    # 6000 steps; docs/checkpoints.md).
+    'tiny_photos_flow_128_6k': common.Recipe('tiny', scene='photos', changes={
+        'model.flow_loss_weight': 0.5,
+        'model.image_size': 128,
+        'data.photo_resolution': 128,
+        'model.num_gaussians': 256,
+        'model.gaussians_per_query': 4,
+        'init_from': common.PHOTOS_64_CHECKPOINT,
+        'init_grow_budget': True,
+        'init_delta_scale': 1.0,
+        'total_steps': 6000,
+        'warmup_steps': 100,
+        'checkpoint_every': 500,
+        'eval_every': 0,
+        'track_eval.enabled': False,
+    }),
+    # tiny_photos_flow_128_6k continued 6000 steps (a new cosine schedule).
+    'tiny_photos_flow_128_12k': common.Recipe('tiny', scene='photos', changes={
+        'model.flow_loss_weight': 0.5,
+        'model.image_size': 128,
+        'data.photo_resolution': 128,
+        'model.num_gaussians': 256,
+        'model.gaussians_per_query': 4,
+        'init_from': common.PHOTOS_128_6K_CHECKPOINT,
+        'init_delta_scale': 1.0,
+        'total_steps': 6000,
         'warmup_steps': 100,
         'checkpoint_every': 500,
         'eval_every': 0,

@@ -39,7 +39,7 @@ from vgmae_jax.readout import predict as readout_predict
 # arguments of `protocols.make_gaussian_predictor` of the same names.
 FIT_FIELDS = ('fit_steps', 'fit_lr', 'fit_solver', 'fit_schedule',
               'fit_coarse_steps', 'fit_weights_every', 'fit_gain',
-              'fit_window_group', 'fit_warm_start')
+              'fit_smooth', 'fit_window_group', 'fit_warm_start')
 _DATASET_PATHS = {'davis': ('davis_path', 'TAP-Vid DAVIS pickle'),
                   'kinetics': ('kinetics_path', 'TAP-Vid Kinetics shards'),
                   'kubric': ('kubric_data_dir', 'tfds data_dir (MOVi-E)')}

@@ -45,12 +45,14 @@ from vgmae_jax.tracking import zero_shot
 TrackFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 # The fast test-time fit chosen on validation photo videos (docs/log/
 # 2026-12-24_motion_fit.md): 5 Gauss-Newton steps per window, weights
-# computed once per window, warm starts, 32 windows per call; about 25x
-# faster than 80 Adam steps at the same AJ. `track_video`'s default.
+# computed once per window, warm starts, 32 windows per call (about 25x
+# faster than 80 Adam steps at the same AJ), a per-pair gain and frames
+# blurred by sigma = 1 model pixel (docs/log/2026-12-24_real_footage_levers.md).
+# `track_video`'s default.
 FAST_FIT = {'fit_steps': 5, 'fit_solver': 'gauss_newton',
             'fit_schedule': 'constant', 'fit_coarse_steps': 0,
             'fit_weights_every': 5, 'fit_window_group': 32,
-            'fit_warm_start': True, 'fit_gain': True}
+            'fit_warm_start': True, 'fit_gain': True, 'fit_smooth': 1.0}
 PROTOCOLS = ('tapvid', 'paper')
 TRACKERS = ('zero_shot', 'zero_motion', 'lucas_kanade')
 DEFAULT_TRACKERS = ('zero_shot', 'zero_motion')
@@ -69,7 +71,7 @@ def check_fit_options(*, prefix: str = 'fit_', window_group: int = 1,
     window_group, warm_start: the grouping options.
     camera: the model's camera (checks the coarse level divides it).
     **settings: steps, lr, solver, schedule, coarse_steps, weights_every,
-      gain (`flow_fit.check_settings`).
+      gain, smooth (`flow_fit.check_settings`).
   """
   flow_fit.check_settings(prefix=prefix, camera=camera, **settings)
   if (isinstance(window_group, bool) or int(window_group) != window_group
@@ -90,6 +92,7 @@ def make_gaussian_predictor(model: Any, params: Any, *,
                             fit_coarse_steps: int = 0,
                             fit_weights_every: int = 0,
                             fit_gain: bool = False,
+                            fit_smooth: float = 0.0,
                             fit_window_group: int = 1,
                             fit_warm_start: bool = False
                             ) -> windows.PredictFn:
@@ -107,7 +110,8 @@ def make_gaussian_predictor(model: Any, params: Any, *,
       this many steps (`tracking.flow_fit`; not in the paper).
     fit_lr: that fit's Adam rate (pixels per step).
     fit_solver, fit_schedule, fit_coarse_steps, fit_weights_every,
-      fit_gain: the fit's `flow_fit.FitSettings` (defaults: plain Adam).
+      fit_gain, fit_smooth: the fit's `flow_fit.FitSettings` (defaults:
+      plain Adam).
     fit_window_group: > 1: predict and fit up to this many consecutive
       windows per call (`windows.WindowGroupPredictor`,
       `fit_windows.fit_windows_motion`); 1 = one window at a time.
@@ -132,7 +136,8 @@ def make_gaussian_predictor(model: Any, params: Any, *,
   camera = vgmae.make_camera(model.config)
   fit = dict(steps=fit_steps, lr=fit_lr, solver=fit_solver,
              schedule=fit_schedule, coarse_steps=fit_coarse_steps,
-             weights_every=fit_weights_every, gain=fit_gain)
+             weights_every=fit_weights_every, gain=fit_gain,
+             smooth=fit_smooth)
   check_fit_options(camera=camera, window_group=fit_window_group,
                     warm_start=fit_warm_start, **fit)
   fitting = bool(int(fit_steps) or int(fit_coarse_steps))

@@ -121,6 +121,10 @@ _FIT_GAIN = flags.DEFINE_bool(
     'fit_gain', _FIT['fit_gain'], "Gauss-Newton: rescale each pair's later "
     'frame by its per-channel gain, so lighting changes do not pull the '
     'flow.')
+_FIT_SMOOTH = flags.DEFINE_float(
+    'fit_smooth', _FIT['fit_smooth'], 'Blur sigma (model pixels) of the '
+    'frames the fit compares, so noise and fine texture do not pull the '
+    'flow; 0 = the frames as given.')
 _FIT_WINDOW_GROUP = flags.DEFINE_integer(
     'fit_window_group', _FIT['fit_window_group'],
     'Windows predicted and fitted per batched call.')
@@ -344,6 +348,7 @@ def fit_options() -> dict[str, Any]:
           'fit_coarse_steps': _FIT_COARSE_STEPS.value,
           'fit_weights_every': _FIT_WEIGHTS_EVERY.value,
           'fit_gain': _FIT_GAIN.value,
+          'fit_smooth': _FIT_SMOOTH.value,
           'fit_window_group': _FIT_WINDOW_GROUP.value,
           'fit_warm_start': _FIT_WARM_START.value}
 

@@ -114,7 +114,7 @@ def fit_windows_motion(clips: Array, gaussians: Mapping[str, Array],
                        lr: float = flow_fit.DEFAULT_LR,
                        solver: str = 'adam', schedule: str = 'constant',
                        coarse_steps: int = 0, weights_every: int = 0,
-                       gain: bool = False,
+                       gain: bool = False, smooth: float = 0.0,
                        warm_start: bool = False, shared: Array = None,
                        carry: Mapping[str, Array] | None = None,
                        tile_size: int = 16
@@ -127,7 +127,7 @@ def fit_windows_motion(clips: Array, gaussians: Mapping[str, Array],
       [W, N, 4], 'opacities' [W, N]} (other keys are passed through).
     camera: the model's camera.
     steps, lr, tile_size: as `flow_fit.fit_window_motion`.
-    solver, schedule, coarse_steps, weights_every, gain:
+    solver, schedule, coarse_steps, weights_every, gain, smooth:
       `flow_fit.FitSettings`.
     warm_start: start each window from its predecessor's fitted motion.
     shared: int [W]: window w's frame 0 is frame shared[w] of window w - 1
@@ -146,7 +146,7 @@ def fit_windows_motion(clips: Array, gaussians: Mapping[str, Array],
   flow_fit.check_settings(steps=steps, lr=lr, solver=solver,
                           schedule=schedule, coarse_steps=coarse_steps,
                           weights_every=weights_every, gain=gain,
-                          camera=camera)
+                          smooth=smooth, camera=camera)
   missing = [k for k in flow_fit.GAUSSIAN_KEYS if k not in gaussians]
   if missing:
     raise ValueError(f'gaussians: missing keys {missing}, got '
@@ -175,7 +175,7 @@ def fit_windows_motion(clips: Array, gaussians: Mapping[str, Array],
       tile_size=int(tile_size),
       tile_capacity=flow_fit.tile_capacity_for(core, camera, solver=solver,
                                                steps=steps),
-      gain=bool(gain))
+      gain=bool(gain), smooth=float(smooth))
   fitted, carry = _fit_windows(
       clips, core, camera, jnp.float32(lr), jnp.zeros((3,)), shared, carry,
       settings=settings, warm_start=bool(warm_start))

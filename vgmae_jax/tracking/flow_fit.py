@@ -42,6 +42,7 @@ OBJECTIVES = ('flow', 'render')
 SOLVERS = ('adam', 'gauss_newton')
 SCHEDULES = ('constant', 'cosine')
 COARSE_FACTOR = 2  # the coarse level of `coarse_steps`: 1/2 of the size
+MAX_SMOOTH = 8.0  # largest `FitSettings.smooth` (pixels)
 
 
 def shift_means(means: Array, offsets: Array,
@@ -97,6 +98,9 @@ class FitSettings:
       the pixels the current flow maps into the image (`gauss_newton.
       pair_gain`), so a global brightness / colour change does not pull
       the flow (default off).
+    smooth: > 0: the fit compares the window's frames blurred by a
+      Gaussian of this many pixels of the camera (`flow_weights.
+      smooth_frames`), both solvers; 0 = the frames as given (default).
   """
   steps: int
   solver: str = 'adam'
@@ -107,6 +111,7 @@ class FitSettings:
   tile_size: int = 16
   tile_capacity: int = 0
   gain: bool = False
+  smooth: float = 0.0
 
 
 def tile_capacity_for(gaussians: Mapping[str, Array], camera: render.Camera,
@@ -122,7 +127,7 @@ def check_settings(*, steps: int, lr: float = DEFAULT_LR,
                    solver: str = 'adam', schedule: str = 'constant',
                    coarse_steps: int = 0, weights_every: int = 0,
                    objective: str = 'flow', gain: bool = False,
-                   prefix: str = '',
+                   smooth: float = 0.0, prefix: str = '',
                    camera: render.Camera | None = None) -> None:
   """Raises a one-line ValueError naming the first bad fit setting.
 
@@ -155,6 +160,11 @@ def check_settings(*, steps: int, lr: float = DEFAULT_LR,
   if gain and solver != 'gauss_newton':
     raise ValueError(f"{prefix}gain: the per-pair gain is a Gauss-Newton "
                      f"option, got solver={solver!r} (use 'gauss_newton')")
+  if (isinstance(smooth, (bool, np.bool_))
+      or not isinstance(smooth, (int, float, np.integer, np.floating))
+      or not 0 <= float(smooth) <= MAX_SMOOTH):
+    raise ValueError(f'{prefix}smooth: expected a blur sigma in [0, '
+                     f'{MAX_SMOOTH}] pixels, got {smooth!r}')
   if schedule != 'constant' and solver != 'adam':
     raise ValueError(f"{prefix}schedule: {schedule!r} is an Adam rate "
                      f"schedule, got solver={solver!r} (use 'constant')")
@@ -232,6 +242,7 @@ def fit_offsets(clip: Array, gaussians: Mapping[str, Array],
   over windows, `tracking/fit_windows.py`). Settings must be checked."""
   levels = ((COARSE_FACTOR, settings.coarse_steps), (1, settings.steps))
   means = gaussians['means']
+  clip = flow_weights.smooth_frames(clip, settings.smooth)
   for factor, steps in levels:
     if not steps:
       continue
@@ -262,7 +273,7 @@ def fit_window_motion(clip: Array, gaussians: Mapping[str, Array],
                       background: Array = None, tile_size: int = 16,
                       solver: str = 'adam', schedule: str = 'constant',
                       coarse_steps: int = 0, weights_every: int = 0,
-                      gain: bool = False,
+                      gain: bool = False, smooth: float = 0.0,
                       init_offsets: Array = None) -> dict[str, jax.Array]:
   """Refits one window's displacements to its frames (module docstring).
 
@@ -279,7 +290,7 @@ def fit_window_motion(clip: Array, gaussians: Mapping[str, Array],
       reconstruction MSE of frames 1 .. k - 1; needs gaussians['colors']
       and `background` [3]).
     tile_size: renderer tile edge (performance only).
-    solver, schedule, coarse_steps, weights_every, gain: see
+    solver, schedule, coarse_steps, weights_every, gain, smooth: see
       `FitSettings` (defaults: the plain Adam fit).
     init_offsets: [k - 1, N, 2] starting image-plane offsets in pixels
       (None = zeros: start from the model's prediction), e.g.
@@ -293,7 +304,8 @@ def fit_window_motion(clip: Array, gaussians: Mapping[str, Array],
   """
   check_settings(steps=steps, lr=lr, solver=solver, schedule=schedule,
                  coarse_steps=coarse_steps, weights_every=weights_every,
-                 objective=objective, gain=gain, camera=camera)
+                 objective=objective, gain=gain, smooth=smooth,
+                 camera=camera)
   needed = GAUSSIAN_KEYS + (('colors',) if objective == 'render' else ())
   missing = [k for k in needed if k not in gaussians]
   if missing:
@@ -327,7 +339,7 @@ def fit_window_motion(clip: Array, gaussians: Mapping[str, Array],
       objective=objective, tile_size=int(tile_size),
       tile_capacity=tile_capacity_for(core, camera, solver=solver,
                                       steps=steps),
-      gain=bool(gain))
+      gain=bool(gain), smooth=float(smooth))
   out['means'] = _fit(clip, core, camera, jnp.float32(lr),
                       jnp.asarray(background, jnp.float32), init_offsets,
                       settings=settings)
