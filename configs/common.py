@@ -14,8 +14,9 @@ import ml_collections
 # root: the one place that names it (the notebooks and track_video read it).
 # The model that tracks real imagery best (docs/checkpoints.md): the
 # synthetic checkpoint below fine-tuned on real-photo videos with the warping
-# loss (PHOTOS_64_CHECKPOINT), continued at 128 x 128 with 256 Gaussians.
-SHIPPED_CHECKPOINT = 'pretrained/tiny_photos_flow_128.npz'
+# loss (PHOTOS_64_CHECKPOINT), continued at 128 x 128 with 256 Gaussians for
+# 6000 steps (PHOTOS_128_6K_CHECKPOINT) and 6000 more.
+SHIPPED_CHECKPOINT = 'pretrained/tiny_photos_flow_128_12k.npz'
 # That fine-tune at 64 x 64 with 64 Gaussians (configs/pretrain.py:
 # tiny_photos_flow), the start of the shipped one.
 PHOTOS_64_CHECKPOINT = 'pretrained/tiny_photos_flow.npz'

@@ -26,7 +26,8 @@ checkpoint, `pretrained/<name>.npz` (docs/checkpoints.md):
   tiny_photos_flow_128  tiny_photos_flow continued 3000 steps at 128 x 128
                     with 256 Gaussians, 4 per query.
   tiny_photos_flow_128_6k  the same as one 6000-step run.
-  tiny_photos_flow_128_12k  tiny_photos_flow_128_6k continued 6000 steps.
+  tiny_photos_flow_128_12k  tiny_photos_flow_128_6k continued 6000 steps
+                    (the shipped default checkpoint).
          python -m vgmae_jax.main --config=configs/pretrain.py:tiny_photos_flow \
              --workdir=runs/tiny_photos_flow
 
