@@ -53,8 +53,9 @@ def test_describe_training_of_both_checkpoints_and_a_photo_config():
   line = checkpoint_info.describe_training(shipped)
   assert line.startswith('real-photo videos'), line
   assert f"{shipped['data']['photo_num_train']} train videos" in line
-  assert ('continued from '
-          + os.path.basename(common.PHOTOS_64_CHECKPOINT)) in line
+  assert shipped['init_from'] in (common.PHOTOS_64_CHECKPOINT,
+                                  common.PHOTOS_128_6K_CHECKPOINT)
+  assert ('continued from ' + os.path.basename(shipped['init_from'])) in line
   assert f"at {shipped['model']['image_size']}x" in line
   assert f"warping loss x {shipped['model']['flow_loss_weight']:g}" in line
   config = pretrain.get_config('tiny')
