@@ -73,6 +73,23 @@ common = config_files.sibling(__file__, 'common')
 VARIANTS = ('tiny', 'base', 'large', 'authors_base')
 SCENES = ('shapes', 'photos')
 
+# The 128 x 128 continuation of tiny_photos_flow (n = 256 Gaussians, 4 per
+# query), shared by the recipes that start or continue it.
+_PHOTOS_128 = {
+    'model.flow_loss_weight': 0.5,
+    'model.image_size': 128,
+    'data.photo_resolution': 128,
+    'model.num_gaussians': 256,
+    'model.gaussians_per_query': 4,
+    'init_from': common.PHOTOS_64_CHECKPOINT,
+    'init_grow_budget': True,
+    'init_delta_scale': 1.0,
+    'warmup_steps': 100,
+    'checkpoint_every': 500,
+    'eval_every': 0,
+    'track_eval.enabled': False,
+}
+
 # Shipped checkpoints: `configs/pretrain.py:<name>` rebuilds
 # `pretrained/<name>.npz` with no further flag (tests/test_configs.py checks
 # each `pretrained/<name>.json` against it). A new one is one entry here.
@@ -103,52 +120,18 @@ RECIPES = {
     # (the same 64 queries per frame, n = 256; the sin-cos position tables
     # take the 4x larger patch grid with the same params;
     # docs/log/2026-12-24_real_footage_levers.md).
-    'tiny_photos_flow_128': common.Recipe('tiny', scene='photos', changes={
-        'model.flow_loss_weight': 0.5,
-        'model.image_size': 128,
-        'data.photo_resolution': 128,
-        'model.num_gaussians': 256,
-        'model.gaussians_per_query': 4,
-        'init_from': common.PHOTOS_64_CHECKPOINT,
-        'init_grow_budget': True,
-        'init_delta_scale': 1.0,
-        'warmup_steps': 100,
-        'checkpoint_every': 500,
-        'eval_every': 0,
-        'track_eval.enabled': False,
-    }),
-    # tiny_photos_flow_128 as one 6000-step run (the cosine schedule over
-    # 6000 steps; docs/checkpoints.md).
-    'tiny_photos_flow_128_6k': common.Recipe('tiny', scene='photos', changes={
-        'model.flow_loss_weight': 0.5,
-        'model.image_size': 128,
-        'data.photo_resolution': 128,
-        'model.num_gaussians': 256,
-        'model.gaussians_per_query': 4,
-        'init_from': common.PHOTOS_64_CHECKPOINT,
-        'init_grow_budget': True,
-        'init_delta_scale': 1.0,
-        'total_steps': 6000,
-        'warmup_steps': 100,
-        'checkpoint_every': 500,
-        'eval_every': 0,
-        'track_eval.enabled': False,
-    }),
-    # tiny_photos_flow_128_6k continued 6000 steps (a new cosine schedule).
-    'tiny_photos_flow_128_12k': common.Recipe('tiny', scene='photos', changes={
-        'model.flow_loss_weight': 0.5,
-        'model.image_size': 128,
-        'data.photo_resolution': 128,
-        'model.num_gaussians': 256,
-        'model.gaussians_per_query': 4,
-        'init_from': common.PHOTOS_128_6K_CHECKPOINT,
-        'init_delta_scale': 1.0,
-        'total_steps': 6000,
-        'warmup_steps': 100,
-        'checkpoint_every': 500,
-        'eval_every': 0,
-        'track_eval.enabled': False,
-    }),
+    'tiny_photos_flow_128': common.Recipe(
+        'tiny', scene='photos', changes=_PHOTOS_128),
+    # The same as one 6000-step run (the cosine schedule over 6000 steps;
+    # docs/checkpoints.md).
+    'tiny_photos_flow_128_6k': common.Recipe(
+        'tiny', scene='photos', changes={**_PHOTOS_128, 'total_steps': 6000}),
+    # tiny_photos_flow_128_6k continued 6000 steps (a new cosine schedule;
+    # its heads already hold 4 Gaussians per query).
+    'tiny_photos_flow_128_12k': common.Recipe(
+        'tiny', scene='photos', changes={
+            **_PHOTOS_128, 'init_from': common.PHOTOS_128_6K_CHECKPOINT,
+            'init_grow_budget': False, 'total_steps': 6000}),
 }
 
 
