@@ -10,6 +10,7 @@ from test_flow_loss import moving_clip
 from test_flow_loss import SHIFT
 from test_flow_loss import SIZE
 from vgmae_jax import render
+from vgmae_jax.data import transforms
 from vgmae_jax.evals import protocols
 from vgmae_jax.tracking import flow_fit
 from vgmae_jax.tracking import flow_weights
@@ -18,7 +19,7 @@ from vgmae_jax.tracking import flow_weights
 def blur_reference(image, sigma):
   """Direct 2-D convolution of one [H, W] image with the separable
   Gaussian (float64, edge pixels repeated)."""
-  taps = flow_weights.smooth_kernel(sigma).astype(np.float64)
+  taps = transforms.gaussian_taps(sigma).astype(np.float64)
   r = len(taps) // 2
   kernel = np.outer(taps, taps)
   padded = np.pad(image, r, mode='edge')
@@ -31,7 +32,7 @@ def blur_reference(image, sigma):
 
 def test_kernel_is_a_normalised_gaussian_of_the_given_sigma():
   for sigma in (1.0, 1.7, 2.5):
-    taps = flow_weights.smooth_kernel(sigma).astype(np.float64)
+    taps = transforms.gaussian_taps(sigma).astype(np.float64)
     x = np.arange(len(taps)) - len(taps) // 2
     assert len(taps) == 2 * np.ceil(3 * sigma) + 1
     assert abs(taps.sum() - 1) < 1e-6
@@ -87,4 +88,4 @@ def test_smooth_option_is_checked():
                        r'sigma in \[0, 8.0\] pixels, got'):
       protocols.check_fit_options(steps=5, smooth=bad)
   with pytest.raises(ValueError, match=r'sigma: expected > 0, got -1.0'):
-    flow_weights.smooth_kernel(-1.0)
+    transforms.gaussian_taps(-1.0)

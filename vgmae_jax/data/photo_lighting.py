@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from vgmae_jax.data import transforms
+
 # Amplitudes relative to `lighting` (the log-gain amplitude).
 CONTRAST_SHARE = 0.6
 COLOUR_SHARE = 0.3
@@ -128,15 +130,7 @@ def photometric(rng: np.random.Generator, frames: np.ndarray, width: int,
   if blur > 0:
     sigma = rng.uniform(0., blur) * width
     if sigma > 0.3:
-      radius = int(np.ceil(3 * sigma))
-      k = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma)**2)
-      k = (k / k.sum()).astype(np.float32)
-      for axis in (1, 2):
-        pad = [(0, 0)] * 4
-        pad[axis] = (radius, radius)
-        padded = np.pad(frames, pad, mode='edge')
-        frames = sum(k[i] * np.take(padded, np.arange(i, i + frames.shape[
-            axis]), axis=axis) for i in range(k.size))
+      frames = transforms.gaussian_blur(frames, sigma)
   if noise > 0:
     frames = frames + rng.normal(0., rng.uniform(0., noise),
                                  frames.shape).astype(np.float32)

@@ -17,6 +17,7 @@ TensorFlow is imported lazily, only when a tensor is passed.
 """
 from __future__ import annotations
 
+import math
 from typing import Any, Sequence
 
 import numpy as np
@@ -343,3 +344,35 @@ def to_float(video: Video) -> Video:
   if video.dtype == tf.uint8:
     return tf.cast(video, tf.float32) * (1 / 255)
   return tf.cast(video, tf.float32)
+
+
+def gaussian_taps(sigma: float) -> np.ndarray:
+  """Normalised 1-D Gaussian taps of `gaussian_blur`: float32 [2 r + 1]
+  with r = ceil(3 sigma), summing to 1.
+
+  Raises:
+    ValueError: unless sigma > 0.
+  """
+  sigma = float(sigma)
+  if not sigma > 0:
+    raise ValueError(f'sigma: expected > 0, got {sigma}')
+  radius = math.ceil(3.0 * sigma)
+  taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma)**2)
+  return (taps / taps.sum()).astype(np.float32)
+
+
+def gaussian_blur(frames: Any, sigma: float, *, xp: Any = np) -> Any:
+  """[..., H, W, C] float frames blurred along H and W by a separable
+  Gaussian of `sigma` pixels (`gaussian_taps`), edge pixels repeated
+  beyond the border. `xp` is the array module (numpy, or jax.numpy inside
+  a traced function); sigma is a Python number."""
+  taps = gaussian_taps(sigma)
+  radius = len(taps) // 2
+  for axis in (frames.ndim - 3, frames.ndim - 2):
+    size = frames.shape[axis]
+    pad = [(0, 0)] * frames.ndim
+    pad[axis] = (radius, radius)
+    padded = xp.pad(frames, pad, mode='edge')
+    window = lambda i: padded[(slice(None),) * axis + (slice(i, i + size),)]
+    frames = sum(taps[i] * window(i) for i in range(len(taps)))
+  return frames

@@ -23,14 +23,13 @@ cy by f does. A displacement of one coarse pixel is f fine pixels.
 Gaussian of standard deviation sigma pixels, edge pixels repeated), so
 sensor noise and fine texture do not dominate the photometric gradients.
 """
-import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from vgmae_jax import render
+from vgmae_jax.data import transforms
 from vgmae_jax.render import dense
 from vgmae_jax.render import rendered_flow
 
@@ -114,33 +113,12 @@ def downsample_frames(frames: Array, factor: int) -> jax.Array:
   return jnp.mean(blocks, axis=(-4, -2))
 
 
-def smooth_kernel(sigma: float) -> np.ndarray:
-  """The normalised 1-D Gaussian taps of `smooth_frames`: float32
-  [2 r + 1] with r = ceil(3 sigma), summing to 1."""
-  sigma = float(sigma)
-  if not sigma > 0:
-    raise ValueError(f'sigma: expected > 0, got {sigma}')
-  radius = math.ceil(3.0 * sigma)
-  x = np.arange(-radius, radius + 1, dtype=np.float64)
-  taps = np.exp(-0.5 * (x / sigma)**2)
-  return (taps / taps.sum()).astype(np.float32)
-
-
 def smooth_frames(frames: Array, sigma: float) -> jax.Array:
   """[..., H, W, C] frames blurred by a Gaussian of `sigma` pixels along H
-  and W (separable, `smooth_kernel`; edge pixels repeated beyond the
-  border); sigma = 0 returns them unchanged. sigma is static."""
+  and W (`transforms.gaussian_blur`: separable, taps to 3 sigma, edge
+  pixels repeated beyond the border); sigma = 0 returns them unchanged.
+  sigma is static."""
   frames = jnp.asarray(frames)
   if not float(sigma):
     return frames
-  taps = smooth_kernel(sigma)
-  radius = len(taps) // 2
-  for axis in (frames.ndim - 3, frames.ndim - 2):
-    size = frames.shape[axis]
-    pad = [(0, 0)] * frames.ndim
-    pad[axis] = (radius, radius)
-    padded = jnp.pad(frames, pad, mode='edge')
-    frames = sum(float(tap) * jax.lax.slice_in_dim(padded, i, i + size,
-                                                   axis=axis)
-                 for i, tap in enumerate(taps))
-  return frames
+  return transforms.gaussian_blur(frames, float(sigma), xp=jnp)
