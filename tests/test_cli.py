@@ -100,6 +100,8 @@ def test_main_usage_errors(args, pattern):
      "--readout: no such readout workdir"),
     (('vgmae_jax.tools.paired_difference', '--a=/nope.csv', '--b=/nope.csv'),
      "--a: no such metrics_<tracker>.csv: '/nope.csv'"),
+    (('vgmae_jax.tools.compare_evals', '--a=/nope', '--b=/nope'),
+     "--a: no such evaluator workdir: '/nope'"),
     (('vgmae_jax.tools.tracking_ceiling', f'--checkpoint={NPZ}',
       '--fit_steps=-1'), '--fit_steps: expected >= 0, got -1'),
     (('vgmae_jax.tools.export', '--checkpoint=/nope', '--out=W/x.npz', 'extra'),
