@@ -101,6 +101,9 @@ def get_config(arg=None):
   config.flow_source = 'render'        # 'render' (paper) | 'weights'
   config.mask_ratio = 0.0              # the model sees every token
   config.seed = 0                      # masking rng when mask_ratio > 0
+  # True: the model sees each window's frames mapped onto its first frame's
+  # per-channel mean and spread (not in the paper; docs/tracking.md).
+  config.match_lighting = False
   # >0: refit each window's displacements to its frames at test time
   # (tracking/flow_fit.py, not in the paper; docs/motion_fit.md).
   config.fit_steps = 0

@@ -376,3 +376,22 @@ def gaussian_blur(frames: Any, sigma: float, *, xp: Any = np) -> Any:
     window = lambda i: padded[(slice(None),) * axis + (slice(i, i + size),)]
     frames = sum(taps[i] * window(i) for i in range(len(taps)))
   return frames
+
+
+def match_lighting(clips: Any, *, xp: Any = np, min_std: float = 1e-3) -> Any:
+  """Each frame of a window mapped onto the lighting of the window's first.
+
+  [..., k, H, W, C] float clips in [0, 1]: every channel of frame t is
+  mapped affinely, x -> (x - m_t) * s_0 / max(s_t, min_std) + m_0, with m_t,
+  s_t its mean and standard deviation over H x W, then clipped to [0, 1].
+  A frame that differs from the first by a per-channel gain and offset
+  (a global contrast, brightness or colour-balance change) becomes the
+  first frame exactly; content that moves changes the statistics only
+  slightly. `xp` is the array module (numpy or jax.numpy).
+  """
+  axes = (clips.ndim - 3, clips.ndim - 2)
+  mean = clips.mean(axis=axes, keepdims=True)
+  std = clips.std(axis=axes, keepdims=True)
+  first = (slice(None),) * (clips.ndim - 4) + (slice(0, 1),)
+  scale = std[first] / xp.maximum(std, min_std)
+  return xp.clip((clips - mean) * scale + mean[first], 0.0, 1.0)

@@ -136,6 +136,7 @@ def evaluate(config, workdir: str) -> dict:
            'trackers': names, 'top_k': config.top_k,
            'tau_vis': config.tau_vis, 'beta': config.beta,
            'flow_source': config.flow_source, 'mask_ratio': config.mask_ratio,
+           'match_lighting': config.match_lighting,
            **{name: config[name] for name in FIT_FIELDS}}
   window = 16
   if 'zero_shot' in names:
@@ -149,6 +150,7 @@ def evaluate(config, workdir: str) -> dict:
     window = int(model_config.num_frames)
     predictor = protocols.make_gaussian_predictor(
         model, params, mask_ratio=config.mask_ratio, seed=config.seed,
+        match_lighting=config.match_lighting,
         **{name: config[name] for name in FIT_FIELDS})
     extra.update(model_name=pretrain.model_name,
                  model_resolution=int(model_config.image_size),

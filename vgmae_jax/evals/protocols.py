@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vgmae_jax.data import transforms
 from vgmae_jax.evals import tapvid_datasets
 from vgmae_jax.evals import tapvid_metrics
 from vgmae_jax.models import vgmae
@@ -94,7 +95,8 @@ def make_gaussian_predictor(model: Any, params: Any, *,
                             fit_gain: bool = False,
                             fit_smooth: float = 0.0,
                             fit_window_group: int = 1,
-                            fit_warm_start: bool = False
+                            fit_warm_start: bool = False,
+                            match_lighting: bool = False
                             ) -> windows.PredictFn:
   """Wraps a Video-GMAE model as `predict_gaussians(clip) -> gaussians`.
 
@@ -118,6 +120,10 @@ def make_gaussian_predictor(model: Any, params: Any, *,
     fit_warm_start: start each window's fit from its predecessor's fitted
       motion (`fit_windows.warm_start_offsets`; uses the group path, also
       with fit_window_group = 1; no effect without a fit).
+    match_lighting: the model sees each window with every frame mapped
+      onto the first frame's per-channel mean and spread
+      (`transforms.match_lighting`; not in the paper); the fit still
+      compares the frames as given.
 
   Returns:
     Callable float32 [k, S, S, 3] in [0, 1] -> {'means' [k, N, 3], 'scales'
@@ -143,8 +149,14 @@ def make_gaussian_predictor(model: Any, params: Any, *,
   fitting = bool(int(fit_steps) or int(fit_coarse_steps))
   tile_size = int(model.config.render_tile_size)
 
+  if not isinstance(match_lighting, (bool, np.bool_)):
+    raise ValueError(f'match_lighting: expected True or False, got '
+                     f'{match_lighting!r}')
+
   @jax.jit
   def predict(params, clips):
+    if match_lighting:
+      clips = transforms.match_lighting(clips, xp=jnp)
     _, aux = model.apply({'params': params}, clips, train=False,
                          mask_ratio=mask_ratio, rngs={'masking': key})
     g = aux['gaussians']

@@ -131,6 +131,10 @@ _FIT_WINDOW_GROUP = flags.DEFINE_integer(
 _FIT_WARM_START = flags.DEFINE_bool(
     'fit_warm_start', _FIT['fit_warm_start'], "Start each window's fit from "
     "the previous window's fitted motion.")
+_MATCH_LIGHTING = flags.DEFINE_bool(
+    'match_lighting', False, "The model sees each window's frames mapped "
+    "onto its first frame's per-channel mean and spread, so a global "
+    'lighting change does not read as motion (docs/tracking.md).')
 _FLOW_SOURCE = flags.DEFINE_enum('flow_source', 'render',
                                  ['render', 'weights'], 'Flow evaluation.')
 
@@ -399,7 +403,8 @@ def main(argv):
                          f'{_BETA.value}')
   point_tracker = tracker.load_tracker(
       checkpoint, pretrain_config=_PRETRAIN_CONFIG.value, beta=_BETA.value,
-      **fit, top_k=_TOP_K.value, tau_vis=_TAU_VIS.value,
+      **fit, match_lighting=_MATCH_LIGHTING.value, top_k=_TOP_K.value,
+      tau_vis=_TAU_VIS.value,
       flow_source=_FLOW_SOURCE.value)
   print(point_tracker.describe(), file=sys.stderr, flush=True)
   print(point_tracker.describe_input(height, width), file=sys.stderr,
