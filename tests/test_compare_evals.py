@@ -1,28 +1,14 @@
 """compare_evals: two evaluator workdirs compared table by table."""
 import numpy as np
 import pytest
+from test_paired_difference import write_table  # pylint: disable=g-bad-import-order
 
-from vgmae_jax.evals import result_files
-from vgmae_jax.evals import tapvid_metrics
 from vgmae_jax.tools import compare_evals
 
 
 def _write(workdir, tag, tracker, values, query_mode='strided'):
   """`<workdir>/<tag>/metrics_<tracker>.csv` through the evaluator's writer."""
-  rows = []
-  for i, v in enumerate(values):
-    row = {'video_name': f'photos_test/{i}', 'num_queries': 4,
-           'num_frames': 24}
-    row.update({m: 0.5 for m in tapvid_metrics.METRIC_NAMES})
-    row['average_jaccard'] = v
-    row['occlusion_accuracy'] = 0.9
-    rows.append(row)
-  means = {tracker: {m: float(np.mean([r[m] for r in rows]))
-                     for m in tapvid_metrics.METRIC_NAMES}}
-  header = {'protocol': 'tapvid', 'query_mode': query_mode,
-            'resolution': '256x256'}
-  result_files.write_metrics(str(workdir / tag), {
-      'header': header, 'means': means, 'rows': {tracker: rows}})
+  write_table(workdir / tag, tracker, values, query_mode=query_mode)
 
 
 def test_each_shared_table_is_paired_and_only_those(tmp_path):

@@ -8,7 +8,7 @@ from vgmae_jax.evals import tapvid_metrics
 from vgmae_jax.tools import paired_difference
 
 
-def _write(outdir, tracker, values, names=None, query_mode='strided'):
+def write_table(outdir, tracker, values, names=None, query_mode='strided'):
   """A metrics_<tracker>.csv through the evaluator's writer; AJ = values."""
   names = names or [f'photos_test/{i}' for i in range(len(values))]
   rows = []
@@ -30,10 +30,10 @@ def _write(outdir, tracker, values, names=None, query_mode='strided'):
 def test_paired_difference_matches_numpy(tmp_path):
   a = np.array([0.10, 0.30, 0.25, 0.05, 0.40])
   b = np.array([0.08, 0.20, 0.26, 0.01, 0.30])
-  path_a = _write(tmp_path / 'a', 'readout', a)
+  path_a = write_table(tmp_path / 'a', 'readout', a)
   # b's rows in another order: pairing is by video name, not by row.
   order = [3, 0, 4, 1, 2]
-  path_b = _write(tmp_path / 'b', 'readout', b[order],
+  path_b = write_table(tmp_path / 'b', 'readout', b[order],
                   names=[f'photos_test/{i}' for i in order])
   result = paired_difference.compare(paired_difference.read_table(path_a, '--a'),
                                  paired_difference.read_table(path_b, '--b'))
@@ -53,8 +53,8 @@ def test_paired_difference_matches_numpy(tmp_path):
 
 def test_a_clear_gap_exceeds_twice_the_combined_se(tmp_path):
   base = np.linspace(0.1, 0.2, 8)
-  path_a = _write(tmp_path / 'a', 'readout', base + 0.3)
-  path_b = _write(tmp_path / 'b', 'zero_motion', base)
+  path_a = write_table(tmp_path / 'a', 'readout', base + 0.3)
+  path_b = write_table(tmp_path / 'b', 'zero_motion', base)
   result = paired_difference.compare(paired_difference.read_table(path_a, '--a'),
                                  paired_difference.read_table(path_b, '--b'))
   np.testing.assert_allclose(result['diff'], 0.3)
@@ -66,9 +66,9 @@ def test_a_clear_gap_exceeds_twice_the_combined_se(tmp_path):
 
 
 def test_mismatched_tables_are_refused(tmp_path):
-  path_a = _write(tmp_path / 'a', 'readout', [0.1, 0.2, 0.3])
-  fewer = _write(tmp_path / 'b', 'readout', [0.1, 0.2])
-  other_mode = _write(tmp_path / 'c', 'readout', [0.1, 0.2, 0.3],
+  path_a = write_table(tmp_path / 'a', 'readout', [0.1, 0.2, 0.3])
+  fewer = write_table(tmp_path / 'b', 'readout', [0.1, 0.2])
+  other_mode = write_table(tmp_path / 'c', 'readout', [0.1, 0.2, 0.3],
                       query_mode='first')
   rows_a = paired_difference.read_table(path_a, '--a')
   with pytest.raises(ValueError, match=r"only in a: \['photos_test/2'\]"):
@@ -98,8 +98,8 @@ def test_a_video_repeated_in_either_table_is_refused(tmp_path, repeated_in):
   that does not name the table and the video.
   """
   names = ['photos_test/0', 'photos_test/1', 'photos_test/2', 'photos_test/1']
-  unique = _write(tmp_path / 'u', 'readout', [0.1, 0.2, 0.3])
-  twice = _write(tmp_path / 't', 'readout', [0.1, 0.2, 0.3, 0.9],
+  unique = write_table(tmp_path / 'u', 'readout', [0.1, 0.2, 0.3])
+  twice = write_table(tmp_path / 't', 'readout', [0.1, 0.2, 0.3, 0.9],
                  names=names)
   paths = {'a': unique, 'b': unique, repeated_in: twice}
   rows = {k: paired_difference.read_table(v, f'--{k}') for k, v in paths.items()}

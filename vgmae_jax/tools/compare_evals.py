@@ -89,7 +89,7 @@ def format_rows(results: Sequence[tuple[str, Mapping[str, float]]]
         f"{p['mean_b']:.2f} +- {p['se_b']:.2f} (OA {p['oa_b']:.1f})",
         f"{p['diff']:+.2f} +- {p['diff_se']:.2f}",
         f"{r['wins_a']}/{n}", f"{2 * p['combined_se']:.2f}",
-        'yes' if abs(r['diff']) > 2 * r['combined_se'] else 'no'))
+        'yes' if paired_difference.exceeds(r) else 'no'))
   return rows
 
 

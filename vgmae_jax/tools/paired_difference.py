@@ -117,13 +117,17 @@ def compare(rows_a: Sequence[Mapping[str, str]],
           'wins_a': int(np.sum(a > b))}
 
 
+def exceeds(result: Mapping[str, float]) -> bool:
+  """Whether |a - b| of a `compare` result exceeds twice the combined s.e."""
+  return abs(result['diff']) > 2 * result['combined_se']
+
+
 def format_comparison(result: Mapping[str, float], label_a: str,
                       label_b: str, metric: str) -> str:
   """The printed lines (percent)."""
   p = {k: 100 * v for k, v in result.items()
        if k not in ('num_videos', 'wins_a')}
   n = result['num_videos']
-  exceeds = abs(result['diff']) > 2 * result['combined_se']
   return '\n'.join([
       f"a: {label_a}: {metric} {p['mean_a']:.2f} +- {p['se_a']:.2f} "
       f"(OA {p['oa_a']:.1f})",
@@ -132,7 +136,7 @@ def format_comparison(result: Mapping[str, float], label_a: str,
       f"a - b: {p['diff']:+.2f} +- {p['diff_se']:.2f} (paired s.e., {n} "
       f"videos; a higher on {result['wins_a']}/{n}); twice the combined "
       f"s.e. = {2 * p['combined_se']:.2f}: "
-      f"{'exceeds' if exceeds else 'does not exceed'} it"])
+      f"{'exceeds' if exceeds(result) else 'does not exceed'} it"])
 
 
 def main(argv):
