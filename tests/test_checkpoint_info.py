@@ -64,6 +64,23 @@ def test_describe_training_of_both_checkpoints_and_a_photo_config():
     config.model.image_size = 128
   line = checkpoint_info.describe_training(config)
   assert line.startswith('real-photo videos') and 'at 128x128' in line
+  assert 'family' not in line and '=' not in line  # the 'rigid' defaults
+
+
+def test_describe_training_names_the_video_family_and_its_changes():
+  """A family other than 'rigid' and each generator argument set in place
+  of the family's are named (a stored .json holds tuples as lists)."""
+  config = pretrain.get_config('tiny,scene=photos')
+  with config.unlocked():
+    config.data.photo_family = 'occluders'
+    config.data.photo_enter_leave = 0.5
+    config.data.photo_num_sprites = (2, 5)
+  line = checkpoint_info.describe_training(config)
+  assert 'family occluders' in line, line
+  assert 'num_sprites=2-5 enter_leave=0.5)' in line, line
+  stored = json.loads(config.to_json())
+  assert checkpoint_info.describe_training(stored) == line
+  assert 'lighting' not in line  # None: the family's value, not named
 
 
 def test_default_beta_follows_the_training_data():

@@ -10,7 +10,9 @@ training data:
   pip install without the repository).
 * `describe_training(config)`: one line, e.g. "real-photo videos
   (photo_scenes; 768 train videos of 64x64) at 64x64, 2-frame windows, 3000
-  steps, continued from tiny_2frame.npz, warping loss x 0.5" (for weights
+  steps, continued from tiny_2frame.npz, warping loss x 0.5"; a family
+  other than 'rigid' and generator arguments set in place of the family's
+  are named, e.g. "...of 128x128, enter_leave=0.5 lighting=0.2)" (for weights
   converted by `tools.convert_authors`: which file and weights).
 * `default_beta(config)`: the zero-shot tracker's anchor blend that matches
   the checkpoint's training data (0 for real-photo models, chosen on
@@ -25,6 +27,7 @@ from typing import Any
 
 from configs import common
 from vgmae_jax import config_files
+from vgmae_jax.data import photo_scenes
 from vgmae_jax.tracking import zero_shot
 
 
@@ -32,6 +35,12 @@ def shipped_checkpoint() -> str:
   """Absolute path of the shipped checkpoint, or '' if it is absent."""
   path = os.path.join(config_files.REPO_ROOT, common.SHIPPED_CHECKPOINT)
   return path if os.path.isfile(path) else ''
+
+
+def _value(value: Any) -> str:
+  if isinstance(value, (list, tuple)):  # a .json stores a tuple as a list
+    return '-'.join(str(v) for v in value)
+  return f'{value:g}' if isinstance(value, float) else str(value)
 
 
 def _data_phrase(data: Any) -> str:
@@ -46,9 +55,19 @@ def _data_phrase(data: Any) -> str:
     return (f"synthetic videos ({', '.join(details)}; "
             f"{data['synthetic_num_train']} train videos)")
   if dataset == 'photos':
-    return (f"real-photo videos (photo_scenes; {data['photo_num_train']} "
-            f"train videos of {data['photo_resolution']}x"
-            f"{data['photo_resolution']})")
+    details = [f"{data['photo_num_train']} train videos of "
+               f"{data['photo_resolution']}x{data['photo_resolution']}"]
+    family = data.get('photo_family', 'rigid')  # older configs: 'rigid'
+    if family != 'rigid':
+      details.append(f'family {family}')
+    # Generator arguments set in place of the family's (None = the family's).
+    changed = [f'{name}={_value(data[f"photo_{name}"])}'
+               for name in photo_scenes.GENERATOR_FIELDS
+               if name not in photo_scenes.SIZE_FIELDS
+               and data.get(f'photo_{name}') is not None]
+    if changed:
+      details.append(' '.join(changed))
+    return f"real-photo videos (photo_scenes; {', '.join(details)})"
   if dataset == 'video_files':
     return f"video files ({data['video_glob']})"
   if dataset == 'clip_shards':
