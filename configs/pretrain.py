@@ -26,8 +26,10 @@ checkpoint, `pretrained/<name>.npz` (docs/checkpoints.md):
   tiny_photos_flow_128  tiny_photos_flow continued 3000 steps at 128 x 128
                     with 256 Gaussians, 4 per query.
   tiny_photos_flow_128_6k  the same as one 6000-step run.
-  tiny_photos_flow_128_12k  tiny_photos_flow_128_6k continued 6000 steps
-                    (the shipped default checkpoint).
+  tiny_photos_flow_128_12k  tiny_photos_flow_128_6k continued 6000 steps.
+  tiny_photos_flow_128_18k  tiny_photos_flow_128_12k continued 6000 steps
+                    on harder videos (_HARDER_VIDEOS; the shipped
+                    default checkpoint).
          python -m vgmae_jax.main --config=configs/pretrain.py:tiny_photos_flow \
              --workdir=runs/tiny_photos_flow
 
@@ -90,6 +92,21 @@ _PHOTOS_128 = {
     'track_eval.enabled': False,
 }
 
+# Harder training videos than the 'rigid' family's (photo_sets.FAMILIES):
+# up to 6 sprites that may enter or leave, mild deformation and lighting
+# change (half the 'nonrigid' / 'lighting' families' strength), and speeds
+# up to past the 'fast' family's (camera 9 px, sprites 11.5 px per frame at
+# 256 x 256); each a per-video maximum, so slow and easy videos stay in.
+_HARDER_VIDEOS = {
+    'data.photo_num_sprites': (1, 6),
+    'data.photo_enter_leave': 0.5,
+    'data.photo_nonrigid': 0.06,
+    'data.photo_lighting': 0.2,
+    'data.photo_local_light': 0.15,
+    'data.photo_max_pan': 0.035,
+    'data.photo_max_sprite_speed': 0.045,
+}
+
 # Shipped checkpoints: `configs/pretrain.py:<name>` rebuilds
 # `pretrained/<name>.npz` with no further flag (tests/test_configs.py checks
 # each `pretrained/<name>.json` against it). A new one is one entry here.
@@ -131,6 +148,13 @@ RECIPES = {
     'tiny_photos_flow_128_12k': common.Recipe(
         'tiny', scene='photos', changes={
             **_PHOTOS_128, 'init_from': common.PHOTOS_128_6K_CHECKPOINT,
+            'init_grow_budget': False, 'total_steps': 6000}),
+    # tiny_photos_flow_128_12k continued 6000 steps on _HARDER_VIDEOS (a
+    # new schedule; docs/log/2026-12-24_real_footage_levers.md).
+    'tiny_photos_flow_128_18k': common.Recipe(
+        'tiny', scene='photos', changes={
+            **_PHOTOS_128, **_HARDER_VIDEOS,
+            'init_from': common.PHOTOS_128_12K_CHECKPOINT,
             'init_grow_budget': False, 'total_steps': 6000}),
 }
 
