@@ -10,7 +10,7 @@ a counter in JAX's distributed key-value store (`vgmae_jax/alive/<i>`) every
 `interval_s` and reads the others' (one thread); a second thread judges
 what the first has heard, so a store call that hangs delays no verdict. A
 peer whose counter has not moved for
-`config.peer_timeout_s` (also one that announced its exit with an error
+`config.peer_timeout_s` by the store's latest answer (also one that announced its exit with an error
 while this process runs on), or a coordinator (process 0) that has not
 answered for that long unless it announced a normal end, is lost: this
 process prints one line on stderr,
@@ -281,7 +281,9 @@ class PeerWatch:
       if peer == self._index or value == _DONE:
         continue
       since = self._seen.get(peer, (None, self._started))[1]
-      if now - since >= self.timeout_s:
+      # Judged by the store's latest answer: a peer is not blamed for the
+      # time the store itself was silent (that is the check above).
+      if self._answered - since >= self.timeout_s:
         said = f', its last word: {value}' if str(value).startswith(
             'exit') else ''
         return peer, f'no heartbeat for {now - since:.0f} s{said}'
