@@ -143,11 +143,13 @@ def test_tapvid_eval_runs(monkeypatch):
   assert 'average_jaccard' in text and 'zero_motion' in text
   assert len(_outputs(nb, 'display_data')) >= 2  # Best and worst videos.
   # Dataset means (percent): zero motion on these videos depends only on the
-  # data and the metric (a change in either moves it); the shipped model
-  # beats it by a wide margin (about 17 vs 10 AJ on these 2 videos).
+  # data and the metric (a change in either moves it; the videos follow the
+  # shipped checkpoint's training data, checkpoint_info.held_out_video); the
+  # shipped model beats it by a wide margin (about 32 vs 11 AJ on these 2
+  # videos).
   shot, still = (float(v) for v in _number(
       text, r'\naverage_jaccard\s+([\d.]+)\s+([\d.]+)'))
-  assert still == pytest.approx(9.64, abs=0.015), still
+  assert still == pytest.approx(10.75, abs=0.015), still
   assert shot > still + 3, (shot, still)
   # Each tracker's dataset mean is the mean of its per-video rows.
   rows = re.findall(r'\n(photos_\d+)\s+(zero_shot|zero_motion)\s+\d+\s+'
