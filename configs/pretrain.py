@@ -150,7 +150,7 @@ RECIPES = {
             **_PHOTOS_128, 'init_from': common.PHOTOS_128_6K_CHECKPOINT,
             'init_grow_budget': False, 'total_steps': 6000}),
     # tiny_photos_flow_128_12k continued 6000 steps on _HARDER_VIDEOS (a
-    # new schedule; docs/log/2026-12-24_real_footage_levers.md).
+    # new schedule; docs/log/2026-12-24_harder_training_videos.md).
     'tiny_photos_flow_128_18k': common.Recipe(
         'tiny', scene='photos', changes={
             **_PHOTOS_128, **_HARDER_VIDEOS,

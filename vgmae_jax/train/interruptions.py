@@ -9,8 +9,8 @@ the same step.
 a counter in JAX's distributed key-value store (`vgmae_jax/alive/<i>`) every
 `interval_s` and reads the others' (one thread); a second thread judges
 what the first has heard, so a store call that hangs delays no verdict. A
-peer whose counter has not moved for
-`config.peer_timeout_s` by the store's latest answer (also one that announced its exit with an error
+peer whose counter has not moved for `config.peer_timeout_s` by the
+store's latest answer (also one that announced its exit with an error
 while this process runs on), or a coordinator (process 0) that has not
 answered for that long unless it announced a normal end, is lost: this
 process prints one line on stderr,
