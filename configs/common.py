@@ -27,9 +27,6 @@ PHOTOS_128_6K_CHECKPOINT = 'pretrained/tiny_photos_flow_128_6k.npz'
 # That run continued 6000 steps (configs/pretrain.py:
 # tiny_photos_flow_128_12k), the start of tiny_photos_flow_128_18k.
 PHOTOS_128_12K_CHECKPOINT = 'pretrained/tiny_photos_flow_128_12k.npz'
-# That run continued 6000 steps on harder videos (configs/pretrain.py:
-# tiny_photos_flow_128_18k), the start of tiny_photos_flow_128_21k.
-PHOTOS_128_18K_CHECKPOINT = 'pretrained/tiny_photos_flow_128_18k.npz'
 # The model of the demo's synthetic scenes (configs/pretrain.py:tiny): 2-frame
 # windows, 25k steps. The demo scores it beside every run
 # (track_eval.pretrained_checkpoint) and configs/paper_tables.py:shipped reads

@@ -156,15 +156,6 @@ RECIPES = {
             **_PHOTOS_128, **_HARDER_VIDEOS,
             'init_from': common.PHOTOS_128_12K_CHECKPOINT,
             'init_grow_budget': False, 'total_steps': 6000}),
-    # tiny_photos_flow_128_18k continued 3000 steps on _HARDER_VIDEOS with
-    # the 'lighting' family's full lighting change (a new schedule;
-    # docs/log/2026-12-24_harder_training_videos.md).
-    'tiny_photos_flow_128_21k': common.Recipe(
-        'tiny', scene='photos', changes={
-            **_PHOTOS_128, **_HARDER_VIDEOS,
-            'data.photo_lighting': 0.4, 'data.photo_local_light': 0.3,
-            'init_from': common.PHOTOS_128_18K_CHECKPOINT,
-            'init_grow_budget': False, 'total_steps': 3000}),
 }
 
 
