@@ -3,6 +3,8 @@ import numpy as np
 import pytest
 from test_paired_difference import write_table  # pylint: disable=g-bad-import-order
 
+from vgmae_jax.data import photo_scenes
+from vgmae_jax.data import photo_sets
 from vgmae_jax.tools import compare_evals
 
 
@@ -65,3 +67,54 @@ def test_tables_that_score_other_videos_name_the_table(tmp_path):
                      'score the same videos'):
     compare_evals.compare_workdirs(str(tmp_path / 'A'), str(tmp_path / 'B'),
                                    'readout', 'readout')
+
+
+def test_rows_split_by_background_photo(tmp_path):
+  """`split_by_background`: after a photo table's row, one row per
+  background photo, each the paired comparison of exactly that photo's
+  videos; the photo is read from the family's own generated video (so the
+  family must not change it). A table of other videos gets no extra row.
+
+  Catches: videos grouped under the wrong photo, a group that mixes in
+  other videos or loses some, rows for tables that are not photo videos."""
+  tag, other = 'photos_tapvid_first_256x256', 'davis_tapvid_first_256x256'
+  names = [f'photos_validation_lighting/{i}' for i in range(6)]
+  a = np.array([0.30, 0.10, 0.25, 0.05, 0.40, 0.20])
+  b = np.array([0.20, 0.12, 0.21, 0.01, 0.30, 0.26])
+  for side, values in (('A', a), ('B', b)):
+    write_table(tmp_path / side / tag, 'zero_shot', values, names=names,
+                query_mode='first')
+    write_table(tmp_path / side / other, 'zero_shot', values,
+                names=[f'davis/{i}' for i in range(6)], query_mode='first')
+  results = compare_evals.compare_workdirs(
+      str(tmp_path / 'A'), str(tmp_path / 'B'), 'zero_shot', 'zero_shot',
+      split_by_background=True)
+  photos = np.array([photo_scenes.generate_video(
+      photo_scenes.split_seed('validation', i), split='validation',
+      num_frames=3, resolution=16, num_points=2, return_aux=True,
+      **photo_sets.family_kwargs('lighting'))['aux']['scene']['background']
+                     for i in range(6)])
+  assert len(set(photos)) >= 2  # these six videos show more than one photo
+  expected = [other, tag] + [f'{tag} / {p}' for p in sorted(set(photos))]
+  assert [t for t, _ in results] == expected
+  for (t, r), photo in zip(results[2:], sorted(set(photos))):
+    pick = photos == photo
+    assert r['num_videos'] == pick.sum(), t
+    np.testing.assert_allclose(r['diff'], (a - b)[pick].mean())
+    np.testing.assert_allclose(r['mean_a'], a[pick].mean())
+  assert len(compare_evals.compare_workdirs(
+      str(tmp_path / 'A'), str(tmp_path / 'B'), 'zero_shot',
+      'zero_shot')) == 2  # off by default
+
+
+def test_video_background_reads_only_held_out_photo_names():
+  assert photo_sets.video_background('photos_test/3') == (
+      photo_scenes.generate_video(
+          photo_scenes.split_seed('test', 3), split='test', num_frames=2,
+          resolution=16, num_points=1, pool='all',
+          return_aux=True)['aux']['scene']['background'])
+  assert photo_sets.video_background('photos_test/3') in (
+      photo_scenes.PHOTO_SPLITS['test'])
+  for name in ('davis/0', 'photos_train/0', 'photos_test_nosuch/0',
+               'photos_test/x', 'photos_validation/1/2'):
+    assert photo_sets.video_background(name) is None, name

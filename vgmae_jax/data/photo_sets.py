@@ -16,6 +16,8 @@ trainer's tracking hook and the evaluator all see the same videos:
   (`photo_builder`, only when a data_dir is given).
 * `photo_eval_videos(data, split, num_videos=...)`: held-out videos in the
   TAP-Vid pickle layout with a 'video_name', for the evaluators.
+* `video_background(video_name)`: the background photo of one of those
+  videos, from its 'video_name' (to split a comparison by photo).
 
 Splits: 'train', 'validation' (model selection; the pretraining
 pipeline's held-out clips) and 'test' (reporting). The photo pools of the
@@ -37,6 +39,7 @@ from __future__ import annotations
 
 import functools
 import inspect
+import re
 from typing import Any, Iterator
 
 import numpy as np
@@ -266,3 +269,30 @@ def photo_eval_videos(data: Any, split: str = 'validation', *,
   prefix = f'photos_{split}' + ('' if family == 'rigid' else f'_{family}')
   for i, video in enumerate(videos, start=int(first_video)):
     yield dict(video, video_name=f'{prefix}/{i}')
+
+
+_EVAL_NAME = re.compile(r'photos_(validation|test)(?:_([a-z_]+))?/(\d+)')
+
+
+def video_background(video_name: str) -> str | None:
+  """The background photo of a held-out video named by `photo_eval_videos`.
+
+  Args:
+    video_name: 'photos_<split>/<i>' or 'photos_<split>_<family>/<i>',
+      split 'validation' or 'test'.
+
+  Returns:
+    The photo's name (a key of `photo_scenes.PHOTO_SPLITS[split]`), or None
+    for any other name (another dataset; a 'train' video, whose background
+    depends on the photo pool). The background is the scene's first draw:
+    no generator argument but the seed and the split changes it, and these
+    splits' backgrounds are the same in both pools.
+  """
+  match = _EVAL_NAME.fullmatch(str(video_name))
+  if not match or (match.group(2) or 'rigid') not in FAMILIES:
+    return None
+  split, index = match.group(1), int(match.group(3))
+  video = photo_scenes.generate_video(
+      photo_scenes.split_seed(split, index), split=split, num_frames=2,
+      resolution=8, num_points=1, return_aux=True)
+  return video['aux']['scene']['background']

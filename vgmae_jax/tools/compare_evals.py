@@ -18,6 +18,14 @@ Columns (percent): the videos paired, each side's mean +- s.e. over videos
 how many videos a is higher, twice the combined s.e. sqrt(se_a^2 + se_b^2)
 and whether |a - b| exceeds it (the test the paper's Table 1 claim is held
 to here). `--format=markdown` prints the same rows as a Markdown table.
+`--by_background` adds, after each table of held-out photo videos, one row
+per background photo (`photo_sets.video_background`; validation and test
+each draw on three photos, so a difference can belong to one of them):
+
+  python -m vgmae_jax.tools.compare_evals --a=OUT_A --b=OUT_B \
+      --tracker_a=zero_shot --tracker_b=zero_shot --by_background
+  # rows 'photos_tapvid_first_256x256', 'photos_tapvid_first_256x256 /
+  # chelsea', ... (s.e. nan where a photo is behind one video)
 """
 import glob
 import os
@@ -26,6 +34,7 @@ from typing import Mapping, Sequence
 from absl import flags
 
 from vgmae_jax import cli
+from vgmae_jax.data import photo_sets
 from vgmae_jax.tools import paired_difference
 
 FLAGS = flags.FLAGS
@@ -42,10 +51,34 @@ def find_tables(workdir: str, tracker: str) -> dict[str, str]:
           for p in sorted(glob.glob(pattern))}
 
 
+def by_background(tag: str, rows_a: Sequence[Mapping[str, str]],
+                  rows_b: Sequence[Mapping[str, str]],
+                  metric: str = 'average_jaccard'
+                  ) -> list[tuple[str, dict[str, float]]]:
+  """('<tag> / <photo>', comparison of that photo's videos) per photo.
+
+  Videos whose name is not a held-out photo video's
+  (`photo_sets.video_background` is None) are left out; no photo video,
+  no row. The two tables must already compare (the same videos).
+  """
+  names = {}
+  for row in rows_a:
+    photo = photo_sets.video_background(row['video_name'])
+    if photo is not None:
+      names.setdefault(photo, set()).add(row['video_name'])
+  return [(f'{tag} / {photo}', paired_difference.compare(
+      *[[r for r in rows if r['video_name'] in names[photo]]
+        for rows in (rows_a, rows_b)], metric)) for photo in sorted(names)]
+
+
 def compare_workdirs(workdir_a: str, workdir_b: str, tracker_a: str,
-                     tracker_b: str, metric: str = 'average_jaccard'
+                     tracker_b: str, metric: str = 'average_jaccard',
+                     split_by_background: bool = False
                      ) -> list[tuple[str, dict[str, float]]]:
   """(tag, `paired_difference.compare` result) for each tag both score.
+
+  With `split_by_background`, each tag's row is followed by its
+  `by_background` rows.
 
   Raises:
     ValueError: a workdir has no table of its tracker, the two share no
@@ -72,6 +105,8 @@ def compare_workdirs(workdir_a: str, workdir_b: str, tracker_a: str,
       results.append((tag, paired_difference.compare(*rows, metric)))
     except ValueError as e:
       raise ValueError(f'table {tag}: {e}') from e
+    if split_by_background:
+      results.extend(by_background(tag, *rows, metric))
   return results
 
 
@@ -117,7 +152,8 @@ def main(argv):
                            f'directory), got a file: {path!r}')
   try:
     results = compare_workdirs(FLAGS.a, FLAGS.b, FLAGS.tracker_a,
-                               FLAGS.tracker_b, FLAGS.metric)
+                               FLAGS.tracker_b, FLAGS.metric,
+                               FLAGS.by_background)
   except ValueError as e:
     raise cli.UsageError(str(e)) from e
   print(f'a: {FLAGS.tracker_a} in {FLAGS.a}\nb: {FLAGS.tracker_b} in '
@@ -133,6 +169,9 @@ if __name__ == '__main__':
   flags.DEFINE_string('tracker_b', 'readout', "--b's tracker compared")
   flags.DEFINE_string('metric', 'average_jaccard', 'TAP-Vid metric compared')
   flags.DEFINE_string('format', 'text', "'text' or 'markdown'")
+  flags.DEFINE_bool('by_background', False,
+                    'also one row per background photo of held-out photo '
+                    'videos')
   flags.mark_flag_as_required('a')
   flags.mark_flag_as_required('b')
   cli.run(main)
