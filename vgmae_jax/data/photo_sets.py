@@ -274,6 +274,7 @@ def photo_eval_videos(data: Any, split: str = 'validation', *,
 _EVAL_NAME = re.compile(r'photos_(validation|test)(?:_([a-z_]+))?/(\d+)')
 
 
+@functools.lru_cache(maxsize=None)
 def video_background(video_name: str) -> str | None:
   """The background photo of a held-out video named by `photo_eval_videos`.
 
@@ -282,7 +283,7 @@ def video_background(video_name: str) -> str | None:
       split 'validation' or 'test'.
 
   Returns:
-    The photo's name (a key of `photo_scenes.PHOTO_SPLITS[split]`), or None
+    The photo's name (one of `photo_scenes.PHOTO_SPLITS[split]`), or None
     for any other name (another dataset; a 'train' video, whose background
     depends on the photo pool). The background is the scene's first draw:
     no generator argument but the seed and the split changes it, and these
