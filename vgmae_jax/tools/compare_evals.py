@@ -66,9 +66,13 @@ def by_background(tag: str, rows_a: Sequence[Mapping[str, str]],
     photo = photo_sets.video_background(row['video_name'])
     if photo is not None:
       names.setdefault(photo, set()).add(row['video_name'])
-  return [(f'{tag} / {photo}', paired_difference.compare(
-      *[[r for r in rows if r['video_name'] in names[photo]]
-        for rows in (rows_a, rows_b)], metric)) for photo in sorted(names)]
+  results = []
+  for photo in sorted(names):
+    picked = [[r for r in rows if r['video_name'] in names[photo]]
+              for rows in (rows_a, rows_b)]
+    results.append((f'{tag} / {photo}',
+                    paired_difference.compare(*picked, metric)))
+  return results
 
 
 def compare_workdirs(workdir_a: str, workdir_b: str, tracker_a: str,
