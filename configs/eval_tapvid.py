@@ -9,7 +9,8 @@ Config argument (big_vision style, all optional):
   runlocal    2 videos, for smoke tests
 
 dataset=photos: held-out real-photo videos (data.photo_sets) of split
---config.photo_split (validation | test) and family --config.photo_family:
+--config.photo_split (validation | test; extra = two more selection photos
+for models trained on photo pool 'original') and family --config.photo_family:
   rigid       the original videos (default)
   fast        camera and sprites at 5-9 px per frame (256 x 256)
   occluders   3-6 sprites, most entering or leaving the frame
@@ -83,9 +84,10 @@ def get_config(arg=None):
   # (e.g. 100: validation videos disjoint from the reported 0..15).
   config.synthetic_first_video = 0
   # dataset=photos: the real-photo videos (data.photo_sets) of split
-  # photo_split ('validation': for choosing, 'test': for reporting; none of
-  # their photos is in training), family photo_family, generated at
-  # photo_resolution.
+  # photo_split ('validation': for choosing, 'extra': two more photos for
+  # choosing among models trained on pool 'original', 'test': for
+  # reporting; none of their photos is in training), family photo_family,
+  # generated at photo_resolution.
   config.photo_split = 'validation'
   common.add_photo_fields(config, split_sizes=False, resolution=256)
 

@@ -192,7 +192,7 @@ def _eval() -> ml_collections.ConfigDict:
   evaluation.synthetic_num_points = 256
   evaluation.synthetic_camera_pan = False
   evaluation.synthetic_texture_scale = 1.0
-  evaluation.photo_split = 'validation'  # 'photos': 'validation' | 'test'
+  evaluation.photo_split = 'validation'  # 'photos': 'validation' | 'extra' | 'test'
   common.add_photo_fields(evaluation, split_sizes=False, resolution=256)
   evaluation.davis_path = ''           # tapvid_davis.pkl
   evaluation.kinetics_path = ''        # dir of TAP-Vid-Kinetics *_of_*.pkl

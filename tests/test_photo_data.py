@@ -19,6 +19,7 @@ from configs import common
 from configs import eval_tapvid
 from configs import pretrain
 from configs import readout as readout_configs
+from vgmae_jax import cli
 from vgmae_jax.data import input_pipeline
 from vgmae_jax.data import photo_scenes
 from vgmae_jax.data import photo_sets
@@ -27,6 +28,7 @@ from vgmae_jax.evals import evaluator
 from vgmae_jax.evals import loading
 from vgmae_jax.evals import post_training
 from vgmae_jax.readout import predict as readout_predict
+from vgmae_jax.readout import trainer as readout_trainer
 import tiny_configs
 
 
@@ -60,6 +62,96 @@ def test_splits_share_no_photo_and_videos_use_their_split():
   assert not seeds['train'] & seeds['validation'] & seeds['test']
   with pytest.raises(ValueError, match="split: expected one of.*got 'eval'"):
     photo_scenes.split_seed('eval', 0)
+
+
+def test_extra_split_holds_out_the_photos_only_pool_all_trains_on():
+  """'extra' (pool 'original' only) shows the two new photos of pool 'all'
+  (not the stereo partner of a training photo): in no 'original' split,
+  in 'all''s train split, with their own seeds; its video names map back
+  to their backgrounds; training configs hold no size for it."""
+  extra = set(photo_scenes.EXTRA_SPLIT_PHOTOS)
+  assert extra == {'cell', 'grace_hopper'}
+  assert photo_scenes.pool_photos('extra') == {
+      'backgrounds': ('cell', 'grace_hopper'),
+      'sprites': ('cell', 'grace_hopper')}
+  for split in photo_scenes.SPLITS:
+    assert not extra & set(photo_scenes.pool_photos(split)['sprites']), split
+  assert extra < set(photo_scenes.pool_photos('train', 'all')['backgrounds'])
+  with pytest.raises(ValueError, match="split 'extra': expected pool "
+                     "'original'.*got 'all'"):
+    photo_scenes.pool_photos('extra', 'all')
+  with pytest.raises(ValueError, match="split 'extra'"):
+    photo_scenes.generate_video(0, split='extra', pool='all', resolution=8,
+                                num_frames=2, num_points=1)
+  seeds = [photo_scenes.split_seed('extra', i) for i in (0, 999_999_999)]
+  others = [photo_scenes.split_seed(s, i) for s in photo_scenes.SPLITS
+            for i in (0, 999_999_999)]
+  assert seeds[0] > max(others)
+  used = set()
+  backgrounds = []
+  for index in range(6):
+    scene = photo_scenes.generate_video(
+        photo_scenes.split_seed('extra', index), split='extra', resolution=8,
+        num_frames=2, num_points=1, num_sprites=(2, 2),
+        return_aux=True)['aux']['scene']
+    used |= {scene['background']} | {s['photo'] for s in scene['sprites']}
+    backgrounds.append(scene['background'])
+    assert photo_sets.video_background(
+        f'photos_extra_hard/{index}') == scene['background']
+  assert used == extra and set(backgrounds) == extra
+  with pytest.raises(ValueError, match="no 'extra' size"):
+    photo_sets.split_size(photo_pretrain_config().data, 'extra')
+
+
+def test_check_held_out_refuses_extra_for_a_pool_all_model():
+  trained = {'dataset': 'photos', 'photo_pool': 'all'}
+  with pytest.raises(ValueError, match="--config.checkpoint was trained on "
+                     "photo pool 'all'"):
+    photo_sets.check_held_out('extra', trained, '--config.checkpoint')
+  for split, data in (('validation', trained), ('test', trained),
+                      ('extra', dict(trained, photo_pool='original')),
+                      ('extra', dict(trained, photo_pool=None)),
+                      ('extra', dict(trained, dataset='synthetic')),
+                      ('extra', None)):
+    photo_sets.check_held_out(split, data, 'm')  # no error
+  config = readout_configs.get_config('tiny,dataset=photos')
+  with config.unlocked():
+    config.eval.dataset = 'photos'
+    config.eval.photo_split = 'extra'
+    readout_trainer.check_config(config)  # pool 'original': held out
+    config.data.photo_pool = 'all'
+  with pytest.raises(cli.UsageError, match="--config.eval.photo_split: split "
+                     "'extra': the readout .--config.data. was trained on"):
+    readout_trainer.check_config(config)
+
+
+def test_evaluator_scores_extra_and_refuses_a_pool_all_model(tmp_path,
+                                                             monkeypatch):
+  config = eval_tapvid.get_config('dataset=photos,query_mode=first,runlocal')
+  with config.unlocked():
+    config.trackers = 'zero_motion'
+    config.num_videos = 2
+    config.resolution = 32
+    config.photo_split = 'extra'
+    common.add_photo_fields(config, split_sizes=False, resolution=32,
+                            num_frames=4, num_points=8)
+  evaluation = evaluator.evaluate(config, str(tmp_path / 'ok'))
+  names = [r['video_name'] for r in evaluation['rows']['zero_motion']]
+  assert names == ['photos_extra/0', 'photos_extra/1']
+  trained = photo_pretrain_config()
+  with trained.unlocked():
+    trained.data.photo_pool = 'all'
+  monkeypatch.setattr(evaluator.loading, 'load_model',
+                      lambda *a, **k: (trained, None, None))
+  monkeypatch.setattr(evaluator.readout_predict, 'load_readout',
+                      lambda *a, **k: (trained, None, None))
+  for trackers, flag in (('zero_shot', '--config.checkpoint'),
+                         ('readout', '--config.readout_checkpoint')):
+    with config.unlocked():
+      config.trackers = trackers
+      config.checkpoint = config.readout_checkpoint = 'stub'
+    with pytest.raises(ValueError, match=f"{flag} was trained on photo pool"):
+      evaluator.evaluate(config, str(tmp_path / trackers))
 
 
 def test_missing_photo_package_gives_one_line(monkeypatch):

@@ -20,7 +20,8 @@ They are divided into three disjoint splits, in two pools (`pool_photos`):
 'original' (`PHOTO_SPLITS`) and 'all' (+ `EXTRA_PHOTOS` and the sprite-only
 `SPRITE_ONLY`, all in train): no photo is in two splits, so validation and
 test videos show photos never seen in training, and they are the same in
-both pools. Grey-scale photos are given a random colour tint per video.
+both pools. Pool 'original' has a fourth split, 'extra' (`EXTRA_SPLIT`),
+the photos only pool 'all' trains on. Grey photos get a random tint.
 
 Coordinates (as `data.synthetic`): scene geometry lives in width units,
 X = u / W, Y = v / W, where (u, v) are raster coordinates (pixel (i, j) has
@@ -43,9 +44,6 @@ Random streams: the scene, the deformations, the lighting, the other
 photometric changes and the query points have their own generators seeded
 by (seed, k), so switching lighting, blur, noise or the deformation on
 leaves the other draws as they are.
-
-Public entry points: `PHOTO_SPLITS`, `pool_photos`, `load_photo`,
-`split_seed`, `generate_video`, `generate_split`.
 """
 from __future__ import annotations
 
@@ -60,11 +58,10 @@ from vgmae_jax.data import photo_sampling
 from vgmae_jax.data import photo_warps
 from vgmae_jax.data import synthetic
 
-# Disjoint photo splits: the photo pool 'original'. Names are
-# `skimage.data` functions, except 'motorcycle' (the left image of
-# skimage.data.stereo_motorcycle) and 'china' / 'flower' (scikit-learn's
-# sample images). skimage's 'cat' is the same photo as 'chelsea' and is not
-# used; its 'clock' is the file clock_motion.png (a motion-blurred clock).
+# Disjoint photo splits: pool 'original'. Names are `skimage.data` functions,
+# but 'motorcycle' (stereo_motorcycle's left image) and 'china' / 'flower'
+# (scikit-learn's); 'cat' (= 'chelsea') is not used; 'clock' is the file
+# clock_motion.png (a motion-blurred clock).
 PHOTO_SPLITS: dict[str, tuple[str, ...]] = {
     'train': ('astronaut', 'coffee', 'hubble_deep_field',
               'immunohistochemistry', 'rocket', 'motorcycle', 'camera',
@@ -72,31 +69,29 @@ PHOTO_SPLITS: dict[str, tuple[str, ...]] = {
     'validation': ('chelsea', 'china', 'text'),
     'test': ('flower', 'retina', 'gravel'),
 }
-# The 100 faces of skimage.data.lfw_subset (25 x 25 grey; its other 100
-# images are flat background patches and are not used): sprite textures only.
+# skimage.data.lfw_subset's 100 faces (25 x 25 grey; not its 100 patches).
 LFW_FACES = tuple(f'lfw_face/{i}' for i in range(100))
-# The pool 'all' adds every other photograph the installed packages ship,
-# all to the train split, so the validation and test videos are the same in
-# both pools: 'motorcycle_right' (the right image of the stereo pair, with
-# its left one), 'cell' (skimage, phase-contrast microscopy), 'grace_hopper'
-# (matplotlib's sample portrait); and, as sprite textures only (too small
-# for a background), 'microaneurysms' (skimage, 102 x 102 retina detail)
-# and the faces. Left out as not photographs: skimage's logo, horse
-# (silhouette), phantom, color (colour wheel), chessboards, the 25 x 14
-# px GIF; matplotlib's logo2, Minduka (clip art), the MRI slice s1045 and
-# the elevation maps.
+# Pool 'all' adds every other photograph the packages ship, all to train:
+# 'motorcycle_right' (the stereo pair's right image), 'cell' (skimage,
+# phase-contrast microscopy), 'grace_hopper' (matplotlib's portrait); as
+# sprites only (too small), 'microaneurysms' (skimage, 102 x 102) and the
+# faces. Not photographs, left out: skimage's logo, horse, phantom, color,
+# chessboards, the GIF; matplotlib's logo2, Minduka, s1045, elevation maps.
 EXTRA_PHOTOS: dict[str, tuple[str, ...]] = {
     'train': ('motorcycle_right', 'cell', 'grace_hopper'),
     'validation': (), 'test': ()}
-# Sprite-only sources per split; a tuple is one source (one name drawn).
+# Sprite-only sources per split (a tuple: one source, one name drawn).
 SPRITE_ONLY: dict[str, tuple[Any, ...]] = {
     'train': ('microaneurysms', LFW_FACES), 'validation': (), 'test': ()}
 POOLS = ('original', 'all')
 SPLITS = ('train', 'validation', 'test')
-# Seeds of the splits are disjoint (as data.synthetic's): video i of a split
-# has seed SPLIT_SEED_OFFSET[split] + i.
+# Held out for pool 'original' only: the new photos of pool 'all' (not the
+# stereo partner of a training photo), a second split for model selection.
+EXTRA_SPLIT = 'extra'
+EXTRA_SPLIT_PHOTOS = ('cell', 'grace_hopper')
+# Disjoint seeds (as data.synthetic's): video i's is SPLIT_SEED_OFFSET + i.
 SPLIT_SEED_OFFSET = {'train': 0, 'validation': 1_000_000_000,
-                     'test': 2_000_000_000}
+                     'test': 2_000_000_000, EXTRA_SPLIT: 3_000_000_000}
 # Generator arguments that configs set as `photo_<name>` fields
 # (data.photo_sets): the sizes, the first ranges, and those added with the
 # families (configs saved before them lack these).
@@ -113,13 +108,14 @@ _MISSING = ("the real-photo videos need scikit-image and scikit-learn: "
 
 
 def check_split(split: str) -> str:
-  """`split` if it is one of SPLITS ('train' | 'validation' | 'test').
+  """`split` if it is one of SPLITS or EXTRA_SPLIT ('extra').
 
   Raises:
     ValueError: any other name.
   """
-  if split not in SPLITS:
-    raise ValueError(f'split: expected one of {SPLITS}, got {split!r}')
+  if split not in SPLITS + (EXTRA_SPLIT,):
+    raise ValueError(f'split: expected one of {SPLITS + (EXTRA_SPLIT,)}, '
+                     f'got {split!r}')
   return split
 
 
@@ -136,10 +132,17 @@ def pool_photos(split: str, pool: str = 'original'
 
   Sprites are cut from the backgrounds (never the video's own background
   when there is another) and from the sprite-only sources.
+
+  Raises ValueError on an unknown split or pool, or 'extra' in pool 'all'.
   """
   split = check_split(split)
   if pool not in POOLS:
     raise ValueError(f'pool: expected one of {POOLS}, got {pool!r}')
+  if split == EXTRA_SPLIT:
+    if pool != 'original':
+      raise ValueError(f"split {EXTRA_SPLIT!r}: expected pool 'original' "
+                       f'(pool {pool!r} trains on its photos), got {pool!r}')
+    return {'backgrounds': EXTRA_SPLIT_PHOTOS, 'sprites': EXTRA_SPLIT_PHOTOS}
   backgrounds = PHOTO_SPLITS[split]
   extra = ()
   if pool == 'all':
@@ -397,8 +400,8 @@ def generate_video(seed: int, *, split: str = 'train', num_frames: int = 24,
 
   Args:
     seed: non-negative int (see `split_seed`).
-    split: 'train' | 'validation' | 'test': the
-      photo pool (`pool_photos`).
+    split: 'train' | 'validation' | 'test' | 'extra' (pool 'original'
+      only): the split's photos (`pool_photos`).
     num_frames: T >= 1.
     resolution: H = W (int) or (H, W).
     num_points: N >= 0 tracks, each visible at its query frame (a random

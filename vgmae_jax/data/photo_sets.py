@@ -18,11 +18,14 @@ trainer's tracking hook and the evaluator all see the same videos:
   TAP-Vid pickle layout with a 'video_name', for the evaluators.
 * `video_background(video_name)`: the background photo of one of those
   videos, from its 'video_name' (to split a comparison by photo).
+* `check_held_out(split, trained_data, what)`: refuses split 'extra' for a
+  model trained on pool 'all'.
 
 Splits: 'train', 'validation' (model selection; the pretraining
-pipeline's held-out clips) and 'test' (reporting). The photo pools of the
-splits are disjoint (`photo_scenes.PHOTO_SPLITS`) and so are their seeds;
-video i of a split is
+pipeline's held-out clips), 'test' (reporting) and, for models trained on
+pool 'original', 'extra' (a second selection split on two more photos,
+`photo_scenes.EXTRA_SPLIT`). The photo pools of the splits are disjoint
+(`photo_scenes.PHOTO_SPLITS`) and so are their seeds; video i of a split is
 `photo_scenes.generate_video(photo_scenes.split_seed(split, i), ...)`.
 
 Config fields (`configs/common.add_photo_fields`: under `data` in
@@ -133,9 +136,9 @@ def generator_kwargs(data: Any) -> dict[str, Any]:
 def split_size(data: Any, split: str) -> int:
   """photo_num_train for 'train', photo_num_eval for 'validation'."""
   split = photo_scenes.check_split(split)
-  if split == 'test':
-    raise ValueError("split: training configs hold no 'test' size; the test "
-                     'videos are for reporting (photo_eval_videos)')
+  if split in ('test', photo_scenes.EXTRA_SPLIT):
+    raise ValueError(f'split: training configs hold no {split!r} size; its '
+                     'videos are held out (photo_eval_videos)')
   return int(data['photo_num_train'] if split == 'train' else
              data['photo_num_eval'])
 
@@ -245,8 +248,9 @@ def photo_eval_videos(data: Any, split: str = 'validation', *,
     data: a config section holding the photo_* generator fields
       (`configs/common.add_photo_fields`; `config.data` of a training
       config, the evaluator config itself).
-    split: 'validation' (model selection) or 'test' (reporting);
-      'train' is accepted for diagnostics.
+    split: 'validation' (model selection), 'extra' (more selection
+      photos, pool 'original' only) or 'test' (reporting); 'train' is
+      accepted for diagnostics.
     num_videos: how many (-1 = `PHOTO_EVAL_ALL`).
     first_video: index of the first video in the split.
     **overrides: `generate_video` keyword arguments that replace the
@@ -271,7 +275,31 @@ def photo_eval_videos(data: Any, split: str = 'validation', *,
     yield dict(video, video_name=f'{prefix}/{i}')
 
 
-_EVAL_NAME = re.compile(r'photos_(validation|test)(?:_([a-z_]+))?/(\d+)')
+def check_held_out(split: str, trained_data: Any, what: str) -> None:
+  """Refuses to score a model on photos it was trained on.
+
+  Only split 'extra' can be: its photos are training photos of pool 'all'.
+
+  Args:
+    split: the evaluation split.
+    trained_data: the model's training `config.data` (None = unknown).
+    what: names the model in the error (e.g. '--config.checkpoint').
+
+  Raises:
+    ValueError: split 'extra' for a model trained on photo pool 'all'.
+  """
+  if split != photo_scenes.EXTRA_SPLIT or trained_data is None:
+    return
+  data = dict(trained_data)
+  if data.get('dataset') == 'photos' and data.get('photo_pool') == 'all':
+    raise ValueError(
+        f"split {split!r}: {what} was trained on photo pool 'all', whose "
+        f'training photos include {photo_scenes.EXTRA_SPLIT_PHOTOS}; expected '
+        "a model trained on pool 'original' (or score it on 'validation')")
+
+
+_EVAL_NAME = re.compile(
+    r'photos_(validation|test|extra)(?:_([a-z_]+))?/(\d+)')
 
 
 @functools.lru_cache(maxsize=None)
@@ -280,14 +308,14 @@ def video_background(video_name: str) -> str | None:
 
   Args:
     video_name: 'photos_<split>/<i>' or 'photos_<split>_<family>/<i>',
-      split 'validation' or 'test'.
+      split 'validation', 'test' or 'extra'.
 
   Returns:
-    The photo's name (one of `photo_scenes.PHOTO_SPLITS[split]`), or None
+    The photo's name (one of `photo_scenes.pool_photos(split)`'s), or None
     for any other name (another dataset; a 'train' video, whose background
     depends on the photo pool). The background is the scene's first draw:
     no generator argument but the seed and the split changes it, and these
-    splits' backgrounds are the same in both pools.
+    splits' backgrounds are the same in every pool that has them.
   """
   match = _EVAL_NAME.fullmatch(str(video_name))
   if not match or (match.group(2) or 'rigid') not in FAMILIES:

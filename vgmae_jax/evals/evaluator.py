@@ -146,6 +146,9 @@ def evaluate(config, workdir: str) -> dict:
     pretrain, model, params = loading.load_model(
         config.checkpoint, step=config.checkpoint_step,
         pretrain_config=config.pretrain_config)
+    if config.dataset == 'photos':
+      photo_sets.check_held_out(config.photo_split, pretrain.get('data'),
+                                '--config.checkpoint')
     model_config = pretrain.model
     window = int(model_config.num_frames)
     predictor = protocols.make_gaussian_predictor(
@@ -165,8 +168,11 @@ def evaluate(config, workdir: str) -> dict:
     if not config.readout_checkpoint:
       raise ValueError("tracker 'readout' needs --config.readout_checkpoint "
                        '(a readout.trainer workdir or checkpoint dir)')
-    _, ro_model, ro_params = readout_predict.load_readout(
+    ro_config, ro_model, ro_params = readout_predict.load_readout(
         config.readout_checkpoint)
+    if config.dataset == 'photos':
+      photo_sets.check_held_out(config.photo_split, ro_config.get('data'),
+                                '--config.readout_checkpoint')
     trackers['readout'] = readout_predict.make_readout_tracker(
         ro_model, ro_params)
     extra['readout_checkpoint'] = config.readout_checkpoint

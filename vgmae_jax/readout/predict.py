@@ -164,8 +164,8 @@ def create_eval_examples(eval_config: ml_collections.ConfigDict
   eval.synthetic_resolution (camera pan and texture scale from
   eval.synthetic_camera_pan / synthetic_texture_scale, as the training data)
   and resized to eval.resolution for scoring (disjoint seeds from training);
-  'photos': videos of split eval.photo_split ('validation' | 'test') with
-  the eval.photo_* fields (`photo_sets.photo_eval_videos`);
+  'photos': videos of split eval.photo_split ('validation' | 'extra' |
+  'test') with the eval.photo_* fields (`photo_sets.photo_eval_videos`);
   'davis' / 'kinetics': the TAP-Vid pickles (eval.davis_path /
   eval.kinetics_path); 'kubric': tfds MOVi-E from
   eval.kubric_data_dir, split eval.kubric_split (query_mode 'random' is the

@@ -42,6 +42,7 @@ import numpy as np
 import optax
 
 from vgmae_jax import cli
+from vgmae_jax.data import photo_sets
 from vgmae_jax.evals import loading
 from vgmae_jax.models import readout
 from vgmae_jax.readout import predict as readout_predict
@@ -383,8 +384,15 @@ def check_config(config: ml_collections.ConfigDict) -> None:
 
   Raises:
     cli.UsageError: naming `--config.init_from` or
-      `--config.data.kubric_data_dir`.
+      `--config.data.kubric_data_dir`; held-out photos the readout trains
+      on (`photo_sets.check_held_out`).
   """
+  if config.eval.dataset == 'photos':
+    try:
+      photo_sets.check_held_out(config.eval.photo_split, config.data,
+                                'the readout (--config.data)')
+    except ValueError as e:
+      raise cli.UsageError(f'--config.eval.photo_split: {e}') from None
   if config.init_from:
     cli.require_path('config.init_from', config.init_from,
                      'pretraining checkpoint (workdir, checkpoint dir or '
