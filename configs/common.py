@@ -16,8 +16,8 @@ import ml_collections
 # synthetic checkpoint below fine-tuned on real-photo videos with the warping
 # loss (PHOTOS_64_CHECKPOINT), continued at 128 x 128 with 256 Gaussians for
 # 6000 steps (PHOTOS_128_6K_CHECKPOINT), 6000 more (PHOTOS_128_12K_CHECKPOINT)
-# and 6000 more on harder videos.
-SHIPPED_CHECKPOINT = 'pretrained/tiny_photos_flow_128_18k.npz'
+# and 12000 more on harder videos (PHOTOS_128_18K_CHECKPOINT, 6000 more).
+SHIPPED_CHECKPOINT = 'pretrained/tiny_photos_flow_128_24k.npz'
 # That fine-tune at 64 x 64 with 64 Gaussians (configs/pretrain.py:
 # tiny_photos_flow), the start of the shipped one.
 PHOTOS_64_CHECKPOINT = 'pretrained/tiny_photos_flow.npz'
@@ -27,6 +27,9 @@ PHOTOS_128_6K_CHECKPOINT = 'pretrained/tiny_photos_flow_128_6k.npz'
 # That run continued 6000 steps (configs/pretrain.py:
 # tiny_photos_flow_128_12k), the start of tiny_photos_flow_128_18k.
 PHOTOS_128_12K_CHECKPOINT = 'pretrained/tiny_photos_flow_128_12k.npz'
+# That run continued 6000 steps on harder videos (configs/pretrain.py:
+# tiny_photos_flow_128_18k), the start of tiny_photos_flow_128_24k.
+PHOTOS_128_18K_CHECKPOINT = 'pretrained/tiny_photos_flow_128_18k.npz'
 # The model of the demo's synthetic scenes (configs/pretrain.py:tiny): 2-frame
 # windows, 25k steps. The demo scores it beside every run
 # (track_eval.pretrained_checkpoint) and configs/paper_tables.py:shipped reads

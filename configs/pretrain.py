@@ -28,8 +28,9 @@ checkpoint, `pretrained/<name>.npz` (docs/checkpoints.md):
   tiny_photos_flow_128_6k  the same as one 6000-step run.
   tiny_photos_flow_128_12k  tiny_photos_flow_128_6k continued 6000 steps.
   tiny_photos_flow_128_18k  tiny_photos_flow_128_12k continued 6000 steps
-                    on harder videos (_HARDER_VIDEOS; the shipped
-                    default checkpoint).
+                    on harder videos (_HARDER_VIDEOS).
+  tiny_photos_flow_128_24k  tiny_photos_flow_128_18k continued 6000 steps
+                    on the same videos (the shipped default checkpoint).
          python -m vgmae_jax.main --config=configs/pretrain.py:tiny_photos_flow \
              --workdir=runs/tiny_photos_flow
 
@@ -155,6 +156,13 @@ RECIPES = {
         'tiny', scene='photos', changes={
             **_PHOTOS_128, **_HARDER_VIDEOS,
             'init_from': common.PHOTOS_128_12K_CHECKPOINT,
+            'init_grow_budget': False, 'total_steps': 6000}),
+    # tiny_photos_flow_128_18k continued 6000 steps on the same videos (a
+    # new schedule; docs/log/2026-12-24_selection_photos.md).
+    'tiny_photos_flow_128_24k': common.Recipe(
+        'tiny', scene='photos', changes={
+            **_PHOTOS_128, **_HARDER_VIDEOS,
+            'init_from': common.PHOTOS_128_18K_CHECKPOINT,
             'init_grow_budget': False, 'total_steps': 6000}),
 }
 

@@ -55,7 +55,8 @@ def test_describe_training_of_both_checkpoints_and_a_photo_config():
   assert f"{shipped['data']['photo_num_train']} train videos" in line
   assert shipped['init_from'] in (common.PHOTOS_64_CHECKPOINT,
                                   common.PHOTOS_128_6K_CHECKPOINT,
-                                  common.PHOTOS_128_12K_CHECKPOINT)
+                                  common.PHOTOS_128_12K_CHECKPOINT,
+                                  common.PHOTOS_128_18K_CHECKPOINT)
   assert ('continued from ' + os.path.basename(shipped['init_from'])) in line
   assert f"at {shipped['model']['image_size']}x" in line
   assert f"warping loss x {shipped['model']['flow_loss_weight']:g}" in line

@@ -31,7 +31,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FIXTURE = os.path.join(ROOT, 'tests', 'data', 'shipped_outputs.npz')
 CHECKPOINTS = ('tiny_2frame', 'tiny_photos_flow', 'tiny_photos_flow_128',
                'tiny_photos_flow_128_6k', 'tiny_photos_flow_128_12k',
-               'tiny_photos_flow_128_18k')
+               'tiny_photos_flow_128_18k', 'tiny_photos_flow_128_24k')
 # Tolerances, relative to each quantity's scale max(1, max |value|): far
 # below any effect a changed option has (the renders move by > 1e-2 and the
 # tracks by > 0.1 px when e.g. a head or the camera changes) and above the
