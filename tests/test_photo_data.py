@@ -127,14 +127,7 @@ def test_check_held_out_refuses_extra_for_a_pool_all_model():
 
 def test_evaluator_scores_extra_and_refuses_a_pool_all_model(tmp_path,
                                                              monkeypatch):
-  config = eval_tapvid.get_config('dataset=photos,query_mode=first,runlocal')
-  with config.unlocked():
-    config.trackers = 'zero_motion'
-    config.num_videos = 2
-    config.resolution = 32
-    config.photo_split = 'extra'
-    common.add_photo_fields(config, split_sizes=False, resolution=32,
-                            num_frames=4, num_points=8)
+  config = photo_eval_config('zero_motion', 'extra', num_videos=2)
   evaluation = evaluator.evaluate(config, str(tmp_path / 'ok'))
   names = [r['video_name'] for r in evaluation['rows']['zero_motion']]
   assert names == ['photos_extra/0', 'photos_extra/1']
@@ -164,6 +157,19 @@ def test_missing_photo_package_gives_one_line(monkeypatch):
 
 # ------------------------------------------------------------- consumers
 TINY_PHOTOS = dict(resolution=16, num_frames=4, num_points=8)
+
+
+def photo_eval_config(trackers, split, *, num_videos):
+  """The evaluator on `num_videos` tiny photo videos of `split` (32 x 32)."""
+  config = eval_tapvid.get_config('dataset=photos,query_mode=first,runlocal')
+  with config.unlocked():
+    config.trackers = trackers
+    config.num_videos = num_videos
+    config.resolution = 32
+    config.photo_split = split
+    common.add_photo_fields(config, split_sizes=False, resolution=32,
+                            num_frames=4, num_points=8)
+  return config
 
 
 def photo_pretrain_config():
@@ -277,14 +283,7 @@ def test_readout_batches_tracks_follow_the_frames_content():
 
 def test_evaluator_on_photo_test_videos_with_lk(tmp_path):
   pytest.importorskip('cv2')
-  config = eval_tapvid.get_config('dataset=photos,query_mode=first,runlocal')
-  with config.unlocked():
-    config.trackers = 'zero_motion,lucas_kanade'
-    config.num_videos = 1
-    config.resolution = 32
-    config.photo_split = 'test'
-    common.add_photo_fields(config, split_sizes=False, resolution=32,
-                            num_frames=4, num_points=8)
+  config = photo_eval_config('zero_motion,lucas_kanade', 'test', num_videos=1)
   evaluation = evaluator.evaluate(config, str(tmp_path))
   assert list(evaluation['means']) == ['zero_motion', 'lucas_kanade']
   assert evaluation['rows']['lucas_kanade'][0]['num_frames'] == 4
