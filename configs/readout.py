@@ -131,6 +131,7 @@ def _readout() -> ml_collections.ConfigDict:
   readout.position_head = 'absolute'   # | 'offset': query + displacement (models/readout.py)
   readout.num_blocks = 1               # cross-attention + MLP blocks (paper: 1)
   readout.query_token = False          # + the token under the query (models/readout.py)
+  readout.frame_tokens = False         # + each output frame's token at the query (models/readout.py)
   # The paper's layout; the authors' CrossAttentionReadout (`authors_large`,
   # models/readout.py docstring) differs in each of these:
   readout.fourier_form = 'gaussian'    # | 'octaves': 2^k pi bands per coordinate
@@ -250,3 +251,4 @@ def _authors_large(config: ml_collections.ConfigDict) -> None:
   r.position_head = 'absolute'
   r.num_blocks = 1
   r.query_token = False
+  r.frame_tokens = False

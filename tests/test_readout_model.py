@@ -222,14 +222,58 @@ def test_more_blocks_and_query_tokens_keep_the_one_block_names():
         jax.random.key(2), tokens, queries)
 
 
+def test_frame_tokens_feed_each_frame_its_own_token_at_the_query():
+  """frame_tokens: output frame t reads frame t's token at the query's (x, y).
+
+  Would catch: the frame tokens sampled from the query's frame for every
+  output frame (a bump on frame 2 would then move no frame, or every frame
+  alike), sampled at the wrong patch, or an extra path besides
+  'frame_token_proj'.
+  """
+  tokens = jax.random.normal(jax.random.key(0), (B, T, L, D))
+  g = S // P
+  # Query on frame 0 at patch (row 1, col 2)'s centre.
+  q = jnp.asarray([[[0.0, 1.5 / g, 2.5 / g]]] * B)
+  head = readout.Readout(num_frames=T, frame_tokens=True)
+  params = head.init(jax.random.key(3), tokens, q)
+  assert set(params['params']) - set(readout.Readout(num_frames=T).init(
+      jax.random.key(3), tokens, q)['params']) == {'frame_token_proj'}
+  bump = 3.0 * jax.random.normal(jax.random.key(9), (D,))
+
+  def tracks(variables, x):
+    return np.asarray(head.apply(variables, x, q)['tracks'])
+
+  base = tracks(params, tokens)
+  # A bump on frame 2's token under the query moves frame 2's output far
+  # more than the other frames' (they see it only as one of T * L keys).
+  moved = np.abs(tracks(params, tokens.at[:, 2, 1 * g + 2].add(bump))
+                 - base).max(axis=(0, 1, 3))            # [T]
+  others = np.delete(moved, 2)
+  assert moved[2] > 0.05 and moved[2] > 10 * others.max(), moved
+  # The same bump on a patch away from the query barely moves frame 2.
+  far = np.abs(tracks(params, tokens.at[:, 2, 3 * g + 0].add(bump))
+               - base).max(axis=(0, 1, 3))
+  assert far[2] < moved[2] / 10, (far, moved)
+  # With the projection zeroed the head is the plain head, bit for bit.
+  zeroed = jax.tree.map(jnp.zeros_like, params['params']['frame_token_proj'])
+  p_zeroed = {'params': {**params['params'], 'frame_token_proj': zeroed}}
+  p_plain = {'params': {k: v for k, v in params['params'].items()
+                        if k != 'frame_token_proj'}}
+  np.testing.assert_array_equal(
+      tracks(p_zeroed, tokens),
+      np.asarray(readout.Readout(num_frames=T).apply(p_plain, tokens,
+                                                     q)['tracks']))
+
+
 def test_readout_config_passes_blocks_and_query_token():
   from configs import readout as readout_configs  # pylint: disable=g-import-not-at-top
   from vgmae_jax.readout import predict as readout_predict  # pylint: disable=g-import-not-at-top
   config = readout_configs.get_config('tiny,runlocal')
   model = readout_predict.create_model(config)
-  assert model.num_blocks == 1 and not model.query_token  # the paper's
+  assert model.num_blocks == 1 and not model.query_token and not model.frame_tokens  # the paper's
   with config.unlocked():
     config.readout.num_blocks = 2
     config.readout.query_token = True
+    config.readout.frame_tokens = True
   model = readout_predict.create_model(config)
-  assert model.num_blocks == 2 and model.query_token
+  assert model.num_blocks == 2 and model.query_token and model.frame_tokens

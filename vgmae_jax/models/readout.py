@@ -31,6 +31,10 @@ Two more options (defaults = the paper's single block, Fourier-only queries):
     token grid (patch centres, edge-clamped), projected by Dense(D) and
     added to the Fourier embedding, so cross-attention can match the
     query's appearance in the other frames.
+  * `frame_tokens=True`: the query token of output frame t also carries
+    frame t's normalised tokens at the query's (x, y) (sampled as for
+    `query_token`), projected by Dense(D) ('frame_token_proj'), so the
+    readout can read the encoder's local motion where the content sits.
 
 The authors' released finetuned readout (`CrossAttentionReadout`,
 docs/authors_weights.md) differs in six places, each a field (defaults =
@@ -144,6 +148,7 @@ class Readout(nn.Module):
     position_head: 'absolute' or 'offset' (module docstring).
     num_blocks: cross-attention + MLP blocks (1, the paper).
     query_token: add the sampled token under the query (module docstring).
+    frame_tokens: add each output frame's token at the query's (x, y).
     fourier_form, query_time, query_hidden, token_embed, norm_eps,
       mlp_residual: the authors' layout switches (module docstring).
   """
@@ -156,6 +161,7 @@ class Readout(nn.Module):
   position_head: str = 'absolute'
   num_blocks: int = 1
   query_token: bool = False
+  frame_tokens: bool = False
   fourier_form: str = 'gaussian'
   query_time: str = 'normalized'
   query_hidden: int = 0
@@ -234,6 +240,12 @@ class Readout(nn.Module):
       q = q + nn.Dense(d, name='query_token_proj')(
           sample_query_tokens(normed, queries))
     q = q[:, :, None] + self.param('query_time_embed', init, (t, d))
+    if self.frame_tokens:  # [B, Q, T, D]: frame f's token at the query
+      times = jnp.arange(t, dtype=jnp.float32) / max(t - 1, 1)
+      per_frame = jnp.stack([
+          sample_query_tokens(normed, queries.at[..., 0].set(times[f]))
+          for f in range(t)], axis=2)
+      q = q + nn.Dense(d, name='frame_token_proj')(per_frame)
     q = nn.LayerNorm(epsilon=eps, name='query_norm')(q)
     num_q = q.shape[1]
     q = q.reshape(b, num_q * t, d)
@@ -281,8 +293,8 @@ class TrackingModel(nn.Module):
       the trainer should also mask the optimiser so weight decay does not
       move the encoder).
     num_heads, fourier_dim, fourier_scale, position_head, num_blocks,
-      query_token, fourier_form, query_time, query_hidden, token_embed,
-      norm_eps, mlp_residual: Readout settings.
+      query_token, frame_tokens, fourier_form, query_time, query_hidden,
+      token_embed, norm_eps, mlp_residual: Readout settings.
   """
   config: Any
   frozen: bool = True
@@ -292,6 +304,7 @@ class TrackingModel(nn.Module):
   position_head: str = 'absolute'
   num_blocks: int = 1
   query_token: bool = False
+  frame_tokens: bool = False
   fourier_form: str = 'gaussian'
   query_time: str = 'normalized'
   query_hidden: int = 0
@@ -306,7 +319,8 @@ class TrackingModel(nn.Module):
         self.fourier_scale,
         attention=vit.block_options(self.config)['attention'],
         position_head=self.position_head, num_blocks=self.num_blocks,
-        query_token=self.query_token, fourier_form=self.fourier_form,
+        query_token=self.query_token, frame_tokens=self.frame_tokens,
+        fourier_form=self.fourier_form,
         query_time=self.query_time, query_hidden=self.query_hidden,
         token_embed=self.token_embed, norm_eps=self.norm_eps,
         mlp_residual=self.mlp_residual)
