@@ -106,22 +106,37 @@ def test_tracking_model_frozen_gradients():
 
 
 def test_offset_position_head_starts_at_the_query():
+  """An initialised 'offset' head predicts zero motion exactly.
+
+  Would catch: a randomly initialised offset head (its first steps then go
+  to undoing displacements of order the frame, measured Huber 0.52 at step
+  20 on photos, and the readout settles at zero motion's loss without
+  learning the motion), or offsets added to the wrong coordinates.
+  """
   tokens = jax.random.normal(jax.random.key(0), (B, T, L, D))
   queries = jax.random.uniform(jax.random.key(1), (B, Q, 3))
-  outs = {}
-  for name in readout.POSITION_HEADS:
-    head = readout.Readout(num_frames=T, position_head=name)
-    params = head.init(jax.random.key(2), tokens, queries)
-    # A head whose outputs are all zero: 'offset' predicts zero motion (the
-    # query's own (x, y) on every frame), 'absolute' the image centre.
-    params = jax.tree_util.tree_map_with_path(
-        lambda path, x: jnp.zeros_like(x) if 'head' in str(path) else x,
-        params)
-    outs[name] = head.apply(params, tokens, queries)['tracks']
   expected = np.broadcast_to(np.asarray(queries)[:, :, None, [2, 1]],
                              (B, Q, T, 2))
-  np.testing.assert_allclose(outs['offset'], expected, atol=1e-6)
-  np.testing.assert_allclose(outs['absolute'], 0.5, atol=1e-6)
+  head = readout.Readout(num_frames=T, position_head='offset')
+  params = head.init(jax.random.key(2), tokens, queries)
+  out = head.apply(params, tokens, queries)
+  np.testing.assert_array_equal(np.asarray(out['tracks']), expected)
+  np.testing.assert_array_equal(np.asarray(out['occlusion']), 0.5)
+  # The zero start still learns: the head's kernel gets a gradient.
+  target = jnp.asarray(expected) + 0.01
+  grads = jax.grad(lambda p: jnp.sum(
+      (head.apply(p, tokens, queries)['tracks'] - target)**2))(params)
+  assert float(jnp.abs(grads['params']['head']['kernel']).max()) > 0
+  # 'absolute' (the authors' sigmoid head) keeps its random start; with a
+  # zeroed head it predicts the image centre.
+  absolute = readout.Readout(num_frames=T, position_head='absolute')
+  params = absolute.init(jax.random.key(2), tokens, queries)
+  assert float(jnp.abs(params['params']['head']['kernel']).max()) > 0
+  params = jax.tree_util.tree_map_with_path(
+      lambda path, x: jnp.zeros_like(x) if 'head' in str(path) else x,
+      params)
+  np.testing.assert_allclose(absolute.apply(params, tokens, queries)['tracks'],
+                             0.5, atol=1e-6)
   with pytest.raises(ValueError, match='position_head'):
     readout.Readout(num_frames=T, position_head='polar').init(
         jax.random.key(2), tokens, queries)

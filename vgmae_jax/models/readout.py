@@ -18,9 +18,9 @@ the first two give (x, y), the third is the occlusion logit.
 
 Position head (`position_head`): 'absolute' (the authors' code) = sigmoid of
 the two outputs, a position in [0, 1]; 'offset' = the query's own (x, y)
-plus the two outputs, a displacement from the query (unbounded), so an
-untrained head predicts zero motion instead of pulling every track toward
-the image centre.
+plus the two outputs, a displacement from the query (unbounded); its
+final Dense starts at zero, so an untrained head predicts zero motion
+exactly instead of pulling every track toward the image centre.
 
 Two more options (defaults = the paper's single block, Fourier-only queries):
   * `num_blocks` > 1: that many (cross-attention, residual MLP) blocks, each
@@ -266,7 +266,12 @@ class Readout(nn.Module):
                     train=False)
       else:
         x = mlp(x, train=False)
-    logits = nn.Dense(3, name='head')(x).reshape(b, num_q, t, 3)
+    # 'offset': the head starts at zero, so the untrained readout predicts
+    # zero motion exactly (not a random displacement of order the frame).
+    head_init = (nn.initializers.zeros if self.position_head == 'offset'
+                 else nn.linear.default_kernel_init)
+    logits = nn.Dense(3, kernel_init=head_init, name='head')(x).reshape(
+        b, num_q, t, 3)
     if self.position_head == 'offset':  # query (x, y) + displacement
       tracks = queries[:, :, None, 2:0:-1].astype(jnp.float32) + logits[
           ..., :2]
