@@ -196,10 +196,19 @@ def test_same_tracks_as_track_video_and_a_quiet_run(tmp_path):
   decoded = track_video.VideoFrames(video)
   decoded = decoded[0:len(decoded)]
   assert decoded.shape == (5, 40, 72, 3)
-  # The CLI's default fit (protocols.FAST_FIT) passed to load_tracker.
-  tracks, occluded = vgmae_jax.load_tracker(**protocols.FAST_FIT)(
-      decoded, grid=3)
+  # The CLI's defaults (the fit protocols.FAST_FIT, match_lighting on)
+  # passed to load_tracker. With match_lighting the streamed and the
+  # in-memory paths agree to float32 rounding (measured 1.4e-4 px), not
+  # bit for bit as without it.
+  tracks, occluded = vgmae_jax.load_tracker(**protocols.FAST_FIT,
+                                            match_lighting=True)(
+                                                decoded, grid=3)
+  unmatched, _ = vgmae_jax.load_tracker(**protocols.FAST_FIT)(decoded,
+                                                               grid=3)
   with np.load(os.path.join(out, 'tracks.npz')) as data:
-    np.testing.assert_array_equal(data['tracks'], tracks)
+    np.testing.assert_allclose(data['tracks'], tracks, atol=2e-3)
     np.testing.assert_array_equal(data['occluded'], occluded)
+    # ... and the CLI did match the lighting: off is much further away.
+    gap = np.abs(unmatched - data['tracks']).max()
+    assert gap > 10 * np.abs(tracks - data['tracks']).max(), gap
   assert np.abs(np.diff(tracks, axis=1)).max() > 1e-3  # it does move

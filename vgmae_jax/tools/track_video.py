@@ -28,7 +28,8 @@ Writes to `--out`:
 
 Tracking is `vgmae_jax.tracker` (`load_tracker`, the same tracker from
 Python): the tracks equal `load_tracker(...)(frames, query_points)` on the
-decoded frames with the same options. Streaming: frames are decoded lazily
+decoded frames with the same options (to float32 rounding with
+`--match_lighting`, the default here; bit for bit without it). Streaming: frames are decoded lazily
 by ffmpeg (imageio-ffmpeg) at the video's size, and only about two windows of
 frames are held (plus the Gaussians of earlier windows when some query lies
 on a later frame, see `tracking.windows`); each window is resized to the
@@ -132,9 +133,11 @@ _FIT_WARM_START = flags.DEFINE_bool(
     'fit_warm_start', _FIT['fit_warm_start'], "Start each window's fit from "
     "the previous window's fitted motion.")
 _MATCH_LIGHTING = flags.DEFINE_bool(
-    'match_lighting', False, "The model sees each window's frames mapped "
+    'match_lighting', True, "The model sees each window's frames mapped "
     "onto its first frame's per-channel mean and spread, so a global "
-    'lighting change does not read as motion (docs/tracking.md).')
+    'lighting change does not read as motion (docs/tracking.md; on by '
+    "default here, off in the evaluator: the paper's input). "
+    '--nomatch_lighting: the frames as given.')
 _FLOW_SOURCE = flags.DEFINE_enum('flow_source', 'render',
                                  ['render', 'weights'], 'Flow evaluation.')
 
