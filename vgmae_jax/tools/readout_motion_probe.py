@@ -16,7 +16,7 @@ video, so a readout near slope 0 scores like zero motion.
 Conventions: pixels of the model's S x S input, (x, y) raster coordinates
 (docs/conventions.md).
 """
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 from absl import flags
 import numpy as np
@@ -25,6 +25,43 @@ from vgmae_jax import cli
 from vgmae_jax.readout import predict as readout_predict
 from vgmae_jax.tools import gaussian_motion_probe
 from vgmae_jax.tracking import windows
+
+
+def visible_windows(examples: Iterable[dict[str, Any]], *, num_frames: int,
+                    size: int, max_points: int = 64
+                    ) -> Iterator[tuple[np.ndarray, np.ndarray,
+                                        list[tuple[int, np.ndarray]]]]:
+  """Every window's points visible at both ends, video by video.
+
+  Args:
+    examples: videos in the TAP-Vid pickle layout at S x S ('video' uint8
+      [T, S, S, 3], 'points' [N, T, 2] in [0, 1], 'occluded' [N, T]).
+    num_frames: k, the window length (starts 0, k - 1, 2 (k - 1), ...;
+      windows running past the video are left out).
+    size: S, the model input.
+    max_points: points per window (the first visible ones).
+
+  Yields:
+    (video uint8 [T, S, S, 3], points float32 [N, T, 2] pixels,
+     [(start, kept point indices)] for the windows with a point kept).
+  """
+  for example in examples:
+    video = np.asarray(example['video'])
+    if video.shape[1:3] != (size, size):
+      raise ValueError(f'examples: video frames must be {size}x{size} (the '
+                       f'model input), got {video.shape[1:3]}')
+    points = np.asarray(example['points'], np.float32) * size
+    occluded = np.asarray(example['occluded'], bool)
+    kept = []
+    for start in windows.window_starts(video.shape[0], num_frames):
+      last = start + num_frames - 1
+      if last >= video.shape[0]:
+        continue
+      keep = np.flatnonzero(~occluded[:, start] & ~occluded[:, last])
+      keep = keep[:max_points]
+      if len(keep):
+        kept.append((start, keep))
+    yield video, points, kept
 
 
 def window_displacements(model: Any, params: Any,
@@ -45,21 +82,10 @@ def window_displacements(model: Any, params: Any,
   """
   k, size = int(model.config.num_frames), int(model.config.image_size)
   predicted, true = [], []
-  for example in examples:
-    video = np.asarray(example['video'])
-    if video.shape[1:3] != (size, size):
-      raise ValueError(f'examples: video frames must be {size}x{size} (the '
-                       f'model input), got {video.shape[1:3]}')
-    points = np.asarray(example['points'], np.float32) * size
-    occluded = np.asarray(example['occluded'], bool)
-    for start in windows.window_starts(video.shape[0], k):
+  for video, points, kept in visible_windows(
+      examples, num_frames=k, size=size, max_points=max_points):
+    for start, keep in kept:
       last = start + k - 1
-      if last >= video.shape[0]:
-        continue
-      keep = np.flatnonzero(~occluded[:, start] & ~occluded[:, last])
-      keep = keep[:max_points]
-      if not len(keep):
-        continue
       xy = points[keep, start]
       queries = np.stack([np.zeros(len(keep)), xy[:, 1], xy[:, 0]], -1)
       tracks, _ = readout_predict.predict_window(

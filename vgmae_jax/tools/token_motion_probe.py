@@ -46,7 +46,7 @@ from vgmae_jax.evals import loading
 from vgmae_jax.models import readout as readout_model
 from vgmae_jax.readout import predict as readout_predict
 from vgmae_jax.tools import gaussian_motion_probe
-from vgmae_jax.tracking import windows
+from vgmae_jax.tools import readout_motion_probe
 
 RIDGE_STRENGTHS = (1e1, 1e2, 1e3, 1e4, 1e5)
 EVAL_CONFIG = 'configs/eval_tapvid.py:dataset=photos'
@@ -71,25 +71,14 @@ def window_samples(encode: Encode, examples: Iterable[dict[str, Any]], *,
     (features float32 [M, k * D], displacements float32 [M, 2] px).
   """
   features, targets = [], []
-  for example in examples:
-    video = np.asarray(example['video'])
-    if video.shape[1:3] != (size, size):
-      raise ValueError(f'examples: video frames must be {size}x{size} (the '
-                       f'model input), got {video.shape[1:3]}')
-    points = np.asarray(example['points'], np.float32) * size
-    occluded = np.asarray(example['occluded'], bool)
-    starts = [s for s in windows.window_starts(video.shape[0], num_frames)
-              if s + num_frames <= video.shape[0]]
-    if not starts:
+  for video, points, kept in readout_motion_probe.visible_windows(
+      examples, num_frames=num_frames, size=size, max_points=max_points):
+    if not kept:
       continue
-    clips = np.stack([video[s:s + num_frames] for s in starts])
+    clips = np.stack([video[s:s + num_frames] for s, _ in kept])
     tokens = jnp.asarray(encode(clips.astype(np.float32) / 255.0))
-    for w, start in enumerate(starts):
+    for w, (start, keep) in enumerate(kept):
       last = start + num_frames - 1
-      keep = np.flatnonzero(~occluded[:, start] & ~occluded[:, last])
-      keep = keep[:max_points]
-      if not len(keep):
-        continue
       xy = points[keep, start]
       per_frame = []
       for frame in range(num_frames):  # (t, y, x) normalised, t = frame
