@@ -34,6 +34,9 @@ EXTRAS = {
     'test': [
         'pytest>=8,<10',
         'pytest-xdist>=3.6,<4',  # the suite runs on every core (-n)
+        # Locks JAX's compilation cache shared by the test workers (tests/
+        # conftest.py; tested with 4.7.0, 2026-12-25).
+        'filelock>=3.12,<5',
         'nbclient>=0.10,<0.12',
         'nbformat>=5.10,<6',
         'ipykernel>=6.29,<8',

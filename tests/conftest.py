@@ -16,6 +16,11 @@ The suite is bound by XLA's CPU compiles, so it compiles
     several tests build (the tiny train step, say) is compiled once per run.
     It lives in `$VGMAE_TEST_XLA_CACHE` (default: a per-user folder in the
     temp dir); keys include the program, the flags and the JAX version.
+    The cache has a size limit, which makes JAX take a file lock around
+    every read and write of it: without one an entry is written in place,
+    and a worker that reads an executable another process is still writing
+    deserialises a truncated one and crashes (a segfault in
+    `get_executable_and_time`, an abort in `put_executable_and_time`).
 Set XLA_FLAGS or JAX_COMPILATION_CACHE_DIR yourself to override either.
 """
 import getpass
@@ -39,7 +44,10 @@ os.environ.setdefault('JAX_PLATFORMS', 'cpu')
 os.environ.setdefault('JAX_COMPILATION_CACHE_DIR', os.environ.get(
     'VGMAE_TEST_XLA_CACHE',
     os.path.join(tempfile.gettempdir(),
-                 f'vgmae_jax_test_xla_cache_{getpass.getuser()}')))
+                 f'vgmae_jax_test_xla_cache_locked_{getpass.getuser()}')))
+# A limit turns on JAX's locked reads and writes (the folder must hold no
+# entries written without it: they lack the access-time files it reads).
+os.environ.setdefault('JAX_COMPILATION_CACHE_MAX_SIZE', str(16 * 2**30))
 # Cache every program, however small or quick to compile.
 os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0')
 os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES', '0')
