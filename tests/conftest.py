@@ -21,6 +21,7 @@ The suite is bound by XLA's CPU compiles, so it compiles
     and a worker that reads an executable another process is still writing
     deserialises a truncated one and crashes (a segfault in
     `get_executable_and_time`, an abort in `put_executable_and_time`).
+    Only programs that take 0.2 s or more to compile are cached (below).
 Set XLA_FLAGS or JAX_COMPILATION_CACHE_DIR yourself to override either.
 """
 import getpass
@@ -48,8 +49,13 @@ os.environ.setdefault('JAX_COMPILATION_CACHE_DIR', os.environ.get(
 # A limit turns on JAX's locked reads and writes (the folder must hold no
 # entries written without it: they lack the access-time files it reads).
 os.environ.setdefault('JAX_COMPILATION_CACHE_MAX_SIZE', str(16 * 2**30))
-# Cache every program, however small or quick to compile.
-os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0')
+# Cache the programs that take 0.2 s or more to compile. Most programs of a
+# run are single eager ops (jit_add, jit_broadcast_in_dim, ...: 95% of the
+# ~7000 a run made with no threshold) that compile in milliseconds; caching
+# them cost more than compiling them (each write scans the whole folder under
+# the lock), and every write serialises an executable, which has crashed a
+# worker (a segfault in `executable.serialize()`) too.
+os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0.2')
 os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES', '0')
 
 import jax  # noqa: E402  pylint: disable=g-import-not-at-top
