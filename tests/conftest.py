@@ -11,22 +11,17 @@ The suite is bound by XLA's CPU compiles, so it compiles
   * without XLA's expensive backend optimisations (`FAST_COMPILE_FLAGS`: the
     programs compute the same values, they are only compiled faster and run
     a little slower), and
-  * through JAX's persistent compilation cache, shared by the pytest-xdist
-    workers and by the subprocesses the tests start, so a program that
-    several tests build (the tiny train step, say) is compiled once per run.
-    It lives in `$VGMAE_TEST_XLA_CACHE` (default: a per-user folder in the
-    temp dir); keys include the program, the flags and the JAX version.
-    The cache has a size limit, which makes JAX take a file lock around
-    every read and write of it: without one an entry is written in place,
-    and a worker that reads an executable another process is still writing
-    deserialises a truncated one and crashes (a segfault in
-    `get_executable_and_time`, an abort in `put_executable_and_time`).
-    Only programs that take 0.2 s or more to compile are cached (below).
+  * without JAX's persistent compilation cache, unless
+    `$VGMAE_TEST_XLA_CACHE` names a folder for it (then shared by the
+    pytest-xdist workers and the subprocesses the tests start, locked by a
+    size limit, and holding the programs that take 0.2 s or more to
+    compile). Off by default: writing an entry serialises the compiled
+    executable, and on 2 CPU cores that has segfaulted a worker in
+    `executable.serialize()` (inside XLA, in `put_executable_and_time`) in
+    two fresh runs of the suite out of two, in different tests each time.
 Set XLA_FLAGS or JAX_COMPILATION_CACHE_DIR yourself to override either.
 """
-import getpass
 import os
-import tempfile
 
 import pytest
 
@@ -42,21 +37,19 @@ os.environ.setdefault(
     f'{FAST_COMPILE_FLAGS}')
 os.environ.setdefault('TF_CPP_MIN_LOG_LEVEL', '3')
 os.environ.setdefault('JAX_PLATFORMS', 'cpu')
-os.environ.setdefault('JAX_COMPILATION_CACHE_DIR', os.environ.get(
-    'VGMAE_TEST_XLA_CACHE',
-    os.path.join(tempfile.gettempdir(),
-                 f'vgmae_jax_test_xla_cache_locked_{getpass.getuser()}')))
-# A limit turns on JAX's locked reads and writes (the folder must hold no
-# entries written without it: they lack the access-time files it reads).
-os.environ.setdefault('JAX_COMPILATION_CACHE_MAX_SIZE', str(16 * 2**30))
-# Cache the programs that take 0.2 s or more to compile. Most programs of a
-# run are single eager ops (jit_add, jit_broadcast_in_dim, ...: 95% of the
-# ~7000 a run made with no threshold) that compile in milliseconds; caching
-# them cost more than compiling them (each write scans the whole folder under
-# the lock), and every write serialises an executable, which has crashed a
-# worker (a segfault in `executable.serialize()`) too.
-os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0.2')
-os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES', '0')
+if os.environ.get('VGMAE_TEST_XLA_CACHE'):
+  os.environ.setdefault('JAX_COMPILATION_CACHE_DIR',
+                        os.environ['VGMAE_TEST_XLA_CACHE'])
+  # A limit turns on JAX's locked reads and writes: without one an entry is
+  # written in place, and a worker reading an entry another process is still
+  # writing deserialises a truncated executable. (The folder must hold no
+  # entries written without a limit: they lack the access-time files it
+  # reads.)
+  os.environ.setdefault('JAX_COMPILATION_CACHE_MAX_SIZE', str(16 * 2**30))
+  # Single eager ops (jit_add, ...: 95% of a run's programs) compile in
+  # milliseconds; caching them costs more than compiling them.
+  os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS', '0.2')
+  os.environ.setdefault('JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES', '0')
 
 import jax  # noqa: E402  pylint: disable=g-import-not-at-top
 
