@@ -6,8 +6,7 @@
 # Without arguments the suite runs in two parts: the tests marked `multidevice` on 8
 # forced CPU devices, then the rest on one device (XLA compiles each program for every
 # device of its mesh, so one device compiles faster; tests/conftest.py). With arguments,
-# one run on 8 devices. On 2 CPU cores: 0.3 + 7.4 min (quiet) to ~15 min in all after the
-# first install.
+# one run on 8 devices. On 2 CPU cores: 15 to 30 min in all after the first install.
 set -euo pipefail
 cd "$(dirname "$0")"
 source launch/setup_venv.sh train,test,photos,lk
@@ -16,8 +15,25 @@ pytest_args=(-q -n "${PYTEST_WORKERS:-auto}" --durations=25)
 if [ "$#" -gt 0 ]; then
   exec python -m pytest "${pytest_args[@]}" tests "$@"
 fi
+# A part whose only failures are tests that killed their worker (a native crash
+# inside XLA; tests/conftest.py) reruns those tests once, in a fresh process.
+rerun_file="$(mktemp)"
+trap 'rm -f "$rerun_file"' EXIT
+run_part() {  # run_part DEVICES PYTEST_ARGS...
+  local devices="$1"; shift
+  : > "$rerun_file"
+  if VGMAE_TEST_DEVICES="$devices" VGMAE_TEST_RERUN_FILE="$rerun_file" \
+      python -m pytest "${pytest_args[@]}" "$@" tests; then
+    return 0
+  fi
+  if [ ! -s "$rerun_file" ]; then
+    return 1
+  fi
+  echo "rerunning, once, the tests whose worker crashed:"; cat "$rerun_file"
+  mapfile -t crashed < "$rerun_file"
+  VGMAE_TEST_DEVICES="$devices" python -m pytest -q -n 0 "${crashed[@]}"
+}
 status=0   # both parts run; the script fails if either does
-VGMAE_TEST_DEVICES=8 python -m pytest "${pytest_args[@]}" -m multidevice tests || status=$?
-VGMAE_TEST_DEVICES=1 python -m pytest "${pytest_args[@]}" -m "not multidevice" tests \
-  || status=$?
+run_part 8 -m multidevice || status=$?
+run_part 1 -m "not multidevice" || status=$?
 exit "$status"

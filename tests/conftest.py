@@ -15,10 +15,9 @@ The suite is bound by XLA's CPU compiles, so it compiles
     `$VGMAE_TEST_XLA_CACHE` names a folder for it (then shared by the
     pytest-xdist workers and the subprocesses the tests start, locked by a
     size limit, and holding the programs that take 0.2 s or more to
-    compile). Off by default: writing an entry serialises the compiled
-    executable, and on 2 CPU cores that has segfaulted a worker in
-    `executable.serialize()` (inside XLA, in `put_executable_and_time`) in
-    two fresh runs of the suite out of two, in different tests each time.
+    compile). Off by default: it did not make a fresh run faster on 2 CPU
+    cores (30 min either way), and each write serialises an executable,
+    one more place where XLA has crashed a worker (below).
 Set XLA_FLAGS or JAX_COMPILATION_CACHE_DIR yourself to override either.
 """
 import os
@@ -68,3 +67,32 @@ def pytest_runtest_setup(item):
     pytest.fail(f'{item.nodeid} needs {MULTI_DEVICES} devices, this run has '
                 f'{jax.device_count()}: run it with VGMAE_TEST_DEVICES='
                 f'{MULTI_DEVICES} (the default)', pytrace=False)
+
+
+# Worker crashes. A native crash inside XLA's CPU compiler kills a
+# pytest-xdist worker now and then (a segfault in `backend_compile_and_load`
+# or `executable.serialize()`, in a different test from run to run; each
+# passes alone). With `$VGMAE_TEST_RERUN_FILE` set, the controller writes there
+# the tests whose worker died, but only when they are the run's only failures;
+# run_tests.sh then reruns those once, in a fresh process. A test that fails
+# any other way is never rerun.
+_FAILED: set[str] = set()
+_CRASHED: set[str] = set()
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_handlecrashitem(crashitem, report, sched):  # pylint: disable=unused-argument
+  _CRASHED.add(crashitem)
+
+
+def pytest_runtest_logreport(report):
+  if report.failed:
+    _FAILED.add(report.nodeid)
+
+
+def pytest_sessionfinish(session, exitstatus):  # pylint: disable=unused-argument
+  path = os.environ.get('VGMAE_TEST_RERUN_FILE')
+  if path and not hasattr(session.config, 'workerinput'):  # the controller
+    with open(path, 'w') as f:
+      if _CRASHED and _FAILED <= _CRASHED:
+        f.write('\n'.join(sorted(_CRASHED)) + '\n')
