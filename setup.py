@@ -34,8 +34,8 @@ EXTRAS = {
     'test': [
         'pytest>=8,<10',
         'pytest-xdist>=3.6,<4',  # the suite runs on every core (-n)
-        # Locks JAX's compilation cache shared by the test workers (tests/
-        # conftest.py; tested with 4.7.0, 2026-12-25).
+        # Locks JAX's compilation cache when VGMAE_TEST_XLA_CACHE turns it on
+        # for the tests (tests/conftest.py; tested with 4.7.0, 2026-12-25).
         'filelock>=3.12,<5',
         'nbclient>=0.10,<0.12',
         'nbformat>=5.10,<6',

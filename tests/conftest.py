@@ -16,8 +16,10 @@ The suite is bound by XLA's CPU compiles, so it compiles
     pytest-xdist workers and the subprocesses the tests start, locked by a
     size limit, and holding the programs that take 0.2 s or more to
     compile). Off by default: it did not make a fresh run faster on 2 CPU
-    cores (30 min either way), and each write serialises an executable,
-    one more place where XLA has crashed a worker (below).
+    cores (both fresh runs, with it and without it, had 28% of the tests
+    done after ~10 min; the run without it took 30 min), and each write
+    serialises an executable, one more place where XLA has crashed a
+    worker (below).
 Set XLA_FLAGS or JAX_COMPILATION_CACHE_DIR yourself to override either.
 """
 import os
