@@ -78,3 +78,40 @@ def test_gain_option_is_checked():
                      r"got 'yes'"):
     protocols.check_fit_options(steps=5, solver='gauss_newton', gain='yes')
   assert protocols.FAST_FIT['fit_gain'] is True
+
+
+@pytest.mark.parametrize('num', [1, 2, 3, 8, 501])
+def test_masked_median_is_nanmedian(num):
+  """The sort-free median equals jnp.nanmedian exactly: odd and even
+  counts, ties, signed zeros, magnitudes 1e-3 .. 1e2, an empty column."""
+  rng = np.random.default_rng(num)
+  values = rng.normal(size=(num, 4)) * rng.choice([1e-3, 1., 100.],
+                                                  size=(num, 4))
+  values[:, 3] = rng.integers(-2, 3, num)  # ties
+  values[0, 0] = -0.0
+  mask = rng.random((num, 4)) < 0.7
+  mask[0, :3] = True
+  mask[:, 2] = False if num > 2 else mask[:, 2]
+  values, mask = jnp.asarray(values, jnp.float32), jnp.asarray(mask)
+  got = gauss_newton.masked_median(values, mask)
+  want = jnp.nanmedian(jnp.where(mask, values, jnp.nan), axis=0)
+  np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+  np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6,
+                             atol=0)
+
+
+def test_damped_step_solves_the_damped_normal_equations():
+  rng = np.random.default_rng(0)
+  n = 6
+  jac = rng.normal(size=(20, 2 * n))
+  h = (jac.T @ jac).astype(np.float32)
+  b = rng.normal(size=(n, 2)).astype(np.float32) * 1e-2
+  diag = np.diag(h)
+  damped = h + np.diag(gauss_newton.DAMPING * diag +
+                       gauss_newton.RIDGE * diag.mean() + 1e-12)
+  want = -np.linalg.solve(damped.astype(np.float64), b.reshape(-1))
+  got = gauss_newton.damped_step(jnp.asarray(b),
+                                 jnp.asarray(h.reshape(n, 2, n, 2)))
+  assert np.max(np.abs(want)) < gauss_newton.MAX_STEP  # no clipping
+  np.testing.assert_allclose(np.asarray(got).reshape(-1), want, rtol=1e-4,
+                             atol=1e-6)

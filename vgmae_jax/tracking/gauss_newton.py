@@ -116,9 +116,15 @@ def _residual_terms(target: Array, source_values: Array, where: Array,
   resid = values - source_values  # [P, C]
   eps = flow_loss.CHARBONNIER_EPS
   psi = jnp.where(inside[:, None], 1. / jnp.sqrt(resid**2 + eps**2), 0.)
-  pixel_grad = jnp.sum((psi * resid)[..., None] * grads, axis=1)  # [P, 2]
-  outer = jnp.einsum('pc,pca,pcb->pab', psi, grads, grads)  # [P, 2, 2]
-  comps = jnp.stack([outer[:, 0, 0], outer[:, 0, 1], outer[:, 1, 1]], -1)
+  # Sums over the channels written out (XLA's CPU einsum for these
+  # [P, C, 2] products is ~2x slower).
+  gx, gy = grads[..., 0], grads[..., 1]
+  weighted = psi * resid
+  pixel_grad = jnp.stack([jnp.sum(weighted * gx, axis=1),
+                          jnp.sum(weighted * gy, axis=1)], -1)  # [P, 2]
+  comps = jnp.stack([jnp.sum(psi * gx * gx, axis=1),
+                     jnp.sum(psi * gx * gy, axis=1),
+                     jnp.sum(psi * gy * gy, axis=1)], -1)  # [P, 3]
   loss = jnp.sum(jnp.where(inside[:, None], flow_loss.charbonnier(resid),
                            0.))
   return {'grad': pixel_grad, 'comps': comps, 'loss': loss,
@@ -174,7 +180,11 @@ def _tiled_points(source: Array, weights: tile_weights.TileWeights,
   frame's values there [T * P, C] (tile layout, `tile_weights`)."""
   pixels, in_image = tile_weights.pixel_layout(height, width, tile_size)
   slot_disp = jnp.concatenate([disp, jnp.zeros_like(disp[:1])])[weights.ids]
-  flow = sign * jnp.einsum('tpl,tlc->tpc', weights.weights, slot_disp)
+  # sum_l w[t, p, l] slot_disp[t, l] (a product and a sum: XLA's CPU
+  # einsum with a trailing axis of 2 is ~5x slower)
+  flow = sign * jnp.stack(
+      [jnp.sum(weights.weights * slot_disp[:, None, :, a], axis=-1)
+       for a in range(2)], -1)
   cols = jnp.clip(pixels[..., 0].astype(jnp.int32), 0, width - 1)
   rows = jnp.clip(pixels[..., 1].astype(jnp.int32), 0, height - 1)
   return ((pixels + flow).reshape(-1, 2), in_image.reshape(-1),
@@ -201,8 +211,9 @@ def tiled_direction_terms(source: Array, target: Array,
   terms = _residual_terms(target, values, where, inside)
   num_tiles, num_pixels, slots = w.shape
   grad = terms['grad'].reshape(num_tiles, num_pixels, 2)
-  b = jnp.zeros((n + 1, 2), disp.dtype).at[ids].add(
-      sign * jnp.einsum('tpl,tpa->tla', w, grad))[:n]
+  slot_grad = jnp.stack([jnp.sum(w * grad[..., a:a + 1], axis=1)
+                         for a in range(2)], -1)  # [T, L, 2]
+  b = jnp.zeros((n + 1, 2), disp.dtype).at[ids].add(sign * slot_grad)[:n]
   comps = terms['comps'].reshape(num_tiles, num_pixels, 3)
   block = HESSIAN_BLOCK
   if block > 1 and tile_size % block == 0:
@@ -210,9 +221,11 @@ def tiled_direction_terms(source: Array, target: Array,
                                tile_size // block, block, x.shape[-1])
     w = jnp.mean(pool(w), axis=(2, 4)).reshape(num_tiles, -1, slots)
     comps = jnp.sum(pool(comps), axis=(2, 4)).reshape(num_tiles, -1, 3)
-  slot_prod = jnp.einsum('tbl,tbc,tbm->tlmc', w, comps, w)  # [T, L, L, 3]
-  prod = jnp.zeros((n + 1, n + 1, 3), disp.dtype).at[
-      ids[:, :, None], ids[:, None, :]].add(slot_prod)[:n, :n]
+  slot_prod = jnp.einsum('tblc,tbm->tlmc', w[..., None] * comps[:, :, None],
+                         w)  # [T, L, L, 3]
+  pair = (ids[:, :, None] * (n + 1) + ids[:, None, :]).reshape(-1)
+  prod = jnp.zeros(((n + 1) * (n + 1), 3), disp.dtype).at[pair].add(
+      slot_prod.reshape(-1, 3)).reshape(n + 1, n + 1, 3)[:n, :n]
   return {'b': b, 'h': _hessian(jnp.transpose(prod, (0, 2, 1))),
           'loss': terms['loss'], 'count': terms['count']}
 
@@ -233,6 +246,54 @@ def pair_terms(frames: Array, weights: Array, disp: Array, height: int,
   fwd = terms(frames[0], frames[1], frame(0), 1.)
   bwd = terms(frames[1], frames[0], frame(1), -1.)
   return jax.tree.map(jnp.add, fwd, bwd)
+
+
+def _order_key(x: Array) -> jax.Array:
+  """int32 keys in the order of the float32 values x (finite or inf)."""
+  bits = jax.lax.bitcast_convert_type(x.astype(jnp.float32), jnp.int32)
+  return jnp.where(bits < 0, bits ^ jnp.int32(0x7fffffff), bits)
+
+
+def _from_order_key(key: Array) -> jax.Array:
+  bits = jnp.where(key < 0, key ^ jnp.int32(0x7fffffff), key)
+  return jax.lax.bitcast_convert_type(bits, jnp.float32)
+
+
+def masked_median(values: Array, mask: Array) -> jax.Array:
+  """Median over axis 0 of the values where mask is True, per column.
+
+  Equals `jnp.nanmedian(jnp.where(mask, values, nan), axis=0)` (the mean
+  of the two middle values for an even count; nan for a column without
+  values) without sorting: each middle order statistic is found by a
+  bisection on the float's bits (32 passes of a count over the column),
+  as XLA's sort costs ~10 ms for 16384 x 3 values on the CPU.
+
+  Args:
+    values: [P, C] finite float32; mask: [P, C] bool.
+
+  Returns:
+    [C] float32.
+  """
+  keys = _order_key(values)
+  count = jnp.sum(mask, axis=0, dtype=jnp.int32)  # [C]
+  big = jnp.iinfo(jnp.int32).max
+  lowest = jnp.min(jnp.where(mask, keys, big), axis=0)
+  highest = jnp.max(jnp.where(mask, keys, -big - 1), axis=0)
+
+  def order_statistic(rank):  # the rank-th smallest (0-based) per column
+    def body(_, bounds):
+      lo, hi = bounds  # the answer lies in [lo, hi]
+      mid = (lo >> 1) + (hi >> 1) + (lo & hi & 1)  # floor((lo+hi)/2)
+      below = jnp.sum(mask & (keys <= mid[None]), axis=0, dtype=jnp.int32)
+      enough = below > rank
+      return jnp.where(enough, lo, mid + 1), jnp.where(enough, mid, hi)
+    lo, _ = jax.lax.fori_loop(0, 32, body, (lowest, highest))
+    return _from_order_key(lo)
+
+  safe = jnp.maximum(count, 1)
+  median = 0.5 * (order_statistic((safe - 1) // 2) +
+                  order_statistic(safe // 2))
+  return jnp.where(count > 0, median, jnp.nan)
 
 
 def pair_gain(frames: Array, weights: Array, disp: Array, height: int,
@@ -261,7 +322,7 @@ def pair_gain(frames: Array, weights: Array, disp: Array, height: int,
   usable = inside & (source > GAIN_FLOOR) & (target > GAIN_FLOOR)
   ratio = jnp.log(jnp.maximum(source, GAIN_FLOOR)) - jnp.log(
       jnp.maximum(target, GAIN_FLOOR))
-  log_gain = jnp.nanmedian(jnp.where(usable, ratio, jnp.nan), axis=0)
+  log_gain = masked_median(ratio, usable)
   gain = jnp.where(jnp.isfinite(log_gain), jnp.exp(log_gain), 1.)
   return jax.lax.stop_gradient(jnp.clip(gain, 0.25, 4.))
 
@@ -272,11 +333,23 @@ def damped_step(b: Array, h: Array) -> jax.Array:
   h = h.reshape(2 * n, 2 * n)
   diag = jnp.diag(h)
   ridge = RIDGE * jnp.mean(diag) + 1e-12
-  step = -jnp.linalg.solve(h + jnp.diag(DAMPING * diag + ridge),
-                           b.reshape(-1)).reshape(n, 2)
+  # H is a sum of outer products (symmetric, positive semi-definite), so
+  # the damped matrix is positive definite: Cholesky (half LU's cost).
+  factor = jax.scipy.linalg.cho_factor(h + jnp.diag(DAMPING * diag + ridge))
+  step = -jax.scipy.linalg.cho_solve(factor, b.reshape(-1)).reshape(n, 2)
   step = jnp.where(jnp.isfinite(step), step, 0.)
   norm = jnp.linalg.norm(step, axis=-1, keepdims=True)
   return step * jnp.minimum(1., MAX_STEP / jnp.maximum(norm, 1e-12))
+
+
+def map_pairs(fn: Callable[..., Any], *args: Any) -> Any:
+  """`jax.vmap(fn)(*args)` over the window's pairs (leading axis), or
+  `fn` on the one pair of a 2-frame window: XLA's CPU code for the batched
+  gathers and scatters of a vmap of size 1 runs ~1.7x slower."""
+  if jax.tree.leaves(args)[0].shape[0] != 1:
+    return jax.vmap(fn)(*args)
+  out = fn(*jax.tree.map(lambda x: x[0], args))
+  return jax.tree.map(lambda x: x[None], out)
 
 
 def fit_offsets(clip: Array, gaussians: dict[str, Array],
@@ -328,10 +401,10 @@ def fit_offsets(clip: Array, gaussians: dict[str, Array],
 
   def step(pairs, weights, offsets):
     uv, disp = pair_disp(offsets)
-    terms = jax.vmap(lambda f, w, d: pair_terms(
-        f, w, d, level.height, level.width, tile_size))(
-            pairs, pair_weights(weights), disp)
-    new_disp = disp + jax.vmap(damped_step)(terms['b'], terms['h'])
+    terms = map_pairs(lambda f, w, d: pair_terms(
+        f, w, d, level.height, level.width, tile_size),
+                      pairs, pair_weights(weights), disp)
+    new_disp = disp + map_pairs(damped_step, terms['b'], terms['h'])
     new_uv = uv[:1] + jnp.cumsum(new_disp, axis=0)  # frames 1 .. k - 1
     return offsets + factor * (new_uv - uv[1:])
 
@@ -341,9 +414,9 @@ def fit_offsets(clip: Array, gaussians: dict[str, Array],
                            first, later)
     scaled = pairs
     if gain:
-      gains = jax.vmap(lambda f, w, d: pair_gain(
-          f, w, d, level.height, level.width, tile_size))(
-              pairs, pair_weights(weights), pair_disp(offsets)[1])
+      gains = map_pairs(lambda f, w, d: pair_gain(
+          f, w, d, level.height, level.width, tile_size),
+                        pairs, pair_weights(weights), pair_disp(offsets)[1])
       scaled = pairs.at[:, 1].multiply(gains[:, None, None, :])
     return jax.lax.fori_loop(0, num, lambda _, o: step(scaled, weights, o),
                              offsets)

@@ -74,13 +74,18 @@ def frame_weights(means: Array, scales: Array, quats: Array,
   cfg = tile_config(camera, num, tile_size)
   overlap = tiles.tile_overlap(proj['mean2d'], proj['conic'],
                                proj['opacity'], cfg)[:cfg.num_tiles]
-  rank = jnp.zeros((num,), jnp.int32).at[order].set(
-      jnp.arange(num, dtype=jnp.int32))
-  # Overlapping Gaussians first, each group in depth order.
-  key = jnp.where(overlap, rank[None, :], num + rank[None, :])
-  keys = -jax.lax.top_k(-key, capacity)[0]  # [T, L] ascending
-  valid = keys < num
-  ids = jnp.where(valid, order[keys % num], num).astype(jnp.int32)
+  # Each tile's overlapping Gaussians in depth order fill its slots; the
+  # slot of the j-th (front to back) is the count of those before it.
+  # (A cumulative count and one scatter: XLA's top_k/sort on the CPU
+  # cost ~15x more here.)
+  in_order = overlap[:, order]  # [T, N], columns front to back
+  slot = jnp.cumsum(in_order, axis=1, dtype=jnp.int32) - 1
+  slot = jnp.where(in_order & (slot < capacity), slot, capacity)
+  rows = jnp.arange(overlap.shape[0], dtype=jnp.int32)[:, None]
+  ids = jnp.full((overlap.shape[0], capacity + 1), num, jnp.int32).at[
+      rows, slot].set(jnp.broadcast_to(order.astype(jnp.int32),
+                                       slot.shape))[:, :capacity]
+  valid = ids < num
   safe = jnp.minimum(ids, num - 1)
   pixels, inside = pixel_layout(camera.height, camera.width, tile_size)
   alpha = dense.gaussian_alpha(
