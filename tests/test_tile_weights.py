@@ -140,6 +140,13 @@ def test_tile_capacity_is_dense_for_few_or_large_gaussians():
                                  tz=8.)
   grid = grid_gaussians(camera, np.zeros(2))  # 116 reach one tile
   assert gauss_newton.tile_capacity(grid, camera) == 0
-  camera, few = random_gaussians(60, 64, 64, size=1.0)
+  camera, few = random_gaussians(30, 64, 64, size=1.0)  # L >= 16 > 30 / 2
   few['means'] = jnp.stack([few['means']] * 2)
   assert gauss_newton.tile_capacity(few, camera) == 0
+  camera, many = random_gaussians(256, 64, 64, size=1.0)
+  # complete lists (the most reaching a tile, with the margin) of at most
+  # half the Gaussians: per-tile
+  most = max_overlap(many, camera, gauss_newton.TILE_SIZE)
+  many['means'] = jnp.stack([many['means']] * 2)
+  capacity = gauss_newton.tile_capacity(many, camera)
+  assert most + most // 8 + 2 <= capacity <= 128, (most, capacity)

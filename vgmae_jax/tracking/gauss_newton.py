@@ -447,8 +447,10 @@ def tile_capacity(gaussians: dict[str, Array], camera: render.Camera
   'quats' [W, N, 4], 'opacities' [W, N]; or one window without the W
   axis): the most Gaussians that reach one TILE_SIZE tile in any frame,
   plus an eighth and 2 for the fit's moves, rounded up to a power of two
-  (so few values compile). 0 when that is more than N / 4, where the
-  per-tile form saves little (e.g. 64 Gaussians at 64 x 64).
+  (so few values compile). 0 when that is more than N / 2, where the
+  per-tile form saves little (e.g. 64 Gaussians at 64 x 64). (With
+  L = N / 2 it still costs T L^2 against the dense N^2 P / 4: 256
+  Gaussians at 128 x 128 with L = 128 fit 1.5x faster than dense.)
   """
   g = {k: jnp.asarray(gaussians[k], jnp.float32)
        for k in ('means', 'scales', 'quats', 'opacities')}
@@ -459,4 +461,4 @@ def tile_capacity(gaussians: dict[str, Array], camera: render.Camera
                           g['opacities'], camera))
   need = most + most // 8 + 2
   slots = 1 << max(4, (need - 1).bit_length())
-  return slots if 4 * slots <= num else 0
+  return slots if 2 * slots <= num else 0
