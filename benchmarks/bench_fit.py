@@ -164,13 +164,15 @@ def prepare(config, model, params, camera):
   return out, seconds / max(frames, 1)
 
 
-def track_and_score(example, gaussians, means, camera, beta, query_mode):
+def track_and_score(example, gaussians, means, camera, beta, query_mode,
+                    flow_source='render'):
   """TAP-Vid metrics of the fitted windows, chained as the tracker does."""
   fitted = dict(gaussians, means=means)
   group = windows.WindowGroupPredictor(
       lambda clips, shared, carry: (fitted, carry), means.shape[0])
   track = lambda video, q: windows.track_long_video(
-      video, q, group, camera, window=means.shape[1], beta=beta)
+      video, q, group, camera, window=means.shape[1], beta=beta,
+      flow_source=flow_source)
   return protocols.score(protocols.run_tapvid_protocol(example, track,
                                                        query_mode))
 
@@ -184,6 +186,9 @@ def main(argv=None):
                       help='photo video family (data/photo_sets.py)')
   parser.add_argument('--query_mode', default='first')
   parser.add_argument('--beta', type=float, default=0.0)
+  parser.add_argument('--flow_source', default='render',
+                      choices=('render', 'weights'),
+                      help="the tracker's flow (zero_shot.track_zero_shot)")
   parser.add_argument('--settings', default=','.join(PRESETS),
                       help='comma list of PRESETS names (the first is the '
                       'baseline)')
@@ -231,7 +236,7 @@ def main(argv=None):
       rows[name]['seconds'] += time.perf_counter() - start
       start = time.perf_counter()
       metrics = track_and_score(example, gaussians, means, camera, args.beta,
-                                args.query_mode)
+                                args.query_mode, args.flow_source)
       if index or len(videos) == 1:  # video 0 compiles the tracker
         rows[name]['track'] += time.perf_counter() - start
       rows[name]['aj'].append(100 * metrics['average_jaccard'])
@@ -240,6 +245,7 @@ def main(argv=None):
         f'{len(videos)} {args.split} photo videos ({args.family}), '
         f'{frames} frames, '
         f"query_mode '{args.query_mode}', beta {args.beta:g}, "
+        f'flow {args.flow_source}, '
         f'{args.checkpoint}')
   print(f'prediction alone: {predict_spf:.4f} s/frame')
   base = rows[names[0]]

@@ -138,8 +138,11 @@ _MATCH_LIGHTING = flags.DEFINE_bool(
     'lighting change does not read as motion (docs/tracking.md; on by '
     "default here, off in the evaluator: the paper's input). "
     '--nomatch_lighting: the frames as given.')
-_FLOW_SOURCE = flags.DEFINE_enum('flow_source', 'render',
-                                 ['render', 'weights'], 'Flow evaluation.')
+_FLOW_SOURCE = flags.DEFINE_enum(
+    'flow_source', 'weights', ['render', 'weights'],
+    "The tracker's flow: 'weights' (the compositing weights at the query "
+    "points; the same tracks to 1e-4 px, half the tracking time) or "
+    "'render' (the paper's dense flow render; docs/tracking.md).")
 
 
 class VideoFrames:
