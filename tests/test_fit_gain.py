@@ -1,6 +1,7 @@
 """The Gauss-Newton fit's per-pair gain (`fit_gain`): a global brightness /
 colour change of frame t + 1 neither biases the gain estimate nor pulls the
 fitted flow."""
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -115,3 +116,22 @@ def test_damped_step_solves_the_damped_normal_equations():
   assert np.max(np.abs(want)) < gauss_newton.MAX_STEP  # no clipping
   np.testing.assert_allclose(np.asarray(got).reshape(-1), want, rtol=1e-4,
                              atol=1e-6)
+
+
+@pytest.mark.parametrize('pairs', [1, 3])
+def test_map_pairs_is_vmap(pairs):
+  """One pair runs unbatched, several vmapped: the same pytree either way."""
+  rng = np.random.default_rng(pairs)
+  frames = jnp.asarray(rng.random((pairs, 2, 8, 8, 3)), jnp.float32)
+  weights = tile_weights.TileWeights(
+      jnp.asarray(rng.integers(0, 5, (pairs, 2, 4, 3)), jnp.int32),
+      jnp.asarray(rng.random((pairs, 2, 4, 16, 3)), jnp.float32))
+  fn = lambda f, w, s: {'sum': jnp.sum(f) * s, 'ids': w.ids[0] + 1,
+                        'w': w.weights[1] * s}
+  scale = jnp.arange(1., pairs + 1.)
+  got = gauss_newton.map_pairs(fn, frames, weights, scale)
+  want = jax.vmap(fn)(frames, weights, scale)
+  for key in want:
+    assert got[key].shape == want[key].shape, key
+    np.testing.assert_allclose(np.asarray(got[key]), np.asarray(want[key]),
+                               rtol=1e-6, err_msg=key)
