@@ -280,19 +280,23 @@ def masked_median(values: Array, mask: Array) -> jax.Array:
   lowest = jnp.min(jnp.where(mask, keys, big), axis=0)
   highest = jnp.max(jnp.where(mask, keys, -big - 1), axis=0)
 
-  def order_statistic(rank):  # the rank-th smallest (0-based) per column
-    def body(_, bounds):
-      lo, hi = bounds  # the answer lies in [lo, hi]
-      mid = (lo >> 1) + (hi >> 1) + (lo & hi & 1)  # floor((lo+hi)/2)
-      below = jnp.sum(mask & (keys <= mid[None]), axis=0, dtype=jnp.int32)
-      enough = below > rank
-      return jnp.where(enough, lo, mid + 1), jnp.where(enough, mid, hi)
-    lo, _ = jax.lax.fori_loop(0, 32, body, (lowest, highest))
-    return _from_order_key(lo)
-
   safe = jnp.maximum(count, 1)
-  median = 0.5 * (order_statistic((safe - 1) // 2) +
-                  order_statistic(safe // 2))
+  # Both middle order statistics (0-based ranks [2, C]) in one bisection.
+  rank = jnp.stack([(safe - 1) // 2, safe // 2])
+
+  def body(_, bounds):
+    lo, hi = bounds  # [2, C]; each answer lies in [lo, hi]
+    mid = (lo >> 1) + (hi >> 1) + (lo & hi & 1)  # floor((lo + hi) / 2)
+    below = jnp.sum(mask[None] & (keys[None] <= mid[:, None]), axis=1,
+                    dtype=jnp.int32)
+    enough = below > rank
+    return jnp.where(enough, lo, mid + 1), jnp.where(enough, mid, hi)
+
+  start = (jnp.broadcast_to(lowest, rank.shape),
+           jnp.broadcast_to(highest, rank.shape))
+  lo, _ = jax.lax.fori_loop(0, 32, body, start)
+  middle = _from_order_key(lo)
+  median = 0.5 * (middle[0] + middle[1])
   return jnp.where(count > 0, median, jnp.nan)
 
 
