@@ -132,7 +132,6 @@ def _readout() -> ml_collections.ConfigDict:
   readout.num_blocks = 1               # cross-attention + MLP blocks (paper: 1)
   readout.query_token = False          # + the token under the query (models/readout.py)
   readout.frame_tokens = False         # + each output frame's token at the query (models/readout.py)
-  readout.token_blocks = 0             # self-attention blocks over the tokens first (models/readout.py)
   # The paper's layout; the authors' CrossAttentionReadout (`authors_large`,
   # models/readout.py docstring) differs in each of these:
   readout.fourier_form = 'gaussian'    # | 'octaves': 2^k pi bands per coordinate
@@ -253,4 +252,3 @@ def _authors_large(config: ml_collections.ConfigDict) -> None:
   r.num_blocks = 1
   r.query_token = False
   r.frame_tokens = False
-  r.token_blocks = 0

@@ -4,7 +4,6 @@ Tiny shapes: 32x32 frames, 8x8 patches, 4 frames, 'tiny' encoder (D = 128).
 """
 import functools
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -281,52 +280,6 @@ def test_frame_tokens_feed_each_frame_its_own_token_at_the_query():
                                                      q)['tracks']))
 
 
-def test_token_blocks_let_tokens_see_each_other_with_their_positions():
-  """token_blocks: self-attention over the tokens before any query reads.
-
-  Would catch: the blocks built but not used for the keys/values or the
-  sampled frame tokens, tokens refined without their patch positions
-  (position-blind attention is permutation-equivariant), or new parameter
-  names on the plain head (old readout checkpoints would not load).
-  """
-  tokens = jax.random.normal(jax.random.key(0), (B, T, L, D))
-  q = jnp.asarray([[[0.0, 0.5, 0.5]]] * B)
-  plain = readout.Readout(num_frames=T, frame_tokens=True)
-  head = readout.Readout(num_frames=T, frame_tokens=True, token_blocks=2)
-  params = head.init(jax.random.key(3), tokens, q)
-  assert set(params['params']) - set(plain.init(
-      jax.random.key(3), tokens, q)['params']) == {'token_refiner'}
-  sub = params['params']['token_refiner']
-  assert set(sub) == {'block_0', 'block_1', 'time_embed', 'norm'}
-  normed = nn.LayerNorm(epsilon=head.norm_eps).apply(
-      {'params': params['params']['token_norm']}, tokens)
-  refiner = readout.TokenRefiner(2, head.num_heads, norm_eps=head.norm_eps)
-  refine = lambda x: refiner.apply({'params': sub}, x)
-  refined = np.asarray(refine(normed))
-  assert refined.shape == (B, T, L, D)
-  # Every refined token depends on a token elsewhere in another frame.
-  bump = 3.0 * jax.random.normal(jax.random.key(9), (D,))
-  bumped = np.asarray(refine(normed.at[:, 3, L - 1].add(bump)))
-  assert np.abs(bumped[:, 0, 0] - refined[:, 0, 0]).max() > 1e-3
-  # Swapping two tokens' content in a frame does not just swap their
-  # refined outputs: the blocks know where each patch sits.
-  swapped = normed.at[:, 1, 0].set(normed[:, 1, 5]).at[:, 1, 5].set(
-      normed[:, 1, 0])
-  out = np.asarray(refine(swapped))
-  assert np.abs(out[:, 1, 0] - refined[:, 1, 5]).max() > 1e-2
-  # The head's output reads the refined tokens: zeroing the refinement's
-  # last LayerNorm scale and bias changes the tracks.
-  p = jax.tree.map(lambda x: x, params)
-  p['params']['token_refiner']['norm'] = jax.tree.map(
-      jnp.zeros_like, sub['norm'])
-  delta = np.abs(np.asarray(head.apply(p, tokens, q)['tracks'])
-                 - np.asarray(head.apply(params, tokens, q)['tracks'])).max()
-  assert delta > 1e-3, delta
-  with pytest.raises(ValueError, match='token_blocks: expected >= 0, got -1'):
-    readout.Readout(num_frames=T, token_blocks=-1).init(
-        jax.random.key(2), tokens, q)
-
-
 def test_readout_config_passes_blocks_and_query_token():
   from configs import readout as readout_configs  # pylint: disable=g-import-not-at-top
   from vgmae_jax.readout import predict as readout_predict  # pylint: disable=g-import-not-at-top
@@ -339,7 +292,3 @@ def test_readout_config_passes_blocks_and_query_token():
     config.readout.frame_tokens = True
   model = readout_predict.create_model(config)
   assert model.num_blocks == 2 and model.query_token and model.frame_tokens
-  assert model.token_blocks == 0  # the paper's
-  with config.unlocked():
-    config.readout.token_blocks = 2
-  assert readout_predict.create_model(config).token_blocks == 2

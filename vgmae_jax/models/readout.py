@@ -35,15 +35,6 @@ Two more options (defaults = the paper's single block, Fourier-only queries):
     frame t's normalised tokens at the query's (x, y) (sampled as for
     `query_token`), projected by Dense(D) ('frame_token_proj'), so the
     readout can read the encoder's local motion where the content sits.
-  * `token_blocks` > 0: that many trainable pre-LN self-attention blocks
-    (`TokenRefiner`, 'token_refiner') over the T * L normalised tokens, with a fixed 2-D
-    sin-cos position of each token's patch and the learnable frame
-    embedding added first, so tokens of one frame can compare themselves
-    with their neighbours in the other frames before any query reads them
-    (the Video-GMAE decoder's token-token attention, which a readout of
-    cross-attention alone lacks). The keys/values and the tokens sampled
-    for `query_token` / `frame_tokens` are then the refined tokens. With a
-    frozen encoder these blocks train with the readout.
 
 The authors' released finetuned readout (`CrossAttentionReadout`,
 docs/authors_weights.md) differs in six places, each a field (defaults =
@@ -144,36 +135,6 @@ def sample_query_tokens(tokens: jax.Array, queries: jax.Array) -> jax.Array:
           + wy * ((1 - wx) * at(y1, x0) + wx * at(y1, x1)))
 
 
-class TokenRefiner(nn.Module):
-  """`token_blocks` self-attention blocks over tokens [B, T, L, D].
-
-  Adds a fixed 2-D sin-cos position of each token's patch and a learnable
-  frame embedding ('time_embed'), runs vit.Encoder1DBlock 'block_{i}' over
-  the T * L tokens, then LayerNorm ('norm'); returns [B, T, L, D].
-  """
-  num_blocks: int
-  num_heads: int
-  mlp_ratio: int = 4
-  attention: str = 'xla'
-  norm_eps: float = vit.LN_EPS
-
-  @nn.compact
-  def __call__(self, tokens: jax.Array) -> jax.Array:
-    b, t, l, d = tokens.shape
-    g = int(round(l ** 0.5))
-    if g * g != l:
-      raise ValueError(f'tokens: expected a square token grid, got L = {l}')
-    x = (tokens + jnp.asarray(vit.sincos_2d(g, g, d))[None, None]
-         + self.param('time_embed', nn.initializers.normal(0.02),
-                      (t, d))[None, :, None])
-    x = x.reshape(b, t * l, d)
-    for i in range(self.num_blocks):
-      x = vit.Encoder1DBlock(self.num_heads, self.mlp_ratio * d,
-                             attention=self.attention, name=f'block_{i}')(x)
-    x = nn.LayerNorm(epsilon=self.norm_eps, name='norm')(x)
-    return x.reshape(b, t, l, d)
-
-
 class Readout(nn.Module):
   """The tracking readout head.
 
@@ -188,7 +149,6 @@ class Readout(nn.Module):
     num_blocks: cross-attention + MLP blocks (1, the paper).
     query_token: add the sampled token under the query (module docstring).
     frame_tokens: add each output frame's token at the query's (x, y).
-    token_blocks: self-attention blocks over the tokens first (0).
     fourier_form, query_time, query_hidden, token_embed, norm_eps,
       mlp_residual: the authors' layout switches (module docstring).
   """
@@ -202,7 +162,6 @@ class Readout(nn.Module):
   num_blocks: int = 1
   query_token: bool = False
   frame_tokens: bool = False
-  token_blocks: int = 0
   fourier_form: str = 'gaussian'
   query_time: str = 'normalized'
   query_hidden: int = 0
@@ -262,16 +221,9 @@ class Readout(nn.Module):
           f'tokens: width {d} must be divisible by num_heads {self.num_heads}')
     if int(self.num_blocks) < 1:
       raise ValueError(f'num_blocks: expected >= 1, got {self.num_blocks}')
-    if int(self.token_blocks) < 0:
-      raise ValueError(
-          f'token_blocks: expected >= 0, got {self.token_blocks}')
     init = nn.initializers.normal(0.02)
     eps = self.norm_eps
     normed = nn.LayerNorm(epsilon=eps, name='token_norm')(tokens)
-    if self.token_blocks:
-      normed = TokenRefiner(int(self.token_blocks), self.num_heads,
-                            self.mlp_ratio, self.attention, eps,
-                            name='token_refiner')(normed)
     if self.token_embed == 'token':
       kv = normed.reshape(b, t * l, d) + self.param(
           'token_pos_embed', init, (t * l, d))
@@ -346,8 +298,8 @@ class TrackingModel(nn.Module):
       the trainer should also mask the optimiser so weight decay does not
       move the encoder).
     num_heads, fourier_dim, fourier_scale, position_head, num_blocks,
-      query_token, frame_tokens, token_blocks, fourier_form, query_time,
-      query_hidden, token_embed, norm_eps, mlp_residual: Readout settings.
+      query_token, frame_tokens, fourier_form, query_time, query_hidden,
+      token_embed, norm_eps, mlp_residual: Readout settings.
   """
   config: Any
   frozen: bool = True
@@ -358,7 +310,6 @@ class TrackingModel(nn.Module):
   num_blocks: int = 1
   query_token: bool = False
   frame_tokens: bool = False
-  token_blocks: int = 0
   fourier_form: str = 'gaussian'
   query_time: str = 'normalized'
   query_hidden: int = 0
@@ -374,7 +325,7 @@ class TrackingModel(nn.Module):
         attention=vit.block_options(self.config)['attention'],
         position_head=self.position_head, num_blocks=self.num_blocks,
         query_token=self.query_token, frame_tokens=self.frame_tokens,
-        token_blocks=self.token_blocks, fourier_form=self.fourier_form,
+        fourier_form=self.fourier_form,
         query_time=self.query_time, query_hidden=self.query_hidden,
         token_embed=self.token_embed, norm_eps=self.norm_eps,
         mlp_residual=self.mlp_residual)

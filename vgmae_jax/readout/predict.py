@@ -256,7 +256,7 @@ def create_model(config: ml_collections.ConfigDict) -> readout.TrackingModel:
       num_heads=r.num_heads, fourier_dim=r.fourier_dim,
       fourier_scale=r.fourier_scale, position_head=r.position_head,
       num_blocks=int(r.num_blocks), query_token=bool(r.query_token),
-      frame_tokens=bool(r.frame_tokens), token_blocks=int(r.token_blocks),
+      frame_tokens=bool(r.frame_tokens),
       fourier_form=r.fourier_form, query_time=r.query_time,
       query_hidden=int(r.query_hidden), token_embed=r.token_embed,
       norm_eps=float(r.norm_eps), mlp_residual=bool(r.mlp_residual))
